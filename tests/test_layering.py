@@ -15,11 +15,11 @@ RANK = {
     "align": 5, "fusion": 6,
     "nav": 7,
     "pipeline": 8,
-    "params": 9, "mavlink": 9, "tlog": 9,
+    "params": 9, "mavlink": 9,
 }
 # The I/O shell: may import anything, but no algorithm module may import it.
 SHELL = {"sources", "endpoints", "service", "replay", "cli", "config", "sdnotify", "plot", "status",
-         "estimate", "__main__", "__init__", "bench"}
+         "estimate", "__main__", "__init__", "tlog"}
 # I/O modules must not import algorithm modules (design.md): sources decode, they do not estimate.
 IO_NO_ALGO = {"sources": {"ahrs", "calib", "align", "fusion", "nav", "pipeline"},
               "endpoints": {"ahrs", "calib", "align", "fusion", "nav", "pipeline", "sim"}}
