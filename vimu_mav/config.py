@@ -1,0 +1,743 @@
+"""Configuration: one TOML file -> frozen dataclasses, validated at start.
+
+Defaults live in one place: the field defaults of the dataclasses below. Each field's ``metadata`` carries
+what the validator and the reference table in ``docs/deploy.md`` need:
+
+* ``range`` (lo, hi), inclusive, for numbers (element-wise for arrays of numbers),
+* ``choices`` for strings,
+* ``unit`` and ``doc`` for the reference table (:func:`render_reference`),
+* ``check`` a callable ``value -> None`` raising ``ValueError("accepted: …")`` for values with a grammar
+  (rotations, endpoint URLs).
+
+A field without a default is required. An unknown key, a wrong type or an out-of-range value raises
+:class:`ConfigError` naming the file, the dotted key (``fusion.readmit_s``, ``imu[1].rotation``) and what
+is accepted, with a "did you mean" for near-miss keys.
+
+The ``[estimator]`` and ``[fusion]`` tables carry, next to their own keys (``method``, ``level``), the
+tunables of the algorithm they select; those are validated against the algorithm's ``Params`` dataclass
+(``TUNABLES``) with the same generic rules (names and types from :func:`dataclasses.fields`, ranges from
+field metadata when present).
+"""
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import importlib.resources
+import logging
+import math
+import os
+import sys
+import tomllib
+import types
+import typing
+from dataclasses import MISSING, dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Literal
+
+from .rotations import ROTATION_NAMES, rotation_matrix
+
+logger = logging.getLogger(__name__)
+
+__all__ = [
+    "ConfigError", "Config", "SourceConfig", "ImuConfig", "EstimatorConfig", "FusionConfig",
+    "NavigationConfig", "MavlinkConfig", "RatesConfig", "TlogConfig", "ServiceConfig",
+    "load_config", "parse_config", "apply_overrides", "render_reference", "reference_keys",
+    "state_directory", "main_check_config", "DEFAULT_CONFIG_NAME", "TUNABLES",
+]
+
+DEFAULT_CONFIG_NAME = "sim.toml"   # vimu_mav/data/sim.toml, the embedded default (same as config/sim.toml)
+
+
+class ConfigError(ValueError):
+    """A configuration problem: ``str()`` is ``"FILE: KEY: what is wrong; accepted: …"``."""
+
+    def __init__(self, file: str, key: str, message: str) -> None:
+        self.file = file
+        self.key = key
+        self.message = message
+        super().__init__(f"{file}: {key}: {message}" if key else f"{file}: {message}")
+
+
+# ------------------------------------------------------------------------------------- value checks
+
+def _check_rotation(value: Any) -> None:
+    try:
+        rotation_matrix(value)
+    except ValueError as exc:
+        raise ValueError(f"{exc}") from None
+
+
+ENDPOINT_SCHEMES = ("udpout", "udpin", "tcp", "tcpin", "serial")
+_ENDPOINT_GRAMMAR = ("udpout:HOST:PORT (send to), udpin:HOST:PORT (listen), tcp:HOST:PORT (connect), "
+                     "tcpin:HOST:PORT (listen), serial:DEVICE[:BAUD]")
+
+
+def _check_endpoint(url: str) -> None:
+    scheme, sep, rest = url.partition(":")
+    if not sep or scheme not in ENDPOINT_SCHEMES:
+        raise ValueError(f"{url!r} is not an endpoint URL; accepted: {_ENDPOINT_GRAMMAR}")
+    if scheme == "serial":
+        dev, _, baud = rest.partition(":")
+        if not dev:
+            raise ValueError(f"{url!r}: missing device; accepted: serial:DEVICE[:BAUD]")
+        if baud and not (baud.isdigit() and 1200 <= int(baud) <= 4_000_000):
+            raise ValueError(f"{url!r}: baud {baud!r} is not an integer in [1200, 4000000]")
+        return
+    host, _, port = rest.rpartition(":")
+    if not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise ValueError(f"{url!r}: accepted: {scheme}:HOST:PORT with PORT in [1, 65535]")
+
+
+def _check_endpoints(urls: tuple[str, ...]) -> None:
+    for i, u in enumerate(urls):
+        try:
+            _check_endpoint(u)
+        except ValueError as exc:
+            raise ValueError(f"element {i}: {exc}") from None
+    dup = sorted({u for u in urls if urls.count(u) > 1})
+    if dup:
+        raise ValueError(f"duplicate endpoint(s) {', '.join(dup)}")
+
+
+def _check_source(url: str) -> None:
+    if not url.strip():
+        raise ValueError("empty; accepted: a serial device (/dev/vimu-board, serial:/dev/ttyACM0[:BAUD]), "
+                         "can://INTERFACE/CHANNEL, sim://SCENARIO?…, or a capture/tlog file path")
+
+
+# ------------------------------------------------------------------------------------- sections
+
+def _f(default: Any = MISSING, *, doc: str, unit: str = "", range: tuple[float, float] | None = None,
+       choices: tuple[str, ...] | None = None, check: Callable[[Any], None] | None = None,
+       factory: Callable[[], Any] | None = None) -> Any:
+    md: dict[str, Any] = {"doc": doc, "unit": unit}
+    if range is not None:
+        md["range"] = range
+    if choices is not None:
+        md["choices"] = choices
+    if check is not None:
+        md["check"] = check
+    if factory is not None:
+        return field(default_factory=factory, metadata=md)
+    return field(default=default, metadata=md)
+
+
+@dataclass(frozen=True)
+class SourceConfig:
+    """``[source]``: where the board's bytes come from, and how a lost link is retried."""
+
+    url: str = _f(doc="board link: /dev/vimu-board, serial:/dev/ttyACM0[:BAUD], can://IFACE/CHANNEL, "
+                      "sim://SCENARIO?…, or a capture file", check=_check_source)
+    baud: int = _f(921600, unit="baud", range=(1200, 4_000_000),
+                   doc="serial speed when the URL gives none (921600 LaunchPad ICDI, 1000000 direct UART)")
+    reopen_backoff_s: float = _f(0.5, unit="s", range=(0.05, 60.0),
+                                 doc="first delay before reopening a vanished source; doubles per failure")
+    reopen_backoff_max_s: float = _f(10.0, unit="s", range=(0.1, 600.0),
+                                     doc="ceiling of the reopen delay")
+    sample_timeout_s: float = _f(2.0, unit="s", range=(0.1, 60.0),
+                                 doc="no sample for this long: the source is reported lost and reopened")
+
+
+@dataclass(frozen=True)
+class ImuConfig:
+    """``[[imu]]``: one BNO055 on the board (index = the board protocol's ``src``)."""
+
+    index: int = _f(doc="IMU index on the board (protocol src); HIGHRES_IMU.id is index + 1", range=(0, 7))
+    rotation: str | tuple[tuple[float, float, float], tuple[float, float, float],
+                          tuple[float, float, float]] = _f(
+        "NONE", check=_check_rotation,
+        doc="mounting, sensor axes -> body FRD: an ArduPilot rotation name (ROLL_180_YAW_90 …) or a "
+            "3x3 rotation matrix R_bs [[…],[…],[…]]")
+    lever_arm_m: tuple[float, float, float] = _f((0.0, 0.0, 0.0), unit="m", range=(-10.0, 10.0),
+                                                doc="position of the IMU from the reference point, body FRD")
+    calibration: str = _f("", doc="calibration file from `vimu-mav calibrate` (relative to this config "
+                                  "file); empty: none")
+    enabled: bool = _f(True, doc="false: the IMU's samples are ignored (a known-bad sensor)")
+
+    @property
+    def matrix(self):
+        """``R_bs`` (3x3 numpy array): ``v_body = R_bs @ v_sensor``."""
+        return rotation_matrix(self.rotation if isinstance(self.rotation, str) else
+                               [list(r) for r in self.rotation])
+
+
+# --- interim tunables: replaced by the algorithm modules' own Params dataclasses when they land ---------
+
+@dataclass(frozen=True)
+class QuaternionTunables:
+    """Tunables of the default quaternion filter (interim until vimu_mav.ahrs defines its Params)."""
+
+    tau_acc_s: float = _f(3.0, unit="s", range=(0.05, 100.0), doc="accelerometer correction time constant")
+    tau_mag_s: float = _f(9.0, unit="s", range=(0.05, 1000.0), doc="magnetometer correction time constant")
+    use_mag: bool = _f(True, doc="9D (heading from the magnetometer); false: 6D, yaw drifts")
+
+
+@dataclass(frozen=True)
+class PaperTunables:
+    """Tunables of the paper's complementary filter (interim until vimu_mav.ahrs defines its Params)."""
+
+    alpha: float = _f(0.98, range=(0.0, 1.0), doc="complementary filter gyro weight")
+    use_mag: bool = _f(True, doc="yaw from the magnetometer")
+
+
+@dataclass(frozen=True)
+class ChipTunables:
+    """The BNO055's own NDOF quaternion: nothing to tune."""
+
+
+@dataclass(frozen=True)
+class FusionTunables:
+    """Virtual-IMU health and weighting (interim until vimu_mav.fusion defines FusionParams)."""
+
+    readmit_s: float = _f(10.0, unit="s", range=(0.5, 600.0),
+                          doc="an excluded IMU must stay consistent this long before it is readmitted")
+    timeout_s: float = _f(0.1, unit="s", range=(0.005, 5.0), doc="no sample for this long: TIMEOUT")
+    gyr_disagree_rads: float = _f(0.1, unit="rad/s", range=(0.001, 10.0),
+                                  doc="gyro disagreement threshold between IMUs")
+    acc_disagree_mps2: float = _f(1.5, unit="m/s²", range=(0.01, 50.0),
+                                  doc="accelerometer disagreement threshold between IMUs")
+
+
+#: method -> (module, class) of the tunables of that estimator; resolved by :func:`_tunables_class`.
+TUNABLES: dict[str, tuple[str, str]] = {
+    "quaternion": (__name__, "QuaternionTunables"),
+    "paper": (__name__, "PaperTunables"),
+    "chip": (__name__, "ChipTunables"),
+    "fusion": (__name__, "FusionTunables"),
+}
+
+
+def _tunables_class(name: str) -> type:
+    mod, cls = TUNABLES[name]
+    return getattr(importlib.import_module(mod), cls)
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """``[estimator]``: the per-IMU attitude filter; other keys of the table are its tunables."""
+
+    method: str = _f("quaternion", choices=("quaternion", "paper", "chip"),
+                     doc="quaternion: the default filter; paper: the paper's complementary filter; "
+                         "chip: the BNO055's NDOF quaternion (needs IMU_FULL frames)")
+    params: Any = field(default=None, metadata={"doc": "tunables of the method", "tunables": "method"})
+
+    def __post_init__(self) -> None:
+        if self.params is None:
+            object.__setattr__(self, "params", _tunables_class(self.method)())
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    """``[fusion]``: the virtual IMU; other keys of the table are the fusion tunables."""
+
+    level: str = _f("sensor", choices=("sensor", "output"),
+                    doc="sensor: fuse the IMUs' acc/gyr into one virtual IMU, then estimate; output: "
+                        "estimate per IMU, then fuse the attitudes")
+    params: Any = field(default=None, metadata={"doc": "fusion tunables", "tunables": "fusion"})
+
+    def __post_init__(self) -> None:
+        if self.params is None:
+            object.__setattr__(self, "params", _tunables_class("fusion")())
+
+
+@dataclass(frozen=True)
+class NavigationConfig:
+    """``[navigation]``: rest detection, zero-velocity updates, dead reckoning."""
+
+    zupt_acc_std_mps2: float = _f(0.1, unit="m/s²", range=(0.005, 5.0),
+                                  doc="rest if the accelerometer std-dev over the window is below this")
+    zupt_gyr_rads: float = _f(0.05, unit="rad/s", range=(0.001, 2.0),
+                              doc="… and the gyro magnitude is below this")
+    zupt_window_s: float = _f(0.5, unit="s", range=(0.05, 10.0), doc="rest detection window")
+    dead_reckoning: bool = _f(False, doc="integrate position (drifts without ZUPT); false: ODOMETRY "
+                                         "position and velocity are NaN")
+
+
+@dataclass(frozen=True)
+class RatesConfig:
+    """``[mavlink.rates]``: output rate per message, Hz of sample time; 0 disables."""
+
+    heartbeat: float = _f(1.0, unit="Hz", range=(0.2, 10.0), doc="HEARTBEAT")
+    sys_status: float = _f(1.0, unit="Hz", range=(0.0, 50.0), doc="SYS_STATUS (sensor health bits)")
+    attitude: float = _f(50.0, unit="Hz", range=(0.0, 400.0), doc="ATTITUDE (fused)")
+    attitude_quaternion: float = _f(50.0, unit="Hz", range=(0.0, 400.0), doc="ATTITUDE_QUATERNION (fused)")
+    highres_imu: float = _f(50.0, unit="Hz", range=(0.0, 400.0), doc="HIGHRES_IMU id 0: the virtual IMU")
+    highres_imu_per_imu: float = _f(10.0, unit="Hz", range=(0.0, 400.0),
+                                    doc="HIGHRES_IMU id 1..N: each physical IMU")
+    odometry: float = _f(30.0, unit="Hz", range=(0.0, 400.0), doc="ODOMETRY (for an autopilot's EKF)")
+    named_value_float: float = _f(2.0, unit="Hz", range=(0.0, 50.0),
+                                  doc="NAMED_VALUE_FLOAT per-IMU weights (W_IMU0 …) and health")
+    timesync: float = _f(0.0, unit="Hz", range=(0.0, 10.0), doc="TIMESYNC requests to the autopilot")
+
+
+@dataclass(frozen=True)
+class MavlinkConfig:
+    """``[mavlink]``: identity, endpoints, signing. Write ``endpoints`` before ``[mavlink.rates]``."""
+
+    mode: str = _f("standalone", choices=("standalone", "autopilot"),
+                   doc="standalone: present a vehicle to a GCS (component 1, vehicle MAV_TYPE); autopilot: "
+                       "a companion component of the autopilot's system")
+    sysid: int = _f(1, range=(1, 255), doc="MAVLink system id (autopilot mode: the autopilot's SYSID)")
+    compid: int = _f(0, range=(0, 255), doc="component id; 0: 1 in standalone, 197 "
+                                            "(MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY) in autopilot mode")
+    target: str = _f("ardupilot", choices=("ardupilot", "px4"),
+                     doc="autopilot mode: which autopilot's ODOMETRY conventions to follow")
+    signing_key: str = _f("", doc="file with the 32-byte MAVLink 2 signing key (64 hex digits), relative "
+                                  "to this config file; empty: unsigned")
+    endpoints: tuple[str, ...] = _f(("udpout:127.0.0.1:14550", "udpout:127.0.0.1:14551"),
+                                    check=_check_endpoints,
+                                    doc="MAVLink endpoints (routed, no echo); 14551 on loopback serves "
+                                        "`vimu-mav status`")
+    rates: RatesConfig = field(default_factory=RatesConfig,
+                               metadata={"doc": "output rates", "unit": ""})
+
+    @property
+    def component_id(self) -> int:
+        """The component id in force (``compid``, or the mode's default when it is 0)."""
+        if self.compid:
+            return self.compid
+        return 1 if self.mode == "standalone" else 197
+
+
+@dataclass(frozen=True)
+class TlogConfig:
+    """``[tlog]``: recording of everything sent and received (and the raw board samples)."""
+
+    path: str = _f("", doc="empty: no recording; a name ending .tlog: that file; otherwise a directory "
+                           "for timestamped files. Relative: under $STATE_DIRECTORY (else the cwd)")
+    rotate_mb: float = _f(64.0, unit="MB", range=(0.0, 100_000.0), doc="start a new file past this size; 0: never")
+    rotate_s: float = _f(3600.0, unit="s", range=(0.0, 7 * 86400.0),
+                         doc="start a new file after this long; 0: never")
+    record_raw: bool = _f(True, doc="record the raw board samples too (what replay needs)")
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    """``[service]``: systemd integration and persisted state."""
+
+    watchdog: bool = _f(True, doc="pet the systemd watchdog (WatchdogSec) while the pipeline makes progress")
+    status_interval_s: float = _f(5.0, unit="s", range=(0.5, 600.0),
+                                  doc="sd_notify STATUS= text and the periodic counter log line")
+    param_file: str = _f("params.toml", doc="persisted MAVLink parameters; relative: under "
+                                            "$STATE_DIRECTORY (else the cwd)")
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole configuration. ``file`` is the path it was read from (``<embedded sim.toml>`` for the
+    default)."""
+
+    source: SourceConfig = field(default_factory=SourceConfig, metadata={"doc": "[source]"})
+    imu: tuple[ImuConfig, ...] = field(default=(), metadata={
+        "doc": "[[imu]]: one table per IMU; an IMU the board reports without a table gets the defaults"})
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig, metadata={"doc": "[estimator]"})
+    fusion: FusionConfig = field(default_factory=FusionConfig, metadata={"doc": "[fusion]"})
+    navigation: NavigationConfig = field(default_factory=NavigationConfig, metadata={"doc": "[navigation]"})
+    mavlink: MavlinkConfig = field(default_factory=MavlinkConfig, metadata={"doc": "[mavlink]"})
+    tlog: TlogConfig = field(default_factory=TlogConfig, metadata={"doc": "[tlog]"})
+    service: ServiceConfig = field(default_factory=ServiceConfig, metadata={"doc": "[service]"})
+    file: str = field(default="", metadata={"internal": True})
+
+    def imu_config(self, index: int) -> ImuConfig:
+        """The ``[[imu]]`` table of IMU ``index``, or the defaults for an IMU the file does not list."""
+        for c in self.imu:
+            if c.index == index:
+                return c
+        return ImuConfig(index=index)
+
+    def state_path(self, p: str) -> Path:
+        """An output path (tlog, param file): absolute as given, else under :func:`state_directory`."""
+        q = Path(p).expanduser()
+        return q if q.is_absolute() else state_directory() / q
+
+
+def state_directory() -> Path:
+    """``$STATE_DIRECTORY`` (systemd StateDirectory=, first entry) or the current directory."""
+    sd = os.environ.get("STATE_DIRECTORY", "")
+    return Path(sd.split(":")[0]) if sd else Path.cwd()
+
+
+# ------------------------------------------------------------------------------------- the validator
+
+def _is_dataclass_type(tp: Any) -> bool:
+    return isinstance(tp, type) and dataclasses.is_dataclass(tp)
+
+
+def _describe(tp: Any) -> str:
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if tp is bool:
+        return "true or false"
+    if tp is int:
+        return "an integer"
+    if tp is float:
+        return "a number"
+    if tp is str or tp is Path:
+        return "a string"
+    if origin is Literal:
+        return "one of " + ", ".join(repr(a) for a in args)
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_describe(a) for a in args if a is not type(None))
+    if origin is tuple:
+        if len(args) == 2 and args[1] is Ellipsis:
+            return f"an array of {_plural(args[0])}"
+        if all(a == args[0] for a in args):
+            return f"an array of {len(args)} {_plural(args[0])}"
+        return f"an array of {len(args)} items"
+    if _is_dataclass_type(tp):
+        return "a table"
+    return getattr(tp, "__name__", str(tp))
+
+
+def _plural(tp: Any) -> str:
+    if typing.get_origin(tp) is tuple:
+        args = typing.get_args(tp)
+        return f"arrays of {len(args)} {_plural(args[0])}"
+    return {bool: "booleans", int: "integers", float: "numbers", str: "strings"}.get(
+        tp, "tables" if _is_dataclass_type(tp) else _describe(tp))
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return f'"{v}"'
+    if isinstance(v, float) and v.is_integer() and abs(v) < 1e15:
+        return f"{v:.1f}"
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_fmt(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "a table"
+    return str(v)
+
+
+class _Ctx:
+    """Where the values come from (for messages and for resolving relative input paths)."""
+
+    def __init__(self, file: str, base_dir: Path) -> None:
+        self.file = file
+        self.base_dir = base_dir
+
+    def error(self, key: str, message: str) -> ConfigError:
+        return ConfigError(self.file, key, message)
+
+
+def _coerce(value: Any, tp: Any, key: str, ctx: _Ctx) -> Any:
+    """``value`` (as tomllib returns it) converted to ``tp``, or a ConfigError naming ``key``."""
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if tp is Any:
+        return value
+    if origin in (typing.Union, types.UnionType):
+        arms = [a for a in args if a is not type(None)]
+        errors = []
+        for a in arms:
+            try:
+                return _coerce(value, a, key, ctx)
+            except ConfigError as exc:
+                errors.append(exc)
+        raise ctx.error(key, f"expected {_describe(tp)}, got {_fmt(value)}")
+    if origin is Literal:
+        if value in args:
+            return value
+        raise ctx.error(key, f"{_fmt(value)} is not accepted; accepted: {', '.join(_fmt(a) for a in args)}")
+    if _is_dataclass_type(tp):
+        if not isinstance(value, dict):
+            raise ctx.error(key, f"expected a table, got {_fmt(value)}")
+        return _build(tp, value, key, ctx)
+    if origin is tuple:
+        if not isinstance(value, list):
+            raise ctx.error(key, f"expected {_describe(tp)}, got {_fmt(value)}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(v, args[0], f"{key}[{i}]", ctx) for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ctx.error(key, f"expected {_describe(tp)}, got {len(value)} item(s)")
+        return tuple(_coerce(v, a, f"{key}[{i}]", ctx) for i, (v, a) in enumerate(zip(value, args)))
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        raise ctx.error(key, f"expected true or false, got {_fmt(value)}")
+    if tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        if isinstance(value, float) and value.is_integer():
+            raise ctx.error(key, f"expected an integer, got {_fmt(value)} (write it without the '.0')")
+        raise ctx.error(key, f"expected an integer, got {_fmt(value)}")
+    if tp is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            if not math.isfinite(value):
+                raise ctx.error(key, f"expected a finite number, got {value}")
+            return float(value)
+        raise ctx.error(key, f"expected a number, got {_fmt(value)}")
+    if tp is str:
+        if isinstance(value, str):
+            return value
+        raise ctx.error(key, f"expected a string, got {_fmt(value)}")
+    if tp is Path:
+        if isinstance(value, str):
+            return Path(value)
+        raise ctx.error(key, f"expected a string (a path), got {_fmt(value)}")
+    raise ctx.error(key, f"cannot be set from a config file (type {_describe(tp)})")
+
+
+def _accepted(f: dataclasses.Field, tp: Any, unit: bool = True) -> str:
+    md = f.metadata
+    parts = [_describe(tp)]
+    if "range" in md:
+        lo, hi = md["range"]
+        parts.append(f"in [{lo}, {hi}]" + (f" {md['unit']}" if unit and md.get("unit") else ""))
+    elif unit and md.get("unit"):
+        parts.append(md["unit"])
+    if "choices" in md:
+        parts = ["one of " + ", ".join(f'"{c}"' for c in md["choices"])]
+    return " ".join(parts)
+
+
+def _check_field(f: dataclasses.Field, tp: Any, value: Any, key: str, ctx: _Ctx) -> None:
+    md = f.metadata
+    if "range" in md:
+        lo, hi = md["range"]
+        items = value if isinstance(value, tuple) else (value,)
+        for i, v in enumerate(items):
+            if isinstance(v, (int, float)) and not isinstance(v, bool) and not lo <= v <= hi:
+                where = f"{key}[{i}]" if isinstance(value, tuple) else key
+                raise ctx.error(where, f"{_fmt(v)} is out of range; accepted: {_accepted(f, tp)}")
+    if "choices" in md:
+        items = value if isinstance(value, tuple) else (value,)
+        for v in items:
+            if v not in md["choices"]:
+                hint = difflib.get_close_matches(str(v), md["choices"], n=1)
+                dym = f" (did you mean \"{hint[0]}\"?)" if hint else ""
+                raise ctx.error(key, f"{_fmt(v)} is not accepted{dym}; accepted: {_accepted(f, tp)}")
+    if "check" in md:
+        try:
+            md["check"](value)
+        except ValueError as exc:
+            raise ctx.error(key, str(exc)) from None
+
+
+def _unknown_key(cls_keys: list[str], name: str, key: str, ctx: _Ctx) -> ConfigError:
+    hint = difflib.get_close_matches(name, cls_keys, n=1, cutoff=0.6)
+    dym = f"did you mean '{hint[0]}'? " if hint else ""
+    return ctx.error(key, f"unknown key; {dym}accepted keys: {', '.join(cls_keys) or '(none)'}")
+
+
+def _settable(cls: type) -> list[dataclasses.Field]:
+    return [f for f in dataclasses.fields(cls) if f.init and not f.metadata.get("internal")]
+
+
+def _build(cls: type, table: dict[str, Any], prefix: str, ctx: _Ctx,
+           extra: dict[str, type] | None = None) -> Any:
+    """An instance of the dataclass ``cls`` from a TOML table, every key validated."""
+    hints = typing.get_type_hints(cls)
+    flds = {f.name: f for f in _settable(cls)}
+    tunable_fields = {n: f for n, f in flds.items() if "tunables" in f.metadata}
+    own = {n: f for n, f in flds.items() if n not in tunable_fields}
+    kwargs: dict[str, Any] = {}
+    rest: dict[str, Any] = {}
+    for name, value in table.items():
+        key = f"{prefix}.{name}" if prefix else name
+        if name in own:
+            f = own[name]
+            v = _coerce(value, hints[name], key, ctx)
+            _check_field(f, hints[name], v, key, ctx)
+            kwargs[name] = v
+        elif tunable_fields:
+            rest[name] = value
+        else:
+            raise _unknown_key(list(own), name, key, ctx)
+    for name, f in own.items():
+        if name not in kwargs and f.default is MISSING and f.default_factory is MISSING:  # type: ignore
+            raise ctx.error(f"{prefix}.{name}" if prefix else name,
+                            f"required; accepted: {_accepted(f, hints[name])}")
+    for name, f in tunable_fields.items():
+        sel = f.metadata["tunables"]
+        which = kwargs.get(sel, own[sel].default) if sel in own else sel
+        tcls = _tunables_class(which)
+        tkeys = [x.name for x in _settable(tcls)]
+        for k in rest:
+            if k not in tkeys:
+                label = f" of method \"{which}\"" if sel in own else ""
+                hint = difflib.get_close_matches(k, list(own) + tkeys, n=1, cutoff=0.6)
+                dym = f"did you mean '{hint[0]}'? " if hint else ""
+                raise ctx.error(f"{prefix}.{k}", f"unknown key{label}; {dym}accepted keys: "
+                                                 f"{', '.join(list(own) + tkeys)}")
+        kwargs[name] = _build(tcls, rest, prefix, ctx)
+    _resolve_inputs(cls, kwargs, prefix, ctx)
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as exc:      # a Params class's own __post_init__ checks
+        raise ctx.error(prefix, str(exc)) from None
+
+
+def _resolve_inputs(cls: type, kwargs: dict[str, Any], prefix: str, ctx: _Ctx) -> None:
+    """Input files named in the config (calibration, signing key) are resolved and must exist."""
+    for name in ("calibration", "signing_key"):
+        if cls in (ImuConfig, MavlinkConfig) and kwargs.get(name):
+            p = Path(kwargs[name]).expanduser()
+            if not p.is_absolute():
+                p = ctx.base_dir / p
+            if not p.is_file():
+                raise ctx.error(f"{prefix}.{name}", f"file not found: {p}")
+            kwargs[name] = str(p)
+    if cls is MavlinkConfig and kwargs.get("signing_key"):
+        text = Path(kwargs["signing_key"]).read_text(errors="replace").strip()
+        if len(text) != 64 or any(c not in "0123456789abcdefABCDEF" for c in text):
+            raise ctx.error(f"{prefix}.signing_key", "the file must hold the 32-byte key as 64 hex digits")
+
+
+def _check_whole(cfg: Config, ctx: _Ctx) -> None:
+    seen: dict[int, int] = {}
+    for i, imu in enumerate(cfg.imu):
+        if imu.index in seen:
+            raise ctx.error(f"imu[{i}].index", f"{imu.index} is already used by imu[{seen[imu.index]}]; "
+                                               "accepted: one table per IMU index")
+        seen[imu.index] = i
+    src = cfg.source
+    if src.reopen_backoff_max_s < src.reopen_backoff_s:
+        raise ctx.error("source.reopen_backoff_max_s", f"{src.reopen_backoff_max_s} is below "
+                        f"source.reopen_backoff_s = {src.reopen_backoff_s}; accepted: >= it")
+
+
+def parse_config(text: str, file: str = "<string>", base_dir: Path | None = None) -> Config:
+    """A validated :class:`Config` from TOML text (``file`` names it in errors)."""
+    ctx = _Ctx(file, base_dir or Path.cwd())
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(file, "", f"TOML syntax error: {exc}") from None
+    cfg = _build(Config, data, "", ctx)
+    cfg = dataclasses.replace(cfg, file=file)
+    _check_whole(cfg, ctx)
+    return cfg
+
+
+def _embedded_text() -> str:
+    return importlib.resources.files("vimu_mav").joinpath("data", DEFAULT_CONFIG_NAME).read_text("utf-8")
+
+
+def load_config(path: str | os.PathLike[str] | None = None) -> Config:
+    """Read and validate ``path`` (None: the embedded default ``vimu_mav/data/sim.toml``)."""
+    if path is None:
+        res = importlib.resources.files("vimu_mav").joinpath("data", DEFAULT_CONFIG_NAME)
+        return parse_config(_embedded_text(), f"<embedded {DEFAULT_CONFIG_NAME}>", Path(str(res)).parent)
+    p = Path(path)
+    try:
+        text = p.read_text("utf-8")
+    except OSError as exc:
+        raise ConfigError(str(p), "", f"cannot read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(str(p), "", f"not UTF-8 text: {exc}") from None
+    cfg = parse_config(text, str(p), p.resolve().parent)
+    logger.info("configuration %s: source %s, %d IMU table(s), mode %s", p, cfg.source.url, len(cfg.imu),
+                cfg.mavlink.mode)
+    return cfg
+
+
+def apply_overrides(cfg: Config, source: str | None = None, endpoints: list[str] | None = None,
+                    tlog: str | None = None) -> Config:
+    """The command line's ``--source``, ``--endpoint`` (replaces the list) and ``--tlog`` applied."""
+    ctx = _Ctx("<command line>", Path.cwd())
+    if source is not None:
+        try:
+            _check_source(source)
+        except ValueError as exc:
+            raise ctx.error("--source", str(exc)) from None
+        cfg = dataclasses.replace(cfg, source=dataclasses.replace(cfg.source, url=source))
+    if endpoints:
+        eps = tuple(endpoints)
+        try:
+            _check_endpoints(eps)
+        except ValueError as exc:
+            raise ctx.error("--endpoint", str(exc)) from None
+        cfg = dataclasses.replace(cfg, mavlink=dataclasses.replace(cfg.mavlink, endpoints=eps))
+    if tlog is not None:
+        cfg = dataclasses.replace(cfg, tlog=dataclasses.replace(cfg.tlog, path=tlog))
+    return cfg
+
+
+# ------------------------------------------------------------------------------------- reference docs
+
+def _rows(cls: type, prefix: str, note: str = "") -> list[tuple[str, str, str, str, str]]:
+    hints = typing.get_type_hints(cls)
+    out: list[tuple[str, str, str, str, str]] = []
+    for f in _settable(cls):
+        tp = hints[f.name]
+        key = f"{prefix}.{f.name}" if prefix else f.name
+        if "tunables" in f.metadata:
+            sel = f.metadata["tunables"]
+            names = EstimatorConfig.__dataclass_fields__["method"].metadata["choices"] \
+                if sel == "method" else (sel,)
+            for n in names:
+                out += _rows(_tunables_class(n), prefix, f"method = \"{n}\"" if sel == "method" else "")
+            continue
+        if _is_dataclass_type(tp):
+            out += _rows(tp, key)
+            continue
+        args = typing.get_args(tp)
+        if typing.get_origin(tp) is tuple and len(args) == 2 and _is_dataclass_type(args[0]):
+            out += _rows(args[0], f"{key}[]")
+            continue
+        if f.default is not MISSING:
+            default = _fmt(f.default)
+        elif f.default_factory is not MISSING:  # type: ignore[misc]
+            default = _fmt(f.default_factory())  # type: ignore[misc]
+        else:
+            default = "(required)"
+        doc = f.metadata.get("doc", "")
+        if note:
+            doc = f"({note}) {doc}"
+        out.append((key, _accepted(f, tp, unit=False), default, f.metadata.get("unit", ""), doc))
+    return out
+
+
+def reference_keys() -> list[str]:
+    """Every dotted key a config file may set (``imu[].rotation`` for the IMU tables)."""
+    return [r[0] for r in _rows(Config, "")]
+
+
+def render_reference() -> str:
+    """The configuration reference as a Markdown table (docs/deploy.md embeds it verbatim)."""
+    lines = ["| key | accepted | default | unit | meaning |", "|---|---|---|---|---|"]
+    for key, acc, default, unit, doc in _rows(Config, ""):
+        cell = lambda s: s.replace("|", "\\|")  # noqa: E731
+        lines.append(f"| `{key}` | {cell(acc)} | `{cell(default)}` | {unit} | {cell(doc)} |")
+    return "\n".join(lines) + "\n"
+
+
+# ------------------------------------------------------------------------------------- CLI
+
+def _summary(cfg: Config) -> str:
+    m = cfg.mavlink
+    imus = ", ".join(f"{c.index}:{c.rotation if isinstance(c.rotation, str) else 'matrix'}"
+                     + ("" if c.enabled else " (disabled)") for c in cfg.imu) or "from the board, defaults"
+    r = m.rates
+    return "\n".join([
+        f"  source      {cfg.source.url} (baud {cfg.source.baud})",
+        f"  imu         {imus}",
+        f"  estimator   {cfg.estimator.method}; fusion level {cfg.fusion.level}; "
+        f"dead reckoning {'on' if cfg.navigation.dead_reckoning else 'off'}",
+        f"  mavlink     {m.mode} sysid {m.sysid} compid {m.component_id}"
+        + (f" target {m.target}" if m.mode == "autopilot" else "")
+        + (" signed" if m.signing_key else ""),
+        f"  endpoints   {', '.join(m.endpoints) or '(none)'}",
+        f"  rates Hz    attitude {r.attitude:g}, highres_imu {r.highres_imu:g}, odometry {r.odometry:g}, "
+        f"heartbeat {r.heartbeat:g}",
+        f"  tlog        {cfg.tlog.path + ' (' + str(cfg.state_path(cfg.tlog.path)) + ' here)' if cfg.tlog.path else 'off'}",
+    ])
+
+
+def main_check_config(args) -> int:
+    """``vimu-mav check-config FILE``: ``OK: FILE`` and a summary, or the error and exit status 2."""
+    try:
+        cfg = load_config(args.file)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"OK: {args.file}")
+    print(_summary(cfg))
+    return 0
+
+
+if __name__ == "__main__":      # python -m vimu_mav.config: the reference table for docs/deploy.md
+    sys.stdout.write(render_reference())
