@@ -171,6 +171,7 @@ class ImuCounters:
     overruns: int = 0        # samples flagged OVERRUN
     saturated: int = 0       # samples flagged SATURATED
     full: int = 0            # IMU_FULL frames (with quaternion)
+    incomplete: int = 0      # CAN only: samples dropped because GYR, ACC or TIME never arrived
 
     def as_dict(self) -> dict[str, int]:
         return {f.name: getattr(self, f.name) for f in fields(self)}
@@ -254,53 +255,188 @@ class TimeUnwrapper:
         return self._last
 
 
+class SequenceTracker:
+    """Per-``src`` sequence bookkeeping (protocol.md host-side rules), shared by the serial and CAN decoders.
+
+    d = (seq − last) mod 65536: 1 normal, d > 1 lost d − 1 frames, 0 duplicate, d > 32768 a late
+    (reordered) frame, dropped. Three such backward frames in a row mean the counter restarted (a
+    board reset whose STATUS has not arrived yet): the sequence is resynchronised.
+    """
+
+    __slots__ = ("_last", "_backwards")
+
+    def __init__(self) -> None:
+        self._last: dict[int, int] = {}
+        self._backwards: dict[int, int] = {}
+
+    def check(self, src: int, seq: int, ic: ImuCounters | None) -> bool:
+        """Account ``seq`` of ``src`` in ``ic`` (if given); False means drop the frame."""
+        last = self._last.get(src)
+        if last is None:
+            self._last[src] = seq
+            return True
+        d = (seq - last) & 0xFFFF
+        if d == 1:                                   # the common case first
+            self._last[src] = seq
+            if self._backwards.get(src):
+                self._backwards[src] = 0
+            return True
+        if d == 0:
+            if ic is not None:
+                ic.duplicates += 1
+            return False
+        if d > 32768:
+            back = self._backwards.get(src, 0) + 1
+            self._backwards[src] = back
+            if back < 3:
+                if ic is not None:
+                    ic.reorders += 1
+                return False
+            log.info("src %d: sequence restarted at %d (was %d)", src, seq, last)
+            self._backwards[src] = 0
+            self._last[src] = seq
+            return True
+        self._backwards[src] = 0
+        if ic is not None:
+            ic.gaps += 1
+            ic.lost += d - 1
+        self._last[src] = seq
+        return True
+
+    def force(self, src: int, seq: int) -> None:
+        """Accept ``seq`` as the latest of ``src`` unconditionally."""
+        self._last[src] = seq
+        self._backwards[src] = 0
+
+    def clear(self) -> None:
+        """Forget every sequence (board reset)."""
+        self._last.clear()
+        self._backwards.clear()
+
+
+# int copies of the flag bits: ``int & IntFlag`` costs microseconds on the hot path
+_F_QUAT_VALID = int(SampleFlags.QUAT_VALID)
+_F_I2C_ERROR = int(SampleFlags.I2C_ERROR)
+_F_STALE = int(SampleFlags.STALE)
+_F_OVERRUN = int(SampleFlags.OVERRUN)
+_F_SATURATED = int(SampleFlags.SATURATED)
+_F_COUNTED = _F_I2C_ERROR | _F_STALE | _F_OVERRUN | _F_SATURATED
+
+
+def count_flags(ic: ImuCounters, flags: int) -> None:
+    """Per-IMU flag counters of one accepted sample."""
+    ic.frames += 1
+    if flags & _F_COUNTED:
+        if flags & _F_I2C_ERROR:
+            ic.i2c_errors += 1
+        if flags & _F_STALE:
+            ic.stale += 1
+        if flags & _F_OVERRUN:
+            ic.overruns += 1
+        if flags & _F_SATURATED:
+            ic.saturated += 1
+
+
+def sample_from_raw(imu: int, seq: int, t_us: int, raw: RawCounts, unit_sel: int,
+                    t_host_s: float | None, boot_id: int | None, flags: int | None = None,
+                    temp_c: float | None = None, mag_ut: tuple[float, float, float] | None = None
+                    ) -> ImuSample:
+    """Scale register counts to an :class:`ImuSample` (SI, sensor axes) under ``unit_sel``.
+
+    ``flags`` / ``temp_c`` / ``mag_ut`` override the values derived from ``raw`` (the CAN decoder uses
+    them for fields CAN does not carry); the serial decoder leaves them None.
+    """
+    sa = acc_scale(unit_sel)
+    sg = gyr_scale(unit_sel)
+    a, g, m = raw.acc, raw.gyr, raw.mag
+    if flags is None:
+        flags = raw.flags
+    q_raw = raw.quat
+    quat = None
+    if q_raw is not None and flags & _F_QUAT_VALID:
+        quat = (q_raw[0] / QUAT_LSB, q_raw[1] / QUAT_LSB, q_raw[2] / QUAT_LSB, q_raw[3] / QUAT_LSB)
+    if mag_ut is None:
+        mag_ut = (m[0] * MAG_SCALE, m[1] * MAG_SCALE, m[2] * MAG_SCALE)
+    sys = raw.sys
+    return ImuSample(
+        imu=imu, seq=seq, t_us=t_us,
+        acc_mps2=(a[0] * sa, a[1] * sa, a[2] * sa),
+        gyr_rads=(g[0] * sg, g[1] * sg, g[2] * sg),
+        mag_ut=mag_ut,
+        temp_c=float(raw.temp) if temp_c is None else temp_c,
+        calib_stat=raw.calib_stat, sys_status=sys & 0x0F, sys_err=sys >> 4,
+        flags=flags, raw=raw, unit_sel=unit_sel, quat=quat, t_host_s=t_host_s, boot_id=boot_id)
+
+
 class StreamDecoder:
     """Streaming decoder of the board link with per-link and per-IMU counters.
 
     ``feed(chunk, t_host_s)`` returns the events completed by that chunk, in wire order. ``t_host_s`` is
     the receive time of the chunk (host monotonic seconds); it is attached to the events unchanged, so a
-    clock mapper in the I/O shell can turn board time into host time.
+    clock mapper in the I/O shell can turn board time into host time. Events and counters do not depend
+    on how the byte stream is cut into chunks.
     """
 
     def __init__(self) -> None:
         self.counters = LinkCounters()
         self._buf = bytearray()
-        self._last_seq: dict[int, int] = {}
+        self._seq = SequenceTracker()
         self._unwrap = TimeUnwrapper()
         self._unit_sel: dict[int, int] = {}
         self.boot_id: int | None = None
         self.last_status: BoardStatus | None = None
         self._discarding = False
-        self._backwards: dict[int, int] = {}
 
     # -- public API --------------------------------------------------------------------------------
     def feed(self, data: bytes, t_host_s: float | None = None) -> list[BoardEvent]:
         """Consume ``data`` (any length) and return the events it completed."""
         self.counters.bytes += len(data)
+        out: list[BoardEvent] = []
+        if self._discarding:
+            # inside an oversize run (already counted): skip to its delimiter
+            z = data.find(0)
+            if z < 0:
+                return out
+            self._discarding = False
+            data = data[z + 1:]
         buf = self._buf
         buf += data
-        out: list[BoardEvent] = []
         start = 0
+        find = buf.find
         while True:
-            z = buf.find(0, start)
+            z = find(0, start)
             if z < 0:
                 break
-            if self._discarding:
-                self._discarding = False        # the oversize garbage ends at this delimiter
-            elif z == start:
+            n = z - start
+            if n == 0:
                 self.counters.empty += 1
+            elif n > MAX_WIRE:
+                self.counters.oversize += 1     # longer than any valid frame: garbage
             else:
                 ev = self._frame(bytes(buf[start:z]), t_host_s)
                 if ev is not None:
                     out.append(ev)
             start = z + 1
-        del buf[:start]
+        if start:
+            del buf[:start]
         if len(buf) > MAX_WIRE:
             # no delimiter for longer than any valid frame: drop it, resync on the next 0x00
             self.counters.oversize += 1
             buf.clear()
             self._discarding = True
         return out
+
+    def interrupt(self) -> None:
+        """The byte stream broke (port closed and reopened): end the partial frame here.
+
+        The bytes buffered so far are decoded as if a delimiter had arrived, so a truncated frame is
+        counted like any other damaged frame and cannot merge with the bytes of the new stream.
+        """
+        if self._discarding:
+            self._discarding = False
+        elif self._buf:
+            self.counters.bytes -= 1            # the delimiter is not a received byte
+            self.feed(b"\x00")
 
     def unit_sel(self, imu: int) -> int:
         """Scaling announced for ``imu`` by the latest STATUS (power-on default 0 until then)."""
@@ -349,7 +485,7 @@ class StreamDecoder:
             c.frames_ok += 1
             c.log_frames += 1
             _, _, seq, t = HEADER.unpack_from(body)
-            if not self._sequence(SRC_BOARD, seq, None):
+            if not self._seq.check(SRC_BOARD, seq, None):
                 return None
             text = body[HEADER.size:].decode("utf-8", errors="replace")
             log.debug("board log: %s", text)
@@ -361,78 +497,26 @@ class StreamDecoder:
         c.bad_type += 1
         return None
 
-    def _sequence(self, src: int, seq: int, ic: ImuCounters | None) -> bool:
-        """Track ``seq`` of ``src`` (protocol.md host-side rules); False drops the frame.
-
-        d = (seq − last) mod 65536: 1 normal, d > 1 lost d − 1 frames, 0 duplicate, d > 32768 a late
-        (reordered) frame, dropped. Three such backward frames in a row mean the counter restarted (a
-        board reset whose STATUS has not arrived yet): the sequence is resynchronised.
-        """
-        last = self._last_seq.get(src)
-        if last is None:
-            self._last_seq[src] = seq
-            return True
-        d = (seq - last) & 0xFFFF
-        if d == 0:
-            if ic is not None:
-                ic.duplicates += 1
-            return False
-        if d > 32768:
-            back = self._backwards.get(src, 0) + 1
-            self._backwards[src] = back
-            if back < 3:
-                if ic is not None:
-                    ic.reorders += 1
-                return False
-            log.info("src %d: sequence restarted at %d (was %d)", src, seq, last)
-            self._backwards[src] = 0
-            self._last_seq[src] = seq
-            return True
-        self._backwards[src] = 0
-        if d > 1 and ic is not None:
-            ic.gaps += 1
-            ic.lost += d - 1
-        self._last_seq[src] = seq
-        return True
-
     def _imu(self, body: bytes, mtype: int, t_host_s: float | None) -> ImuSample | None:
         if mtype == MSG_IMU_RAW:
             v = IMU_RAW.unpack(body)
             q_raw = None
         else:
             v = IMU_FULL.unpack(body)
-            q_raw = (v[17], v[18], v[19], v[20])
-        src, seq, t_raw = v[1], v[2], v[3]
-        ic = self.imu_counters(src)
-        if not self._sequence(src, seq, ic):
+            q_raw = v[17:21]
+        src, seq = v[1], v[2]
+        c = self.counters.imu.get(src)
+        if c is None:
+            c = self.imu_counters(src)
+        if not self._seq.check(src, seq, c):
             return None
-        ic.frames += 1
         flags = v[16]
-        if flags & SampleFlags.I2C_ERROR:
-            ic.i2c_errors += 1
-        if flags & SampleFlags.STALE:
-            ic.stale += 1
-        if flags & SampleFlags.OVERRUN:
-            ic.overruns += 1
-        if flags & SampleFlags.SATURATED:
-            ic.saturated += 1
-        us = self._unit_sel.get(src, 0)
-        sa = acc_scale(us)
-        sg = gyr_scale(us)
-        raw = RawCounts((v[4], v[5], v[6]), (v[7], v[8], v[9]), (v[10], v[11], v[12]), v[13], v[14],
-                        v[15], flags, q_raw)
-        quat = None
+        count_flags(c, flags)
         if q_raw is not None:
-            ic.full += 1
-            if flags & SampleFlags.QUAT_VALID:
-                quat = (q_raw[0] / QUAT_LSB, q_raw[1] / QUAT_LSB, q_raw[2] / QUAT_LSB, q_raw[3] / QUAT_LSB)
-        return ImuSample(
-            imu=src, seq=seq, t_us=self._unwrap.unwrap(t_raw),
-            acc_mps2=(v[4] * sa, v[5] * sa, v[6] * sa),
-            gyr_rads=(v[10] * sg, v[11] * sg, v[12] * sg),
-            mag_ut=(v[7] * MAG_SCALE, v[8] * MAG_SCALE, v[9] * MAG_SCALE),
-            temp_c=float(v[13]), calib_stat=v[14], sys_status=v[15] & 0x0F, sys_err=v[15] >> 4,
-            flags=flags, raw=raw, unit_sel=us, quat=quat, t_host_s=t_host_s, boot_id=self.boot_id)
+            c.full += 1
+        raw = RawCounts(v[4:7], v[7:10], v[10:13], v[13], v[14], v[15], flags, q_raw)
+        return sample_from_raw(src, seq, self._unwrap.unwrap(v[3]), raw, self._unit_sel.get(src, 0),
+                               t_host_s, self.boot_id)
 
     def _status(self, body: bytes, t_host_s: float | None) -> BoardStatus | None:
         c = self.counters
@@ -440,12 +524,11 @@ class StreamDecoder:
         if self.boot_id is not None and boot_id != self.boot_id:
             c.board_resets += 1
             log.warning("board reset: boot_id %d -> %d", self.boot_id, boot_id)
-            self._last_seq.clear()
+            self._seq.clear()
             self._unwrap.rebase()
-        elif not self._sequence(SRC_BOARD, seq, None):
+        elif not self._seq.check(SRC_BOARD, seq, None):
             return None
-        self._last_seq[SRC_BOARD] = seq
-        self._backwards[SRC_BOARD] = 0
+        self._seq.force(SRC_BOARD, seq)
         self.boot_id = boot_id
         c.status_frames += 1
         imus = tuple(ImuConfigStatus(*STATUS_IMU.unpack_from(body, STATUS_HEAD.size + k * STATUS_IMU.size))
