@@ -1,0 +1,270 @@
+#!/usr/bin/env python3
+"""Orientation accuracy on BROAD trials: our two methods against VQF, Fusion, Madgwick and Mahony.
+
+    nice python bench/broad.py [FILES.npz ...] [--rate 100] [--skip-slow] [--json-only]
+
+Default files: ``../shared/data/broad/*.npz`` relative to the repository root. Prints one table with the
+BROAD error metric (Laidig et al. 2021; see ../shared/data/broad/README.md): total, heading and inclination
+RMSE in degrees over ``movement`` samples with valid optical reference, 9D raw and 6D after removing one
+constant heading offset; mean rows; and the µs per online update of each filter (measured in this run, a
+Python loop calling each filter's per-sample update). The last line is JSON with all figures.
+
+Frames: BROAD's ``opt_quat`` maps the IMU frame to ENU. Our estimators output IMU -> NED; we convert with
+q_enu = Q_ENU_NED ⊗ q_ned (a half turn about (1, 1, 0)/√2). VQF outputs ENU. Fusion is run with its
+convention attribute set to ENU *after* construction (imufusion 1.3.3 ignores the constructor argument),
+with gyro in °/s and acc in g. ``ahrs`` Madgwick and Mahony converge to NWU: q_enu = Rz(90°) ⊗ q_nwu.
+Peers are benchmark-only extras (``pip install -e .[bench]``).
+"""
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import math
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from vimu_mav import ahrs as vahrs  # noqa: E402
+from vimu_mav.estimate import block_average  # noqa: E402
+
+Q_ENU_NED = np.array([0.0, math.sqrt(0.5), math.sqrt(0.5), 0.0])
+Q_ENU_NWU = np.array([math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5)])
+G0 = 9.80665
+
+
+def qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product of (N,4) or (4,) arrays."""
+    aw, ax, ay, az = np.moveaxis(np.asarray(a, float), -1, 0)
+    bw, bx, by, bz = np.moveaxis(np.asarray(b, float), -1, 0)
+    return np.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], -1)
+
+
+def qconj(q: np.ndarray) -> np.ndarray:
+    return np.asarray(q, float) * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def broad_errors(q_est_enu: np.ndarray, q_ref_enu: np.ndarray, mask: np.ndarray, sixd: bool
+                 ) -> tuple[float, float, float]:
+    """BROAD metric: q_err = q_est ⊗ conj(q_ref) (earth frame); RMSE in degrees of total 2 acos|w|,
+    heading 2 atan(|z|/|w|), inclination 2 acos √(w² + z²), over ``mask``. For 6D first remove one
+    constant heading offset (circular mean of the heading error over the mask) from the estimate."""
+    ok = mask & np.all(np.isfinite(q_ref_enu), axis=1) & np.all(np.isfinite(q_est_enu), axis=1)
+    qe = q_est_enu[ok] / np.linalg.norm(q_est_enu[ok], axis=1, keepdims=True)
+    qr = q_ref_enu[ok]
+    err = qmul(qe, qconj(qr))
+    if sixd:
+        head = 2.0 * np.arctan2(err[:, 3], err[:, 0])
+        off = math.atan2(np.mean(np.sin(head)), np.mean(np.cos(head)))
+        rz = np.array([math.cos(-off / 2), 0.0, 0.0, math.sin(-off / 2)])
+        err = qmul(rz, err)
+    w = np.abs(err[:, 0])
+    z = np.abs(err[:, 3])
+    total = 2.0 * np.arccos(np.clip(w, -1.0, 1.0))
+    heading = 2.0 * np.arctan2(z, w)
+    incl = 2.0 * np.arccos(np.clip(np.sqrt(err[:, 0] ** 2 + err[:, 3] ** 2), -1.0, 1.0))
+    rms = lambda a: float(np.degrees(np.sqrt(np.mean(a ** 2))))  # noqa: E731
+    return rms(total), rms(heading), rms(incl)
+
+
+# ---------------------------------------------------------------------------------------------- runners
+# each runner: (gyr, acc, mag|None, dt) -> (quaternions ENU (N,4), µs per update)
+
+def run_ours(method: str):
+    def run(gyr, acc, mag, dt):
+        est = vahrs.make_estimator(method)
+        g, a = gyr.tolist(), acc.tolist()
+        m = mag.tolist() if mag is not None else None
+        upd = est.update
+        out = np.empty((len(g), 4))
+        t0 = time.perf_counter()
+        if m is None:
+            for i in range(len(g)):
+                upd(g[i], a[i], None, dt)
+                out[i] = est.quat
+        else:
+            for i in range(len(g)):
+                upd(g[i], a[i], m[i], dt)
+                out[i] = est.quat
+        t_all = time.perf_counter() - t0
+        # cost of update() alone, on a fresh filter (the output copy above is not the filter's cost)
+        est2 = vahrs.make_estimator(method)
+        upd = est2.update
+        n = min(len(g), 20000)
+        t0 = time.perf_counter()
+        if m is None:
+            for i in range(n):
+                upd(g[i], a[i], None, dt)
+        else:
+            for i in range(n):
+                upd(g[i], a[i], m[i], dt)
+        us = (time.perf_counter() - t0) / n * 1e6
+        del t_all
+        return qmul(Q_ENU_NED, out), us
+    return run
+
+
+def run_vqf_online(gyr, acc, mag, dt):
+    import vqf
+    est = vqf.VQF(dt)
+    res = est.updateBatch(np.ascontiguousarray(gyr), np.ascontiguousarray(acc),
+                          None if mag is None else np.ascontiguousarray(mag))
+    q = res["quat9D"] if mag is not None else res["quat6D"]
+    est = vqf.VQF(dt)
+    n = min(len(gyr), 20000)
+    t0 = time.perf_counter()
+    if mag is None:
+        for i in range(n):
+            est.update(gyr[i], acc[i])
+    else:
+        for i in range(n):
+            est.update(gyr[i], acc[i], mag[i])
+    return np.asarray(q), (time.perf_counter() - t0) / n * 1e6
+
+
+def run_vqf_offline(gyr, acc, mag, dt):
+    import vqf
+    res = vqf.offlineVQF(np.ascontiguousarray(gyr), np.ascontiguousarray(acc),
+                         None if mag is None else np.ascontiguousarray(mag), dt)
+    q = res["quat9D"] if mag is not None else res["quat6D"]
+    return np.asarray(q), float("nan")
+
+
+def run_fusion(gyr, acc, mag, dt):
+    import imufusion
+    est = imufusion.Ahrs()
+    s = imufusion.AhrsSettings()
+    s.convention = imufusion.CONVENTION_ENU          # set after construction (README fact)
+    s.sample_rate = 1.0 / dt
+    est.set_settings(s)
+    gd = np.degrees(gyr)
+    ag = acc / G0
+    out = np.empty((len(gyr), 4))
+    t0 = time.perf_counter()
+    if mag is None:
+        for i in range(len(gd)):
+            est.update_no_magnetometer(gd[i], ag[i])
+            out[i] = est.get_quaternion()
+    else:
+        for i in range(len(gd)):
+            est.update(gd[i], ag[i], mag[i])
+            out[i] = est.get_quaternion()
+    us = (time.perf_counter() - t0) / len(gd) * 1e6
+    return out, us
+
+
+def run_ahrs(name: str):
+    def run(gyr, acc, mag, dt):
+        import ahrs
+        cls = getattr(ahrs.filters, name)
+        est = cls(frequency=1.0 / dt) if name == "Mahony" else cls(frequency=1.0 / dt)
+        out = np.empty((len(gyr), 4))
+        q = np.array([1.0, 0.0, 0.0, 0.0])
+        t0 = time.perf_counter()
+        if mag is None:
+            for i in range(len(gyr)):
+                q = est.updateIMU(q, gyr[i], acc[i])
+                out[i] = q
+        else:
+            for i in range(len(gyr)):
+                q = est.updateMARG(q, gyr[i], acc[i], mag[i])
+                out[i] = q
+        us = (time.perf_counter() - t0) / len(gyr) * 1e6
+        return qmul(Q_ENU_NWU, out), us
+    return run
+
+
+METHODS = {
+    "ours-quaternion": run_ours("quaternion"),
+    "ours-paper": run_ours("paper"),
+    "vqf-online": run_vqf_online,
+    "vqf-offline": run_vqf_offline,
+    "imufusion": run_fusion,
+    "madgwick": run_ahrs("Madgwick"),
+    "mahony": run_ahrs("Mahony"),
+}
+SLOW = {"madgwick", "mahony"}
+
+
+def load(path: str, rate: float | None):
+    d = np.load(path)
+    fs = float(d["sampling_rate"])
+    gyr, acc, mag = d["imu_gyr"], d["imu_acc"], d["imu_mag"]
+    qref, mov = d["opt_quat"], d["movement"].astype(bool)
+    if rate:
+        t = np.arange(len(gyr)) / fs
+        (gyr, acc, mag), last = block_average(t, (gyr, acc, mag), rate)
+        qref, mov = qref[last], mov[last]
+        return gyr, acc, mag, qref, mov, 1.0 / rate
+    return gyr, acc, mag, qref, mov, 1.0 / fs
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("files", nargs="*")
+    ap.add_argument("--rate", type=float, default=None, help="block-average to this rate (Hz) first")
+    ap.add_argument("--methods", default=",".join(METHODS), help="comma-separated subset")
+    ap.add_argument("--skip-slow", action="store_true", help="leave out the pure-Python ahrs peers")
+    args = ap.parse_args(argv)
+    files = args.files or sorted(glob.glob(str(ROOT.parent / "shared" / "data" / "broad" / "*.npz")))
+    if not files:
+        print("no BROAD files found", file=sys.stderr)
+        return 2
+    methods = [m for m in args.methods.split(",") if m and not (args.skip_slow and m in SLOW)]
+    res: dict = {}
+    cost: dict[str, list[float]] = {m: [] for m in methods}
+    for f in files:
+        trial = pathlib.Path(f).stem[:2]
+        gyr, acc, mag, qref, mov, dt = load(f, args.rate)
+        for m in methods:
+            for mode in ("9D", "6D"):
+                q, us = METHODS[m](gyr, acc, mag if mode == "9D" else None, dt)
+                e = broad_errors(np.asarray(q), qref, mov, sixd=(mode == "6D"))
+                res.setdefault(m, {}).setdefault(mode, {})[trial] = e
+                if math.isfinite(us):
+                    cost[m].append(us)
+            print(f"# {trial} {m}: 9D {res[m]['9D'][trial][0]:.2f}°  6D {res[m]['6D'][trial][0]:.2f}°",
+                  file=sys.stderr, flush=True)
+    trials = [pathlib.Path(f).stem[:2] for f in files]
+    rate_txt = f"{args.rate:g} Hz block-averaged" if args.rate else "285.7 Hz"
+    print(f"BROAD RMSE in degrees (total / heading / inclination), {rate_txt}; µs per online update")
+    hdr = f"{'method':<16} {'trial':<5} " + " ".join(f"{mode + ' ' + k:>9}" for mode in ("9D", "6D")
+                                                     for k in ("tot", "head", "incl")) + f" {'µs/upd':>8}"
+    print(hdr)
+    print("-" * len(hdr))
+    summary: dict = {"rate_hz": args.rate, "trials": trials, "methods": {}}
+    for m in methods:
+        us = float(np.median(cost[m])) if cost[m] else float("nan")
+        rows = [(t, [*res[m]["9D"][t], *res[m]["6D"][t]]) for t in trials]
+        mean = [float(v) for v in np.mean([r for _, r in rows], axis=0)]
+        for t, r in rows + [("mean", mean)]:
+            print(f"{m:<16} {t:<5} " + " ".join(f"{v:9.2f}" for v in r) +
+                  (f" {us:8.1f}" if t == "mean" else ""))
+        summary["methods"][m] = {"us_per_update": us, "mean": mean,
+                                 "per_trial": {t: [float(v) for v in r] for t, r in rows},
+                                 "columns": ["9D_total", "9D_heading", "9D_incl", "6D_total", "6D_heading",
+                                             "6D_incl"]}
+    if "ours-quaternion" in methods and "vqf-online" in methods:
+        o, v = summary["methods"]["ours-quaternion"], summary["methods"]["vqf-online"]
+        verdict = {
+            "mean_total_9D_better": bool(o["mean"][0] < v["mean"][0]),
+            "mean_incl_9D_better": bool(o["mean"][2] < v["mean"][2]),
+            "mean_total_6D_better": bool(o["mean"][3] < v["mean"][3]),
+            "mean_incl_6D_better": bool(o["mean"][5] < v["mean"][5]),
+            "worst_trial_ratio": float(max(o["per_trial"][t][i] / v["per_trial"][t][i]
+                                     for t in trials for i in (0, 3))),
+        }
+        summary["vs_vqf_online"] = verdict
+        print("vs VQF online:", ", ".join(f"{k}={v}" for k, v in verdict.items()))
+    print(json.dumps(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

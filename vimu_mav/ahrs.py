@@ -1,0 +1,1017 @@
+"""Per-IMU attitude estimators: the paper's Euler complementary filter, our quaternion filter, the chip's.
+
+Every estimator follows the VQF layout (Laidig & Seel 2023): a frozen ``*Params`` dataclass, a mutable
+``*State`` (``reset()``, readable and restorable through :attr:`state`), coefficients derived once from the
+parameters, an online :meth:`update` and a batch wrapper (:func:`run_batch`) that loops over the same code.
+They share one small protocol (:class:`AttitudeEstimator`) so the pipeline can swap them:
+
+    est.update(gyr_rads, acc_mps2, mag_ut | None, dt_s) -> None
+    est.quat          (w, x, y, z): input frame -> NED (v_ned = q v q*)
+    est.rest          rest detected
+    est.gyr_bias_rads gyroscope bias estimate, input frame
+    est.att_var       (roll, pitch, yaw) error variances, rad², NaN where unknown
+    est.reset(); est.reset_count
+
+Frames: the input frame is whatever frame the samples are in (sensor axes, or body FRD after alignment);
+the earth frame is NED, so at rest the specific force maps to (0, 0, -g) and the magnetic field to
+(+north, 0, +down). No I/O, no clock: time comes only from ``dt_s``.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any, Protocol, Sequence, runtime_checkable
+
+log = logging.getLogger(__name__)
+
+Vec3 = tuple[float, float, float]
+Quat = tuple[float, float, float, float]
+
+G0_MPS2 = 9.80665
+_DEG = math.pi / 180.0
+_NAN3: Vec3 = (math.nan, math.nan, math.nan)
+
+
+@runtime_checkable
+class AttitudeEstimator(Protocol):
+    """The interface every per-IMU estimator offers (see the module docstring)."""
+
+    reset_count: int
+
+    def update(self, gyr_rads: Sequence[float], acc_mps2: Sequence[float],
+               mag_ut: Sequence[float] | None, dt_s: float) -> None: ...
+
+    @property
+    def quat(self) -> Quat: ...
+
+    @property
+    def rest(self) -> bool: ...
+
+    @property
+    def gyr_bias_rads(self) -> Vec3: ...
+
+    @property
+    def att_var(self) -> Vec3: ...
+
+    def reset(self) -> None: ...
+
+
+# --------------------------------------------------------------------------------------------------
+# small scalar helpers (also used by tests; the hot paths inline their own copies)
+# --------------------------------------------------------------------------------------------------
+
+def quat_mul(a: Sequence[float], b: Sequence[float]) -> Quat:
+    """Hamilton product a ⊗ b, scalar first."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return (aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw)
+
+
+def quat_rotate(q: Sequence[float], v: Sequence[float]) -> Vec3:
+    """v' = q v q* for a unit quaternion q (scalar first)."""
+    w, x, y, z = q
+    vx, vy, vz = v
+    tx = 2.0 * (y * vz - z * vy)
+    ty = 2.0 * (z * vx - x * vz)
+    tz = 2.0 * (x * vy - y * vx)
+    return (vx + w * tx + y * tz - z * ty,
+            vy + w * ty + z * tx - x * tz,
+            vz + w * tz + x * ty - y * tx)
+
+
+def quat_from_euler_zyx(roll: float, pitch: float, yaw: float) -> Quat:
+    """q_nb from aerospace Z-Y-X Euler angles (yaw about down, then pitch, then roll), rad."""
+    cr, sr = math.cos(0.5 * roll), math.sin(0.5 * roll)
+    cp, sp = math.cos(0.5 * pitch), math.sin(0.5 * pitch)
+    cy, sy = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
+    return (cr * cp * cy + sr * sp * sy,
+            sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy)
+
+
+def quat_to_euler_zyx(q: Sequence[float]) -> Vec3:
+    """(roll, pitch, yaw) in rad of q_nb, Z-Y-X; pitch clipped to ±90° at gimbal lock."""
+    w, x, y, z = q
+    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    s = max(-1.0, min(1.0, 2.0 * (w * y - z * x)))
+    pitch = math.asin(s)
+    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return roll, pitch, yaw
+
+
+def wrap_pi(a: float) -> float:
+    """Angle wrapped to [-π, π)."""
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def tilt_quat_from_acc(acc_mps2: Sequence[float]) -> Quat:
+    """Shortest rotation that maps the specific-force direction onto NED up, (0, 0, -1): zero heading."""
+    ax, ay, az = acc_mps2
+    n = math.sqrt(ax * ax + ay * ay + az * az)
+    if n == 0.0:
+        return (1.0, 0.0, 0.0, 0.0)
+    ux, uy, uz = ax / n, ay / n, az / n
+    w = 1.0 - uz                         # q ∝ (1 + u·v, u × v), v = (0, 0, -1)
+    if w < 1e-9:                         # specific force along +z (z axis up): half turn about x
+        return (0.0, 1.0, 0.0, 0.0)
+    qx, qy = -uy, ux
+    s = 1.0 / math.sqrt(w * w + qx * qx + qy * qy)
+    return (w * s, qx * s, qy * s, 0.0)
+
+
+def butter2_coeffs(tau_s: float, dt_s: float) -> tuple[float, float, float, float, float]:
+    """Second-order Butterworth low-pass (b0, b1, b2, a1, a2), cut-off f_c = √2 / (2π τ).
+
+    The same definition of a time constant for a second-order filter as VQF (Laidig & Seel 2023, sec. III)
+    so that τ keeps its meaning as the settling scale; bilinear transform with pre-warping.
+    """
+    fc = math.sqrt(2.0) / (2.0 * math.pi * tau_s)
+    c = math.tan(math.pi * fc * dt_s)
+    d = c * c + math.sqrt(2.0) * c + 1.0
+    b0 = c * c / d
+    return b0, 2.0 * b0, b0, 2.0 * (c * c - 1.0) / d, (1.0 - math.sqrt(2.0) * c + c * c) / d
+
+
+def gain_from_tau(tau_s: float, dt_s: float) -> float:
+    """Gain k of the first-order low-pass y += k (x - y) with time constant τ (exact discretisation)."""
+    if tau_s < 0.0:
+        return 0.0
+    if tau_s == 0.0:
+        return 1.0
+    return 1.0 - math.exp(-dt_s / tau_s)
+
+
+# --------------------------------------------------------------------------------------------------
+# rest detection shared by the paper and chip estimators (the quaternion filter inlines its own)
+# --------------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class RestParams:
+    """Rest when gyro and accelerometer stay near their own low-pass for ``min_s``.
+
+    Thresholds as squared deviation from a first-order low-pass (τ = ``tau_s``): 2 °/s and 0.5 m/s², the
+    values VQF uses; they sit far above BNO055 noise (0.014 °/s/√Hz, 150 µg/√Hz) and below slow motion.
+    """
+
+    tau_s: float = 0.5
+    th_gyr_rads: float = 2.0 * _DEG
+    th_acc_mps2: float = 0.5
+    min_s: float = 1.5
+
+
+class _RestDetector:
+    __slots__ = ("p", "gl", "al", "t_s", "rest", "init")
+
+    def __init__(self, p: RestParams) -> None:
+        self.p = p
+        self.reset()
+
+    def reset(self) -> None:
+        self.gl = [0.0, 0.0, 0.0]
+        self.al = [0.0, 0.0, 0.0]
+        self.t_s = 0.0
+        self.rest = False
+        self.init = False
+
+    def update(self, g: Sequence[float], a: Sequence[float], dt_s: float) -> bool:
+        p = self.p
+        if not self.init:
+            self.gl = list(g)
+            self.al = list(a)
+            self.init = True
+        k = gain_from_tau(p.tau_s, dt_s)
+        gl, al = self.gl, self.al
+        dg = da = 0.0
+        for i in range(3):
+            gl[i] += k * (g[i] - gl[i])
+            al[i] += k * (a[i] - al[i])
+            dg += (g[i] - gl[i]) ** 2
+            da += (a[i] - al[i]) ** 2
+        if dg >= p.th_gyr_rads ** 2 or da >= p.th_acc_mps2 ** 2:
+            self.t_s = 0.0
+            self.rest = False
+        else:
+            self.t_s += dt_s
+            if self.t_s >= p.min_s:
+                self.rest = True
+        return self.rest
+
+
+# --------------------------------------------------------------------------------------------------
+# the paper's method: Euler-angle complementary filter, equations (1)-(8)
+# --------------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class PaperParams:
+    """Parameters of the paper's pipeline.
+
+    ``hard_iron_ut`` is the offset a_i of eq. (1) (from :func:`vimu_mav.calib.hard_iron_minmax`), subtracted
+    from every magnetometer sample. ``lp_tau_s`` is τ of the gravity low-pass (2)-(4), ``cf_tau_s`` the τ of
+    the complementary filter (8); both as α = τ / (τ + dt). ``euler_rates`` True feeds (8) with the rate of
+    each Euler angle (kinematic equations); False adds the raw gyro axes, as the paper literally does
+    (valid only near level).
+    """
+
+    lp_tau_s: float = 0.5
+    cf_tau_s: float = 1.0
+    hard_iron_ut: Vec3 = (0.0, 0.0, 0.0)
+    euler_rates: bool = True
+    rest: RestParams = field(default_factory=RestParams)
+
+
+@dataclass
+class PaperState:
+    """Mutable state of :class:`PaperFilter` (angles in rad, gravity estimate in m/s², input frame)."""
+
+    g_mps2: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    roll: float = 0.0
+    pitch: float = 0.0
+    yaw: float = 0.0
+    initialised: bool = False
+    lin_acc_mps2: Vec3 = (0.0, 0.0, 0.0)
+
+
+def paper_gravity_lp(g_prev: Sequence[float], a: Sequence[float], alpha: float) -> Vec3:
+    """Eqs. (2)-(3): g[i] = α g[i-1] + (1 - α) a[i], α = τ / (τ + dt).
+
+    The issue text writes g[i] = g[i-1] + (a[i] - g[i-1])·α; with α = τ/(τ+dt) → 1 that would not filter at
+    all, so we implement the standard first-order form (Android SensorEvent gravity filter) that the
+    definition of α belongs to. The gain on the new sample is 1 - α = dt / (τ + dt).
+    """
+    return tuple(alpha * gp + (1.0 - alpha) * ai for gp, ai in zip(g_prev, a))  # type: ignore[return-value]
+
+
+def paper_roll_pitch(g: Sequence[float]) -> tuple[float, float]:
+    """Eqs. (5)-(6) (Pedley, AN3461): φ = atan2(g_y, g_z), θ = atan(-g_x / (g_y sin φ + g_z cos φ)).
+
+    ``g`` is the gravity reading in the app note's sign convention: (0, 0, +1 g) when the z axis points
+    down, i.e. the negated specific force of an accelerometer (we pass -g_lp).
+    """
+    gx, gy, gz = g
+    roll = math.atan2(gy, gz)
+    den = gy * math.sin(roll) + gz * math.cos(roll)
+    pitch = math.atan(-gx / den) if den != 0.0 else math.copysign(math.pi / 2.0, -gx)
+    return roll, pitch
+
+
+def paper_yaw(b: Sequence[float], roll: float, pitch: float) -> float:
+    """Eq. (7), tilt-compensated compass (Ozyagcilar, AN4248 eq. 22).
+
+    ψ = atan2(B_z sin φ - B_y cos φ, B_x cos θ + B_y sin θ sin φ + B_z sin θ cos φ).
+    The paper prints this formula with a typo; this is the application note's form (the one that returns
+    the heading: for a level sensor it reduces to atan2(-B_y, B_x)).
+    """
+    bx, by, bz = b
+    sr, cr = math.sin(roll), math.cos(roll)
+    sp, cp = math.sin(pitch), math.cos(pitch)
+    return math.atan2(bz * sr - by * cr, bx * cp + by * sp * sr + bz * sp * cr)
+
+
+def paper_complementary(angle: float, rate: float, dt_s: float, ref: float, alpha: float) -> float:
+    """Eq. (8): γ = α (γ + ω dt) + (1 - α) θ_ref, evaluated on the circle (no jump at ±π)."""
+    pred = angle + rate * dt_s
+    return wrap_pi(pred + (1.0 - alpha) * wrap_pi(ref - pred))
+
+
+class PaperFilter:
+    """The paper's estimator: gravity low-pass, Euler angles from gravity and compass, complementary filter.
+
+    Known weaknesses, kept on purpose (it is the reference): the sensor-frame low-pass lags under rotation,
+    Euler angles lock at pitch ±90°, the heading uses the magnetometer without disturbance rejection, no
+    gyro bias estimation (``gyr_bias_rads`` stays zero).
+    """
+
+    def __init__(self, params: PaperParams | None = None) -> None:
+        self.params = params or PaperParams()
+        self.state = PaperState()
+        self.reset_count = 0
+        self._rest = _RestDetector(self.params.rest)
+        self._q: Quat = (1.0, 0.0, 0.0, 0.0)
+
+    def reset(self) -> None:
+        self.state = PaperState()
+        self._rest.reset()
+        self._q = (1.0, 0.0, 0.0, 0.0)
+        self.reset_count += 1
+
+    def update(self, gyr_rads: Sequence[float], acc_mps2: Sequence[float],
+               mag_ut: Sequence[float] | None, dt_s: float) -> None:
+        p, s = self.params, self.state
+        self._rest.update(gyr_rads, acc_mps2, dt_s)
+        if not s.initialised:
+            s.g_mps2 = list(acc_mps2)
+        alpha_lp = p.lp_tau_s / (p.lp_tau_s + dt_s)
+        g = paper_gravity_lp(s.g_mps2, acc_mps2, alpha_lp)            # (2)-(3)
+        s.g_mps2 = list(g)
+        s.lin_acc_mps2 = (acc_mps2[0] - g[0], acc_mps2[1] - g[1], acc_mps2[2] - g[2])   # (4)
+        roll_ref, pitch_ref = paper_roll_pitch((-g[0], -g[1], -g[2]))  # (5)-(6)
+        yaw_ref = None
+        if mag_ut is not None:
+            hi = p.hard_iron_ut
+            b = (mag_ut[0] - hi[0], mag_ut[1] - hi[1], mag_ut[2] - hi[2])   # (1) applied
+            yaw_ref = paper_yaw(b, roll_ref, pitch_ref)                  # (7)
+        if not s.initialised:
+            s.roll, s.pitch = roll_ref, pitch_ref
+            s.yaw = yaw_ref if yaw_ref is not None else 0.0
+            s.initialised = True
+        else:
+            gx, gy, gz = gyr_rads
+            if p.euler_rates:
+                sr, cr = math.sin(s.roll), math.cos(s.roll)
+                cp = math.cos(s.pitch)
+                cp = cp if abs(cp) > 1e-6 else math.copysign(1e-6, cp)
+                tp = math.sin(s.pitch) / cp
+                r_roll = gx + (gy * sr + gz * cr) * tp
+                r_pitch = gy * cr - gz * sr
+                r_yaw = (gy * sr + gz * cr) / cp
+            else:
+                r_roll, r_pitch, r_yaw = gx, gy, gz
+            alpha = p.cf_tau_s / (p.cf_tau_s + dt_s)
+            s.roll = paper_complementary(s.roll, r_roll, dt_s, roll_ref, alpha)         # (8)
+            s.pitch = paper_complementary(s.pitch, r_pitch, dt_s, pitch_ref, alpha)
+            if yaw_ref is not None:
+                s.yaw = paper_complementary(s.yaw, r_yaw, dt_s, yaw_ref, alpha)
+            else:
+                s.yaw = wrap_pi(s.yaw + r_yaw * dt_s)
+        self._q = quat_from_euler_zyx(s.roll, s.pitch, s.yaw)
+
+    @property
+    def quat(self) -> Quat:
+        return self._q
+
+    @property
+    def euler(self) -> Vec3:
+        """(roll, pitch, yaw) rad of the input frame relative to NED."""
+        return self.state.roll, self.state.pitch, self.state.yaw
+
+    @property
+    def lin_acc_mps2(self) -> Vec3:
+        """Eq. (4): linear acceleration a - g, input frame."""
+        return self.state.lin_acc_mps2
+
+    @property
+    def rest(self) -> bool:
+        return self._rest.rest
+
+    @property
+    def gyr_bias_rads(self) -> Vec3:
+        return (0.0, 0.0, 0.0)
+
+    @property
+    def att_var(self) -> Vec3:
+        return _NAN3
+
+
+# --------------------------------------------------------------------------------------------------
+# the default: quaternion filter with inertial-frame gravity low-pass, separate heading, bias KF
+# --------------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class QuatParams:
+    """Parameters of :class:`QuatFilter` (defaults from physics of the BNO055 class of MEMS sensors).
+
+    Inclination: the specific force is rotated by the current 6D attitude into an almost-inertial frame and
+    low-passed there (2nd-order, τ = ``tau_acc_s``): gravity is constant in that frame while linear
+    accelerations of a vehicle that returns to where it was average out; the filtered direction is then
+    aligned with NED up (idea from VQF, Laidig & Seel 2023, eqs. (13)-(18); MIT licence).
+    Heading: a separate scalar δ about NED down, first-order towards the magnetometer heading
+    (τ = ``tau_mag_s``), so that magnetic disturbances never touch roll and pitch.
+    Bias: a 3-state Kalman filter fed in motion by the inclination corrections (observable components only)
+    and at rest by the low-passed gyroscope; ``bias_sigma_*`` are the steady-state standard deviations.
+    The slow loop (bias Kalman filter, magnetometer) runs every ``slow_period_s``; the magnetometer may
+    arrive at any lower rate (pass None when there is no new sample).
+    """
+
+    tau_acc_s: float = 3.0
+    tau_mag_s: float = 9.0
+    slow_period_s: float = 0.02
+    # gyroscope bias (Kalman filter)
+    bias_est: bool = True
+    bias_sigma_init_rads: float = 0.5 * _DEG
+    bias_forgetting_s: float = 100.0
+    bias_sigma_motion_rads: float = 0.1 * _DEG
+    bias_sigma_rest_rads: float = 0.03 * _DEG
+    bias_clip_rads: float = 2.0 * _DEG
+    # rest detection
+    rest: RestParams = field(default_factory=RestParams)
+    # acceleration rejection: skip the inclination correction while ||a| - g| exceeds this, at most max_s
+    acc_reject_mps2: float = 0.5 * G0_MPS2
+    acc_reject_max_s: float = 10.0
+    # magnetic disturbance detection (norm and dip against a reference), rejection and recovery
+    mag_dist_rejection: bool = True
+    mag_current_tau_s: float = 0.05
+    mag_ref_tau_s: float = 20.0
+    mag_norm_th: float = 0.1
+    mag_dip_th_rad: float = 10.0 * _DEG
+    mag_new_s: float = 20.0
+    mag_new_first_s: float = 5.0
+    mag_new_min_gyr_rads: float = 20.0 * _DEG
+    mag_min_undisturbed_s: float = 0.5
+    mag_max_reject_s: float = 60.0
+    mag_reject_factor: float = 2.0
+
+
+@dataclass(slots=True)
+class QuatState:
+    """Mutable state of :class:`QuatFilter`. All vectors in the filter's 6D earth frame unless noted.
+
+    ``q6`` maps the input frame to a frame whose vertical is NED down but whose heading is arbitrary;
+    the output is Rz(δ) ⊗ q6. ``lp1``/``lp2`` are the direct-form-II-transposed states of the
+    specific-force low-pass (rotated together with every correction so they stay in the q6 frame).
+    """
+
+    init: bool = False
+    qw: float = 1.0
+    qx: float = 0.0
+    qy: float = 0.0
+    qz: float = 0.0
+    delta: float = 0.0
+    lp1: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    lp2: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    acc_reject_s: float = 0.0
+    # rest detector (input frame)
+    rgl: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    ral: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    rest_s: float = 0.0
+    rest: bool = False
+    # slow loop accumulators
+    n_slow: int = 0
+    t_slow: float = 0.0
+    corr_x: float = 0.0
+    corr_y: float = 0.0
+    mag: Vec3 | None = None
+    # bias Kalman filter (input frame, rad/s; P symmetric: p00 p01 p02 p11 p12 p22)
+    bias: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    p: list[float] = field(default_factory=lambda: [math.nan] * 6)
+    r_lp: list[float] = field(default_factory=lambda: [math.nan] * 12)     # LP(R rows 0, 1): (s1, s2) x 6
+    rb_lp: list[float] = field(default_factory=lambda: [math.nan] * 4)
+    # magnetometer
+    mag_norm: float = 0.0
+    mag_dip: float = 0.0
+    mag_ref_norm: float = 0.0
+    mag_ref_dip: float = 0.0
+    mag_cand_norm: float = -1.0
+    mag_cand_dip: float = 0.0
+    mag_cand_s: float = 0.0
+    mag_undist_s: float = 0.0
+    mag_reject_s: float = 0.0
+    mag_disturbed: bool = True
+    mag_k_init: float = 1.0
+    mag_used: bool = False
+    t_since_mag_s: float = math.inf
+
+
+@dataclass(frozen=True)
+class QuatCoeffs:
+    """Coefficients derived from :class:`QuatParams` and the nominal sample period."""
+
+    dt_s: float
+    acc_b: tuple[float, float, float, float, float]
+    slow_n: int
+    slow_dt_s: float
+    slow_b: tuple[float, float, float, float, float]
+    k_rest: float
+    k_mag: float
+    k_mag_ref: float
+    k_mag_cur: float
+    bias_p0: float
+    bias_v: float
+    bias_w_motion: float
+    bias_w_rest: float
+    acc_lo2: float
+    acc_hi2: float
+
+
+def quat_coeffs(p: QuatParams, dt_s: float) -> QuatCoeffs:
+    """Derive the filter coefficients for a nominal sample period ``dt_s``."""
+    n = max(1, int(round(p.slow_period_s / dt_s)))
+    ts = n * dt_s
+    v = (0.1 * _DEG) ** 2 * ts / p.bias_forgetting_s     # variance growth per slow step (VQF's choice)
+    pm = p.bias_sigma_motion_rads ** 2
+    pr = p.bias_sigma_rest_rads ** 2
+    lo = max(G0_MPS2 - p.acc_reject_mps2, 0.0)
+    hi = G0_MPS2 + p.acc_reject_mps2
+    return QuatCoeffs(
+        dt_s=dt_s, acc_b=butter2_coeffs(p.tau_acc_s, dt_s), slow_n=n, slow_dt_s=ts,
+        slow_b=butter2_coeffs(p.tau_acc_s, ts), k_rest=gain_from_tau(p.rest.tau_s, dt_s),
+        k_mag=gain_from_tau(p.tau_mag_s, ts), k_mag_ref=gain_from_tau(p.mag_ref_tau_s, ts),
+        k_mag_cur=gain_from_tau(p.mag_current_tau_s, ts), bias_p0=p.bias_sigma_init_rads ** 2,
+        bias_v=v, bias_w_motion=pm * pm / v + pm, bias_w_rest=pr * pr / v + pr,
+        acc_lo2=lo * lo, acc_hi2=hi * hi)
+
+
+def _kf_scalar(b: list[float], p: list[float], h0: float, h1: float, h2: float, z: float, w: float,
+               clip: float) -> None:
+    """One scalar Kalman measurement z = h·b + noise(w) on bias b with symmetric covariance p (6 entries)."""
+    p00, p01, p02, p11, p12, p22 = p
+    ph0 = p00 * h0 + p01 * h1 + p02 * h2
+    ph1 = p01 * h0 + p11 * h1 + p12 * h2
+    ph2 = p02 * h0 + p12 * h1 + p22 * h2
+    s = h0 * ph0 + h1 * ph1 + h2 * ph2 + w
+    k0, k1, k2 = ph0 / s, ph1 / s, ph2 / s
+    e = z - (h0 * b[0] + h1 * b[1] + h2 * b[2])
+    e = clip if e > clip else (-clip if e < -clip else e)
+    b[0] += k0 * e
+    b[1] += k1 * e
+    b[2] += k2 * e
+    p[0] = p00 - k0 * ph0
+    p[1] = p01 - k0 * ph1
+    p[2] = p02 - k0 * ph2
+    p[3] = p11 - k1 * ph1
+    p[4] = p12 - k1 * ph2
+    p[5] = p22 - k2 * ph2
+
+
+def _lp2_vec(x: Sequence[float], st: list[float], c: tuple[float, float, float, float, float]) -> list[float]:
+    """Second-order low-pass of a vector; ``st`` holds (s1, s2) per component, NaN = start at x."""
+    b0, b1, b2, a1, a2 = c
+    out = []
+    for i, xi in enumerate(x):
+        j = 2 * i
+        if st[j] != st[j]:                    # NaN: steady state for a constant input
+            st[j] = (1.0 - b0) * xi
+            st[j + 1] = (b2 - a2) * xi
+        y = b0 * xi + st[j]
+        st[j] = b1 * xi - a1 * y + st[j + 1]
+        st[j + 1] = b2 * xi - a2 * y
+        out.append(y)
+    return out
+
+
+class QuatFilter:
+    """The default per-IMU estimator: gimbal-lock-free quaternion AHRS with bias estimation.
+
+    Per sample (:meth:`update`): strapdown gyro integration, rest detection, specific force rotated into
+    the 6D earth frame and low-passed there, full alignment of the filtered direction with up (the
+    low-pass sets the time constant), states rotated along. Every ``slow_period_s``: bias Kalman filter
+    and heading update from the newest magnetometer sample with disturbance detection (norm and dip
+    against a slowly adapted reference), rejection for at most ``mag_max_reject_s``, recovery by
+    accepting a new, consistent field seen while moving for ``mag_new_s``.
+
+    Start-up: the first sample sets roll and pitch from the accelerometer at once; the heading gain starts
+    at 1 and falls as 1/N until it reaches the steady gain (average of the first samples).
+    """
+
+    def __init__(self, params: QuatParams | None = None) -> None:
+        self.params = params or QuatParams()
+        self._c: QuatCoeffs | None = None
+        self.s = QuatState()
+        self.reset_count = 0
+
+    # -- protocol ------------------------------------------------------------------------------------
+    def reset(self) -> None:
+        self.s = QuatState()
+        self.reset_count += 1
+
+    @property
+    def state(self) -> QuatState:
+        """A copy of the full state (restorable with ``est.state = saved``)."""
+        s = self.s
+        return QuatState(**{f.name: (list(getattr(s, f.name)) if isinstance(getattr(s, f.name), list)
+                                     else getattr(s, f.name)) for f in fields(QuatState)})
+
+    @state.setter
+    def state(self, saved: QuatState) -> None:
+        self.s = QuatState(**{f.name: (list(getattr(saved, f.name)) if isinstance(getattr(saved, f.name), list)
+                                       else getattr(saved, f.name)) for f in fields(QuatState)})
+
+    @property
+    def coeffs(self) -> QuatCoeffs | None:
+        return self._c
+
+    @property
+    def quat6(self) -> Quat:
+        """Input frame -> NED with the heading left arbitrary (no magnetometer): the 6D estimate."""
+        s = self.s
+        return (s.qw, s.qx, s.qy, s.qz)
+
+    @property
+    def quat(self) -> Quat:
+        """Input frame -> NED (9D when a magnetometer has been used, else the 6D estimate)."""
+        s = self.s
+        h = 0.5 * s.delta
+        c, sn = math.cos(h), math.sin(h)
+        w, x, y, z = s.qw, s.qx, s.qy, s.qz
+        return (c * w - sn * z, c * x - sn * y, c * y + sn * x, c * z + sn * w)
+
+    @property
+    def rest(self) -> bool:
+        return self.s.rest
+
+    @property
+    def mag_disturbed(self) -> bool:
+        return self.s.mag_disturbed
+
+    @property
+    def mag_used(self) -> bool:
+        return self.s.mag_used
+
+    @property
+    def gyr_bias_rads(self) -> Vec3:
+        b = self.s.bias
+        return (b[0], b[1], b[2])
+
+    @property
+    def att_var(self) -> Vec3:
+        """Model (not a measurement): inclination floor (0.3°)² plus bias uncertainty over τ_acc; heading
+        (1°)² plus bias uncertainty over τ_mag while the magnetometer is used, growing without it."""
+        s, p = self.s, self.params
+        pb = s.p[0] + s.p[3] + s.p[5]
+        pb = (self.params.bias_sigma_init_rads ** 2) * 3 if pb != pb else pb
+        v_rp = (0.3 * _DEG) ** 2 + pb / 3.0 * p.tau_acc_s ** 2
+        if s.mag_used and not s.mag_disturbed:
+            v_y = (1.0 * _DEG) ** 2 + pb / 3.0 * p.tau_mag_s ** 2
+        elif s.mag_used and s.t_since_mag_s < math.inf:
+            v_y = (1.0 * _DEG) ** 2 + pb / 3.0 * (p.tau_mag_s + s.t_since_mag_s) ** 2
+        else:
+            v_y = math.nan
+        return (v_rp, v_rp, v_y)
+
+    # -- online update ---------------------------------------------------------------------------------
+    def _start(self, acc: Sequence[float], dt_s: float) -> None:
+        s = self.s
+        s.qw, s.qx, s.qy, s.qz = tilt_quat_from_acc(acc)
+        an = math.sqrt(acc[0] ** 2 + acc[1] ** 2 + acc[2] ** 2)
+        b0, b1, b2, a1, a2 = self._c.acc_b  # type: ignore[union-attr]
+        # low-pass at steady state for a constant input (0, 0, -|a|)
+        s.lp1 = [0.0, 0.0, -(1.0 - b0) * an]
+        s.lp2 = [0.0, 0.0, -(b2 - a2) * an]
+        s.rgl = [0.0, 0.0, 0.0]
+        s.ral = list(acc)
+        s.p = [self.params.bias_sigma_init_rads ** 2, 0.0, 0.0,
+               self.params.bias_sigma_init_rads ** 2, 0.0, self.params.bias_sigma_init_rads ** 2]
+        s.mag_reject_s = self.params.mag_max_reject_s   # until a reference field exists: reduced gain
+        s.init = True
+
+    def update(self, gyr_rads: Sequence[float], acc_mps2: Sequence[float],
+               mag_ut: Sequence[float] | None, dt_s: float) -> None:
+        """One sample: gyro (rad/s), specific force (m/s²), magnetometer (µT, or None), period (s)."""
+        c = self._c
+        if c is None or abs(dt_s - c.dt_s) > 0.1 * c.dt_s:
+            if dt_s <= 0.0:
+                return
+            c = self._c = quat_coeffs(self.params, dt_s)
+        s = self.s
+        if not s.init:
+            self._start(acc_mps2, dt_s)
+        gx, gy, gz = gyr_rads
+        ax, ay, az = acc_mps2
+        bias = s.bias
+        wx = gx - bias[0]
+        wy = gy - bias[1]
+        wz = gz - bias[2]
+
+        # 1) strapdown: q6 <- q6 ⊗ exp(½ ω dt)
+        w, x, y, z = s.qw, s.qx, s.qy, s.qz
+        wn = math.sqrt(wx * wx + wy * wy + wz * wz)
+        if wn > 1e-12:
+            ha = 0.5 * wn * dt_s
+            dw = math.cos(ha)
+            sk = math.sin(ha) / wn
+            dx, dy, dz = wx * sk, wy * sk, wz * sk
+            w, x, y, z = (w * dw - x * dx - y * dy - z * dz,
+                          w * dx + x * dw + y * dz - z * dy,
+                          w * dy - x * dz + y * dw + z * dx,
+                          w * dz + x * dy - y * dx + z * dw)
+
+        # 2) rest detection: squared deviation from a first-order low-pass (input frame)
+        k = c.k_rest
+        rgl, ral = s.rgl, s.ral
+        rgl[0] += k * (gx - rgl[0])
+        rgl[1] += k * (gy - rgl[1])
+        rgl[2] += k * (gz - rgl[2])
+        ral[0] += k * (ax - ral[0])
+        ral[1] += k * (ay - ral[1])
+        ral[2] += k * (az - ral[2])
+        e0, e1, e2 = gx - rgl[0], gy - rgl[1], gz - rgl[2]
+        f0, f1, f2 = ax - ral[0], ay - ral[1], az - ral[2]
+        rp = self.params.rest
+        if (e0 * e0 + e1 * e1 + e2 * e2 >= rp.th_gyr_rads * rp.th_gyr_rads
+                or f0 * f0 + f1 * f1 + f2 * f2 >= rp.th_acc_mps2 * rp.th_acc_mps2):
+            s.rest_s = 0.0
+            s.rest = False
+        else:
+            s.rest_s += dt_s
+            if s.rest_s >= rp.min_s:
+                s.rest = True
+
+        # 3) inclination: specific force in the 6D earth frame, low-pass there, align with up
+        an2 = ax * ax + ay * ay + az * az
+        if c.acc_lo2 <= an2 <= c.acc_hi2 or s.acc_reject_s > self.params.acc_reject_max_s:
+            s.acc_reject_s = 0.0
+            tx = 2.0 * (y * az - z * ay)
+            ty = 2.0 * (z * ax - x * az)
+            tz = 2.0 * (x * ay - y * ax)
+            ex = ax + w * tx + y * tz - z * ty
+            ey = ay + w * ty + z * tx - x * tz
+            ez = az + w * tz + x * ty - y * tx
+            b0, b1, b2, a1, a2 = c.acc_b
+            l1, l2 = s.lp1, s.lp2
+            fx = b0 * ex + l1[0]
+            fy = b0 * ey + l1[1]
+            fz = b0 * ez + l1[2]
+            s1x = b1 * ex - a1 * fx + l2[0]
+            s1y = b1 * ey - a1 * fy + l2[1]
+            s1z = b1 * ez - a1 * fz + l2[2]
+            s2x = b2 * ex - a2 * fx
+            s2y = b2 * ey - a2 * fy
+            s2z = b2 * ez - a2 * fz
+            fn = math.sqrt(fx * fx + fy * fy + fz * fz)
+            if fn > 0.0:
+                vx, vy, vz = fx / fn, fy / fn, fz / fn
+                # rotation taking v onto up (0, 0, -1): c ∝ (1 - v_z, -v_y, v_x, 0)
+                cw2 = 0.5 * (1.0 - vz)
+                if cw2 > 1e-12:
+                    cw = math.sqrt(cw2)
+                    cx = -0.5 * vy / cw
+                    cy = 0.5 * vx / cw
+                else:
+                    cw, cx, cy = 0.0, 1.0, 0.0
+                w, x, y, z = (cw * w - cx * x - cy * y,
+                              cw * x + cx * w + cy * z,
+                              cw * y - cx * z + cy * w,
+                              cw * z + cx * y - cy * x)
+                # rotation vector of the correction (E frame), accumulated for the bias filter
+                rx, ry = 2.0 * cx, 2.0 * cy
+                if cw < 0.9999:                   # large correction: exact rotation of the states
+                    q_c = (cw, cx, cy, 0.0)
+                    s1x, s1y, s1z = quat_rotate(q_c, (s1x, s1y, s1z))
+                    s2x, s2y, s2z = quat_rotate(q_c, (s2x, s2y, s2z))
+                    ang = 2.0 * math.acos(max(-1.0, min(1.0, cw)))
+                    sn = math.sqrt(cx * cx + cy * cy)
+                    rx, ry = (ang * cx / sn, ang * cy / sn) if sn > 0.0 else (0.0, 0.0)
+                else:                             # small angle: s += r × s, r = (rx, ry, 0)
+                    s1x, s1y, s1z = s1x + ry * s1z, s1y - rx * s1z, s1z + rx * s1y - ry * s1x
+                    s2x, s2y, s2z = s2x + ry * s2z, s2y - rx * s2z, s2z + rx * s2y - ry * s2x
+                s.corr_x += rx
+                s.corr_y += ry
+            l1[0], l1[1], l1[2] = s1x, s1y, s1z
+            l2[0], l2[1], l2[2] = s2x, s2y, s2z
+        else:
+            s.acc_reject_s += dt_s
+
+        n = 1.0 / math.sqrt(w * w + x * x + y * y + z * z)
+        s.qw, s.qx, s.qy, s.qz = w * n, x * n, y * n, z * n
+
+        # 4) slow loop: bias filter and magnetometer
+        if mag_ut is not None:
+            s.mag = mag_ut  # type: ignore[assignment]
+        s.t_slow += dt_s
+        s.n_slow += 1
+        if s.n_slow >= c.slow_n:
+            self._slow(c)
+
+    def _slow(self, c: QuatCoeffs) -> None:
+        s, p = self.s, self.params
+        ts = s.t_slow
+        w, x, y, z = s.qw, s.qx, s.qy, s.qz
+        if p.bias_est:
+            b = s.bias
+            P = s.p
+            # rows 0 and 1 of R (input -> 6D earth), and their product with the bias estimate
+            r00 = 1.0 - 2.0 * (y * y + z * z)
+            r01 = 2.0 * (x * y - w * z)
+            r02 = 2.0 * (x * z + w * y)
+            r10 = 2.0 * (x * y + w * z)
+            r11 = 1.0 - 2.0 * (x * x + z * z)
+            r12 = 2.0 * (y * z - w * x)
+            rl = _lp2_vec((r00, r01, r02, r10, r11, r12), s.r_lp, c.slow_b)
+            rb = _lp2_vec((r00 * b[0] + r01 * b[1] + r02 * b[2], r10 * b[0] + r11 * b[1] + r12 * b[2]),
+                          s.rb_lp, c.slow_b)
+            v, p0 = c.bias_v, c.bias_p0
+            if P[0] < p0:
+                P[0] += v
+            if P[3] < p0:
+                P[3] += v
+            if P[5] < p0:
+                P[5] += v
+            clip = p.bias_clip_rads
+            if s.rest:
+                wr = c.bias_w_rest
+                g = s.rgl
+                _kf_scalar(b, P, 1.0, 0.0, 0.0, g[0], wr, clip)
+                _kf_scalar(b, P, 0.0, 1.0, 0.0, g[1], wr, clip)
+                _kf_scalar(b, P, 0.0, 0.0, 1.0, g[2], wr, clip)
+            elif ts > 0.0 and s.acc_reject_s == 0.0:
+                # the corrections undo the drift LP(R (b_true - b)); measurement of LP(R) b_true:
+                wm = c.bias_w_motion
+                _kf_scalar(b, P, rl[0], rl[1], rl[2], -s.corr_x / ts + rb[0], wm, clip)
+                _kf_scalar(b, P, rl[3], rl[4], rl[5], -s.corr_y / ts + rb[1], wm, clip)
+            for i in range(3):
+                b[i] = clip if b[i] > clip else (-clip if b[i] < -clip else b[i])
+        s.corr_x = s.corr_y = 0.0
+        s.n_slow = 0
+        s.t_slow = 0.0
+        s.t_since_mag_s += ts
+
+        m = s.mag
+        if m is None:
+            return
+        s.mag = None
+        mx, my, mz = m
+        tx = 2.0 * (y * mz - z * my)
+        ty = 2.0 * (z * mx - x * mz)
+        tz = 2.0 * (x * my - y * mx)
+        en = mx + w * tx + y * tz - z * ty
+        ee = my + w * ty + z * tx - x * tz
+        ed = mz + w * tz + x * ty - y * tx
+        norm = math.sqrt(en * en + ee * ee + ed * ed)
+        if norm == 0.0:
+            return
+        k = c.k_mag
+        if p.mag_dist_rejection:
+            k = self._mag_disturbance(c, norm, math.asin(ed / norm), ts, k)
+        # heading disagreement: Rz(δ) must bring the horizontal field onto north
+        dis = -math.atan2(ee, en) - s.delta
+        dis = (dis + math.pi) % (2.0 * math.pi) - math.pi
+        if s.mag_k_init != 0.0:                  # fast start: gain at least 1/N for the first samples
+            if k < s.mag_k_init:
+                k = s.mag_k_init
+            s.mag_k_init = s.mag_k_init / (s.mag_k_init + 1.0)
+            if s.mag_k_init * p.tau_mag_s < ts:
+                s.mag_k_init = 0.0
+        if k > 0.0:
+            s.delta = (s.delta + k * dis + math.pi) % (2.0 * math.pi) - math.pi
+            s.mag_used = True
+            s.t_since_mag_s = 0.0
+
+    def _mag_disturbance(self, c: QuatCoeffs, norm: float, dip: float, ts: float, k: float) -> float:
+        """Disturbance detection from field norm and dip; returns the heading gain to use."""
+        s, p = self.s, self.params
+        if s.mag_cand_norm < 0.0:               # first sample
+            s.mag_norm, s.mag_dip = norm, dip
+        kc = c.k_mag_cur
+        s.mag_norm += kc * (norm - s.mag_norm)
+        s.mag_dip += kc * (dip - s.mag_dip)
+        norm, dip = s.mag_norm, s.mag_dip
+        if (abs(norm - s.mag_ref_norm) < p.mag_norm_th * s.mag_ref_norm
+                and abs(dip - s.mag_ref_dip) < p.mag_dip_th_rad):
+            s.mag_undist_s += ts
+            if s.mag_undist_s >= p.mag_min_undisturbed_s:
+                s.mag_disturbed = False
+                s.mag_ref_norm += c.k_mag_ref * (norm - s.mag_ref_norm)
+                s.mag_ref_dip += c.k_mag_ref * (dip - s.mag_ref_dip)
+        else:
+            s.mag_undist_s = 0.0
+            s.mag_disturbed = True
+        # a new homogeneous field: consistent for mag_new_s while turning (so not a local magnet at rest)
+        if (abs(norm - s.mag_cand_norm) < p.mag_norm_th * s.mag_cand_norm
+                and abs(dip - s.mag_cand_dip) < p.mag_dip_th_rad):
+            g = s.rgl
+            if g[0] * g[0] + g[1] * g[1] + g[2] * g[2] >= p.mag_new_min_gyr_rads ** 2:
+                s.mag_cand_s += ts
+            s.mag_cand_norm += c.k_mag_ref * (norm - s.mag_cand_norm)
+            s.mag_cand_dip += c.k_mag_ref * (dip - s.mag_cand_dip)
+            if s.mag_disturbed and (s.mag_cand_s >= p.mag_new_s or
+                                    (s.mag_ref_norm == 0.0 and s.mag_cand_s >= p.mag_new_first_s)):
+                s.mag_ref_norm, s.mag_ref_dip = s.mag_cand_norm, s.mag_cand_dip
+                s.mag_disturbed = False
+                s.mag_undist_s = p.mag_min_undisturbed_s
+                log.debug("magnetometer: new reference field %.1f µT, dip %.1f°", norm, dip / _DEG)
+        else:
+            s.mag_cand_s = 0.0
+            s.mag_cand_norm, s.mag_cand_dip = norm, dip
+        if s.mag_disturbed:
+            if s.mag_reject_s <= p.mag_max_reject_s:
+                s.mag_reject_s += ts
+                return 0.0
+            return k / p.mag_reject_factor
+        s.mag_reject_s = max(s.mag_reject_s - p.mag_reject_factor * ts, 0.0)
+        return k
+
+
+# --------------------------------------------------------------------------------------------------
+# the chip's own fusion (BNO055 NDOF quaternion)
+# --------------------------------------------------------------------------------------------------
+
+#: BNO055 fusion output: the chip's earth frame is taken as ENU (x east, y north, z up), the convention of
+#: the BNO055 quaternion with the default axis map (its Euler heading is clockwise from north about the
+#: up axis). Rotation ENU -> NED: half turn about (1, 1, 0)/√2.
+Q_NED_ENU: Quat = (0.0, math.sqrt(0.5), math.sqrt(0.5), 0.0)
+
+
+@dataclass(frozen=True)
+class ChipParams:
+    """``q_ned_chip`` maps the chip's earth frame to NED; ``q_input_sensor`` maps the input frame of
+    update() (e.g. body FRD after alignment) ... identity when the estimator runs in sensor axes."""
+
+    q_ned_chip: Quat = Q_NED_ENU
+    rest: RestParams = field(default_factory=RestParams)
+
+
+class ChipAttitude:
+    """The BNO055's on-chip NDOF quaternion as an estimator.
+
+    :meth:`update_quat` takes the chip quaternion (sensor -> chip earth frame) whenever an IMU_FULL sample
+    carries one; :meth:`update` propagates the last one with the gyro between chip outputs (the chip fuses
+    at 100 Hz, the board may poll faster), so the estimator answers at every sample.
+    """
+
+    def __init__(self, params: ChipParams | None = None) -> None:
+        self.params = params or ChipParams()
+        self.reset_count = 0
+        self._rest = _RestDetector(self.params.rest)
+        self._q: Quat = (1.0, 0.0, 0.0, 0.0)
+        self._valid = False
+
+    def reset(self) -> None:
+        self._rest.reset()
+        self._q = (1.0, 0.0, 0.0, 0.0)
+        self._valid = False
+        self.reset_count += 1
+
+    def update_quat(self, q_chip: Sequence[float], gyr_rads: Sequence[float] | None = None,
+                    acc_mps2: Sequence[float] | None = None, dt_s: float = 0.0) -> None:
+        """Take the chip quaternion (w, x, y, z; sensor -> chip earth), optionally with the raw sample."""
+        if gyr_rads is not None and acc_mps2 is not None and dt_s > 0.0:
+            self._rest.update(gyr_rads, acc_mps2, dt_s)
+        w, x, y, z = q_chip
+        n = math.sqrt(w * w + x * x + y * y + z * z)
+        if n == 0.0:
+            return
+        q = quat_mul(self.params.q_ned_chip, (w / n, x / n, y / n, z / n))
+        self._q = q if q[0] >= 0.0 else (-q[0], -q[1], -q[2], -q[3])
+        self._valid = True
+
+    def update(self, gyr_rads: Sequence[float], acc_mps2: Sequence[float],
+               mag_ut: Sequence[float] | None, dt_s: float) -> None:
+        self._rest.update(gyr_rads, acc_mps2, dt_s)
+        if not self._valid:
+            self._q = tilt_quat_from_acc(acc_mps2)
+            self._valid = True
+            return
+        wx, wy, wz = gyr_rads
+        wn = math.sqrt(wx * wx + wy * wy + wz * wz)
+        if wn > 1e-12:
+            ha = 0.5 * wn * dt_s
+            sk = math.sin(ha) / wn
+            q = quat_mul(self._q, (math.cos(ha), wx * sk, wy * sk, wz * sk))
+            n = 1.0 / math.sqrt(sum(v * v for v in q))
+            self._q = (q[0] * n, q[1] * n, q[2] * n, q[3] * n)
+
+    @property
+    def quat(self) -> Quat:
+        return self._q
+
+    @property
+    def rest(self) -> bool:
+        return self._rest.rest
+
+    @property
+    def gyr_bias_rads(self) -> Vec3:
+        return (0.0, 0.0, 0.0)
+
+    @property
+    def att_var(self) -> Vec3:
+        return _NAN3
+
+
+# --------------------------------------------------------------------------------------------------
+# factory and batch wrapper
+# --------------------------------------------------------------------------------------------------
+
+METHODS = ("quaternion", "paper", "chip")
+
+
+def make_estimator(method: str = "quaternion", params: Any = None) -> AttitudeEstimator:
+    """Build an estimator by name: "quaternion" (default, :class:`QuatFilter`), "paper"
+    (:class:`PaperFilter`) or "chip" (:class:`ChipAttitude`). ``params`` is the matching Params dataclass,
+    a dict of its fields, or None for the defaults."""
+    table: dict[str, tuple[type, type]] = {"quaternion": (QuatFilter, QuatParams),
+                                           "paper": (PaperFilter, PaperParams),
+                                           "chip": (ChipAttitude, ChipParams)}
+    if method not in table:
+        raise ValueError(f"unknown estimator method {method!r}; choose one of {', '.join(METHODS)}")
+    cls, pcls = table[method]
+    if isinstance(params, dict):
+        params = pcls(**params)
+    elif params is not None and not isinstance(params, pcls):
+        raise TypeError(f"method {method!r} takes {pcls.__name__}, not {type(params).__name__}")
+    return cls(params)
+
+
+def run_batch(est: AttitudeEstimator, gyr_rads: Sequence[Sequence[float]], acc_mps2: Sequence[Sequence[float]],
+              mag_ut: Sequence[Sequence[float]] | None, dt_s: float | Sequence[float]
+              ) -> tuple[list[Quat], list[bool]]:
+    """Run ``est.update`` over a recording (rows of 3 values; ``mag_ut`` None for 6D, or rows that may be
+    None or contain NaN for missing samples); returns the quaternion and rest flag after every sample."""
+    n = len(gyr_rads)
+    dts = [float(dt_s)] * n if isinstance(dt_s, (int, float)) else [float(d) for d in dt_s]
+    quats: list[Quat] = []
+    rest: list[bool] = []
+    upd = est.update
+    for i in range(n):
+        m = None
+        if mag_ut is not None:
+            m = mag_ut[i]
+            if m is not None and (m[0] != m[0] or m[1] != m[1] or m[2] != m[2]):
+                m = None
+        upd(gyr_rads[i], acc_mps2[i], m, dts[i])
+        quats.append(est.quat)
+        rest.append(est.rest)
+    return quats, rest
