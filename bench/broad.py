@@ -76,9 +76,14 @@ def broad_errors(q_est_enu: np.ndarray, q_ref_enu: np.ndarray, mask: np.ndarray,
 # ---------------------------------------------------------------------------------------------- runners
 # each runner: (gyr, acc, mag|None, dt) -> (quaternions ENU (N,4), µs per update)
 
-def run_ours(method: str):
+def run_ours(method: str, lead_samples: float = 0.0):
+    def make(dt):
+        if lead_samples:
+            return vahrs.QuatFilter(vahrs.QuatParams(output_lead_s=lead_samples * dt))
+        return vahrs.make_estimator(method)
+
     def run(gyr, acc, mag, dt):
-        est = vahrs.make_estimator(method)
+        est = make(dt)
         g, a = gyr.tolist(), acc.tolist()
         m = mag.tolist() if mag is not None else None
         upd = est.update
@@ -94,7 +99,7 @@ def run_ours(method: str):
                 out[i] = est.quat
         t_all = time.perf_counter() - t0
         # cost of update() alone, on a fresh filter (the output copy above is not the filter's cost)
-        est2 = vahrs.make_estimator(method)
+        est2 = make(dt)
         upd = est2.update
         n = min(len(g), 20000)
         t0 = time.perf_counter()
@@ -183,6 +188,9 @@ def run_ahrs(name: str):
 METHODS = {
     "ours-quaternion": run_ours("quaternion"),
     "ours-paper": run_ours("paper"),
+    # analysis only, not a default: output extrapolated by one sample (3.5 ms), the lag of BROAD's IMU data
+    # behind its optical reference that all filters show (fitted on these data; see the closing note)
+    "ours-q-lead1": run_ours("quaternion", lead_samples=1.0),
     "vqf-online": run_vqf_online,
     "vqf-offline": run_vqf_offline,
     "imufusion": run_fusion,

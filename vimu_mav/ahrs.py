@@ -400,7 +400,7 @@ class QuatParams:
     # rest detection
     rest: RestParams = field(default_factory=RestParams)
     # acceleration rejection: skip the inclination correction while ||a| - g| exceeds this, at most max_s
-    acc_reject_mps2: float = 0.5 * G0_MPS2
+    acc_reject_mps2: float = math.inf
     acc_reject_max_s: float = 10.0
     # magnetic disturbance detection (norm and dip against a reference), rejection and recovery
     mag_dist_rejection: bool = True
@@ -414,6 +414,11 @@ class QuatParams:
     mag_min_undisturbed_s: float = 0.5
     mag_max_reject_s: float = 60.0
     mag_reject_factor: float = 2.0
+    # use the heading corrections as a measurement of the vertical gyro bias (not in VQF)
+    mag_bias_est: bool = True
+    # extrapolate the output over the sensor's own delay (group delay of its internal low-pass), s;
+    # 0 = report the attitude at the time the sample was taken. A property of the sensor, not a tuning knob.
+    output_lead_s: float = 0.0
 
 
 @dataclass(slots=True)
@@ -450,6 +455,7 @@ class QuatState:
     p: list[float] = field(default_factory=lambda: [math.nan] * 6)
     r_lp: list[float] = field(default_factory=lambda: [math.nan] * 12)     # LP(R rows 0, 1): (s1, s2) x 6
     rb_lp: list[float] = field(default_factory=lambda: [math.nan] * 4)
+    r2_lp: list[float] = field(default_factory=lambda: [math.nan] * 4)      # LP1(R row 2), LP1(R row 2 · b)
     # magnetometer
     mag_norm: float = 0.0
     mag_dip: float = 0.0
@@ -464,6 +470,7 @@ class QuatState:
     mag_k_init: float = 1.0
     mag_used: bool = False
     t_since_mag_s: float = math.inf
+    rate: Vec3 = (0.0, 0.0, 0.0)                 # last bias-corrected rate, input frame (for output_lead_s)
 
 
 @dataclass(frozen=True)
@@ -597,7 +604,16 @@ class QuatFilter:
         h = 0.5 * s.delta
         c, sn = math.cos(h), math.sin(h)
         w, x, y, z = s.qw, s.qx, s.qy, s.qz
-        return (c * w - sn * z, c * x - sn * y, c * y + sn * x, c * z + sn * w)
+        q = (c * w - sn * z, c * x - sn * y, c * y + sn * x, c * z + sn * w)
+        lead = self.params.output_lead_s
+        if lead:
+            wx, wy, wz = s.rate
+            wn = math.sqrt(wx * wx + wy * wy + wz * wz)
+            if wn > 1e-12:
+                ha = 0.5 * wn * lead
+                sk = math.sin(ha) / wn
+                q = quat_mul(q, (math.cos(ha), wx * sk, wy * sk, wz * sk))
+        return q
 
     @property
     def rest(self) -> bool:
@@ -665,6 +681,8 @@ class QuatFilter:
         wx = gx - bias[0]
         wy = gy - bias[1]
         wz = gz - bias[2]
+        if self.params.output_lead_s:
+            s.rate = (wx, wy, wz)
 
         # 1) strapdown: q6 <- q6 ⊗ exp(½ ω dt)
         w, x, y, z = s.qw, s.qx, s.qy, s.qz
@@ -780,6 +798,18 @@ class QuatFilter:
             r10 = 2.0 * (x * y + w * z)
             r11 = 1.0 - 2.0 * (x * x + z * z)
             r12 = 2.0 * (y * z - w * x)
+            r20 = 2.0 * (x * z - w * y)
+            r21 = 2.0 * (y * z + w * x)
+            r22 = 1.0 - 2.0 * (x * x + y * y)
+            r2 = s.r2_lp
+            if r2[0] != r2[0]:
+                r2[0], r2[1], r2[2] = r20, r21, r22
+                r2[3] = r20 * b[0] + r21 * b[1] + r22 * b[2]
+            km = c.k_mag
+            r2[0] += km * (r20 - r2[0])
+            r2[1] += km * (r21 - r2[1])
+            r2[2] += km * (r22 - r2[2])
+            r2[3] += km * (r20 * b[0] + r21 * b[1] + r22 * b[2] - r2[3])
             rl = _lp2_vec((r00, r01, r02, r10, r11, r12), s.r_lp, c.slow_b)
             rb = _lp2_vec((r00 * b[0] + r01 * b[1] + r02 * b[2], r10 * b[0] + r11 * b[1] + r12 * b[2]),
                           s.rb_lp, c.slow_b)
@@ -836,6 +866,13 @@ class QuatFilter:
             if s.mag_k_init * p.tau_mag_s < ts:
                 s.mag_k_init = 0.0
         if k > 0.0:
+            if (p.bias_est and p.mag_bias_est and s.mag_k_init == 0.0 and k == c.k_mag and not s.rest
+                    and s.r2_lp[0] == s.r2_lp[0]):
+                # heading corrections undo the vertical drift LP1(R (b_true - b))_z: a measurement of the
+                # bias component about the vertical, unobservable from the accelerometer alone
+                r2 = s.r2_lp
+                _kf_scalar(s.bias, s.p, r2[0], r2[1], r2[2], -k * dis / ts + r2[3], c.bias_w_motion,
+                           p.bias_clip_rads)
             s.delta = (s.delta + k * dis + math.pi) % (2.0 * math.pi) - math.pi
             s.mag_used = True
             s.t_since_mag_s = 0.0
