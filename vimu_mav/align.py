@@ -1,0 +1,263 @@
+"""Alignment of each IMU to the body frame and of all IMUs to common epochs (before fusion).
+
+Three jobs, in the order a sample meets them:
+
+1. **Mounting rotation** ``R_bs`` (sensor axes → body FRD) from an ArduPilot rotation name or a 3×3
+   matrix (:func:`vimu_mav.rotations.rotation_matrix`): ``v_body = R_bs · v_sensor`` for acc, gyr and mag.
+2. **Lever arm**: the IMU sits at ``r`` (body FRD, metres) from the reference point. A rigid body's
+   specific force there is ``f_imu = f_ref + α×r + ω×(ω×r)``, so the reference-point value is
+   ``f_ref = f_imu − ω×(ω×r) − α×r`` (centripetal and tangential terms). ω is the IMU's own body-frame
+   gyro (so one IMU's fault never leaks into another's acceleration) and α its low-passed finite
+   difference (first order, ``tau_alpha_s``; a raw difference of a 100 Hz gyro is too noisy).
+3. **Epochs**: the board reads the IMUs one after another (≈0.5 ms apart) and their chips are not
+   synchronised. :class:`EpochAligner` groups samples of different IMUs into one epoch by **zero-order
+   hold without interpolation** (interpolating needs the next sample and costs one period of latency):
+   an epoch closes as soon as every *expected* IMU has delivered a sample; a second sample of an IMU
+   already in the open epoch, or a sample more than ``max_skew_frac`` of a period after the epoch's
+   first, closes it first, so samples further apart than that are never mixed. An IMU that has been
+   silent for ``timeout_periods`` of its own period is no longer expected (fusion declares it TIMEOUT).
+   The epoch time is the mean of its samples' times (the time the average of the values refers to).
+"""
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+from .rotations import rotation_matrix
+from .samples import BodyImuSample, ImuSample, Vec3
+
+log = logging.getLogger(__name__)
+
+Matrix3 = tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
+
+
+@dataclass(frozen=True)
+class MountConfig:
+    """Where and how one IMU is mounted on the body.
+
+    ``rotation``: ArduPilot rotation name (``"ROLL_180_YAW_90"``, ``ROTATION_`` prefix optional), its enum
+    value, or a 3×3 matrix ``R_bs`` (sensor → body FRD); default ``"NONE"``.
+    ``lever_arm_m``: the IMU's position relative to the body reference point, body FRD, metres.
+    """
+
+    rotation: str | int | Matrix3 = "NONE"
+    lever_arm_m: Vec3 = (0.0, 0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        R = rotation_matrix(self.rotation)  # validates (orthonormal, det +1) or raises ValueError
+        if not isinstance(self.rotation, (str, int)):
+            object.__setattr__(self, "rotation", tuple(tuple(float(x) for x in row) for row in R))
+        arm = tuple(float(x) for x in self.lever_arm_m)
+        if len(arm) != 3 or not all(math.isfinite(x) for x in arm):
+            raise ValueError(f"lever_arm_m must be three finite numbers (m), got {self.lever_arm_m!r}")
+        object.__setattr__(self, "lever_arm_m", arm)
+
+    @property
+    def R_bs(self) -> Matrix3:
+        """The mounting rotation as nested tuples (row-major)."""
+        R = rotation_matrix(self.rotation)
+        return tuple(tuple(float(x) for x in row) for row in R)  # type: ignore[return-value]
+
+
+@dataclass(frozen=True)
+class AlignParams:
+    """Parameters of the alignment stage.
+
+    tau_alpha_s: time constant of the low-pass on the angular acceleration used for the tangential
+        lever-arm term α×r, s (default 0.02; 0 disables the low-pass).
+    tangential: apply the α×r term at all (default True).
+    max_gap_s: a gap between two samples of one IMU longer than this resets its α estimate, s (0.1).
+    """
+
+    tau_alpha_s: float = 0.02
+    tangential: bool = True
+    max_gap_s: float = 0.1
+
+
+class ImuAligner:
+    """Rotates one IMU's samples into body FRD and transfers acceleration to the reference point.
+
+    The rotation is applied with a precomputed 3×3 tuple (scalar maths: cheaper than numpy on
+    3-vectors); for identity mounts without a lever arm the sample is only repackaged.
+    """
+
+    __slots__ = ("imu", "mount", "params", "_R", "_identity", "_r", "_has_arm", "_prev_gyr", "_prev_t",
+                 "_alpha")
+
+    def __init__(self, imu: int, mount: MountConfig, params: AlignParams | None = None) -> None:
+        self.imu = imu
+        self.mount = mount
+        self.params = params or AlignParams()
+        R = mount.R_bs
+        self._R = R
+        self._identity = all(R[i][j] == (1.0 if i == j else 0.0) for i in range(3) for j in range(3))
+        self._r = mount.lever_arm_m
+        self._has_arm = any(x != 0.0 for x in self._r)
+        self._prev_gyr: Vec3 | None = None
+        self._prev_t = 0
+        self._alpha: list[float] = [0.0, 0.0, 0.0]
+
+    def reset(self) -> None:
+        self._prev_gyr = None
+        self._alpha = [0.0, 0.0, 0.0]
+
+    def rotate(self, v: Sequence[float]) -> Vec3:
+        """``R_bs · v`` (sensor axes → body FRD)."""
+        (a, b, c), (d, e, f), (g, h, i) = self._R
+        x, y, z = v
+        return (a * x + b * y + c * z, d * x + e * y + f * z, g * x + h * y + i * z)
+
+    def to_body(self, s: ImuSample) -> BodyImuSample:
+        """The sample in body FRD at the reference point. ``mag_ut`` is None unless MAG_NEW is set."""
+        if self._identity:
+            acc = s.acc_mps2
+            gyr = s.gyr_rads
+            mag = s.mag_ut if s.mag_new else None
+        else:
+            rot = self.rotate
+            acc = rot(s.acc_mps2)
+            gyr = rot(s.gyr_rads)
+            mag = rot(s.mag_ut) if s.mag_new else None
+        if self._has_arm:
+            acc = self._transfer(s.t_us, acc, gyr)
+        return BodyImuSample(s.imu, s.t_us, acc, gyr, mag)
+
+    def _transfer(self, t_us: int, acc: Vec3, gyr: Vec3) -> Vec3:
+        """``f_ref = f_imu − ω×(ω×r) − α×r`` with ω the body gyro and α its low-passed derivative."""
+        wx, wy, wz = gyr
+        rx, ry, rz = self._r
+        p = self.params
+        al = self._alpha
+        prev = self._prev_gyr
+        if p.tangential and prev is not None:
+            dt = (t_us - self._prev_t) * 1e-6
+            if 0.0 < dt <= p.max_gap_s:
+                k = 1.0 if p.tau_alpha_s <= 0.0 else dt / (p.tau_alpha_s + dt)
+                al[0] += k * ((wx - prev[0]) / dt - al[0])
+                al[1] += k * ((wy - prev[1]) / dt - al[1])
+                al[2] += k * ((wz - prev[2]) / dt - al[2])
+            else:
+                al[0] = al[1] = al[2] = 0.0
+        self._prev_gyr = gyr
+        self._prev_t = t_us
+        # ω×r, then ω×(ω×r)
+        cx = wy * rz - wz * ry
+        cy = wz * rx - wx * rz
+        cz = wx * ry - wy * rx
+        ccx = wy * cz - wz * cy
+        ccy = wz * cx - wx * cz
+        ccz = wx * cy - wy * cx
+        if p.tangential:
+            ax, ay, az = al
+            ccx += ay * rz - az * ry
+            ccy += az * rx - ax * rz
+            ccz += ax * ry - ay * rx
+        return (acc[0] - ccx, acc[1] - ccy, acc[2] - ccz)
+
+
+class EpochAligner:
+    """Groups the samples of N IMUs into common epochs (zero-order hold, see the module docstring).
+
+    ``push(raw, body)`` takes one IMU's sample (``body`` None when the sample is unusable, e.g.
+    I2C_ERROR) and returns the epochs that closed, oldest first: a list of ``(t_us, bodies, raws)``.
+    """
+
+    __slots__ = ("n", "max_skew_frac", "timeout_periods", "_bodies", "_raws", "_count", "_first_t",
+                 "last_t", "period_us", "_t0")
+
+    def __init__(self, n_imu: int, max_skew_frac: float = 0.5, timeout_periods: float = 3.0) -> None:
+        if n_imu < 1:
+            raise ValueError("need at least one IMU")
+        self.n = n_imu
+        self.max_skew_frac = max_skew_frac
+        self.timeout_periods = timeout_periods
+        self._bodies: list[BodyImuSample | None] = [None] * n_imu
+        self._raws: list[ImuSample | None] = [None] * n_imu
+        self._count = 0
+        self._first_t = 0
+        #: board time of each IMU's latest sample (µs); None before the first sample of any IMU
+        self.last_t: list[int | None] = [None] * n_imu
+        #: estimated sample period of each IMU, µs (0 until two samples were seen)
+        self.period_us: list[float] = [0.0] * n_imu
+        self._t0: int | None = None
+
+    def expected(self, k: int, t_us: int) -> bool:
+        """IMU k is expected in the epoch at ``t_us`` unless silent for ``timeout_periods`` periods."""
+        last = self.last_t[k]
+        if last is None:
+            last = self._t0 if self._t0 is not None else t_us
+        per = self.period_us[k] or self._typical_period()
+        if per <= 0.0:
+            return True
+        return (t_us - last) <= self.timeout_periods * per
+
+    def _typical_period(self) -> float:
+        ps = [p for p in self.period_us if p > 0.0]
+        return min(ps) if ps else 0.0
+
+    def silent_us(self, k: int, t_us: int) -> float:
+        """Time since IMU k's last sample (since the first sample of any IMU if it never spoke), µs."""
+        last = self.last_t[k]
+        if last is None:
+            last = self._t0 if self._t0 is not None else t_us
+        return float(t_us - last)
+
+    def push(self, raw: ImuSample, body: BodyImuSample | None
+             ) -> list[tuple[int, list[BodyImuSample | None], list[ImuSample | None]]]:
+        k = raw.imu
+        if not 0 <= k < self.n:
+            raise ValueError(f"sample from IMU {k}, but {self.n} IMUs are configured")
+        t = raw.t_us
+        if self._t0 is None:
+            self._t0 = t
+        last = self.last_t[k]
+        if last is not None:
+            dt = t - last
+            per = self.period_us[k]
+            if dt > 0 and (per == 0.0 or dt < 1.5 * per):
+                self.period_us[k] = float(dt) if per == 0.0 else per + 0.05 * (dt - per)
+        out = []
+        if self._count:
+            per = self.period_us[k] or self._typical_period()
+            too_far = per > 0.0 and (t - self._first_t) > self.max_skew_frac * per
+            if self._raws[k] is not None or too_far or t < self._first_t:
+                out.append(self._close())
+        if not self._count:
+            self._first_t = t
+        self._raws[k] = raw
+        self._bodies[k] = body
+        self._count += 1
+        self.last_t[k] = t
+        if self._count == self.n or all(self._raws[j] is not None or not self.expected(j, t)
+                                        for j in range(self.n)):
+            out.append(self._close())
+        return out
+
+    def flush(self) -> list[tuple[int, list[BodyImuSample | None], list[ImuSample | None]]]:
+        """Close the open epoch, if any (end of a recording)."""
+        return [self._close()] if self._count else []
+
+    def _close(self) -> tuple[int, list[BodyImuSample | None], list[ImuSample | None]]:
+        raws = self._raws
+        bodies = self._bodies
+        ts = [r.t_us for r in raws if r is not None]
+        t = sum(ts) // len(ts)
+        self._raws = [None] * self.n
+        self._bodies = [None] * self.n
+        self._count = 0
+        return t, bodies, raws
+
+
+def lever_arm_accel(gyr_rads: Sequence[float], alpha_rads2: Sequence[float],
+                    r_m: Sequence[float]) -> Vec3:
+    """``α×r + ω×(ω×r)``: the specific-force difference between a point at ``r`` and the reference
+    point of a rigid body (body FRD, m/s²). Reference implementation for tests and benchmarks."""
+    wx, wy, wz = gyr_rads
+    ax, ay, az = alpha_rads2
+    rx, ry, rz = r_m
+    cx, cy, cz = wy * rz - wz * ry, wz * rx - wx * rz, wx * ry - wy * rx
+    return (ay * rz - az * ry + wy * cz - wz * cy,
+            az * rx - ax * rz + wz * cx - wx * cz,
+            ax * ry - ay * rx + wx * cy - wy * cx)

@@ -1,0 +1,1216 @@
+"""The virtual IMU: N aligned IMUs fused into one, with fault detection, exclusion and re-admission.
+
+Pipeline per epoch (see :mod:`vimu_mav.align` for mounting, lever arm and epoch grouping):
+
+* **Noise** of every channel (gyro, accel, mag, per axis) is estimated online from second differences
+  ``dd = z[i] − 2 z[i−1] + z[i−2]`` (``E[dd²] = 6 u²`` for white noise, motion mostly cancels), as an
+  exponential average (``tau_var_s``). The part common to all IMUs (vibration, manoeuvres: rigid board)
+  is removed with the pairwise differences, ``u_k² = D_k − c``, ``c = mean_{i<j}(D_i + D_j − P_ij)/2``.
+* **Weighting**, paper eqs. (9)–(10), per axis: ``f = (1/Γ) Σ z_k / u_k²``, ``Γ = Σ 1/u_k²``. Each
+  ``u_k²`` has a floor (a stuck sensor's variance goes to zero) and each weight a cap of
+  ``weight_cap_factor / n_used``, so no single sensor ever takes over; the reported fused variance is
+  ``Σ w_k² u_k²`` (= 1/Γ when neither bound is active).
+* **Relative offsets** (turn-on bias differences) are learned while all IMUs agree (running mean at
+  start, then ``offset_tau_s``) and removed before averaging, so excluding one IMU does not step the
+  virtual IMU's bias; their sum is kept at zero so the fused bias is the mean of the IMUs' biases.
+* **Consistency**: residuals against the others (two IMUs: the difference; three or more: the
+  median of all used IMUs, so the faulty one alone stands out), low-passed (``tau_resid_s``) and
+  tested against ``thr = abs + rel·|signal|`` with an accumulated-excess (CUSUM) persistence of
+  ``persist_s``: a gate never fires on single samples.
+* **Per-sensor evidence**: timeout, stuck output (no change for ``stuck_s`` while another IMU changes),
+  saturation, I2C_ERROR bursts, SYS_ERR / SYS_STATUS error, noise blow-up relative to the others,
+  CALIB_STAT drop (soft evidence only).
+* **Two IMUs**: a disagreement is attributed by per-sensor evidence, then by reference checks started
+  at its onset: each IMU's gyro propagates the gravity direction and the magnetic-field direction,
+  compared with what the (agreeing) accelerometers and magnetometers measure; each accelerometer is
+  compared with gravity predicted from the attitude reference (``set_attitude_reference``) propagated by
+  the agreeing gyros; at rest the gyros are checked against zero rate. Unresolved: the IMU that was
+  good the longest is held alone, the output is flagged ``degraded``; the two are never averaged.
+* **Three or more**: the IMU whose residual to the median is largest is excluded; with two left, the
+  two-IMU rules apply.
+* **Magnetometer** checked on its own (disagreement and |B| against the calibrated or learned field)
+  and excluded alone (``mag_excluded``).
+* **Re-admission** after ``readmit_s`` clean (tighter gates: ``readmit_frac`` of the firing ones),
+  longer after every exclusion (``readmit_backoff``, up to ``readmit_max_s``), weight ramped in over
+  ``ramp_s``: an intermittent fault cannot flap.
+
+Every transition is logged (WARNING for exclusions, INFO otherwise) and queued in :attr:`VirtualImu.events`
+for STATUSTEXT. Level ``"output"`` (the paper's Figs. 6 and 8) fuses per-IMU attitudes and positions with
+the same weighting: :func:`fuse_attitudes`, :func:`fuse_vectors`, :meth:`VirtualImu.fuse_outputs`.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import NamedTuple, Sequence
+
+from .align import AlignParams, EpochAligner, ImuAligner, MountConfig
+from .samples import (BodyImuSample, FaultReason, Health, ImuHealth, ImuSample, Quat, SampleFlags, Vec3,
+                      VirtualImuSample)
+
+log = logging.getLogger(__name__)
+
+G0_MPS2 = 9.80665
+_DEG = math.pi / 180.0
+_I2C = int(SampleFlags.I2C_ERROR)
+_STALE = int(SampleFlags.STALE)
+_SAT = int(SampleFlags.SATURATED)
+_HARD = (FaultReason.TIMEOUT | FaultReason.STUCK | FaultReason.SATURATION | FaultReason.I2C_ERRORS
+         | FaultReason.CHIP_ERROR | FaultReason.NOISE)
+_NAN3: Vec3 = (math.nan, math.nan, math.nan)
+
+
+@dataclass(frozen=True)
+class FusionParams:
+    """Every threshold of the virtual IMU (units in the names; defaults in brackets).
+
+    Epochs: ``max_skew_frac`` [0.5] of a sample period is the most two samples of one epoch may be
+    apart; ``timeout_periods`` [3] periods of silence make an IMU TIMEOUT (target: within 5).
+    Noise: ``tau_var_s`` [1.0 s] averaging time; ``*_var_floor`` the smallest variance credited to a
+    sensor (gyro [2.5e-7 (rad/s)²], accel [2e-5 (m/s²)²], mag [0.02 µT²]); ``*_var_init`` the prior
+    before data (≈ BNO055 noise at 100 Hz); ``weight_cap_factor`` [1.5]: no weight above factor/n_used.
+    Offsets: ``offset_tau_s`` [120 s]; ``offset_max_*``: learned offsets are clipped there.
+    Consistency: ``tau_resid_s`` [0.1 s] residual low-pass; gyro gate ``gyr_thr_rads`` [0.035 rad/s =
+    2 °/s] + ``gyr_thr_rel`` [0.03] × |ω|; accel gate ``acc_thr_mps2`` [0.45 m/s²] + ``acc_thr_rel``
+    [0.02] × |f|; ``persist_s`` [0.1 s] accumulated excess before a gate fires.
+    Attribution (two IMUs): ``attr_ratio`` [2.5] between the two statistics, and at least
+    ``attr_min_rad`` [0.004 rad] (gyro, propagated directions), ``attr_min_rest_rads`` [0.02 rad/s]
+    (gyro at rest), ``attr_min_acc_mps2`` [0.3 m/s²] apart; ``reference_max_age_s`` [0.5 s].
+    Evidence: ``stuck_s`` [0.1 s] and ``stuck_min_samples`` [5]; ``noise_ratio`` [6] variance ratio for
+    ``noise_persist_s`` [0.2 s]; ``sat_persist_s`` [0.1 s]; ``i2c_burst`` [5] errors within the leak
+    time ``i2c_window_s`` [1 s]; ``chip_err_samples`` [3] consecutive SYS_ERR.
+    Magnetometer: ``mag_thr_ut`` [10 µT] disagreement gate, ``mag_persist_s`` [0.3 s],
+    ``mag_field_ut`` [None: learned] calibrated |B|, ``mag_norm_tol_ut`` [8 µT], ``mag_hold_s`` [0.1 s].
+    Re-admission: ``readmit_s`` [10 s], ``readmit_backoff`` [2], ``readmit_max_s`` [60 s], ``ramp_s``
+    [2 s], ``readmit_frac`` [0.5].
+    ``level`` ["sensor"]: "sensor" fuses samples (HIGHRES_IMU, one estimator on the virtual IMU);
+    "output" also reports the weights to fuse per-IMU attitudes/positions (:meth:`VirtualImu.fuse_outputs`).
+    """
+
+    level: str = "sensor"
+    align: AlignParams = field(default_factory=AlignParams)
+    max_skew_frac: float = 0.5
+    timeout_periods: float = 3.0
+    tau_var_s: float = 1.0
+    gyr_var_floor_rads2: float = 2.5e-7
+    acc_var_floor_mps2_2: float = 2e-5
+    mag_var_floor_ut2: float = 0.02
+    gyr_var_init_rads2: float = 3e-6
+    acc_var_init_mps2_2: float = 1.1e-4
+    mag_var_init_ut2: float = 0.25
+    weight_cap_factor: float = 1.5
+    offset_tau_s: float = 120.0
+    offset_max_gyr_rads: float = 0.05
+    offset_max_acc_mps2: float = 1.0
+    tau_resid_s: float = 0.1
+    gyr_thr_rads: float = 0.035
+    gyr_thr_rel: float = 0.03
+    acc_thr_mps2: float = 0.45
+    acc_thr_rel: float = 0.02
+    persist_s: float = 0.1
+    cusum_max_s: float = 0.5
+    attr_ratio: float = 2.5
+    attr_min_rad: float = 0.004
+    attr_min_rest_rads: float = 0.02
+    attr_min_acc_mps2: float = 0.3
+    reference_max_age_s: float = 0.5
+    stuck_s: float = 0.1
+    stuck_min_samples: int = 5
+    noise_ratio: float = 6.0
+    noise_persist_s: float = 0.2
+    sat_persist_s: float = 0.1
+    i2c_burst: float = 5.0
+    i2c_window_s: float = 1.0
+    chip_err_samples: int = 3
+    mag_thr_ut: float = 10.0
+    mag_persist_s: float = 0.3
+    mag_field_ut: float | None = None
+    mag_norm_tol_ut: float = 8.0
+    mag_hold_s: float = 0.1
+    readmit_s: float = 10.0
+    readmit_backoff: float = 2.0
+    readmit_max_s: float = 60.0
+    ramp_s: float = 2.0
+    readmit_frac: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.level not in ("sensor", "output"):
+            raise ValueError(f"level must be 'sensor' or 'output', got {self.level!r}")
+        for name in ("tau_var_s", "tau_resid_s", "persist_s", "readmit_s", "timeout_periods",
+                     "weight_cap_factor", "noise_ratio", "attr_ratio"):
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"{name} must be > 0")
+        if self.weight_cap_factor < 1.0:
+            raise ValueError("weight_cap_factor must be >= 1 (equal weights must be allowed)")
+
+
+class FusionEvent(NamedTuple):
+    """A health transition: board time, IMU index, old and new state, reason bits, a STATUSTEXT line."""
+
+    t_us: int
+    imu: int
+    old: Health
+    new: Health
+    reasons: FaultReason
+    text: str
+
+
+def _reason_text(r: FaultReason) -> str:
+    return "|".join(m.name for m in FaultReason if m and (r & m) and m.name) or "none"
+
+
+class _Imu:
+    """Mutable fusion state of one physical IMU."""
+
+    __slots__ = (
+        "k", "state", "reasons", "excl_reasons", "n_excl", "clean_s", "ramp_t0", "healthy_since",
+        "last_acc_raw", "last_gyr_raw", "stuck_n", "stuck_t0", "last_sample_t", "i2c_bucket",
+        "chip_n", "sat_s", "noise_s", "calib_max", "calib_drop", "z1", "z2", "D", "var", "nvar", "o",
+        "lp_r", "S_g", "S_a", "e_g", "e_a", "y", "present", "fresh", "saturated", "temp_c", "t_host_s",
+        "mag", "mag_t", "mag_new", "mag1", "mag2", "mag_D", "mag_nvar", "mag_lp_r", "mag_S", "mag_excl",
+        "mag_clean_s", "mag_norm_s", "obs_a", "obs_m", "lp_y", "weight", "mag_weight", "sev_acc",
+    )
+
+    def __init__(self, k: int, p: FusionParams) -> None:
+        self.k = k
+        self.state = Health.HEALTHY
+        self.reasons = FaultReason.NONE
+        self.excl_reasons = FaultReason.NONE
+        self.n_excl = 0
+        self.clean_s = 0.0
+        self.ramp_t0 = 0
+        self.healthy_since = 0
+        self.last_acc_raw: tuple | None = None
+        self.last_gyr_raw: tuple | None = None
+        self.stuck_n = 0
+        self.stuck_t0 = 0
+        self.last_sample_t: int | None = None
+        self.i2c_bucket = 0.0
+        self.chip_n = 0
+        self.sat_s = 0.0
+        self.noise_s = 0.0
+        self.calib_max = 0
+        self.calib_drop = False
+        self.z1: list[float] | None = None
+        self.z2: list[float] | None = None
+        gi, ai = p.gyr_var_init_rads2, p.acc_var_init_mps2_2
+        self.D = [gi, gi, gi, ai, ai, ai]
+        self.var = [gi, gi, gi, ai, ai, ai]
+        self.nvar = 0
+        self.o = [0.0] * 6
+        self.lp_r = [0.0] * 6
+        self.S_g = 0.0
+        self.S_a = 0.0
+        self.e_g = 0.0
+        self.e_a = 0.0
+        self.y: list[float] = [0.0] * 6
+        self.present = False
+        self.fresh = False
+        self.saturated = False
+        self.temp_c = math.nan
+        self.t_host_s: float | None = None
+        self.mag: Vec3 | None = None
+        self.mag_t = 0
+        self.mag_new = False
+        self.mag1: Vec3 | None = None
+        self.mag2: Vec3 | None = None
+        mi = p.mag_var_init_ut2
+        self.mag_D = [mi, mi, mi]
+        self.mag_nvar = 0
+        self.mag_lp_r = [0.0, 0.0, 0.0]
+        self.mag_S = 0.0
+        self.mag_excl = False
+        self.mag_clean_s = 0.0
+        self.mag_norm_s = 0.0
+        self.obs_a: list[float] | None = None
+        self.obs_m: list[float] | None = None
+        self.lp_y: list[float] | None = None
+        self.weight = 0.0
+        self.mag_weight = 0.0
+        self.sev_acc = 0.0
+
+    @property
+    def usable(self) -> bool:
+        return self.state != Health.EXCLUDED
+
+
+def _norm3(a: float, b: float, c: float) -> float:
+    return math.sqrt(a * a + b * b + c * c)
+
+
+def _unit(v: Sequence[float]) -> list[float] | None:
+    n = _norm3(v[0], v[1], v[2])
+    return [v[0] / n, v[1] / n, v[2] / n] if n > 0.0 else None
+
+
+def _propagate(v: list[float], wx: float, wy: float, wz: float, dt: float) -> None:
+    """A direction fixed in NED seen from the body: dv/dt = −ω × v (in place, renormalised)."""
+    x, y, z = v
+    nx = x - dt * (wy * z - wz * y)
+    ny = y - dt * (wz * x - wx * z)
+    nz = z - dt * (wx * y - wy * x)
+    n = math.sqrt(nx * nx + ny * ny + nz * nz)
+    v[0], v[1], v[2] = nx / n, ny / n, nz / n
+
+
+def _median(vals: list[float]) -> float:
+    s = sorted(vals)
+    n = len(s)
+    m = n // 2
+    return s[m] if n % 2 else 0.5 * (s[m - 1] + s[m])
+
+
+class VirtualImu:
+    """N physical IMUs → one virtual IMU (body FRD, reference point), see the module docstring.
+
+    ``push(sample)`` takes every decoded :class:`ImuSample` (any IMU, in arrival order) and returns the
+    fused epochs that could be formed, oldest first. :attr:`events` collects health transitions until
+    the caller drains it; :attr:`health` is the current per-IMU state; :attr:`last_bodies` the aligned
+    per-IMU samples of the last emitted epoch.
+    """
+
+    def __init__(self, mounts: Sequence[MountConfig], params: FusionParams | None = None) -> None:
+        if not mounts:
+            raise ValueError("need at least one IMU mount")
+        self.params = p = params or FusionParams()
+        self.n = len(mounts)
+        self.mounts = tuple(mounts)
+        self._aligners = [ImuAligner(k, m, p.align) for k, m in enumerate(mounts)]
+        self._epochs = EpochAligner(self.n, p.max_skew_frac, p.timeout_periods)
+        self._imus = [_Imu(k, p) for k in range(self.n)]
+        self.events: list[FusionEvent] = []
+        self.last_bodies: tuple[BodyImuSample | None, ...] = (None,) * self.n
+        self._t_last: int | None = None
+        self._dt = 0.01
+        self._f = [0.0] * 6            # last fused (offset-corrected) value
+        self._lp_f = [0.0, 0.0, 0.0, 0.0, 0.0, -G0_MPS2]
+        self._lp_fmag: list[float] | None = None
+        self._n_off = 0
+        self._held: int | None = None  # unresolved two-IMU disagreement: the IMU held alone
+        self._unres_kind = FaultReason.NONE
+        self._obs_on = False
+        self._obs_g: list[float] | None = None
+        self._ref_q: Quat | None = None
+        self._ref_rest = False
+        self._ref_t: int | None = None
+        self._B_ref = p.mag_field_ut
+        self._B_n = 0
+        self._mag_unresolved = False
+        self._health: tuple[ImuHealth, ...] = ()
+        self._health_key: tuple | None = None
+        self._P: dict[tuple[int, int], list[float]] = {}   # pairwise second-difference variances
+        self._Pn: dict[tuple[int, int], int] = {}
+
+    # ------------------------------------------------------------------ public API
+
+    @property
+    def health(self) -> tuple[ImuHealth, ...]:
+        if not self._health:
+            self._health = self._build_health()
+        return self._health
+
+    @property
+    def degraded(self) -> bool:
+        return self._held is not None
+
+    def set_attitude_reference(self, q_nb: Sequence[float], rest: bool) -> None:
+        """The virtual attitude (body → NED) and the rest flag of the estimator that runs on the virtual
+        IMU, as of the last emitted epoch; used to attribute a two-IMU disagreement."""
+        self._ref_q = (float(q_nb[0]), float(q_nb[1]), float(q_nb[2]), float(q_nb[3]))
+        self._ref_rest = bool(rest)
+        self._ref_t = self._t_last
+
+    def drain_events(self) -> list[FusionEvent]:
+        ev, self.events = self.events, []
+        return ev
+
+    def push(self, sample: ImuSample) -> list[VirtualImuSample]:
+        """Feed one decoded sample; return the fused epochs that closed (usually 0 or 1)."""
+        return [v for v, _ in self.push_detailed(sample)]
+
+    def push_detailed(self, sample: ImuSample
+                      ) -> list[tuple[VirtualImuSample, tuple[BodyImuSample | None, ...]]]:
+        """As :meth:`push`, with the aligned per-IMU samples of each epoch."""
+        k = sample.imu
+        if not 0 <= k < self.n:
+            raise ValueError(f"sample from IMU {k}, but {self.n} IMUs are configured")
+        body = self._evidence(self._imus[k], sample)
+        out = []
+        for t, bodies, raws in self._epochs.push(sample, body):
+            v = self._epoch(t, bodies, raws)
+            if v is not None:
+                b = tuple(bodies)
+                self.last_bodies = b
+                out.append((v, b))
+        return out
+
+    def flush(self) -> list[VirtualImuSample]:
+        """Close the epoch still open (end of a recording)."""
+        out = []
+        for t, bodies, raws in self._epochs.flush():
+            v = self._epoch(t, bodies, raws)
+            if v is not None:
+                self.last_bodies = tuple(bodies)
+                out.append(v)
+        return out
+
+    def output_weights(self) -> tuple[float, ...]:
+        """Per-IMU share for output-level fusion (0 for unused IMUs, sums to 1)."""
+        return tuple(im.weight for im in self._imus)
+
+    def fuse_outputs(self, quats: Sequence[Sequence[float] | None],
+                     att_vars: Sequence[Sequence[float] | None] | None = None) -> tuple[Quat, Vec3]:
+        """Output level (paper Figs. 6, 8): fuse per-IMU attitudes ``q_nb`` with eqs. (9)–(10) using each
+        one's attitude variance when known, masked by the health weights. Returns (q, var)."""
+        hw = self.output_weights()
+        return fuse_attitudes(quats, att_vars, hw)
+
+    # ------------------------------------------------------------------ per-sample evidence
+
+    def _evidence(self, im: _Imu, s: ImuSample) -> BodyImuSample | None:
+        """Flags, stuck run, chip status, calibration of one raw sample; returns its body-frame sample
+        (None when the sample is unusable)."""
+        p = self.params
+        flags = s.flags
+        t = s.t_us
+        dt = 0.0 if im.last_sample_t is None else (t - im.last_sample_t) * 1e-6
+        im.last_sample_t = t
+        if dt > 0.0:
+            im.i2c_bucket *= max(0.0, 1.0 - dt / p.i2c_window_s)
+        if flags & _I2C:
+            im.i2c_bucket += 1.0
+            return None
+        # SYS_STATUS 1 = system error; SYS_ERR non-zero
+        if s.sys_status == 1 or s.sys_err:
+            im.chip_n += 1
+        else:
+            im.chip_n = 0
+        c = s.calib_stat
+        cal = min((c >> 4) & 3, (c >> 2) & 3)
+        if cal > im.calib_max:
+            im.calib_max = cal
+        im.calib_drop = im.calib_max >= 2 and cal == 0
+        raw = s.raw
+        acc_raw, gyr_raw = (raw.acc, raw.gyr) if raw is not None else (s.acc_mps2, s.gyr_rads)
+        if (flags & _STALE) or (acc_raw == im.last_acc_raw and gyr_raw == im.last_gyr_raw):
+            if im.stuck_n == 0:
+                im.stuck_t0 = t
+            im.stuck_n += 1
+            im.fresh = False
+        else:
+            im.stuck_n = 0
+            im.fresh = True
+        im.last_acc_raw, im.last_gyr_raw = acc_raw, gyr_raw
+        sat = bool(flags & _SAT)
+        im.saturated = sat
+        if sat:
+            im.sat_s += dt
+        else:
+            im.sat_s = max(0.0, im.sat_s - dt)
+        im.temp_c = s.temp_c
+        im.t_host_s = s.t_host_s
+        return self._aligners[im.k].to_body(s)
+
+    # ------------------------------------------------------------------ one epoch
+
+    def _epoch(self, t: int, bodies: list[BodyImuSample | None], raws: list[ImuSample | None]
+               ) -> VirtualImuSample | None:
+        p = self.params
+        imus = self._imus
+        if self._t_last is not None:
+            dt = (t - self._t_last) * 1e-6
+            if dt <= 0.0:
+                dt = 1e-4
+            elif dt > 0.1:
+                dt = 0.1
+            self._dt = dt
+        else:
+            for im in imus:
+                im.healthy_since = t
+        dt = self._dt
+        self._t_last = t
+
+        # --- presence, values, timeouts
+        ep = self._epochs
+        for im in imus:
+            b = bodies[im.k]
+            if b is not None:
+                im.present = True
+                g, a = b.gyr_rads, b.acc_mps2
+                o = im.o
+                im.y = [g[0] - o[0], g[1] - o[1], g[2] - o[2], a[0] - o[3], a[1] - o[4], a[2] - o[5]]
+                if b.mag_ut is not None:
+                    im.mag = b.mag_ut
+                    im.mag_t = t
+                    im.mag_new = True
+                else:
+                    im.mag_new = False
+            else:
+                im.present = False
+                im.fresh = False
+                im.mag_new = False
+            timeout = not ep.expected(im.k, t)
+            if timeout and not (im.reasons & FaultReason.TIMEOUT):
+                im.reasons |= FaultReason.TIMEOUT
+            elif not timeout and raws[im.k] is not None:
+                im.reasons &= ~FaultReason.TIMEOUT
+
+        self._update_noise(dt)
+        used = [im for im in imus if im.present and im.state != Health.EXCLUDED
+                and (self._held is None or im.k == self._held)]
+        self._consistency(dt, used)
+        self._hard_evidence(dt, t)
+        self._disagreement(dt, t)
+        self._readmission(dt, t)
+        self._mag_checks(dt, t)
+
+        used = [im for im in imus if im.present and im.state != Health.EXCLUDED
+                and (self._held is None or im.k == self._held)
+                and not (im.state == Health.SUSPECT and im.reasons & _HARD)]
+        if not used:
+            # nothing usable this epoch: an IMU excluded for cause is still better than no output only
+            # when it is the only one with data; otherwise skip the epoch.
+            used = [im for im in imus if im.present and not (im.reasons & FaultReason.TIMEOUT)]
+            if not used:
+                for im in imus:
+                    im.weight = 0.0
+                self._refresh_health()
+                return None
+        return self._combine(t, used)
+
+    # ------------------------------------------------------------------ noise (second differences)
+
+    def _update_noise(self, dt: float) -> None:
+        p = self.params
+        k_var = min(1.0, dt / p.tau_var_s)
+        imus = self._imus
+        dds: list[list[float] | None] = []
+        for im in imus:
+            dd = None
+            if im.present and im.fresh:
+                z = im.y
+                z1, z2 = im.z1, im.z2
+                if z1 is not None and z2 is not None:
+                    dd = [z[i] - 2.0 * z1[i] + z2[i] for i in range(6)]
+                    a = max(k_var, 1.0 / (im.nvar + 2))
+                    im.nvar += 1
+                    D = im.D
+                    for i in range(6):
+                        D[i] += a * (dd[i] * dd[i] / 6.0 - D[i])
+                im.z2 = z1
+                im.z1 = z
+            elif not im.present:
+                im.z1 = im.z2 = None
+            dds.append(dd)
+        # common part c from the pairs of IMUs with data in this epoch (rigid board: same motion)
+        have = [i for i, dd in enumerate(dds) if dd is not None and imus[i].state != Health.EXCLUDED]
+        fl = (p.gyr_var_floor_rads2,) * 3 + (p.acc_var_floor_mps2_2,) * 3
+        if len(have) >= 2:
+            csum = [0.0] * 6
+            npair = 0
+            for x in range(len(have)):
+                for yy in range(x + 1, len(have)):
+                    i, j = have[x], have[yy]
+                    P = self._P.get((i, j))
+                    di, dj = dds[i], dds[j]
+                    if P is None:
+                        P = self._P[(i, j)] = [imus[i].D[c] + imus[j].D[c] for c in range(6)]
+                        self._Pn[(i, j)] = 0
+                    cnt = self._Pn[(i, j)]
+                    a = max(k_var, 1.0 / (cnt + 2))
+                    self._Pn[(i, j)] = cnt + 1
+                    Di, Dj = imus[i].D, imus[j].D
+                    for c in range(6):
+                        e = di[c] - dj[c]
+                        P[c] += a * (e * e / 6.0 - P[c])
+                        csum[c] += 0.5 * (Di[c] + Dj[c] - P[c])
+                    npair += 1
+            for c in range(6):
+                cc = csum[c] / npair
+                if cc < 0.0:
+                    cc = 0.0
+                for i in have:
+                    v = imus[i].D[c] - cc
+                    imus[i].var[c] = v if v > fl[c] else fl[c]
+        else:
+            for i in have:
+                D = imus[i].D
+                imus[i].var = [D[c] if D[c] > fl[c] else fl[c] for c in range(6)]
+
+    # ------------------------------------------------------------------ residual tests
+
+    def _consistency(self, dt: float, used: list[_Imu]) -> None:
+        """Low-passed residuals to the others and CUSUM gates, for every IMU with data."""
+        p = self.params
+        kr = dt / (p.tau_resid_s + dt)
+        f = self._f
+        wn = _norm3(f[0], f[1], f[2])
+        an = _norm3(f[3], f[4], f[5])
+        thr_g = p.gyr_thr_rads + p.gyr_thr_rel * wn
+        thr_a = p.acc_thr_mps2 + p.acc_thr_rel * an
+        nu = len(used)
+        if nu >= 3:
+            ref = [_median([im.y[c] for im in used]) for c in range(6)]
+        elif nu == 2:
+            ref = None
+        elif nu == 1:
+            ref = used[0].y
+        else:
+            return
+        smax = p.cusum_max_s
+        for im in self._imus:
+            if not im.present:
+                continue
+            y = im.y
+            if nu == 2 and im in used:
+                other = used[1] if used[0] is im else used[0]
+                r = other.y
+            elif nu == 2:
+                r = [0.5 * (used[0].y[c] + used[1].y[c]) for c in range(6)]
+            else:
+                r = ref
+                if nu == 1 and im is used[0]:
+                    im.lp_r = [0.0] * 6
+                    im.S_g = im.S_a = im.e_g = im.e_a = 0.0
+                    continue
+            lp = im.lp_r
+            for c in range(6):
+                lp[c] += kr * ((y[c] - r[c]) - lp[c])
+            im.e_g = eg = _norm3(lp[0], lp[1], lp[2]) / thr_g
+            im.e_a = ea = _norm3(lp[3], lp[4], lp[5]) / thr_a
+            s = im.S_g + dt * (eg - 1.0)
+            im.S_g = 0.0 if s < 0.0 else (smax if s > smax else s)
+            s = im.S_a + dt * (ea - 1.0)
+            im.S_a = 0.0 if s < 0.0 else (smax if s > smax else s)
+
+    # ------------------------------------------------------------------ per-sensor evidence
+
+    def _hard_reasons(self, im: _Imu) -> FaultReason:
+        """Per-sensor fault reasons active now (without disagreement)."""
+        p = self.params
+        r = im.reasons & FaultReason.TIMEOUT
+        others = [o for o in self._imus if o is not im and o.present and o.state != Health.EXCLUDED]
+        if im.present:
+            if im.stuck_n >= p.stuck_min_samples and \
+                    (im.last_sample_t or 0) - im.stuck_t0 >= p.stuck_s * 1e6 - 1 and \
+                    any(o.stuck_n < p.stuck_min_samples for o in others):
+                r |= FaultReason.STUCK
+            if im.sat_s >= p.sat_persist_s and any(not o.saturated for o in others):
+                r |= FaultReason.SATURATION
+            if im.noise_s >= p.noise_persist_s:
+                r |= FaultReason.NOISE
+        if im.i2c_bucket >= p.i2c_burst:
+            r |= FaultReason.I2C_ERRORS
+        if im.chip_n >= p.chip_err_samples:
+            r |= FaultReason.CHIP_ERROR
+        return r
+
+    def _noise_ratio(self, im: _Imu, pool: list[_Imu]) -> float:
+        others = [o for o in pool if o is not im]
+        if not others:
+            return 1.0
+        vg = im.var[0] + im.var[1] + im.var[2]
+        va = im.var[3] + im.var[4] + im.var[5]
+        rg = vg / _median([o.var[0] + o.var[1] + o.var[2] for o in others])
+        ra = va / _median([o.var[3] + o.var[4] + o.var[5] for o in others])
+        return rg if rg > ra else ra
+
+    def _hard_evidence(self, dt: float, t: int) -> None:
+        p = self.params
+        pool = [im for im in self._imus if im.present and im.state != Health.EXCLUDED]
+        for im in self._imus:
+            if im.present and len(pool) >= 2:
+                ratio = self._noise_ratio(im, [o for o in pool if o is not im] + [im])
+                im.noise_s = im.noise_s + dt if ratio > p.noise_ratio else 0.0
+            r = self._hard_reasons(im)
+            soft = FaultReason.CALIBRATION if im.calib_drop else FaultReason.NONE
+            keep = im.reasons & (FaultReason.DISAGREE_GYR | FaultReason.DISAGREE_ACC | FaultReason.UNRESOLVED
+                                 | FaultReason.REFERENCE | FaultReason.MAG_DISTURBED)
+            if im.state in (Health.HEALTHY, Health.SUSPECT, Health.READMITTING):
+                if r:
+                    if self._can_exclude(im, r):
+                        self._exclude(im, t, r | soft)
+                        continue
+                    im.reasons = r | soft | keep
+                    if im.state != Health.SUSPECT:
+                        self._set_state(im, Health.SUSPECT, t, im.reasons, "evidence, but no other IMU")
+                    continue
+                new_r = soft | keep | (im.reasons & FaultReason.TIMEOUT)
+                suspicious = bool(soft) or im.S_g > 0.0 or im.S_a > 0.0 or im.noise_s > 0.0 or \
+                    im.stuck_n >= p.stuck_min_samples or bool(keep & FaultReason.UNRESOLVED)
+                im.reasons = new_r
+                if im.state == Health.HEALTHY and suspicious and (soft or im.S_g > 0.5 * p.persist_s
+                                                                    or im.S_a > 0.5 * p.persist_s):
+                    self._set_state(im, Health.SUSPECT, t, im.reasons | self._gate_bits(im),
+                                    "evidence accumulating")
+                elif im.state == Health.SUSPECT and not suspicious and not (im.reasons & _HARD):
+                    self._set_state(im, Health.HEALTHY, t, im.reasons, "evidence cleared")
+            else:  # EXCLUDED: keep the live evidence for the re-admission test
+                im.reasons = (im.excl_reasons & ~_HARD) | r | soft
+
+    @staticmethod
+    def _gate_bits(im: _Imu) -> FaultReason:
+        r = FaultReason.NONE
+        if im.S_g > 0.0:
+            r |= FaultReason.DISAGREE_GYR
+        if im.S_a > 0.0:
+            r |= FaultReason.DISAGREE_ACC
+        return r
+
+    def _can_exclude(self, im: _Imu, reasons: FaultReason) -> bool:
+        """Never exclude the last IMU with data, except when it gives no data (timeout, I²C)."""
+        if reasons & (FaultReason.TIMEOUT | FaultReason.I2C_ERRORS):
+            return True
+        others = [o for o in self._imus if o is not im and o.state != Health.EXCLUDED
+                  and not (o.reasons & FaultReason.TIMEOUT)]
+        return bool(others)
+
+    # ------------------------------------------------------------------ disagreement and attribution
+
+    def _disagreement(self, dt: float, t: int) -> None:
+        p = self.params
+        used = [im for im in self._imus if im.present and im.state != Health.EXCLUDED]
+        h = p.persist_s
+        if self._held is not None:
+            self._unresolved_step(dt, t)
+            return
+        if len(used) >= 3:
+            fired = [im for im in used if im.S_g > h or im.S_a > h]
+            if fired:
+                bad = max(fired, key=lambda im: max(im.e_g, im.e_a))
+                self._exclude(bad, t, self._gate_bits_fired(bad))
+            self._obs_on = False
+            return
+        if len(used) != 2:
+            self._obs_on = False
+            return
+        a, b = used
+        onset = a.S_g > 0.0 or a.S_a > 0.0
+        if onset and not self._obs_on:
+            self._start_observers(used)
+        elif not onset and self._obs_on:
+            self._obs_on = False
+        if self._obs_on:
+            self._step_observers(dt, used)
+        if not (a.S_g > h or a.S_a > h):
+            return
+        kind = self._gate_bits_fired(a)
+        culprit = self._attribute(used, kind)
+        if culprit is not None:
+            self._exclude(culprit, t, kind | FaultReason.REFERENCE)
+            self._obs_on = False
+            return
+        # unresolved: hold the IMU that was good the longest, never average the two
+        held = self._choose_held(used, kind)
+        other = b if held is a else a
+        self._held = held.k
+        self._unres_kind = kind
+        held.reasons |= kind | FaultReason.UNRESOLVED
+        if held.state != Health.SUSPECT:
+            self._set_state(held, Health.SUSPECT, t, held.reasons, "disagreement unresolved: held alone")
+        self._exclude(other, t, kind | FaultReason.UNRESOLVED)
+
+    def _gate_bits_fired(self, im: _Imu) -> FaultReason:
+        h = self.params.persist_s
+        r = FaultReason.NONE
+        if im.S_g > h:
+            r |= FaultReason.DISAGREE_GYR
+        if im.S_a > h:
+            r |= FaultReason.DISAGREE_ACC
+        return r
+
+    def _reference_gravity(self) -> list[float] | None:
+        """Specific force predicted by the attitude reference, body FRD (m/s²), if recent."""
+        q = self._ref_q
+        if q is None or self._ref_t is None or self._t_last is None or \
+                (self._t_last - self._ref_t) * 1e-6 > self.params.reference_max_age_s:
+            return None
+        w, x, y, z = q
+        # R_nb^T (0, 0, -g): third row of R_nb times -g
+        return [-G0_MPS2 * 2.0 * (x * z - w * y), -G0_MPS2 * 2.0 * (y * z + w * x),
+                -G0_MPS2 * (1.0 - 2.0 * (x * x + y * y))]
+
+    def _start_observers(self, pair: list[_Imu]) -> None:
+        lf = self._lp_f
+        g_ref = self._reference_gravity()
+        ga = g_ref if g_ref is not None else lf[3:6]
+        ua = _unit(ga)
+        um = _unit(self._lp_fmag) if self._lp_fmag is not None else None
+        for im in pair:
+            im.obs_a = list(ua) if ua is not None else None
+            im.obs_m = list(um) if um is not None else None
+            im.lp_y = list(im.y)
+        self._obs_g = list(ga)
+        self._obs_on = True
+
+    def _step_observers(self, dt: float, pair: list[_Imu]) -> None:
+        kr = dt / (self.params.tau_resid_s + dt)
+        for im in pair:
+            y = im.y
+            lp = im.lp_y
+            if lp is None:
+                im.lp_y = lp = list(y)
+            for c in range(6):
+                lp[c] += kr * (y[c] - lp[c])
+            if im.obs_a is not None:
+                _propagate(im.obs_a, y[0], y[1], y[2], dt)
+            if im.obs_m is not None:
+                _propagate(im.obs_m, y[0], y[1], y[2], dt)
+        g = self._obs_g
+        if g is not None:
+            # the accelerometers' reference is propagated by the mean gyro (the gyros agree then)
+            wx = sum(im.y[0] for im in pair) / len(pair)
+            wy = sum(im.y[1] for im in pair) / len(pair)
+            wz = sum(im.y[2] for im in pair) / len(pair)
+            n = _norm3(*g)
+            _propagate(g, wx, wy, wz, dt)
+            g[0] *= n
+            g[1] *= n
+            g[2] *= n
+
+    def _stats(self, pair: list[_Imu], kind: FaultReason) -> tuple[list[float], float]:
+        """Per-IMU attribution statistic (larger = more likely faulty) and the minimum separation."""
+        p = self.params
+        if kind & FaultReason.DISAGREE_GYR:
+            if self._ref_rest and self._reference_gravity() is not None:
+                return [_norm3(*im.lp_y[0:3]) if im.lp_y else 0.0 for im in pair], p.attr_min_rest_rads
+            # measured directions: mean of both IMUs' low-passed acc / latest mags (they agree)
+            acc = [sum(im.lp_y[3 + c] for im in pair if im.lp_y) / len(pair) for c in range(3)]
+            ua = _unit(acc)
+            um = _unit(self._lp_fmag) if self._lp_fmag is not None else None
+            st = []
+            for im in pair:
+                e = 0.0
+                if im.obs_a is not None and ua is not None:
+                    e += _norm3(im.obs_a[0] - ua[0], im.obs_a[1] - ua[1], im.obs_a[2] - ua[2])
+                if im.obs_m is not None and um is not None and not im.mag_excl:
+                    e += _norm3(im.obs_m[0] - um[0], im.obs_m[1] - um[1], im.obs_m[2] - um[2])
+                st.append(e)
+            return st, p.attr_min_rad
+        g = self._obs_g
+        st = []
+        for im in pair:
+            lp = im.lp_y
+            if lp is None or g is None:
+                st.append(0.0)
+            else:
+                st.append(_norm3(lp[3] - g[0], lp[4] - g[1], lp[5] - g[2]))
+        return st, p.attr_min_acc_mps2
+
+    def _attribute(self, pair: list[_Imu], kind: FaultReason) -> _Imu | None:
+        p = self.params
+        # 1) per-sensor evidence on exactly one of the two
+        ev = [bool(im.calib_drop or im.noise_s > 0.0 or im.stuck_n >= p.stuck_min_samples
+                   or im.sat_s > 0.0 or im.chip_n > 0 or im.i2c_bucket >= 0.5 * p.i2c_burst) for im in pair]
+        if ev[0] != ev[1]:
+            return pair[0] if ev[0] else pair[1]
+        if not self._obs_on:
+            return None
+        st, dmin = self._stats(pair, kind)
+        hi = 0 if st[0] >= st[1] else 1
+        lo = 1 - hi
+        if st[hi] - st[lo] >= dmin and st[hi] >= p.attr_ratio * st[lo]:
+            return pair[hi]
+        return None
+
+    def _choose_held(self, pair: list[_Imu], kind: FaultReason) -> _Imu:
+        a, b = pair
+        # the one good for longer (not recently re-admitted) ...
+        if abs(a.healthy_since - b.healthy_since) > 1_000_000:
+            return a if a.healthy_since < b.healthy_since else b
+        # ... else the one the reference checks favour, else the lower index
+        if self._obs_on:
+            st, _ = self._stats(pair, kind)
+            if st[0] != st[1]:
+                return a if st[0] < st[1] else b
+        return a
+
+    def _unresolved_step(self, dt: float, t: int) -> None:
+        """While one IMU is held alone: keep trying to attribute; resume averaging if they agree."""
+        held = self._imus[self._held]  # type: ignore[index]
+        others = [im for im in self._imus if im is not held and im.present
+                  and im.state == Health.EXCLUDED and im.excl_reasons & FaultReason.UNRESOLVED]
+        if not others or not held.present:
+            if not others:
+                self._clear_unresolved(t, None)
+            return
+        other = others[0]
+        pair = [held, other]
+        if self._obs_on:
+            self._step_observers(dt, pair)
+        culprit = self._attribute(pair, self._unres_kind)
+        if culprit is other:
+            other.excl_reasons = (other.excl_reasons & ~FaultReason.UNRESOLVED) | FaultReason.REFERENCE
+            other.reasons = other.excl_reasons
+            self._emit(other, t, Health.EXCLUDED, Health.EXCLUDED, other.excl_reasons, "fault attributed")
+            self._clear_unresolved(t, None)
+        elif culprit is held:
+            self._clear_unresolved(t, other)
+            self._exclude(held, t, self._unres_kind | FaultReason.REFERENCE)
+
+    def _clear_unresolved(self, t: int, restore: _Imu | None) -> None:
+        held = self._imus[self._held] if self._held is not None else None
+        self._held = None
+        self._obs_on = False
+        if held is not None:
+            held.reasons &= ~(FaultReason.UNRESOLVED | FaultReason.DISAGREE_GYR | FaultReason.DISAGREE_ACC)
+            if held.state == Health.SUSPECT and not (held.reasons & _HARD):
+                self._set_state(held, Health.HEALTHY, t, held.reasons, "disagreement resolved")
+        if restore is not None:
+            restore.excl_reasons = FaultReason.NONE
+            restore.reasons = FaultReason.NONE
+            restore.lp_r = [0.0] * 6
+            restore.S_g = restore.S_a = 0.0
+            self._set_state(restore, Health.HEALTHY, t, FaultReason.NONE, "the other IMU was at fault")
+            restore.healthy_since = t
+
+    # ------------------------------------------------------------------ exclusion and re-admission
+
+    def _exclude(self, im: _Imu, t: int, reasons: FaultReason) -> None:
+        if im.state == Health.EXCLUDED:
+            return
+        im.n_excl += 1
+        im.excl_reasons = reasons
+        im.reasons = reasons
+        im.clean_s = 0.0
+        im.weight = 0.0
+        self._set_state(im, Health.EXCLUDED, t, reasons, "excluded")
+        if self._held == im.k:
+            self._held = None
+
+    def _readmit_period(self, im: _Imu) -> float:
+        p = self.params
+        return min(p.readmit_max_s, p.readmit_s * p.readmit_backoff ** max(0, im.n_excl - 1))
+
+    def _readmission(self, dt: float, t: int) -> None:
+        p = self.params
+        rf = p.readmit_frac
+        for im in self._imus:
+            if im.state == Health.READMITTING:
+                if im.reasons & _HARD or im.S_g > p.persist_s or im.S_a > p.persist_s:
+                    self._exclude(im, t, (im.reasons & _HARD) | self._gate_bits_fired(im))
+                elif (t - im.ramp_t0) * 1e-6 >= p.ramp_s:
+                    im.healthy_since = t
+                    self._set_state(im, Health.HEALTHY, t, im.reasons, "re-admitted")
+                continue
+            if im.state != Health.EXCLUDED:
+                continue
+            if im.excl_reasons & FaultReason.UNRESOLVED and self._held is None:
+                # the held partner is gone: nothing left to compare with; treat as a normal exclusion
+                im.excl_reasons &= ~FaultReason.UNRESOLVED
+            clean = (im.present and not (im.reasons & _HARD) and im.stuck_n < max(1, p.stuck_min_samples // 2)
+                     and im.noise_s == 0.0 and im.S_g == 0.0 and im.S_a == 0.0
+                     and im.e_g < rf and im.e_a < rf)
+            im.clean_s = im.clean_s + dt if clean else 0.0
+            if im.clean_s >= self._readmit_period(im):
+                if im.excl_reasons & FaultReason.UNRESOLVED:
+                    # agreement is back after an unresolved split: average again
+                    self._clear_unresolved(t, None)
+                im.excl_reasons = FaultReason.NONE
+                im.reasons = FaultReason.NONE
+                im.ramp_t0 = t
+                self._set_state(im, Health.READMITTING, t, FaultReason.NONE,
+                                f"clean for {im.clean_s:.1f} s, weight ramping in")
+
+    # ------------------------------------------------------------------ magnetometer
+
+    def _mag_checks(self, dt: float, t: int) -> None:
+        p = self.params
+        hold_us = p.mag_hold_s * 1e6
+        cands = [im for im in self._imus if im.state != Health.EXCLUDED and im.mag is not None
+                 and t - im.mag_t <= hold_us]
+        # variances from second differences of fresh mags
+        for im in self._imus:
+            if im.mag_new and im.mag is not None:
+                m = im.mag
+                if im.mag1 is not None and im.mag2 is not None:
+                    a = max(min(1.0, 0.05 / p.tau_var_s), 1.0 / (im.mag_nvar + 2))
+                    im.mag_nvar += 1
+                    for c in range(3):
+                        dd = m[c] - 2.0 * im.mag1[c] + im.mag2[c]
+                        im.mag_D[c] += a * (dd * dd / 6.0 - im.mag_D[c])
+                im.mag2, im.mag1 = im.mag1, m
+        if not cands:
+            return
+        newc = [im for im in cands if im.mag_new]
+        if not newc:
+            return
+        # |B| reference: calibrated, else learned while the magnetometers agree
+        good = [im for im in cands if not im.mag_excl]
+        for im in newc:
+            others = [o for o in good if o is not im]
+            if others:
+                ref = [_median([o.mag[c] for o in others]) for c in range(3)]
+                lp = im.mag_lp_r
+                for c in range(3):
+                    lp[c] += 0.3 * ((im.mag[c] - ref[c]) - lp[c])
+                e = _norm3(*lp) / p.mag_thr_ut
+            else:
+                e = 0.0
+            im.mag_S = min(1.0, max(0.0, im.mag_S + 0.05 * (e - 1.0)))  # ≈ 20 Hz steps
+            nrm = _norm3(*im.mag)
+            if self._B_ref is not None and abs(nrm - self._B_ref) > p.mag_norm_tol_ut:
+                im.mag_norm_s += 0.05
+            else:
+                im.mag_norm_s = 0.0
+        fired = [im for im in newc if not im.mag_excl and (im.mag_S >= p.mag_persist_s
+                                                           or im.mag_norm_s >= p.mag_persist_s)]
+        if fired:
+            if len(good) >= 3 or self._B_ref is None:
+                bad = [max(fired, key=lambda im: (im.mag_norm_s, _norm3(*im.mag_lp_r)))] if len(good) >= 3 \
+                    else [im for im in fired if im.mag_norm_s >= p.mag_persist_s] or fired
+            else:
+                dev = {im.k: abs(_norm3(*im.mag) - self._B_ref) for im in good}
+                worst = max(good, key=lambda im: dev[im.k])
+                rest = [dev[im.k] for im in good if im is not worst]
+                if any(im.mag_norm_s >= p.mag_persist_s for im in fired):
+                    bad = [im for im in fired if im.mag_norm_s >= p.mag_persist_s]
+                elif dev[worst] >= p.attr_ratio * max(rest) and dev[worst] > 0.5 * p.mag_norm_tol_ut:
+                    bad = [worst]
+                else:
+                    bad = list(good)  # unresolved: use no magnetometer rather than the wrong one
+            for im in bad:
+                im.mag_excl = True
+                im.mag_clean_s = 0.0
+                im.reasons |= FaultReason.MAG_DISTURBED
+                self._emit(im, t, im.state, im.state, im.reasons | FaultReason.MAG_DISTURBED,
+                           "magnetometer excluded")
+        for im in self._imus:
+            if im.mag_excl and im.mag_new:
+                ok = im.mag_S == 0.0 and im.mag_norm_s == 0.0
+                im.mag_clean_s = im.mag_clean_s + 0.05 if ok else 0.0
+                if im.mag_clean_s >= p.readmit_s:
+                    im.mag_excl = False
+                    im.reasons &= ~FaultReason.MAG_DISTURBED
+                    self._emit(im, t, im.state, im.state, im.reasons, "magnetometer re-admitted")
+        good = [im for im in cands if not im.mag_excl]
+        if good and not fired:
+            nb = _norm3(*[sum(im.mag[c] for im in good) / len(good) for c in range(3)])
+            if self.params.mag_field_ut is None and all(im.mag_S == 0.0 for im in good):
+                self._B_n += 1
+                a = max(1.0 / self._B_n, 0.002)
+                self._B_ref = nb if self._B_ref is None else self._B_ref + a * (nb - self._B_ref)
+
+    # ------------------------------------------------------------------ weighting, eqs. (9)-(10)
+
+    def _combine(self, t: int, used: list[_Imu]) -> VirtualImuSample:
+        p = self.params
+        n = len(used)
+        cap = min(1.0, p.weight_cap_factor / n) if n > 1 else 1.0
+        ramp = []
+        for im in used:
+            r = 1.0
+            if im.state == Health.READMITTING:
+                r = (t - im.ramp_t0) * 1e-6 / p.ramp_s
+                r = 0.0 if r < 0.0 else (1.0 if r > 1.0 else r)
+            ramp.append(r)
+        if n == 1:
+            im = used[0]
+            fused = list(im.y)
+            fvar = list(im.var)
+            ws = [1.0]
+        else:
+            fused = [0.0] * 6
+            fvar = [0.0] * 6
+            wsum_share = [0.0] * n
+            for c in range(6):
+                inv = [ramp[i] / used[i].var[c] for i in range(n)]
+                G = sum(inv)
+                if G <= 0.0:
+                    inv = [1.0] * n
+                    G = float(n)
+                w = [x / G for x in inv]
+                if max(w) > cap:
+                    w = _cap_weights(w, cap, ramp)
+                fc = 0.0
+                vc = 0.0
+                for i in range(n):
+                    wi = w[i]
+                    fc += wi * used[i].y[c]
+                    vc += wi * wi * used[i].var[c]
+                    wsum_share[i] += wi
+                fused[c] = fc
+                fvar[c] = vc
+            ws = [x / 6.0 for x in wsum_share]
+        for im in self._imus:
+            im.weight = 0.0
+        for im, w in zip(used, ws):
+            im.weight = w
+        # offsets: learned while all used IMUs agree and are healthy (running mean first)
+        if n >= 2 and self._held is None and all(im.state == Health.HEALTHY and im.S_g == 0.0 and im.S_a == 0.0
+                                                  for im in used):
+            self._n_off += 1
+            a = max(self._dt / p.offset_tau_s, 1.0 / self._n_off)
+            inc = [[a * (im.y[c] - fused[c]) for c in range(6)] for im in used]
+            mean_inc = [sum(x[c] for x in inc) / n for c in range(6)]
+            lim = (p.offset_max_gyr_rads,) * 3 + (p.offset_max_acc_mps2,) * 3
+            for im, x in zip(used, inc):
+                o = im.o
+                for c in range(6):
+                    v = o[c] + x[c] - mean_inc[c]
+                    o[c] = v if -lim[c] < v < lim[c] else (lim[c] if v > 0 else -lim[c])
+        self._f = fused
+        kr = self._dt / (p.tau_resid_s + self._dt)
+        lf = self._lp_f
+        for c in range(6):
+            lf[c] += kr * (fused[c] - lf[c])
+        mag = self._fuse_mag(t)
+        if mag is not None:
+            if self._lp_fmag is None:
+                self._lp_fmag = list(mag)
+            else:
+                for c in range(3):
+                    self._lp_fmag[c] += 0.3 * (mag[c] - self._lp_fmag[c])
+        self._refresh_health()
+        temps = [im.temp_c for im in used if im.temp_c == im.temp_c]
+        hosts = [im.t_host_s for im in used if im.t_host_s is not None]
+        return VirtualImuSample(
+            t, (fused[3], fused[4], fused[5]), (fused[0], fused[1], fused[2]), mag,
+            (fvar[3], fvar[4], fvar[5]), (fvar[0], fvar[1], fvar[2]), self._health,
+            self._held is not None, n, sum(temps) / len(temps) if temps else math.nan,
+            max(hosts) if hosts else None)
+
+    def _fuse_mag(self, t: int) -> Vec3 | None:
+        p = self.params
+        hold_us = p.mag_hold_s * 1e6
+        mu = [im for im in self._imus if im.state != Health.EXCLUDED and not im.mag_excl and im.mag is not None
+              and t - im.mag_t <= hold_us and (self._held is None or im.k == self._held)]
+        if not mu:
+            for im in self._imus:
+                im.mag_weight = 0.0
+            return None
+        if not any(im.mag_new for im in mu):
+            return None
+        for im in self._imus:
+            im.mag_weight = 0.0
+        fl = p.mag_var_floor_ut2
+        out = [0.0, 0.0, 0.0]
+        share = [0.0] * len(mu)
+        for c in range(3):
+            inv = [1.0 / max(fl, im.mag_D[c]) for im in mu]
+            G = sum(inv)
+            w = [x / G for x in inv]
+            cap = min(1.0, p.weight_cap_factor / len(mu)) if len(mu) > 1 else 1.0
+            if max(w) > cap:
+                w = _cap_weights(w, cap, [1.0] * len(mu))
+            for i, im in enumerate(mu):
+                out[c] += w[i] * im.mag[c]
+                share[i] += w[i] / 3.0
+        for im, s in zip(mu, share):
+            im.mag_weight = s
+        return (out[0], out[1], out[2])
+
+    # ------------------------------------------------------------------ states, events, health
+
+    def _set_state(self, im: _Imu, new: Health, t: int, reasons: FaultReason, why: str) -> None:
+        old = im.state
+        im.state = new
+        if new == Health.HEALTHY and old != Health.HEALTHY and old != Health.SUSPECT:
+            im.healthy_since = t
+        self._emit(im, t, old, new, reasons, why)
+
+    def _emit(self, im: _Imu, t: int, old: Health, new: Health, reasons: FaultReason, why: str) -> None:
+        text = f"IMU{im.k + 1} {new.name}: {why} ({_reason_text(reasons)})"
+        self.events.append(FusionEvent(t, im.k, old, new, reasons, text))
+        level = logging.WARNING if new == Health.EXCLUDED or reasons & FaultReason.MAG_DISTURBED \
+            else logging.INFO
+        log.log(level, "t=%.3f s %s", t * 1e-6, text)
+        self._health_key = None
+
+    def _refresh_health(self) -> None:
+        key = tuple((im.state, round(im.weight, 2), round(im.mag_weight, 2), int(im.reasons), im.mag_excl)
+                    for im in self._imus)
+        if key != self._health_key:
+            self._health_key = key
+            self._health = self._build_health()
+
+    def _build_health(self) -> tuple[ImuHealth, ...]:
+        return tuple(ImuHealth(im.k, im.state, round(im.weight, 4), round(im.mag_weight, 4), im.reasons,
+                               im.mag_excl) for im in self._imus)
+
+
+def _cap_weights(w: list[float], cap: float, ramp: Sequence[float]) -> list[float]:
+    """Clip weights at ``cap`` and give the excess to the others in proportion (water filling)."""
+    w = list(w)
+    n = len(w)
+    for _ in range(n):
+        over = [i for i in range(n) if w[i] > cap + 1e-12]
+        if not over:
+            break
+        excess = sum(w[i] - cap for i in over)
+        for i in over:
+            w[i] = cap
+        free = [i for i in range(n) if w[i] < cap and ramp[i] > 0.0]
+        tot = sum(w[i] for i in free)
+        if not free:
+            break
+        for i in free:
+            w[i] += excess * (w[i] / tot if tot > 0.0 else 1.0 / len(free))
+    s = sum(w)
+    return [x / s for x in w]
+
+
+# ---------------------------------------------------------------------- output level (Figs. 6 and 8)
+
+def fuse_vectors(vecs: Sequence[Sequence[float] | None], variances: Sequence[Sequence[float] | None] | None,
+                 weights: Sequence[float] | None = None) -> tuple[Vec3, Vec3]:
+    """Per-axis inverse-variance fusion, eqs. (9)–(10), of per-IMU vectors (e.g. positions, NED m).
+
+    ``variances`` per vector and axis (None: equal); ``weights`` a health mask/share (0 drops a vector).
+    Returns the fused vector and its variance 1/Γ (NaN where unknown)."""
+    idx = [i for i, v in enumerate(vecs) if v is not None and (weights is None or weights[i] > 0.0)]
+    if not idx:
+        raise ValueError("no vector to fuse")
+    out = [0.0, 0.0, 0.0]
+    var = [math.nan] * 3
+    for c in range(3):
+        inv = []
+        for i in idx:
+            u = variances[i][c] if variances is not None and variances[i] is not None else math.nan
+            h = 1.0 if weights is None else weights[i]
+            inv.append(h / u if u == u and u > 0.0 else h)
+        G = sum(inv)
+        out[c] = sum(w * vecs[i][c] for w, i in zip(inv, idx)) / G
+        if variances is not None and all(variances[i] is not None and variances[i][c] == variances[i][c]
+                                         for i in idx) and weights is None:
+            var[c] = 1.0 / G
+    return (out[0], out[1], out[2]), (var[0], var[1], var[2])
+
+
+def fuse_attitudes(quats: Sequence[Sequence[float] | None], att_vars: Sequence[Sequence[float] | None] | None,
+                   weights: Sequence[float] | None = None) -> tuple[Quat, Vec3]:
+    """Weighted mean of unit quaternions (sign-aligned to the first, normalised): eq. (9) applied to
+    nearby attitudes, weights ∝ 1/mean attitude variance (or equal), masked by ``weights``."""
+    idx = [i for i, q in enumerate(quats) if q is not None and (weights is None or weights[i] > 0.0)]
+    if not idx:
+        raise ValueError("no attitude to fuse")
+    q0 = quats[idx[0]]
+    acc = [0.0, 0.0, 0.0, 0.0]
+    G = 0.0
+    vsum = [0.0, 0.0, 0.0]
+    known = att_vars is not None
+    for i in idx:
+        q = quats[i]
+        v = att_vars[i] if att_vars is not None else None
+        m = sum(v) / 3.0 if v is not None and all(x == x for x in v) else math.nan
+        if m != m or m <= 0.0:
+            known = False
+            inv = 1.0
+        else:
+            inv = 1.0 / m
+        if weights is not None:
+            inv *= weights[i]
+        s = 1.0 if q0[0] * q[0] + q0[1] * q[1] + q0[2] * q[2] + q0[3] * q[3] >= 0.0 else -1.0
+        for c in range(4):
+            acc[c] += inv * s * q[c]
+        G += inv
+        if v is not None:
+            for c in range(3):
+                vsum[c] += inv * inv * v[c]
+    n = math.sqrt(sum(x * x for x in acc))
+    q = tuple(x / n for x in acc)
+    if q[0] < 0.0:
+        q = tuple(-x for x in q)
+    var = tuple(x / (G * G) for x in vsum) if known else _NAN3
+    return q, var  # type: ignore[return-value]
