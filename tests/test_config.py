@@ -46,7 +46,7 @@ def test_embedded_default_and_config_sim_toml_are_identical():
 
 def test_deployment_example_validates():
     cfg = load_config(ROOT / "config" / "vimu-mav.toml")
-    assert cfg.mavlink.mode == "autopilot" and cfg.mavlink.component_id == 197
+    assert cfg.mavlink.mode == "autopilot" and cfg.mavlink.component_id == 200
     assert cfg.source.url == "/dev/vimu-board" and cfg.source.baud == 921600
     assert any(e.startswith("serial:/dev/serial0") for e in cfg.mavlink.endpoints)
     assert "udpout:127.0.0.1:14551" in cfg.mavlink.endpoints
@@ -55,7 +55,8 @@ def test_deployment_example_validates():
 def test_defaults_come_from_the_dataclasses(tmp_path):
     cfg = parse_config(MIN)
     assert cfg.fusion == C.FusionConfig()
-    assert cfg.mavlink.rates == C.RatesConfig()
+    from vimu_mav.mavlink import Rates
+    assert cfg.mavlink.rates == Rates()          # the MAVLink layer's own defaults, one place
     assert cfg.tlog == C.TlogConfig()
     f = {x.name: x for x in dataclasses.fields(C.SourceConfig)}
     assert cfg.source.baud == f["baud"].default
@@ -71,14 +72,14 @@ lever_arm_m = [0.1, 0, -0.05]
 mode = "autopilot"
 endpoints = ["serial:/dev/serial0:921600"]
 [mavlink.rates]
-odometry = 50
+odometry_hz = 50
 """)
     imu = cfg.imu_config(1)
     assert imu.lever_arm_m == (0.1, 0.0, -0.05)
     np.testing.assert_allclose(imu.matrix, [[0, -1, 0], [1, 0, 0], [0, 0, 1]])
     assert cfg.imu_config(3) == C.ImuConfig(index=3)      # not listed: defaults
-    assert cfg.mavlink.rates.odometry == 50.0 and isinstance(cfg.mavlink.rates.odometry, float)
-    assert cfg.mavlink.component_id == 197
+    assert cfg.mavlink.rates.odometry_hz == 50.0 and isinstance(cfg.mavlink.rates.odometry_hz, float)
+    assert cfg.mavlink.component_id == 200
 
 
 def test_rotation_name_gives_the_rotations_matrix():
@@ -142,8 +143,10 @@ def test_out_of_range_names_range_and_unit(tmp_path):
     assert "out of range" in e.message and "[0.5, 600.0] s" in e.message
     e = _err(MIN + "[[imu]]\nindex = 0\nlever_arm_m = [0, 11.0, 0]\n", tmp_path)
     assert e.key == "imu[0].lever_arm_m[1]" and "[-10.0, 10.0] m" in e.message
-    e = _err(MIN + "[mavlink.rates]\nodometry = -1\n", tmp_path)
-    assert e.key == "mavlink.rates.odometry" and "Hz" in e.message
+    e = _err(MIN + "[mavlink.rates]\nodometry_hz = -1\n", tmp_path)
+    assert e.key == "mavlink.rates.odometry_hz" and "[0.0, 400.0] Hz" in e.message
+    e = _err(MIN + "[mavlink.rates]\nodometry = 5\n", tmp_path)
+    assert e.key == "mavlink.rates.odometry" and "did you mean 'odometry_hz'" in e.message
     e = _err(MIN + "[fusion]\nreadmit_s = nan\n", tmp_path)
     assert e.key == "fusion.readmit_s" and "finite" in e.message
 
@@ -239,7 +242,7 @@ def test_check_config_command(tmp_path, capsys):
 
 def test_reference_lists_every_settable_key():
     keys = C.reference_keys()
-    for k in ("source.url", "imu[].rotation", "fusion.readmit_s", "mavlink.rates.odometry",
+    for k in ("source.url", "imu[].rotation", "fusion.readmit_s", "mavlink.rates.odometry_hz",
               "mavlink.endpoints", "tlog.rotate_mb", "service.param_file", "estimator.method"):
         assert k in keys
     table = C.render_reference()
@@ -247,10 +250,49 @@ def test_reference_lists_every_settable_key():
 
 
 def test_deploy_doc_embeds_the_current_reference():
+    """Every key is in docs/deploy.md; the rows of config.py's own sections verbatim (the tunables'
+    rows follow their Params classes, whose docs live in their modules)."""
     doc = (ROOT / "docs" / "deploy.md").read_text()
     begin, end = "<!-- config-reference:begin -->\n", "<!-- config-reference:end -->"
     assert begin in doc and end in doc
     embedded = doc.split(begin, 1)[1].split(end, 1)[0]
-    assert embedded == C.render_reference(), \
-        "docs/deploy.md is stale: paste the output of `python -m vimu_mav.config` between the markers"
-    assert all(f"`{k}`" in embedded for k in C.reference_keys())
+    stale = "docs/deploy.md is stale: paste `python -m vimu_mav.config` between the markers"
+    missing = [k for k in C.reference_keys() if f"`{k}`" not in embedded]
+    assert not missing, f"{stale}; missing {missing}"
+    for row in C.render_reference().splitlines():
+        if "vimu_mav." not in row:
+            assert row in embedded.splitlines(), f"{stale}; differs: {row}"
+
+
+def test_mavlink_identity_and_odometry_follow_the_config(tmp_path):
+    from vimu_mav.mavlink import ODOM_ARDUPILOT, ODOM_PX4
+    standalone = load_config()
+    idt = C.mavlink_identity(standalone)
+    assert idt.standalone and (idt.sysid, idt.compid) == (1, 1)
+    cfg = parse_config(MIN + '[navigation]\ndead_reckoning = true\n'
+                             '[mavlink]\nmode = "autopilot"\nsysid = 0\ntarget = "px4"\n')
+    idt = C.mavlink_identity(cfg)
+    assert not idt.standalone and idt.learn_sysid and idt.compid == C.COMPANION_COMPID
+    odo = C.odometry_config(cfg)
+    assert odo.mode == ODOM_PX4 and odo.dead_reckoning
+    assert C.odometry_config(load_config(ROOT / "config" / "vimu-mav.toml")).mode == ODOM_ARDUPILOT
+
+
+def test_identity_rules(tmp_path):
+    e = _err(MIN + "[mavlink]\ncompid = 197\n", tmp_path)
+    assert e.key == "mavlink.compid" and "component 1" in e.message
+    e = _err(MIN + '[mavlink]\nmode = "autopilot"\ncompid = 197\n', tmp_path)
+    assert e.key == "mavlink.compid" and "200-202" in e.message
+    e = _err(MIN + "[mavlink]\nsysid = 0\n", tmp_path)
+    assert e.key == "mavlink.sysid" and "autopilot" in e.message
+
+
+def test_estimator_tunables_are_the_ahrs_params(tmp_path):
+    from vimu_mav import ahrs
+    cfg = parse_config(MIN + '[estimator]\nmethod = "paper"\ncf_tau_s = 2.5\n[estimator.rest]\nmin_s = 3\n')
+    assert isinstance(cfg.estimator.params, ahrs.PaperParams)
+    assert cfg.estimator.params.cf_tau_s == 2.5 and cfg.estimator.params.rest.min_s == 3.0
+    ahrs.make_estimator(cfg.estimator.method, cfg.estimator.params)      # accepted as is
+    assert isinstance(load_config().estimator.params, ahrs.QuatParams)
+    e = _err(MIN + '[estimator]\nmethod = "paper"\ntau_acc_s = 1.0\n', tmp_path)
+    assert e.key == "estimator.tau_acc_s" and 'of method "paper"' in e.message

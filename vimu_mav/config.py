@@ -40,9 +40,9 @@ logger = logging.getLogger(__name__)
 
 __all__ = [
     "ConfigError", "Config", "SourceConfig", "ImuConfig", "EstimatorConfig", "FusionConfig",
-    "NavigationConfig", "MavlinkConfig", "RatesConfig", "TlogConfig", "ServiceConfig",
+    "NavigationConfig", "MavlinkConfig", "TlogConfig", "ServiceConfig",
     "load_config", "parse_config", "apply_overrides", "render_reference", "reference_keys",
-    "state_directory", "main_check_config", "DEFAULT_CONFIG_NAME", "TUNABLES",
+    "state_directory", "mavlink_identity", "odometry_config", "main_check_config", "DEFAULT_CONFIG_NAME", "TUNABLES",
 ]
 
 DEFAULT_CONFIG_NAME = "sim.toml"   # vimu_mav/data/sim.toml, the embedded default (same as config/sim.toml)
@@ -66,6 +66,9 @@ def _check_rotation(value: Any) -> None:
     except ValueError as exc:
         raise ValueError(f"{exc}") from None
 
+
+COMPANION_COMPID = 200                    # MAV_COMP_ID_IMU
+COMPANION_COMPIDS = (*range(191, 195), *range(200, 203))   # ONBOARD_COMPUTER(2-4), IMU(_2,_3)
 
 ENDPOINT_SCHEMES = ("udpout", "udpin", "tcp", "tcpin", "serial")
 _ENDPOINT_GRAMMAR = ("udpout:HOST:PORT (send to), udpin:HOST:PORT (listen), tcp:HOST:PORT (connect), "
@@ -164,28 +167,6 @@ class ImuConfig:
 # --- interim tunables: replaced by the algorithm modules' own Params dataclasses when they land ---------
 
 @dataclass(frozen=True)
-class QuaternionTunables:
-    """Tunables of the default quaternion filter (interim until vimu_mav.ahrs defines its Params)."""
-
-    tau_acc_s: float = _f(3.0, unit="s", range=(0.05, 100.0), doc="accelerometer correction time constant")
-    tau_mag_s: float = _f(9.0, unit="s", range=(0.05, 1000.0), doc="magnetometer correction time constant")
-    use_mag: bool = _f(True, doc="9D (heading from the magnetometer); false: 6D, yaw drifts")
-
-
-@dataclass(frozen=True)
-class PaperTunables:
-    """Tunables of the paper's complementary filter (interim until vimu_mav.ahrs defines its Params)."""
-
-    alpha: float = _f(0.98, range=(0.0, 1.0), doc="complementary filter gyro weight")
-    use_mag: bool = _f(True, doc="yaw from the magnetometer")
-
-
-@dataclass(frozen=True)
-class ChipTunables:
-    """The BNO055's own NDOF quaternion: nothing to tune."""
-
-
-@dataclass(frozen=True)
 class FusionTunables:
     """Virtual-IMU health and weighting (interim until vimu_mav.fusion defines FusionParams)."""
 
@@ -198,12 +179,19 @@ class FusionTunables:
                                   doc="accelerometer disagreement threshold between IMUs")
 
 
-#: method -> (module, class) of the tunables of that estimator; resolved by :func:`_tunables_class`.
+#: name -> (module, class) of the Params dataclass a table is validated against (fields, types, and
+#: ranges from field metadata when present); resolved lazily by :func:`_tunables_class`.
 TUNABLES: dict[str, tuple[str, str]] = {
-    "quaternion": (__name__, "QuaternionTunables"),
-    "paper": (__name__, "PaperTunables"),
-    "chip": (__name__, "ChipTunables"),
+    "quaternion": ("vimu_mav.ahrs", "QuatParams"),
+    "paper": ("vimu_mav.ahrs", "PaperParams"),
+    "chip": ("vimu_mav.ahrs", "ChipParams"),
     "fusion": (__name__, "FusionTunables"),
+    "rates": ("vimu_mav.mavlink", "Rates"),
+}
+#: metadata for the fields of a Params class that carries none itself (same keys as field metadata)
+TUNABLES_META: dict[str, dict[str, Any]] = {
+    "rates": {"range": (0.0, 400.0), "unit": "Hz",
+              "doc": "stream rate on sample time; 0: off (the MAV_R_* parameter's default)"},
 }
 
 
@@ -219,7 +207,8 @@ class EstimatorConfig:
     method: str = _f("quaternion", choices=("quaternion", "paper", "chip"),
                      doc="quaternion: the default filter; paper: the paper's complementary filter; "
                          "chip: the BNO055's NDOF quaternion (needs IMU_FULL frames)")
-    params: Any = field(default=None, metadata={"doc": "tunables of the method", "tunables": "method"})
+    params: Any = field(default=None, metadata={"doc": "tunables of the method", "selector": "method",
+                                                "flat": True})
 
     def __post_init__(self) -> None:
         if self.params is None:
@@ -233,7 +222,8 @@ class FusionConfig:
     level: str = _f("sensor", choices=("sensor", "output"),
                     doc="sensor: fuse the IMUs' acc/gyr into one virtual IMU, then estimate; output: "
                         "estimate per IMU, then fuse the attitudes")
-    params: Any = field(default=None, metadata={"doc": "fusion tunables", "tunables": "fusion"})
+    params: Any = field(default=None, metadata={"doc": "fusion tunables", "tunables": "fusion",
+                                                "flat": True})
 
     def __post_init__(self) -> None:
         if self.params is None:
@@ -254,32 +244,16 @@ class NavigationConfig:
 
 
 @dataclass(frozen=True)
-class RatesConfig:
-    """``[mavlink.rates]``: output rate per message, Hz of sample time; 0 disables."""
-
-    heartbeat: float = _f(1.0, unit="Hz", range=(0.2, 10.0), doc="HEARTBEAT")
-    sys_status: float = _f(1.0, unit="Hz", range=(0.0, 50.0), doc="SYS_STATUS (sensor health bits)")
-    attitude: float = _f(50.0, unit="Hz", range=(0.0, 400.0), doc="ATTITUDE (fused)")
-    attitude_quaternion: float = _f(50.0, unit="Hz", range=(0.0, 400.0), doc="ATTITUDE_QUATERNION (fused)")
-    highres_imu: float = _f(50.0, unit="Hz", range=(0.0, 400.0), doc="HIGHRES_IMU id 0: the virtual IMU")
-    highres_imu_per_imu: float = _f(10.0, unit="Hz", range=(0.0, 400.0),
-                                    doc="HIGHRES_IMU id 1..N: each physical IMU")
-    odometry: float = _f(30.0, unit="Hz", range=(0.0, 400.0), doc="ODOMETRY (for an autopilot's EKF)")
-    named_value_float: float = _f(2.0, unit="Hz", range=(0.0, 50.0),
-                                  doc="NAMED_VALUE_FLOAT per-IMU weights (W_IMU0 …) and health")
-    timesync: float = _f(0.0, unit="Hz", range=(0.0, 10.0), doc="TIMESYNC requests to the autopilot")
-
-
-@dataclass(frozen=True)
 class MavlinkConfig:
     """``[mavlink]``: identity, endpoints, signing. Write ``endpoints`` before ``[mavlink.rates]``."""
 
     mode: str = _f("standalone", choices=("standalone", "autopilot"),
                    doc="standalone: present a vehicle to a GCS (component 1, vehicle MAV_TYPE); autopilot: "
                        "a companion component of the autopilot's system")
-    sysid: int = _f(1, range=(1, 255), doc="MAVLink system id (autopilot mode: the autopilot's SYSID)")
-    compid: int = _f(0, range=(0, 255), doc="component id; 0: 1 in standalone, 197 "
-                                            "(MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY) in autopilot mode")
+    sysid: int = _f(1, range=(0, 255), doc="MAVLink system id; autopilot mode: the autopilot's SYSID, or 0 "
+                                           "to adopt it from the autopilot's HEARTBEAT")
+    compid: int = _f(0, range=(0, 255), doc="component id; 0: 1 in standalone, 200 (MAV_COMP_ID_IMU) in "
+                                            "autopilot mode, where 191-194 or 200-202 are accepted")
     target: str = _f("ardupilot", choices=("ardupilot", "px4"),
                      doc="autopilot mode: which autopilot's ODOMETRY conventions to follow")
     signing_key: str = _f("", doc="file with the 32-byte MAVLink 2 signing key (64 hex digits), relative "
@@ -288,15 +262,18 @@ class MavlinkConfig:
                                     check=_check_endpoints,
                                     doc="MAVLink endpoints (routed, no echo); 14551 on loopback serves "
                                         "`vimu-mav status`")
-    rates: RatesConfig = field(default_factory=RatesConfig,
-                               metadata={"doc": "output rates", "unit": ""})
+    rates: Any = field(default=None, metadata={"doc": "output rates", "tunables": "rates", "flat": False})
+
+    def __post_init__(self) -> None:
+        if self.rates is None:
+            object.__setattr__(self, "rates", _tunables_class("rates")())
 
     @property
     def component_id(self) -> int:
         """The component id in force (``compid``, or the mode's default when it is 0)."""
         if self.compid:
             return self.compid
-        return 1 if self.mode == "standalone" else 197
+        return 1 if self.mode == "standalone" else COMPANION_COMPID
 
 
 @dataclass(frozen=True)
@@ -318,7 +295,7 @@ class ServiceConfig:
     watchdog: bool = _f(True, doc="pet the systemd watchdog (WatchdogSec) while the pipeline makes progress")
     status_interval_s: float = _f(5.0, unit="s", range=(0.5, 600.0),
                                   doc="sd_notify STATUS= text and the periodic counter log line")
-    param_file: str = _f("params.toml", doc="persisted MAVLink parameters; relative: under "
+    param_file: str = _f("params.json", doc="persisted MAVLink parameters; relative: under "
                                             "$STATE_DIRECTORY (else the cwd)")
 
 
@@ -404,6 +381,8 @@ def _fmt(v: Any) -> str:
         return f'"{v}"'
     if isinstance(v, float) and v.is_integer() and abs(v) < 1e15:
         return f"{v:.1f}"
+    if isinstance(v, float):
+        return f"{v:.6g}"
     if isinstance(v, (list, tuple)):
         return "[" + ", ".join(_fmt(x) for x in v) + "]"
     if isinstance(v, dict):
@@ -480,8 +459,8 @@ def _coerce(value: Any, tp: Any, key: str, ctx: _Ctx) -> Any:
     raise ctx.error(key, f"cannot be set from a config file (type {_describe(tp)})")
 
 
-def _accepted(f: dataclasses.Field, tp: Any, unit: bool = True) -> str:
-    md = f.metadata
+def _accepted(md: Any, tp: Any, unit: bool = True) -> str:
+    """What a field accepts, from its type and (effective) metadata."""
     parts = [_describe(tp)]
     if "range" in md:
         lo, hi = md["range"]
@@ -493,22 +472,44 @@ def _accepted(f: dataclasses.Field, tp: Any, unit: bool = True) -> str:
     return " ".join(parts)
 
 
-def _check_field(f: dataclasses.Field, tp: Any, value: Any, key: str, ctx: _Ctx) -> None:
-    md = f.metadata
+def _numbers(tp: Any) -> bool:
+    """True for float/int fields and tuples of them (where a range applies)."""
+    if tp in (int, float):
+        return True
+    return typing.get_origin(tp) is tuple and all(a in (int, float, Ellipsis) for a in typing.get_args(tp))
+
+
+#: unit of a field without ``unit`` metadata, from its name's suffix (the package names units in names)
+UNIT_SUFFIXES = (("_rads", "rad/s"), ("_mps2", "m/s²"), ("_mps", "m/s"), ("_ut", "µT"), ("_rad", "rad"),
+                 ("_deg", "°"), ("_hz", "Hz"), ("_us", "µs"), ("_ms", "ms"), ("_s", "s"), ("_m", "m"))
+
+
+def _meta(f: dataclasses.Field, tp: Any, fallback: dict[str, Any]) -> dict[str, Any]:
+    """The field's metadata over the section's fallback (a fallback range only for numeric fields) over
+    a unit read from the field's name."""
+    md: dict[str, Any] = {}
+    if _numbers(tp):
+        md["unit"] = next((u for suffix, u in UNIT_SUFFIXES if f.name.endswith(suffix)), "")
+    md.update({k: v for k, v in fallback.items() if k != "range" or _numbers(tp)} if fallback else {})
+    md.update(f.metadata)
+    return md
+
+
+def _check_field(md: Any, tp: Any, value: Any, key: str, ctx: _Ctx) -> None:
     if "range" in md:
         lo, hi = md["range"]
         items = value if isinstance(value, tuple) else (value,)
         for i, v in enumerate(items):
             if isinstance(v, (int, float)) and not isinstance(v, bool) and not lo <= v <= hi:
                 where = f"{key}[{i}]" if isinstance(value, tuple) else key
-                raise ctx.error(where, f"{_fmt(v)} is out of range; accepted: {_accepted(f, tp)}")
+                raise ctx.error(where, f"{_fmt(v)} is out of range; accepted: {_accepted(md, tp)}")
     if "choices" in md:
         items = value if isinstance(value, tuple) else (value,)
         for v in items:
             if v not in md["choices"]:
                 hint = difflib.get_close_matches(str(v), md["choices"], n=1)
                 dym = f" (did you mean \"{hint[0]}\"?)" if hint else ""
-                raise ctx.error(key, f"{_fmt(v)} is not accepted{dym}; accepted: {_accepted(f, tp)}")
+                raise ctx.error(key, f"{_fmt(v)} is not accepted{dym}; accepted: {_accepted(md, tp)}")
     if "check" in md:
         try:
             md["check"](value)
@@ -516,53 +517,77 @@ def _check_field(f: dataclasses.Field, tp: Any, value: Any, key: str, ctx: _Ctx)
             raise ctx.error(key, str(exc)) from None
 
 
-def _unknown_key(cls_keys: list[str], name: str, key: str, ctx: _Ctx) -> ConfigError:
-    hint = difflib.get_close_matches(name, cls_keys, n=1, cutoff=0.6)
+def _unknown_key(accepted: list[str], name: str, key: str, ctx: _Ctx, label: str = "") -> ConfigError:
+    hint = difflib.get_close_matches(name, accepted, n=1, cutoff=0.6)
     dym = f"did you mean '{hint[0]}'? " if hint else ""
-    return ctx.error(key, f"unknown key; {dym}accepted keys: {', '.join(cls_keys) or '(none)'}")
+    return ctx.error(key, f"unknown key{label}; {dym}accepted keys: {', '.join(accepted) or '(none)'}")
 
 
 def _settable(cls: type) -> list[dataclasses.Field]:
     return [f for f in dataclasses.fields(cls) if f.init and not f.metadata.get("internal")]
 
 
+def _is_tunables(f: dataclasses.Field) -> bool:
+    return "tunables" in f.metadata or "selector" in f.metadata
+
+
+def _selected(cls: type, f: dataclasses.Field, kwargs: dict[str, Any]) -> str:
+    """The TUNABLES name a tunables field uses: fixed (``tunables``) or the value of its ``selector``."""
+    if "tunables" in f.metadata:
+        return f.metadata["tunables"]
+    sel = f.metadata["selector"]
+    return kwargs.get(sel, {x.name: x for x in dataclasses.fields(cls)}[sel].default)
+
+
 def _build(cls: type, table: dict[str, Any], prefix: str, ctx: _Ctx,
-           extra: dict[str, type] | None = None) -> Any:
-    """An instance of the dataclass ``cls`` from a TOML table, every key validated."""
+           fallback: dict[str, Any] | None = None) -> Any:
+    """An instance of the dataclass ``cls`` from a TOML table, every key validated.
+
+    A field with ``tunables`` metadata holds the Params dataclass named by TUNABLES: with ``flat`` its
+    keys sit in this same table (``[estimator] tau_acc_s``), otherwise in a sub-table named by the field
+    (``[mavlink.rates]``).
+    """
     hints = typing.get_type_hints(cls)
     flds = {f.name: f for f in _settable(cls)}
-    tunable_fields = {n: f for n, f in flds.items() if "tunables" in f.metadata}
-    own = {n: f for n, f in flds.items() if n not in tunable_fields}
+    flat = {n: f for n, f in flds.items() if f.metadata.get("flat")}
+    own = {n: f for n, f in flds.items() if n not in flat}
     kwargs: dict[str, Any] = {}
     rest: dict[str, Any] = {}
     for name, value in table.items():
         key = f"{prefix}.{name}" if prefix else name
-        if name in own:
-            f = own[name]
-            v = _coerce(value, hints[name], key, ctx)
-            _check_field(f, hints[name], v, key, ctx)
-            kwargs[name] = v
-        elif tunable_fields:
+        if name not in own:
+            if not flat:
+                raise _unknown_key(list(own), name, key, ctx)
             rest[name] = value
-        else:
-            raise _unknown_key(list(own), name, key, ctx)
+            continue
+        f = own[name]
+        if _is_tunables(f):                    # a sub-table validated against a Params class
+            if not isinstance(value, dict):
+                raise ctx.error(key, f"expected a table, got {_fmt(value)}")
+            tname = _selected(cls, f, kwargs)
+            kwargs[name] = _build(_tunables_class(tname), value, key, ctx, TUNABLES_META.get(tname))
+            continue
+        md = _meta(f, hints[name], fallback or {})
+        if (isinstance(value, float) and math.isinf(value) and isinstance(f.default, float)
+                and math.isinf(f.default)):
+            kwargs[name] = value          # a field whose default is ±inf ("no limit") accepts inf
+            continue
+        v = _coerce(value, hints[name], key, ctx)
+        _check_field(md, hints[name], v, key, ctx)
+        kwargs[name] = v
     for name, f in own.items():
         if name not in kwargs and f.default is MISSING and f.default_factory is MISSING:  # type: ignore
             raise ctx.error(f"{prefix}.{name}" if prefix else name,
-                            f"required; accepted: {_accepted(f, hints[name])}")
-    for name, f in tunable_fields.items():
-        sel = f.metadata["tunables"]
-        which = kwargs.get(sel, own[sel].default) if sel in own else sel
-        tcls = _tunables_class(which)
-        tkeys = [x.name for x in _settable(tcls)]
+                            f"required; accepted: {_accepted(f.metadata, hints[name])}")
+    for name, f in flat.items():
+        tname = _selected(cls, f, kwargs)
+        tcls = _tunables_class(tname)
+        accepted = list(own) + [x.name for x in _settable(tcls)]
+        label = f" of {f.metadata['selector']} \"{tname}\"" if "selector" in f.metadata else ""
         for k in rest:
-            if k not in tkeys:
-                label = f" of method \"{which}\"" if sel in own else ""
-                hint = difflib.get_close_matches(k, list(own) + tkeys, n=1, cutoff=0.6)
-                dym = f"did you mean '{hint[0]}'? " if hint else ""
-                raise ctx.error(f"{prefix}.{k}", f"unknown key{label}; {dym}accepted keys: "
-                                                 f"{', '.join(list(own) + tkeys)}")
-        kwargs[name] = _build(tcls, rest, prefix, ctx)
+            if k not in accepted:
+                raise _unknown_key(accepted, k, f"{prefix}.{k}", ctx, label)
+        kwargs[name] = _build(tcls, rest, prefix, ctx, TUNABLES_META.get(tname))
     _resolve_inputs(cls, kwargs, prefix, ctx)
     try:
         return cls(**kwargs)
@@ -593,6 +618,18 @@ def _check_whole(cfg: Config, ctx: _Ctx) -> None:
             raise ctx.error(f"imu[{i}].index", f"{imu.index} is already used by imu[{seen[imu.index]}]; "
                                                "accepted: one table per IMU index")
         seen[imu.index] = i
+    m = cfg.mavlink
+    if m.mode == "standalone":
+        if m.sysid == 0:
+            raise ctx.error("mavlink.sysid", "0 (adopt the autopilot's) needs mode = \"autopilot\"; accepted "
+                                             "in standalone mode: an integer in [1, 255]")
+        if m.compid not in (0, 1):
+            raise ctx.error("mavlink.compid", f"{m.compid}: a standalone vehicle is component 1 (QGroundControl "
+                                              "draws only a vehicle's component 1); accepted: 0 or 1")
+    elif m.compid not in (0, *COMPANION_COMPIDS):
+        raise ctx.error("mavlink.compid", f"{m.compid}: accepted in autopilot mode: 0 (= {COMPANION_COMPID}), "
+                                          "191-194 (MAV_COMP_ID_ONBOARD_COMPUTER2-4) or 200-202 "
+                                          "(MAV_COMP_ID_IMU, _2, _3)")
     src = cfg.source
     if src.reopen_backoff_max_s < src.reopen_backoff_s:
         raise ctx.error("source.reopen_backoff_max_s", f"{src.reopen_backoff_max_s} is below "
@@ -656,25 +693,47 @@ def apply_overrides(cfg: Config, source: str | None = None, endpoints: list[str]
     return cfg
 
 
+# ------------------------------------------------------------------------------------- for the service
+
+def mavlink_identity(cfg: Config):
+    """The :class:`vimu_mav.mavlink.Identity` the ``[mavlink]`` table describes."""
+    from .mavlink import Identity
+    m = cfg.mavlink
+    if m.mode == "standalone":
+        return Identity.vehicle(sysid=m.sysid)
+    return Identity.companion(sysid=m.sysid or None, compid=m.component_id)
+
+
+def odometry_config(cfg: Config):
+    """The :class:`vimu_mav.mavlink.OdometryConfig`: conventions of ``mavlink.target``, dead reckoning of
+    ``navigation.dead_reckoning``."""
+    from .mavlink import ODOM_ARDUPILOT, ODOM_PX4, OdometryConfig
+    mode = ODOM_PX4 if cfg.mavlink.target == "px4" else ODOM_ARDUPILOT
+    return OdometryConfig(mode=mode, dead_reckoning=cfg.navigation.dead_reckoning)
+
+
 # ------------------------------------------------------------------------------------- reference docs
 
-def _rows(cls: type, prefix: str, note: str = "") -> list[tuple[str, str, str, str, str]]:
+def _rows(cls: type, prefix: str, note: str = "", fallback: dict[str, Any] | None = None
+          ) -> list[tuple[str, str, str, str, str]]:
     hints = typing.get_type_hints(cls)
     out: list[tuple[str, str, str, str, str]] = []
     for f in _settable(cls):
         tp = hints[f.name]
         key = f"{prefix}.{f.name}" if prefix else f.name
-        if "tunables" in f.metadata:
-            sel = f.metadata["tunables"]
-            names = EstimatorConfig.__dataclass_fields__["method"].metadata["choices"] \
-                if sel == "method" else (sel,)
+        if _is_tunables(f):
+            sel = f.metadata.get("selector")
+            names = ({x.name: x for x in dataclasses.fields(cls)}[sel].metadata["choices"] if sel
+                     else (f.metadata["tunables"],))
+            where = prefix if f.metadata.get("flat") else key
             for n in names:
-                out += _rows(_tunables_class(n), prefix, f"method = \"{n}\"" if sel == "method" else "")
-            continue
-        if _is_dataclass_type(tp):
-            out += _rows(tp, key)
+                label = f"{sel} = \"{n}\"; " if sel else ""
+                out += _rows(_tunables_class(n), where, f"{label}{'.'.join(TUNABLES[n])}", TUNABLES_META.get(n))
             continue
         args = typing.get_args(tp)
+        if _is_dataclass_type(tp):
+            out += _rows(tp, key, note, fallback)
+            continue
         if typing.get_origin(tp) is tuple and len(args) == 2 and _is_dataclass_type(args[0]):
             out += _rows(args[0], f"{key}[]")
             continue
@@ -684,10 +743,11 @@ def _rows(cls: type, prefix: str, note: str = "") -> list[tuple[str, str, str, s
             default = _fmt(f.default_factory())  # type: ignore[misc]
         else:
             default = "(required)"
-        doc = f.metadata.get("doc", "")
+        md = _meta(f, tp, fallback or {})
+        doc = md.get("doc", "")
         if note:
-            doc = f"({note}) {doc}"
-        out.append((key, _accepted(f, tp, unit=False), default, f.metadata.get("unit", ""), doc))
+            doc = f"({note}) {doc}".rstrip()
+        out.append((key, _accepted(md, tp, unit=False), default, md.get("unit", ""), doc))
     return out
 
 
@@ -712,6 +772,8 @@ def _summary(cfg: Config) -> str:
     imus = ", ".join(f"{c.index}:{c.rotation if isinstance(c.rotation, str) else 'matrix'}"
                      + ("" if c.enabled else " (disabled)") for c in cfg.imu) or "from the board, defaults"
     r = m.rates
+    rates = ", ".join(f"{f.name.removesuffix('_hz')} {getattr(r, f.name):g}" for f in dataclasses.fields(r)
+                      if getattr(r, f.name))
     return "\n".join([
         f"  source      {cfg.source.url} (baud {cfg.source.baud})",
         f"  imu         {imus}",
@@ -721,8 +783,7 @@ def _summary(cfg: Config) -> str:
         + (f" target {m.target}" if m.mode == "autopilot" else "")
         + (" signed" if m.signing_key else ""),
         f"  endpoints   {', '.join(m.endpoints) or '(none)'}",
-        f"  rates Hz    attitude {r.attitude:g}, highres_imu {r.highres_imu:g}, odometry {r.odometry:g}, "
-        f"heartbeat {r.heartbeat:g}",
+        f"  rates Hz    {rates}",
         f"  tlog        {cfg.tlog.path + ' (' + str(cfg.state_path(cfg.tlog.path)) + ' here)' if cfg.tlog.path else 'off'}",
     ])
 
