@@ -37,8 +37,8 @@ SCENARIOS: dict[str, str] = {
     "circle": "5 cm radius circle on a bench, 2 s per turn, attitude fixed, rests at both ends (Fig. 8)",
     "flight": "flight-like profile: rest, take-off, hover with small attitude changes, translations with "
               "tilts up to 30°, yaw turns, altitude changes, motor vibration, landing, rest (>= 20 s)",
-    "mag_cal": "calibration rotation: two full yaw turns with pitch ±70° and roll ±150° sweeps, rests "
-               "at both ends, covers all directions",
+    "mag_cal": "calibration rotation covering all directions: level yaw turn, full roll, full pitch, "
+               "yaw turn pitched 45°, yaw turn rolled 90°; rests at both ends (>= 20 s, 60 s advised)",
     "tumble": "large rotations with pitch through ±90° (110° amplitude), roll and yaw swings, for "
               "gimbal-lock tests",
 }
@@ -216,10 +216,18 @@ def make_motion(name: str, duration_s: float, seed: int = 0) -> Motion:
         _need(D, 20.0, name)
         if not math.isfinite(D):
             raise ValueError("mag_cal needs a finite duration")
-        T = D - 6.0
-        yaw = sig().step(3.0, D - 3.0, _deg(720.0))
-        pitch = sig().osc(3.0, D - 3.0, _deg(70.0), 2.0 / T, ramp=2.0)
-        roll = sig().osc(3.0, D - 3.0, _deg(150.0), 1.5 / T, phase=0.0, ramp=2.0)
+        u = (D - 6.0) / 7.0
+        t = 3.0
+        roll, pitch, yaw = sig(), sig(), sig()
+        yaw.step(t, t + u, 2 * math.pi)                       # level yaw turn
+        roll.step(t + u, t + 2 * u, 2 * math.pi)              # full roll
+        pitch.step(t + 2 * u, t + 3 * u, 2 * math.pi)         # full pitch (through ±90°)
+        t += 3 * u
+        for ax, ang in ((pitch, 45.0), (roll, 90.0)):         # yaw turns pitched up, then on the side
+            ax.step(t, t + 0.25 * u, _deg(ang))
+            yaw.step(t + 0.25 * u, t + 1.75 * u, 2 * math.pi)
+            ax.step(t + 1.75 * u, t + 2 * u, -_deg(ang))
+            t += 2 * u
         return Motion(name, roll, pitch, yaw, sig(), sig(), sig())
     if name == "tumble":
         _need(D, 10.0, name)

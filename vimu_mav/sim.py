@@ -237,6 +237,7 @@ class _ChipState:
     last_m: int = -(1 << 60)
     last_mag: np.ndarray | None = None
     prev_regs: tuple[int, ...] | None = None    # acc, mag, gyr (+ quat) of the last good burst
+    last_poll: tuple[np.ndarray, ...] | None = None   # acc, gyr, quat, mag values of the last poll
     seq: int = 0
     i2c_err_count: int = 0
     frames_dropped: int = 0
@@ -382,7 +383,7 @@ class BoardSim:
         bus_rng = _rng(cfg.seed, 3)
         fault_rng = [_rng(cfg.seed, 5, j) for j in range(len(cfg.faults))]
         chips = [_ChipState() for _ in range(n)]
-        stuck_n: dict[tuple[int, int], tuple[int, int]] = {}
+        stuck_n: dict[tuple[int, int], tuple[np.ndarray, ...] | None] = {}
         uart_free = 0.0
         period = 1.0 / cfg.rate_hz
         boot_id = self.boot_id0
@@ -516,21 +517,27 @@ class BoardSim:
         p = self.chips[i]
         faults = [(j, f) for j, f in enumerate(cfg.faults) if f.target == i]
         m = len(t_read)
-        # chip sample indices read by each poll (its own clock), stuck faults freeze them
+        # chip sample indices read by each poll (its own clock)
         n_idx = np.floor((t_read - p.phase_s) * p.odr_hz).astype(np.int64)
         m_idx = np.floor((t_read - p.mag_phase_s) * p.mag_odr_hz).astype(np.int64)
-        for j, f in faults:
-            if f.kind == "stuck":
-                act = f.active(t_read)
-                if act.any():
-                    if (i, j) not in stuck_n:
-                        stuck_n[(i, j)] = (int(math.floor((f.t0_s - p.phase_s) * p.odr_hz)),
-                                           int(math.floor((f.t0_s - p.mag_phase_s) * p.mag_odr_hz)))
-                    sn, sm = stuck_n[(i, j)]
-                    n_idx = np.where(act, np.minimum(n_idx, sn), n_idx)
-                    m_idx = np.where(act, np.minimum(m_idx, sm), m_idx)
         acc, gyr, qc, gb, ab, ts = self._chip_samples(p, cs, rng, faults, n_idx)
         mag = self._mag_samples(p, cs, rng, faults, m_idx)
+        # stuck: the output registers freeze at what the last poll before T0 read (the chip itself,
+        # and so every random stream, runs on underneath)
+        for j, f in faults:
+            if f.kind == "stuck":
+                act = np.flatnonzero(f.active(t_read))
+                if len(act):
+                    if (i, j) not in stuck_n:
+                        k0 = act[0]
+                        stuck_n[(i, j)] = (tuple(x[k0 - 1].copy() for x in (acc, gyr, qc, mag)) if k0 > 0
+                                           else cs.last_poll)
+                    frozen = stuck_n[(i, j)]
+                    if frozen is not None:
+                        acc, gyr, qc, mag = (x.copy() for x in (acc, gyr, qc, mag))
+                        for x, v in zip((acc, gyr, qc, mag), frozen):
+                            x[act] = v
+        cs.last_poll = tuple(x[-1].copy() for x in (acc, gyr, qc, mag))
         # registers (quantised, clipped)
         acc_c = np.clip(np.rint(acc * self.acc_lsb), -self.acc_lim, self.acc_lim).astype(np.int64)
         gyr_c = np.clip(np.rint(gyr * self.gyr_lsb), -self.gyr_lim, self.gyr_lim).astype(np.int64)
