@@ -547,19 +547,21 @@ def _free_udp_port() -> int:
 
 @pytest.mark.skipif(shutil.which("mavproxy.py") is None, reason="MAVProxy not installed (pip install MAVProxy)")
 def test_mavproxy_receives_our_streams_and_parameters(tmp_path):
+    """A real MAVProxy (with its param module) connects, downloads our parameters and logs our streams."""
     port = _free_udp_port()
     proc = subprocess.Popen(
         ["mavproxy.py", f"--master=udpin:127.0.0.1:{port}", "--daemon", f"--state-basedir={tmp_path}",
-         f"--logfile={tmp_path}/mav.tlog", "--default-modules=", "--nowait"],
+         f"--logfile={tmp_path}/mav.tlog", "--default-modules=param", "--nowait"],
         stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=tmp_path)
+    parm = tmp_path / "mav.parm"
+    reg = ParamRegistry(mavlink_param_specs())
     try:
-        reg = ParamRegistry(mavlink_param_specs())
         comp = MavComponent(Identity.vehicle(), Rates(), reg)
         got: Counter = Counter()
         with Router([open_endpoint(f"udpout:127.0.0.1:{port}")]) as router:
             t = T0
-            deadline = time.monotonic() + 20
-            while time.monotonic() < deadline and t < T0 + 4_000_000:
+            deadline = time.monotonic() + 25
+            while time.monotonic() < deadline and (t < T0 + 3_000_000 or not parm.exists()):
                 router.send(comp.on_epoch(make_epoch(t)))
                 for msg, src in router.poll(0.0):
                     got[msg.get_type()] += 1
@@ -573,8 +575,12 @@ def test_mavproxy_receives_our_streams_and_parameters(tmp_path):
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait(5)
-    # MAVProxy is a real peer: it heartbeats to us as a GCS ...
-    assert got["HEARTBEAT"] >= 1
+    # MAVProxy is a real peer: it heartbeats to us as a GCS and asks for the parameter list ...
+    assert got["HEARTBEAT"] >= 1 and got["PARAM_REQUEST_LIST"] >= 1
+    # ... received all of them (its own parameter file) ...
+    saved = dict(line.split()[:2] for line in parm.read_text().splitlines() if line.strip())
+    assert set(saved) == set(reg.names())
+    assert all(float(saved[n]) == pytest.approx(reg.get(n)) for n in reg.names())
     # ... and logged what it received from us, decodable, from our identity
     seen = Counter()
     for _, m in TlogReader(tmp_path / "mav.tlog"):
