@@ -1,0 +1,212 @@
+"""The pure core: decoded board events in, fused epochs out.
+
+    ImuSample ─ calibration (sensor axes) ─┬─ VirtualImu (align → health → eqs. (9)–(10)) ─ estimator ─ nav ─→ Epoch
+                                           └─ per-IMU estimators (output level, Figs. 6 and 8; optional)
+
+:meth:`Pipeline.step` reads no clock and touches no socket: all time comes from the samples' board time
+``t_us``. The live service and ``vimu-mav replay`` call the same object, so a replay of a recorded session
+reproduces its outputs exactly.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+from .ahrs import make_estimator
+from .align import MountConfig
+from .calib import ImuCalibration
+from .fusion import FusionParams, VirtualImu, fuse_vectors
+from .nav import Navigator, NavParams
+from .samples import (BoardEvent, BoardStatus, BodyImuSample, Epoch, ImuSample, NavState, AttitudeEstimate,
+                      VirtualImuSample)
+
+log = logging.getLogger(__name__)
+
+#: Sample periods outside this range are treated as a gap, not as a long integration step.
+DT_MIN_S = 1e-4
+DT_MAX_S = 0.1
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """Everything the core needs; built from the TOML config by the shell (service.py / replay.py).
+
+    ``mounts``: one :class:`MountConfig` per IMU index 0..N-1; ``estimator`` / ``estimator_params``: the
+    attitude filter (ahrs.make_estimator); ``per_imu_attitude``: also run one estimator per physical IMU
+    on its body-frame samples (always on at output level); ``calibrations``: per-IMU sensor-frame
+    corrections, by index.
+    """
+
+    mounts: tuple[MountConfig, ...] = (MountConfig(), MountConfig())
+    estimator: str = "quaternion"
+    estimator_params: Any = None
+    fusion: FusionParams = field(default_factory=FusionParams)
+    nav: NavParams = field(default_factory=NavParams)
+    calibrations: dict[int, ImuCalibration] = field(default_factory=dict)
+    per_imu_attitude: bool = False
+    use_mag: bool = True
+
+    @property
+    def output_level(self) -> bool:
+        return self.fusion.level == "output"
+
+
+class _PeriodTracker:
+    """Nominal sample period from the epoch times (exponential average of the accepted steps).
+
+    Epoch times jitter with the I²C bus; the filters get the smoothed period so that their coefficients do
+    not change every sample, while a real rate change is followed within about a second.
+    """
+
+    __slots__ = ("dt", "_last")
+
+    def __init__(self) -> None:
+        self.dt: float | None = None
+        self._last: int | None = None
+
+    def step(self, t_us: int) -> float | None:
+        last, self._last = self._last, t_us
+        if last is None:
+            return None
+        d = (t_us - last) * 1e-6
+        if not DT_MIN_S <= d <= DT_MAX_S:
+            return None                       # a gap: the caller skips the integration step
+        self.dt = d if self.dt is None else self.dt + 0.02 * (d - self.dt)
+        return self.dt
+
+
+def _calibrated(s: ImuSample, cal: ImuCalibration) -> ImuSample:
+    g = s.gyr_rads
+    b = cal.gyr_bias_rads
+    return dataclasses.replace(s, gyr_rads=(g[0] - b[0], g[1] - b[1], g[2] - b[2]),
+                               mag_ut=cal.apply_mag(s.mag_ut))
+
+
+class Pipeline:
+    """Board events → :class:`Epoch` s. One instance per session; :meth:`step` per decoded event."""
+
+    def __init__(self, config: PipelineConfig | None = None) -> None:
+        self.config = cfg = config or PipelineConfig()
+        self.n_imu = len(cfg.mounts)
+        self.fusion = VirtualImu(cfg.mounts, cfg.fusion)
+        self.estimator = make_estimator(cfg.estimator, cfg.estimator_params)
+        self.nav = Navigator(cfg.nav)
+        self._per_imu = cfg.per_imu_attitude or cfg.output_level
+        self.imu_estimators = [make_estimator(cfg.estimator, cfg.estimator_params) if self._per_imu else None
+                               for _ in range(self.n_imu)]
+        self.imu_navs = [Navigator(cfg.nav) if cfg.output_level else None for _ in range(self.n_imu)]
+        self._imu_period = [_PeriodTracker() for _ in range(self.n_imu)]
+        self._period = _PeriodTracker()
+        self._chip = cfg.estimator == "chip"
+        self._imu_att: list[AttitudeEstimate | None] = [None] * self.n_imu
+        self.last_status: BoardStatus | None = None
+        self.epochs = 0
+        self.ignored_samples = 0
+
+    # ------------------------------------------------------------------------------------------ API
+    def step(self, event: BoardEvent) -> list[Epoch]:
+        """Feed one decoded event; returns the epochs it closed (usually zero or one)."""
+        if isinstance(event, ImuSample):
+            return self._sample(event)
+        if isinstance(event, BoardStatus):
+            self.last_status = event
+        return []
+
+    def flush(self) -> list[Epoch]:
+        """End of a recording: close the epoch still open."""
+        out = []
+        for v in self.fusion.flush():
+            e = self._epoch(v, self.fusion.last_bodies)
+            if e is not None:
+                out.append(e)
+        return out
+
+    # ------------------------------------------------------------------------------------------ internals
+    def _sample(self, s: ImuSample) -> list[Epoch]:
+        if s.imu >= self.n_imu:
+            self.ignored_samples += 1
+            if self.ignored_samples == 1:
+                log.warning("samples from IMU %d, but only %d are configured: ignored", s.imu, self.n_imu)
+            return []
+        cal = self.config.calibrations.get(s.imu)
+        if cal is not None and s.valid:
+            s = _calibrated(s, cal)
+        if self._chip and s.quat is not None:
+            self._chip_sample(s)
+        out = []
+        for v, bodies in self.fusion.push_detailed(s):
+            e = self._epoch(v, bodies)
+            if e is not None:
+                out.append(e)
+        return out
+
+    def _chip_sample(self, s: ImuSample) -> None:
+        """The chip method: the IMU's own NDOF quaternion, rotated into the body frame (ahrs.ChipAttitude)."""
+        est = self.imu_estimators[s.imu] if self._per_imu else None
+        if est is not None and hasattr(est, "update_quat"):
+            est.update_quat(s.quat, s.gyr_rads)
+
+    def _per_imu_step(self, bodies: Sequence[BodyImuSample | None]) -> None:
+        for k, b in enumerate(bodies):
+            est = self.imu_estimators[k]
+            if b is None or est is None:
+                continue
+            dt = self._imu_period[k].step(b.t_us)
+            if dt is None:
+                continue
+            est.update(b.gyr_rads, b.acc_mps2, b.mag_ut if self.config.use_mag else None, dt)
+            self._imu_att[k] = AttitudeEstimate(b.t_us, est.quat, est.gyr_bias_rads, est.rest, est.att_var)
+            nav = self.imu_navs[k]
+            if nav is not None:
+                nav.update(b.t_us, est.quat, b.acc_mps2, dt, b.gyr_rads, est.att_var)
+
+    def _epoch(self, v: VirtualImuSample, bodies: Sequence[BodyImuSample | None]) -> Epoch | None:
+        if self._per_imu:
+            self._per_imu_step(bodies)
+        dt = self._period.step(v.t_us)
+        if dt is None:
+            return None                                  # the first epoch only sets the clock
+        est = self.estimator
+        est.update(v.gyr_rads, v.acc_mps2, v.mag_ut if self.config.use_mag else None, dt)
+        q = est.quat
+        nav = self.nav.update(v.t_us, q, v.acc_mps2, dt, v.gyr_rads, est.att_var,
+                              getattr(est, "reset_count", 0))
+        if self.config.output_level:
+            nav = self._output_level(nav)
+        self.fusion.set_attitude_reference(nav.q_nb, nav.rest)
+        events = tuple(e.text for e in self.fusion.drain_events())
+        self.epochs += 1
+        return Epoch(t_us=v.t_us, virtual=v, nav=nav,
+                     per_imu=tuple(b for b in bodies if b is not None),
+                     per_imu_att=tuple(self._imu_att) if self._per_imu else (),
+                     t_host_s=v.t_host_s, events=events)
+
+    def _output_level(self, nav: NavState) -> NavState:
+        """Paper Figs. 6 and 8: each IMU's own attitude and position, fused by the health weights."""
+        quats = [a.q if a is not None else None for a in self._imu_att]
+        if not any(q is not None for q in quats):
+            return nav
+        vars_ = [a.att_var if a is not None else None for a in self._imu_att]
+        q, var = self.fusion.fuse_outputs(quats, vars_)
+        w = self.fusion.output_weights()
+        navs = [n if (n is not None and w[k] > 0.0) else None for k, n in enumerate(self.imu_navs)]
+        if not any(n is not None for n in navs):
+            return dataclasses.replace(nav, q_nb=tuple(q), att_var=tuple(var))
+        pos, pos_var = fuse_vectors([n.pos if n else None for n in navs],
+                                    [n.pos_var if n else None for n in navs])
+        vel, vel_var = fuse_vectors([n.vel if n else None for n in navs],
+                                    [n.vel_var if n else None for n in navs])
+        return dataclasses.replace(nav, q_nb=tuple(q), att_var=tuple(var), pos_ned_m=pos, vel_ned_mps=vel,
+                                   pos_var=pos_var, vel_var=vel_var)
+
+
+def pipeline_epochs(events: Sequence[BoardEvent] | Any, config: PipelineConfig | None = None) -> list[Epoch]:
+    """Run a whole recording through a fresh pipeline (tests, benchmarks, tools)."""
+    p = Pipeline(config)
+    out: list[Epoch] = []
+    for ev in events:
+        out.extend(p.step(ev))
+    out.extend(p.flush())
+    return out
