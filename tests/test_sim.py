@@ -232,13 +232,31 @@ def test_crystal_drift_between_board_and_true_time():
 
 
 def test_bus_jitter_and_overrun_at_high_rate():
-    cfg = SimConfig(duration_s=4.0, seed=15, rate_hz=500.0, odr_hz=1000.0, full=True, stretch_prob=0.05)
+    cfg = SimConfig(duration_s=4.0, seed=15, rate_hz=800.0, odr_hz=1000.0, stretch_prob=0.05)
     samples, c, sim = decode(cfg)
     tr = sim.truth()
     d01 = tr["imu_t_us"][:, 1] - tr["imu_t_us"][:, 0]
-    assert d01.min() >= 750 and d01.max() > 2000                 # burst length plus stretching tails
+    assert d01.min() >= 500 and d01.max() > 2000                 # burst length plus stretching tails
     assert c.imu[0].overruns > 0
     assert d_last_status(samples, sim) > 0
+
+
+def test_uart_overflow_drops_frames_with_overrun():
+    cfg = SimConfig(duration_s=3.0, seed=15, rate_hz=400.0, full=True, baud=115200)
+    samples, c, sim = decode(cfg)
+    # seq is assigned when sampled: a frame lost in the TX buffer is a seq gap, and the next one says so
+    assert c.errors == 0 and c.imu[0].lost > 0 and c.imu[0].overruns == c.imu[0].gaps
+    assert d_last_status(samples, sim) > 0
+    # 38-byte frames at 115200 baud: about 2 x 140 fit per second, not 2 x 400
+    assert c.imu[0].frames < 0.5 * 400 * 3
+
+
+def test_ext_clock_flag_and_full_mode_rate():
+    samples, c, _ = decode(SimConfig(duration_s=3.0, seed=20, ext_clock=True, full=True, rate_hz=200.0))
+    assert all(s.flags & SampleFlags.EXT_CLOCK for s in samples)
+    assert 0.4 < c.imu[0].stale / c.imu[0].frames < 0.6           # fusion output is 100 Hz
+    with pytest.raises(ValueError, match="fixed 100 Hz"):
+        SimConfig(full=True, odr_hz=400.0)
 
 
 def d_last_status(samples, sim) -> int:

@@ -69,7 +69,8 @@ class NoiseSpec:
     gyr_tempco_dps_k: float = 0.01       # σ of gyro bias temperature coefficient, °/s/K
     hard_iron_ut: float = 15.0           # σ of each hard-iron component, µT
     soft_iron_sigma: float = 0.04        # σ of the soft-iron matrix's deviation from identity
-    clock_err_sigma: float = 0.003       # σ of the chip oscillator error (fraction)
+    clock_err_sigma: float = 0.003       # σ of the chip's internal oscillator error (fraction)
+    ext_clock_err_sigma: float = 20e-6   # σ with the external 32.768 kHz crystal (EXT_CLOCK)
     spread: float = 0.2                  # chip-to-chip spread of the noise figures (uniform ±)
 
 
@@ -110,7 +111,7 @@ class ChipParams:
 
 def draw_chip(rng: np.random.Generator, mount: str | np.ndarray, lever_m: np.ndarray, odr_hz: float,
               mag_odr_hz: float, gyr_lsb_dps: float, spec: NoiseSpec = NoiseSpec(),
-              mount_error_deg: float = 0.0) -> ChipParams:
+              mount_error_deg: float = 0.0, ext_clock: bool = False) -> ChipParams:
     """Draw one chip's constants from ``rng`` (the order of draws is fixed: deterministic per seed)."""
     u = lambda: 1.0 + spec.spread * rng.uniform(-1.0, 1.0)   # noqa: E731
     R = rotation_matrix(mount)
@@ -129,7 +130,7 @@ def draw_chip(rng: np.random.Generator, mount: str | np.ndarray, lever_m: np.nda
     a = rng.normal(0.0, spec.soft_iron_sigma, (3, 3))
     soft = np.eye(3) + 0.5 * (a + a.T)
     hard = rng.normal(0.0, spec.hard_iron_ut, 3)
-    clk = 1.0 + rng.normal(0.0, spec.clock_err_sigma)
+    clk = 1.0 + rng.normal(0.0, spec.ext_clock_err_sigma if ext_clock else spec.clock_err_sigma)
     cal = np.sort(np.stack((rng.uniform(0.3, 3.0, 3), rng.uniform(1.0, 8.0, 3), rng.uniform(2.0, 15.0, 3))),
                   axis=1)
     return ChipParams(

@@ -13,8 +13,10 @@ Board model
     OVERRUN on the next frame). ``t_us`` is board time at the start of that IMU's burst. A frame is ready
     20 µs after its burst and then queues on the UART (``baud``, 10 bits per byte); the time yielded with
     each body is when its last byte has left the UART (true seconds since power-on).
-    STATUS at boot, then every second of board time (counters) and whenever a configuration or
-    SYS_STATUS/SYS_ERR field changes; LOG lines after the boot STATUS.
+    STATUS at boot (the "change" of every field), then every second of board time; the modelled chips
+    keep their configuration and SYS_STATUS for a whole boot, so no other change occurs. LOG lines
+    follow the boot STATUS. A frame that finds the UART's TX buffer (``tx_buffer_bytes``) full is
+    dropped (frames_dropped; OVERRUN on that IMU's next frame).
 
 Ground truth (:meth:`BoardSim.truth`, ``*.truth.npz``): one row per executed poll round, stamped with the
 start of the round (IMU 0's burst): ``t_s`` true time, ``t_us`` board time unwrapped to int64 (per boot:
@@ -157,8 +159,9 @@ class SimConfig:
     t0_us: int = 0                       # board t_us at power-on (u32; near 2³² to test the wrap)
     faults: tuple[Fault, ...] = ()       # Fault or spec strings
     unit_sel: int = 0                    # BNO055 UNIT_SEL: bit 0 accel mg, bit 1 gyro rad/s
-    odr_hz: float | None = None          # chip acc/gyr output rate; None: 100 Hz (fusion modes fixed)
-    mag_odr_hz: float | None = None      # None: 20 Hz
+    odr_hz: float | None = None          # chip acc/gyr ODR in AMG mode; None: 100 Hz (fixed in NDOF)
+    mag_odr_hz: float | None = None      # None: 20 Hz (fixed in NDOF; <= 30 Hz in AMG)
+    ext_clock: bool = False              # chips on an external 32.768 kHz crystal (EXT_CLOCK flag)
     acc_range_g: int = 4
     gyr_range_dps: int = 2000
     gyr_lsb_dps: float = 16.0            # chip's true gyro gain; 16.384 models the forum-reported error
@@ -167,6 +170,7 @@ class SimConfig:
     mount_error_deg: float = 0.0         # random mounting error σ around the nominal rotation
     drift_ppm: float | None = None       # board crystal error; None: drawn from the seed in ±30 ppm
     baud: int = 921600
+    tx_buffer_bytes: int = 2048          # board UART TX buffer; a frame that does not fit is dropped
     i2c_burst_us: float | None = None    # None: 500 µs (raw), 750 µs (full, quaternion registers too)
     stretch_prob: float = 0.01
     stretch_mean_us: float = 1500.0
@@ -190,6 +194,13 @@ class SimConfig:
             raise ValueError("acc_range_g must be 2/4/8/16 and gyr_range_dps 125/250/500/1000/2000")
         if not self.duration_s > 0:
             raise ValueError("duration_s must be > 0 (inf allowed for periodic scenarios)")
+        if self.full and ((self.odr_hz and self.odr_hz != 100.0) or (self.mag_odr_hz and self.mag_odr_hz != 20.0)):
+            raise ValueError("fusion mode (full) runs at a fixed 100 Hz (magnetometer 20 Hz): leave odr_hz "
+                             "and mag_odr_hz unset, poll faster to see STALE repeats")
+        if self.mag_odr_hz and not 0 < self.mag_odr_hz <= 30.0:
+            raise ValueError("mag_odr_hz must be in (0, 30] Hz")
+        if self.odr_hz and not 1.0 <= self.odr_hz <= 2000.0:
+            raise ValueError("odr_hz must be in 1..2000 Hz")
         for f in self.faults:
             if f.target is not None and f.target >= self.n_imu:
                 raise ValueError(f"fault {f} targets IMU {f.target} but the board has {self.n_imu}")
@@ -210,7 +221,7 @@ class SimConfig:
         d = asdict(self)
         d["faults"] = [str(f) for f in self.faults]
         d["mounts"] = [m if isinstance(m, str) else np.asarray(m).tolist() for m in self.mounts]
-        return json.dumps(d, default=float)
+        return json.dumps(d, default=lambda o: o.tolist() if hasattr(o, "tolist") else float(o))
 
 
 # ------------------------------------------------------------------------------------------- helpers
@@ -259,7 +270,7 @@ class BoardSim:
         levers = tuple(cfg.levers_m) + DEFAULT_LEVERS_M[len(cfg.levers_m):n]
         self.chips: list[ChipParams] = [
             draw_chip(_rng(cfg.seed, 1, i), mounts[i], np.asarray(levers[i], float), cfg.chip_odr_hz,
-                      cfg.chip_mag_odr_hz, cfg.gyr_lsb_dps, cfg.noise, cfg.mount_error_deg)
+                      cfg.chip_mag_odr_hz, cfg.gyr_lsb_dps, cfg.noise, cfg.mount_error_deg, cfg.ext_clock)
             for i in range(n)]
         brd = _rng(cfg.seed, 4)
         self.drift_ppm = float(cfg.drift_ppm) if cfg.drift_ppm is not None else float(brd.uniform(-30, 30))
@@ -385,6 +396,8 @@ class BoardSim:
         chips = [_ChipState() for _ in range(n)]
         stuck_n: dict[tuple[int, int], tuple[np.ndarray, ...] | None] = {}
         uart_free = 0.0
+        tx_buf_s = cfg.tx_buffer_bytes * 10.0 / cfg.baud
+        tx_overrun: set[int] = set()
         period = 1.0 / cfg.rate_hz
         boot_id = self.boot_id0
         per_block = max(16, int(round(cfg.rate_hz * self.BLOCK_S)))
@@ -481,7 +494,16 @@ class BoardSim:
                     events.extend((t, 0, b) for t, b in pending)
                     pending = []
                 events.sort(key=lambda e: (e[0], e[1]))
-                for t_ready, _, body in events:
+                for t_ready, src, body in events:
+                    if t_ready < uart_free - tx_buf_s and src >= 2:
+                        # the TX buffer is full: the frame is lost, the next of this IMU says OVERRUN
+                        c = chips[src - 2]
+                        c.frames_dropped += 1
+                        tx_overrun.add(src - 2)
+                        continue
+                    if src >= 2 and (src - 2) in tx_overrun:
+                        tx_overrun.discard(src - 2)
+                        body = body[:29] + bytes((body[29] | SampleFlags.OVERRUN,)) + body[30:]
                     t_tx = max(t_ready, uart_free) + (len(body) + 4) * 10.0 / cfg.baud
                     uart_free = t_tx
                     yield t_tx, body
@@ -580,12 +602,13 @@ class BoardSim:
         events: list[tuple[float, int, bytes]] = []
         prev = cs.prev_regs
         zero3 = (0, 0, 0)
+        ext = int(SampleFlags.EXT_CLOCK) if cfg.ext_clock else 0
         for j in range(m):
             if not send_l[j]:
                 cs.frames_dropped += 1
                 continue
             r = regs[j]
-            flags = 0
+            flags = ext
             if i2c_l[j]:
                 flags |= SampleFlags.I2C_ERROR
                 cs.i2c_err_count += 1
