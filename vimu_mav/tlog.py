@@ -383,14 +383,17 @@ class AutopilotTlogStats:
     samples: dict[int, int] = field(default_factory=dict)
     sources: dict[int, str] = field(default_factory=dict)
     zero_skipped: int = 0
+    out_of_order: int = 0     # samples not after the previous one of the same IMU (dropped)
     reboots: int = 0
     attitudes: int = 0
 
 
 class _BootClock:
-    """Autopilot boot time (µs) to a monotonic time across reboots (a jump back > ``reboot_us``)."""
+    """Autopilot boot time (µs) to a monotonic time across reboots and clock steps: a jump back by more
+    than ``reboot_us`` rebases the clock to continue 1 µs after the latest time seen (SITL logs step back
+    by 1 s at times; a real reboot starts again near 0)."""
 
-    def __init__(self, reboot_us: int = 2_000_000) -> None:
+    def __init__(self, reboot_us: int = 500_000) -> None:
         self.offset = 0
         self.max_t: int | None = None
         self.reboot_us = reboot_us
@@ -423,13 +426,15 @@ def read_autopilot_tlog(source: TlogReader | str | os.PathLike[str] | Iterable[s
     SCALED_IMU). RAW_IMU of PX4 holds raw ADC counts and is skipped. Only the autopilot's messages count:
     ``autopilot`` (sysid, compid), else the first HEARTBEAT with a real MAV_AUTOPILOT that is not a GCS
     (component 1 until then). ``skip_zero`` drops all-zero samples (an unpopulated sensor slot). ``t_us``
-    is autopilot boot time made monotonic across reboots.
+    is autopilot boot time made monotonic across reboots and clock steps (strictly increasing per IMU:
+    a sample not after the previous one of its IMU is dropped and counted).
     """
     reader = source if isinstance(source, TlogReader) else TlogReader(source)
     st = stats if stats is not None else AutopilotTlogStats()
     ap = autopilot
     st.autopilot = ap
     clock = _BootClock()
+    last_t: dict[int, int] = {}
     for ts, msg in reader:
         mtype = msg.get_type()
         src = (msg.get_srcSystem(), msg.get_srcComponent())
@@ -480,6 +485,10 @@ def read_autopilot_tlog(source: TlogReader | str | os.PathLike[str] | Iterable[s
             mag = None
         t = clock(int(t_raw))
         st.reboots = clock.reboots
+        if imu in last_t and t <= last_t[imu]:
+            st.out_of_order += 1
+            continue
+        last_t[imu] = t
         st.samples[imu] = st.samples.get(imu, 0) + 1
         yield ts, BodyImuSample(imu, t, acc, gyr, mag)
 
