@@ -44,6 +44,18 @@ def test_embedded_default_and_config_sim_toml_are_identical():
         (ROOT / "vimu_mav" / "data" / "sim.toml").read_bytes()
 
 
+def test_embedded_default_matches_the_simulated_board():
+    """The [[imu]] tables of sim.toml are the simulator's mounting (else the fusion sees disagreement)."""
+    from urllib.parse import parse_qs, urlsplit
+    from vimu_mav import sim
+    cfg = load_config()
+    n = int(parse_qs(urlsplit(cfg.source.url).query)["imus"][0])
+    assert len(cfg.imu) == n
+    for c in cfg.imu:
+        np.testing.assert_array_equal(c.matrix, C.rotation_matrix(sim.DEFAULT_MOUNTS[c.index]))
+        assert c.lever_arm_m == tuple(sim.DEFAULT_LEVERS_M[c.index])
+
+
 def test_deployment_example_validates():
     cfg = load_config(ROOT / "config" / "vimu-mav.toml")
     assert cfg.mavlink.mode == "autopilot" and cfg.mavlink.component_id == 200
@@ -54,7 +66,10 @@ def test_deployment_example_validates():
 
 def test_defaults_come_from_the_dataclasses(tmp_path):
     cfg = parse_config(MIN)
-    assert cfg.fusion == C.FusionConfig()
+    from vimu_mav.fusion import FusionParams
+    from vimu_mav.nav import NavParams
+    assert cfg.fusion == FusionParams()
+    assert cfg.navigation.params == NavParams()
     from vimu_mav.mavlink import Rates
     assert cfg.mavlink.rates == Rates()          # the MAVLink layer's own defaults, one place
     assert cfg.tlog == C.TlogConfig()
@@ -126,6 +141,13 @@ def test_unknown_key_inside_imu_table(tmp_path):
     assert e.key == "imu[1].rotaton" and "did you mean 'rotation'" in e.message
 
 
+def test_bad_source(tmp_path):
+    e = _err('[source]\nurl = "sim://flight?speed=2"\n', tmp_path)
+    assert e.key == "source.url" and "unknown sim option 'speed'" in e.message and "accepted" in e.message
+    e = _err('[source]\nurl = "sim://flite"\n', tmp_path)
+    assert "unknown sim scenario" in e.message and "flight" in e.message
+
+
 def test_wrong_type(tmp_path):
     e = _err(MIN + '[mavlink]\nsysid = "1"\n', tmp_path)
     assert e.key == "mavlink.sysid" and "expected an integer" in e.message
@@ -138,16 +160,19 @@ def test_wrong_type(tmp_path):
 
 
 def test_out_of_range_names_range_and_unit(tmp_path):
-    e = _err(MIN + "[fusion]\nreadmit_s = 0.1\n", tmp_path)
-    assert e.key == "fusion.readmit_s"
+    e = _err(MIN + "[service]\nstatus_interval_s = 0.1\n", tmp_path)
+    assert e.key == "service.status_interval_s"
     assert "out of range" in e.message and "[0.5, 600.0] s" in e.message
+    # a Params class's own checks (fusion.FusionParams.__post_init__) name the key too
+    e = _err(MIN + "[fusion]\nreadmit_s = 0.0\n", tmp_path)
+    assert e.key == "fusion.readmit_s" and "must be > 0" in e.message
     e = _err(MIN + "[[imu]]\nindex = 0\nlever_arm_m = [0, 11.0, 0]\n", tmp_path)
     assert e.key == "imu[0].lever_arm_m[1]" and "[-10.0, 10.0] m" in e.message
     e = _err(MIN + "[mavlink.rates]\nodometry_hz = -1\n", tmp_path)
     assert e.key == "mavlink.rates.odometry_hz" and "[0.0, 400.0] Hz" in e.message
     e = _err(MIN + "[mavlink.rates]\nodometry = 5\n", tmp_path)
     assert e.key == "mavlink.rates.odometry" and "did you mean 'odometry_hz'" in e.message
-    e = _err(MIN + "[fusion]\nreadmit_s = nan\n", tmp_path)
+    e = _err(MIN + "[fusion]\nreadmit_s = nan\n", tmp_path)     # no range metadata: finite still required
     assert e.key == "fusion.readmit_s" and "finite" in e.message
 
 
@@ -174,8 +199,12 @@ def test_required_and_duplicate(tmp_path):
 
 
 def test_bad_endpoint(tmp_path):
-    e = _err(MIN + '[mavlink]\nendpoints = ["udp:127.0.0.1"]\n', tmp_path)
+    e = _err(MIN + '[mavlink]\nendpoints = ["udq:127.0.0.1:14550"]\n', tmp_path)
     assert e.key == "mavlink.endpoints" and "udpout:HOST:PORT" in e.message
+    e = _err(MIN + '[mavlink]\nendpoints = ["udpout:127.0.0.1:14550?sign=nokey"]\n', tmp_path)
+    assert "signing key file not found" in e.message
+    e = _err(MIN + '[mavlink]\nendpoints = ["udpout:127.0.0.1:1", "udpout:127.0.0.1:1"]\n', tmp_path)
+    assert "duplicate" in e.message
     e = _err(MIN + '[mavlink]\nendpoints = ["udpout:127.0.0.1:70000"]\n', tmp_path)
     assert "PORT in [1, 65535]" in e.message
 
@@ -183,9 +212,9 @@ def test_bad_endpoint(tmp_path):
 def test_missing_input_file(tmp_path):
     e = _err(MIN + '[[imu]]\nindex = 0\ncalibration = "nope.toml"\n', tmp_path)
     assert e.key == "imu[0].calibration" and "file not found" in e.message
-    (tmp_path / "k").write_text("not hex")
+    (tmp_path / "k").write_text("\n")
     e = _err(MIN + '[mavlink]\nsigning_key = "k"\n', tmp_path)
-    assert e.key == "mavlink.signing_key" and "64 hex digits" in e.message
+    assert e.key == "mavlink.signing_key" and "empty" in e.message and "64 hex digits" in e.message
 
 
 def test_estimator_tunables_follow_the_method(tmp_path):
@@ -232,7 +261,7 @@ def test_check_config_command(tmp_path, capsys):
     out = capsys.readouterr().out
     assert out.startswith(f"OK: {ROOT / 'config' / 'vimu-mav.toml'}") and "autopilot" in out
     p = tmp_path / "bad.toml"
-    p.write_text(MIN + "[fusion]\nreadmit_s = 0.1\n")
+    p.write_text(MIN + "[fusion]\nreadmit_s = -1.0\n")
     assert cli_main(["check-config", str(p)]) == 2
     err = capsys.readouterr().err
     assert str(p) in err and "fusion.readmit_s" in err
@@ -256,7 +285,7 @@ def test_deploy_doc_embeds_the_current_reference():
     begin, end = "<!-- config-reference:begin -->\n", "<!-- config-reference:end -->"
     assert begin in doc and end in doc
     embedded = doc.split(begin, 1)[1].split(end, 1)[0]
-    stale = "docs/deploy.md is stale: paste `python -m vimu_mav.config` between the markers"
+    stale = "docs/deploy.md is stale: run `python -m vimu_mav.config --update docs/deploy.md`"
     missing = [k for k in C.reference_keys() if f"`{k}`" not in embedded]
     assert not missing, f"{stale}; missing {missing}"
     for row in C.render_reference().splitlines():

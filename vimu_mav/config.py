@@ -39,7 +39,7 @@ from .rotations import ROTATION_NAMES, rotation_matrix
 logger = logging.getLogger(__name__)
 
 __all__ = [
-    "ConfigError", "Config", "SourceConfig", "ImuConfig", "EstimatorConfig", "FusionConfig",
+    "ConfigError", "Config", "SourceConfig", "ImuConfig", "EstimatorConfig",
     "NavigationConfig", "MavlinkConfig", "TlogConfig", "ServiceConfig",
     "load_config", "parse_config", "apply_overrides", "render_reference", "reference_keys",
     "state_directory", "mavlink_identity", "odometry_config", "main_check_config", "DEFAULT_CONFIG_NAME", "TUNABLES",
@@ -70,24 +70,35 @@ def _check_rotation(value: Any) -> None:
 COMPANION_COMPID = 200                    # MAV_COMP_ID_IMU
 COMPANION_COMPIDS = (*range(191, 195), *range(200, 203))   # ONBOARD_COMPUTER(2-4), IMU(_2,_3)
 
-ENDPOINT_SCHEMES = ("udpout", "udpin", "tcp", "tcpin", "serial")
-_ENDPOINT_GRAMMAR = ("udpout:HOST:PORT (send to), udpin:HOST:PORT (listen), tcp:HOST:PORT (connect), "
-                     "tcpin:HOST:PORT (listen), serial:DEVICE[:BAUD]")
+ENDPOINT_SCHEMES = ("udpout", "udpin", "udp", "tcp", "tcpin", "serial")
+_ENDPOINT_GRAMMAR = ("udpout:HOST:PORT (send to), udpin:ADDR:PORT or udp:ADDR:PORT (listen), tcp:HOST:PORT "
+                     "(connect), tcpin:ADDR:PORT (listen), serial:DEVICE:BAUD; optionally ?sign=KEYFILE")
+_ENDPOINT_OPTIONS = ("sign", "link_id", "unsigned")
 
 
 def _check_endpoint(url: str) -> None:
-    scheme, sep, rest = url.partition(":")
-    if not sep or scheme not in ENDPOINT_SCHEMES:
+    """The grammar of :func:`vimu_mav.endpoints.open_endpoint`, checked without opening anything."""
+    base, _, query = url.partition("?")
+    for item in filter(None, query.split("&")):
+        k, eq, v = item.partition("=")
+        if k not in _ENDPOINT_OPTIONS or not eq:
+            raise ValueError(f"{url!r}: option {item!r}; accepted options: sign=KEYFILE, link_id=N, unsigned=0|1")
+        if k == "sign" and not Path(v).expanduser().is_file():
+            raise ValueError(f"{url!r}: signing key file not found: {v}")
+    scheme, sep, rest = base.partition(":")
+    if not sep or scheme.lower() not in ENDPOINT_SCHEMES:
         raise ValueError(f"{url!r} is not an endpoint URL; accepted: {_ENDPOINT_GRAMMAR}")
-    if scheme == "serial":
-        dev, _, baud = rest.partition(":")
+    if scheme.lower() == "serial":
+        dev, _, baud = rest.rpartition(":")
+        if not dev or not baud.isdigit():
+            dev, baud = rest, ""
         if not dev:
-            raise ValueError(f"{url!r}: missing device; accepted: serial:DEVICE[:BAUD]")
-        if baud and not (baud.isdigit() and 1200 <= int(baud) <= 4_000_000):
-            raise ValueError(f"{url!r}: baud {baud!r} is not an integer in [1200, 4000000]")
+            raise ValueError(f"{url!r}: missing device; accepted: serial:DEVICE:BAUD")
+        if baud and not 1200 <= int(baud) <= 4_000_000:
+            raise ValueError(f"{url!r}: baud {baud} is not in [1200, 4000000]")
         return
     host, _, port = rest.rpartition(":")
-    if not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+    if not port.isdigit() or not 1 <= int(port) <= 65535:
         raise ValueError(f"{url!r}: accepted: {scheme}:HOST:PORT with PORT in [1, 65535]")
 
 
@@ -103,9 +114,23 @@ def _check_endpoints(urls: tuple[str, ...]) -> None:
 
 
 def _check_source(url: str) -> None:
+    """The grammar of :func:`vimu_mav.sources.open_source`, checked without opening anything."""
+    from . import sources
+    grammar = " ".join(sources.ACCEPTED.split())
     if not url.strip():
-        raise ValueError("empty; accepted: a serial device (/dev/vimu-board, serial:/dev/ttyACM0[:BAUD]), "
-                         "can://INTERFACE/CHANNEL, sim://SCENARIO?…, or a capture/tlog file path")
+        raise ValueError(f"empty; accepted: {grammar}")
+    try:
+        scheme = sources.scheme_of(url)
+        if scheme == "sim":
+            from .motion import SCENARIOS
+            scenario, _ = sources._parse_sim(url)
+            if scenario not in SCENARIOS:
+                raise ValueError(f"unknown sim scenario {scenario!r}; accepted: {', '.join(SCENARIOS)}")
+        elif scheme == "serial":
+            sources._split_serial(url)
+    except ValueError as exc:
+        msg = str(exc)
+        raise ValueError(msg if "accepted" in msg else f"{msg}; accepted: {grammar}") from None
 
 
 # ------------------------------------------------------------------------------------- sections
@@ -129,8 +154,8 @@ def _f(default: Any = MISSING, *, doc: str, unit: str = "", range: tuple[float, 
 class SourceConfig:
     """``[source]``: where the board's bytes come from, and how a lost link is retried."""
 
-    url: str = _f(doc="board link: /dev/vimu-board, serial:/dev/ttyACM0[:BAUD], can://IFACE/CHANNEL, "
-                      "sim://SCENARIO?…, or a capture file", check=_check_source)
+    url: str = _f(doc="board link: /dev/vimu-board, serial:/dev/ttyACM0?baud=N, can://IFACE/CHANNEL, "
+                      "sim://SCENARIO?…, or a capture file (grammar: vimu_mav.sources)", check=_check_source)
     baud: int = _f(921600, unit="baud", range=(1200, 4_000_000),
                    doc="serial speed when the URL gives none (921600 LaunchPad ICDI, 1000000 direct UART)")
     reopen_backoff_s: float = _f(0.5, unit="s", range=(0.05, 60.0),
@@ -164,28 +189,14 @@ class ImuConfig:
                                [list(r) for r in self.rotation])
 
 
-# --- interim tunables: replaced by the algorithm modules' own Params dataclasses when they land ---------
-
-@dataclass(frozen=True)
-class FusionTunables:
-    """Virtual-IMU health and weighting (interim until vimu_mav.fusion defines FusionParams)."""
-
-    readmit_s: float = _f(10.0, unit="s", range=(0.5, 600.0),
-                          doc="an excluded IMU must stay consistent this long before it is readmitted")
-    timeout_s: float = _f(0.1, unit="s", range=(0.005, 5.0), doc="no sample for this long: TIMEOUT")
-    gyr_disagree_rads: float = _f(0.1, unit="rad/s", range=(0.001, 10.0),
-                                  doc="gyro disagreement threshold between IMUs")
-    acc_disagree_mps2: float = _f(1.5, unit="m/s²", range=(0.01, 50.0),
-                                  doc="accelerometer disagreement threshold between IMUs")
-
-
 #: name -> (module, class) of the Params dataclass a table is validated against (fields, types, and
 #: ranges from field metadata when present); resolved lazily by :func:`_tunables_class`.
 TUNABLES: dict[str, tuple[str, str]] = {
     "quaternion": ("vimu_mav.ahrs", "QuatParams"),
     "paper": ("vimu_mav.ahrs", "PaperParams"),
     "chip": ("vimu_mav.ahrs", "ChipParams"),
-    "fusion": (__name__, "FusionTunables"),
+    "fusion": ("vimu_mav.fusion", "FusionParams"),
+    "navigation": ("vimu_mav.nav", "NavParams"),
     "rates": ("vimu_mav.mavlink", "Rates"),
 }
 #: metadata for the fields of a Params class that carries none itself (same keys as field metadata)
@@ -216,31 +227,17 @@ class EstimatorConfig:
 
 
 @dataclass(frozen=True)
-class FusionConfig:
-    """``[fusion]``: the virtual IMU; other keys of the table are the fusion tunables."""
+class NavigationConfig:
+    """``[navigation]``: velocity/position output; the other keys of the table are ``nav.NavParams``
+    (ZUPT detector, covariance model)."""
 
-    level: str = _f("sensor", choices=("sensor", "output"),
-                    doc="sensor: fuse the IMUs' acc/gyr into one virtual IMU, then estimate; output: "
-                        "estimate per IMU, then fuse the attitudes")
-    params: Any = field(default=None, metadata={"doc": "fusion tunables", "tunables": "fusion",
-                                                "flat": True})
+    dead_reckoning: bool = _f(False, doc="ODOMETRY carries the integrated velocity and position (drifts "
+                                         "between zero-velocity updates); false: NaN, attitude only")
+    params: Any = field(default=None, metadata={"doc": "NavParams", "tunables": "navigation", "flat": True})
 
     def __post_init__(self) -> None:
         if self.params is None:
-            object.__setattr__(self, "params", _tunables_class("fusion")())
-
-
-@dataclass(frozen=True)
-class NavigationConfig:
-    """``[navigation]``: rest detection, zero-velocity updates, dead reckoning."""
-
-    zupt_acc_std_mps2: float = _f(0.1, unit="m/s²", range=(0.005, 5.0),
-                                  doc="rest if the accelerometer std-dev over the window is below this")
-    zupt_gyr_rads: float = _f(0.05, unit="rad/s", range=(0.001, 2.0),
-                              doc="… and the gyro magnitude is below this")
-    zupt_window_s: float = _f(0.5, unit="s", range=(0.05, 10.0), doc="rest detection window")
-    dead_reckoning: bool = _f(False, doc="integrate position (drifts without ZUPT); false: ODOMETRY "
-                                         "position and velocity are NaN")
+            object.__setattr__(self, "params", _tunables_class("navigation")())
 
 
 @dataclass(frozen=True)
@@ -256,8 +253,9 @@ class MavlinkConfig:
                                             "autopilot mode, where 191-194 or 200-202 are accepted")
     target: str = _f("ardupilot", choices=("ardupilot", "px4"),
                      doc="autopilot mode: which autopilot's ODOMETRY conventions to follow")
-    signing_key: str = _f("", doc="file with the 32-byte MAVLink 2 signing key (64 hex digits), relative "
-                                  "to this config file; empty: unsigned")
+    signing_key: str = _f("", doc="MAVLink 2 signing key file for every endpoint (32 raw bytes, 64 hex "
+                                  "digits, or a passphrase as MAVProxy hashes it), relative to this config "
+                                  "file; empty: unsigned")
     endpoints: tuple[str, ...] = _f(("udpout:127.0.0.1:14550", "udpout:127.0.0.1:14551"),
                                     check=_check_endpoints,
                                     doc="MAVLink endpoints (routed, no echo); 14551 on loopback serves "
@@ -308,12 +306,16 @@ class Config:
     imu: tuple[ImuConfig, ...] = field(default=(), metadata={
         "doc": "[[imu]]: one table per IMU; an IMU the board reports without a table gets the defaults"})
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig, metadata={"doc": "[estimator]"})
-    fusion: FusionConfig = field(default_factory=FusionConfig, metadata={"doc": "[fusion]"})
+    fusion: Any = field(default=None, metadata={"doc": "[fusion]: fusion.FusionParams", "tunables": "fusion"})
     navigation: NavigationConfig = field(default_factory=NavigationConfig, metadata={"doc": "[navigation]"})
     mavlink: MavlinkConfig = field(default_factory=MavlinkConfig, metadata={"doc": "[mavlink]"})
     tlog: TlogConfig = field(default_factory=TlogConfig, metadata={"doc": "[tlog]"})
     service: ServiceConfig = field(default_factory=ServiceConfig, metadata={"doc": "[service]"})
     file: str = field(default="", metadata={"internal": True})
+
+    def __post_init__(self) -> None:
+        if self.fusion is None:
+            object.__setattr__(self, "fusion", _tunables_class("fusion")())
 
     def imu_config(self, index: int) -> ImuConfig:
         """The ``[[imu]]`` table of IMU ``index``, or the defaults for an IMU the file does not list."""
@@ -592,7 +594,11 @@ def _build(cls: type, table: dict[str, Any], prefix: str, ctx: _Ctx,
     try:
         return cls(**kwargs)
     except (TypeError, ValueError) as exc:      # a Params class's own __post_init__ checks
-        raise ctx.error(prefix, str(exc)) from None
+        msg = str(exc)
+        words = msg.replace(":", " ").split()
+        name = next((w for w in words[:3] if w in flds), None)     # "readmit_s must be > 0" -> the key
+        key = f"{prefix}.{name}" if name and prefix else (name or prefix)
+        raise ctx.error(key, f"{msg} (checked by {cls.__module__}.{cls.__name__})") from None
 
 
 def _resolve_inputs(cls: type, kwargs: dict[str, Any], prefix: str, ctx: _Ctx) -> None:
@@ -606,9 +612,12 @@ def _resolve_inputs(cls: type, kwargs: dict[str, Any], prefix: str, ctx: _Ctx) -
                 raise ctx.error(f"{prefix}.{name}", f"file not found: {p}")
             kwargs[name] = str(p)
     if cls is MavlinkConfig and kwargs.get("signing_key"):
-        text = Path(kwargs["signing_key"]).read_text(errors="replace").strip()
-        if len(text) != 64 or any(c not in "0123456789abcdefABCDEF" for c in text):
-            raise ctx.error(f"{prefix}.signing_key", "the file must hold the 32-byte key as 64 hex digits")
+        from .endpoints import load_signing_key
+        try:
+            load_signing_key(kwargs["signing_key"])
+        except ValueError as exc:
+            raise ctx.error(f"{prefix}.signing_key", f"{exc}; accepted: 32 raw bytes, 64 hex digits or a "
+                                                     "passphrase") from None
 
 
 def _check_whole(cfg: Config, ctx: _Ctx) -> None:
@@ -800,5 +809,28 @@ def main_check_config(args) -> int:
     return 0
 
 
-if __name__ == "__main__":      # python -m vimu_mav.config: the reference table for docs/deploy.md
-    sys.stdout.write(render_reference())
+REFERENCE_BEGIN = "<!-- config-reference:begin -->\n"
+REFERENCE_END = "<!-- config-reference:end -->"
+
+
+def update_reference(doc_path: str | os.PathLike[str]) -> bool:
+    """Rewrite the table between the reference markers of a Markdown file; True if it changed."""
+    p = Path(doc_path)
+    doc = p.read_text("utf-8")
+    head, sep, rest = doc.partition(REFERENCE_BEGIN)
+    _, sep2, tail = rest.partition(REFERENCE_END)
+    if not sep or not sep2:
+        raise ValueError(f"{p}: no {REFERENCE_BEGIN.strip()} … {REFERENCE_END} markers")
+    new = head + REFERENCE_BEGIN + render_reference() + REFERENCE_END + tail
+    if new != doc:
+        p.write_text(new, "utf-8")
+    return new != doc
+
+
+if __name__ == "__main__":
+    # python -m vimu_mav.config                      print the reference table
+    # python -m vimu_mav.config --update docs/deploy.md   rewrite it in place between the markers
+    if len(sys.argv) == 3 and sys.argv[1] == "--update":
+        print(f"{sys.argv[2]}: {'updated' if update_reference(sys.argv[2]) else 'already current'}")
+    else:
+        sys.stdout.write(render_reference())
