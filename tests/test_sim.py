@@ -12,8 +12,10 @@ import numpy as np
 import pytest
 
 from vimu_mav import protocol as P
+from vimu_mav.bno055 import NoiseSpec
 from vimu_mav.motion import SCENARIOS, make_motion
-from vimu_mav.rotations import quat_mul, quat_to_matrix, quat_to_rotvec, quat_conj, rotation_matrix
+from vimu_mav.rotations import (quat_conj, quat_from_matrix, quat_mul, quat_to_matrix, quat_to_rotvec,
+                                rotation_matrix)
 from vimu_mav.samples import ImuSample, SampleFlags
 from vimu_mav.sim import (FAULT_KINDS, LINK_KINDS, BoardSim, SimConfig, parse_fault, truth_path,
                           write_capture)
@@ -130,7 +132,7 @@ def test_gravity_in_sensor_frame_follows_mount(mount):
 def test_lever_arm_specific_force_under_spin():
     cfg = SimConfig(scenario="oscillation_z", duration_s=12.0, seed=8, levers_m=((0.05, 0.0, 0.0),
                                                                                    (-0.05, 0.03, 0.0)),
-                    noise=__import__("vimu_mav.bno055", fromlist=["NoiseSpec"]).NoiseSpec(acc_bias_mps2=0.0))
+                    noise=NoiseSpec(acc_bias_mps2=0.0))
     samples, _, sim = decode(cfg)
     tr = sim.truth()
     for i in (0, 1):
@@ -165,7 +167,6 @@ def test_chip_quaternion_frame_convention():
         idx = {int(t): k for k, t in enumerate(tr["imu_t_us"][:, i])}
         rows = np.array([idx[x.t_us] for x in s])
         mo = sim.motion.eval(tr["imu_sample_t_s"][rows, i])
-        from vimu_mav.rotations import quat_from_matrix
         q_bs = quat_from_matrix(tr["mount_R"][i])
         q_model = quat_mul(qen, quat_mul(mo.q_nb, q_bs))
         q_chip = np.array([x.quat for x in s])
@@ -458,5 +459,13 @@ def test_can_stream_on_virtual_bus():
             ids.append(msg.arbitration_id)
         expect = sum(len(canbus.body_to_can(b)) for _, b in BoardSim(SimConfig(duration_s=1.0, seed=19)).bodies())
         assert len(ids) == expect and 0x100 in ids and 0x110 in ids
+        # the command line path, paced in real time
+        from vimu_mav.cli import main
+        assert main(["sim", "--can", "can://virtual/vimu-sim-test", "--duration", "0.5", "--seed", "19"]) == 0
+        n = 0
+        while rx.recv(timeout=0.2) is not None:
+            n += 1
+        assert n > 200
+        assert main(["sim", "--can", "virtual/x", "--duration", "0.5"]) == 2
     finally:
         rx.shutdown()

@@ -12,6 +12,10 @@ Monte-Carlo). The model of one chip sample at chip time ``t`` (true seconds), in
 σ = density · √(ODR / 2) (the output bandwidth taken as Nyquist). Readings are quantised to the LSB of
 ``unit_sel`` and clipped at the configured range (then SATURATED is set by the firmware).
 
+The registers carry these errors in every operating mode (the real chip subtracts its own calibration
+offsets in fusion modes once calibrated; a host that wants that behaviour estimates them itself), and
+CALIB_STAT ramps up after power-on in every mode (the real chip reports it from its fusion modes).
+
 The chip runs on its own oscillator: acc/gyr samples at ``odr_hz·(1 + clock_err)`` with a random phase,
 the magnetometer at ``mag_odr_hz`` likewise; a register read returns the latest sample, so a poll faster
 than the ODR returns the same bytes again (the firmware flags STALE).
@@ -29,7 +33,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .motion import GRAVITY_NED, MotionState
-from .rotations import quat_from_matrix, quat_from_rotvec, quat_mul, quat_rotate, rotation_matrix
+from .rotations import (quat_from_matrix, quat_from_rotvec, quat_mul, quat_rotate, quat_to_matrix,
+                        rotation_matrix)
 
 DEG = math.pi / 180.0
 #: NED -> ENU (the chip's earth frame as modelled here): x_e = y_n, y_e = x_n, z_e = -z_n.
@@ -152,7 +157,6 @@ def draw_chip(rng: np.random.Generator, mount: str | np.ndarray, lever_m: np.nda
 
 
 def _rotvec_matrix(rv: np.ndarray) -> np.ndarray:
-    from .rotations import quat_to_matrix
     return quat_to_matrix(quat_from_rotvec(rv))
 
 

@@ -31,15 +31,15 @@ the noise of another, nor anything outside its window).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import math
 import os
 import signal
-import struct
 import sys
 import time
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field
 from typing import Any, Iterator
 
 import numpy as np
@@ -881,6 +881,20 @@ def _sigterm(signum: int, frame: Any) -> None:
     raise KeyboardInterrupt
 
 
+@contextlib.contextmanager
+def _sigterm_stops() -> Iterator[None]:
+    """While streaming, SIGTERM ends the stream like Ctrl-C (the previous handler is restored)."""
+    try:
+        old = signal.signal(signal.SIGTERM, _sigterm)
+    except ValueError:            # not the main thread: leave signals alone
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
 def main_sim(args: argparse.Namespace) -> int:
     """``vimu-mav sim``: --list, --out CAPTURE.bin, --pty, or --can URL (see cli.py)."""
     if args.list:
@@ -891,15 +905,14 @@ def main_sim(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"vimu-mav sim: {exc}", file=sys.stderr)
         return 2
-    # SIGTERM stops a real-time stream like Ctrl-C does
-    signal.signal(signal.SIGTERM, _sigterm)
     if args.can:
         try:
             _parse_can_url(args.can)
         except ValueError as exc:
             print(f"vimu-mav sim: {exc}", file=sys.stderr)
             return 2
-        return _stream_can(BoardSim(cfg), args.can)
+        with _sigterm_stops():
+            return _stream_can(BoardSim(cfg), args.can)
     if args.out:
         t0 = time.perf_counter()
         stats = write_capture(cfg, args.out)
@@ -911,6 +924,7 @@ def main_sim(args: argparse.Namespace) -> int:
               f"{truth_path(args.out)}")
         return 0
     if args.pty:
-        return _stream_pty(BoardSim(cfg))
+        with _sigterm_stops():
+            return _stream_pty(BoardSim(cfg))
     print("vimu-mav sim: one of --out, --pty, --can or --list is required", file=sys.stderr)
     return 2
