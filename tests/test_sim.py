@@ -100,6 +100,11 @@ def test_stale_when_polling_faster_than_odr_and_mag_new_rate():
 def test_noise_at_rest_matches_configured_density():
     samples, _, sim = decode(SimConfig(duration_s=20.0, seed=6))
     tr = sim.truth()
+    for i in (0, 1):                 # CALIB_STAT ramps up after power-on; the die warms up
+        cal = np.array([x.calib_stat for x in by_imu(samples, i)])
+        lv = np.stack([(cal >> k) & 3 for k in (6, 4, 2, 0)], axis=1)
+        assert cal[0] == 0 and cal[-1] == 0xFF and np.all(np.diff(lv, axis=0) >= 0)
+        assert tr["temp_c"][-1, i] > tr["temp_c"][0, i] + 0.3
     for i in (0, 1):
         s = by_imu(samples, i)
         a = np.array([x.acc_mps2 for x in s])
@@ -201,11 +206,11 @@ def test_t_us_wrap():
     cfg = SimConfig(duration_s=5.0, seed=12, t0_us=t0)
     samples, c, sim = decode(cfg)
     assert c.errors == 0 and c.imu[0].lost == 0
-    raw = [x.raw for x in samples]
     tu = np.array([x.t_us for x in by_imu(samples, 0)])
     assert tu[0] > t0 and tu[-1] > 1 << 32 and np.all(np.diff(tu) > 0)
     np.testing.assert_array_equal(tu, sim.truth()["imu_t_us"][:, 0])
-    assert raw
+    raw_t = tu & 0xFFFFFFFF
+    assert raw_t.min() < 3_000_000 < raw_t.max()              # the u32 field itself wrapped
 
 
 def test_board_reset():
