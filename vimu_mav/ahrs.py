@@ -414,6 +414,8 @@ class QuatParams:
     mag_min_undisturbed_s: float = 0.5
     mag_max_reject_s: float = 60.0
     mag_reject_factor: float = 2.0
+    # magnetic declination (east positive): heading is referred to true north when set
+    mag_declination_rad: float = 0.0
     # use the heading corrections as a measurement of the vertical gyro bias (not in VQF)
     mag_bias_est: bool = True
     # extrapolate the output over the sensor's own delay (group delay of its internal low-pass), s;
@@ -470,6 +472,7 @@ class QuatState:
     mag_k_init: float = 1.0
     mag_used: bool = False
     t_since_mag_s: float = math.inf
+    mag_dt: float = 0.0                          # time since the last magnetometer update
     rate: Vec3 = (0.0, 0.0, 0.0)                 # last bias-corrected rate, input frame (for output_lead_s)
 
 
@@ -720,8 +723,15 @@ class QuatFilter:
 
         # 3) inclination: specific force in the 6D earth frame, low-pass there, align with up
         an2 = ax * ax + ay * ay + az * az
-        if c.acc_lo2 <= an2 <= c.acc_hi2 or s.acc_reject_s > self.params.acc_reject_max_s:
+        if c.acc_lo2 <= an2 <= c.acc_hi2:
             s.acc_reject_s = 0.0
+            use_acc = True
+        elif s.acc_reject_s <= self.params.acc_reject_max_s:
+            s.acc_reject_s += dt_s              # gated: gyro only, for at most acc_reject_max_s
+            use_acc = False
+        else:
+            use_acc = True                      # recovery: accept again until |a| is back in range
+        if use_acc:
             tx = 2.0 * (y * az - z * ay)
             ty = 2.0 * (z * ax - x * az)
             tz = 2.0 * (x * ay - y * ax)
@@ -770,8 +780,6 @@ class QuatFilter:
                 s.corr_y += ry
             l1[0], l1[1], l1[2] = s1x, s1y, s1z
             l2[0], l2[1], l2[2] = s2x, s2y, s2z
-        else:
-            s.acc_reject_s += dt_s
 
         n = 1.0 / math.sqrt(w * w + x * x + y * y + z * z)
         s.qw, s.qx, s.qy, s.qz = w * n, x * n, y * n, z * n
@@ -838,11 +846,14 @@ class QuatFilter:
         s.n_slow = 0
         s.t_slow = 0.0
         s.t_since_mag_s += ts
+        s.mag_dt += ts
 
         m = s.mag
         if m is None:
             return
         s.mag = None
+        tm = s.mag_dt                           # the magnetometer's own period (any rate ≤ slow loop)
+        s.mag_dt = 0.0
         mx, my, mz = m
         tx = 2.0 * (y * mz - z * my)
         ty = 2.0 * (z * mx - x * mz)
@@ -853,36 +864,38 @@ class QuatFilter:
         norm = math.sqrt(en * en + ee * ee + ed * ed)
         if norm == 0.0:
             return
-        k = c.k_mag
+        k = k_mag = gain_from_tau(p.tau_mag_s, tm)
         if p.mag_dist_rejection:
-            k = self._mag_disturbance(c, norm, math.asin(ed / norm), ts, k)
+            k = self._mag_disturbance(norm, math.asin(ed / norm), tm, k)
         # heading disagreement: Rz(δ) must bring the horizontal field onto north
-        dis = -math.atan2(ee, en) - s.delta
+        dis = p.mag_declination_rad - math.atan2(ee, en) - s.delta
         dis = (dis + math.pi) % (2.0 * math.pi) - math.pi
         if s.mag_k_init != 0.0:                  # fast start: gain at least 1/N for the first samples
             if k < s.mag_k_init:
                 k = s.mag_k_init
             s.mag_k_init = s.mag_k_init / (s.mag_k_init + 1.0)
-            if s.mag_k_init * p.tau_mag_s < ts:
+            if s.mag_k_init * p.tau_mag_s < tm:
                 s.mag_k_init = 0.0
         if k > 0.0:
-            if (p.bias_est and p.mag_bias_est and s.mag_k_init == 0.0 and k == c.k_mag and not s.rest
+            if (p.bias_est and p.mag_bias_est and s.mag_k_init == 0.0 and k == k_mag and not s.rest
                     and s.r2_lp[0] == s.r2_lp[0]):
                 # heading corrections undo the vertical drift LP1(R (b_true - b))_z: a measurement of the
                 # bias component about the vertical, unobservable from the accelerometer alone
                 r2 = s.r2_lp
-                _kf_scalar(s.bias, s.p, r2[0], r2[1], r2[2], -k * dis / ts + r2[3], c.bias_w_motion,
+                _kf_scalar(s.bias, s.p, r2[0], r2[1], r2[2], -k * dis / tm + r2[3], c.bias_w_motion,
                            p.bias_clip_rads)
             s.delta = (s.delta + k * dis + math.pi) % (2.0 * math.pi) - math.pi
             s.mag_used = True
             s.t_since_mag_s = 0.0
 
-    def _mag_disturbance(self, c: QuatCoeffs, norm: float, dip: float, ts: float, k: float) -> float:
-        """Disturbance detection from field norm and dip; returns the heading gain to use."""
+    def _mag_disturbance(self, norm: float, dip: float, ts: float, k: float) -> float:
+        """Disturbance detection from field norm and dip (``ts``: time since the previous magnetometer
+        update); returns the heading gain to use."""
         s, p = self.s, self.params
+        k_ref = gain_from_tau(p.mag_ref_tau_s, ts)
         if s.mag_cand_norm < 0.0:               # first sample
             s.mag_norm, s.mag_dip = norm, dip
-        kc = c.k_mag_cur
+        kc = gain_from_tau(p.mag_current_tau_s, ts)
         s.mag_norm += kc * (norm - s.mag_norm)
         s.mag_dip += kc * (dip - s.mag_dip)
         norm, dip = s.mag_norm, s.mag_dip
@@ -891,8 +904,8 @@ class QuatFilter:
             s.mag_undist_s += ts
             if s.mag_undist_s >= p.mag_min_undisturbed_s:
                 s.mag_disturbed = False
-                s.mag_ref_norm += c.k_mag_ref * (norm - s.mag_ref_norm)
-                s.mag_ref_dip += c.k_mag_ref * (dip - s.mag_ref_dip)
+                s.mag_ref_norm += k_ref * (norm - s.mag_ref_norm)
+                s.mag_ref_dip += k_ref * (dip - s.mag_ref_dip)
         else:
             s.mag_undist_s = 0.0
             s.mag_disturbed = True
@@ -900,10 +913,12 @@ class QuatFilter:
         if (abs(norm - s.mag_cand_norm) < p.mag_norm_th * s.mag_cand_norm
                 and abs(dip - s.mag_cand_dip) < p.mag_dip_th_rad):
             g = s.rgl
-            if g[0] * g[0] + g[1] * g[1] + g[2] * g[2] >= p.mag_new_min_gyr_rads ** 2:
+            # turning proves the field homogeneous; for the very first reference there is nothing better
+            # to compare with, so a steady field at rest is accepted too (faster start-up than VQF)
+            if s.mag_ref_norm == 0.0 or g[0] * g[0] + g[1] * g[1] + g[2] * g[2] >= p.mag_new_min_gyr_rads ** 2:
                 s.mag_cand_s += ts
-            s.mag_cand_norm += c.k_mag_ref * (norm - s.mag_cand_norm)
-            s.mag_cand_dip += c.k_mag_ref * (dip - s.mag_cand_dip)
+            s.mag_cand_norm += k_ref * (norm - s.mag_cand_norm)
+            s.mag_cand_dip += k_ref * (dip - s.mag_cand_dip)
             if s.mag_disturbed and (s.mag_cand_s >= p.mag_new_s or
                                     (s.mag_ref_norm == 0.0 and s.mag_cand_s >= p.mag_new_first_s)):
                 s.mag_ref_norm, s.mag_ref_dip = s.mag_cand_norm, s.mag_cand_dip

@@ -1,0 +1,297 @@
+"""The default quaternion filter, the chip method and the estimator protocol, against simulator truth."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from vimu_mav import ahrs as A
+from vimu_mav import protocol, rotations as R, sim
+from vimu_mav.samples import ImuSample
+
+DECL = math.radians(4.0)          # SimConfig.earth_field default declination
+
+
+def simulate(tmp_path, scenario: str, duration_s: float, seed: int = 0, **kw):
+    """Capture -> decode -> (samples, truth q_ns per sample, truth dict, truth rows)."""
+    path = tmp_path / f"{scenario}_{seed}.bin"
+    sim.write_capture(sim.SimConfig(scenario=scenario, duration_s=duration_s, seed=seed, n_imu=1, **kw), path)
+    tr = dict(np.load(sim.truth_path(path)))
+    events, _ = protocol.decode_all(path.read_bytes())
+    ss = [e for e in events if isinstance(e, ImuSample) and e.valid]
+    index = {int(t): i for i, t in enumerate(tr["imu_t_us"][:, 0])}
+    rows = np.array([index[s.t_us] for s in ss])
+    q_ns = R.quat_mul(tr["q_nb"][rows], R.quat_from_matrix(tr["mount_R"][0]))
+    return ss, q_ns, tr, rows
+
+
+def repeated(ss) -> list[bool]:
+    """True where acc and gyro repeat the previous read: the board polls on its clock, the BNO055 samples
+    on its own, so now and then a poll returns the same acc/gyr again. STALE flags only reads identical in
+    all 18 bytes; when the magnetometer is new (MAG_NEW) the repeat is unflagged, so compare raw counts."""
+    out = [False]
+    for a, b in zip(ss, ss[1:]):
+        out.append(b.stale or (b.raw.acc == a.raw.acc and b.raw.gyr == a.raw.gyr))
+    return out
+
+
+def chip_period_s(ss) -> float:
+    """The chip's own sample period from the fresh samples: each stands for one chip period."""
+    t = [s.t_us for s, r in zip(ss, repeated(ss)) if not r]
+    return (t[-1] - t[0]) * 1e-6 / (len(t) - 1)
+
+
+def run(est, ss, tr, mag_every: int = 1, use_mag: bool = True):
+    """Feed decoded samples (magnetometer calibrated with the simulator's true hard/soft iron); STALE
+    repeats keep the previous output."""
+    a_inv = np.linalg.inv(tr["soft_iron"][0])
+    h = tr["hard_iron_ut"][0]
+    out, bias = [], []
+    dt = chip_period_s(ss)
+    n_mag = 0
+    for s, rep in zip(ss, repeated(ss)):
+        if rep and out:
+            out.append(out[-1])
+            bias.append(bias[-1])
+            continue
+        m = None
+        if use_mag and s.mag_new:
+            n_mag += 1
+            if n_mag % mag_every == 0:
+                m = tuple(a_inv @ (np.asarray(s.mag_ut) - h))
+        est.update(s.gyr_rads, s.acc_mps2, m, dt)
+        out.append(est.quat)
+        bias.append(est.gyr_bias_rads)
+    return np.array(out), np.array(bias)
+
+
+def errors_deg(q_est, q_ref):
+    """(total, heading, inclination) error per sample, earth frame (BROAD's definitions, NED)."""
+    e = R.quat_mul(q_est, R.quat_conj(q_ref))
+    w, z = np.abs(e[:, 0]), np.abs(e[:, 3])
+    tot = np.degrees(2 * np.arccos(np.clip(w, 0, 1)))
+    head = np.degrees(2 * np.arctan2(z, w))
+    inc = np.degrees(2 * np.arccos(np.clip(np.sqrt(e[:, 0] ** 2 + e[:, 3] ** 2), 0, 1)))
+    return tot, head, inc
+
+
+def rms(a):
+    return float(np.sqrt(np.mean(np.asarray(a) ** 2)))
+
+
+def qp(**kw) -> A.QuatParams:
+    return A.QuatParams(mag_declination_rad=DECL, **kw)
+
+
+# ------------------------------------------------------------------------------------------ helpers
+
+def test_scalar_quaternion_helpers_match_rotations_module():
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        a = rng.normal(size=4)
+        a /= np.linalg.norm(a)
+        b = rng.normal(size=4)
+        b /= np.linalg.norm(b)
+        v = rng.normal(size=3)
+        np.testing.assert_allclose(A.quat_mul(a, b), R.quat_mul(a, b), atol=1e-12)
+        np.testing.assert_allclose(A.quat_rotate(a, v), R.quat_rotate(a, v), atol=1e-12)
+
+
+def test_euler_round_trip_and_hand_values():
+    q = A.quat_from_euler_zyx(0.0, 0.0, math.pi / 2)
+    np.testing.assert_allclose(A.quat_rotate(q, (1.0, 0.0, 0.0)), (0.0, 1.0, 0.0), atol=1e-12)  # N -> E
+    for r, p, y in [(0.3, -0.2, 2.0), (-2.5, 1.2, -0.4)]:
+        np.testing.assert_allclose(A.quat_to_euler_zyx(A.quat_from_euler_zyx(r, p, y)), (r, p, y), atol=1e-12)
+
+
+def test_tilt_quat_maps_specific_force_to_up():
+    for acc in [(0.0, 0.0, -9.8), (0.0, 0.0, 9.8), (3.0, -4.0, 5.0), (9.8, 0.0, 0.0), (0.0, 0.0, 9.8 + 1e-12)]:
+        q = A.tilt_quat_from_acc(acc)
+        up = np.array(A.quat_rotate(q, acc)) / np.linalg.norm(acc)
+        np.testing.assert_allclose(up, (0.0, 0.0, -1.0), atol=1e-9)
+
+
+def test_butterworth_dc_gain_and_first_order_gain():
+    b0, b1, b2, a1, a2 = A.butter2_coeffs(3.0, 0.0035)
+    assert (b0 + b1 + b2) / (1 + a1 + a2) == pytest.approx(1.0, rel=1e-9)
+    assert A.gain_from_tau(1.0, 0.01) == pytest.approx(1 - math.exp(-0.01))
+    assert A.gain_from_tau(0.0, 0.01) == 1.0
+
+
+def test_kalman_scalar_update_hand_values():
+    b = [0.0, 0.0, 0.0]
+    p = [4.0, 0.0, 0.0, 4.0, 0.0, 4.0]
+    A._kf_scalar(b, p, 1.0, 0.0, 0.0, 1.0, 1.0, 10.0)     # K = 4 / (4 + 1) = 0.8
+    assert b == pytest.approx([0.8, 0.0, 0.0])
+    assert p == pytest.approx([0.8, 0.0, 0.0, 4.0, 0.0, 4.0])
+    A._kf_scalar(b, p, 1.0, 0.0, 0.0, 100.0, 1.0, 0.5)    # innovation clipped to 0.5
+    assert b[0] == pytest.approx(0.8 + 0.8 / 1.8 * 0.5)
+
+
+# ------------------------------------------------------------------------------------------ protocol
+
+@pytest.mark.parametrize("method", A.METHODS)
+def test_make_estimator_gives_the_protocol(method):
+    est = A.make_estimator(method)
+    assert isinstance(est, A.AttitudeEstimator)
+    est.update((0.0, 0.0, 0.0), (0.0, 0.0, -9.81), (20.0, 0.0, 45.0), 0.01)
+    q = est.quat
+    assert len(q) == 4 and sum(v * v for v in q) == pytest.approx(1.0)
+    assert len(est.gyr_bias_rads) == 3 and len(est.att_var) == 3
+    n = est.reset_count
+    est.reset()
+    assert est.reset_count == n + 1
+
+
+def test_make_estimator_rejects_unknown_and_accepts_dict():
+    with pytest.raises(ValueError, match="quaternion"):
+        A.make_estimator("kalman")
+    with pytest.raises(TypeError):
+        A.make_estimator("paper", A.QuatParams())
+    est = A.make_estimator("quaternion", {"tau_acc_s": 5.0})
+    assert est.params.tau_acc_s == 5.0
+
+
+def test_level_frd_input_gives_identity():
+    est = A.make_estimator("quaternion")
+    for _ in range(300):
+        est.update((0.0, 0.0, 0.0), (0.0, 0.0, -9.80665), (20.0, 0.0, 45.0), 0.01)
+    tot, _, _ = errors_deg(np.array([est.quat]), np.array([[1.0, 0.0, 0.0, 0.0]]))
+    assert tot[0] < 0.01
+
+
+# ------------------------------------------------------------------------------------------ simulator
+
+def test_static_converges_fast_and_estimates_bias(tmp_path):
+    ss, q_ns, tr, rows = simulate(tmp_path, "static", 20.0, seed=3)
+    q, b = run(A.QuatFilter(qp()), ss, tr)
+    tot, head, inc = errors_deg(q, q_ns)
+    assert inc[:100].max() < 1.0                 # roll/pitch right from the first second
+    # the turn-on gyro bias (≈0.6 °/s per axis here) integrates until rest is detected (1.5 s): ≈1° each
+    assert tot[200:].max() < 3.0
+    assert rms(tot[1500:]) < 1.0
+    b_true = tr["gyr_bias_rads"][rows, 0]
+    err = np.degrees(np.abs(b[-1] - b_true[-1]))
+    assert err.max() < 0.05, err                 # °/s, at rest the Kalman filter sees the bias directly
+
+
+def test_rotation_yaw_oscillation(tmp_path):
+    ss, q_ns, tr, _ = simulate(tmp_path, "oscillation_z", 20.0, seed=1)
+    q, _ = run(A.QuatFilter(qp()), ss, tr)
+    tot, _, inc = errors_deg(q, q_ns)
+    assert rms(tot[500:]) < 2.0 and rms(inc[500:]) < 0.7
+
+
+def test_translation_shuttle_keeps_inclination(tmp_path):
+    # about 1.4 g of linear acceleration along x: the inertial-frame low-pass must not tilt
+    ss, q_ns, tr, _ = simulate(tmp_path, "shuttle_x", 20.0, seed=2)
+    q, _ = run(A.QuatFilter(qp()), ss, tr)
+    tot, _, inc = errors_deg(q, q_ns)
+    assert inc.max() < 1.5 and rms(tot[500:]) < 1.5
+
+
+@pytest.mark.parametrize("seed", [0, 5])
+def test_gimbal_lock_tumble(tmp_path, seed):
+    # pitch through ±90°: no singularity in the quaternion filter
+    ss, q_ns, tr, _ = simulate(tmp_path, "tumble", 20.0, seed=seed)
+    pitch = np.degrees(np.arcsin(np.clip(2 * (tr["q_nb"][:, 0] * tr["q_nb"][:, 2] - tr["q_nb"][:, 3] * tr["q_nb"][:, 1]), -1, 1)))
+    assert np.abs(pitch).max() > 89.0
+    q, _ = run(A.QuatFilter(qp()), ss, tr)
+    tot, _, inc = errors_deg(q, q_ns)
+    assert tot[300:].max() < 3.0 and rms(inc) < 1.0
+
+
+def test_magnetic_disturbance_is_rejected_and_recovered(tmp_path):
+    # 30 µT fixed in the body frame from 8 s to 14 s: heading must hold, and recover after it ends
+    ss, q_ns, tr, _ = simulate(tmp_path, "oscillation_z", 30.0, seed=4, faults=("0:mag_disturbance:8:14:30",))
+    est = A.QuatFilter(qp())
+    q, _ = run(est, ss, tr)
+    t = np.array([s.t_us for s in ss]) * 1e-6
+    _, head, _ = errors_deg(q, q_ns)
+    dist = (t > 8.5) & (t < 14.0)
+    assert head[dist].max() < 3.0
+    assert head[t > 25.0].max() < 2.0
+    # without rejection the same disturbance drags the heading away
+    q2, _ = run(A.QuatFilter(qp(mag_dist_rejection=False)), ss, tr)
+    _, head2, _ = errors_deg(q2, q_ns)
+    assert head2[dist].max() > 2 * head[dist].max()
+
+
+def test_magnetometer_at_a_lower_rate(tmp_path):
+    ss, q_ns, tr, _ = simulate(tmp_path, "oscillation_z", 20.0, seed=6)
+    q, _ = run(A.QuatFilter(qp()), ss, tr, mag_every=4)      # 20 Hz chip magnetometer -> 5 Hz
+    tot, _, _ = errors_deg(q, q_ns)
+    assert rms(tot[500:]) < 2.0
+
+
+def test_6d_heading_drifts_slowly_without_magnetometer(tmp_path):
+    ss, q_ns, tr, _ = simulate(tmp_path, "oscillation_z", 20.0, seed=1)
+    q, _ = run(A.QuatFilter(qp()), ss, tr, use_mag=False)
+    _, head, inc = errors_deg(q, q_ns)
+    assert rms(inc[300:]) < 0.7
+    assert head.max() - head.min() < 3.0          # constant offset (unobservable), little drift
+
+
+def test_state_is_restorable_and_batch_equals_loop(tmp_path):
+    ss, _, tr, _ = simulate(tmp_path, "oscillation_z", 8.0, seed=2)
+    g = [s.gyr_rads for s in ss]
+    a = [s.acc_mps2 for s in ss]
+    m = [s.mag_ut for s in ss]
+    e1 = A.QuatFilter()
+    q_loop = []
+    for i in range(len(g)):
+        e1.update(g[i], a[i], m[i], 0.01)
+        q_loop.append(e1.quat)
+    e2 = A.QuatFilter()
+    q_batch, _ = A.run_batch(e2, g, a, m, 0.01)
+    assert q_batch == q_loop
+    e3 = A.QuatFilter()
+    half = len(g) // 2
+    A.run_batch(e3, g[:half], a[:half], m[:half], 0.01)
+    saved = e3.state
+    rest1, _ = A.run_batch(e3, g[half:], a[half:], m[half:], 0.01)
+    e3.state = saved
+    rest2, _ = A.run_batch(e3, g[half:], a[half:], m[half:], 0.01)
+    assert rest1 == rest2 == q_loop[half:]
+
+
+def test_rest_flag_follows_motion(tmp_path):
+    ss, _, tr, _ = simulate(tmp_path, "oscillation_z", 12.0, seed=1)
+    est = A.QuatFilter()
+    flags = []
+    for s in ss:
+        est.update(s.gyr_rads, s.acc_mps2, None, 0.01)
+        flags.append(est.rest)
+    w = np.linalg.norm(tr["gyr_body_rads"], axis=1)
+    flags = np.array(flags)
+    assert not flags[w > math.radians(10)].any()
+    assert flags.any()
+
+
+def test_chip_method_uses_the_chip_quaternion(tmp_path):
+    ss, q_ns, tr, _ = simulate(tmp_path, "oscillation_z", 10.0, seed=1, full=True)
+    assert ss[0].quat is not None
+    est = A.make_estimator("chip")
+    out = []
+    for s in ss:
+        if s.quat is not None:
+            est.update_quat(s.quat, s.gyr_rads, s.acc_mps2, 0.01)
+        else:
+            est.update(s.gyr_rads, s.acc_mps2, None, 0.01)
+        out.append(est.quat)
+    tot, _, inc = errors_deg(np.array(out), q_ns)
+    # the simulated chip has a slow error of ≈0.3° tilt and ≈1.5° heading
+    assert tot.max() < 3.0 and inc.max() < 1.0
+
+
+def test_acceleration_gate_is_bounded_in_time():
+    # a gate that never re-opens would freeze the inclination: after acc_reject_max_s it accepts again
+    est = A.QuatFilter(A.QuatParams(acc_reject_mps2=1.0, acc_reject_max_s=1.0))
+    for _ in range(100):
+        est.update((0.0, 0.0, 0.0), (0.0, 0.0, -9.81), None, 0.01)
+    tilt = (0.0, 9.81 * math.sin(0.2) * 1.3, -9.81 * math.cos(0.2) * 1.3)     # 1.3 g, tilted 0.2 rad
+    for _ in range(1500):
+        est.update((0.0, 0.0, 0.0), tilt, None, 0.01)
+    roll = A.quat_to_euler_zyx(est.quat)[0]
+    assert abs(abs(roll) - 0.2) < 0.02

@@ -1,0 +1,216 @@
+"""Velocity and position in NED by integrating linear acceleration, with zero-velocity updates (ZUPT).
+
+Linear acceleration in NED from the specific force f (input frame) and the attitude q (input -> NED):
+
+    a_ned = q f q* + (0, 0, g)          (at rest q f q* = (0, 0, -g))
+
+ZUPT (the paper's rest test): the moving standard deviation of the accelerometer over ``window_s``,
+σ = √(Σ_axes var(a_i)), stays under ``zupt_th_mps2`` for at least ``zupt_min_s``; then the velocity is
+set to zero. At every ZUPT the local gravity magnitude and the residual acceleration in NED (tilt error and
+accelerometer bias together) are re-estimated from the rest samples and removed afterwards.
+
+Threshold: the paper uses 0.05 m/s²; BROAD's rest noise is σ ≈ 0.09 m/s² (vector) so that finds no rest
+there; the default 0.1 m/s² finds 93-96 % of BROAD's rest samples and none of its motion. A calibration
+(:mod:`vimu_mav.calib`) measures the rest noise of the actual sensor and sets 1.25 × that.
+
+Covariance (per axis, closed form since the last ZUPT at τ = 0, velocity known to σ_v0 there):
+    var_v(τ) = σ_v0² + σ_b² τ² + q τ,    var_p(τ) = var_p(0) + σ_v0² τ² + σ_b² τ⁴ / 4 + q τ³ / 3
+with q the white-noise PSD of the acceleration (rest noise² · dt) and σ_b the residual acceleration
+uncertainty (g · tilt σ horizontally, accelerometer bias σ vertically). Positions are never corrected,
+so their variance only grows. Pure computation: time comes from the samples.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from collections import deque
+from dataclasses import dataclass
+from typing import Sequence
+
+from .samples import NavState
+
+log = logging.getLogger(__name__)
+
+G0_MPS2 = 9.80665
+Quat = tuple[float, float, float, float]
+Vec3 = tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class NavParams:
+    """ZUPT detector and covariance model (see the module docstring)."""
+
+    zupt_th_mps2: float = 0.1
+    window_s: float = 0.5
+    zupt_min_s: float = 0.5
+    acc_noise_mps2: float = 0.07        # white noise σ per sample (rest noise)
+    acc_bias_mps2: float = 0.02         # residual accelerometer bias σ after a ZUPT
+    tilt_sigma_rad: float = 0.5 * math.pi / 180.0   # used when the estimator gives no att_var
+    zupt_vel_sigma_mps: float = 0.005
+    learn_at_rest: bool = True          # re-estimate g and the NED residual acceleration at ZUPTs
+    zupt_pos_correction: bool = True    # at a ZUPT, remove the position drift of a linear velocity drift
+
+
+def linear_acc_ned(q: Sequence[float], f: Sequence[float], g_mps2: float = G0_MPS2) -> Vec3:
+    """a_ned = q f q* + (0, 0, g): specific force (input frame) to linear acceleration in NED."""
+    w, x, y, z = q
+    fx, fy, fz = f
+    tx = 2.0 * (y * fz - z * fy)
+    ty = 2.0 * (z * fx - x * fz)
+    tz = 2.0 * (x * fy - y * fx)
+    return (fx + w * tx + y * tz - z * ty,
+            fy + w * ty + z * tx - x * tz,
+            fz + w * tz + x * ty - y * tx + g_mps2)
+
+
+class MovingStd:
+    """σ = √(Σ_i var(a_i)) over the last ``n`` vectors, O(1) per sample (running sums, re-summed every
+    ``n`` pushes against rounding drift)."""
+
+    def __init__(self, n: int) -> None:
+        self.n = max(2, n)
+        self.buf: deque[tuple[float, float, float]] = deque()
+        self.s = [0.0, 0.0, 0.0]
+        self.s2 = [0.0, 0.0, 0.0]
+        self._k = 0
+
+    def push(self, a: Sequence[float]) -> float:
+        """Add one sample; returns σ, or inf until the window is full."""
+        buf, s, s2 = self.buf, self.s, self.s2
+        v = (float(a[0]), float(a[1]), float(a[2]))
+        buf.append(v)
+        for i in range(3):
+            s[i] += v[i]
+            s2[i] += v[i] * v[i]
+        if len(buf) > self.n:
+            o = buf.popleft()
+            for i in range(3):
+                s[i] -= o[i]
+                s2[i] -= o[i] * o[i]
+        self._k += 1
+        if self._k >= self.n:
+            self._k = 0
+            for i in range(3):
+                s[i] = sum(b[i] for b in buf)
+                s2[i] = sum(b[i] * b[i] for b in buf)
+        m = len(buf)
+        if m < self.n:
+            return math.inf
+        var = sum(max(s2[i] / m - (s[i] / m) ** 2, 0.0) for i in range(3))
+        return math.sqrt(var)
+
+
+class Navigator:
+    """Strapdown velocity/position with ZUPT; :meth:`update` per sample returns a :class:`NavState`."""
+
+    def __init__(self, params: NavParams | None = None) -> None:
+        self.params = params or NavParams()
+        self.reset_count = 0
+        self._std: MovingStd | None = None
+        self._reset_state()
+
+    def _reset_state(self) -> None:
+        self.vel = [0.0, 0.0, 0.0]
+        self.pos = [0.0, 0.0, 0.0]
+        self.g_mps2 = G0_MPS2
+        self.acc_res_ned = [0.0, 0.0, 0.0]
+        self.rest = False
+        self.zupt_count = 0
+        self._below_s = 0.0
+        self._tau_s = 0.0                 # time since the last ZUPT
+        self._pos_var0 = [0.0, 0.0, 0.0]
+        self._vel_var0 = 0.0
+        self._rest_sum = [0.0, 0.0, 0.0, 0.0, 0]   # Σ f_ned (3), Σ |f|, n during the current rest
+        self.sigma_mps2 = math.inf
+        self._std = None
+
+    def reset(self) -> None:
+        """Re-initialise (counts as a reset in ``reset_counter``)."""
+        self._reset_state()
+        self.reset_count += 1
+
+    @property
+    def pos_var(self) -> Vec3:
+        return self._cov()[1]
+
+    @property
+    def vel_var(self) -> Vec3:
+        return self._cov()[0]
+
+    def _cov(self, att_var: Sequence[float] | None = None) -> tuple[Vec3, Vec3]:
+        p = self.params
+        t = self._tau_s
+        q = p.acc_noise_mps2 ** 2 * self._dt if hasattr(self, "_dt") else 0.0
+        if att_var is not None and math.isfinite(att_var[0]) and math.isfinite(att_var[1]):
+            sb_h2 = self.g_mps2 ** 2 * 0.5 * (att_var[0] + att_var[1]) + p.acc_bias_mps2 ** 2
+        else:
+            sb_h2 = (self.g_mps2 * p.tilt_sigma_rad) ** 2 + p.acc_bias_mps2 ** 2
+        sb_v2 = p.acc_bias_mps2 ** 2
+        v0 = self._vel_var0
+        vv, pv = [], []
+        for i, sb2 in enumerate((sb_h2, sb_h2, sb_v2)):
+            vv.append(v0 + sb2 * t * t + q * t)
+            pv.append(self._pos_var0[i] + v0 * t * t + sb2 * t ** 4 / 4.0 + q * t ** 3 / 3.0)
+        return (vv[0], vv[1], vv[2]), (pv[0], pv[1], pv[2])
+
+    def update(self, t_us: int, q_nb: Sequence[float], acc_mps2: Sequence[float], dt_s: float,
+               gyr_rads: Sequence[float] = (0.0, 0.0, 0.0), att_var: Sequence[float] | None = None,
+               est_reset_count: int = 0) -> NavState:
+        """One sample: attitude q_nb (input -> NED), specific force and rate (input frame), period dt_s."""
+        p = self.params
+        self._dt = dt_s
+        if self._std is None:
+            self._std = MovingStd(int(round(p.window_s / dt_s)))
+        sigma = self._std.push(acc_mps2)
+        self.sigma_mps2 = sigma
+        if sigma < p.zupt_th_mps2:
+            self._below_s += dt_s
+        else:
+            self._below_s = 0.0
+        was_rest = self.rest
+        self.rest = self._below_s >= p.zupt_min_s
+
+        fx, fy, fz = linear_acc_ned(q_nb, acc_mps2, 0.0)     # f in NED
+        if self.rest:
+            # ZUPT: velocity is zero; learn gravity and the residual acceleration from the rest samples
+            rs = self._rest_sum
+            if not was_rest:
+                rs[:] = [0.0, 0.0, 0.0, 0.0, 0]
+                self.zupt_count += 1
+                if p.zupt_pos_correction and self._tau_s > 0.0:
+                    # the velocity found at the ZUPT is the drift accumulated since the last one; for a
+                    # constant acceleration error it grew linearly, so the position drifted by v·τ/2
+                    for i in range(3):
+                        self.pos[i] -= 0.5 * self.vel[i] * self._tau_s
+                self._pos_var0 = list(self._cov(att_var)[1])
+            rs[0] += fx
+            rs[1] += fy
+            rs[2] += fz
+            rs[3] += math.sqrt(acc_mps2[0] ** 2 + acc_mps2[1] ** 2 + acc_mps2[2] ** 2)
+            rs[4] += 1
+            if p.learn_at_rest:
+                n = rs[4]
+                self.g_mps2 = rs[3] / n
+                self.acc_res_ned = [rs[0] / n, rs[1] / n, rs[2] / n + self.g_mps2]
+            self.vel = [0.0, 0.0, 0.0]
+            self._tau_s = 0.0
+            self._vel_var0 = p.zupt_vel_sigma_mps ** 2
+        else:
+            r = self.acc_res_ned
+            ax, ay, az = fx - r[0], fy - r[1], fz + self.g_mps2 - r[2]
+            v = self.vel
+            pos = self.pos
+            pos[0] += (v[0] + 0.5 * ax * dt_s) * dt_s
+            pos[1] += (v[1] + 0.5 * ay * dt_s) * dt_s
+            pos[2] += (v[2] + 0.5 * az * dt_s) * dt_s
+            v[0] += ax * dt_s
+            v[1] += ay * dt_s
+            v[2] += az * dt_s
+            self._tau_s += dt_s
+        vel_var, pos_var = self._cov(att_var)
+        av = tuple(att_var) if att_var is not None else (math.nan, math.nan, math.nan)
+        return NavState(t_us=int(t_us), q_nb=tuple(q_nb), rate_body_rads=tuple(gyr_rads),  # type: ignore[arg-type]
+                        vel_ned_mps=(self.vel[0], self.vel[1], self.vel[2]),
+                        pos_ned_m=(self.pos[0], self.pos[1], self.pos[2]),
+                        att_var=av, vel_var=vel_var, pos_var=pos_var, rest=self.rest,  # type: ignore[arg-type]
+                        reset_counter=self.reset_count + int(est_reset_count), zupt_count=self.zupt_count)
