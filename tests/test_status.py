@@ -1,0 +1,101 @@
+"""`vimu-mav status`: the model from real MAVLink packets, and the command against a UDP sender."""
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import ardupilotmega as M  # noqa: E402
+
+from vimu_mav.status import StatusModel, render, summary_line  # noqa: E402
+
+
+def _packets(t_ms: int, us: M.MAVLink, other: M.MAVLink) -> list[bytes]:
+    """What the service sends in one 20 ms tick (+ an autopilot's ATTITUDE routed through it)."""
+    out = [M.MAVLink_attitude_message(t_ms, 0.1, -0.2, 1.0, 0.0, 0.0, 0.0).pack(us),
+           M.MAVLink_highres_imu_message(t_ms * 1000, 0, 0, -9.8, 0, 0, 0, 0.2, 0, 0.4, 0, 0, 0, 25, 0x1FFF, 0)
+           .pack(us),
+           M.MAVLink_attitude_message(t_ms, 3.0, 3.0, 3.0, 0, 0, 0).pack(other)]
+    if t_ms % 1000 == 0:
+        out.append(M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_GENERIC, 0, 0,
+                                               M.MAV_STATE_ACTIVE, 3).pack(us))
+        present = 0x01 | 0x02 | 0x04 | 0x8000000 | 0x4000000 | 0x10000000 | 0x200000
+        health = present & ~0x4000000            # accel2 bad
+        out.append(M.MAVLink_sys_status_message(present, present, health, 0, 0xFFFF, -1, -1, 150, 7,
+                                                3, 12, 0, 0).pack(us))
+        for k, (w, st, flt) in enumerate(((1.0, 0, 0), (0.0, 2, 1 << 1))):
+            for suffix, v in (("W", w), ("MW", w), ("ST", st), ("FLT", flt)):
+                out.append(M.MAVLink_named_value_float_message(t_ms, f"IMU{k + 1}_{suffix}".encode(), v).pack(us))
+        out.append(M.MAVLink_named_value_float_message(t_ms, b"VIMU_NUSED", 1).pack(us))
+    if t_ms == 500:
+        out.append(M.MAVLink_statustext_message(M.MAV_SEVERITY_ERROR, b"vIMU: IMU2 HEALTHY->EXCLUDED STUCK")
+                   .pack(us))
+    return out
+
+
+def test_model_and_render_from_packets():
+    us, other, rx = M.MAVLink(None, 1, 1), M.MAVLink(None, 1, 50), M.MAVLink(None)
+    m = StatusModel()
+    for k in range(150):                          # 3 s at 50 Hz
+        for buf in _packets(k * 20, us, other):
+            for msg in rx.parse_buffer(buf) or []:
+                m.feed(msg, k * 0.02)
+    now = 149 * 0.02
+    assert m.confirmed and m.src == (1, 1) and (1, 50) in m.other_sources
+    assert m.imus == [1, 2]
+    rates = m.rates_hz(now)
+    assert 48.0 <= rates["ATTITUDE"] <= 52.0       # the other component's ATTITUDE not counted
+    assert 48.0 <= rates["HIGHRES_IMU[0]"] <= 52.0
+    text = "\n".join(render(m, "udpin:127.0.0.1:14551", now))
+    assert "board-link errors 7" in text and "drop 1.50 %" in text and "IMU1 3  IMU2 12" in text
+    assert "accel2 BAD" in text and "gyro ok" in text
+    assert "IMU2  EXCLUDED" in text and "faults STUCK" in text and "IMUs used 1" in text
+    assert "roll    5.73°" in text and "yaw   57.30°" in text
+    assert "vIMU: IMU2 HEALTHY->EXCLUDED STUCK" in text and "ERROR" in text
+    line = summary_line(m, now)
+    assert "IMU2 EXCLUDED w=0.00" in line and "link_errors 7" in line
+
+
+def _free_udp_port() -> int:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def test_status_once_against_a_udp_sender():
+    port = _free_udp_port()
+    proc = subprocess.Popen([sys.executable, "-m", "vimu_mav", "status", "--connect", f"udpin:127.0.0.1:{port}",
+                             "--once", "--timeout", "30"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    us, other = M.MAVLink(None, 1, 1), M.MAVLink(None, 1, 50)
+    k = 0
+    try:
+        deadline = time.monotonic() + 60
+        while proc.poll() is None and time.monotonic() < deadline:
+            for buf in _packets((k * 20) % 100_000, us, other):
+                tx.sendto(buf, ("127.0.0.1", port))
+            k += 1
+            time.sleep(0.02)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        tx.close()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err
+    assert f"udpin:127.0.0.1:{port}" in out
+    assert "system 1 component 1  state ACTIVE" in out
+    assert "IMU2  EXCLUDED" in out and "ATTITUDE" in out
+
+
+def test_status_once_reports_silence():
+    port = _free_udp_port()
+    r = subprocess.run([sys.executable, "-m", "vimu_mav", "status", "--connect", f"udpin:127.0.0.1:{port}",
+                        "--once", "--timeout", "1"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1 and "nothing from the service" in r.stderr
