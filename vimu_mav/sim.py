@@ -309,7 +309,20 @@ class BoardSim:
         yield from self._link(self.bodies(), faults)
 
     def truth(self) -> dict[str, np.ndarray]:
-        """Ground truth (see module docstring); runs the whole session once if needed."""
+        """Ground truth; runs the whole session once if needed (finite durations only).
+
+        Rows = executed poll rounds: ``t_s`` (true s), ``t_us`` (board µs, int64, per boot), ``boot``,
+        ``q_nb``, ``gyr_body_rads``, ``alpha_body_rads2``, ``acc_ned_mps2``, ``vel_ned_mps``,
+        ``pos_ned_m``; per round and IMU: ``imu_t_us``, ``imu_sample_t_s``, ``gyr_bias_rads``,
+        ``acc_bias_mps2`` (sensor axes, injected bias faults included), ``temp_c``, ``chip_q`` (sensor →
+        chip earth ENU, unquantised), ``chip_err_rotvec``. Constants: ``mount_R`` (n, 3, 3) R_bs,
+        ``lever_m`` (n, 3), ``mag_earth_ned_ut``, ``gravity_ned_mps2``, ``q_chip_earth_ned``,
+        ``chip_earth_frame``, ``hard_iron_ut``, ``soft_iron``, ``acc_scale``, ``gyr_scale`` (incl. the
+        gyro gain error), ``acc_noise_mps2``/``gyr_noise_rads``/``mag_noise_ut`` (σ per sample),
+        ``chip_odr_hz``, ``chip_mag_odr_hz``, ``drift_ppm``, ``faults`` (spec strings), ``config`` (JSON).
+        """
+        if not math.isfinite(self.cfg.duration_s):
+            raise ValueError("truth needs a finite duration")
         if self._truth is None:
             rec: dict[str, list] = {}
             for _ in self._run(rec):
@@ -760,6 +773,8 @@ class BoardSim:
 
 def write_capture(cfg: SimConfig, path: str | os.PathLike) -> dict[str, Any]:
     """Write the wire bytes to ``path`` and the ground truth to ``path`` + ``.truth.npz``; returns stats."""
+    if not math.isfinite(cfg.duration_s):
+        raise ValueError("a capture needs a finite duration")
     sim = BoardSim(cfg)
     rec: dict[str, list] = {}
     faults = [f for f in cfg.faults if f.kind in LINK_KINDS]
