@@ -16,6 +16,7 @@ RANK = {
     "nav": 7,
     "pipeline": 8,
     "params": 9, "mavlink": 9,
+    "session": 10,
 }
 # The I/O shell: may import anything, but no algorithm module may import it.
 SHELL = {"sources", "endpoints", "service", "replay", "cli", "config", "sdnotify", "plot", "status",

@@ -24,9 +24,8 @@ from .samples import (BoardEvent, BoardStatus, BodyImuSample, Epoch, ImuSample, 
 
 log = logging.getLogger(__name__)
 
-#: Sample periods outside this range are treated as a gap, not as a long integration step.
+#: Sample periods outside [DT_MIN_S, PipelineConfig.max_dt_s] are a gap, not a long integration step.
 DT_MIN_S = 1e-4
-DT_MAX_S = 0.1
 
 
 @dataclass(frozen=True)
@@ -47,6 +46,7 @@ class PipelineConfig:
     calibrations: dict[int, ImuCalibration] = field(default_factory=dict)
     per_imu_attitude: bool = False
     use_mag: bool = True
+    max_dt_s: float = 0.1
 
     @property
     def output_level(self) -> bool:
@@ -60,18 +60,19 @@ class _PeriodTracker:
     not change every sample, while a real rate change is followed within about a second.
     """
 
-    __slots__ = ("dt", "_last")
+    __slots__ = ("dt", "_last", "_max")
 
-    def __init__(self) -> None:
+    def __init__(self, max_dt_s: float) -> None:
         self.dt: float | None = None
         self._last: int | None = None
+        self._max = max_dt_s
 
     def step(self, t_us: int) -> float | None:
         last, self._last = self._last, t_us
         if last is None:
             return None
         d = (t_us - last) * 1e-6
-        if not DT_MIN_S <= d <= DT_MAX_S:
+        if not DT_MIN_S <= d <= self._max:
             return None                       # a gap: the caller skips the integration step
         self.dt = d if self.dt is None else self.dt + 0.02 * (d - self.dt)
         return self.dt
@@ -97,8 +98,8 @@ class Pipeline:
         self.imu_estimators = [make_estimator(cfg.estimator, cfg.estimator_params) if self._per_imu else None
                                for _ in range(self.n_imu)]
         self.imu_navs = [Navigator(cfg.nav) if cfg.output_level else None for _ in range(self.n_imu)]
-        self._imu_period = [_PeriodTracker() for _ in range(self.n_imu)]
-        self._period = _PeriodTracker()
+        self._imu_period = [_PeriodTracker(cfg.max_dt_s) for _ in range(self.n_imu)]
+        self._period = _PeriodTracker(cfg.max_dt_s)
         self._chip = cfg.estimator == "chip"
         self._imu_att: list[AttitudeEstimate | None] = [None] * self.n_imu
         self.last_status: BoardStatus | None = None
