@@ -21,6 +21,9 @@ RANK = {
 # The I/O shell: may import anything, but no algorithm module may import it.
 SHELL = {"sources", "endpoints", "service", "replay", "cli", "config", "sdnotify", "plot", "status",
          "estimate", "__main__", "__init__", "tlog"}
+# The session translates the configuration's values into the core's parameters: config is the one shell
+# module it may read (it only uses its frozen dataclasses and identity helpers).
+CORE_MAY_IMPORT = {"session": {"config"}}
 # I/O modules must not import algorithm modules (design.md): sources decode, they do not estimate.
 IO_NO_ALGO = {"sources": {"ahrs", "calib", "align", "fusion", "nav", "pipeline"},
               "endpoints": {"ahrs", "calib", "align", "fusion", "nav", "pipeline", "sim"}}
@@ -52,7 +55,7 @@ def test_imports_follow_the_flow():
     for p in PKG.glob("*.py"):
         me = p.stem
         for dep in _imports(p):
-            if me in RANK and dep in SHELL:
+            if me in RANK and dep in SHELL and dep not in CORE_MAY_IMPORT.get(me, ()):
                 bad.append(f"{me} (core) imports I/O shell module {dep}")
             elif me in RANK and dep in RANK and RANK[dep] > RANK[me]:
                 bad.append(f"{me} (rank {RANK[me]}) imports later stage {dep} (rank {RANK[dep]})")
