@@ -169,8 +169,9 @@ def test_static_converges_fast_and_estimates_bias(tmp_path):
     tot, head, inc = errors_deg(q, q_ns)
     assert inc[:100].max() < 1.0                 # roll/pitch right from the first second
     # the turn-on gyro bias (≈0.6 °/s per axis here) integrates until rest is detected (1.5 s): ≈1° each
+    # (and without rotation no reference field is accepted, so the heading gain stays halved, τ = 18 s)
     assert tot[200:].max() < 3.0
-    assert rms(tot[1500:]) < 1.0
+    assert rms(tot[1500:]) < 1.3 and tot[-1] < tot[200]
     b_true = tr["gyr_bias_rads"][rows, 0]
     err = np.degrees(np.abs(b[-1] - b_true[-1]))
     assert err.max() < 0.05, err                 # °/s, at rest the Kalman filter sees the bias directly
@@ -203,15 +204,17 @@ def test_gimbal_lock_tumble(tmp_path, seed):
 
 
 def test_magnetic_disturbance_is_rejected_and_recovered(tmp_path):
-    # 30 µT fixed in the body frame from 8 s to 14 s: heading must hold, and recover after it ends
-    ss, q_ns, tr, _ = simulate(tmp_path, "oscillation_z", 30.0, seed=4, faults=("0:mag_disturbance:8:14:30",))
+    # 30 µT fixed in the body frame from 20 s to 26 s: after the reference field has been learned while
+    # turning (mag_new_first_s = 5 s of rotation) and the rejection budget has built up (it grows at
+    # mag_reject_factor s per undisturbed s, up to mag_max_reject_s): heading must hold, then recover
+    ss, q_ns, tr, _ = simulate(tmp_path, "oscillation_z", 40.0, seed=4, faults=("0:mag_disturbance:20:26:30",))
     est = A.QuatFilter(qp())
     q, _ = run(est, ss, tr)
     t = np.array([s.t_us for s in ss]) * 1e-6
     _, head, _ = errors_deg(q, q_ns)
-    dist = (t > 8.5) & (t < 14.0)
+    dist = (t > 20.5) & (t < 26.0)
     assert head[dist].max() < 3.0
-    assert head[t > 25.0].max() < 2.0
+    assert head[t > 35.0].max() < 2.0
     # without rejection the same disturbance drags the heading away
     q2, _ = run(A.QuatFilter(qp(mag_dist_rejection=False)), ss, tr)
     _, head2, _ = errors_deg(q2, q_ns)

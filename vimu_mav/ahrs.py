@@ -913,9 +913,10 @@ class QuatFilter:
         if (abs(norm - s.mag_cand_norm) < p.mag_norm_th * s.mag_cand_norm
                 and abs(dip - s.mag_cand_dip) < p.mag_dip_th_rad):
             g = s.rgl
-            # turning proves the field homogeneous; for the very first reference there is nothing better
-            # to compare with, so a steady field at rest is accepted too (faster start-up than VQF)
-            if s.mag_ref_norm == 0.0 or g[0] * g[0] + g[1] * g[1] + g[2] * g[2] >= p.mag_new_min_gyr_rads ** 2:
+            # only while turning: a field that stays consistent over many orientations is homogeneous
+            # (a reference learned at rest would be the local field of that one spot; measured worse on
+            # BROAD, where the lab field differs between the rest spot and the motion volume)
+            if g[0] * g[0] + g[1] * g[1] + g[2] * g[2] >= p.mag_new_min_gyr_rads ** 2:
                 s.mag_cand_s += ts
             s.mag_cand_norm += k_ref * (norm - s.mag_cand_norm)
             s.mag_cand_dip += k_ref * (dip - s.mag_cand_dip)
