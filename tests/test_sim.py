@@ -4,6 +4,7 @@ from __future__ import annotations
 import math
 import os
 import select
+import struct
 import subprocess
 import sys
 import time
@@ -228,6 +229,22 @@ def test_board_reset():
     assert set(tr["boot"].tolist()) == {0, 1}
     gap = np.diff(tr["t_s"]).max()
     assert 0.45 < gap < 0.6
+
+
+def test_boot_frames_come_first_even_at_high_rate():
+    cfg = SimConfig(duration_s=3.0, seed=21, rate_hz=1000.0, odr_hz=1000.0, n_imu=1, unit_sel=P.UNIT_ACC_MG,
+                    faults=("board:reset:1:1.2",))
+    bodies = [b for _, b in BoardSim(cfg).bodies()]
+    types = [b[0] for b in bodies]
+    assert types[:2] == [P.MSG_STATUS, P.MSG_LOG]
+    k = [j for j, b in enumerate(bodies) if b[0] == P.MSG_STATUS and j > 0]
+    boot2 = next(j for j in k if bodies[j - 1][0] == P.MSG_IMU_RAW and struct.unpack_from("<H", bodies[j], 10)
+                 != struct.unpack_from("<H", bodies[0], 10))
+    assert types[boot2 + 1] == P.MSG_LOG
+    ev, c = P.decode_all(b"".join(P.frame(b) for b in bodies))
+    assert c.board_resets == 1 and c.imu[0].reorders == 0 and c.imu[0].lost == 0
+    acc = np.array([e.acc_mps2 for e in ev if isinstance(e, ImuSample)])
+    assert np.all(np.abs(np.linalg.norm(acc, axis=1) - 9.81) < 0.5)    # mg scaling honoured from the start
 
 
 def test_crystal_drift_between_board_and_true_time():

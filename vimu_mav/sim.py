@@ -436,7 +436,7 @@ class BoardSim:
                 board_seq += 1
             next_status_tb = 1.0
             prev_end_tb = tb
-            k = 1                               # tick index within this boot
+            k = int(tb / period) + 1            # first poll tick after the boot frames
             while True:
                 # ticks of this block (board time); stop at the end of the boot
                 ks = np.arange(k, k + per_block)
