@@ -51,11 +51,14 @@ DEFAULT_CONFIG_NAME = "sim.toml"   # vimu_mav/data/sim.toml, the embedded defaul
 class ConfigError(ValueError):
     """A configuration problem: ``str()`` is ``"FILE: KEY: what is wrong; accepted: …"``."""
 
-    def __init__(self, file: str, key: str, message: str) -> None:
+    def __init__(self, file: str, key: str = "", message: str = "") -> None:
         self.file = file
         self.key = key
         self.message = message
-        super().__init__(f"{file}: {key}: {message}" if key else f"{file}: {message}")
+        if not key and not message:        # ConfigError("whole text") also works
+            super().__init__(file)
+        else:
+            super().__init__(f"{file}: {key}: {message}" if key else f"{file}: {message}")
 
 
 # ------------------------------------------------------------------------------------- value checks
@@ -162,8 +165,6 @@ class SourceConfig:
                                  doc="first delay before reopening a vanished source; doubles per failure")
     reopen_backoff_max_s: float = _f(10.0, unit="s", range=(0.1, 600.0),
                                      doc="ceiling of the reopen delay")
-    sample_timeout_s: float = _f(2.0, unit="s", range=(0.1, 60.0),
-                                 doc="no sample for this long: the source is reported lost and reopened")
 
 
 @dataclass(frozen=True)
