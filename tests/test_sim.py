@@ -243,6 +243,7 @@ def test_boot_frames_come_first_even_at_high_rate():
     assert types[boot2 + 1] == P.MSG_LOG
     ev, c = P.decode_all(b"".join(P.frame(b) for b in bodies))
     assert c.board_resets == 1 and c.imu[0].reorders == 0 and c.imu[0].lost == 0
+    assert c.imu[0].overruns == 0                 # polling starts after the boot frames, none is missed
     acc = np.array([e.acc_mps2 for e in ev if isinstance(e, ImuSample)])
     assert np.all(np.abs(np.linalg.norm(acc, axis=1) - 9.81) < 0.5)    # mg scaling honoured from the start
 
