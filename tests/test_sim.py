@@ -233,6 +233,7 @@ def test_board_reset():
 
 def test_boot_frames_come_first_even_at_high_rate():
     cfg = SimConfig(duration_s=3.0, seed=21, rate_hz=1000.0, odr_hz=1000.0, n_imu=1, unit_sel=P.UNIT_ACC_MG,
+                    stretch_prob=0.0,
                     faults=("board:reset:1:1.2",))
     bodies = [b for _, b in BoardSim(cfg).bodies()]
     types = [b[0] for b in bodies]
