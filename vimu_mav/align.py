@@ -26,9 +26,11 @@ from dataclasses import dataclass
 from typing import Sequence
 
 from .rotations import rotation_matrix
-from .samples import BodyImuSample, ImuSample, Vec3
+from .samples import BodyImuSample, ImuSample, SampleFlags, Vec3
 
 log = logging.getLogger(__name__)
+
+_MAG_NEW = int(SampleFlags.MAG_NEW)
 
 Matrix3 = tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
 
@@ -40,10 +42,14 @@ class MountConfig:
     ``rotation``: ArduPilot rotation name (``"ROLL_180_YAW_90"``, ``ROTATION_`` prefix optional), its enum
     value, or a 3×3 matrix ``R_bs`` (sensor → body FRD); default ``"NONE"``.
     ``lever_arm_m``: the IMU's position relative to the body reference point, body FRD, metres.
+    ``mag_offset_ut`` / ``mag_matrix``: magnetometer calibration in sensor axes (hard-iron offset, µT,
+    and soft-iron correction matrix): ``m = mag_matrix · (m_raw − mag_offset_ut)``; default none.
     """
 
     rotation: str | int | Matrix3 = "NONE"
     lever_arm_m: Vec3 = (0.0, 0.0, 0.0)
+    mag_offset_ut: Vec3 = (0.0, 0.0, 0.0)
+    mag_matrix: Matrix3 | None = None
 
     def __post_init__(self) -> None:
         R = rotation_matrix(self.rotation)  # validates (orthonormal, det +1) or raises ValueError
@@ -53,6 +59,15 @@ class MountConfig:
         if len(arm) != 3 or not all(math.isfinite(x) for x in arm):
             raise ValueError(f"lever_arm_m must be three finite numbers (m), got {self.lever_arm_m!r}")
         object.__setattr__(self, "lever_arm_m", arm)
+        off = tuple(float(x) for x in self.mag_offset_ut)
+        if len(off) != 3 or not all(math.isfinite(x) for x in off):
+            raise ValueError(f"mag_offset_ut must be three finite numbers (µT), got {self.mag_offset_ut!r}")
+        object.__setattr__(self, "mag_offset_ut", off)
+        if self.mag_matrix is not None:
+            M = tuple(tuple(float(x) for x in row) for row in self.mag_matrix)
+            if len(M) != 3 or any(len(r) != 3 for r in M) or not all(math.isfinite(x) for r in M for x in r):
+                raise ValueError("mag_matrix must be a finite 3x3 matrix")
+            object.__setattr__(self, "mag_matrix", M)
 
     @property
     def R_bs(self) -> Matrix3:
@@ -84,7 +99,7 @@ class ImuAligner:
     """
 
     __slots__ = ("imu", "mount", "params", "_R", "_identity", "_r", "_has_arm", "_prev_gyr", "_prev_t",
-                 "_alpha")
+                 "_alpha", "_Rm", "_moff", "_mag_plain")
 
     def __init__(self, imu: int, mount: MountConfig, params: AlignParams | None = None) -> None:
         self.imu = imu
@@ -98,6 +113,10 @@ class ImuAligner:
         self._prev_gyr: Vec3 | None = None
         self._prev_t = 0
         self._alpha: list[float] = [0.0, 0.0, 0.0]
+        M = mount.mag_matrix or ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+        self._Rm = tuple(tuple(sum(R[i][k] * M[k][j] for k in range(3)) for j in range(3)) for i in range(3))
+        self._moff = mount.mag_offset_ut
+        self._mag_plain = mount.mag_matrix is None and not any(mount.mag_offset_ut)
 
     def reset(self) -> None:
         self._prev_gyr = None
@@ -109,19 +128,35 @@ class ImuAligner:
         x, y, z = v
         return (a * x + b * y + c * z, d * x + e * y + f * z, g * x + h * y + i * z)
 
-    def to_body(self, s: ImuSample) -> BodyImuSample:
-        """The sample in body FRD at the reference point. ``mag_ut`` is None unless MAG_NEW is set."""
+    def mag_to_body(self, m: Sequence[float]) -> Vec3:
+        """Calibrated magnetic field in body FRD: ``R_bs · M · (m − offset)``, µT."""
+        if self._identity and self._mag_plain:
+            return (m[0], m[1], m[2])
+        ox, oy, oz = self._moff
+        x, y, z = m[0] - ox, m[1] - oy, m[2] - oz
+        (a, b, c), (d, e, f), (g, h, i) = self._Rm
+        return (a * x + b * y + c * z, d * x + e * y + f * z, g * x + h * y + i * z)
+
+    def align(self, s: ImuSample) -> tuple[Vec3, Vec3, Vec3 | None]:
+        """``(acc_mps2, gyr_rads, mag_ut | None)`` in body FRD at the reference point (mag only with
+        MAG_NEW): the hot path, without building a :class:`BodyImuSample`."""
         if self._identity:
             acc = s.acc_mps2
             gyr = s.gyr_rads
-            mag = s.mag_ut if s.mag_new else None
         else:
-            rot = self.rotate
-            acc = rot(s.acc_mps2)
-            gyr = rot(s.gyr_rads)
-            mag = rot(s.mag_ut) if s.mag_new else None
+            (a, b, c), (d, e, f), (g, h, i) = self._R
+            x, y, z = s.acc_mps2
+            acc = (a * x + b * y + c * z, d * x + e * y + f * z, g * x + h * y + i * z)
+            x, y, z = s.gyr_rads
+            gyr = (a * x + b * y + c * z, d * x + e * y + f * z, g * x + h * y + i * z)
+        mag = self.mag_to_body(s.mag_ut) if s.flags & _MAG_NEW else None
         if self._has_arm:
             acc = self._transfer(s.t_us, acc, gyr)
+        return acc, gyr, mag
+
+    def to_body(self, s: ImuSample) -> BodyImuSample:
+        """The sample in body FRD at the reference point. ``mag_ut`` is None unless MAG_NEW is set."""
+        acc, gyr, mag = self.align(s)
         return BodyImuSample(s.imu, s.t_us, acc, gyr, mag)
 
     def _transfer(self, t_us: int, acc: Vec3, gyr: Vec3) -> Vec3:
@@ -160,8 +195,9 @@ class ImuAligner:
 class EpochAligner:
     """Groups the samples of N IMUs into common epochs (zero-order hold, see the module docstring).
 
-    ``push(raw, body)`` takes one IMU's sample (``body`` None when the sample is unusable, e.g.
-    I2C_ERROR) and returns the epochs that closed, oldest first: a list of ``(t_us, bodies, raws)``.
+    ``push(raw, body)`` takes one IMU's sample and its aligned form (any object, e.g. a
+    :class:`BodyImuSample` or the tuple of :meth:`ImuAligner.align`; None when the sample is unusable,
+    e.g. I2C_ERROR) and returns the epochs that closed, oldest first: a list of ``(t_us, bodies, raws)``.
     """
 
     __slots__ = ("n", "max_skew_frac", "timeout_periods", "_bodies", "_raws", "_count", "_first_t",

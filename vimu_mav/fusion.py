@@ -56,8 +56,21 @@ _DEG = math.pi / 180.0
 _I2C = int(SampleFlags.I2C_ERROR)
 _STALE = int(SampleFlags.STALE)
 _SAT = int(SampleFlags.SATURATED)
-_HARD = (FaultReason.TIMEOUT | FaultReason.STUCK | FaultReason.SATURATION | FaultReason.I2C_ERRORS
-         | FaultReason.CHIP_ERROR | FaultReason.NOISE)
+# FaultReason bits as plain ints on the hot path (IntFlag operators are slow)
+R_TIMEOUT = int(FaultReason.TIMEOUT)
+R_STUCK = int(FaultReason.STUCK)
+R_SATURATION = int(FaultReason.SATURATION)
+R_I2C_ERRORS = int(FaultReason.I2C_ERRORS)
+R_LINK_ERRORS = int(FaultReason.LINK_ERRORS)
+R_CHIP_ERROR = int(FaultReason.CHIP_ERROR)
+R_CALIBRATION = int(FaultReason.CALIBRATION)
+R_NOISE = int(FaultReason.NOISE)
+R_DISAGREE_GYR = int(FaultReason.DISAGREE_GYR)
+R_DISAGREE_ACC = int(FaultReason.DISAGREE_ACC)
+R_REFERENCE = int(FaultReason.REFERENCE)
+R_MAG_DISTURBED = int(FaultReason.MAG_DISTURBED)
+R_UNRESOLVED = int(FaultReason.UNRESOLVED)
+_HARD = R_TIMEOUT | R_STUCK | R_SATURATION | R_I2C_ERRORS | R_CHIP_ERROR | R_NOISE
 _NAN3: Vec3 = (math.nan, math.nan, math.nan)
 
 
@@ -70,7 +83,8 @@ class FusionParams:
     Noise: ``tau_var_s`` [1.0 s] averaging time; ``*_var_floor`` the smallest variance credited to a
     sensor (gyro [2.5e-7 (rad/s)²], accel [2e-5 (m/s²)²], mag [0.02 µT²]); ``*_var_init`` the prior
     before data (≈ BNO055 noise at 100 Hz); ``weight_cap_factor`` [1.5]: no weight above factor/n_used.
-    Offsets: ``offset_tau_s`` [120 s]; ``offset_max_*``: learned offsets are clipped there.
+    Offsets: running mean over the first ``offset_learn_s`` [5 s] of agreement, then ``offset_tau_s``
+    [120 s]; ``offset_max_*``: learned offsets are clipped there.
     Consistency: ``tau_resid_s`` [0.1 s] residual low-pass; gyro gate ``gyr_thr_rads`` [0.035 rad/s =
     2 °/s] + ``gyr_thr_rel`` [0.03] × |ω|; accel gate ``acc_thr_mps2`` [0.45 m/s²] + ``acc_thr_rel``
     [0.02] × |f|; ``persist_s`` [0.1 s] accumulated excess before a gate fires.
@@ -101,6 +115,7 @@ class FusionParams:
     mag_var_init_ut2: float = 0.25
     weight_cap_factor: float = 1.5
     offset_tau_s: float = 120.0
+    offset_learn_s: float = 5.0
     offset_max_gyr_rads: float = 0.05
     offset_max_acc_mps2: float = 1.0
     tau_resid_s: float = 0.1
@@ -156,7 +171,7 @@ class FusionEvent(NamedTuple):
     text: str
 
 
-def _reason_text(r: FaultReason) -> str:
+def _reason_text(r: int) -> str:
     return "|".join(m.name for m in FaultReason if m and (r & m) and m.name) or "none"
 
 
@@ -170,13 +185,14 @@ class _Imu:
         "lp_r", "S_g", "S_a", "e_g", "e_a", "y", "present", "fresh", "saturated", "temp_c", "t_host_s",
         "mag", "mag_t", "mag_new", "mag1", "mag2", "mag_D", "mag_nvar", "mag_lp_r", "mag_S", "mag_excl",
         "mag_clean_s", "mag_norm_s", "obs_a", "obs_m", "lp_y", "weight", "mag_weight", "sev_acc",
+        "calib_last",
     )
 
     def __init__(self, k: int, p: FusionParams) -> None:
         self.k = k
         self.state = Health.HEALTHY
-        self.reasons = FaultReason.NONE
-        self.excl_reasons = FaultReason.NONE
+        self.reasons = 0
+        self.excl_reasons = 0
         self.n_excl = 0
         self.clean_s = 0.0
         self.ramp_t0 = 0
@@ -192,6 +208,7 @@ class _Imu:
         self.noise_s = 0.0
         self.calib_max = 0
         self.calib_drop = False
+        self.calib_last = -1
         self.z1: list[float] | None = None
         self.z2: list[float] | None = None
         gi, ai = p.gyr_var_init_rads2, p.acc_var_init_mps2_2
@@ -254,6 +271,14 @@ def _propagate(v: list[float], wx: float, wy: float, wz: float, dt: float) -> No
     v[0], v[1], v[2] = nx / n, ny / n, nz / n
 
 
+def _ewma_wins(D: list[float], dd: list[float], a: float) -> list[float]:
+    """D + a·(min(dd²/6, 9D) − D) per channel: winsorised running variance of second differences."""
+    b = 1.0 - a
+    a6 = a * (1.0 / 6.0)
+    a9 = 9.0 * a
+    return [(b * d + (a6 * e * e if e * e < 54.0 * d else a9 * d)) for d, e in zip(D, dd)]
+
+
 def _median(vals: list[float]) -> float:
     s = sorted(vals)
     n = len(s)
@@ -277,18 +302,28 @@ class VirtualImu:
         self.n = len(mounts)
         self.mounts = tuple(mounts)
         self._aligners = [ImuAligner(k, m, p.align) for k, m in enumerate(mounts)]
+        self._align = [a.align for a in self._aligners]
+        self._inv_i2c_window = 1.0 / p.i2c_window_s
         self._epochs = EpochAligner(self.n, p.max_skew_frac, p.timeout_periods)
         self._imus = [_Imu(k, p) for k in range(self.n)]
         self.events: list[FusionEvent] = []
-        self.last_bodies: tuple[BodyImuSample | None, ...] = (None,) * self.n
+        self._last_epoch: tuple[list, list] | None = None
         self._t_last: int | None = None
         self._dt = 0.01
-        self._f = [0.0] * 6            # last fused (offset-corrected) value
-        self._lp_f = [0.0, 0.0, 0.0, 0.0, 0.0, -G0_MPS2]
-        self._lp_fmag: list[float] | None = None
+        self._f = [0.0, 0.0, 0.0, 0.0, 0.0, -G0_MPS2]   # last fused (offset-corrected) value
+        self._cap2 = min(1.0, p.weight_cap_factor / 2.0)
+        self._off_tick = 0
+        self._off_lim = (p.offset_max_gyr_rads,) * 3 + (p.offset_max_acc_mps2,) * 3
+        self._any_mag_new = False
+        self._n_present = 0
+        self._n_out = 0            # IMUs EXCLUDED or READMITTING
+        self._health_dirty = True
+        self._hc = 0
+        self._noise_tick = 0
+        self._w_rep = [(0.0, 0.0)] * self.n
         self._n_off = 0
         self._held: int | None = None  # unresolved two-IMU disagreement: the IMU held alone
-        self._unres_kind = FaultReason.NONE
+        self._unres_kind = 0
         self._obs_on = False
         self._obs_g: list[float] | None = None
         self._ref_q: Quat | None = None
@@ -299,6 +334,7 @@ class VirtualImu:
         self._mag_unresolved = False
         self._health: tuple[ImuHealth, ...] = ()
         self._health_key: tuple | None = None
+        self._var_floor = (p.gyr_var_floor_rads2,) * 3 + (p.acc_var_floor_mps2_2,) * 3
         self._P: dict[tuple[int, int], list[float]] = {}   # pairwise second-difference variances
         self._Pn: dict[tuple[int, int], int] = {}
 
@@ -325,25 +361,37 @@ class VirtualImu:
         ev, self.events = self.events, []
         return ev
 
-    def push(self, sample: ImuSample) -> list[VirtualImuSample]:
-        """Feed one decoded sample; return the fused epochs that closed (usually 0 or 1)."""
-        return [v for v, _ in self.push_detailed(sample)]
-
     def push_detailed(self, sample: ImuSample
                       ) -> list[tuple[VirtualImuSample, tuple[BodyImuSample | None, ...]]]:
         """As :meth:`push`, with the aligned per-IMU samples of each epoch."""
+        return [(v, self.last_bodies) for v in self.push(sample)]
+
+    def push(self, sample: ImuSample) -> list[VirtualImuSample]:
+        """Feed one decoded sample (any IMU, arrival order); return the fused epochs that closed
+        (usually 0 or 1; an epoch closes when every expected IMU has delivered, see align.py)."""
         k = sample.imu
         if not 0 <= k < self.n:
             raise ValueError(f"sample from IMU {k}, but {self.n} IMUs are configured")
         body = self._evidence(self._imus[k], sample)
+        closed = self._epochs.push(sample, body)
+        if not closed:
+            return closed  # type: ignore[return-value]
         out = []
-        for t, bodies, raws in self._epochs.push(sample, body):
+        for t, bodies, raws in closed:
             v = self._epoch(t, bodies, raws)
             if v is not None:
-                b = tuple(bodies)
-                self.last_bodies = b
-                out.append((v, b))
+                self._last_epoch = (bodies, raws)
+                out.append(v)
         return out
+
+    @property
+    def last_bodies(self) -> tuple[BodyImuSample | None, ...]:
+        """The aligned per-IMU samples (body FRD, reference point) of the last emitted epoch."""
+        if self._last_epoch is None:
+            return (None,) * self.n
+        bodies, raws = self._last_epoch
+        return tuple(None if b is None else BodyImuSample(r.imu, r.t_us, b[0], b[1], b[2])
+                     for b, r in zip(bodies, raws))
 
     def flush(self) -> list[VirtualImuSample]:
         """Close the epoch still open (end of a recording)."""
@@ -351,7 +399,7 @@ class VirtualImu:
         for t, bodies, raws in self._epochs.flush():
             v = self._epoch(t, bodies, raws)
             if v is not None:
-                self.last_bodies = tuple(bodies)
+                self._last_epoch = (bodies, raws)
                 out.append(v)
         return out
 
@@ -368,29 +416,32 @@ class VirtualImu:
 
     # ------------------------------------------------------------------ per-sample evidence
 
-    def _evidence(self, im: _Imu, s: ImuSample) -> BodyImuSample | None:
-        """Flags, stuck run, chip status, calibration of one raw sample; returns its body-frame sample
-        (None when the sample is unusable)."""
-        p = self.params
+    def _evidence(self, im: _Imu, s: ImuSample) -> tuple | None:
+        """Flags, stuck run, chip status, calibration of one raw sample; returns its body-frame
+        ``(acc, gyr, mag)`` (None when the sample is unusable)."""
         flags = s.flags
         t = s.t_us
-        dt = 0.0 if im.last_sample_t is None else (t - im.last_sample_t) * 1e-6
+        last = im.last_sample_t
+        dt = 0.0 if last is None else (t - last) * 1e-6
         im.last_sample_t = t
-        if dt > 0.0:
-            im.i2c_bucket *= max(0.0, 1.0 - dt / p.i2c_window_s)
+        if im.i2c_bucket and dt > 0.0:
+            k = 1.0 - dt * self._inv_i2c_window
+            im.i2c_bucket *= k if k > 0.0 else 0.0
         if flags & _I2C:
             im.i2c_bucket += 1.0
             return None
         # SYS_STATUS 1 = system error; SYS_ERR non-zero
         if s.sys_status == 1 or s.sys_err:
             im.chip_n += 1
-        else:
+        elif im.chip_n:
             im.chip_n = 0
         c = s.calib_stat
-        cal = min((c >> 4) & 3, (c >> 2) & 3)
-        if cal > im.calib_max:
-            im.calib_max = cal
-        im.calib_drop = im.calib_max >= 2 and cal == 0
+        if c != im.calib_last:
+            im.calib_last = c
+            cal = min((c >> 4) & 3, (c >> 2) & 3)
+            if cal > im.calib_max:
+                im.calib_max = cal
+            im.calib_drop = im.calib_max >= 2 and cal == 0
         raw = s.raw
         acc_raw, gyr_raw = (raw.acc, raw.gyr) if raw is not None else (s.acc_mps2, s.gyr_rads)
         if (flags & _STALE) or (acc_raw == im.last_acc_raw and gyr_raw == im.last_gyr_raw):
@@ -401,22 +452,22 @@ class VirtualImu:
         else:
             im.stuck_n = 0
             im.fresh = True
-        im.last_acc_raw, im.last_gyr_raw = acc_raw, gyr_raw
-        sat = bool(flags & _SAT)
-        im.saturated = sat
-        if sat:
+            im.last_acc_raw = acc_raw
+            im.last_gyr_raw = gyr_raw
+        if flags & _SAT:
+            im.saturated = True
             im.sat_s += dt
-        else:
-            im.sat_s = max(0.0, im.sat_s - dt)
+        elif im.saturated or im.sat_s:
+            im.saturated = False
+            im.sat_s = im.sat_s - dt if im.sat_s > dt else 0.0
         im.temp_c = s.temp_c
         im.t_host_s = s.t_host_s
-        return self._aligners[im.k].to_body(s)
+        return self._align[im.k](s)
 
     # ------------------------------------------------------------------ one epoch
 
-    def _epoch(self, t: int, bodies: list[BodyImuSample | None], raws: list[ImuSample | None]
+    def _epoch(self, t: int, bodies: list[tuple | None], raws: list[ImuSample | None]
                ) -> VirtualImuSample | None:
-        p = self.params
         imus = self._imus
         if self._t_last is not None:
             dt = (t - self._t_last) * 1e-6
@@ -432,46 +483,56 @@ class VirtualImu:
         self._t_last = t
 
         # --- presence, values, timeouts
-        ep = self._epochs
-        for im in imus:
-            b = bodies[im.k]
+        expected = self._epochs.expected
+        any_mag = False
+        n_present = 0
+        for im, b in zip(imus, bodies):
             if b is not None:
                 im.present = True
-                g, a = b.gyr_rads, b.acc_mps2
+                n_present += 1
+                a, g, m = b
                 o = im.o
                 im.y = [g[0] - o[0], g[1] - o[1], g[2] - o[2], a[0] - o[3], a[1] - o[4], a[2] - o[5]]
-                if b.mag_ut is not None:
-                    im.mag = b.mag_ut
+                if m is not None:
+                    im.mag = m
                     im.mag_t = t
-                    im.mag_new = True
+                    im.mag_new = any_mag = True
                 else:
                     im.mag_new = False
+                if im.reasons & R_TIMEOUT:
+                    im.reasons &= ~R_TIMEOUT
             else:
                 im.present = False
                 im.fresh = False
                 im.mag_new = False
-            timeout = not ep.expected(im.k, t)
-            if timeout and not (im.reasons & FaultReason.TIMEOUT):
-                im.reasons |= FaultReason.TIMEOUT
-            elif not timeout and raws[im.k] is not None:
-                im.reasons &= ~FaultReason.TIMEOUT
+                if raws[im.k] is not None:
+                    if im.reasons & R_TIMEOUT:
+                        im.reasons &= ~R_TIMEOUT
+                elif not expected(im.k, t):
+                    im.reasons |= R_TIMEOUT
+        self._any_mag_new = any_mag
+        self._n_present = n_present
 
         self._update_noise(dt)
+        held = self._held
         used = [im for im in imus if im.present and im.state != Health.EXCLUDED
-                and (self._held is None or im.k == self._held)]
+                and (held is None or im.k == held)]
         self._consistency(dt, used)
         self._hard_evidence(dt, t)
-        self._disagreement(dt, t)
-        self._readmission(dt, t)
-        self._mag_checks(dt, t)
-
+        if held is not None or any(im.S_g > 0.0 or im.S_a > 0.0 for im in used) or self._obs_on:
+            self._disagreement(dt, t)
+        if self._n_out:
+            self._readmission(dt, t)
+        if any_mag:
+            self._mag_checks(dt, t)
+        held = self._held
         used = [im for im in imus if im.present and im.state != Health.EXCLUDED
-                and (self._held is None or im.k == self._held)
+                and (held is None or im.k == held)
                 and not (im.state == Health.SUSPECT and im.reasons & _HARD)]
         if not used:
-            # nothing usable this epoch: an IMU excluded for cause is still better than no output only
-            # when it is the only one with data; otherwise skip the epoch.
-            used = [im for im in imus if im.present and not (im.reasons & FaultReason.TIMEOUT)]
+            # nothing usable: an IMU with evidence against it is still better than no output when it
+            # is the only one with data; otherwise skip the epoch.
+            used = [im for im in imus if im.present and not (im.reasons & R_TIMEOUT)]
             if not used:
                 for im in imus:
                     im.weight = 0.0
@@ -483,60 +544,63 @@ class VirtualImu:
 
     def _update_noise(self, dt: float) -> None:
         p = self.params
-        k_var = min(1.0, dt / p.tau_var_s)
+        k_var = dt / p.tau_var_s
+        if k_var > 1.0:
+            k_var = 1.0
         imus = self._imus
-        dds: list[list[float] | None] = []
+        have: list[_Imu] = []
+        dds: list[list[float]] = []
+        self._noise_tick ^= 1
+        update = self._noise_tick or k_var >= 0.5   # every other epoch (τ ≫ two periods)
+        k_var *= 2.0
         for im in imus:
-            dd = None
             if im.present and im.fresh:
                 z = im.y
                 z1, z2 = im.z1, im.z2
-                if z1 is not None and z2 is not None:
-                    dd = [z[i] - 2.0 * z1[i] + z2[i] for i in range(6)]
-                    a = max(k_var, 1.0 / (im.nvar + 2))
+                if update and z1 is not None and z2 is not None:
+                    dd = [u - 2.0 * v + w for u, v, w in zip(z, z1, z2)]
+                    a = 1.0 / (im.nvar + 2)
+                    if a < k_var:
+                        a = k_var
                     im.nvar += 1
-                    D = im.D
-                    for i in range(6):
-                        D[i] += a * (dd[i] * dd[i] / 6.0 - D[i])
+                    # E[dd²] = 6u²; winsorised at 3σ: a step (bias fault) is not noise, while a noise
+                    # blow-up still grows the estimate by ×(1 + 8a) per sample
+                    im.D = _ewma_wins(im.D, dd, a)
+                    if im.state != Health.EXCLUDED:
+                        have.append(im)
+                        dds.append(dd)
                 im.z2 = z1
                 im.z1 = z
             elif not im.present:
                 im.z1 = im.z2 = None
-            dds.append(dd)
-        # common part c from the pairs of IMUs with data in this epoch (rigid board: same motion)
-        have = [i for i, dd in enumerate(dds) if dd is not None and imus[i].state != Health.EXCLUDED]
-        fl = (p.gyr_var_floor_rads2,) * 3 + (p.acc_var_floor_mps2_2,) * 3
+        fl = self._var_floor
         if len(have) >= 2:
+            # part common to all IMUs (rigid board: same vibration and manoeuvres), from the pairs:
+            # P_ij = E[(dd_i − dd_j)²]/6 = u_i² + u_j², D_i = c + u_i²  →  c = (D_i + D_j − P_ij)/2
             csum = [0.0] * 6
             npair = 0
             for x in range(len(have)):
                 for yy in range(x + 1, len(have)):
-                    i, j = have[x], have[yy]
-                    P = self._P.get((i, j))
-                    di, dj = dds[i], dds[j]
+                    im_i, im_j = have[x], have[yy]
+                    key = (im_i.k, im_j.k)
+                    P = self._P.get(key)
                     if P is None:
-                        P = self._P[(i, j)] = [imus[i].D[c] + imus[j].D[c] for c in range(6)]
-                        self._Pn[(i, j)] = 0
-                    cnt = self._Pn[(i, j)]
-                    a = max(k_var, 1.0 / (cnt + 2))
-                    self._Pn[(i, j)] = cnt + 1
-                    Di, Dj = imus[i].D, imus[j].D
-                    for c in range(6):
-                        e = di[c] - dj[c]
-                        P[c] += a * (e * e / 6.0 - P[c])
-                        csum[c] += 0.5 * (Di[c] + Dj[c] - P[c])
+                        P = [u + v for u, v in zip(im_i.D, im_j.D)]
+                        self._Pn[key] = 0
+                    cnt = self._Pn[key]
+                    a = 1.0 / (cnt + 2)
+                    if a < k_var:
+                        a = k_var
+                    self._Pn[key] = cnt + 1
+                    P = self._P[key] = _ewma_wins(P, [u - v for u, v in zip(dds[x], dds[yy])], a)
+                    csum = [s_ + 0.5 * (u + v - w) for s_, u, v, w in zip(csum, im_i.D, im_j.D, P)]
                     npair += 1
-            for c in range(6):
-                cc = csum[c] / npair
-                if cc < 0.0:
-                    cc = 0.0
-                for i in have:
-                    v = imus[i].D[c] - cc
-                    imus[i].var[c] = v if v > fl[c] else fl[c]
+            c = [(x / npair if x > 0.0 else 0.0) for x in csum]
+            for im in have:
+                im.var = [(d - cc if d - cc > f else f) for d, cc, f in zip(im.D, c, fl)]
         else:
-            for i in have:
-                D = imus[i].D
-                imus[i].var = [D[c] if D[c] > fl[c] else fl[c] for c in range(6)]
+            for im in have:
+                im.var = [(d if d > f else f) for d, f in zip(im.D, fl)]
 
     # ------------------------------------------------------------------ residual tests
 
@@ -545,11 +609,28 @@ class VirtualImu:
         p = self.params
         kr = dt / (p.tau_resid_s + dt)
         f = self._f
-        wn = _norm3(f[0], f[1], f[2])
-        an = _norm3(f[3], f[4], f[5])
-        thr_g = p.gyr_thr_rads + p.gyr_thr_rel * wn
-        thr_a = p.acc_thr_mps2 + p.acc_thr_rel * an
+        thr_g = p.gyr_thr_rads + p.gyr_thr_rel * math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
+        thr_a = p.acc_thr_mps2 + p.acc_thr_rel * math.sqrt(f[3] * f[3] + f[4] * f[4] + f[5] * f[5])
         nu = len(used)
+        smax = p.cusum_max_s
+        if nu == 2 and self._n_present == 2:
+            # the common case: one residual, r_0 = y_0 − y_1 = −r_1
+            a, b = used
+            lp = a.lp_r
+            lp = [l + kr * ((u - v) - l) for l, u, v in zip(lp, a.y, b.y)]
+            a.lp_r = lp
+            b.lp_r = [-x for x in lp]
+            eg = math.sqrt(lp[0] * lp[0] + lp[1] * lp[1] + lp[2] * lp[2]) / thr_g
+            ea = math.sqrt(lp[3] * lp[3] + lp[4] * lp[4] + lp[5] * lp[5]) / thr_a
+            sg = a.S_g + dt * (eg - 1.0)
+            sg = 0.0 if sg < 0.0 else (smax if sg > smax else sg)
+            sa = a.S_a + dt * (ea - 1.0)
+            sa = 0.0 if sa < 0.0 else (smax if sa > smax else sa)
+            a.e_g = b.e_g = eg
+            a.e_a = b.e_a = ea
+            a.S_g = b.S_g = sg
+            a.S_a = b.S_a = sa
+            return
         if nu >= 3:
             ref = [_median([im.y[c] for im in used]) for c in range(6)]
         elif nu == 2:
@@ -558,7 +639,6 @@ class VirtualImu:
             ref = used[0].y
         else:
             return
-        smax = p.cusum_max_s
         for im in self._imus:
             if not im.present:
                 continue
@@ -586,24 +666,24 @@ class VirtualImu:
 
     # ------------------------------------------------------------------ per-sensor evidence
 
-    def _hard_reasons(self, im: _Imu) -> FaultReason:
+    def _hard_reasons(self, im: _Imu) -> int:
         """Per-sensor fault reasons active now (without disagreement)."""
         p = self.params
-        r = im.reasons & FaultReason.TIMEOUT
+        r = im.reasons & R_TIMEOUT
         others = [o for o in self._imus if o is not im and o.present and o.state != Health.EXCLUDED]
         if im.present:
             if im.stuck_n >= p.stuck_min_samples and \
                     (im.last_sample_t or 0) - im.stuck_t0 >= p.stuck_s * 1e6 - 1 and \
                     any(o.stuck_n < p.stuck_min_samples for o in others):
-                r |= FaultReason.STUCK
+                r |= R_STUCK
             if im.sat_s >= p.sat_persist_s and any(not o.saturated for o in others):
-                r |= FaultReason.SATURATION
+                r |= R_SATURATION
             if im.noise_s >= p.noise_persist_s:
-                r |= FaultReason.NOISE
+                r |= R_NOISE
         if im.i2c_bucket >= p.i2c_burst:
-            r |= FaultReason.I2C_ERRORS
+            r |= R_I2C_ERRORS
         if im.chip_n >= p.chip_err_samples:
-            r |= FaultReason.CHIP_ERROR
+            r |= R_CHIP_ERROR
         return r
 
     def _noise_ratio(self, im: _Imu, pool: list[_Imu]) -> float:
@@ -618,15 +698,33 @@ class VirtualImu:
 
     def _hard_evidence(self, dt: float, t: int) -> None:
         p = self.params
-        pool = [im for im in self._imus if im.present and im.state != Health.EXCLUDED]
-        for im in self._imus:
-            if im.present and len(pool) >= 2:
-                ratio = self._noise_ratio(im, [o for o in pool if o is not im] + [im])
-                im.noise_s = im.noise_s + dt if ratio > p.noise_ratio else 0.0
+        imus = self._imus
+        pool = [im for im in imus if im.present and im.state != Health.EXCLUDED]
+        nr = p.noise_ratio
+        if len(pool) == 2:
+            a, b = pool
+            va, vb = a.var, b.var
+            ga, gb = va[0] + va[1] + va[2], vb[0] + vb[1] + vb[2]
+            aa, ab = va[3] + va[4] + va[5], vb[3] + vb[4] + vb[5]
+            a.noise_s = a.noise_s + dt if (ga > nr * gb or aa > nr * ab) else 0.0
+            b.noise_s = b.noise_s + dt if (gb > nr * ga or ab > nr * aa) else 0.0
+        elif len(pool) >= 3:
+            for im in pool:
+                ratio = self._noise_ratio(im, pool)
+                im.noise_s = im.noise_s + dt if ratio > nr else 0.0
+        hp = 0.5 * p.persist_s
+        smin = p.stuck_min_samples
+        burst = p.i2c_burst
+        chip = p.chip_err_samples
+        for im in imus:
+            if im.state == Health.HEALTHY and not im.reasons and im.stuck_n < smin and not im.sat_s \
+                    and im.i2c_bucket < burst and im.chip_n < chip and not im.calib_drop and not im.noise_s \
+                    and im.S_g <= hp and im.S_a <= hp:
+                continue  # nothing to look at (the common case)
             r = self._hard_reasons(im)
-            soft = FaultReason.CALIBRATION if im.calib_drop else FaultReason.NONE
-            keep = im.reasons & (FaultReason.DISAGREE_GYR | FaultReason.DISAGREE_ACC | FaultReason.UNRESOLVED
-                                 | FaultReason.REFERENCE | FaultReason.MAG_DISTURBED)
+            soft = R_CALIBRATION if im.calib_drop else 0
+            keep = im.reasons & (R_DISAGREE_GYR | R_DISAGREE_ACC | R_UNRESOLVED
+                                 | R_REFERENCE | R_MAG_DISTURBED)
             if im.state in (Health.HEALTHY, Health.SUSPECT, Health.READMITTING):
                 if r:
                     if self._can_exclude(im, r):
@@ -636,9 +734,9 @@ class VirtualImu:
                     if im.state != Health.SUSPECT:
                         self._set_state(im, Health.SUSPECT, t, im.reasons, "evidence, but no other IMU")
                     continue
-                new_r = soft | keep | (im.reasons & FaultReason.TIMEOUT)
+                new_r = soft | keep | (im.reasons & R_TIMEOUT)
                 suspicious = bool(soft) or im.S_g > 0.0 or im.S_a > 0.0 or im.noise_s > 0.0 or \
-                    im.stuck_n >= p.stuck_min_samples or bool(keep & FaultReason.UNRESOLVED)
+                    im.stuck_n >= p.stuck_min_samples or bool(keep & R_UNRESOLVED)
                 im.reasons = new_r
                 if im.state == Health.HEALTHY and suspicious and (soft or im.S_g > 0.5 * p.persist_s
                                                                     or im.S_a > 0.5 * p.persist_s):
@@ -650,20 +748,20 @@ class VirtualImu:
                 im.reasons = (im.excl_reasons & ~_HARD) | r | soft
 
     @staticmethod
-    def _gate_bits(im: _Imu) -> FaultReason:
-        r = FaultReason.NONE
+    def _gate_bits(im: _Imu) -> int:
+        r = 0
         if im.S_g > 0.0:
-            r |= FaultReason.DISAGREE_GYR
+            r |= R_DISAGREE_GYR
         if im.S_a > 0.0:
-            r |= FaultReason.DISAGREE_ACC
+            r |= R_DISAGREE_ACC
         return r
 
-    def _can_exclude(self, im: _Imu, reasons: FaultReason) -> bool:
+    def _can_exclude(self, im: _Imu, reasons: int) -> bool:
         """Never exclude the last IMU with data, except when it gives no data (timeout, I²C)."""
-        if reasons & (FaultReason.TIMEOUT | FaultReason.I2C_ERRORS):
+        if reasons & (R_TIMEOUT | R_I2C_ERRORS):
             return True
         others = [o for o in self._imus if o is not im and o.state != Health.EXCLUDED
-                  and not (o.reasons & FaultReason.TIMEOUT)]
+                  and not (o.reasons & R_TIMEOUT)]
         return bool(others)
 
     # ------------------------------------------------------------------ disagreement and attribution
@@ -698,7 +796,7 @@ class VirtualImu:
         kind = self._gate_bits_fired(a)
         culprit = self._attribute(used, kind)
         if culprit is not None:
-            self._exclude(culprit, t, kind | FaultReason.REFERENCE)
+            self._exclude(culprit, t, kind | R_REFERENCE)
             self._obs_on = False
             return
         # unresolved: hold the IMU that was good the longest, never average the two
@@ -706,18 +804,18 @@ class VirtualImu:
         other = b if held is a else a
         self._held = held.k
         self._unres_kind = kind
-        held.reasons |= kind | FaultReason.UNRESOLVED
+        held.reasons |= kind | R_UNRESOLVED
         if held.state != Health.SUSPECT:
             self._set_state(held, Health.SUSPECT, t, held.reasons, "disagreement unresolved: held alone")
-        self._exclude(other, t, kind | FaultReason.UNRESOLVED)
+        self._exclude(other, t, kind | R_UNRESOLVED)
 
-    def _gate_bits_fired(self, im: _Imu) -> FaultReason:
+    def _gate_bits_fired(self, im: _Imu) -> int:
         h = self.params.persist_s
-        r = FaultReason.NONE
+        r = 0
         if im.S_g > h:
-            r |= FaultReason.DISAGREE_GYR
+            r |= R_DISAGREE_GYR
         if im.S_a > h:
-            r |= FaultReason.DISAGREE_ACC
+            r |= R_DISAGREE_ACC
         return r
 
     def _reference_gravity(self) -> list[float] | None:
@@ -732,11 +830,11 @@ class VirtualImu:
                 -G0_MPS2 * (1.0 - 2.0 * (x * x + y * y))]
 
     def _start_observers(self, pair: list[_Imu]) -> None:
-        lf = self._lp_f
         g_ref = self._reference_gravity()
-        ga = g_ref if g_ref is not None else lf[3:6]
+        ga = g_ref if g_ref is not None else self._f[3:6]
         ua = _unit(ga)
-        um = _unit(self._lp_fmag) if self._lp_fmag is not None else None
+        mags = [im.mag for im in pair if im.mag is not None and not im.mag_excl]
+        um = _unit([sum(m[c] for m in mags) / len(mags) for c in range(3)]) if mags else None
         for im in pair:
             im.obs_a = list(ua) if ua is not None else None
             im.obs_m = list(um) if um is not None else None
@@ -772,13 +870,15 @@ class VirtualImu:
     def _stats(self, pair: list[_Imu], kind: FaultReason) -> tuple[list[float], float]:
         """Per-IMU attribution statistic (larger = more likely faulty) and the minimum separation."""
         p = self.params
-        if kind & FaultReason.DISAGREE_GYR:
+        if kind & R_DISAGREE_GYR:
             if self._ref_rest and self._reference_gravity() is not None:
                 return [_norm3(*im.lp_y[0:3]) if im.lp_y else 0.0 for im in pair], p.attr_min_rest_rads
-            # measured directions: mean of both IMUs' low-passed acc / latest mags (they agree)
-            acc = [sum(im.lp_y[3 + c] for im in pair if im.lp_y) / len(pair) for c in range(3)]
+            # measured directions, unfiltered (a low-pass would lag the propagated ones): mean of both
+            # IMUs' accelerometers and latest magnetometers (they agree on a gyro disagreement)
+            acc = [sum(im.y[3 + c] for im in pair) / len(pair) for c in range(3)]
             ua = _unit(acc)
-            um = _unit(self._lp_fmag) if self._lp_fmag is not None else None
+            mags = [im.mag for im in pair if im.mag is not None and not im.mag_excl]
+            um = _unit([sum(m[c] for m in mags) / len(mags) for c in range(3)]) if mags else None
             st = []
             for im in pair:
                 e = 0.0
@@ -791,11 +891,8 @@ class VirtualImu:
         g = self._obs_g
         st = []
         for im in pair:
-            lp = im.lp_y
-            if lp is None or g is None:
-                st.append(0.0)
-            else:
-                st.append(_norm3(lp[3] - g[0], lp[4] - g[1], lp[5] - g[2]))
+            y = im.y
+            st.append(0.0 if g is None else _norm3(y[3] - g[0], y[4] - g[1], y[5] - g[2]))
         return st, p.attr_min_acc_mps2
 
     def _attribute(self, pair: list[_Imu], kind: FaultReason) -> _Imu | None:
@@ -830,7 +927,7 @@ class VirtualImu:
         """While one IMU is held alone: keep trying to attribute; resume averaging if they agree."""
         held = self._imus[self._held]  # type: ignore[index]
         others = [im for im in self._imus if im is not held and im.present
-                  and im.state == Health.EXCLUDED and im.excl_reasons & FaultReason.UNRESOLVED]
+                  and im.state == Health.EXCLUDED and im.excl_reasons & R_UNRESOLVED]
         if not others or not held.present:
             if not others:
                 self._clear_unresolved(t, None)
@@ -841,33 +938,33 @@ class VirtualImu:
             self._step_observers(dt, pair)
         culprit = self._attribute(pair, self._unres_kind)
         if culprit is other:
-            other.excl_reasons = (other.excl_reasons & ~FaultReason.UNRESOLVED) | FaultReason.REFERENCE
+            other.excl_reasons = (other.excl_reasons & ~R_UNRESOLVED) | R_REFERENCE
             other.reasons = other.excl_reasons
             self._emit(other, t, Health.EXCLUDED, Health.EXCLUDED, other.excl_reasons, "fault attributed")
             self._clear_unresolved(t, None)
         elif culprit is held:
             self._clear_unresolved(t, other)
-            self._exclude(held, t, self._unres_kind | FaultReason.REFERENCE)
+            self._exclude(held, t, self._unres_kind | R_REFERENCE)
 
     def _clear_unresolved(self, t: int, restore: _Imu | None) -> None:
         held = self._imus[self._held] if self._held is not None else None
         self._held = None
         self._obs_on = False
         if held is not None:
-            held.reasons &= ~(FaultReason.UNRESOLVED | FaultReason.DISAGREE_GYR | FaultReason.DISAGREE_ACC)
+            held.reasons &= ~(R_UNRESOLVED | R_DISAGREE_GYR | R_DISAGREE_ACC)
             if held.state == Health.SUSPECT and not (held.reasons & _HARD):
                 self._set_state(held, Health.HEALTHY, t, held.reasons, "disagreement resolved")
         if restore is not None:
-            restore.excl_reasons = FaultReason.NONE
-            restore.reasons = FaultReason.NONE
+            restore.excl_reasons = 0
+            restore.reasons = 0
             restore.lp_r = [0.0] * 6
             restore.S_g = restore.S_a = 0.0
-            self._set_state(restore, Health.HEALTHY, t, FaultReason.NONE, "the other IMU was at fault")
+            self._set_state(restore, Health.HEALTHY, t, 0, "the other IMU was at fault")
             restore.healthy_since = t
 
     # ------------------------------------------------------------------ exclusion and re-admission
 
-    def _exclude(self, im: _Imu, t: int, reasons: FaultReason) -> None:
+    def _exclude(self, im: _Imu, t: int, reasons: int) -> None:
         if im.state == Health.EXCLUDED:
             return
         im.n_excl += 1
@@ -896,21 +993,21 @@ class VirtualImu:
                 continue
             if im.state != Health.EXCLUDED:
                 continue
-            if im.excl_reasons & FaultReason.UNRESOLVED and self._held is None:
+            if im.excl_reasons & R_UNRESOLVED and self._held is None:
                 # the held partner is gone: nothing left to compare with; treat as a normal exclusion
-                im.excl_reasons &= ~FaultReason.UNRESOLVED
+                im.excl_reasons &= ~R_UNRESOLVED
             clean = (im.present and not (im.reasons & _HARD) and im.stuck_n < max(1, p.stuck_min_samples // 2)
                      and im.noise_s == 0.0 and im.S_g == 0.0 and im.S_a == 0.0
                      and im.e_g < rf and im.e_a < rf)
             im.clean_s = im.clean_s + dt if clean else 0.0
             if im.clean_s >= self._readmit_period(im):
-                if im.excl_reasons & FaultReason.UNRESOLVED:
+                if im.excl_reasons & R_UNRESOLVED:
                     # agreement is back after an unresolved split: average again
                     self._clear_unresolved(t, None)
-                im.excl_reasons = FaultReason.NONE
-                im.reasons = FaultReason.NONE
+                im.excl_reasons = 0
+                im.reasons = 0
                 im.ramp_t0 = t
-                self._set_state(im, Health.READMITTING, t, FaultReason.NONE,
+                self._set_state(im, Health.READMITTING, t, 0,
                                 f"clean for {im.clean_s:.1f} s, weight ramping in")
 
     # ------------------------------------------------------------------ magnetometer
@@ -966,15 +1063,15 @@ class VirtualImu:
                 rest = [dev[im.k] for im in good if im is not worst]
                 if any(im.mag_norm_s >= p.mag_persist_s for im in fired):
                     bad = [im for im in fired if im.mag_norm_s >= p.mag_persist_s]
-                elif dev[worst] >= p.attr_ratio * max(rest) and dev[worst] > 0.5 * p.mag_norm_tol_ut:
+                elif dev[worst.k] >= p.attr_ratio * max(rest) and dev[worst.k] > 0.5 * p.mag_norm_tol_ut:
                     bad = [worst]
                 else:
                     bad = list(good)  # unresolved: use no magnetometer rather than the wrong one
             for im in bad:
                 im.mag_excl = True
                 im.mag_clean_s = 0.0
-                im.reasons |= FaultReason.MAG_DISTURBED
-                self._emit(im, t, im.state, im.state, im.reasons | FaultReason.MAG_DISTURBED,
+                im.reasons |= R_MAG_DISTURBED
+                self._emit(im, t, im.state, im.state, im.reasons | R_MAG_DISTURBED,
                            "magnetometer excluded")
         for im in self._imus:
             if im.mag_excl and im.mag_new:
@@ -982,7 +1079,7 @@ class VirtualImu:
                 im.mag_clean_s = im.mag_clean_s + 0.05 if ok else 0.0
                 if im.mag_clean_s >= p.readmit_s:
                     im.mag_excl = False
-                    im.reasons &= ~FaultReason.MAG_DISTURBED
+                    im.reasons &= ~R_MAG_DISTURBED
                     self._emit(im, t, im.state, im.state, im.reasons, "magnetometer re-admitted")
         good = [im for im in cands if not im.mag_excl]
         if good and not fired:
@@ -995,25 +1092,47 @@ class VirtualImu:
     # ------------------------------------------------------------------ weighting, eqs. (9)-(10)
 
     def _combine(self, t: int, used: list[_Imu]) -> VirtualImuSample:
+        """Eqs. (9)–(10) per axis with the variance floor (already in ``var``) and the weight cap."""
         p = self.params
         n = len(used)
-        cap = min(1.0, p.weight_cap_factor / n) if n > 1 else 1.0
-        ramp = []
-        for im in used:
-            r = 1.0
-            if im.state == Health.READMITTING:
-                r = (t - im.ramp_t0) * 1e-6 / p.ramp_s
-                r = 0.0 if r < 0.0 else (1.0 if r > 1.0 else r)
-            ramp.append(r)
+        readm = [im.state == Health.READMITTING for im in used]
         if n == 1:
             im = used[0]
             fused = list(im.y)
             fvar = list(im.var)
             ws = [1.0]
+        elif n == 2 and not (readm[0] or readm[1]):
+            a, b = used
+            cap = self._cap2
+            lo = 1.0 - cap
+            fused = []
+            fvar = []
+            wsum = 0.0
+            for ya, yb, va, vb in zip(a.y, b.y, a.var, b.var):
+                wa = vb / (va + vb)          # (1/va) / (1/va + 1/vb)
+                if wa > cap:
+                    wa = cap
+                elif wa < lo:
+                    wa = lo
+                wb = 1.0 - wa
+                fused.append(wa * ya + wb * yb)
+                fvar.append(wa * wa * va + wb * wb * vb)
+                wsum += wa
+            wsum *= 1.0 / 6.0
+            ws = [wsum, 1.0 - wsum]
         else:
+            ramp = []
+            for im, r_ in zip(used, readm):
+                r = 1.0
+                if r_:
+                    r = (t - im.ramp_t0) * 1e-6 / p.ramp_s
+                    r = 0.0 if r < 0.0 else (1.0 if r > 1.0 else r)
+                ramp.append(r)
+            n_eff = sum(1 for r in ramp if r > 0.0) or 1
+            cap = min(1.0, p.weight_cap_factor / n_eff) if n_eff > 1 else 1.0
             fused = [0.0] * 6
             fvar = [0.0] * 6
-            wsum_share = [0.0] * n
+            share = [0.0] * n
             for c in range(6):
                 inv = [ramp[i] / used[i].var[c] for i in range(n)]
                 G = sum(inv)
@@ -1029,47 +1148,53 @@ class VirtualImu:
                     wi = w[i]
                     fc += wi * used[i].y[c]
                     vc += wi * wi * used[i].var[c]
-                    wsum_share[i] += wi
+                    share[i] += wi
                 fused[c] = fc
                 fvar[c] = vc
-            ws = [x / 6.0 for x in wsum_share]
+            ws = [x / 6.0 for x in share]
         for im in self._imus:
             im.weight = 0.0
         for im, w in zip(used, ws):
             im.weight = w
-        # offsets: learned while all used IMUs agree and are healthy (running mean first)
-        if n >= 2 and self._held is None and all(im.state == Health.HEALTHY and im.S_g == 0.0 and im.S_a == 0.0
-                                                  for im in used):
-            self._n_off += 1
-            a = max(self._dt / p.offset_tau_s, 1.0 / self._n_off)
-            inc = [[a * (im.y[c] - fused[c]) for c in range(6)] for im in used]
-            mean_inc = [sum(x[c] for x in inc) / n for c in range(6)]
-            lim = (p.offset_max_gyr_rads,) * 3 + (p.offset_max_acc_mps2,) * 3
-            for im, x in zip(used, inc):
-                o = im.o
-                for c in range(6):
-                    v = o[c] + x[c] - mean_inc[c]
-                    o[c] = v if -lim[c] < v < lim[c] else (lim[c] if v > 0 else -lim[c])
+        # relative offsets: learned while all used IMUs agree and are healthy (running mean first),
+        # updated every 8th epoch (they are slow)
+        self._off_tick += 1
+        if n >= 2 and (self._off_tick & 7 == 0 or self._n_off * self._dt < p.offset_learn_s) \
+                and self._held is None and all(im.state == Health.HEALTHY and im.S_g == 0.0
+                                               and im.S_a == 0.0 for im in used):
+            self._update_offsets(used, fused)
         self._f = fused
-        kr = self._dt / (p.tau_resid_s + self._dt)
-        lf = self._lp_f
-        for c in range(6):
-            lf[c] += kr * (fused[c] - lf[c])
-        mag = self._fuse_mag(t)
-        if mag is not None:
-            if self._lp_fmag is None:
-                self._lp_fmag = list(mag)
-            else:
-                for c in range(3):
-                    self._lp_fmag[c] += 0.3 * (mag[c] - self._lp_fmag[c])
+        mag = self._fuse_mag(t) if self._any_mag_new else None
         self._refresh_health()
-        temps = [im.temp_c for im in used if im.temp_c == im.temp_c]
-        hosts = [im.t_host_s for im in used if im.t_host_s is not None]
+        if n == 1:
+            temp = used[0].temp_c
+            host = used[0].t_host_s
+        else:
+            temp = sum(im.temp_c for im in used) / n
+            hosts = [im.t_host_s for im in used if im.t_host_s is not None]
+            host = max(hosts) if hosts else None
         return VirtualImuSample(
             t, (fused[3], fused[4], fused[5]), (fused[0], fused[1], fused[2]), mag,
             (fvar[3], fvar[4], fvar[5]), (fvar[0], fvar[1], fvar[2]), self._health,
-            self._held is not None, n, sum(temps) / len(temps) if temps else math.nan,
-            max(hosts) if hosts else None)
+            self._held is not None, n, temp, host)
+
+    def _update_offsets(self, used: list[_Imu], fused: list[float]) -> None:
+        p = self.params
+        n = len(used)
+        learning = self._n_off * self._dt < p.offset_learn_s
+        self._n_off += 1 if learning else 8
+        a = (self._dt if learning else 8.0 * self._dt) / p.offset_tau_s
+        if learning:
+            a = max(a, 1.0 / self._n_off)
+        inc = [[a * (y - f) for y, f in zip(im.y, fused)] for im in used]
+        mean_inc = [sum(x[c] for x in inc) / n for c in range(6)]
+        lim = self._off_lim
+        for im, x in zip(used, inc):
+            o = im.o
+            for c in range(6):
+                v = o[c] + x[c] - mean_inc[c]
+                L = lim[c]
+                o[c] = v if -L < v < L else (L if v > 0 else -L)
 
     def _fuse_mag(self, t: int) -> Vec3 | None:
         p = self.params
@@ -1103,30 +1228,42 @@ class VirtualImu:
 
     # ------------------------------------------------------------------ states, events, health
 
-    def _set_state(self, im: _Imu, new: Health, t: int, reasons: FaultReason, why: str) -> None:
+    def _set_state(self, im: _Imu, new: Health, t: int, reasons: int, why: str) -> None:
         old = im.state
         im.state = new
+        self._n_out = sum(1 for x in self._imus if x.state in (Health.EXCLUDED, Health.READMITTING))
         if new == Health.HEALTHY and old != Health.HEALTHY and old != Health.SUSPECT:
             im.healthy_since = t
         self._emit(im, t, old, new, reasons, why)
 
-    def _emit(self, im: _Imu, t: int, old: Health, new: Health, reasons: FaultReason, why: str) -> None:
+    def _emit(self, im: _Imu, t: int, old: Health, new: Health, reasons: int, why: str) -> None:
         text = f"IMU{im.k + 1} {new.name}: {why} ({_reason_text(reasons)})"
-        self.events.append(FusionEvent(t, im.k, old, new, reasons, text))
-        level = logging.WARNING if new == Health.EXCLUDED or reasons & FaultReason.MAG_DISTURBED \
+        self.events.append(FusionEvent(t, im.k, old, new, FaultReason(reasons), text))
+        self._health_dirty = True
+        level = logging.WARNING if new == Health.EXCLUDED or reasons & R_MAG_DISTURBED \
             else logging.INFO
         log.log(level, "t=%.3f s %s", t * 1e-6, text)
         self._health_key = None
 
     def _refresh_health(self) -> None:
-        key = tuple((im.state, round(im.weight, 2), round(im.mag_weight, 2), int(im.reasons), im.mag_excl)
-                    for im in self._imus)
-        if key != self._health_key:
+        """Rebuild the ImuHealth tuple after a transition, and every 10th epoch when a reason bit or
+        flag changed or a weight moved by more than 0.01 (the tuple is shared by the epochs between)."""
+        self._hc += 1
+        if not self._health_dirty and self._hc < 10:
+            return
+        self._hc = 0
+        imus = self._imus
+        key = tuple([(im.state, im.reasons, im.mag_excl) for im in imus])
+        if self._health_dirty or key != self._health_key or \
+                any(abs(im.weight - w) > 0.01 or abs(im.mag_weight - m) > 0.01
+                    for im, (w, m) in zip(imus, self._w_rep)):
+            self._health_dirty = False
             self._health_key = key
+            self._w_rep = [(im.weight, im.mag_weight) for im in imus]
             self._health = self._build_health()
 
     def _build_health(self) -> tuple[ImuHealth, ...]:
-        return tuple(ImuHealth(im.k, im.state, round(im.weight, 4), round(im.mag_weight, 4), im.reasons,
+        return tuple(ImuHealth(im.k, im.state, round(im.weight, 4), round(im.mag_weight, 4), FaultReason(im.reasons),
                                im.mag_excl) for im in self._imus)
 
 
