@@ -6,7 +6,8 @@ clock, registers) → this module (the board: poll schedule, shared I²C bus, cr
 
 Board model
     Poll ticks every ``1/rate_hz`` of *board* time; the board crystal runs ``drift_ppm`` fast against true
-    time. At each tick the IMUs are read one after the other on one shared I²C bus; a burst takes
+    time. At each tick the IMUs are read one after the other (two BNO055 per I²C bus at 0x28/0x29, buses
+    i2c0..i2c3 for more, read by a blocking driver, so all bursts are serialised); a burst takes
     ``i2c_burst_us`` plus clock-stretching jitter (a small exponential part, and with probability
     ``stretch_prob`` a tail of ``stretch_mean_us`` on average, capped at 8 ms). A round that starts late
     delays the next; a tick that arrives while the previous one is still pending is lost (frames_dropped,
