@@ -11,6 +11,7 @@ Grammar (``ACCEPTED``)::
     can://INTERFACE/CHANNEL?bitrate=1000000
                                      python-can bus: can://virtual/vimu, can://socketcan/can0
     sim://SCENARIO?seed=N&duration=S&imus=2&rate=100&full=0&t0_us=0&realtime=1&fault=SPEC
+                                     &unit_sel=0&drift_ppm=D
                                      the simulated board (vimu_mav.sim), fault repeatable
     file:PATH  or  PATH.bin          raw wire bytes captured from a board (replayed without receive times)
 
@@ -384,7 +385,7 @@ class SimSource(ByteSource):
 
     scheme = "sim"
     QUERY = {"seed": int, "duration": float, "imus": int, "rate": float, "full": bool, "t0_us": int,
-             "realtime": bool, "fault": str}
+             "realtime": bool, "fault": str, "unit_sel": int, "drift_ppm": float}
     OPTIONS = tuple(QUERY)
     BATCH = 64                   # chunks per read when not paced
 
@@ -401,7 +402,9 @@ class SimSource(ByteSource):
         cfg = sim.SimConfig(scenario=scenario, duration_s=float(q.get("duration", 10.0)),
                             seed=int(q.get("seed", 0)), n_imu=int(q.get("imus", 2)),
                             rate_hz=float(q.get("rate", 100.0)), full=bool(q.get("full", False)),
-                            t0_us=int(q.get("t0_us", 0)), faults=tuple(q.get("fault", [])))
+                            t0_us=int(q.get("t0_us", 0)), faults=tuple(q.get("fault", [])),
+                            unit_sel=int(q.get("unit_sel", 0)),
+                            drift_ppm=None if q.get("drift_ppm") is None else float(q["drift_ppm"]))
         self.config = cfg
         self.realtime = bool(q.get("realtime", True))
         self._wire = iter(sim.BoardSim(cfg).wire())
