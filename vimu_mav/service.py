@@ -85,6 +85,10 @@ class Service:
         self._last_sample_mono = time.monotonic()
         self._last_status_mono = 0.0
         self._last_progress_samples = 0
+        self._last_pet_mono = 0.0
+        wd = self.notifier.watchdog_interval_s()
+        # sd_watchdog_enabled(3): pet at least twice per interval; a quarter leaves margin for a slow loop
+        self._pet_interval_s = min(wd / 4.0, 1.0) if wd else 1.0
 
     # -- lifecycle --------------------------------------------------------------------------------------
     def stop(self, *_: Any) -> None:
@@ -123,8 +127,8 @@ class Service:
                     log.info("source ended")
                     break
                 self._housekeeping()
-        except SourceError as e:
-            log.error("%s", e)
+        except (SourceError, ValueError) as e:
+            log.error("source %s: %s", self.cfg.source.url, e)
             return 1
         finally:
             self._shutdown()
@@ -175,9 +179,11 @@ class Service:
             out = self.session.on_tick(t)
             if out:
                 self.stats.sent += self.router.send(out)
-        if self.cfg.service.watchdog and self.stats.samples > self._last_progress_samples:
+        if (self.cfg.service.watchdog and self.stats.samples > self._last_progress_samples
+                and now - self._last_pet_mono >= self._pet_interval_s):
             # only progress pets the watchdog: a stalled pipeline lets systemd restart us
             self._last_progress_samples = self.stats.samples
+            self._last_pet_mono = now
             self.notifier.watchdog()
         if now - self._last_status_mono >= self.cfg.service.status_interval_s:
             self._last_status_mono = now

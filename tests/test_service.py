@@ -1,0 +1,212 @@
+"""The live service as a user runs it: a real process, real UDP on loopback, a real MAVLink client."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+from pymavlink.dialects.v20 import ardupilotmega as M  # noqa: E402
+
+from vimu_mav.replay import replay  # noqa: E402
+from vimu_mav.tlog import TlogReader  # noqa: E402
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _start(tmp_path: Path, *args: str, env: dict | None = None) -> subprocess.Popen:
+    e = dict(os.environ, STATE_DIRECTORY=str(tmp_path), MAVLINK20="1")
+    e.update(env or {})
+    return subprocess.Popen([sys.executable, "-m", "vimu_mav", "-v", "run", *args], cwd=tmp_path, env=e,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _stop(p: subprocess.Popen, timeout: float = 10.0) -> tuple[int, str]:
+    if p.poll() is None:
+        p.send_signal(signal.SIGTERM)
+    try:
+        _, err = p.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        _, err = p.communicate()
+        pytest.fail(f"service did not stop within {timeout} s after SIGTERM:\n{err[-3000:]}")
+    return p.returncode, err
+
+
+def _own(msgs, sysid=1, compid=1):
+    return [m for m in msgs if (m.get_srcSystem(), m.get_srcComponent()) == (sysid, compid)]
+
+
+def test_service_streams_commands_and_stops_cleanly(tmp_path):
+    port = _free_udp_port()
+    tlog = tmp_path / "live.tlog"
+    conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=190)
+    p = _start(tmp_path, "--source", "sim://flight?duration=120&seed=4", "--endpoint",
+               f"udpout:127.0.0.1:{port}", "--tlog", str(tlog))
+    try:
+        got: dict[str, list] = {}
+        t_end = time.monotonic() + 20
+        changed_at = None
+        while time.monotonic() < t_end:
+            m = conn.recv_match(blocking=True, timeout=0.5)
+            if m is None:
+                assert p.poll() is None, p.stderr.read()[-3000:]
+                continue
+            if (m.get_srcSystem(), m.get_srcComponent()) != (1, 1):
+                continue
+            got.setdefault(m.get_type(), []).append((time.monotonic(), m))
+            if changed_at is None and len(got.get("ATTITUDE", [])) > 50:
+                # QGroundControl's way of changing a stream rate
+                conn.mav.command_long_send(1, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                           M.MAVLINK_MSG_ID_ATTITUDE, 200_000, 0, 0, 0, 0, 0)
+                changed_at = time.monotonic()
+            if changed_at is not None and time.monotonic() - changed_at > 4:
+                break
+        for t in ("HEARTBEAT", "SYS_STATUS", "ATTITUDE", "ATTITUDE_QUATERNION", "HIGHRES_IMU", "ODOMETRY"):
+            assert t in got, f"no {t}; got {sorted(got)}"
+        hb = got["HEARTBEAT"][-1][1]
+        assert hb.autopilot == M.MAV_AUTOPILOT_GENERIC and hb.type != M.MAV_TYPE_ONBOARD_CONTROLLER
+        acks = [m for _, m in got.get("COMMAND_ACK", []) if m.command == M.MAV_CMD_SET_MESSAGE_INTERVAL]
+        assert acks and acks[0].result == M.MAV_RESULT_ACCEPTED
+        # ATTITUDE rate on its own time field: ~50 Hz before, 5 Hz after the change (1 s settling)
+        att = [m for t, m in got["ATTITUDE"] if changed_at is not None and t > changed_at + 1.0]
+        span_s = (att[-1].time_boot_ms - att[0].time_boot_ms) / 1000.0
+        rate = (len(att) - 1) / span_s
+        assert 3.5 < rate < 6.5, rate
+        before = [m for t, m in got["ATTITUDE"] if t < changed_at]
+        rate0 = (len(before) - 1) / ((before[-1].time_boot_ms - before[0].time_boot_ms) / 1000.0)
+        assert rate0 > 25, rate0
+    finally:
+        rc, err = _stop(p)
+        conn.close()
+    assert rc == 0, err[-3000:]
+    assert "tlog closed" in err
+    # the tlog is complete: every record parses, nothing truncated at the end
+    r = TlogReader(tlog)
+    msgs = [m for _, m in r]
+    assert r.counters.bad == 0 and r.counters.truncated_tail == 0
+    assert any(m.get_type() == "TUNNEL" for m in msgs)
+    assert any(m.get_type() == "COMMAND_LONG" for m in msgs), "received commands are recorded too"
+    assert (tmp_path / "params.json").exists()
+
+
+def test_record_then_replay_reproduces_live_outputs(tmp_path):
+    """What the service sent live, a replay of its tlog sends again — with the command it received."""
+    port = _free_udp_port()
+    tlog = tmp_path / "live.tlog"
+    conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=190)
+    p = _start(tmp_path, "--source", "sim://oscillation_z?duration=10&seed=5", "--endpoint",
+               f"udpout:127.0.0.1:{port}", "--tlog", str(tlog))
+    try:
+        sent = False
+        t_end = time.monotonic() + 30
+        while p.poll() is None and time.monotonic() < t_end:
+            m = conn.recv_match(blocking=True, timeout=0.5)
+            if m is not None and not sent and m.get_type() == "ATTITUDE":
+                conn.mav.command_long_send(1, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                           M.MAVLINK_MSG_ID_HIGHRES_IMU, 100_000, 0, 0, 0, 0, 0)
+                sent = True
+        rc, err = _stop(p)
+    finally:
+        conn.close()
+    assert rc == 0, err[-3000:]
+    assert sent
+    out = tmp_path / "replay.tlog"
+    st = replay(tlog, out)
+    assert st.kind == "vimu" and st.inputs >= 1
+
+    def ours(path):
+        return [bytes(m.get_msgbuf()) for _, m in TlogReader(path)
+                if (m.get_srcSystem(), m.get_srcComponent()) == (1, 1) and m.get_type() != "TUNNEL"]
+
+    live, again = ours(tlog), ours(out)
+    assert len(live) > 300
+    assert again == live
+
+
+def test_sd_notify_ready_watchdog_status_stopping(tmp_path):
+    sock_path = tmp_path / "notify.sock"
+    srv = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    srv.bind(str(sock_path))
+    srv.settimeout(0.5)
+    p = _start(tmp_path, "--source", "sim://static?duration=60&seed=1", "--endpoint",
+               f"udpout:127.0.0.1:{_free_udp_port()}",
+               env={"NOTIFY_SOCKET": str(sock_path), "WATCHDOG_USEC": "2000000"})
+    seen: list[str] = []
+    try:
+        t_end = time.monotonic() + 20
+        while time.monotonic() < t_end and not ({"READY=1", "WATCHDOG=1"} <= set(seen)
+                                                 and any(s.startswith("STATUS=") for s in seen)):
+            try:
+                seen += srv.recv(4096).decode().splitlines()
+            except socket.timeout:
+                assert p.poll() is None, p.stderr.read()[-3000:]
+    finally:
+        rc, err = _stop(p)
+    try:
+        while True:
+            seen += srv.recv(4096).decode().splitlines()
+    except (socket.timeout, OSError):
+        pass
+    srv.close()
+    assert "READY=1" in seen and "WATCHDOG=1" in seen and "STOPPING=1" in seen, seen[:20]
+    assert any(s.startswith("STATUS=") and "samples" in s for s in seen)
+    assert rc == 0
+
+
+def test_bad_config_is_refused_with_the_key(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[fusion]\nreadmit_s = -3\n')
+    r = subprocess.run([sys.executable, "-m", "vimu_mav", "run", "--config", str(bad)], capture_output=True,
+                       text=True, timeout=60, cwd=tmp_path)
+    assert r.returncode == 2
+    assert "readmit_s" in (r.stdout + r.stderr)
+
+
+def test_parameters_persist_across_restarts(tmp_path):
+    port = _free_udp_port()
+    conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=190)
+    args = ("--source", "sim://static?duration=60&seed=1", "--endpoint", f"udpout:127.0.0.1:{port}")
+    p = _start(tmp_path, *args)
+    try:
+        m = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=20)
+        assert m is not None
+        conn.mav.param_set_send(1, 1, b"FU_READMIT_S", 25.0, M.MAV_PARAM_TYPE_REAL32)
+        v = None
+        t_end = time.monotonic() + 10
+        while time.monotonic() < t_end:
+            v = conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=1)
+            if v is not None and v.param_id == "FU_READMIT_S":
+                break
+        assert v is not None and abs(v.param_value - 25.0) < 1e-6
+    finally:
+        rc, _ = _stop(p)
+    assert rc == 0
+    saved = json.loads((tmp_path / "params.json").read_text())
+    assert json.dumps(saved).find("FU_READMIT_S") >= 0
+    p = _start(tmp_path, *args)
+    try:
+        conn.recv_match(type="HEARTBEAT", blocking=True, timeout=20)
+        conn.mav.param_request_read_send(1, 1, b"FU_READMIT_S", -1)
+        v = None
+        t_end = time.monotonic() + 10
+        while time.monotonic() < t_end:
+            v = conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=1)
+            if v is not None and v.param_id == "FU_READMIT_S":
+                break
+        assert v is not None and abs(v.param_value - 25.0) < 1e-6
+    finally:
+        _stop(p)
+        conn.close()
