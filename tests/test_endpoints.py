@@ -144,8 +144,12 @@ def test_failed_endpoint_does_not_stop_others_and_late_tcp_gcs_is_picked_up(capl
     peer = udp_peer()
     tcp = open_endpoint(f"tcp:127.0.0.1:{port}", retry_s=0.05)
     udp = open_endpoint(f"udpout:127.0.0.1:{peer.getsockname()[1]}")
-    assert isinstance(tcp, TcpClientEndpoint) and not tcp.is_open and tcp.stats.errors == 1
+    assert isinstance(tcp, TcpClientEndpoint) and not tcp.is_open
     with Router([tcp, udp]) as router:
+        deadline = time.monotonic() + TIMEOUT
+        while tcp.stats.errors < 1 and time.monotonic() < deadline:
+            router.poll(0.01)
+        assert tcp.stats.errors >= 1 and not tcp.is_open          # refused: recorded, will retry
         for i in range(5):
             router.send(pkt(i))
             router.poll(0)
@@ -313,3 +317,36 @@ def test_sign_packet_matches_pymavlink_signing():
     assert sign_packet(M.MAVLink_attitude_message(5, 0, 0, 0, 0, 0, 0).pack(plain, force_mavlink1=True),
                        key, 0, 1) is None
     assert Signing(key).sign(pkt(1)) != Signing(key).sign(pkt(2))
+
+
+def test_slow_tcp_reader_loses_whole_packets_never_partial_ones():
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(1)
+    srv.settimeout(TIMEOUT)
+    tcp = open_endpoint(f"tcp:127.0.0.1:{srv.getsockname()[1]}")
+    with Router([tcp]) as router:
+        conn, _ = srv.accept()
+        deadline = time.monotonic() + TIMEOUT
+        while not tcp.is_open and time.monotonic() < deadline:
+            router.poll(0.01)
+        text = M.MAVLink_statustext_message(6, b"x" * 50).pack(M.MAVLink(None, 1, 1))
+        sent = 0
+        while tcp.stats.tx_dropped == 0 and sent < 500_000:     # the peer does not read: queues fill
+            router.send(text)
+            sent += 1
+        assert tcp.stats.tx_dropped > 0
+        accepted = tcp.stats.tx_packets
+        conn.settimeout(0.5)
+        parser = MavStreamParser()
+        got = 0
+        deadline = time.monotonic() + TIMEOUT
+        while got < accepted and time.monotonic() < deadline:
+            router.poll(0.0)                                     # the router drains its queue
+            try:
+                got += len(parser.feed(conn.recv(65536)))
+            except socket.timeout:
+                pass
+        assert got == accepted and parser.counters.bad_crc == 0 and parser.counters.bad_bytes == 0
+        conn.close()
+    srv.close()

@@ -18,6 +18,7 @@ Sinks (the tlog writer) see every packet, in and out.
 """
 from __future__ import annotations
 
+import errno
 import hashlib
 import logging
 import os
@@ -236,6 +237,9 @@ class Endpoint:
     def _close(self) -> None:
         pass
 
+    def flush_out(self) -> None:
+        """Push buffered output (stream endpoints); called by the router on every poll."""
+
     @property
     def is_open(self) -> bool:
         return self.fileno() is not None
@@ -397,8 +401,34 @@ class UdpInEndpoint(_SockEndpoint):
         return sent
 
 
+class _OutBuffer:
+    """Bounded output queue of a byte stream: whole packets are queued or dropped, never cut, so the
+    stream stays parseable when the link is slower than our output (``max_bytes`` ≈ 0.7 s at 921600)."""
+
+    def __init__(self, max_bytes: int = 65536) -> None:
+        self.buf = bytearray()
+        self.max_bytes = max_bytes
+
+    def add(self, data: bytes) -> bool:
+        if len(self.buf) + len(data) > self.max_bytes:
+            return False
+        self.buf += data
+        return True
+
+    def drain(self, write: Callable[[bytes], int | None]) -> None:
+        while self.buf:
+            n = write(bytes(self.buf))
+            if not n:
+                return
+            del self.buf[:n]
+
+
 class _StreamEndpoint(_SockEndpoint):
-    """TCP byte stream; a send that would block drops the packet (never blocks the service loop)."""
+    """TCP byte stream, non-blocking both ways; output through an :class:`_OutBuffer`."""
+
+    def __init__(self, url: str, **kw: Any) -> None:
+        super().__init__(url, **kw)
+        self.out = _OutBuffer()
 
     def recv(self) -> bytes:
         if self.sock is None:
@@ -412,43 +442,94 @@ class _StreamEndpoint(_SockEndpoint):
         self.stats.rx_bytes += len(data)
         return data
 
+    def _write(self, data: bytes) -> int:
+        assert self.sock is not None
+        try:
+            return self.sock.send(data)
+        except (BlockingIOError, InterruptedError):
+            return 0
+
     def _send(self, data: bytes) -> bool:
         if self.sock is None:
             return False
-        try:
-            n = self.sock.send(data)
-        except BlockingIOError:
+        if not self.out.add(data):
             return False
-        if n != len(data):
-            # a partial packet would corrupt the stream; finish it blocking briefly
-            self.sock.settimeout(0.05)
-            try:
-                self.sock.sendall(data[n:])
-            finally:
-                if self.sock is not None:
-                    self.sock.setblocking(False)
+        self.out.drain(self._write)
         return True
+
+    def flush_out(self) -> None:
+        if self.sock is not None and self.out.buf:
+            try:
+                self.out.drain(self._write)
+            except OSError as e:
+                self.failed(e)
+
+    def _close(self) -> None:
+        super()._close()
+        self.out.buf.clear()
 
 
 class TcpClientEndpoint(_StreamEndpoint):
+    """TCP client; connects without blocking the loop (a pending connect is checked on every poll) and
+    reconnects every ``retry_s`` after a failure or a close by the server."""
+
     kind = "tcp"
 
     def __init__(self, url: str, host: str, port: int, **kw: Any) -> None:
         super().__init__(url, **kw)
         self.addr = (host, port)
-        self._connecting = False
-        try:
-            self._reopen()
-        except OSError as e:
-            self.failed(e)
+        self._pending: socket.socket | None = None
+        self._pending_deadline = 0.0
+        self.connect_timeout_s = 5.0
+        self._reopen()
+        self._check_pending()
 
     def _reopen(self) -> None:
-        s = socket.create_connection(self.addr, timeout=0.5)
-        s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        if self._pending is not None:
+            return
+        s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         s.setblocking(False)
+        s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        err = s.connect_ex(self.addr)
+        if err not in (0, errno.EINPROGRESS, errno.EWOULDBLOCK, errno.EALREADY):
+            s.close()
+            self.failed(OSError(err, os.strerror(err)))
+            return
+        self._pending = s
+        self._pending_deadline = time.monotonic() + self.connect_timeout_s
+
+    def _check_pending(self) -> None:
+        s = self._pending
+        if s is None:
+            return
+        _, w, _ = select.select([], [s], [], 0)
+        if not w:
+            if time.monotonic() > self._pending_deadline:
+                self._pending = None
+                s.close()
+                self.failed(TimeoutError("connect timed out"))
+            return
+        self._pending = None
+        err = s.getsockopt(socket.SOL_SOCKET, socket.SO_ERROR)
+        if err:
+            s.close()
+            self.failed(OSError(err, os.strerror(err)))
+            return
         self.sock = s
         self.parser = MavStreamParser(self.signing)
         logger.info("endpoint %s: connected", self.name)
+
+    def maintain(self, now: float) -> None:
+        if self._pending is not None:
+            self._check_pending()
+            return
+        super().maintain(now)
+
+    def close(self) -> None:
+        if self._pending is not None:
+            self._pending.close()
+            self._pending = None
+        super().close()
 
 
 class TcpPeerEndpoint(_StreamEndpoint):
@@ -518,6 +599,7 @@ class SerialEndpoint(Endpoint):
         self.device = device
         self.baud = baud
         self.port: Any = None
+        self.out = _OutBuffer(max(4096, baud // 10))     # about 1 s of the line
         try:
             self._reopen()
         except OSError as e:
@@ -545,19 +627,30 @@ class SerialEndpoint(Endpoint):
         self.stats.rx_bytes += len(data)
         return data
 
-    def _send(self, data: bytes) -> bool:
-        if self.port is None:
-            return False
+    def _write(self, data: bytes) -> int:
         import serial
         try:
-            self.port.write(data)
-            return True
+            return self.port.write(data) or 0      # write_timeout=0: non-blocking, returns bytes written
         except serial.SerialTimeoutException:
-            return False
+            return 0
         except serial.SerialException as e:
             raise OSError(str(e)) from e
 
+    def _send(self, data: bytes) -> bool:
+        if self.port is None or not self.out.add(data):
+            return False
+        self.out.drain(self._write)
+        return True
+
+    def flush_out(self) -> None:
+        if self.port is not None and self.out.buf:
+            try:
+                self.out.drain(self._write)
+            except OSError as e:
+                self.failed(e)
+
     def _close(self) -> None:
+        self.out.buf.clear()
         if self.port is not None:
             self.port.close()
             self.port = None
@@ -692,6 +785,7 @@ class Router:
                 self.endpoints.remove(ep)
                 continue
             ep.maintain(now)
+            ep.flush_out()
         fds: dict[int, Endpoint] = {}
         for ep in self.endpoints:
             fd = ep.fileno()

@@ -258,8 +258,8 @@ def _finite(v: Iterable[float]) -> bool:
 
 
 def reasons_text(r: FaultReason) -> str:
-    names = [f.name for f in FaultReason if f and f in r and f.name]
-    return ",".join(n for n in names if n)
+    """``FaultReason`` bits as ``"STUCK,NOISE"`` (empty for NONE)."""
+    return ",".join(f.name for f in FaultReason if f and f in r and f.name)
 
 
 # --------------------------------------------------------------------------------------------- timesync
@@ -514,10 +514,11 @@ class MavComponent:
             name = f"IMU{k + 1}"
             if p is None:
                 if h.state != Health.HEALTHY:
-                    self._queue_text(_state_severity(h.state), f"vIMU: {name} {h.state.name} {reasons_text(h.reasons)}")
+                    self._queue_text(_state_severity(h.state),
+                                     f"vIMU: {name} {h.state.name} {reasons_text(h.reasons)}".rstrip())
             elif p.state != h.state:
                 self._queue_text(_state_severity(h.state),
-                                 f"vIMU: {name} {p.state.name}->{h.state.name} {reasons_text(h.reasons)}")
+                                 f"vIMU: {name} {p.state.name}->{h.state.name} {reasons_text(h.reasons)}".rstrip())
             if h.mag_excluded != (p.mag_excluded if p is not None else False):
                 self._queue_text(M.MAV_SEVERITY_WARNING if h.mag_excluded else M.MAV_SEVERITY_INFO,
                                  f"vIMU: {name} mag {'excluded' if h.mag_excluded else 'readmitted'}")
