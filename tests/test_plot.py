@@ -141,3 +141,57 @@ def test_no_figure_is_an_error(tmp_path):
         w.write(M.MAVLink_heartbeat_message(2, 0, 0, 0, 4, 3).pack(mav), t_us=1)
     assert plot.main_plot(_args(path, tmp_path / "png")) == 1
     assert plot.main_plot(_args(tmp_path / "missing.tlog", tmp_path / "png")) == 2
+
+
+SIM_RUN = """
+[source]
+url = "sim://shuttle_x?imus=2&rate=100&seed=1&duration=20&realtime=0"
+[[imu]]
+index = 0
+rotation = "NONE"
+lever_arm_m = [0.02, -0.015, 0.0]
+[[imu]]
+index = 1
+rotation = "ROLL_180_YAW_90"
+lever_arm_m = [-0.02, 0.015, 0.005]
+[navigation]
+dead_reckoning = true
+[mavlink]
+endpoints = []
+[mavlink.rates]
+highres_imu_per_imu_hz = 10.0
+named_value_hz = 2.0
+[tlog]
+path = "sim.tlog"
+[service]
+param_file = "params.json"
+"""
+
+
+def write_sim_run_config(directory) -> "os.PathLike[str]":
+    """A config for `vimu-mav run` on the simulator, as fast as it goes, recording a tlog in ``directory``."""
+    p = directory / "sim.toml"
+    p.write_text(SIM_RUN)
+    return p
+
+
+def test_plot_from_a_simulated_service_run(tmp_path):
+    pytest.importorskip("matplotlib")
+    pytest.importorskip("vimu_mav.service")
+    import subprocess
+    import sys
+    cfg = write_sim_run_config(tmp_path)
+    env = dict(os.environ, STATE_DIRECTORY=str(tmp_path))
+    r = subprocess.run([sys.executable, "-m", "vimu_mav", "run", "--config", str(cfg)], cwd=tmp_path, env=env,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    tlog = tmp_path / "sim.tlog"
+    series = plot.load_series(tlog)
+    assert 19.0 < series.att_t_s[-1] < 21.0          # sample time, not the (faster) wall clock
+    out = tmp_path / "png"
+    assert plot.main_plot(_args(tlog, out)) == 0
+    names = sorted(p.name for p in out.glob("*.png"))
+    assert names == ["faults_timeline.png", "fig5_complementary.png", "fig6_attitude_per_imu.png",
+                     "fig7_velocity_zupt.png", "fig8_xy_position.png"]
+    assert all(p.stat().st_size > 10_000 for p in out.glob("*.png"))
+    assert any(series.hb_rest)                          # the scenario's rests: ZUPT intervals drawn

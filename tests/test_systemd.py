@@ -205,14 +205,48 @@ sys.exit(main(sys.argv[1:]))
 """
 
 
-def test_python_stack_runs_without_writable_executable_memory(tmp_path):
+def _under_mdwe(args: list[str], cwd: pathlib.Path) -> subprocess.CompletedProcess:
+    """``python -m vimu_mav ARGS`` with W^X enforced by the kernel (inherited across exec)."""
     code = (f"import ctypes, os, sys\n"
             f"libc = ctypes.CDLL(None, use_errno=True)\n"
             f"if libc.prctl(65, 1, 0, 0, 0) != 0: sys.exit(77)\n"      # PR_SET_MDWE, REFUSE_EXEC_GAIN
             f"os.execv(sys.executable, [sys.executable, '-c', {_MDWE_CHILD!r}, *sys.argv[1:]])\n")
-    r = subprocess.run([sys.executable, "-c", code, "check-config", str(ROOT / "config" / "vimu-mav.toml")],
-                       capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    env = dict(os.environ, STATE_DIRECTORY=str(cwd))
+    r = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=300,
+                       cwd=cwd, env=env)
     if r.returncode == 77:
         pytest.skip("this kernel has no PR_SET_MDWE (Linux < 6.3)")
+    return r
+
+
+def test_python_stack_runs_without_writable_executable_memory(tmp_path):
+    r = _under_mdwe(["check-config", str(ROOT / "config" / "vimu-mav.toml")], tmp_path)
     assert r.returncode == 0, r.stdout + r.stderr
     assert r.stdout.startswith("OK:")
+
+
+SIM_SERVICE = """
+[source]
+url = "sim://flight?imus=2&rate=100&seed=0&duration=20&realtime=0"
+[[imu]]
+index = 0
+rotation = "NONE"
+lever_arm_m = [0.02, -0.015, 0.0]
+[[imu]]
+index = 1
+rotation = "ROLL_180_YAW_90"
+lever_arm_m = [-0.02, 0.015, 0.005]
+[mavlink]
+endpoints = ["udpout:127.0.0.1:9"]
+[tlog]
+path = "mdwe.tlog"
+"""
+
+
+def test_the_service_runs_without_writable_executable_memory(tmp_path):
+    """The whole service (simulated board, estimators, fusion, MAVLink, UDP, tlog) under W^X."""
+    pytest.importorskip("vimu_mav.service")
+    (tmp_path / "sim.toml").write_text(SIM_SERVICE)
+    r = _under_mdwe(["run", "--config", str(tmp_path / "sim.toml")], tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr[-3000:]
+    assert (tmp_path / "mdwe.tlog").stat().st_size > 10_000

@@ -18,8 +18,9 @@ What each figure uses (a figure whose data the tlog lacks is skipped with a log 
   (``IMU<k>_ST``: 0 healthy, 1 suspect, 2 excluded, 3 readmitting) with exclusions shaded and the
   service's STATUSTEXT messages marked.
 
-The time axis is the tlog's record timestamp relative to the first record (s); integration steps use
-the messages' own sample times.
+The time axis is the service's sample time (board time: ``time_usec`` / ``time_boot_ms`` of the messages;
+messages without one take the latest preceding sample time) from the first message, so a replay or a
+non-real-time simulated run plots on the same axis as a live one.
 """
 from __future__ import annotations
 
@@ -43,11 +44,12 @@ GAUSS_TO_UT = 100.0
 STANDBY = 3          # MAV_STATE_STANDBY: the service's rest flag in HEARTBEAT.system_status
 HEALTH_NAMES = ("healthy", "suspect", "excluded", "readmitting")
 EXCLUDED = 2
+TIME_LABEL = "sample time (s)"
 
 
 @dataclass
 class Imu:
-    """HIGHRES_IMU of one id: time (tlog s), sample time (s), acc m/s², gyr rad/s, mag µT (NaN if none)."""
+    """HIGHRES_IMU of one id: plot time (s from the first sample), sample time (s), acc m/s², gyr rad/s, mag µT (NaN if none)."""
 
     t_s: list[float] = field(default_factory=list)
     t_sample_s: list[float] = field(default_factory=list)
@@ -71,6 +73,7 @@ class Series:
     named: dict[str, tuple[list[float], list[float]]] = field(default_factory=lambda: defaultdict(lambda: ([], [])))
     texts: list[tuple[float, int, str]] = field(default_factory=list)
     counts: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+    t0_s: float = 0.0          # sample time of the plots' zero
 
     def named_series(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         t, v = self.named.get(name, ([], []))
@@ -128,15 +131,18 @@ def load_series(path: str | os.PathLike[str], sysid: int | None = None) -> Serie
 
     s = Series()
     src = _ours(path, sysid)
-    t0: int | None = None
-    for ts, m in TlogReader(path):
+    last: float | None = None            # sample time (s) of the latest message that carries one
+    for _, m in TlogReader(path):
         mtype = m.get_type()
-        if t0 is None:
-            t0 = ts
         if mtype == "BAD_DATA" or (m.get_srcSystem(), m.get_srcComponent()) != src:
             continue
         s.counts[mtype] += 1
-        t = (ts - t0) * 1e-6
+        own = _sample_time_s(m)
+        if own is not None:
+            last = own
+        if last is None:
+            continue                         # before the first timed message: no place on the axis
+        t = last
         if mtype == "ATTITUDE":
             s.att_t_s.append(t)
             s.att_rpy_rad.append((m.roll, m.pitch, m.yaw))
@@ -164,7 +170,35 @@ def load_series(path: str | os.PathLike[str], sysid: int | None = None) -> Serie
             s.hb_rest.append(m.system_status == STANDBY)
         elif mtype == "STATUSTEXT":
             s.texts.append((t, int(m.severity), _text(m.text)))
+    _relative(s)
     return s
+
+
+def _sample_time_s(m: Any) -> float | None:
+    """The message's own sample time in s (``time_usec`` / ``time_boot_ms``), None if it has none."""
+    if hasattr(m, "time_usec"):
+        return m.time_usec * 1e-6
+    if hasattr(m, "time_boot_ms"):
+        return m.time_boot_ms * 1e-3
+    return None
+
+
+def _relative(s: Series) -> None:
+    """Shift every time axis so that the first sample time is 0."""
+    starts = [x[0] for x in (s.att_t_s, s.odo_t_s, s.hb_t_s) if x]
+    starts += [r.t_s[0] for r in s.imu.values() if r.t_s] + [v[0][0] for v in s.named.values() if v[0]]
+    starts += [s.texts[0][0]] if s.texts else []
+    if not starts:
+        return
+    t0 = min(starts)
+    s.t0_s = t0
+    for lst in (s.att_t_s, s.odo_t_s, s.hb_t_s):
+        lst[:] = [t - t0 for t in lst]
+    for r in s.imu.values():
+        r.t_s[:] = [t - t0 for t in r.t_s]
+    for ts_, _ in s.named.values():
+        ts_[:] = [t - t0 for t in ts_]
+    s.texts[:] = [(t - t0, sev, txt) for t, sev, txt in s.texts]
 
 
 # ------------------------------------------------------------------------------------- computations
@@ -252,7 +286,7 @@ def _fig5(plt: Any, s: Series, out: Path) -> Path | None:
     ax.plot(t_imu, _deg(gyro[:, axis]), color="tab:red", lw=1.2, label="gyro-only integration")
     ax.plot(t_imu, _deg(paper[:, axis]), color="tab:green", lw=1.2, label="complementary filter (paper, re-run)")
     ax.plot(s.att_t_s, _deg(att[:, axis]), color="tab:blue", lw=1.2, ls="--", label="vimu-mav output (ATTITUDE)")
-    ax.set_xlabel("time (s)")
+    ax.set_xlabel(TIME_LABEL)
     ax.set_ylabel(f"{name} (°)")
     ax.set_title(f"Fig. 5: complementary filter against gyro-only integration and the reference ({name})")
     ax.grid(alpha=0.3)
@@ -277,7 +311,7 @@ def _fig6(plt: Any, s: Series, out: Path) -> Path | None:
         axes[k].set_ylabel(f"{name} (°)")
         axes[k].grid(alpha=0.3)
     axes[0].legend(loc="best", fontsize=8)
-    axes[-1].set_xlabel("time (s)")
+    axes[-1].set_xlabel(TIME_LABEL)
     axes[0].set_title("Fig. 6: attitude of each IMU and the fused attitude")
     return _save(plt, fig, out / "fig6_attitude_per_imu.png")
 
@@ -302,7 +336,7 @@ def _fig7(plt: Any, s: Series, out: Path) -> Path | None:
         ax.axvspan(a, b, color="tab:gray", alpha=0.2, label="rest: ZUPT applied" if j == 0 else None)
     if not spans:
         logger.info("fig7: no rest interval (HEARTBEAT STANDBY) in the tlog: no ZUPT marked")
-    ax.set_xlabel("time (s)")
+    ax.set_xlabel(TIME_LABEL)
     ax.set_ylabel("velocity (m/s), NED")
     ax.set_title("Fig. 7: velocity with zero-velocity updates")
     ax.grid(alpha=0.3)
@@ -359,7 +393,7 @@ def _faults(plt: Any, s: Series, out: Path) -> Path | None:
     axs.set_yticklabels(HEALTH_NAMES)
     axs.set_ylim(-0.5, 3.5)
     axs.set_ylabel("health state")
-    axs.set_xlabel("time (s); vertical lines: vIMU STATUSTEXT (red: error or worse)")
+    axs.set_xlabel(f"{TIME_LABEL}; vertical lines: vIMU STATUSTEXT (red: error or worse)")
     axs.grid(alpha=0.3)
     axw.set_title("Fault timeline: per-IMU weight and health")
     return _save(plt, fig, out / "faults_timeline.png")
