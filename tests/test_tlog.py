@@ -111,6 +111,22 @@ def test_corruption_in_the_middle_is_skipped(tmp_path):
     assert r.counters.bad >= 1 and r.counters.skipped_bytes >= 97
 
 
+def test_clock_step_mid_file_is_followed(tmp_path):
+    """A Raspberry Pi without RTC logs from 1970 (or fake-hwclock) until NTP steps the clock by years."""
+    pk = packets(200)
+    ts = [1_000_000 + i * 1000 if i < 100 else 1_700_000_000_000_000 + i * 1000 for i in range(200)]
+    with TlogWriter(tmp_path / "a.tlog") as w:
+        for t, p in zip(ts, pk):
+            w.write(p, t_us=t)
+    assert [t for t, _ in TlogReader(tmp_path / "a.tlog")] == ts
+    raw = bytearray((tmp_path / "a.tlog").read_bytes())
+    cut = sum(8 + len(p) for p in pk[:100])
+    raw[cut + 8 + 3] ^= 0xFF              # damage the first record after the step
+    (tmp_path / "b.tlog").write_bytes(raw)
+    got = [t for t, _ in TlogReader(tmp_path / "b.tlog")]
+    assert got == ts[:100] + ts[101:]
+
+
 def test_rotation_by_size_and_by_time(tmp_path):
     pk = packets(400)
     w = TlogWriter(tmp_path / "run.tlog", rotate_bytes=4000)

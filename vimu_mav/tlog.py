@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import math
+import mmap
 import os
 import struct
 import time
@@ -276,10 +277,15 @@ class TlogReader:
 
     def __iter__(self) -> Iterator[tuple[int, Any]]:
         for p in self.paths:
-            yield from self._read(p.read_bytes())
+            with open(p, "rb") as f:
+                size = os.fstat(f.fileno()).st_size
+                if size == 0:
+                    continue
+                with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as data:
+                    yield from self._read(data)
 
-    def _decode(self, mav: Any, data: bytes, i: int) -> tuple[Any, int]:
-        """(message or None, packet length) for a packet at data[i]."""
+    def _decode(self, mav: Any, data: Any, i: int) -> tuple[Any, int]:
+        """(message or None, packet length) for a packet at data[i]; -1 length: header cut by the end."""
         n = _packet_len(data, i)
         if n <= 0 or i + n > len(data):
             return None, n
@@ -288,7 +294,7 @@ class TlogReader:
         except Exception:    # pymavlink raises MAVError and struct errors on damage
             return None, n
 
-    def _read(self, data: bytes) -> Iterator[tuple[int, Any]]:
+    def _read(self, data: Any) -> Iterator[tuple[int, Any]]:
         mav = M.MAVLink(None)
         c = self.counters
         n = len(data)
@@ -297,10 +303,13 @@ class TlogReader:
         while i + 8 < n:
             ts = TS.unpack_from(data, i)[0]
             msg, plen = self._decode(mav, data, i + 8)
-            if msg is not None and self._plausible(ts, last_ts):
+            # at the expected place a CRC-checked packet is accepted whatever its timestamp (a clock
+            # stepped by NTP is still a good record); an unknown id has no CRC to check, so it needs a
+            # plausible timestamp too
+            if msg is not None and (not isinstance(msg, M.MAVLink_unknown) or self._plausible(ts, last_ts)):
                 i += 8 + plen
                 last_ts = ts
-                if msg.get_type() == "UNKNOWN" or isinstance(msg, M.MAVLink_unknown):
+                if isinstance(msg, M.MAVLink_unknown):
                     c.unknown += 1
                     continue
                 c.packets += 1
@@ -309,21 +318,32 @@ class TlogReader:
             if plen < 0 or (plen > 0 and i + 8 + plen > n):
                 c.truncated_tail += n - i
                 return
-            # resync: next offset whose timestamp is plausible and whose packet decodes
             c.bad += 1
-            j = i + 1
-            while j + 8 < n:
-                if data[j + 8] in (_V1, _V2):
-                    tsj = TS.unpack_from(data, j)[0]
-                    if self._plausible(tsj, last_ts):
-                        m2, _ = self._decode(mav, data, j + 8)
-                        if m2 is not None:
-                            break
-                j += 1
+            j = self._resync(mav, data, i + 1, last_ts)
             c.skipped_bytes += j - i
             i = j
         if i < n:
             c.truncated_tail += n - i
+
+    def _resync(self, mav: Any, data: Any, j: int, last_ts: int | None) -> int:
+        """The next offset ≥ j where a known, CRC-valid packet follows a plausible timestamp — or, after a
+        clock step, an implausible one followed by a second good record."""
+        n = len(data)
+        while j + 8 < n:
+            if data[j + 8] in (_V1, _V2):
+                m2, l2 = self._decode(mav, data, j + 8)
+                if m2 is not None and not isinstance(m2, M.MAVLink_unknown):
+                    if self._plausible(TS.unpack_from(data, j)[0], last_ts):
+                        return j
+                    k = j + 8 + l2
+                    if k == n:
+                        return j
+                    if k + 8 < n:
+                        m3, _ = self._decode(mav, data, k + 8)
+                        if m3 is not None and not isinstance(m3, M.MAVLink_unknown):
+                            return j
+            j += 1
+        return n
 
     def _plausible(self, ts: int, last: int | None) -> bool:
         if last is None:
