@@ -156,12 +156,15 @@ class RestParams:
 
     Thresholds as squared deviation from a first-order low-pass (τ = ``tau_s``): 2 °/s and 0.5 m/s², the
     values VQF uses; they sit far above BNO055 noise (0.014 °/s/√Hz, 150 µg/√Hz) and below slow motion.
+    A steady turn has no deviation, so the low-passed rate itself must also stay under ``max_rate_rads``
+    (above any plausible gyro bias).
     """
 
     tau_s: float = 0.5
     th_gyr_rads: float = 2.0 * _DEG
     th_acc_mps2: float = 0.5
     min_s: float = 1.5
+    max_rate_rads: float = 2.0 * _DEG     # |low-passed rate| per axis above this is a steady turn, not rest
 
 
 class _RestDetector:
@@ -192,7 +195,9 @@ class _RestDetector:
             al[i] += k * (a[i] - al[i])
             dg += (g[i] - gl[i]) ** 2
             da += (a[i] - al[i]) ** 2
-        if dg >= p.th_gyr_rads ** 2 or da >= p.th_acc_mps2 ** 2:
+        mr = p.max_rate_rads
+        if (dg >= p.th_gyr_rads ** 2 or da >= p.th_acc_mps2 ** 2
+                or abs(gl[0]) > mr or abs(gl[1]) > mr or abs(gl[2]) > mr):
             self.t_s = 0.0
             self.rest = False
         else:
@@ -712,8 +717,10 @@ class QuatFilter:
         e0, e1, e2 = gx - rgl[0], gy - rgl[1], gz - rgl[2]
         f0, f1, f2 = ax - ral[0], ay - ral[1], az - ral[2]
         rp = self.params.rest
+        mr = rp.max_rate_rads
         if (e0 * e0 + e1 * e1 + e2 * e2 >= rp.th_gyr_rads * rp.th_gyr_rads
-                or f0 * f0 + f1 * f1 + f2 * f2 >= rp.th_acc_mps2 * rp.th_acc_mps2):
+                or f0 * f0 + f1 * f1 + f2 * f2 >= rp.th_acc_mps2 * rp.th_acc_mps2
+                or rgl[0] > mr or rgl[0] < -mr or rgl[1] > mr or rgl[1] < -mr or rgl[2] > mr or rgl[2] < -mr):
             s.rest_s = 0.0
             s.rest = False
         else:

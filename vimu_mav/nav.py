@@ -7,7 +7,9 @@ Linear acceleration in NED from the specific force f (input frame) and the attit
 ZUPT (the paper's rest test): the moving standard deviation of the accelerometer over ``window_s``,
 σ = √(Σ_axes var(a_i)), stays under ``zupt_th_mps2`` for at least ``zupt_min_s``; then the velocity is
 set to zero. At every ZUPT the local gravity magnitude and the residual acceleration in NED (tilt error and
-accelerometer bias together) are re-estimated from the rest samples and removed afterwards.
+accelerometer bias together) are re-estimated from the rest samples (the latest ``window_s`` count most)
+and removed afterwards; when the velocity found at a ZUPT is not zero, the position is corrected by the
+drift a linear velocity error would have caused (v·τ/2 over the τ since the previous ZUPT).
 
 Threshold: the paper uses 0.05 m/s²; BROAD's rest noise is σ ≈ 0.09 m/s² (vector) so that finds no rest
 there; the default 0.1 m/s² finds 93-96 % of BROAD's rest samples and none of its motion. A calibration
@@ -49,6 +51,15 @@ class NavParams:
     zupt_vel_sigma_mps: float = 0.005
     learn_at_rest: bool = True          # re-estimate g and the NED residual acceleration at ZUPTs
     zupt_pos_correction: bool = True    # at a ZUPT, remove the position drift of a linear velocity drift
+    # between ZUPTs rotate with the (bias-corrected) gyro from the attitude at the end of the rest, instead
+    # of the estimator's attitude: its accelerometer corrections follow the very accelerations being
+    # integrated, and the residual learned at rest stays valid only in the frame it was learned in.
+    # Measured (bench/broad.py --nav): better on the simulator's 14 s circle, much worse on BROAD trial
+    # 14 (motion phases of 21-32 s, where gyro-only tilt drifts), hence off by default
+    free_inertial: bool = False
+    # ... pulled towards the estimator's attitude with this time constant (s): gyro-only tilt error grows
+    # with time, the estimator's stays bounded; the crossover is some seconds (0: estimator only)
+    free_tau_s: float = 10.0
 
 
 def linear_acc_ned(q: Sequence[float], f: Sequence[float], g_mps2: float = G0_MPS2) -> Vec3:
@@ -120,9 +131,10 @@ class Navigator:
         self._tau_s = 0.0                 # time since the last ZUPT
         self._pos_var0 = [0.0, 0.0, 0.0]
         self._vel_var0 = 0.0
-        self._rest_sum = [0.0, 0.0, 0.0, 0.0, 0]   # Σ f_ned (3), Σ |f|, n during the current rest
+        self._rest_sum = [0.0, 0.0, 0.0, 0.0, 0]   # mean f_ned (3), mean |f|, n during the current rest
         self.sigma_mps2 = math.inf
         self._std = None
+        self._q: tuple[float, float, float, float] | None = None
 
     def reset(self) -> None:
         """Re-initialise (counts as a reset in ``reset_counter``)."""
@@ -155,8 +167,9 @@ class Navigator:
 
     def update(self, t_us: int, q_nb: Sequence[float], acc_mps2: Sequence[float], dt_s: float,
                gyr_rads: Sequence[float] = (0.0, 0.0, 0.0), att_var: Sequence[float] | None = None,
-               est_reset_count: int = 0) -> NavState:
-        """One sample: attitude q_nb (input -> NED), specific force and rate (input frame), period dt_s."""
+               est_reset_count: int = 0, gyr_bias_rads: Sequence[float] = (0.0, 0.0, 0.0)) -> NavState:
+        """One sample: attitude q_nb (input -> NED) from the estimator, specific force, rate and the
+        estimator's gyro bias (input frame), period dt_s."""
         p = self.params
         self._dt = dt_s
         if self._std is None:
@@ -170,7 +183,38 @@ class Navigator:
         was_rest = self.rest
         self.rest = self._below_s >= p.zupt_min_s
 
-        fx, fy, fz = linear_acc_ned(q_nb, acc_mps2, 0.0)     # f in NED
+        if self.rest or not p.free_inertial or self._q is None or p.free_tau_s <= 0.0:
+            self._q = tuple(q_nb)
+        else:
+            wx = gyr_rads[0] - gyr_bias_rads[0]
+            wy = gyr_rads[1] - gyr_bias_rads[1]
+            wz = gyr_rads[2] - gyr_bias_rads[2]
+            wn = math.sqrt(wx * wx + wy * wy + wz * wz)
+            if wn > 1e-12:
+                ha = 0.5 * wn * dt_s
+                sk = math.sin(ha) / wn
+                dw, dx, dy, dz = math.cos(ha), wx * sk, wy * sk, wz * sk
+                w, x, y, z = self._q
+                q = (w * dw - x * dx - y * dy - z * dz, w * dx + x * dw + y * dz - z * dy,
+                     w * dy - x * dz + y * dw + z * dx, w * dz + x * dy - y * dx + z * dw)
+            else:
+                q = self._q
+            # pull towards the estimator: q <- exp(k/2 · θ) ⊗ q with θ the rotation from q to q_nb
+            k = dt_s / p.free_tau_s
+            ew, ex, ey, ez = q_nb
+            w, x, y, z = q                       # e = q_nb ⊗ q*
+            rw = ew * w + ex * x + ey * y + ez * z
+            rx = -ew * x + ex * w - ey * z + ez * y
+            ry = -ew * y + ex * z + ey * w - ez * x
+            rz = -ew * z - ex * y + ey * x + ez * w
+            if rw < 0.0:
+                rx, ry, rz = -rx, -ry, -rz
+            cx, cy, cz = k * rx, k * ry, k * rz     # small-angle half-rotation vector
+            q = (w - cx * x - cy * y - cz * z, x + cx * w + cy * z - cz * y,
+                 y - cx * z + cy * w + cz * x, z + cx * y - cy * x + cz * w)
+            n = 1.0 / math.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
+            self._q = (q[0] * n, q[1] * n, q[2] * n, q[3] * n)
+        fx, fy, fz = linear_acc_ned(self._q, acc_mps2, 0.0)     # f in NED
         if self.rest:
             # ZUPT: velocity is zero; learn gravity and the residual acceleration from the rest samples
             rs = self._rest_sum
@@ -183,15 +227,18 @@ class Navigator:
                     for i in range(3):
                         self.pos[i] -= 0.5 * self.vel[i] * self._tau_s
                 self._pos_var0 = list(self._cov(att_var)[1])
-            rs[0] += fx
-            rs[1] += fy
-            rs[2] += fz
-            rs[3] += math.sqrt(acc_mps2[0] ** 2 + acc_mps2[1] ** 2 + acc_mps2[2] ** 2)
+            # running mean for the first window of the rest, then a first-order low-pass (τ = window_s):
+            # the residual that counts is the one at the end of the rest, where the motion starts
             rs[4] += 1
+            k = max(1.0 / rs[4], dt_s / p.window_s)
+            fn = math.sqrt(acc_mps2[0] ** 2 + acc_mps2[1] ** 2 + acc_mps2[2] ** 2)
+            rs[0] += k * (fx - rs[0])
+            rs[1] += k * (fy - rs[1])
+            rs[2] += k * (fz - rs[2])
+            rs[3] += k * (fn - rs[3])
             if p.learn_at_rest:
-                n = rs[4]
-                self.g_mps2 = rs[3] / n
-                self.acc_res_ned = [rs[0] / n, rs[1] / n, rs[2] / n + self.g_mps2]
+                self.g_mps2 = rs[3]
+                self.acc_res_ned = [rs[0], rs[1], rs[2] + self.g_mps2]
             self.vel = [0.0, 0.0, 0.0]
             self._tau_s = 0.0
             self._vel_var0 = p.zupt_vel_sigma_mps ** 2
