@@ -90,7 +90,9 @@ class FusionParams:
     [0.02] × |f|; ``persist_s`` [0.1 s] accumulated excess before a gate fires.
     Attribution (two IMUs): ``attr_ratio`` [2.5] between the two statistics, and at least
     ``attr_min_rad`` [0.004 rad] (gyro, propagated directions), ``attr_min_rest_rads`` [0.02 rad/s]
-    (gyro at rest), ``attr_min_acc_mps2`` [0.3 m/s²] apart; ``reference_max_age_s`` [0.5 s].
+    (gyro at rest), ``attr_min_acc_mps2`` [0.3 m/s²] apart; ``reference_max_age_s`` [0.5 s];
+    ``attr_min_dyn_s`` [2 s]: an accelerometer disagreement in motion is judged on the mean residual
+    over at least this long; at rest on | |f| − g | with ``attr_min_rest_acc_mps2`` [0.15 m/s²].
     Evidence: ``stuck_s`` [0.1 s] and ``stuck_min_samples`` [5]; ``noise_ratio`` [6] variance ratio for
     ``noise_persist_s`` [0.2 s]; ``sat_persist_s`` [0.1 s]; ``i2c_burst`` [5] errors within the leak
     time ``i2c_window_s`` [1 s]; ``chip_err_samples`` [3] consecutive SYS_ERR.
@@ -130,6 +132,8 @@ class FusionParams:
     attr_min_rest_rads: float = 0.02
     attr_min_acc_mps2: float = 0.3
     reference_max_age_s: float = 0.5
+    attr_min_dyn_s: float = 2.0
+    attr_min_rest_acc_mps2: float = 0.15
     stuck_s: float = 0.1
     stuck_min_samples: int = 5
     noise_ratio: float = 6.0
@@ -185,7 +189,7 @@ class _Imu:
         "lp_r", "S_g", "S_a", "e_g", "e_a", "y", "present", "fresh", "saturated", "temp_c", "t_host_s",
         "mag", "mag_t", "mag_new", "mag1", "mag2", "mag_D", "mag_nvar", "mag_lp_r", "mag_S", "mag_excl",
         "mag_clean_s", "mag_norm_s", "obs_a", "obs_m", "lp_y", "weight", "mag_weight", "sev_acc",
-        "calib_last",
+        "calib_last", "acc_sum",
     )
 
     def __init__(self, k: int, p: FusionParams) -> None:
@@ -209,6 +213,7 @@ class _Imu:
         self.calib_max = 0
         self.calib_drop = False
         self.calib_last = -1
+        self.acc_sum = [0.0, 0.0, 0.0]
         self.z1: list[float] | None = None
         self.z2: list[float] | None = None
         gi, ai = p.gyr_var_init_rads2, p.acc_var_init_mps2_2
@@ -326,6 +331,7 @@ class VirtualImu:
         self._unres_kind = 0
         self._obs_on = False
         self._obs_g: list[float] | None = None
+        self._obs_T = 0.0
         self._ref_q: Quat | None = None
         self._ref_rest = False
         self._ref_t: int | None = None
@@ -706,8 +712,15 @@ class VirtualImu:
             va, vb = a.var, b.var
             ga, gb = va[0] + va[1] + va[2], vb[0] + vb[1] + vb[2]
             aa, ab = va[3] + va[4] + va[5], vb[3] + vb[4] + vb[5]
-            a.noise_s = a.noise_s + dt if (ga > nr * gb or aa > nr * ab) else 0.0
-            b.noise_s = b.noise_s + dt if (gb > nr * ga or ab > nr * aa) else 0.0
+            # the noise-only variances must differ, and so must the raw second-difference powers
+            # (vibration sampled at different chip instants is not common, yet not a fault)
+            Da, Db = a.D, b.D
+            gA, gB = Da[0] + Da[1] + Da[2], Db[0] + Db[1] + Db[2]
+            aA, aB = Da[3] + Da[4] + Da[5], Db[3] + Db[4] + Db[5]
+            a.noise_s = a.noise_s + dt if ((ga > nr * gb and gA > nr * gB) or (aa > nr * ab and aA > nr * aB)) \
+                else 0.0
+            b.noise_s = b.noise_s + dt if ((gb > nr * ga and gB > nr * gA) or (ab > nr * aa and aB > nr * aA)) \
+                else 0.0
         elif len(pool) >= 3:
             for im in pool:
                 ratio = self._noise_ratio(im, pool)
@@ -839,7 +852,9 @@ class VirtualImu:
             im.obs_a = list(ua) if ua is not None else None
             im.obs_m = list(um) if um is not None else None
             im.lp_y = list(im.y)
+            im.acc_sum = [0.0, 0.0, 0.0]
         self._obs_g = list(ga)
+        self._obs_T = 0.0
         self._obs_on = True
 
     def _step_observers(self, dt: float, pair: list[_Imu]) -> None:
@@ -866,6 +881,12 @@ class VirtualImu:
             g[0] *= n
             g[1] *= n
             g[2] *= n
+            for im in pair:
+                y, a = im.y, im.acc_sum
+                a[0] += dt * (y[3] - g[0])
+                a[1] += dt * (y[4] - g[1])
+                a[2] += dt * (y[5] - g[2])
+        self._obs_T += dt
 
     def _stats(self, pair: list[_Imu], kind: FaultReason) -> tuple[list[float], float]:
         """Per-IMU attribution statistic (larger = more likely faulty) and the minimum separation."""
@@ -889,11 +910,17 @@ class VirtualImu:
                 st.append(e)
             return st, p.attr_min_rad
         g = self._obs_g
-        st = []
-        for im in pair:
-            y = im.y
-            st.append(0.0 if g is None else _norm3(y[3] - g[0], y[4] - g[1], y[5] - g[2]))
-        return st, p.attr_min_acc_mps2
+        if g is None:
+            return [0.0] * len(pair), p.attr_min_acc_mps2
+        if self._ref_rest:
+            # at rest |f| = g: a reference-free check (the attitude reference may already follow the
+            # IMU held alone, and a bias along gravity is what tilt cannot show)
+            return [abs(_norm3(im.lp_y[3], im.lp_y[4], im.lp_y[5]) - G0_MPS2) if im.lp_y else 0.0
+                    for im in pair], p.attr_min_rest_acc_mps2
+        # in motion: the mean, since the onset, of each accelerometer minus the predicted gravity; the
+        # common linear acceleration averages out (velocity stays bounded), a bias does not
+        T = self._obs_T if self._obs_T > 0.0 else 1.0
+        return [_norm3(*im.acc_sum) / T for im in pair], p.attr_min_acc_mps2
 
     def _attribute(self, pair: list[_Imu], kind: FaultReason) -> _Imu | None:
         p = self.params
@@ -904,6 +931,8 @@ class VirtualImu:
             return pair[0] if ev[0] else pair[1]
         if not self._obs_on:
             return None
+        if not (kind & R_DISAGREE_GYR) and not self._ref_rest and self._obs_T < p.attr_min_dyn_s:
+            return None  # accelerometers in motion: wait for the linear acceleration to average out
         st, dmin = self._stats(pair, kind)
         hi = 0 if st[0] >= st[1] else 1
         lo = 1 - hi

@@ -1,0 +1,139 @@
+"""Fault detection and exclusion of the virtual IMU on the board simulator, against ground truth.
+
+For every single-IMU fault kind of the simulator, on each IMU in turn and over several seeds of the
+``flight`` profile (fault injected while airborne), measure:
+
+* detection latency: fault onset → the faulty IMU's weight drops to zero and stays there for the rest
+  of the window (an unresolved two-IMU split that holds the healthy IMU counts; one that holds the
+  faulty IMU does not); for the timeout (dropout) also in sample periods after the last frame; for the
+  bias ramp also from the moment the injected bias reaches the gyro gate (2 °/s);
+* false exclusions: the healthy IMU excluded at any time, or any IMU excluded outside a fault window;
+* attitude RMSE during the fault window of the estimator on the virtual IMU against the same estimator
+  on the healthy IMU alone (target ratio <= 1.2).
+
+Then a long nominal run (default 30 simulated minutes of the flight profile: vibration, yaw turns,
+translations with 30° tilts, lever arms): the number of exclusions (target 0).
+
+    python bench/faults.py                       # full table + 1800 s nominal run
+    python bench/faults.py --seeds 1 --nominal 120
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+
+import numpy as np
+
+from fusion_gain import attitude_rmse, run_session
+from vimu_mav.samples import Health
+from vimu_mav.sim import SimConfig
+
+# (label, sim kind, VALUE): magnitudes as issue 6 states them, as vector norms over the three axes
+KINDS = (
+    ("stuck", "stuck", None),
+    ("dropout", "dropout", None),
+    ("noise x10", "noise", 10.0),
+    ("gyro bias 5 dps", "gyro_bias_step", 5.0 / math.sqrt(3.0)),
+    ("acc bias 1 mps2", "acc_bias_step", 1.0 / math.sqrt(3.0)),
+    ("gyro ramp 0.35 dps/s", "gyro_bias_ramp", 0.2),
+    ("i2c errors", "i2c_error", 1.0),
+    ("saturation", "saturation", None),
+)
+T0, T1 = 15.0, 30.0
+GATE_DPS = 2.0
+
+
+def latency(run, imu: int, t0: float, t1: float) -> float | None:
+    """Fault onset → the faulty IMU's weight is zero for the rest of the window (s), or None."""
+    m = (run.t_s >= t0) & (run.t_s < t1)
+    w = run.weights[m, imu]
+    t = run.t_s[m]
+    nz = np.nonzero(w > 0.0)[0]
+    if len(nz) == 0:
+        return float(t[0] - t0) if len(t) else None
+    last = nz[-1]
+    if last == len(w) - 1:
+        return None
+    return float(t[last + 1] - t0)
+
+
+def false_exclusions(run, imu: int | None, t0: float, t1: float, readmit_s: float = 10.0) -> int:
+    n = 0
+    for e in run.events:
+        if e.new != Health.EXCLUDED or e.old == Health.EXCLUDED:
+            continue
+        ts = e.t_us * 1e-6
+        if imu is not None and e.imu == imu and t0 <= ts <= t1 + readmit_s:
+            continue
+        n += 1
+    return n
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--duration", type=float, default=40.0)
+    ap.add_argument("--imus", type=int, default=2)
+    ap.add_argument("--nominal", type=float, default=1800.0, help="seconds of nominal flight (0: skip)")
+    ap.add_argument("--scenario", default="flight")
+    args = ap.parse_args(argv)
+    print(f"# fault table: {args.scenario} {args.duration:g} s, {args.imus} IMUs, fault on IMU k in "
+          f"[{T0:g}, {T1:g}) s, seeds 0..{args.seeds - 1}, every IMU in turn")
+    print(f"{'fault':<22} {'runs':>4} {'detected':>8} {'lat mean s':>10} {'lat max s':>9} {'extra':>14} "
+          f"{'false excl':>10} {'RMSE fused':>10} {'RMSE healthy':>12} {'ratio max':>9}")
+    ok_all = True
+    for label, kind, value in KINDS:
+        lats, extra, fe, rf, rh, ratios = [], [], 0, [], [], []
+        n_runs = 0
+        for seed in range(args.seeds):
+            for imu in range(args.imus):
+                spec = f"{imu}:{kind}:{T0:g}:{T1:g}" + ("" if value is None else f":{value:g}")
+                cfg = SimConfig(scenario=args.scenario, duration_s=args.duration, seed=seed,
+                                n_imu=args.imus, faults=(spec,))
+                run = run_session(cfg)
+                n_runs += 1
+                lat = latency(run, imu, T0, T1)
+                lats.append(lat)
+                fe += false_exclusions(run, imu, T0, T1)
+                fused, singles, _ = attitude_rmse(run, settle_s=0.0, window=(T0, T1))
+                healthy = [singles[k] for k in range(args.imus) if k != imu]
+                h = float(np.mean(healthy))
+                rf.append(fused)
+                rh.append(h)
+                ratios.append(fused / h if h > 0 else math.nan)
+                if lat is not None and kind == "dropout":
+                    # latency in sample periods after the last frame before the window
+                    extra.append(lat * cfg.rate_hz)
+                elif lat is not None and kind == "gyro_bias_ramp":
+                    t_gate = GATE_DPS / (value * math.sqrt(3.0))
+                    extra.append(lat - t_gate)
+        det = [x for x in lats if x is not None]
+        lat_s = f"{np.mean(det):10.3f} {np.max(det):9.3f}" if det else f"{'-':>10} {'-':>9}"
+        if kind == "dropout" and extra:
+            ex = f"{np.max(extra):.1f} periods"
+        elif kind == "gyro_bias_ramp" and extra:
+            ex = f"{np.max(extra):+.2f} s @gate"
+        else:
+            ex = ""
+        print(f"{label:<22} {n_runs:>4} {len(det):>4}/{n_runs:<3} {lat_s} {ex:>14} {fe:>10} "
+              f"{np.mean(rf):10.3f} {np.mean(rh):12.3f} {np.nanmax(ratios):9.3f}")
+        sys.stdout.flush()
+        ok_all &= len(det) == n_runs and fe == 0 and np.nanmax(ratios) <= 1.2
+    print(f"targets (all detected, no false exclusion, ratio <= 1.2): {'met' if ok_all else 'NOT met'}")
+    if args.nominal > 0:
+        cfg = SimConfig(scenario=args.scenario, duration_s=args.nominal, seed=1234, n_imu=args.imus)
+        run = run_session(cfg)
+        ex = [e for e in run.events if e.new == Health.EXCLUDED]
+        fused, singles, _ = attitude_rmse(run)
+        print(f"nominal {args.scenario} {args.nominal:g} s (seed 1234, {args.imus} IMUs, vibration, lever "
+              f"arms {', '.join(str(tuple(np.round(r, 3))) for r in run.truth['lever_m'])} m): "
+              f"{len(ex)} exclusions, {len(run.events)} events; RMSE fused {fused:.3f} deg, single "
+              + ", ".join(f"{x:.3f}" for x in singles) + f"; {run.push_cpu_s / len(run.t_s) * 1e6:.1f} us/epoch")
+        for e in run.events[:10]:
+            print("   ", round(e.t_us * 1e-6, 2), e.text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

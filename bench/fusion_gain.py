@@ -1,0 +1,249 @@
+"""Monte-Carlo fusion gain of the virtual IMU on the board simulator, against ground truth.
+
+For each seed: simulate a board (``flight`` profile by default, each BNO055 with its own noise, turn-on
+biases, bias random walk, scale errors, mounting and lever arm), decode the wire bytes, run the virtual
+IMU, and run the same attitude estimator (``ahrs.make_estimator``) on the virtual IMU and on each
+body-frame IMU alone. Prints per seed the attitude RMSE (total rotation angle, degrees, whole run after a
+settling time) of the fused and single-IMU solutions, and the white noise of the virtual IMU's gyro and
+accel against one IMU's, measured at rest (static scenario: the error against truth is the noise).
+
+    python bench/fusion_gain.py                 # 20 seeds x 40 s flight, 2 IMUs
+    python bench/fusion_gain.py --seeds 5 --duration 30 --imus 3
+
+Targets (issue 6): mean fused RMSE <= 0.8 x mean single-IMU RMSE, no seed worse than the worse single
+IMU, virtual white noise <= 0.75 x one IMU's.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from vimu_mav.ahrs import make_estimator
+from vimu_mav.align import MountConfig
+from vimu_mav.fusion import FusionParams, VirtualImu
+from vimu_mav.protocol import decode_all
+from vimu_mav.samples import Health, ImuSample
+from vimu_mav.sim import BoardSim, SimConfig
+
+SETTLE_S = 5.0
+
+
+@dataclass
+class Run:
+    """One simulated session pushed through the virtual IMU, with per-epoch outputs and truth."""
+
+    cfg: SimConfig
+    truth: dict
+    t_s: np.ndarray                  # epoch times (board time, s)
+    q_true: np.ndarray               # truth q_nb at the epochs
+    q_fused: np.ndarray              # estimator on the virtual IMU
+    q_single: list[np.ndarray]       # estimator on each IMU alone (NaN rows where it gave nothing)
+    q_output: np.ndarray             # output-level fusion of the single-IMU attitudes (paper Figs. 6, 8)
+    gyr_fused: np.ndarray
+    acc_fused: np.ndarray
+    weights: np.ndarray              # (N_epochs, n_imu)
+    states: np.ndarray               # (N_epochs, n_imu) Health values
+    events: list
+    push_cpu_s: float
+    n_samples: int
+    use_mag: bool = True
+
+
+def mounts_from_sim(sim: BoardSim, truth: dict) -> list[MountConfig]:
+    """Mounting, lever arm and the (truth) magnetometer calibration of every simulated chip."""
+    out = []
+    for k, (R, lever) in enumerate(sim.mounts):
+        A = np.asarray(truth["soft_iron"][k])
+        out.append(MountConfig(rotation=R.tolist(), lever_arm_m=tuple(lever.tolist()),
+                               mag_offset_ut=tuple(np.asarray(truth["hard_iron_ut"][k]).tolist()),
+                               mag_matrix=np.linalg.inv(A).tolist()))
+    return out
+
+
+def decode(sim: BoardSim) -> list[ImuSample]:
+    wire = b"".join(w for _, w in sim.wire())
+    events, _ = decode_all(wire)
+    return [e for e in events if isinstance(e, ImuSample)]
+
+
+def quat_angle_deg(qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
+    """Rotation angle between unit quaternions (rows), degrees."""
+    d = np.abs(np.sum(qa * qb, axis=1))
+    return np.degrees(2.0 * np.arccos(np.clip(d, 0.0, 1.0)))
+
+
+def run_session(cfg: SimConfig, params: FusionParams | None = None, method: str = "quaternion",
+                use_mag: bool = True, reference: bool = True) -> Run:
+    sim = BoardSim(cfg)
+    samples = decode(sim)
+    truth = sim.truth()
+    mounts = mounts_from_sim(sim, truth)
+    vi = VirtualImu(mounts, params or FusionParams())
+    n = cfg.n_imu
+    est_f = make_estimator(method)
+    est_k = [make_estimator(method) for _ in range(n)]
+    last_k: list[int | None] = [None] * n
+    q_k_last: list[tuple | None] = [None] * n
+    t_us_truth = truth["t_us"]
+    ts, qf, qt, gf, af, ws, st, qo = [], [], [], [], [], [], [], []
+    qs: list[list] = [[] for _ in range(n)]
+    t_prev = None
+    cpu = 0.0
+    for s in samples:
+        c0 = time.process_time()
+        out = vi.push(s)
+        cpu += time.process_time() - c0
+        if not out:
+            continue
+        for v in out:
+            dt = 0.01 if t_prev is None else max(1e-4, (v.t_us - t_prev) * 1e-6)
+            t_prev = v.t_us
+            est_f.update(v.gyr_rads, v.acc_mps2, v.mag_ut if use_mag else None, dt)
+            if reference:
+                vi.set_attitude_reference(est_f.quat, est_f.rest)
+            # single-IMU baselines: the same estimator on each aligned IMU alone
+            for k, b in enumerate(vi.last_bodies):
+                if b is None:
+                    continue
+                dk = 0.01 if last_k[k] is None else max(1e-4, (b.t_us - last_k[k]) * 1e-6)
+                last_k[k] = b.t_us
+                if dk > 0.05:   # after a dropout: one normal step
+                    dk = 0.01
+                est_k[k].update(b.gyr_rads, b.acc_mps2, b.mag_ut if use_mag else None, dk)
+                q_k_last[k] = est_k[k].quat
+            # the poll round this epoch belongs to (round start <= epoch time)
+            i = int(np.clip(np.searchsorted(t_us_truth, v.t_us, "right") - 1, 0, len(t_us_truth) - 1))
+            ts.append(v.t_us * 1e-6)
+            qt.append(truth["q_nb"][i])
+            qf.append(est_f.quat)
+            gf.append(v.gyr_rads)
+            af.append(v.acc_mps2)
+            ws.append([h.weight for h in v.health])
+            st.append([int(h.state) for h in v.health])
+            for k in range(n):
+                qs[k].append(q_k_last[k] if q_k_last[k] is not None else (math.nan,) * 4)
+            qo.append(vi.fuse_outputs(q_k_last)[0] if any(q is not None for q in q_k_last)
+                      else (math.nan,) * 4)
+    return Run(cfg, truth, np.array(ts), np.array(qt), np.array(qf), [np.array(q) for q in qs],
+               np.array(qo), np.array(gf), np.array(af), np.array(ws), np.array(st), list(vi.events),
+               cpu, len(samples), use_mag)
+
+
+def rmse(x: np.ndarray) -> float:
+    x = x[np.isfinite(x)]
+    return float(np.sqrt(np.mean(x * x))) if len(x) else math.nan
+
+
+def _decl_quat(truth: dict) -> np.ndarray:
+    """Rotation about NED down by the magnetic declination: a 9D estimator's north is magnetic north,
+    the truth's is true north; the bench compares in the true frame (q_true = q_decl ⊗ q_mag)."""
+    m = np.asarray(truth["mag_earth_ned_ut"], dtype=float)
+    d = math.atan2(m[1], m[0])
+    return np.array([math.cos(d / 2), 0.0, 0.0, math.sin(d / 2)])
+
+
+def _qmul_rows(a: np.ndarray, B: np.ndarray) -> np.ndarray:
+    aw, ax, ay, az = a
+    bw, bx, by, bz = B[:, 0], B[:, 1], B[:, 2], B[:, 3]
+    return np.stack((aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw), axis=1)
+
+
+def attitude_rmse(run: Run, settle_s: float = SETTLE_S, window: tuple[float, float] | None = None
+                  ) -> tuple[float, list[float], float]:
+    """(fused, [single k], output-level) total attitude RMSE in degrees after ``settle_s``."""
+    m = run.t_s >= settle_s
+    if window is not None:
+        m &= (run.t_s >= window[0]) & (run.t_s < window[1])
+    qd = _decl_quat(run.truth) if run.use_mag else np.array([1.0, 0.0, 0.0, 0.0])
+    qt = run.q_true[m]
+    fused = rmse(quat_angle_deg(_qmul_rows(qd, run.q_fused[m]), qt))
+    singles = [rmse(quat_angle_deg(_qmul_rows(qd, q[m]), qt)) for q in run.q_single]
+    out = rmse(quat_angle_deg(_qmul_rows(qd, run.q_output[m]), qt))
+    return fused, singles, out
+
+
+def white_noise(seed: int, n_imu: int, duration_s: float = 20.0) -> tuple[np.ndarray, np.ndarray]:
+    """Per-axis std of (virtual − truth) and of (each IMU alone − truth) at rest, gyro and accel,
+    after removing each series' mean (biases are not white noise). Returns (gyr, acc) arrays of shape
+    (n_imu + 1, 3): row 0 the virtual IMU, rows 1.. the single IMUs."""
+    cfg = SimConfig(scenario="static", duration_s=duration_s, seed=seed, n_imu=n_imu)
+    sim = BoardSim(cfg)
+    samples = decode(sim)
+    truth = sim.truth()
+    vi = VirtualImu(mounts_from_sim(sim, truth), FusionParams())
+    g = [[] for _ in range(n_imu + 1)]
+    a = [[] for _ in range(n_imu + 1)]
+    f_true = None
+    for s in samples:
+        for v in vi.push(s):
+            if v.t_us * 1e-6 < 3.0:
+                continue
+            i = int(np.clip(np.searchsorted(truth["t_us"], v.t_us, "right") - 1, 0, len(truth["t_us"]) - 1))
+            q = truth["q_nb"][i]
+            w, x, y, z = q
+            f_true = np.array([-9.80665 * 2 * (x * z - w * y), -9.80665 * 2 * (y * z + w * x),
+                               -9.80665 * (1 - 2 * (x * x + y * y))])
+            g[0].append(np.asarray(v.gyr_rads))
+            a[0].append(np.asarray(v.acc_mps2) - f_true)
+            for k, b in enumerate(vi.last_bodies):
+                if b is not None:
+                    g[k + 1].append(np.asarray(b.gyr_rads))
+                    a[k + 1].append(np.asarray(b.acc_mps2) - f_true)
+    sg = np.array([np.std(np.array(x) - np.mean(x, axis=0), axis=0) for x in g])
+    sa = np.array([np.std(np.array(x) - np.mean(x, axis=0), axis=0) for x in a])
+    return sg, sa
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--first-seed", type=int, default=0)
+    ap.add_argument("--duration", type=float, default=40.0)
+    ap.add_argument("--imus", type=int, default=2)
+    ap.add_argument("--scenario", default="flight")
+    ap.add_argument("--method", default="quaternion", choices=("quaternion", "paper"))
+    ap.add_argument("--no-mag", action="store_true")
+    args = ap.parse_args(argv)
+    n = args.imus
+    print(f"# fusion gain: {args.seeds} seeds, {args.scenario} {args.duration:g} s, {n} IMUs, "
+          f"estimator {args.method}{' 6D' if args.no_mag else ' 9D'}, RMSE after {SETTLE_S:g} s (deg)")
+    hdr = f"{'seed':>4} {'fused':>7} " + " ".join(f"{'imu' + str(k):>7}" for k in range(n)) + \
+        f" {'output':>7} {'ratio':>6} {'excl':>4} {'us/ep':>6}"
+    print(hdr)
+    rows = []
+    for seed in range(args.first_seed, args.first_seed + args.seeds):
+        cfg = SimConfig(scenario=args.scenario, duration_s=args.duration, seed=seed, n_imu=n)
+        run = run_session(cfg, method=args.method, use_mag=not args.no_mag)
+        fused, singles, outl = attitude_rmse(run)
+        excl = sum(1 for e in run.events if e.new == Health.EXCLUDED)
+        ratio = fused / float(np.mean(singles))
+        us = run.push_cpu_s / max(1, len(run.t_s)) * 1e6
+        rows.append((fused, singles, outl, excl, us))
+        print(f"{seed:>4} {fused:7.3f} " + " ".join(f"{x:7.3f}" for x in singles) +
+              f" {outl:7.3f} {ratio:6.3f} {excl:>4} {us:6.1f}")
+        sys.stdout.flush()
+    F = np.array([r[0] for r in rows])
+    S = np.array([r[1] for r in rows])
+    O = np.array([r[2] for r in rows])
+    worse = int(np.sum(F > S.max(axis=1)))
+    print(f"mean fused {F.mean():.3f} deg, mean single {S.mean():.3f} deg, ratio {F.mean() / S.mean():.3f} "
+          f"(target <= 0.8); output level {O.mean():.3f} deg ({O.mean() / S.mean():.3f}); "
+          f"seeds worse than the worse single IMU: {worse} (target 0); exclusions: "
+          f"{sum(r[3] for r in rows)}; align+fusion CPU {np.mean([r[4] for r in rows]):.1f} us/epoch")
+    g, a = white_noise(args.first_seed, n)
+    rg = g[0].mean() / g[1:].mean()
+    ra = a[0].mean() / a[1:].mean()
+    print(f"white noise at rest (static, seed {args.first_seed}): gyro virtual {g[0].mean():.5f} rad/s vs "
+          f"one IMU {g[1:].mean():.5f} -> {rg:.3f}; accel virtual {a[0].mean():.4f} m/s^2 vs "
+          f"{a[1:].mean():.4f} -> {ra:.3f} (target <= 0.75, ideal {1 / math.sqrt(n):.3f})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
