@@ -13,10 +13,12 @@ A field without a default is required. An unknown key, a wrong type or an out-of
 :class:`ConfigError` naming the file, the dotted key (``fusion.readmit_s``, ``imu[1].rotation``) and what
 is accepted, with a "did you mean" for near-miss keys.
 
-The ``[estimator]`` and ``[fusion]`` tables carry, next to their own keys (``method``, ``level``), the
-tunables of the algorithm they select; those are validated against the algorithm's ``Params`` dataclass
-(``TUNABLES``) with the same generic rules (names and types from :func:`dataclasses.fields`, ranges from
-field metadata when present).
+The algorithms' tunables are not repeated here: ``[estimator]`` (next to ``method``), ``[fusion]``,
+``[navigation]`` (next to ``dead_reckoning``) and ``[mavlink.rates]`` are validated against the Params
+dataclasses of the modules that use them (``TUNABLES``: ``ahrs.QuatParams`` / ``PaperParams`` /
+``ChipParams``, ``fusion.FusionParams``, ``nav.NavParams``, ``mavlink.Rates``) with the same generic rules:
+names and types from :func:`dataclasses.fields`, ranges from field metadata when present (else
+``TUNABLES_META``), units from the field names, and the class's own ``__post_init__`` checks.
 """
 from __future__ import annotations
 
@@ -34,15 +36,15 @@ from dataclasses import MISSING, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Literal
 
-from .rotations import ROTATION_NAMES, rotation_matrix
+from .rotations import rotation_matrix
 
 logger = logging.getLogger(__name__)
 
 __all__ = [
-    "ConfigError", "Config", "SourceConfig", "ImuConfig", "EstimatorConfig",
-    "NavigationConfig", "MavlinkConfig", "TlogConfig", "ServiceConfig",
-    "load_config", "parse_config", "apply_overrides", "render_reference", "reference_keys",
-    "state_directory", "mavlink_identity", "odometry_config", "main_check_config", "DEFAULT_CONFIG_NAME", "TUNABLES",
+    "ConfigError", "Config", "SourceConfig", "ImuConfig", "EstimatorConfig", "NavigationConfig",
+    "MavlinkConfig", "TlogConfig", "ServiceConfig", "load_config", "parse_config", "apply_overrides",
+    "render_reference", "reference_keys", "update_reference", "state_directory", "mavlink_identity",
+    "odometry_config", "main_check_config", "DEFAULT_CONFIG_NAME", "TUNABLES", "TUNABLES_META",
 ]
 
 DEFAULT_CONFIG_NAME = "sim.toml"   # vimu_mav/data/sim.toml, the embedded default (same as config/sim.toml)
@@ -62,13 +64,6 @@ class ConfigError(ValueError):
 
 
 # ------------------------------------------------------------------------------------- value checks
-
-def _check_rotation(value: Any) -> None:
-    try:
-        rotation_matrix(value)
-    except ValueError as exc:
-        raise ValueError(f"{exc}") from None
-
 
 COMPANION_COMPID = 200                    # MAV_COMP_ID_IMU
 COMPANION_COMPIDS = (*range(191, 195), *range(200, 203))   # ONBOARD_COMPUTER(2-4), IMU(_2,_3)
@@ -139,8 +134,8 @@ def _check_source(url: str) -> None:
 # ------------------------------------------------------------------------------------- sections
 
 def _f(default: Any = MISSING, *, doc: str, unit: str = "", range: tuple[float, float] | None = None,
-       choices: tuple[str, ...] | None = None, check: Callable[[Any], None] | None = None,
-       factory: Callable[[], Any] | None = None) -> Any:
+       choices: tuple[str, ...] | None = None, check: Callable[[Any], Any] | None = None) -> Any:
+    """A field with its default and the metadata the validator and the reference table read."""
     md: dict[str, Any] = {"doc": doc, "unit": unit}
     if range is not None:
         md["range"] = range
@@ -148,8 +143,6 @@ def _f(default: Any = MISSING, *, doc: str, unit: str = "", range: tuple[float, 
         md["choices"] = choices
     if check is not None:
         md["check"] = check
-    if factory is not None:
-        return field(default_factory=factory, metadata=md)
     return field(default=default, metadata=md)
 
 
@@ -174,7 +167,7 @@ class ImuConfig:
     index: int = _f(doc="IMU index on the board (protocol src); HIGHRES_IMU.id is index + 1", range=(0, 7))
     rotation: str | tuple[tuple[float, float, float], tuple[float, float, float],
                           tuple[float, float, float]] = _f(
-        "NONE", check=_check_rotation,
+        "NONE", check=rotation_matrix,
         doc="mounting, sensor axes -> body FRD: an ArduPilot rotation name (ROLL_180_YAW_90 …) or a "
             "3x3 rotation matrix R_bs [[…],[…],[…]]")
     lever_arm_m: tuple[float, float, float] = _f((0.0, 0.0, 0.0), unit="m", range=(-10.0, 10.0),
@@ -305,7 +298,8 @@ class Config:
 
     source: SourceConfig = field(default_factory=SourceConfig, metadata={"doc": "[source]"})
     imu: tuple[ImuConfig, ...] = field(default=(), metadata={
-        "doc": "[[imu]]: one table per IMU; an IMU the board reports without a table gets the defaults"})
+        "doc": "[[imu]]: one table per IMU; IMUs 0 .. the highest index listed are fused (0 and 1 without "
+               "tables), one without a table with the defaults"})
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig, metadata={"doc": "[estimator]"})
     fusion: Any = field(default=None, metadata={"doc": "[fusion]: fusion.FusionParams", "tunables": "fusion"})
     navigation: NavigationConfig = field(default_factory=NavigationConfig, metadata={"doc": "[navigation]"})
