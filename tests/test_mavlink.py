@@ -317,6 +317,12 @@ def test_set_message_interval_request_message_and_unsupported():
     assert len([m for m in run(comp, 100, t0=T0 + 30_000_000) if m.get_type() == "ATTITUDE"]) == pytest.approx(50, abs=1)
     r = decode(comp.on_message(cmd(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_GPS_RAW_INT, 1000)))
     assert r[0].result == M.MAV_RESULT_DENIED
+    # HEARTBEAT cannot be switched off or set absurdly (the vehicle would drop off every GCS)
+    for iv in (-1, 10_000_000, 1000):
+        r = decode(comp.on_message(cmd(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_HEARTBEAT, iv)))
+        assert r[0].result == M.MAV_RESULT_DENIED
+    r = decode(comp.on_message(cmd(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_HEARTBEAT, 500_000)))
+    assert r[0].result == M.MAV_RESULT_ACCEPTED
     r = decode(comp.on_message(cmd(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION)))
     assert [m.get_type() for m in r] == ["COMMAND_ACK", "AUTOPILOT_VERSION"]
     assert r[1].capabilities & M.MAV_PROTOCOL_CAPABILITY_MAVLINK2

@@ -117,6 +117,8 @@ STREAMS: dict[str, tuple[str, int | None, str]] = {
     "NAMED_VALUE_FLOAT": ("named_value_hz", M.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT, "MAV_R_NVF"),
     "TIMESYNC": ("timesync_hz", M.MAVLINK_MSG_ID_TIMESYNC, "MAV_R_TSYNC"),
 }
+#: streams whose rate may not leave this range (a vehicle without HEARTBEAT drops off every GCS)
+RATE_RANGE: dict[str, tuple[float, float]] = {"HEARTBEAT": (0.2, 10.0)}
 MSGID_TO_STREAM = {mid: name for name, (_, mid, _) in STREAMS.items() if mid is not None}
 
 ODOM_OFF, ODOM_PX4, ODOM_ARDUPILOT = 0, 1, 2
@@ -150,7 +152,8 @@ class TextLimit:
 
 def mavlink_param_specs(rates: Rates = Rates(), odometry: OdometryConfig = OdometryConfig()) -> list[ParamSpec]:
     """The MAVLink layer's own parameters (stream rates, ODOMETRY mode); concatenate into the registry."""
-    specs = [ParamSpec(pname, getattr(rates, rfield), 0.0, 400.0, "float", f"{name} rate", "Hz")
+    specs = [ParamSpec(pname, getattr(rates, rfield), *RATE_RANGE.get(name, (0.0, 400.0)), "float",
+                       f"{name} rate", "Hz")
              for name, (rfield, _, pname) in STREAMS.items()]
     specs.append(ParamSpec("MAV_ODOM_MODE", odometry.mode, 0, 2, "int", "ODOMETRY: 0 off, 1 PX4, 2 ArduPilot"))
     specs.append(ParamSpec("MAV_ODOM_DR", float(odometry.dead_reckoning), 0, 1, "bool",
@@ -537,7 +540,7 @@ class MavComponent:
     # -- encoders ------------------------------------------------------------------------------------------
     def _system_state(self, epoch: Epoch | None, stale: bool = False) -> int:
         if epoch is None:
-            return M.MAV_STATE_BOOT if not stale else M.MAV_STATE_CRITICAL
+            return M.MAV_STATE_BOOT          # no epoch yet: starting (the board may still be booting)
         v = epoch.virtual
         if stale or v.degraded or (v.health and v.n_used == 0):
             return M.MAV_STATE_CRITICAL
@@ -752,6 +755,9 @@ class MavComponent:
         if cmd == M.MAV_CMD_SET_MESSAGE_INTERVAL:
             name = MSGID_TO_STREAM.get(int(p1))
             if name is None:
+                return [self._ack(cmd, M.MAV_RESULT_DENIED, src)]
+            lo, hi = RATE_RANGE.get(name, (0.0, math.inf))
+            if p2 != 0 and (p2 < 0 and lo > 0 or p2 > 0 and not (lo <= 1e6 / p2 <= hi)):
                 return [self._ack(cmd, M.MAV_RESULT_DENIED, src)]
             if p2 == 0:
                 self.sched.set_rate(name, self._configured_rate(name))
