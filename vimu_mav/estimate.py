@@ -79,7 +79,7 @@ def read_csv(path: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray 
             raise InputError(f"{path}: line 1 (header): magnetometer columns must be all of "
                              f"{', '.join(MAG)} or none")
         mcol = [header.index(c) for c in MAG] if all(has_mag) else None
-        rows, mags = [], []
+        rows, mags, lines = [], [], []
         for line, rec in enumerate(rd, start=2):
             if not rec or all(not x.strip() for x in rec):
                 continue
@@ -99,6 +99,7 @@ def read_csv(path: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray 
                                      "or time values are not accepted)")
                 vals.append(v)
             rows.append(vals)
+            lines.append(line)
             if mcol is not None:
                 mv = []
                 for c, j in zip(MAG, mcol):
@@ -116,8 +117,8 @@ def read_csv(path: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray 
     bad = np.flatnonzero(d <= 0)
     if len(bad):
         i = int(bad[0]) + 1
-        raise InputError(f"{path}: line {i + 2}: time t_s={t[i]!r} does not increase "
-                         f"(previous row t_s={t[i - 1]!r}); rows must be in strictly increasing time")
+        raise InputError(f"{path}: line {lines[i]}: time t_s={float(t[i])!r} does not increase "
+                         f"(previous row t_s={float(t[i - 1])!r}); rows must be in strictly increasing time")
     mag = np.array(mags, float) if mcol is not None else None
     if mag is not None and not np.isfinite(mag).any():
         mag = None

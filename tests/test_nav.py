@@ -1,0 +1,150 @@
+"""ZUPT navigation: equations by hand, then on simulator truth (rest, translation, the 5 cm circle)."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from vimu_mav import ahrs as A
+from vimu_mav import nav as N
+from vimu_mav import protocol, sim
+from vimu_mav.samples import ImuSample, NavState
+
+G = N.G0_MPS2
+LEVEL = (1.0, 0.0, 0.0, 0.0)
+
+
+def test_linear_acc_hand_values():
+    assert N.linear_acc_ned(LEVEL, (0.0, 0.0, -G)) == pytest.approx((0.0, 0.0, 0.0))
+    assert N.linear_acc_ned(LEVEL, (1.0, 0.0, -G)) == pytest.approx((1.0, 0.0, 0.0))
+    yaw90 = (math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5))          # body x points east
+    assert N.linear_acc_ned(yaw90, (1.0, 0.0, -G)) == pytest.approx((0.0, 1.0, 0.0), abs=1e-12)
+
+
+def test_moving_std_matches_numpy():
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(300, 3)) * [1.0, 2.0, 0.5]
+    ms = N.MovingStd(50)
+    out = [ms.push(v) for v in x]
+    assert math.isinf(out[48])
+    for i in (49, 120, 299):
+        w = x[i - 49:i + 1]
+        assert out[i] == pytest.approx(math.sqrt(w.var(axis=0).sum()), rel=1e-9)
+
+
+def test_constant_acceleration_integrates_exactly():
+    nav = N.Navigator(N.NavParams(zupt_th_mps2=0.0))      # never at rest
+    for _ in range(100):
+        st = nav.update(0, LEVEL, (1.0, 0.0, -G), 0.01)
+    assert st.vel_ned_mps == pytest.approx((1.0, 0.0, 0.0))
+    assert st.pos_ned_m == pytest.approx((0.5, 0.0, 0.0))
+    assert isinstance(st, NavState) and not st.rest
+
+
+def test_zupt_sets_velocity_to_zero_and_corrects_a_linear_drift():
+    """A constant acceleration error b over τ: the ZUPT finds v = bτ and removes the drift v·τ/2."""
+    out = {}
+    for corr in (True, False):
+        nav = N.Navigator(N.NavParams(window_s=0.1, zupt_min_s=0.1, learn_at_rest=False,
+                                      zupt_pos_correction=corr))
+        rng = np.random.default_rng(0)
+        for _ in range(50):
+            nav.update(0, LEVEL, (0.0, 0.0, -G + 1e-4 * rng.normal()), 0.01)
+        assert nav.rest and nav.zupt_count == 1
+        for i in range(1000):                  # 10 s: ±0.5 m/s² jitter (zero mean) + 0.05 m/s² error
+            nav.update(0, LEVEL, (0.05 + 0.5 * (-1) ** i, 0.0, -G), 0.01)
+        assert nav.vel[0] == pytest.approx(0.5, abs=0.01)
+        while not nav.rest:
+            v, tau, p = nav.vel[0], nav._tau_s, nav.pos[0]
+            st = nav.update(0, LEVEL, (0.0, 0.0, -G + 1e-4 * rng.normal()), 0.01)
+        assert st.vel_ned_mps == (0.0, 0.0, 0.0) and st.zupt_count == 2
+        out[corr] = (nav.pos[0], p, v, tau)
+    (p_c, p_before, v, tau), (p_u, _, _, _) = out[True], out[False]
+    assert p_u == pytest.approx(p_before) and p_u > 2.0             # 0.05·10²/2 + the detection delay
+    assert p_c == pytest.approx(p_before - 0.5 * v * tau, rel=1e-6)
+    assert abs(p_c) < 0.1
+
+
+def test_covariance_grows_between_zupts_and_velocity_resets():
+    nav = N.Navigator(N.NavParams(window_s=0.1, zupt_min_s=0.1))
+    for _ in range(40):
+        st = nav.update(0, LEVEL, (0.0, 0.0, -G), 0.01)
+    v_rest = st.vel_var[0]
+    pv = [st.pos_var[0]]
+    for i in range(300):
+        st = nav.update(0, LEVEL, ((-1) ** i * 1.0, 0.0, -G), 0.01)
+        pv.append(st.pos_var[0])
+    assert np.all(np.diff(pv) >= 0) and pv[-1] > 100 * max(pv[0], 1e-12)
+    assert st.vel_var[0] > v_rest
+    for _ in range(40):
+        st = nav.update(0, LEVEL, (0.0, 0.0, -G), 0.01)
+    assert st.vel_var[0] == pytest.approx(v_rest) and st.pos_var[0] >= pv[-1]
+
+
+def test_reset_counter_counts_navigator_and_estimator_resets():
+    nav = N.Navigator()
+    st = nav.update(0, LEVEL, (0.0, 0.0, -G), 0.01, est_reset_count=2)
+    assert st.reset_counter == 2
+    nav.reset()
+    st = nav.update(0, LEVEL, (0.0, 0.0, -G), 0.01, est_reset_count=2)
+    assert st.reset_counter == 3 and st.zupt_count == 0
+
+
+# ------------------------------------------------------------------------------------------ simulator
+
+def run_sim(tmp_path, scenario, duration_s, seed=1):
+    path = tmp_path / f"{scenario}.bin"
+    sim.write_capture(sim.SimConfig(scenario=scenario, duration_s=duration_s, seed=seed, n_imu=1), path)
+    tr = dict(np.load(sim.truth_path(path)))
+    ev, _ = protocol.decode_all(path.read_bytes())
+    ss = [e for e in ev if isinstance(e, ImuSample) and e.valid]
+    index = {int(t): i for i, t in enumerate(tr["imu_t_us"][:, 0])}
+    rows = np.array([index[s.t_us] for s in ss])
+    # repeated acc/gyr reads (board poll vs chip clock) are skipped; each fresh one is one chip period
+    rep = [False] + [b.raw.acc == a.raw.acc and b.raw.gyr == a.raw.gyr for a, b in zip(ss, ss[1:])]
+    t_fresh = [s.t_us for s, r in zip(ss, rep) if not r]
+    dt = (t_fresh[-1] - t_fresh[0]) * 1e-6 / (len(t_fresh) - 1)
+    a_inv, h = np.linalg.inv(tr["soft_iron"][0]), tr["hard_iron_ut"][0]
+    est = A.QuatFilter(A.QuatParams(mag_declination_rad=math.radians(4.0)))
+    nav = N.Navigator()
+    pos, var, rest = [], [], []
+    st = None
+    for s, r in zip(ss, rep):
+        if not r or st is None:
+            m = tuple(a_inv @ (np.asarray(s.mag_ut) - h)) if s.mag_new else None
+            est.update(s.gyr_rads, s.acc_mps2, m, dt)
+            st = nav.update(s.t_us, est.quat, s.acc_mps2, dt, s.gyr_rads, est.att_var, est.reset_count,
+                            est.gyr_bias_rads)
+        pos.append(st.pos_ned_m)
+        var.append(st.pos_var)
+        rest.append(st.rest)
+    pos = np.array(pos)
+    truth = tr["pos_ned_m"][rows]
+    err = (pos - pos[0]) - (truth - truth[0])
+    return err, np.array(var), np.array(rest), nav
+
+
+def test_static_stays_put(tmp_path):
+    err, var, rest, nav = run_sim(tmp_path, "static", 8.0)
+    assert nav.zupt_count == 1 and rest[-300:].all()
+    assert np.abs(err).max() < 0.02
+
+
+def test_shuttle_translation_error_bound(tmp_path):
+    """Two fast ±0.15 m shuttles with rests (paper Fig. 7): measured max error 0.30 m (seed 1)."""
+    err, var, rest, nav = run_sim(tmp_path, "shuttle_x", 20.0)
+    assert nav.zupt_count >= 2
+    assert np.linalg.norm(err, axis=1).max() < 0.6
+    assert np.abs(err[-1]).max() < 0.3
+
+
+def test_circle_error_is_within_the_reported_covariance(tmp_path):
+    """The 5 cm circle (paper Fig. 8): 14 s of free integration between ZUPTs. Measured errors are metres
+    (tilt errors of a few tenths of a degree integrated twice); the claim tested is honesty: the error
+    stays inside 3 σ of the reported position covariance."""
+    err, var, rest, nav = run_sim(tmp_path, "circle", 20.0)
+    sig = np.sqrt(var)
+    assert nav.zupt_count >= 2
+    assert np.all(np.abs(err[:, :2]) <= 3.0 * sig[:, :2] + 0.01)
+    assert np.linalg.norm(err[-1, :2]) < 2.0                      # after the final ZUPT correction
