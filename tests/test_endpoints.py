@@ -150,6 +150,11 @@ def test_failed_endpoint_does_not_stop_others_and_late_tcp_gcs_is_picked_up(capl
         while tcp.stats.errors < 1 and time.monotonic() < deadline:
             router.poll(0.01)
         assert tcp.stats.errors >= 1 and not tcp.is_open          # refused: recorded, will retry
+        deadline = time.monotonic() + TIMEOUT
+        while tcp.stats.errors < 4 and time.monotonic() < deadline:
+            router.poll(0.02)
+        warnings = [r for r in caplog.records if r.levelno >= logging.WARNING and tcp.name in r.getMessage()]
+        assert tcp.stats.errors >= 4 and len(warnings) == 1        # retried, warned once
         for i in range(5):
             router.send(pkt(i))
             router.poll(0)

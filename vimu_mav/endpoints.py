@@ -219,6 +219,7 @@ class Endpoint:
         self.stats = EndpointStats()
         self.parser = MavStreamParser(signing)
         self._retry_at = 0.0
+        self._down = False
         self.closed = False
 
     # hooks
@@ -244,6 +245,11 @@ class Endpoint:
     def is_open(self) -> bool:
         return self.fileno() is not None
 
+    def _up(self) -> None:
+        if self._down:
+            logger.info("endpoint %s: working again", self.name)
+            self._down = False
+
     def send(self, data: bytes) -> bool:
         if self.signing is not None:
             signed = self.signing.sign(data)
@@ -255,14 +261,23 @@ class Endpoint:
         if ok:
             self.stats.tx_packets += 1
             self.stats.tx_bytes += len(data)
+            if self._down:
+                self._up()
         else:
             self.stats.tx_dropped += 1
         return ok
 
     def failed(self, exc: BaseException) -> None:
-        """Record an error; the endpoint closes its transport and retries after ``retry_s``."""
+        """Record an error; the endpoint closes its transport and retries after ``retry_s``.
+
+        The first failure is a warning; repeated failures while it stays down are DEBUG (no log flood
+        while a GCS is away), and the recovery is logged once."""
         self.stats.errors += 1
-        logger.warning("endpoint %s: %s (retry in %.1f s)", self.name, exc, self.retry_s)
+        if not self._down:
+            logger.warning("endpoint %s: %s (retrying every %.1f s)", self.name, exc, self.retry_s)
+            self._down = True
+        else:
+            logger.debug("endpoint %s: %s", self.name, exc)
         try:
             self._close()
         except OSError:
