@@ -99,3 +99,49 @@ def test_status_once_reports_silence():
     r = subprocess.run([sys.executable, "-m", "vimu_mav", "status", "--connect", f"udpin:127.0.0.1:{port}",
                         "--once", "--timeout", "1"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 1 and "nothing from the service" in r.stderr
+
+
+def test_status_once_against_the_simulated_service(tmp_path):
+    """The names the live view reads are the ones the service emits (mavlink.py)."""
+    import pytest
+    pytest.importorskip("vimu_mav.service")
+    port = _free_udp_port()
+    cfg = tmp_path / "sim.toml"
+    cfg.write_text(f"""
+[source]
+url = "sim://static?imus=2&rate=100&seed=0&duration=60"
+[[imu]]
+index = 0
+rotation = "NONE"
+lever_arm_m = [0.02, -0.015, 0.0]
+[[imu]]
+index = 1
+rotation = "ROLL_180_YAW_90"
+lever_arm_m = [-0.02, 0.015, 0.005]
+[mavlink]
+endpoints = ["udpout:127.0.0.1:{port}"]
+[mavlink.rates]
+named_value_hz = 2.0
+""")
+    env = dict(os.environ, STATE_DIRECTORY=str(tmp_path))
+    svc = subprocess.Popen([sys.executable, "-m", "vimu_mav", "run", "--config", str(cfg), "--duration", "40"],
+                           cwd=tmp_path, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        r = subprocess.run([sys.executable, "-m", "vimu_mav", "status", "--connect", f"udpin:127.0.0.1:{port}",
+                            "--once", "--timeout", "30"], capture_output=True, text=True, timeout=60)
+    finally:
+        svc.terminate()
+        try:
+            svc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            svc.kill()
+            svc.wait()
+    assert r.returncode == 0, r.stderr
+    out = r.stdout
+    assert "system 1 component 1" in out
+    import re
+    for k in (1, 2):        # the state is the fusion's business; the line must be decoded, not "?"
+        assert re.search(rf"IMU{k}  (HEALTHY|SUSPECT|EXCLUDED|READMITTING) +weight [01]\.\d\d", out), out
+    assert re.search(r"IMUs used [012]\b", out)
+    assert "attitude  roll" in out and "ATTITUDE" in out and "HIGHRES_IMU[0]" in out
+    assert "board-link errors 0" in out
