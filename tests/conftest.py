@@ -32,3 +32,13 @@ def shared_dir() -> pathlib.Path:
 @pytest.fixture(scope="session")
 def root_dir() -> pathlib.Path:
     return ROOT
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    parser.addoption("--update-golden", action="store_true", default=False,
+                     help="rewrite tlogs/golden/ from the current code instead of comparing (on purpose only)")
+
+
+@pytest.fixture(scope="session")
+def update_golden(request: pytest.FixtureRequest) -> bool:
+    return bool(request.config.getoption("--update-golden"))
