@@ -9,9 +9,10 @@ with a jittery, heavy-tailed receive delay ``d`` (USB CDC 1 ms frames, OS schedu
 
 1. observations are reduced to one minimum of ``r = t_rx − t_board`` per ``bin_s`` of board time
    (a delay minimum is the only robust statistic of a one-sided distribution);
-2. a least-squares line through the last ``window_s`` of bin minima gives the skew; a second pass drops
-   bins far above the first line (stalls), then the line is lowered to pass through the lowest bin
-   minimum, so that it lies under every observation (the envelope property);
+2. the skew is the slope of the lower convex hull of the last ``window_s`` of bin minima at their mean
+   time (the linear programme of Moon, Skelly & Towsley 1999: the line under all points closest to
+   them); stalls lie above the hull and do not move it. The line is then lowered to pass through the
+   lowest bin minimum, so that it lies under every observation (the envelope property);
 3. an observation below the line lowers it at once (new evidence of a shorter delay);
 4. an observation more than ``step_s`` below the line, or ``step_confirm_s`` of bins all more than
    ``step_s`` above it, means the host clock or the board time base stepped: the estimator restarts.
@@ -35,12 +36,12 @@ class ClockParams:
     """Tuning of :class:`ClockEstimator` (seconds, ppm)."""
 
     bin_s: float = 0.25          # board time per envelope point
-    window_s: float = 20.0       # history of the skew fit
+    window_s: float = 60.0       # history of the skew fit (long: USB 1 ms frames make the envelope a
+                                 # sawtooth of period 1 ms / skew; the hull needs its lower teeth)
     min_bins_for_skew: int = 4   # below this, skew is assumed 0 (nominal rate)
     max_skew_ppm: float = 1000.0  # |skew| beyond this is clamped (no real crystal is that far off)
     step_s: float = 0.05         # residual beyond which a clock step is suspected
     step_confirm_s: float = 1.0  # a positive step must persist this long (longer than an OS stall)
-    outlier_s: float = 2e-4      # bins more than max(this, 3 × median residual) above the line are dropped
     latency_s: float = 0.0       # known fixed transport delay d_min, subtracted from the envelope
 
 
@@ -176,19 +177,10 @@ class ClockEstimator:
     def _fit(self) -> None:
         pts = list(self._bins)
         p = self.p
-        if len(pts) < p.min_bins_for_skew:
-            b = 0.0
-        else:
-            b, a = _lsq(pts)
-            res = sorted(ri - (a + b * xi) for xi, ri in pts)
-            lo = res[0]
-            med = res[len(res) // 2] - lo
-            thr = max(p.outlier_s, 3.0 * med)
-            kept = [(xi, ri) for xi, ri in pts if ri - (a + b * xi) - lo <= thr]
-            if len(kept) >= p.min_bins_for_skew and len(kept) < len(pts):
-                b, a = _lsq(kept)
+        b = 0.0
+        if len(pts) >= p.min_bins_for_skew:
             lim = p.max_skew_ppm * 1e-6
-            b = min(max(b, -lim), lim)
+            b = min(max(envelope_slope(pts), -lim), lim)
         if not math.isinf(self._bin_r):
             pts.append((self._bin_x, self._bin_r))
         self._b = b
@@ -196,13 +188,23 @@ class ClockEstimator:
         self._fitted = True
 
 
-def _lsq(pts: list[tuple[float, float]]) -> tuple[float, float]:
-    """Least-squares slope and intercept of r over x."""
-    n = len(pts)
-    mx = sum(x for x, _ in pts) / n
-    mr = sum(r for _, r in pts) / n
-    sxx = sum((x - mx) ** 2 for x, _ in pts)
-    if sxx <= 0.0:
-        return 0.0, mr
-    b = sum((x - mx) * (r - mr) for x, r in pts) / sxx
-    return b, mr - b * mx
+def envelope_slope(pts: list[tuple[float, float]]) -> float:
+    """Slope of the line under all points (sorted by x) minimising the summed vertical distance.
+
+    The linear programme of Moon, Skelly & Towsley (1999) for one-way delay skew: its solution is the edge
+    of the lower convex hull that spans the mean of x. Stalls (points far above) do not move it.
+    """
+    hull: list[tuple[float, float]] = []
+    for q in pts:
+        while len(hull) >= 2:
+            (x1, y1), (x2, y2) = hull[-2], hull[-1]
+            if (x2 - x1) * (q[1] - y1) - (y2 - y1) * (q[0] - x1) <= 0.0:
+                hull.pop()            # hull[-1] lies on or above the chord hull[-2] -> q
+            else:
+                break
+        hull.append(q)
+    mx = sum(x for x, _ in pts) / len(pts)
+    for (x1, y1), (x2, y2) in zip(hull, hull[1:]):
+        if x1 <= mx <= x2 and x2 > x1:
+            return (y2 - y1) / (x2 - x1)
+    return 0.0
