@@ -245,8 +245,23 @@ def test_serial_endpoint_over_a_pty():
             while len(data) < len(pkt(5)) and time.monotonic() < deadline:
                 data += os.read(master, 4096)
             assert parse_all(data)[0].time_boot_ms == 5
+            # the device goes away (USB unplugged): the endpoint errors and retries, a UDP peer carries on
+            peer = udp_peer()
+            router.add(open_endpoint(f"udpout:127.0.0.1:{peer.getsockname()[1]}"))
+            os.close(master)
+            master = -1
+            deadline = time.monotonic() + TIMEOUT
+            while ep.stats.errors == 0 and time.monotonic() < deadline:
+                router.send(pkt(6))
+                router.poll(0.02)
+            assert ep.stats.errors >= 1
+            drain(peer)
+            router.send(pkt(7))
+            assert parse_all(peer.recv(4096))[0].time_boot_ms == 7
+            peer.close()
     finally:
-        os.close(master)
+        if master >= 0:
+            os.close(master)
         os.close(slave)
 
 

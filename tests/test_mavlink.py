@@ -466,6 +466,24 @@ while time.time() < t_end and ack is None:
     if msg is not None and msg.command == mavutil.mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
         ack = msg.result
 out["ack"] = ack
+# the rest of QGC's connection sequence: AUTOPILOT_VERSION, an empty mission list, an unsupported command
+def wait(types, cond=lambda m: True, seconds=5):
+    t_end = time.time() + seconds
+    while time.time() < t_end:
+        msg = m.recv_match(type=types, blocking=True, timeout=0.5)
+        if msg is not None and cond(msg):
+            return msg
+    return None
+m.mav.command_long_send(target[0], target[1], mavutil.mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
+                        mavutil.mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0)
+av = wait("AUTOPILOT_VERSION")
+out["autopilot_version_caps"] = av.capabilities if av else None
+m.mav.mission_request_list_send(target[0], target[1], 0)
+mc = wait("MISSION_COUNT")
+out["mission_count"] = mc.count if mc else None
+m.mav.command_long_send(target[0], target[1], 519, 0, 1, 0, 0, 0, 0, 0, 0)
+a = wait("COMMAND_ACK", lambda x: x.command == 519)
+out["unsupported_ack"] = a.result if a else None
 # phase 2: skip 0.2 s of message time (packets in flight), then measure >= 3 s
 t_start = None
 while time.time() < wall_end:
@@ -537,6 +555,8 @@ def test_pymavlink_client_in_another_process(tmp_path):
     assert out["set_in_range"] == pytest.approx(5.0)
     assert reg.get("MAV_R_ODOM") == 5.0 and ParamRegistry(mavlink_param_specs(rates), tmp_path / "params.json").get("MAV_R_ODOM") == 5.0
     assert out["ack"] == M.MAV_RESULT_ACCEPTED
+    assert out["autopilot_version_caps"] & M.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    assert out["mission_count"] == 0 and out["unsupported_ack"] == M.MAV_RESULT_UNSUPPORTED
     r2 = out["rate2"]
     assert r2["ATTITUDE"] == pytest.approx(10, rel=0.2)
     assert r2["ODOMETRY"] == pytest.approx(5, rel=0.2)
