@@ -232,16 +232,16 @@ def _rerun(method: str, imu: Imu) -> np.ndarray:
     """(roll, pitch, yaw) rad after each sample of one of our estimators re-run on a HIGHRES_IMU series."""
     from .ahrs import make_estimator, quat_to_euler_zyx
     est = make_estimator(method)
-    out = np.empty((len(imu.t_sample_s), 3))
+    out = np.full((len(imu.t_sample_s), 3), np.nan)     # NaN until the first step with a known dt
     prev = None
+    started = False
     for k, (ts, g, a, m) in enumerate(zip(imu.t_sample_s, imu.gyr_rads, imu.acc_mps2, imu.mag_ut)):
-        dt = ts - prev if prev is not None and ts > prev else 0.0
-        if prev is not None and dt > 0:
-            est.update(g, a, None if math.isnan(m[0]) else m, dt)
-        elif prev is None:
-            est.update(g, a, None if math.isnan(m[0]) else m, 1e-3)
+        if prev is not None and ts > prev:
+            est.update(g, a, None if math.isnan(m[0]) else m, ts - prev)
+            started = True
         prev = ts
-        out[k] = quat_to_euler_zyx(est.quat)
+        if started:
+            out[k] = quat_to_euler_zyx(est.quat)
     return out
 
 
@@ -261,7 +261,11 @@ def _spans(t: np.ndarray, flag: np.ndarray) -> list[tuple[float, float]]:
 
 
 def _deg(a: np.ndarray) -> np.ndarray:
-    return np.degrees(np.unwrap(np.asarray(a, float), axis=0))
+    """Degrees, unwrapped across ±180° (NaN entries stay NaN and do not break the unwrapping)."""
+    a = np.asarray(a, float).copy()
+    ok = np.isfinite(a)
+    a[ok] = np.unwrap(a[ok])
+    return np.degrees(a)
 
 
 # ------------------------------------------------------------------------------------- figures
