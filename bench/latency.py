@@ -1,0 +1,275 @@
+"""End-to-end latency and CPU use of the live service: board frame on a pty → ATTITUDE datagram on UDP.
+
+    python bench/latency.py [--rates 100,200,400] [--seconds 10] [--warmup 2] [--json]
+
+For each rate R (Hz per IMU, two IMUs):
+
+1. The bench makes the frames first (``vimu_mav.sim.BoardSim`` bodies of a ``flight`` at R Hz, chip ODR R,
+   framed with ``vimu_mav.protocol.frame``), so that streaming costs it next to nothing.
+2. It opens a pseudo-terminal (raw), binds a UDP socket on 127.0.0.1 (free port, kernel receive
+   timestamps ``SO_TIMESTAMPNS``), writes a small TOML in a temporary directory (the simulator's mounts,
+   ATTITUDE at ``min(400, 2R)`` Hz so that every epoch is due, no watchdog, state in the temporary
+   directory) and starts ``vimu-mav run --config T --source /dev/pts/N --endpoint udpout:127.0.0.1:PORT
+   --duration D`` (bounded by D, and stopped with SIGTERM at the end).
+3. Once the service has the pty open (``/proc/PID/fd``), the bench writes each frame at its simulated
+   time (the time its last byte leaves the board's UART) and records ``time.time_ns()`` right after the
+   ``write`` of the frame returned; between frames it waits in ``select`` on the UDP socket.
+4. The latency of an epoch is the kernel receive time of the ATTITUDE whose ``time_boot_ms`` equals the
+   epoch time (``(t_IMU0 + t_IMU1) // 2``, board µs → ms, unique at ≤ 400 Hz) minus the send time of the
+   frame that closed it (the later of the two). Epochs closed during the warm-up are not counted.
+
+CPU: utime + stime of the service (``/proc/PID/stat``) over the measured window / wall time of the
+window, in % of one core. ``attitude_coverage`` is the share of measured epochs whose ATTITUDE arrived;
+``write_blocked`` counts frames the pty refused (the service not reading fast enough).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import select
+import shutil
+import signal
+import socket
+import statistics
+import struct
+import subprocess
+import sys
+import tempfile
+import time
+import tty
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+from vimu_mav.protocol import HEADER, MSG_IMU_FULL, MSG_IMU_RAW, frame  # noqa: E402
+from vimu_mav.sim import DEFAULT_LEVERS_M, DEFAULT_MOUNTS, BoardSim, SimConfig  # noqa: E402
+
+ATTITUDE_ID = 30
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+
+
+def config_toml(rate_hz: float, port: int, state: Path) -> str:
+    """The service configuration of one run (two IMUs mounted as the simulator mounts them)."""
+    imus = "".join(f'[[imu]]\nindex = {k}\nrotation = "{DEFAULT_MOUNTS[k]}"\n'
+                   f"lever_arm_m = [{', '.join(repr(float(x)) for x in DEFAULT_LEVERS_M[k])}]\n\n"
+                   for k in range(2))
+    return (f'[source]\nurl = "/dev/null"\n\n{imus}'
+            f'[mavlink]\nmode = "standalone"\nsysid = 1\nendpoints = ["udpout:127.0.0.1:{port}"]\n\n'
+            f"[mavlink.rates]\nattitude_hz = {min(400.0, 2.0 * rate_hz):g}\n\n"
+            f'[service]\nwatchdog = false\nstatus_interval_s = 600.0\nparam_file = "{state / "params.json"}"\n')
+
+
+def make_frames(rate_hz: float, duration_s: float, seed: int = 1) -> list[tuple[float, bytes, int, int]]:
+    """(due s, wire frame, imu or -1, board t_us) for every frame the simulated board sends."""
+    cfg = SimConfig(scenario="flight", duration_s=max(20.0, duration_s), seed=seed, rate_hz=rate_hz,
+                    odr_hz=rate_hz)
+    out = []
+    for t, body in BoardSim(cfg).bodies():
+        if t > duration_s:
+            break
+        mtype, src, _seq, t_us = HEADER.unpack_from(body)
+        imu = src if mtype in (MSG_IMU_RAW, MSG_IMU_FULL) else -1
+        out.append((t, frame(body), imu, t_us))
+    return out
+
+
+def cpu_s(pid: int) -> float:
+    """utime + stime of a process, seconds."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / CLK_TCK
+
+
+def rss_mb(pid: int) -> float:
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def _has_open(pid: int, path: str) -> bool:
+    try:
+        for fd in os.listdir(f"/proc/{pid}/fd"):
+            try:
+                if os.readlink(f"/proc/{pid}/fd/{fd}") == path:
+                    return True
+            except OSError:
+                continue
+    except OSError:
+        pass
+    return False
+
+
+def _attitudes(data: bytes) -> list[int]:
+    """time_boot_ms of every ATTITUDE packet in a datagram (MAVLink 1 or 2; one or more packets)."""
+    out = []
+    i, n = 0, len(data)
+    while i < n:
+        stx = data[i]
+        if stx == 0xFD and i + 10 <= n:
+            ln, incompat = data[i + 1], data[i + 2]
+            msgid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
+            pay = data[i + 10:i + 10 + ln]
+            size = 10 + ln + 2 + (13 if incompat & 1 else 0)
+        elif stx == 0xFE and i + 6 <= n:
+            ln = data[i + 1]
+            msgid = data[i + 5]
+            pay = data[i + 6:i + 6 + ln]
+            size = 6 + ln + 2
+        else:
+            break
+        if msgid == ATTITUDE_ID:
+            out.append(struct.unpack("<I", (pay + b"\x00" * 4)[:4])[0])
+        i += size
+    return out
+
+
+def _command() -> list[str]:
+    exe = shutil.which("vimu-mav")
+    return [exe] if exe else [sys.executable, "-m", "vimu_mav"]
+
+
+def live_run(rate_hz: float, seconds: float, warmup_s: float) -> dict[str, Any]:
+    """One live run at 2 × ``rate_hz``; see the module docstring."""
+    total = warmup_s + seconds
+    frames = make_frames(rate_hz, total + 0.5)
+    # epoch of each IMU-1 frame: its board ms and which frame index closed it
+    closing: dict[int, int] = {}          # frame index -> epoch ms
+    last0: int | None = None
+    for i, (_, _, imu, t_us) in enumerate(frames):
+        if imu == 0:
+            last0 = t_us
+        elif imu == 1 and last0 is not None:
+            closing[i] = ((last0 + t_us) // 2 // 1000) & 0xFFFFFFFF
+            last0 = None
+    tmp = Path(tempfile.mkdtemp(prefix="vimu-lat-"))
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    os.set_blocking(master, False)
+    pts = os.ttyname(slave)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+    sock.bind(("127.0.0.1", 0))
+    sock.setblocking(False)
+    port = sock.getsockname()[1]
+    (tmp / "bench.toml").write_text(config_toml(rate_hz, port, tmp))
+    env = dict(os.environ, STATE_DIRECTORY=str(tmp))
+    log = open(tmp / "service.log", "wb")
+    proc = subprocess.Popen(_command() + ["run", "--config", str(tmp / "bench.toml"), "--source", pts,
+                                          "--endpoint", f"udpout:127.0.0.1:{port}",
+                                          "--duration", f"{total + 30.0:g}"],
+                            stdout=log, stderr=subprocess.STDOUT, env=env, cwd=tmp)
+    recv: dict[int, int] = {}               # epoch ms -> receive ns (first ATTITUDE with it)
+    sent: dict[int, int] = {}               # epoch ms -> send ns of the closing frame
+    n_att = 0
+    blocked = 0
+
+    def drain() -> None:
+        nonlocal n_att
+        while True:
+            try:
+                data, anc, _, _ = sock.recvmsg(2048, 64)
+            except BlockingIOError:
+                return
+            t_rx = time.time_ns()
+            for level, kind, val in anc:
+                if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS:
+                    sec, nsec = struct.unpack("qq", val[:16])
+                    t_rx = sec * 1_000_000_000 + nsec
+            for ms in _attitudes(data):
+                n_att += 1
+                recv.setdefault(ms, t_rx)
+
+    try:
+        t_wait = time.monotonic() + 30.0
+        while not _has_open(proc.pid, pts):
+            if proc.poll() is not None or time.monotonic() > t_wait:
+                raise RuntimeError(f"service did not open {pts}: see {tmp / 'service.log'}:\n"
+                                   + (tmp / "service.log").read_text()[-2000:])
+            time.sleep(0.02)
+        t0 = time.monotonic()
+        cpu0 = wall0 = None
+        first_measured = None
+        for i, (t_due, wire, _imu, _t_us) in enumerate(frames):
+            if cpu0 is None and t_due >= warmup_s:
+                cpu0, wall0 = cpu_s(proc.pid), time.monotonic()
+                first_measured = i
+            while True:
+                left = t0 + t_due - time.monotonic()
+                if left <= 0:
+                    break
+                r, _, _ = select.select([sock], [], [], left)
+                if r:
+                    drain()
+            try:
+                os.write(master, wire)
+            except BlockingIOError:
+                blocked += 1
+                continue
+            if i in closing:
+                sent[closing[i]] = time.time_ns()
+        cpu1, wall1 = cpu_s(proc.pid), time.monotonic()
+        rss = rss_mb(proc.pid)
+        t_end = time.monotonic() + 0.3
+        while time.monotonic() < t_end:
+            r, _, _ = select.select([sock], [], [], 0.05)
+            if r:
+                drain()
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(10.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(5.0)
+        log.close()
+        sock.close()
+        os.close(master)
+        os.close(slave)
+    measured = [ms for i, ms in closing.items() if first_measured is not None and i >= first_measured
+                and ms in sent]
+    lat_ms = sorted((recv[ms] - sent[ms]) / 1e6 for ms in measured if ms in recv)
+    res: dict[str, Any] = {"rate_hz": rate_hz, "epochs": len(measured), "matched": len(lat_ms),
+                           "attitude_coverage": len(lat_ms) / len(measured) if measured else 0.0,
+                           "attitudes_received": n_att, "write_blocked": blocked,
+                           "cpu_percent": 100.0 * (cpu1 - cpu0) / (wall1 - wall0) if cpu0 is not None else None,
+                           "window_s": wall1 - wall0 if wall0 is not None else 0.0, "service_rss_mb": rss,
+                           "exit_code": proc.returncode}
+    if lat_ms:
+        res.update(p50_ms=statistics.median(lat_ms), p99_ms=lat_ms[min(len(lat_ms) - 1,
+                                                                    int(round(0.99 * (len(lat_ms) - 1))))],
+                   max_ms=lat_ms[-1], min_ms=lat_ms[0])
+    shutil.rmtree(tmp, ignore_errors=True)
+    return res
+
+
+def run_all(rates: list[float], seconds: float, warmup_s: float) -> list[dict[str, Any]]:
+    return [live_run(r, seconds, warmup_s) for r in rates]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rates", default="100,200,400", help="Hz per IMU, comma-separated")
+    ap.add_argument("--seconds", type=float, default=10.0, help="measured seconds per rate")
+    ap.add_argument("--warmup", type=float, default=2.0)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    res = run_all([float(x) for x in args.rates.split(",")], args.seconds, args.warmup)
+    if args.json:
+        print(json.dumps(res))
+        return 0
+    for r in res:
+        print(f"2 x {r['rate_hz']:g} Hz: latency p50 {r.get('p50_ms', float('nan')):.3f} ms, p99 "
+              f"{r.get('p99_ms', float('nan')):.3f} ms, max {r.get('max_ms', float('nan')):.3f} ms over "
+              f"{r['matched']}/{r['epochs']} epochs; CPU {r['cpu_percent']:.1f} % of a core; "
+              f"RSS {r['service_rss_mb']:.1f} MB; blocked writes {r['write_blocked']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
