@@ -200,6 +200,81 @@ METHODS = {
 SLOW = {"madgwick", "mahony"}
 
 
+# ---------------------------------------------------------------------------------------------- nav
+
+def nav_errors(pos_est_enu: np.ndarray, pos_ref: np.ndarray, mask: np.ndarray) -> dict[str, float]:
+    """Position error of displacements from the first valid reference sample: RMS and max over ``mask``,
+    and at the end; metres."""
+    ok = np.all(np.isfinite(pos_ref), axis=1)
+    i0 = int(np.flatnonzero(ok)[0])
+    err = np.linalg.norm((pos_est_enu - pos_est_enu[i0]) - (pos_ref - pos_ref[i0]), axis=1)
+    m = mask & ok
+    return {"rms_m": float(np.sqrt(np.mean(err[m] ** 2))), "max_m": float(err[m].max()),
+            "final_m": float(err[ok][-1]),
+            "extent_m": float(np.nanmax(np.linalg.norm(pos_ref[ok] - pos_ref[i0], axis=1)))}
+
+
+def nav_broad(path: str, method: str, rate: float | None) -> dict[str, float]:
+    """ZUPT navigation on a BROAD trial (opt_pos is in the optical frame, ENU-aligned like opt_quat)."""
+    from vimu_mav.nav import Navigator
+    d = np.load(path)
+    gyr, acc, mag, _, mov, dt = load(path, rate)
+    pos = np.asarray(d["opt_pos"], float)
+    if rate:
+        t = np.arange(len(d["imu_gyr"])) / float(d["sampling_rate"])
+        _, last = block_average(t, (d["imu_gyr"],), rate)
+        pos = pos[last]
+    est = vahrs.make_estimator(method)
+    nav = Navigator()
+    g, a, m = gyr.tolist(), acc.tolist(), mag.tolist()
+    out = np.empty((len(g), 3))
+    for i in range(len(g)):
+        est.update(g[i], a[i], m[i], dt)
+        st = nav.update(i, est.quat, a[i], dt, g[i], est.att_var, est.reset_count, est.gyr_bias_rads)
+        out[i] = st.pos_ned_m
+    enu = np.c_[out[:, 1], out[:, 0], -out[:, 2]]
+    r = nav_errors(enu, pos, mov)
+    r["zupts"] = nav.zupt_count
+    return r
+
+
+def nav_sim_circle(seed: int = 1) -> dict[str, float]:
+    """The simulator's 5 cm circle (paper Fig. 8), 20 s, one IMU, magnetometer calibrated with the
+    simulator's true hard/soft iron; repeated acc/gyr reads skipped, dt = the chip's sample period."""
+    import tempfile
+    from vimu_mav import protocol, sim
+    from vimu_mav.nav import Navigator
+    from vimu_mav.samples import ImuSample
+    with tempfile.TemporaryDirectory() as tmp:
+        path = pathlib.Path(tmp) / "circle.bin"
+        sim.write_capture(sim.SimConfig(scenario="circle", duration_s=20.0, seed=seed, n_imu=1), path)
+        tr = dict(np.load(sim.truth_path(path)))
+        ev, _ = protocol.decode_all(path.read_bytes())
+    ss = [e for e in ev if isinstance(e, ImuSample) and e.valid]
+    index = {int(t): i for i, t in enumerate(tr["imu_t_us"][:, 0])}
+    rows = np.array([index[s.t_us] for s in ss])
+    rep = [False] + [b.raw.acc == a.raw.acc and b.raw.gyr == a.raw.gyr for a, b in zip(ss, ss[1:])]
+    tf = [s.t_us for s, r in zip(ss, rep) if not r]
+    dt = (tf[-1] - tf[0]) * 1e-6 / (len(tf) - 1)
+    a_inv, h = np.linalg.inv(tr["soft_iron"][0]), tr["hard_iron_ut"][0]
+    est = vahrs.QuatFilter(vahrs.QuatParams(mag_declination_rad=math.radians(4.0)))
+    nav = Navigator()
+    out = []
+    st = None
+    for s, r in zip(ss, rep):
+        if not r or st is None:
+            m = tuple(a_inv @ (np.asarray(s.mag_ut) - h)) if s.mag_new else None
+            est.update(s.gyr_rads, s.acc_mps2, m, dt)
+            st = nav.update(s.t_us, est.quat, s.acc_mps2, dt, s.gyr_rads, est.att_var, est.reset_count,
+                            est.gyr_bias_rads)
+        out.append(st.pos_ned_m)
+    moving = np.linalg.norm(tr["vel_ned_mps"][rows], axis=1) > 1e-6
+    res = nav_errors(np.array(out), tr["pos_ned_m"][rows], moving)
+    res["zupts"] = nav.zupt_count
+    res["final_sigma_m"] = float(math.sqrt(st.pos_var[0]))
+    return res
+
+
 def load(path: str, rate: float | None):
     d = np.load(path)
     fs = float(d["sampling_rate"])
@@ -219,6 +294,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rate", type=float, default=None, help="block-average to this rate (Hz) first")
     ap.add_argument("--methods", default=",".join(METHODS), help="comma-separated subset")
     ap.add_argument("--skip-slow", action="store_true", help="leave out the pure-Python ahrs peers")
+    ap.add_argument("--nav", action="store_true",
+                    help="also measure ZUPT navigation: BROAD trial 14 (opt_pos) and the simulator circle")
     args = ap.parse_args(argv)
     files = args.files or sorted(glob.glob(str(ROOT.parent / "shared" / "data" / "broad" / "*.npz")))
     if not files:
@@ -270,6 +347,20 @@ def main(argv: list[str] | None = None) -> int:
         }
         summary["vs_vqf_online"] = verdict
         print("vs VQF online:", ", ".join(f"{k}={v}" for k, v in verdict.items()))
+    if args.nav:
+        summary["nav"] = {}
+        print("ZUPT navigation, position error (m): rms / max over movement, final; path extent")
+        for f in files:
+            if pathlib.Path(f).stem.startswith("14"):
+                for meth in ("quaternion", "paper"):
+                    r = nav_broad(f, meth, args.rate)
+                    summary["nav"][f"broad14_{meth}"] = r
+                    print(f"  BROAD 14, {meth:<10}: {r['rms_m']:.3f} / {r['max_m']:.3f}, final {r['final_m']:.3f}; "
+                          f"extent {r['extent_m']:.2f} m, {r['zupts']} ZUPTs")
+        r = nav_sim_circle()
+        summary["nav"]["sim_circle_5cm"] = r
+        print(f"  sim circle 5 cm, quaternion: {r['rms_m']:.3f} / {r['max_m']:.3f}, final {r['final_m']:.3f}; "
+              f"extent {r['extent_m']:.2f} m, {r['zupts']} ZUPTs, final reported σ {r['final_sigma_m']:.2f} m")
     print(json.dumps(summary))
     return 0
 

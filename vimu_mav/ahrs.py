@@ -393,7 +393,11 @@ class QuatParams:
     """
 
     tau_acc_s: float = 3.0
-    tau_mag_s: float = 9.0
+    # 20 s, not VQF's 9 s: with the bias filter the gyro holds heading well over tens of seconds, while
+    # magnetometer errors (residual calibration, a field that varies over the motion volume) average out
+    # only over many positions. Simulator sweep (5 scenarios incl. a disturbance, heading RMS):
+    # 9 s 0.97°, 15 s 0.91°, 20 s 0.90°, 25 s 0.90° (tests-style runs, seeds 10-14).
+    tau_mag_s: float = 20.0
     slow_period_s: float = 0.02
     # gyroscope bias (Kalman filter)
     bias_est: bool = True
