@@ -201,14 +201,17 @@ class EpochAligner:
     """
 
     __slots__ = ("n", "max_skew_frac", "timeout_periods", "_bodies", "_raws", "_count", "_first_t",
-                 "last_t", "period_us", "_t0")
+                 "last_t", "period_us", "_t0", "initial_skew_us")
 
-    def __init__(self, n_imu: int, max_skew_frac: float = 0.5, timeout_periods: float = 3.0) -> None:
+    def __init__(self, n_imu: int, max_skew_frac: float = 0.5, timeout_periods: float = 3.0,
+                 initial_skew_us: float = 2000.0) -> None:
         if n_imu < 1:
             raise ValueError("need at least one IMU")
         self.n = n_imu
         self.max_skew_frac = max_skew_frac
         self.timeout_periods = timeout_periods
+        #: skew limit before any sample period is known (the first round), µs
+        self.initial_skew_us = initial_skew_us
         self._bodies: list[BodyImuSample | None] = [None] * n_imu
         self._raws: list[ImuSample | None] = [None] * n_imu
         self._count = 0
@@ -257,7 +260,8 @@ class EpochAligner:
         out = []
         if self._count:
             per = self.period_us[k] or self._typical_period()
-            too_far = per > 0.0 and (t - self._first_t) > self.max_skew_frac * per
+            lim = self.max_skew_frac * per if per > 0.0 else self.initial_skew_us
+            too_far = (t - self._first_t) > lim
             if self._raws[k] is not None or too_far or t < self._first_t:
                 out.append(self._close())
         if not self._count:

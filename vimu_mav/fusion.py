@@ -972,8 +972,12 @@ class VirtualImu:
             self._emit(other, t, Health.EXCLUDED, Health.EXCLUDED, other.excl_reasons, "fault attributed")
             self._clear_unresolved(t, None)
         elif culprit is held:
+            kind = self._unres_kind
+            self._held = None
+            self._obs_on = False
+            held.reasons &= ~R_UNRESOLVED
+            self._exclude(held, t, kind | R_REFERENCE)
             self._clear_unresolved(t, other)
-            self._exclude(held, t, self._unres_kind | R_REFERENCE)
 
     def _clear_unresolved(self, t: int, restore: _Imu | None) -> None:
         held = self._imus[self._held] if self._held is not None else None

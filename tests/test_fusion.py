@@ -1,0 +1,421 @@
+"""The virtual IMU on synthetic boards with known truth: weighting (eqs. 9–10), floor and cap, noise
+gain, 2- and 3-IMU configurations, epochs, faults with latency, re-admission hysteresis, output level."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+
+from vimu_mav.align import MountConfig
+from vimu_mav.fusion import FusionParams, VirtualImu, fuse_attitudes, fuse_vectors
+from vimu_mav.rotations import quat_from_rotvec, quat_mul, quat_rotate, rotation_matrix
+from vimu_mav.samples import FaultReason, Health, ImuSample, RawCounts, SampleFlags
+
+G = 9.80665
+DEG = math.pi / 180.0
+MAG_NED_UT = np.array([22.0, 1.0, 42.0])
+
+
+@dataclass
+class Fault:
+    """A fault on one IMU in [t0, t1) s: kind in stuck, dropout, noise, gyr_bias, acc_bias, gyr_ramp,
+    i2c, saturate, chip, mag (value: bias in rad/s or m/s², ramp rate rad/s², noise factor, µT)."""
+
+    imu: int
+    kind: str
+    t0: float
+    t1: float
+    value: float = 0.0
+    axis: int = 0
+
+
+@dataclass
+class Board:
+    """A synthetic rigid board: truth motion, per-IMU mounting, lever arm, noise, turn-on bias."""
+
+    n_imu: int = 2
+    rate_hz: float = 100.0
+    duration_s: float = 10.0
+    seed: int = 0
+    motion: str = "wobble"      # "rest", "wobble", "spin"
+    mounts: tuple = ()
+    gyr_noise_rads: float = 0.0025
+    acc_noise_mps2: float = 0.012
+    mag_noise_ut: float = 0.4
+    gyr_bias_rads: float = 0.3 * DEG
+    acc_bias_mps2: float = 0.05
+    noise_scale: tuple = ()
+    faults: list = field(default_factory=list)
+    skew_us: int = 500
+    spin_rads: float = 3.0
+
+    def mount(self, k: int) -> MountConfig:
+        return self.mounts[k] if self.mounts else MountConfig()
+
+
+def truth(b: Board):
+    """(t_s, omega_b, alpha_b, f_ref_b, q_nb, m_b) at the sample times of IMU 0 (N×...)."""
+    n = int(b.duration_s * b.rate_hz)
+    t = np.arange(n) / b.rate_hz
+    if b.motion == "rest":
+        w = np.zeros((n, 3))
+    elif b.motion == "spin":
+        w = np.zeros((n, 3))
+        w[:, 2] = b.spin_rads * np.minimum(1.0, t / 1.0)
+    else:
+        w = np.stack((0.6 * np.sin(2 * np.pi * 0.5 * t), 0.5 * np.sin(2 * np.pi * 0.31 * t + 1.0),
+                      0.8 * np.sin(2 * np.pi * 0.23 * t + 2.0)), axis=1)
+    alpha = np.gradient(w, 1.0 / b.rate_hz, axis=0)
+    q = np.empty((n, 4))
+    q[0] = (1.0, 0.0, 0.0, 0.0)
+    for i in range(1, n):
+        q[i] = quat_mul(q[i - 1], quat_from_rotvec(0.5 * (w[i - 1] + w[i]) / b.rate_hz))
+    qc = q * np.array([1, -1, -1, -1])
+    f = quat_rotate(qc, np.array([0.0, 0.0, -G]))
+    m = quat_rotate(qc, MAG_NED_UT)
+    return t, w, alpha, f, q, m
+
+
+def samples(b: Board):
+    """ImuSamples of all IMUs interleaved in arrival order (IMU k read k·skew after IMU 0)."""
+    rng = np.random.default_rng(b.seed)
+    t, w, alpha, f, q, m = truth(b)
+    n = len(t)
+    per_imu = []
+    for k in range(b.n_imu):
+        mt = b.mount(k)
+        R = rotation_matrix(mt.rotation)
+        r = np.array(mt.lever_arm_m)
+        f_k = f + np.cross(alpha, r) + np.cross(w, np.cross(w, r))
+        sc = b.noise_scale[k] if b.noise_scale else 1.0
+        gb = rng.normal(0, b.gyr_bias_rads, 3)
+        ab = rng.normal(0, b.acc_bias_mps2, 3)
+        gyr = w + gb + rng.normal(0, b.gyr_noise_rads * sc, (n, 3))
+        acc = f_k + ab + rng.normal(0, b.acc_noise_mps2 * sc, (n, 3))
+        mag = m + rng.normal(0, b.mag_noise_ut, (n, 3))
+        flags = np.zeros(n, dtype=int)
+        keep = np.ones(n, dtype=bool)
+        sysst = np.zeros(n, dtype=int)
+        for fl in b.faults:
+            if fl.imu != k:
+                continue
+            sel = (t >= fl.t0) & (t < fl.t1)
+            if fl.kind == "gyr_bias":
+                gyr[sel, fl.axis] += fl.value
+            elif fl.kind == "acc_bias":
+                acc[sel, fl.axis] += fl.value
+            elif fl.kind == "gyr_ramp":
+                gyr[sel, fl.axis] += fl.value * (t[sel] - fl.t0)
+            elif fl.kind == "noise":
+                gyr[sel] += rng.normal(0, b.gyr_noise_rads * fl.value, (sel.sum(), 3))
+                acc[sel] += rng.normal(0, b.acc_noise_mps2 * fl.value, (sel.sum(), 3))
+            elif fl.kind == "stuck":
+                i0 = int(np.argmax(sel))
+                gyr[sel] = gyr[i0]
+                acc[sel] = acc[i0]
+            elif fl.kind == "frozen_dither":
+                # frozen output that still toggles one LSB: not bit-identical, yet (almost) no noise
+                i0 = int(np.argmax(sel))
+                gyr[sel] = gyr[i0]
+                acc[sel] = acc[i0]
+                gyr[sel, 0] += (np.arange(sel.sum()) % 2) * DEG / 16.0
+                acc[sel, 0] += (np.arange(sel.sum()) % 2) * 0.01
+            elif fl.kind == "dropout":
+                keep &= ~sel
+            elif fl.kind == "i2c":
+                flags[sel & (np.arange(n) % 3 == 0)] |= SampleFlags.I2C_ERROR
+            elif fl.kind == "saturate":
+                acc[sel] = np.clip(acc[sel] * 5.0, -39.2, 39.2)
+                flags[sel] |= SampleFlags.SATURATED
+            elif fl.kind == "chip":
+                sysst[sel] = 1
+            elif fl.kind == "mag":
+                mag[sel, fl.axis] += fl.value
+        # into sensor axes and BNO055 LSBs
+        gyr_s = gyr @ R        # R^T applied to rows: v_s = R^T v_b
+        acc_s = acc @ R
+        mag_s = mag @ R
+        gq = np.round(gyr_s / DEG * 16.0).astype(int)
+        aq = np.round(acc_s * 100.0).astype(int)
+        mq = np.round(mag_s * 16.0).astype(int)
+        out = []
+        for i in range(n):
+            if not keep[i]:
+                continue
+            fl_i = int(flags[i]) | (SampleFlags.MAG_NEW if i % 5 == 0 else 0)
+            if i > 0 and (gq[i] == gq[i - 1]).all() and (aq[i] == aq[i - 1]).all():
+                fl_i |= SampleFlags.STALE
+            raw = RawCounts(tuple(aq[i].tolist()), tuple(mq[i].tolist()), tuple(gq[i].tolist()), 25, 0xFF, 0, fl_i)
+            out.append(ImuSample(
+                imu=k, seq=i & 0xFFFF, t_us=int(round(t[i] * 1e6)) + k * b.skew_us,
+                acc_mps2=tuple((aq[i] / 100.0).tolist()), gyr_rads=tuple((gq[i] / 16.0 * DEG).tolist()),
+                mag_ut=tuple((mq[i] / 16.0).tolist()), temp_c=25.0, calib_stat=0xFF, sys_status=int(sysst[i]) or 5,
+                sys_err=0, flags=fl_i, raw=raw))
+        per_imu.append(out)
+    return sorted((s for lst in per_imu for s in lst), key=lambda s: (s.t_us, s.imu))
+
+
+def run(b: Board, params: FusionParams | None = None, reference: bool = True):
+    """Push every sample; returns (virtual samples, events, the VirtualImu). With ``reference`` the
+    truth attitude is given as the attitude reference (as the pipeline's estimator would)."""
+    vi = VirtualImu([b.mount(k) for k in range(b.n_imu)], params or FusionParams())
+    _, _, _, _, q, _ = truth(b)
+    out = []
+    for s in samples(b):
+        for v in vi.push(s):
+            out.append(v)
+            if reference:
+                i = min(len(q) - 1, int(round(v.t_us * 1e-6 * b.rate_hz)))
+                vi.set_attitude_reference(q[i], b.motion == "rest")
+    out += vi.flush()
+    return out, list(vi.events), vi
+
+
+def exclusion_time(events, imu: int, after_s: float = 0.0) -> float | None:
+    """First attributed exclusion of ``imu`` (a transient UNRESOLVED hold-out does not count)."""
+    for e in events:
+        if e.imu == imu and e.new == Health.EXCLUDED and e.t_us * 1e-6 >= after_s \
+                and not e.reasons & FaultReason.UNRESOLVED:
+            return e.t_us * 1e-6
+    return None
+
+
+def fused_errors(b: Board, out):
+    """Fused gyro/accel minus truth at each epoch (truth at the epoch's round)."""
+    t, w, alpha, f, q, m = truth(b)
+    idx = np.clip(np.round(np.array([v.t_us for v in out]) * 1e-6 * b.rate_hz).astype(int), 0, len(t) - 1)
+    g = np.array([v.gyr_rads for v in out]) - w[idx]
+    a = np.array([v.acc_mps2 for v in out]) - f[idx]
+    return g, a
+
+
+# ---------------------------------------------------------------------------------------- weighting
+
+def test_equal_imus_fuse_to_one_over_sqrt2_noise():
+    b = Board(motion="rest", duration_s=12, seed=1)
+    out, ev, vi = run(b)
+    g, a = fused_errors(b, out[300:])
+    single = math.hypot(b.gyr_noise_rads, DEG / 16 / math.sqrt(12))   # white + LSB quantisation
+    ratio = (g - g.mean(0)).std(0).mean() / single
+    assert 0.6 < ratio < 0.75, ratio
+    assert not [e for e in ev if e.new == Health.EXCLUDED]
+    assert all(v.n_used == 2 for v in out[10:])
+    h = out[-1].health
+    assert abs(h[0].weight - 0.5) < 0.1 and abs(h[0].weight + h[1].weight - 1.0) < 1e-3
+
+
+def test_inverse_variance_weights_eq_9_10():
+    """σ and 2σ: weights 1/u² → 0.8 / 0.2, fused variance 1/Γ = 0.8 σ², below the better IMU."""
+    b = Board(motion="rest", duration_s=12, seed=2, noise_scale=(1.0, 2.0), gyr_noise_rads=0.006,
+              acc_noise_mps2=0.03)
+    out, ev, vi = run(b)
+    w0 = np.mean([v.health[0].weight for v in out[500:]])
+    assert 0.72 < w0 < 0.8, w0          # the cap (0.75 for two) bounds it at 0.75
+    v = out[-1]
+    s2 = b.gyr_noise_rads ** 2
+    assert 0.6 * s2 < v.gyr_var[0] < 1.1 * s2       # reported variance Σw²u² ≈ 1/Γ
+    g, _ = fused_errors(b, out[300:])
+    assert (g - g.mean(0)).std(0).mean() < 0.95 * b.gyr_noise_rads
+
+
+def test_stuck_sensor_never_takes_over():
+    """A frozen output has (almost) zero variance: the floor and the cap keep its weight ≤ 0.75 even
+    with every detector disabled; with the detectors it is excluded (bit-identical: STUCK within stuck_s;
+    frozen with a toggling LSB: it stops following the motion, DISAGREE)."""
+    off = FusionParams(stuck_s=1e9, stuck_min_samples=10 ** 9, persist_s=1e9, noise_ratio=1e9)
+    b = Board(motion="wobble", duration_s=15, seed=3, faults=[Fault(0, "frozen_dither", 5.0, 15.0)])
+    out, ev, vi = run(b, off)
+    w = np.array([v.health[0].weight for v in out])
+    t = np.array([v.t_us for v in out]) * 1e-6
+    assert w[t < 5].max() < 0.65
+    assert w[t > 5].max() <= 0.75 + 1e-3
+    assert w[t > 9].min() > 0.7          # its variance hit the floor: the cap is what holds it
+    out, ev, vi = run(b)
+    te = exclusion_time(ev, 0, 5.0)
+    assert te is not None and te - 5.0 <= 1.0 and exclusion_time(ev, 1) is None
+    b = Board(motion="wobble", duration_s=15, seed=3, faults=[Fault(0, "stuck", 5.0, 15.0)])
+    out, ev, vi = run(b)
+    te = exclusion_time(ev, 0, 5.0)
+    assert te is not None and te - 5.0 <= 0.2
+    assert [e.reasons for e in ev if e.new == Health.EXCLUDED][0] & FaultReason.STUCK
+
+
+# ---------------------------------------------------------------------------------------- faults
+
+@pytest.mark.parametrize("kind,value,max_s,motion", [
+    ("dropout", 0.0, 0.05, "wobble"),
+    ("stuck", 0.0, 0.2, "wobble"),
+    ("noise", 10.0, 1.0, "rest"),
+    ("gyr_bias", 5 * DEG, 1.0, "wobble"),
+    ("gyr_bias", 5 * DEG, 1.0, "rest"),
+    ("acc_bias", 1.0, 1.0, "rest"),
+    ("i2c", 0.0, 0.5, "wobble"),
+    ("saturate", 0.0, 0.2, "wobble"),
+    ("chip", 0.0, 0.1, "wobble"),
+])
+@pytest.mark.parametrize("imu", [0, 1])
+def test_fault_detected_and_attributed(kind, value, max_s, motion, imu):
+    b = Board(motion=motion, duration_s=14, seed=4, faults=[Fault(imu, kind, 8.0, 14.0, value, axis=2)])
+    out, ev, vi = run(b)
+    te = exclusion_time(ev, imu, 8.0)
+    assert te is not None, [e.text for e in ev]
+    assert te - 8.0 <= max_s
+    assert exclusion_time(ev, 1 - imu) is None, [e.text for e in ev]   # never the healthy one
+    assert vi.health[1 - imu].state == Health.HEALTHY
+    # the fused output follows the healthy IMU after the exclusion
+    late = [v for v in out if v.t_us * 1e-6 > te + 0.05]
+    assert all(v.health[imu].weight == 0.0 and v.n_used == 1 for v in late)
+    g, a = fused_errors(b, late)
+    assert np.abs(g.mean(0)).max() < 0.03 and np.abs(a.mean(0)).max() < 0.3
+
+
+def test_dropout_timeout_within_five_periods():
+    b = Board(motion="wobble", duration_s=10, seed=5, faults=[Fault(1, "dropout", 6.0, 10.0)])
+    out, ev, vi = run(b)
+    last = 6.0 - 1.0 / b.rate_hz + 500e-6
+    te = exclusion_time(ev, 1, 5.0)
+    assert te is not None and (te - last) * b.rate_hz <= 5.0
+    assert [e for e in ev if e.imu == 1 and e.new == Health.EXCLUDED][0].reasons & FaultReason.TIMEOUT
+
+
+def test_gyro_bias_ramp_detected_after_gate():
+    """1 °/s² on z: the 2 °/s gate (+ |ω|-relative part) is reached after 2-3 s; exclusion follows."""
+    b = Board(motion="rest", duration_s=20, seed=6, faults=[Fault(0, "gyr_ramp", 6.0, 20.0, 1 * DEG, axis=2)])
+    out, ev, vi = run(b)
+    te = exclusion_time(ev, 0, 6.0)
+    assert te is not None and 6.0 + 1.5 < te < 6.0 + 4.0
+    assert exclusion_time(ev, 1) is None
+
+
+def test_unresolved_two_imu_disagreement_holds_one_and_flags_degraded():
+    """Attribution disabled (no evidence, no reference): the two are never averaged."""
+    b = Board(motion="wobble", duration_s=12, seed=7, faults=[Fault(1, "acc_bias", 6.0, 12.0, 1.0)])
+    p = FusionParams(attr_ratio=1e9)
+    out, ev, vi = run(b, p, reference=False)
+    split = [v for v in out if v.degraded]
+    assert split, [e.text for e in ev]
+    assert all(v.n_used == 1 for v in split)
+    assert all(sorted(h.weight for h in v.health) == [0.0, 1.0] for v in split)
+    assert any(e.reasons & FaultReason.UNRESOLVED for e in ev)
+    assert not any(v.degraded for v in out if v.t_us * 1e-6 < 6.0)
+
+
+def test_mag_excluded_alone():
+    """A disturbance that changes |B| near IMU 2: its magnetometer alone is excluded (attribution by
+    |B| against the calibrated field; one that keeps |B| leaves both out, never the wrong one)."""
+    b = Board(motion="wobble", duration_s=14, seed=8, faults=[Fault(1, "mag", 7.0, 14.0, 30.0, axis=2)])
+    out, ev, vi = run(b, FusionParams(mag_field_ut=float(np.linalg.norm(MAG_NED_UT))))
+    h = vi.health[1]
+    assert h.mag_excluded and h.reasons & FaultReason.MAG_DISTURBED
+    assert h.state != Health.EXCLUDED and vi.health[0].state == Health.HEALTHY
+    assert not vi.health[0].mag_excluded
+    late = [v for v in out if v.t_us * 1e-6 > 8.0 and v.mag_ut is not None]
+    t, w, alpha, f, q, m = truth(b)
+    i = int(round(late[-1].t_us * 1e-6 * b.rate_hz))
+    assert np.linalg.norm(np.subtract(late[-1].mag_ut, m[min(i, len(m) - 1)])) < 3.0
+
+
+# ---------------------------------------------------------------------------------------- re-admission
+
+def test_readmission_after_clean_period_with_ramp():
+    b = Board(motion="wobble", duration_s=30, seed=9, faults=[Fault(0, "gyr_bias", 5.0, 7.0, 5 * DEG, axis=2)])
+    out, ev, vi = run(b)
+    ex = [e for e in ev if e.imu == 0 and e.new == Health.EXCLUDED and e.old != Health.EXCLUDED]
+    re = [e for e in ev if e.imu == 0 and e.new == Health.READMITTING]
+    ok = [e for e in ev if e.imu == 0 and e.new == Health.HEALTHY and e.old == Health.READMITTING]
+    assert len(ex) == 1 and len(re) == 1 and len(ok) == 1
+    assert re[0].t_us * 1e-6 - 7.0 >= 10.0 - 0.2          # clean for readmit_s after the fault ended
+    ramp = [v.health[0].weight for v in out if re[0].t_us <= v.t_us < ok[0].t_us]
+    assert ramp[0] < 0.1 and ramp[-1] > 0.35 and all(x2 >= x1 - 0.02 for x1, x2 in zip(ramp, ramp[1:]))
+    assert vi.health[0].state == Health.HEALTHY
+
+
+def test_intermittent_fault_does_not_flap():
+    """A bias that comes and goes every 2-3 s: excluded once, never re-admitted while it recurs."""
+    faults = [Fault(0, "gyr_bias", t0, t0 + 1.0, 6 * DEG, axis=2) for t0 in np.arange(5.0, 35.0, 2.5)]
+    b = Board(motion="wobble", duration_s=40, seed=10, faults=faults)
+    out, ev, vi = run(b)
+    trans = [e for e in ev if e.imu == 0 and e.new != e.old]
+    excl = [e for e in trans if e.new == Health.EXCLUDED]
+    assert len(excl) == 1, [e.text for e in trans]
+    assert not [e for e in trans if e.new in (Health.READMITTING, Health.HEALTHY) and e.t_us * 1e-6 < 36.0]
+    assert exclusion_time(ev, 1) is None
+
+
+def test_events_are_logged_and_drained(caplog):
+    b = Board(motion="wobble", duration_s=8, seed=11, faults=[Fault(1, "stuck", 4.0, 8.0)])
+    with caplog.at_level("INFO", logger="vimu_mav.fusion"):
+        out, ev, vi = run(b)
+    assert any(r.levelname == "WARNING" and "IMU2 EXCLUDED" in r.getMessage() and "STUCK" in r.getMessage()
+               for r in caplog.records)
+    e = vi.drain_events()
+    assert e and e[0].imu == 1 and e[0].new == Health.EXCLUDED and "STUCK" in e[0].text
+    assert vi.drain_events() == []
+    assert isinstance(e[0].reasons, FaultReason)
+
+
+# ---------------------------------------------------------------------------------------- 3 IMUs
+
+def test_three_imus_median_isolates_the_faulty_one():
+    mounts = (MountConfig(), MountConfig("ROLL_180_YAW_90"), MountConfig("YAW_90"))
+    b = Board(n_imu=3, motion="wobble", duration_s=14, seed=12, mounts=mounts,
+              faults=[Fault(2, "acc_bias", 7.0, 14.0, 1.0, axis=1)])
+    out, ev, vi = run(b, reference=False)
+    te = exclusion_time(ev, 2, 7.0)
+    assert te is not None and te - 7.0 < 1.0
+    assert exclusion_time(ev, 0) is None and exclusion_time(ev, 1) is None
+    ex = [e for e in ev if e.new == Health.EXCLUDED][0]
+    assert ex.reasons & FaultReason.DISAGREE_ACC and not ex.reasons & FaultReason.UNRESOLVED
+    late = [v for v in out if v.t_us * 1e-6 > te + 0.1]
+    assert all(v.n_used == 2 and not v.degraded for v in late)
+
+
+def test_three_imus_noise_gain():
+    mounts = (MountConfig(), MountConfig("ROLL_180"), MountConfig("YAW_270"))
+    b = Board(n_imu=3, motion="rest", duration_s=10, seed=13, mounts=mounts)
+    out, ev, vi = run(b)
+    g, _ = fused_errors(b, out[300:])
+    single = math.hypot(b.gyr_noise_rads, DEG / 16 / math.sqrt(12))
+    assert (g - g.mean(0)).std(0).mean() / single < 0.65       # 1/√3 = 0.577 ideal
+    assert not [e for e in ev if e.new == Health.EXCLUDED]
+
+
+def test_no_false_exclusion_with_lever_arms_and_fast_spin():
+    mounts = (MountConfig("NONE", (0.05, 0.0, 0.01)), MountConfig("ROLL_180_YAW_90", (-0.05, 0.02, 0.0)))
+    b = Board(motion="spin", spin_rads=6.0, duration_s=15, seed=14, mounts=mounts)
+    out, ev, vi = run(b)
+    assert not [e for e in ev if e.new in (Health.EXCLUDED, Health.SUSPECT)], [e.text for e in ev]
+    _, a = fused_errors(b, out[200:])
+    assert np.abs(a.mean(0)).max() < 0.1
+
+
+# ---------------------------------------------------------------------------------------- output level
+
+def test_fuse_vectors_inverse_variance():
+    v, var = fuse_vectors([(1.0, 0.0, 2.0), (3.0, 0.0, 2.0)], [(1.0, 1.0, 1.0), (3.0, 1.0, 1.0)])
+    # f = (1/Γ) Σ z/u², Γ = Σ 1/u²: (1/1 + 3/3) / (1 + 1/3) = 1.5
+    assert v[0] == pytest.approx(1.5) and var[0] == pytest.approx(0.75) and v[2] == pytest.approx(2.0)
+    v, _ = fuse_vectors([(1.0, 0.0, 0.0), (9.0, 9.0, 9.0)], None, weights=(1.0, 0.0))
+    assert v == (1.0, 0.0, 0.0)
+
+
+def test_fuse_attitudes_weighted_and_sign_aligned():
+    qa = quat_from_rotvec([0.0, 0.0, 0.10])
+    qb = -quat_from_rotvec([0.0, 0.0, 0.20])          # the same rotation family, opposite sign
+    q, var = fuse_attitudes([qa, qb], [(1e-4,) * 3, (1e-4,) * 3])
+    ang = 2 * math.atan2(q[3], q[0])
+    assert ang == pytest.approx(0.15, abs=1e-3) and var[0] == pytest.approx(0.5e-4)
+    q, _ = fuse_attitudes([qa, qb], None, weights=(1.0, 0.0))
+    assert np.allclose(q, qa)
+
+
+def test_output_level_uses_health_weights():
+    b = Board(motion="wobble", duration_s=8, seed=15, faults=[Fault(1, "stuck", 4.0, 8.0)])
+    out, ev, vi = run(b, FusionParams(level="output"))
+    qa, qb = quat_from_rotvec([0.1, 0, 0]), quat_from_rotvec([0.5, 0, 0])
+    q, _ = vi.fuse_outputs([qa, qb])
+    assert np.allclose(q, qa)                         # IMU 2 is excluded: its attitude is not used
+    with pytest.raises(ValueError):
+        FusionParams(level="bogus")
