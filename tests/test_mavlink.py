@@ -615,3 +615,83 @@ def test_mavproxy_receives_our_streams_and_parameters(tmp_path):
     for t in ("HEARTBEAT", "ATTITUDE", "ATTITUDE_QUATERNION", "HIGHRES_IMU", "ODOMETRY", "SYS_STATUS"):
         assert seen[t] > 0, (t, seen)
     assert seen["ATTITUDE"] > 50
+
+
+AUTOPILOT = r'''
+import os, sys, json, time
+os.environ["MAVLINK20"] = "1"
+from pymavlink import mavutil
+OFFSET_NS = 3_000_000_000_000          # the autopilot's clock: ours (CLOCK_MONOTONIC) + 3000 s
+m = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=42, source_component=1)
+print(m.port.getsockname()[1], flush=True)
+out = {"replies": [], "acks": [], "hb": None}
+t_end = time.time() + 20
+next_hb = 0.0
+asked = None
+while time.time() < t_end:
+    now = time.time()
+    if m.clients:                                               # once the companion has spoken
+        if now >= next_hb:
+            m.mav.heartbeat_send(2, 3, 0, 0, 4)               # ArduCopter quad
+            next_hb = now + 0.5
+            if asked is None:
+                asked = time.monotonic_ns() + OFFSET_NS
+                m.mav.timesync_send(0, asked)                   # our own request to the companion
+    msg = m.recv_match(blocking=True, timeout=0.05)
+    if msg is None or msg.get_type() == "BAD_DATA":
+        continue
+    t = msg.get_type()
+    if t == "HEARTBEAT":                                        # the latest one (after learning our sysid)
+        out["hb"] = [msg.get_srcSystem(), msg.get_srcComponent(), msg.type, msg.autopilot]
+    elif t == "TIMESYNC" and msg.tc1 == 0:                      # the companion asks: answer with our clock
+        m.mav.timesync_send(time.monotonic_ns() + OFFSET_NS, msg.ts1)
+    elif t == "TIMESYNC" and msg.ts1 == asked:
+        out["replies"].append([msg.tc1, asked, time.monotonic_ns() + OFFSET_NS])
+    elif t == "COMMAND_ACK":
+        out["acks"].append([msg.command, msg.result, msg.get_srcComponent()])
+    if out["hb"] and out["hb"][0] == 42 and out["replies"] and out["acks"] and out.get("done"):
+        break
+    if t == "STATUSTEXT" and msg.text == "done":
+        out["done"] = True
+        m.mav.command_long_send(42, 200, 511, 0, 30, 200000, 0, 0, 0, 0, 0)   # SET_MESSAGE_INTERVAL ATTITUDE
+print(json.dumps(out), flush=True)
+'''
+
+
+def test_behind_a_simulated_autopilot_in_another_process(tmp_path):
+    """Companion identity: learns the autopilot's sysid, answers and uses TIMESYNC, ACKs its commands."""
+    script = tmp_path / "autopilot.py"
+    script.write_text(AUTOPILOT)
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True,
+                            env={**os.environ, "MAVLINK20": "1"})
+    try:
+        port = int(proc.stdout.readline())
+        comp = MavComponent(Identity.companion(), Rates(timesync_hz=5.0))
+        told = False
+        with Router([open_endpoint(f"udpout:127.0.0.1:{port}")]) as router:
+            deadline = time.monotonic() + 30
+            while proc.poll() is None and time.monotonic() < deadline:
+                t_us = time.monotonic_ns() // 1000           # board time = host monotonic in this test
+                router.send(comp.on_epoch(make_epoch(t_us)))
+                for msg, src in router.poll(0.005):
+                    router.send(comp.on_message(msg, src, t_us=time.monotonic_ns() // 1000))
+                if not told and comp.timesync.offset_ns is not None and len(comp.timesync._samples) >= 5:
+                    comp.statustext(M.MAV_SEVERITY_INFO, "done")
+                    told = True
+        out_text, _ = proc.communicate(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+    out = json.loads(out_text.strip().splitlines()[-1])
+    assert comp.sysid == 42 and comp.autopilot == (42, 1)
+    assert out["hb"][:2] == [42, M.MAV_COMP_ID_IMU] and out["hb"][3] == M.MAV_AUTOPILOT_INVALID
+    # our offset estimate of the autopilot's clock (true: +3000 s); bounded by the best round trip
+    print(f"timesync offset error {(comp.timesync.offset_ns - 3_000_000_000_000) / 1e3:.0f} us, "
+          f"best rtt {comp.timesync.rtt_ns / 1e3:.0f} us")
+    assert comp.timesync.offset_ns == pytest.approx(3_000_000_000_000, abs=20_000_000)
+    assert comp.timesync.rtt_ns < 40_000_000
+    # the autopilot's own TIMESYNC request was answered with our clock
+    tc1, asked, t_back = out["replies"][0]
+    assert asked - 3_000_000_000_000 <= tc1 <= t_back - 3_000_000_000_000
+    assert [M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAV_RESULT_ACCEPTED, M.MAV_COMP_ID_IMU] in out["acks"]
