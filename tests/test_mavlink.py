@@ -571,12 +571,21 @@ def _free_udp_port() -> int:
     return port
 
 
-@pytest.mark.skipif(shutil.which("mavproxy.py") is None, reason="MAVProxy not installed (pip install MAVProxy)")
+def _mavproxy() -> list[str] | None:
+    """How to start MAVProxy: the one installed beside this interpreter (a venv), else on PATH."""
+    here = os.path.join(os.path.dirname(sys.executable), "mavproxy.py")
+    if os.path.exists(here):
+        return [sys.executable, here]
+    found = shutil.which("mavproxy.py")
+    return [found] if found else None
+
+
+@pytest.mark.skipif(_mavproxy() is None, reason="MAVProxy not installed (pip install --no-deps MAVProxy)")
 def test_mavproxy_receives_our_streams_and_parameters(tmp_path):
     """A real MAVProxy (with its param module) connects, downloads our parameters and logs our streams."""
     port = _free_udp_port()
     proc = subprocess.Popen(
-        ["mavproxy.py", f"--master=udpin:127.0.0.1:{port}", "--daemon", f"--state-basedir={tmp_path}",
+        [*_mavproxy(), f"--master=udpin:127.0.0.1:{port}", "--daemon", f"--state-basedir={tmp_path}",
          f"--logfile={tmp_path}/mav.tlog", "--default-modules=param", "--nowait"],
         stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=tmp_path)
     parm = tmp_path / "mav.parm"
