@@ -370,3 +370,34 @@ def test_slow_tcp_reader_loses_whole_packets_never_partial_ones():
         assert got == accepted and parser.counters.bad_crc == 0 and parser.counters.bad_bytes == 0
         conn.close()
     srv.close()
+
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 2000), st.binary(min_size=1, max_size=40)), max_size=6),
+       st.integers(1, 97))
+def test_parser_property_damage_costs_only_the_packets_it_touches(damage, chunk):
+    good = [pkt(i) for i in range(40)]
+    stream = bytearray(b"".join(good))
+    bounds = []
+    pos = 0
+    for p in good:
+        bounds.append((pos, pos + len(p)))
+        pos += len(p)
+    hit = set()
+    for at, junk in sorted(damage, reverse=True):       # overwrite bytes (same length: offsets stay valid)
+        at = min(at, len(stream) - 1)
+        end = min(len(stream), at + len(junk))
+        stream[at:end] = junk[:end - at]
+        hit |= {k for k, (a, b) in enumerate(bounds) if a < end and at < b}
+    parser = MavStreamParser()
+    out = []
+    for k in range(0, len(stream), chunk):
+        out += parser.feed(bytes(stream[k:k + chunk]))
+    got = [bytes(m.get_msgbuf()) for m in out]
+    intact = [p for k, p in enumerate(good) if k not in hit]
+    assert all(p in got for p in intact)
+    # damaged regions may not swallow an intact packet: order preserved among the intact ones
+    assert [p for p in got if p in intact] == intact

@@ -271,3 +271,32 @@ def test_two_imu_streams_of_the_real_flight_and_identity_filtering():
     st2 = AutopilotTlogStats()
     list(read_autopilot_tlog(PUBLIC / "ardusub_small.tlog", stats=st2))
     assert st2.autopilot == (1, 1) and st2.zero_skipped > 0          # SCALED_IMU2 all zeros there
+
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 5000), st.binary(min_size=1, max_size=30)), max_size=5),
+       st.integers(0, 6000))
+def test_reader_property_never_raises_and_keeps_intact_records(tmp_path_factory, damage, cut):
+    pk = packets(80, seed=9)
+    recs = [(1_650_000_000_000_000 + i * 20_000).to_bytes(8, "big") + p for i, p in enumerate(pk)]
+    raw = bytearray(b"".join(recs))
+    bounds, pos = [], 0
+    for r in recs:
+        bounds.append((pos, pos + len(r)))
+        pos += len(r)
+    hit = set()
+    for at, junk in damage:
+        at = min(at, len(raw) - 1)
+        end = min(len(raw), at + len(junk))
+        raw[at:end] = junk[:end - at]
+        hit |= {k for k, (a, b) in enumerate(bounds) if a < end and at < b}
+    cut = min(cut, len(raw))
+    hit |= {k for k, (a, b) in enumerate(bounds) if b > cut}
+    path = tmp_path_factory.mktemp("prop") / "x.tlog"
+    path.write_bytes(bytes(raw[:cut]))
+    got = [bytes(m.get_msgbuf()) for _, m in TlogReader(path)]
+    intact = [pk[k] for k in range(len(pk)) if k not in hit]
+    assert [p for p in got if p in intact] == intact
