@@ -23,6 +23,19 @@ def _recv(s: socket.socket) -> str:
     return s.recv(4096).decode()
 
 
+def test_watchdog_pets_are_rate_limited(listener):
+    s, path = listener
+    now = [100.0]
+    with Notifier({"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "8000000"}, clock=lambda: now[0]) as n:
+        assert all(n.watchdog() for _ in range(1000))       # a fast loop petting every turn
+        now[0] += 1.9
+        assert n.watchdog()                                 # within a quarter interval (2 s): not sent
+        now[0] += 0.2
+        assert n.watchdog()                                 # 2.1 s after the first: sent
+        assert n.status("x")
+        assert [_recv(s) for _ in range(3)] == ["WATCHDOG=1", "WATCHDOG=1", "STATUS=x"]
+
+
 def test_ready_status_watchdog_stopping_arrive(listener):
     s, path = listener
     with Notifier({"NOTIFY_SOCKET": path}) as n:
@@ -74,3 +87,40 @@ def test_watchdog_interval():
         .watchdog_interval_s() is None
     assert Notifier({"WATCHDOG_USEC": "abc"}).watchdog_interval_s() is None
     assert Notifier({"WATCHDOG_USEC": "0"}).watchdog_interval_s() is None
+
+
+def test_the_service_notifies_ready_status_watchdog_stopping(tmp_path, listener):
+    """End to end: `vimu-mav run` on the simulator under a NOTIFY_SOCKET with the watchdog armed."""
+    import subprocess
+    import sys
+    pytest.importorskip("vimu_mav.service")
+    s, path = listener
+    cfg = tmp_path / "sim.toml"
+    cfg.write_text('[source]\nurl = "sim://static?imus=2&rate=100&seed=0&duration=20&realtime=0"\n'
+                   '[mavlink]\nendpoints = ["udpout:127.0.0.1:9"]\n[service]\nstatus_interval_s = 0.5\n')
+    env = dict(os.environ, NOTIFY_SOCKET=path, WATCHDOG_USEC="10000000", STATE_DIRECTORY=str(tmp_path))
+    env.pop("WATCHDOG_PID", None)
+    proc = subprocess.Popen([sys.executable, "-m", "vimu_mav", "run", "--config", str(cfg)], cwd=tmp_path,
+                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    s.settimeout(0.2)
+    got = []
+    try:
+        while True:                       # read while it runs (as systemd does), then drain
+            try:
+                got.append(_recv(s))
+            except socket.timeout:
+                if proc.poll() is not None:
+                    break
+        err = proc.stderr.read()
+        proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err[-2000:]
+    lines = [ln for msg in got for ln in msg.splitlines()]
+    assert "READY=1" in lines
+    assert "WATCHDOG=1" in lines
+    assert any(ln.startswith("STATUS=") for ln in lines)
+    assert lines[-1] == "STOPPING=1"
+    assert lines.index("READY=1") < lines.index("WATCHDOG=1")

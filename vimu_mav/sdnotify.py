@@ -12,6 +12,8 @@ from __future__ import annotations
 import logging
 import os
 import socket
+import time
+from typing import Callable
 
 logger = logging.getLogger(__name__)
 
@@ -21,8 +23,10 @@ __all__ = ["Notifier", "notifier", "ready", "status", "watchdog", "stopping", "w
 class Notifier:
     """Sends ``KEY=VALUE`` lines to ``$NOTIFY_SOCKET`` (read once, at construction)."""
 
-    def __init__(self, env: dict[str, str] | None = None) -> None:
+    def __init__(self, env: dict[str, str] | None = None,
+                 clock: "Callable[[], float]" = time.monotonic) -> None:
         env = os.environ if env is None else env
+        self._clock = clock
         addr = env.get("NOTIFY_SOCKET", "")
         if addr.startswith("@"):
             addr = "\0" + addr[1:]             # abstract namespace
@@ -32,6 +36,9 @@ class Notifier:
         self._sock: socket.socket | None = None
         self._failed = False
         self._watchdog_s = _parse_watchdog(env)
+        # pets closer together than this are not sent (a fast loop would flood the socket)
+        self._pet_every_s = self._watchdog_s / 4.0 if self._watchdog_s else 0.5
+        self._last_pet: float | None = None
 
     @property
     def enabled(self) -> bool:
@@ -45,6 +52,7 @@ class Notifier:
         try:
             if self._sock is None:
                 self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+                self._sock.setblocking(False)      # never stall the service loop on a full queue
             self._sock.sendto(text.encode("utf-8", "replace"), self._addr)
         except OSError as exc:
             if not self._failed:                   # one line per state change, not per call
@@ -65,8 +73,20 @@ class Notifier:
         return self.notify(f"STATUS={_one_line(text)}")
 
     def watchdog(self) -> bool:
-        """Pet the watchdog (``WATCHDOG=1``): call only when the pipeline made progress."""
-        return self.notify("WATCHDOG=1")
+        """Pet the watchdog (``WATCHDOG=1``): call only when the pipeline made progress.
+
+        Calls may come as often as the loop turns; one datagram goes out per quarter of the watchdog
+        interval (0.5 s when unknown). True when the watchdog counts as petted.
+        """
+        if not self._addr:
+            return False
+        now = self._clock()
+        if self._last_pet is not None and now - self._last_pet < self._pet_every_s:
+            return True
+        ok = self.notify("WATCHDOG=1")
+        if ok:
+            self._last_pet = now
+        return ok
 
     def stopping(self) -> bool:
         """Shutdown has begun (``STOPPING=1``)."""
