@@ -31,7 +31,9 @@ import json
 import logging
 import math
 import os
+import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from typing import Any, ClassVar, Iterator
@@ -651,38 +653,58 @@ def summary(src: Source, samples: int) -> dict[str, Any]:
     return d
 
 
+class _Stop:
+    """SIGINT / SIGTERM set a flag that the dump loop checks between reads (output stays consistent)."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._old: dict[int, Any] = {}
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        self.signum = signum
+
+    def __enter__(self) -> "_Stop":
+        if threading.current_thread() is threading.main_thread():
+            for s in self.SIGNALS:
+                self._old[s] = signal.signal(s, self._handle)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for s, h in self._old.items():
+            signal.signal(s, h)
+
+
 def main_dump(args: Any) -> int:
-    """``vimu-mav dump SOURCE [--count N] [--json] [--timeout S]``."""
+    """``vimu-mav dump SOURCE [--count N] [--json] [--timeout S]``; 130 after SIGINT, 143 after SIGTERM."""
     out = sys.stdout
     n = 0
-    rc = 0
     try:
         src = open_source(args.source)
     except (ValueError, OSError) as e:
         print(f"vimu-mav dump: {e}", file=sys.stderr)
         return 2
+    stop = _Stop()
     try:
-        with src:
-            try:
-                last = time.monotonic()
-                while not (args.count and n >= args.count):
-                    events = src.read(0.25)
-                    now = time.monotonic()
-                    if events:
-                        last = now
-                    for ev in events:
-                        if isinstance(ev, ImuSample):
-                            out.write((json.dumps(sample_json(ev)) if args.json else sample_line(ev)) + "\n")
-                            n += 1
-                            if args.count and n >= args.count:
-                                break
-                        elif not args.json and isinstance(ev, (BoardStatus, BoardLog)):
-                            out.write(f"# {ev}\n")
-                    out.flush()
-                    if src.eof or (args.timeout and now - last >= args.timeout):
-                        break
-            except KeyboardInterrupt:
-                rc = 130
+        with src, stop:
+            last = time.monotonic()
+            while stop.signum is None and not (args.count and n >= args.count):
+                events = src.read(0.1)
+                now = time.monotonic()
+                if events:
+                    last = now
+                for ev in events:
+                    if isinstance(ev, ImuSample):
+                        out.write((json.dumps(sample_json(ev)) if args.json else sample_line(ev)) + "\n")
+                        n += 1
+                        if args.count and n >= args.count:
+                            break
+                    elif not args.json and isinstance(ev, (BoardStatus, BoardLog)):
+                        out.write(f"# {ev}\n")
+                out.flush()
+                if src.eof or (args.timeout and now - last >= args.timeout):
+                    break
             summ = summary(src, n)
             out.write((json.dumps({"summary": summ}) if args.json else f"# summary {json.dumps(summ)}") + "\n")
             out.flush()
@@ -691,4 +713,4 @@ def main_dump(args: Any) -> int:
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, out.fileno())
         return 0
-    return rc
+    return 0 if stop.signum is None else 128 + stop.signum
