@@ -102,6 +102,11 @@ class Pipeline:
         self._period = _PeriodTracker(cfg.max_dt_s)
         self._chip = cfg.estimator == "chip"
         self._imu_att: list[AttitudeEstimate | None] = [None] * self.n_imu
+        # per-epoch constants, looked up once (bench/README.md: the core's own share of an epoch)
+        self._cals = cfg.calibrations
+        self._use_mag = cfg.use_mag
+        self._out_level = cfg.output_level
+        self._has_reset_count = hasattr(self.estimator, "reset_count")
         self.last_status: BoardStatus | None = None
         self.epochs = 0
         self.ignored_samples = 0
@@ -131,13 +136,17 @@ class Pipeline:
             if self.ignored_samples == 1:
                 log.warning("samples from IMU %d, but only %d are configured: ignored", s.imu, self.n_imu)
             return []
-        cal = self.config.calibrations.get(s.imu)
-        if cal is not None and s.valid:
-            s = _calibrated(s, cal)
+        if self._cals:
+            cal = self._cals.get(s.imu)
+            if cal is not None and s.valid:
+                s = _calibrated(s, cal)
         if self._chip and s.quat is not None:
             self._chip_sample(s)
+        closed = self.fusion.push_detailed(s)
+        if not closed:
+            return []                                    # the epoch is still open (the common case)
         out = []
-        for v, bodies in self.fusion.push_detailed(s):
+        for v, bodies in closed:
             e = self._epoch(v, bodies)
             if e is not None:
                 out.append(e)
@@ -170,19 +179,21 @@ class Pipeline:
         if dt is None:
             return None                                  # the first epoch only sets the clock
         est = self.estimator
-        est.update(v.gyr_rads, v.acc_mps2, v.mag_ut if self.config.use_mag else None, dt)
-        q = est.quat
-        nav = self.nav.update(v.t_us, q, v.acc_mps2, dt, v.gyr_rads, est.att_var,
-                              getattr(est, "reset_count", 0))
-        if self.config.output_level:
+        est.update(v.gyr_rads, v.acc_mps2, v.mag_ut if self._use_mag else None, dt)
+        nav = self.nav.update(v.t_us, est.quat, v.acc_mps2, dt, v.gyr_rads, est.att_var,
+                              est.reset_count if self._has_reset_count else 0)
+        if self._out_level:
             nav = self._output_level(nav)
-        self.fusion.set_attitude_reference(nav.q_nb, nav.rest)
-        events = tuple(e.text for e in self.fusion.drain_events())
+        fusion = self.fusion
+        fusion.set_attitude_reference(nav.q_nb, nav.rest)
+        events = tuple(e.text for e in fusion.drain_events()) if fusion.events else ()
         self.epochs += 1
-        return Epoch(t_us=v.t_us, virtual=v, nav=nav,
-                     per_imu=tuple(b for b in bodies if b is not None),
-                     per_imu_att=tuple(self._imu_att) if self._per_imu else (),
-                     t_host_s=v.t_host_s, events=events)
+        for b in bodies:
+            if b is None:
+                bodies = tuple(b for b in bodies if b is not None)
+                break
+        return Epoch(v.t_us, v, nav, tuple(bodies), tuple(self._imu_att) if self._per_imu else (),
+                     v.t_host_s, events)
 
     def _output_level(self, nav: NavState) -> NavState:
         """Paper Figs. 6 and 8: each IMU's own attitude and position, fused by the health weights."""

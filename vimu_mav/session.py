@@ -204,12 +204,18 @@ class Session:
 
     def on_event(self, ev: BoardEvent, link_errors: int | None = None) -> list[Any]:
         """One decoded board event → the MAVLink messages due (packed with our identity)."""
-        out: list[Any] = []
         if isinstance(ev, ImuSample):
             self.samples += 1
-        elif isinstance(ev, BoardStatus):
-            out += self.component.on_board_status(ev, link_errors)
-        for e in self.pipeline.step(ev):
+            epochs = self.pipeline.step(ev)
+            if not epochs:
+                return []                    # the epoch is still open: nothing due (every other sample)
+            out: list[Any] = []
+        else:
+            out = []
+            if isinstance(ev, BoardStatus):
+                out += self.component.on_board_status(ev, link_errors)
+            epochs = self.pipeline.step(ev)
+        for e in epochs:
             self.epochs += 1
             self.last_epoch = e
             out += self.component.on_epoch(e)
