@@ -87,12 +87,14 @@ class FusionParams:
     [120 s]; ``offset_max_*``: learned offsets are clipped there.
     Consistency: ``tau_resid_s`` [0.1 s] residual low-pass; gyro gate ``gyr_thr_rads`` [0.035 rad/s =
     2 °/s] + ``gyr_thr_rel`` [0.03] × |ω|; accel gate ``acc_thr_mps2`` [0.45 m/s²] + ``acc_thr_rel``
-    [0.02] × |f|; ``persist_s`` [0.1 s] accumulated excess before a gate fires.
+    [0.02] × |f|; ``persist_s`` [0.1 s] accumulated excess before a gate fires, one sample adding at
+    most ``(cusum_step − 1)·dt`` [3]: at least 5 samples at 100 Hz; ``cusum_max_s`` [0.5 s] its cap.
     Attribution (two IMUs): ``attr_ratio`` [2.5] between the two statistics, and at least
     ``attr_min_rad`` [0.004 rad] (gyro, propagated directions), ``attr_min_rest_rads`` [0.02 rad/s]
     (gyro at rest), ``attr_min_acc_mps2`` [0.3 m/s²] apart; ``reference_max_age_s`` [0.5 s];
     ``attr_min_dyn_s`` [2 s]: an accelerometer disagreement in motion is judged on the mean residual
-    over at least this long; at rest on | |f| − g | with ``attr_min_rest_acc_mps2`` [0.15 m/s²].
+    over at least this long; at rest on | |f| − g | with ``attr_min_rest_acc_mps2`` [0.15 m/s²]; a gyro
+    disagreement uses the gravity direction only while | |f| − g | < ``attr_calm_mps2`` [0.3 m/s²].
     Evidence: ``stuck_s`` [0.1 s] and ``stuck_min_samples`` [5]; ``noise_ratio`` [6] variance ratio for
     ``noise_persist_s`` [0.2 s]; ``sat_persist_s`` [0.1 s]; ``i2c_burst`` [5] errors within the leak
     time ``i2c_window_s`` [1 s]; ``chip_err_samples`` [3] consecutive SYS_ERR.
@@ -127,6 +129,7 @@ class FusionParams:
     acc_thr_rel: float = 0.02
     persist_s: float = 0.1
     cusum_max_s: float = 0.5
+    cusum_step: float = 3.0
     attr_ratio: float = 2.5
     attr_min_rad: float = 0.004
     attr_min_rest_rads: float = 0.02
@@ -134,6 +137,7 @@ class FusionParams:
     reference_max_age_s: float = 0.5
     attr_min_dyn_s: float = 2.0
     attr_min_rest_acc_mps2: float = 0.15
+    attr_calm_mps2: float = 0.3
     stuck_s: float = 0.1
     stuck_min_samples: int = 5
     noise_ratio: float = 6.0
@@ -332,6 +336,7 @@ class VirtualImu:
         self._obs_on = False
         self._obs_g: list[float] | None = None
         self._obs_T = 0.0
+        self._attr_bits = R_REFERENCE
         self._ref_q: Quat | None = None
         self._ref_rest = False
         self._ref_t: int | None = None
@@ -535,10 +540,16 @@ class VirtualImu:
         used = [im for im in imus if im.present and im.state != Health.EXCLUDED
                 and (held is None or im.k == held)
                 and not (im.state == Health.SUSPECT and im.reasons & _HARD)]
+        if len(used) > 1 and any(im.saturated for im in used):
+            # a reading pinned at full range is not used while another IMU is within range
+            ok = [im for im in used if not im.saturated]
+            if ok:
+                used = ok
         if not used:
-            # nothing usable: an IMU with evidence against it is still better than no output when it
-            # is the only one with data; otherwise skip the epoch.
-            used = [im for im in imus if im.present and not (im.reasons & R_TIMEOUT)]
+            # nothing usable: a not-excluded IMU with evidence against it (the last one, which is never
+            # excluded) is still better than no output; an epoch with only excluded IMUs is skipped.
+            used = [im for im in imus if im.present and im.state != Health.EXCLUDED
+                    and (held is None or im.k == held)]
             if not used:
                 for im in imus:
                     im.weight = 0.0
@@ -619,6 +630,7 @@ class VirtualImu:
         thr_a = p.acc_thr_mps2 + p.acc_thr_rel * math.sqrt(f[3] * f[3] + f[4] * f[4] + f[5] * f[5])
         nu = len(used)
         smax = p.cusum_max_s
+        cs = p.cusum_step
         if nu == 2 and self._n_present == 2:
             # the common case: one residual, r_0 = y_0 − y_1 = −r_1
             a, b = used
@@ -628,9 +640,10 @@ class VirtualImu:
             b.lp_r = [-x for x in lp]
             eg = math.sqrt(lp[0] * lp[0] + lp[1] * lp[1] + lp[2] * lp[2]) / thr_g
             ea = math.sqrt(lp[3] * lp[3] + lp[4] * lp[4] + lp[5] * lp[5]) / thr_a
-            sg = a.S_g + dt * (eg - 1.0)
+            # accumulated excess; one sample adds at most cusum_step·dt (no gate fires on one sample)
+            sg = a.S_g + dt * (eg - 1.0 if eg < cs else cs - 1.0)
             sg = 0.0 if sg < 0.0 else (smax if sg > smax else sg)
-            sa = a.S_a + dt * (ea - 1.0)
+            sa = a.S_a + dt * (ea - 1.0 if ea < cs else cs - 1.0)
             sa = 0.0 if sa < 0.0 else (smax if sa > smax else sa)
             a.e_g = b.e_g = eg
             a.e_a = b.e_a = ea
@@ -665,9 +678,9 @@ class VirtualImu:
                 lp[c] += kr * ((y[c] - r[c]) - lp[c])
             im.e_g = eg = _norm3(lp[0], lp[1], lp[2]) / thr_g
             im.e_a = ea = _norm3(lp[3], lp[4], lp[5]) / thr_a
-            s = im.S_g + dt * (eg - 1.0)
+            s = im.S_g + dt * (eg - 1.0 if eg < cs else cs - 1.0)
             im.S_g = 0.0 if s < 0.0 else (smax if s > smax else s)
-            s = im.S_a + dt * (ea - 1.0)
+            s = im.S_a + dt * (ea - 1.0 if ea < cs else cs - 1.0)
             im.S_a = 0.0 if s < 0.0 else (smax if s > smax else s)
 
     # ------------------------------------------------------------------ per-sensor evidence
@@ -807,9 +820,10 @@ class VirtualImu:
         if not (a.S_g > h or a.S_a > h):
             return
         kind = self._gate_bits_fired(a)
+        self._attr_bits = R_REFERENCE
         culprit = self._attribute(used, kind)
         if culprit is not None:
-            self._exclude(culprit, t, kind | R_REFERENCE)
+            self._exclude(culprit, t, kind | self._attr_bits)
             self._obs_on = False
             return
         # unresolved: hold the IMU that was good the longest, never average the two
@@ -845,7 +859,8 @@ class VirtualImu:
     def _start_observers(self, pair: list[_Imu]) -> None:
         g_ref = self._reference_gravity()
         ga = g_ref if g_ref is not None else self._f[3:6]
-        ua = _unit(ga)
+        # the gyro observers start from the measured specific force (what they are compared with)
+        ua = _unit([sum(im.y[3 + c] for im in pair) / len(pair) for c in range(3)])
         mags = [im.mag for im in pair if im.mag is not None and not im.mag_excl]
         um = _unit([sum(m[c] for m in mags) / len(mags) for c in range(3)]) if mags else None
         for im in pair:
@@ -900,10 +915,13 @@ class VirtualImu:
             ua = _unit(acc)
             mags = [im.mag for im in pair if im.mag is not None and not im.mag_excl]
             um = _unit([sum(m[c] for m in mags) / len(mags) for c in range(3)]) if mags else None
+            # the specific force is fixed in NED only without linear acceleration: use it when |f| ≈ g
+            # (or when no magnetometer is there to use instead)
+            calm = abs(_norm3(*acc) - G0_MPS2) < p.attr_calm_mps2 or um is None
             st = []
             for im in pair:
                 e = 0.0
-                if im.obs_a is not None and ua is not None:
+                if calm and im.obs_a is not None and ua is not None:
                     e += _norm3(im.obs_a[0] - ua[0], im.obs_a[1] - ua[1], im.obs_a[2] - ua[2])
                 if im.obs_m is not None and um is not None and not im.mag_excl:
                     e += _norm3(im.obs_m[0] - um[0], im.obs_m[1] - um[1], im.obs_m[2] - um[2])
@@ -925,10 +943,11 @@ class VirtualImu:
     def _attribute(self, pair: list[_Imu], kind: FaultReason) -> _Imu | None:
         p = self.params
         # 1) per-sensor evidence on exactly one of the two
-        ev = [bool(im.calib_drop or im.noise_s > 0.0 or im.stuck_n >= p.stuck_min_samples
-                   or im.sat_s > 0.0 or im.chip_n > 0 or im.i2c_bucket >= 0.5 * p.i2c_burst) for im in pair]
-        if ev[0] != ev[1]:
-            return pair[0] if ev[0] else pair[1]
+        ev = [self._soft_evidence(im) for im in pair]
+        if bool(ev[0]) != bool(ev[1]):
+            bad = pair[0] if ev[0] else pair[1]
+            self._attr_bits = ev[0] or ev[1]
+            return bad
         if not self._obs_on:
             return None
         if not (kind & R_DISAGREE_GYR) and not self._ref_rest and self._obs_T < p.attr_min_dyn_s:
@@ -939,6 +958,24 @@ class VirtualImu:
         if st[hi] - st[lo] >= dmin and st[hi] >= p.attr_ratio * st[lo]:
             return pair[hi]
         return None
+
+    def _soft_evidence(self, im: _Imu) -> int:
+        """Reason bits of per-sensor evidence below the exclusion thresholds (used to attribute)."""
+        p = self.params
+        r = 0
+        if im.calib_drop:
+            r |= R_CALIBRATION
+        if im.noise_s > 0.0:
+            r |= R_NOISE
+        if im.stuck_n >= p.stuck_min_samples:
+            r |= R_STUCK
+        if im.sat_s > 0.0:
+            r |= R_SATURATION
+        if im.chip_n > 0:
+            r |= R_CHIP_ERROR
+        if im.i2c_bucket >= 0.5 * p.i2c_burst:
+            r |= R_I2C_ERRORS
+        return r
 
     def _choose_held(self, pair: list[_Imu], kind: FaultReason) -> _Imu:
         a, b = pair
@@ -965,9 +1002,10 @@ class VirtualImu:
         pair = [held, other]
         if self._obs_on:
             self._step_observers(dt, pair)
+        self._attr_bits = R_REFERENCE
         culprit = self._attribute(pair, self._unres_kind)
         if culprit is other:
-            other.excl_reasons = (other.excl_reasons & ~R_UNRESOLVED) | R_REFERENCE
+            other.excl_reasons = (other.excl_reasons & ~R_UNRESOLVED) | self._attr_bits
             other.reasons = other.excl_reasons
             self._emit(other, t, Health.EXCLUDED, Health.EXCLUDED, other.excl_reasons, "fault attributed")
             self._clear_unresolved(t, None)
@@ -976,7 +1014,7 @@ class VirtualImu:
             self._held = None
             self._obs_on = False
             held.reasons &= ~R_UNRESOLVED
-            self._exclude(held, t, kind | R_REFERENCE)
+            self._exclude(held, t, kind | self._attr_bits)
             self._clear_unresolved(t, other)
 
     def _clear_unresolved(self, t: int, restore: _Imu | None) -> None:

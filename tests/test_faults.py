@@ -1,0 +1,138 @@
+"""Every single-IMU fault kind of the board simulator, through the decoder, the virtual IMU and the
+attitude estimator, against ground truth: detection latency and the fused attitude error bounded."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from vimu_mav.ahrs import make_estimator
+from vimu_mav.align import MountConfig
+from vimu_mav.fusion import FusionParams, VirtualImu
+from vimu_mav.protocol import decode_all
+from vimu_mav.samples import FaultReason, Health, ImuSample
+from vimu_mav.sim import BoardSim, SimConfig
+
+T0, T1 = 8.0, 16.0
+
+
+def simulate(cfg: SimConfig, params: FusionParams | None = None):
+    """Returns (epoch times s, fused-estimator error deg, per-IMU estimator errors deg, weights, events)."""
+    sim = BoardSim(cfg)
+    events, _ = decode_all(b"".join(w for _, w in sim.wire()))
+    truth = sim.truth()
+    mounts = [MountConfig(R.tolist(), tuple(lever.tolist()), tuple(truth["hard_iron_ut"][k].tolist()),
+                          np.linalg.inv(truth["soft_iron"][k]).tolist())
+              for k, (R, lever) in enumerate(sim.mounts)]
+    vi = VirtualImu(mounts, params or FusionParams())
+    est = make_estimator("quaternion")
+    per = [make_estimator("quaternion") for _ in range(cfg.n_imu)]
+    last = [None] * cfg.n_imu
+    m = truth["mag_earth_ned_ut"]
+    d = math.atan2(m[1], m[0])
+    qd = np.array([math.cos(d / 2), 0, 0, math.sin(d / 2)])   # magnetic -> true north
+    t_prev = None
+    ts, ef, ek, ws = [], [], [], []
+
+    def err(q, qt):
+        q = np.asarray(q)
+        qw = np.array([qd[0] * q[0] - qd[3] * q[3], qd[0] * q[1] - qd[3] * q[2],
+                       qd[0] * q[2] + qd[3] * q[1], qd[0] * q[3] + qd[3] * q[0]])
+        return math.degrees(2 * math.acos(min(1.0, abs(float(np.dot(qw, qt))))))
+
+    for s in (e for e in events if isinstance(e, ImuSample)):
+        for v in vi.push(s):
+            dt = 0.01 if t_prev is None else max(1e-4, (v.t_us - t_prev) * 1e-6)
+            t_prev = v.t_us
+            est.update(v.gyr_rads, v.acc_mps2, v.mag_ut, dt)
+            vi.set_attitude_reference(est.quat, est.rest)
+            for k, b in enumerate(vi.last_bodies):
+                if b is not None:
+                    dk = 0.01 if last[k] is None or b.t_us - last[k] > 50_000 else (b.t_us - last[k]) * 1e-6
+                    last[k] = b.t_us
+                    per[k].update(b.gyr_rads, b.acc_mps2, b.mag_ut, dk)
+            i = int(np.clip(np.searchsorted(truth["t_us"], v.t_us, "right") - 1, 0, len(truth["t_us"]) - 1))
+            qt = truth["q_nb"][i]
+            ts.append(v.t_us * 1e-6)
+            ef.append(err(est.quat, qt))
+            ek.append([err(p.quat, qt) for p in per])
+            ws.append([h.weight for h in v.health])
+    return np.array(ts), np.array(ef), np.array(ek), np.array(ws), list(vi.events)
+
+
+def rms(x):
+    return float(np.sqrt(np.mean(np.square(x))))
+
+
+def first_attributed_exclusion(events, imu):
+    for e in events:
+        if e.imu == imu and e.new == Health.EXCLUDED and not e.reasons & FaultReason.UNRESOLVED:
+            return e
+    return None
+
+
+# kind, VALUE (vector norms per issue 6: 5 °/s, 1 m/s²), latency bound s, expected reason bit
+CASES = [
+    ("stuck", None, 0.3, FaultReason.STUCK),
+    ("dropout", None, 0.05, FaultReason.TIMEOUT),
+    ("noise", 10.0, 1.0, FaultReason.NOISE),
+    ("gyro_bias_step", 5.0 / math.sqrt(3), 1.0, FaultReason.DISAGREE_GYR),
+    ("acc_bias_step", 1.0 / math.sqrt(3), 1.0, FaultReason.DISAGREE_ACC),
+    ("i2c_error", 1.0, 0.2, FaultReason.I2C_ERRORS),
+    ("saturation", None, 0.2, FaultReason.SATURATION),
+]
+
+
+@pytest.mark.parametrize("kind,value,max_s,reason", CASES, ids=[c[0] for c in CASES])
+def test_fault_on_static_board(kind, value, max_s, reason):
+    imu = 1
+    spec = f"{imu}:{kind}:{T0:g}:{T1:g}" + ("" if value is None else f":{value:g}")
+    cfg = SimConfig(scenario="static", duration_s=T1 + 1.0, seed=3, n_imu=2, faults=(spec,))
+    t, ef, ek, w, ev = simulate(cfg)
+    e = first_attributed_exclusion(ev, imu)
+    assert e is not None, [x.text for x in ev]
+    lat = e.t_us * 1e-6 - T0
+    assert 0.0 <= lat <= max_s, lat
+    assert e.reasons & reason, e.text
+    assert first_attributed_exclusion(ev, 0) is None, [x.text for x in ev]
+    if kind == "dropout":
+        assert lat * cfg.rate_hz <= 5.0           # timeout within 5 sample periods
+    # during the fault, the fused attitude error stays within 1.2 × that of the healthy IMU alone
+    win = (t >= T0) & (t < T1)
+    assert rms(ef[win]) <= 1.2 * rms(ek[win, 0]) + 0.05, (rms(ef[win]), rms(ek[win, 0]))
+    assert np.all(w[(t > T0 + max_s + 0.05) & (t < T1), imu] == 0.0)
+
+
+def test_gyro_bias_ramp_on_static_board():
+    """0.2 °/s per s on every axis (0.35 °/s² in norm): excluded within 1.5 s of reaching 2 °/s."""
+    cfg = SimConfig(scenario="static", duration_s=20.0, seed=4, n_imu=2, faults=("0:gyro_bias_ramp:5:20:0.2",))
+    t, ef, ek, w, ev = simulate(cfg)
+    e = first_attributed_exclusion(ev, 0)
+    assert e is not None and e.reasons & FaultReason.DISAGREE_GYR
+    t_gate = 5.0 + 2.0 / (0.2 * math.sqrt(3))
+    assert t_gate <= e.t_us * 1e-6 <= t_gate + 1.5
+    assert first_attributed_exclusion(ev, 1) is None
+    win = t >= 5.0
+    assert rms(ef[win]) <= 1.2 * rms(ek[win, 1]) + 0.05
+
+
+def test_gyro_bias_step_in_flight():
+    cfg = SimConfig(scenario="flight", duration_s=26.0, seed=0, n_imu=2, faults=("0:gyro_bias_step:15:24:2.887",))
+    t, ef, ek, w, ev = simulate(cfg)
+    e = first_attributed_exclusion(ev, 0)
+    assert e is not None and e.t_us * 1e-6 - 15.0 <= 1.0
+    assert first_attributed_exclusion(ev, 1) is None
+    win = (t >= 15.0) & (t < 24.0)
+    assert rms(ef[win]) <= 1.2 * rms(ek[win, 1])
+
+
+def test_nominal_flight_no_exclusion_and_three_imus():
+    """A nominal flight (vibration, turns, 30° tilts, lever arms) with three IMUs: nothing excluded,
+    all three used, and the fused attitude no worse than the worst single IMU."""
+    cfg = SimConfig(scenario="flight", duration_s=40.0, seed=5, n_imu=3)
+    t, ef, ek, w, ev = simulate(cfg)
+    assert not [e for e in ev if e.new == Health.EXCLUDED], [e.text for e in ev]
+    assert np.all(w[t > 1.0] > 0.15)
+    m = t > 5.0
+    assert rms(ef[m]) <= max(rms(ek[m, k]) for k in range(3))
