@@ -704,3 +704,14 @@ def test_behind_a_simulated_autopilot_in_another_process(tmp_path):
     tc1, asked, t_back = out["replies"][0]
     assert asked - 3_000_000_000_000 <= tc1 <= t_back - 3_000_000_000_000
     assert [M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAV_RESULT_ACCEPTED, M.MAV_COMP_ID_IMU] in out["acks"]
+
+
+def test_without_a_registry_a_gcs_still_gets_parameters_and_storage_commands_work():
+    comp = MavComponent(rates=Rates(attitude_hz=20))
+    r = decode(comp.on_message(msg_from(M.MAVLink_param_request_list_message(1, 0))))
+    names = {m.param_id: m.param_value for m in r}
+    assert len(r) == len(mavlink_param_specs()) and names["MAV_R_ATT"] == 20.0
+    comp.on_message(msg_from(M.MAVLink_param_set_message(1, 1, b"MAV_R_ATT", 5.0, 9)))
+    r = decode(comp.on_message(cmd(M.MAV_CMD_PREFLIGHT_STORAGE, 2)))
+    assert r[0].result == M.MAV_RESULT_ACCEPTED and comp.params.get("MAV_R_ATT") == 20.0
+    assert len([m for m in run(comp, 100) if m.get_type() == "ATTITUDE"]) == 20

@@ -319,7 +319,8 @@ class MavComponent:
 
     ``identity``: :class:`Identity`; ``rates``: configured :class:`Rates`; ``params``: the service's
     :class:`~vimu_mav.params.ParamRegistry` (answered for PARAM_* requests; the MAVLink-layer entries of
-    :func:`mavlink_param_specs` that it contains drive rates and ODOMETRY mode live); ``odometry``:
+    :func:`mavlink_param_specs` that it contains drive rates and ODOMETRY mode live; None: an in-memory
+    registry of :func:`mavlink_param_specs` only, so a GCS still gets a parameter list); ``odometry``:
     :class:`OdometryConfig`; ``seq_start``: first MAVLink sequence number; ``version``: (major, minor,
     patch) for AUTOPILOT_VERSION.
     """
@@ -331,7 +332,9 @@ class MavComponent:
         self.identity = identity
         self.rates = rates
         self.odometry = odometry
-        self.params = params
+        if params is None:      # QGC waits for a parameter list: always have at least our own, in memory
+            params = ParamRegistry(mavlink_param_specs(rates, odometry))
+        self.params: ParamRegistry = params
         self.text_limit = text_limit
         self._mav = M.MAVLink(None, identity.sysid, identity.compid)
         self._mav.seq = seq_start & 0xFF
@@ -358,12 +361,12 @@ class MavComponent:
             parts = [int(p) if p.isdigit() else 0 for p in __version__.split(".")[:3]]
             version = tuple((parts + [0, 0, 0])[:3])  # type: ignore[assignment]
         self.version = version
-        if params is not None:
-            for name, (rfield, _, pname) in STREAMS.items():
-                if pname in params:
-                    self.sched.set_rate(name, params.get(pname))
-            self._odom_from_params()
-            params.subscribe(self._on_param)
+        # the registry drives the streams: a parameter set changes a rate at once
+        for name, (_, _, pname) in STREAMS.items():
+            if pname in params:
+                self.sched.set_rate(name, params.get(pname))
+        self._odom_from_params()
+        params.subscribe(self._on_param)
 
     # -- identity ----------------------------------------------------------------------------------------
     @property
@@ -390,7 +393,6 @@ class MavComponent:
 
     def _odom_from_params(self) -> None:
         p = self.params
-        assert p is not None
         if "MAV_ODOM_MODE" in p:
             self.odometry = replace(self.odometry, mode=int(p.get("MAV_ODOM_MODE")))
         if "MAV_ODOM_DR" in p:
@@ -710,10 +712,9 @@ class MavComponent:
             if self.timesync.reply(msg.tc1, msg.ts1, now_us * 1000):
                 logger.debug("timesync offset %d ns rtt %s", self.timesync.offset_ns, self.timesync.rtt_ns)
             return []
-        if self.params is not None:
-            r = self.params.handle(msg, self.sysid, self.compid)
-            if r is not None:
-                return [self._pack(m) for m in r]
+        r = self.params.handle(msg, self.sysid, self.compid)
+        if r is not None:
+            return [self._pack(m) for m in r]
         if mtype in ("COMMAND_LONG", "COMMAND_INT"):
             return self._command(msg, src)
         if mtype.startswith("MISSION_"):
@@ -779,7 +780,7 @@ class MavComponent:
             return self._request_message(int(p1), p2, src, broadcast)
         if cmd == M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             return [self._ack(cmd, M.MAV_RESULT_ACCEPTED, src), self._pack(self.autopilot_version())]
-        if cmd == M.MAV_CMD_PREFLIGHT_STORAGE and self.params is not None:
+        if cmd == M.MAV_CMD_PREFLIGHT_STORAGE:
             if int(p1) == 0 or int(p1) == 1:        # read / write: values are always persisted
                 return [self._ack(cmd, M.MAV_RESULT_ACCEPTED, src)]
             if int(p1) == 2:
@@ -792,7 +793,7 @@ class MavComponent:
 
     def _configured_rate(self, name: str) -> float:
         rfield, _, pname = STREAMS[name]
-        if self.params is not None and pname in self.params:
+        if pname in self.params:
             return self.params.get(pname)
         return getattr(self.rates, rfield)
 
