@@ -12,7 +12,9 @@ Python loop calling each filter's per-sample update). The last line is JSON with
 Frames: BROAD's ``opt_quat`` maps the IMU frame to ENU. Our estimators output IMU -> NED; we convert with
 q_enu = Q_ENU_NED ⊗ q_ned (a half turn about (1, 1, 0)/√2). VQF outputs ENU. Fusion is run with its
 convention attribute set to ENU *after* construction (imufusion 1.3.3 ignores the constructor argument),
-with gyro in °/s and acc in g. ``ahrs`` Madgwick and Mahony converge to NWU: q_enu = Rz(90°) ⊗ q_nwu.
+with gyro in °/s and acc in g, and the settings of Fusion's own example. ``ahrs`` Madgwick converges to
+NWU: q_enu = Rz(90°) ⊗ q_nwu; ``ahrs`` Mahony (0.4.0) converges to ENU (with the NWU conversion its 9D
+heading is off by 90° on every trial).
 Peers are benchmark-only extras (``pip install -e .[bench]``).
 """
 from __future__ import annotations
@@ -147,6 +149,13 @@ def run_fusion(gyr, acc, mag, dt):
     s = imufusion.AhrsSettings()
     s.convention = imufusion.CONVENTION_ENU          # set after construction (README fact)
     s.sample_rate = 1.0 / dt
+    # the settings of Fusion's own example (gain 0.5, gyro range 2000 °/s, rejection 10°, recovery 5 s);
+    # with the bare AhrsSettings() defaults (rejection off) trial 30 diverges to 30° total
+    s.gain = 0.5
+    s.gyroscope_range = 2000
+    s.acceleration_rejection = 10
+    s.magnetic_rejection = 10
+    s.rejection_timeout = int(5.0 / dt)
     est.set_settings(s)
     gd = np.degrees(gyr)
     ag = acc / G0
@@ -164,11 +173,12 @@ def run_fusion(gyr, acc, mag, dt):
     return out, us
 
 
-def run_ahrs(name: str):
+def run_ahrs(name: str, q_enu_from: np.ndarray | None):
+    """``ahrs`` package filters; ``q_enu_from`` maps their earth frame to ENU (None: already ENU)."""
     def run(gyr, acc, mag, dt):
         import ahrs
         cls = getattr(ahrs.filters, name)
-        est = cls(frequency=1.0 / dt) if name == "Mahony" else cls(frequency=1.0 / dt)
+        est = cls(frequency=1.0 / dt)
         out = np.empty((len(gyr), 4))
         q = np.array([1.0, 0.0, 0.0, 0.0])
         t0 = time.perf_counter()
@@ -181,7 +191,7 @@ def run_ahrs(name: str):
                 q = est.updateMARG(q, gyr[i], acc[i], mag[i])
                 out[i] = q
         us = (time.perf_counter() - t0) / len(gyr) * 1e6
-        return qmul(Q_ENU_NWU, out), us
+        return (out if q_enu_from is None else qmul(q_enu_from, out)), us
     return run
 
 
@@ -194,8 +204,8 @@ METHODS = {
     "vqf-online": run_vqf_online,
     "vqf-offline": run_vqf_offline,
     "imufusion": run_fusion,
-    "madgwick": run_ahrs("Madgwick"),
-    "mahony": run_ahrs("Mahony"),
+    "madgwick": run_ahrs("Madgwick", Q_ENU_NWU),     # converges to NWU
+    "mahony": run_ahrs("Mahony", None),              # converges to ENU (measured: NWU gives 90° heading)
 }
 SLOW = {"madgwick", "mahony"}
 

@@ -383,7 +383,13 @@ class QuatParams:
     Inclination: the specific force is rotated by the current 6D attitude into an almost-inertial frame and
     low-passed there (2nd-order, τ = ``tau_acc_s``): gravity is constant in that frame while linear
     accelerations of a vehicle that returns to where it was average out; the filtered direction is then
-    aligned with NED up (idea from VQF, Laidig & Seel 2023, eqs. (13)-(18); MIT licence).
+    aligned with NED up (the idea of VQF: D. Laidig, T. Seel, "VQF: Highly accurate IMU orientation
+    estimation with bias estimation and magnetic disturbance rejection", Information Fusion 91, 2023;
+    its reference code is MIT-licensed; this is our own implementation in one 6D quaternion).
+    Acceleration rejection is that low-pass itself: the mean of a linear acceleration over a window is
+    Δv / T, small for any vehicle that does not keep speeding up. A magnitude gate (``acc_reject_mps2``)
+    is available but off: dropping only the large samples biases that mean (measured on BROAD trial 30,
+    0.5 g gate: inclination RMSE 1.25° -> 14.9°).
     Heading: a separate scalar δ about NED down, first-order towards the magnetometer heading
     (τ = ``tau_mag_s``), so that magnetic disturbances never touch roll and pitch.
     Bias: a 3-state Kalman filter fed in motion by the inclination corrections (observable components only)
@@ -408,7 +414,8 @@ class QuatParams:
     bias_clip_rads: float = 2.0 * _DEG
     # rest detection
     rest: RestParams = field(default_factory=RestParams)
-    # acceleration rejection: skip the inclination correction while ||a| - g| exceeds this, at most max_s
+    # magnitude gate: skip the inclination correction while ||a| - g| exceeds this (off: see above), for at
+    # most acc_reject_max_s, then accept again until |a| is back in range (recovery)
     acc_reject_mps2: float = math.inf
     acc_reject_max_s: float = 10.0
     # magnetic disturbance detection (norm and dip against a reference), rejection and recovery
@@ -442,6 +449,7 @@ class QuatState:
     """
 
     init: bool = False
+    dt_nom: float = 0.0                          # slow average of the sample period (coefficients)
     qw: float = 1.0
     qx: float = 0.0
     qy: float = 0.0
@@ -680,11 +688,14 @@ class QuatFilter:
                mag_ut: Sequence[float] | None, dt_s: float) -> None:
         """One sample: gyro (rad/s), specific force (m/s²), magnetometer (µT, or None), period (s)."""
         c = self._c
-        if c is None or abs(dt_s - c.dt_s) > 0.1 * c.dt_s:
-            if dt_s <= 0.0:
-                return
-            c = self._c = quat_coeffs(self.params, dt_s)
+        if dt_s <= 0.0:
+            return
         s = self.s
+        # coefficients follow the nominal period (a slow average of dt), not every jittered sample;
+        # the strapdown step always uses the actual dt
+        s.dt_nom = dt_s if s.dt_nom == 0.0 else s.dt_nom + 0.01 * (dt_s - s.dt_nom)
+        if c is None or abs(s.dt_nom - c.dt_s) > 0.05 * c.dt_s:
+            c = self._c = quat_coeffs(self.params, s.dt_nom)
         if not s.init:
             self._start(acc_mps2, dt_s)
         gx, gy, gz = gyr_rads
@@ -954,15 +965,16 @@ class QuatFilter:
 # --------------------------------------------------------------------------------------------------
 
 #: BNO055 fusion output: the chip's earth frame is taken as ENU (x east, y north, z up), the convention of
-#: the BNO055 quaternion with the default axis map (its Euler heading is clockwise from north about the
-#: up axis). Rotation ENU -> NED: half turn about (1, 1, 0)/√2.
+#: the BNO055 quaternion with the default axis map, and the one the simulator models (``bno055.py``:
+#: q_chip = q_ENU_NED ⊗ q_nb ⊗ q_bs; its truth file stores ``q_chip_earth_ned`` and
+#: ``chip_earth_frame = "ENU"``). Rotation ENU -> NED: half turn about (1, 1, 0)/√2 (its own inverse).
 Q_NED_ENU: Quat = (0.0, math.sqrt(0.5), math.sqrt(0.5), 0.0)
 
 
 @dataclass(frozen=True)
 class ChipParams:
-    """``q_ned_chip`` maps the chip's earth frame to NED; ``q_input_sensor`` maps the input frame of
-    update() (e.g. body FRD after alignment) ... identity when the estimator runs in sensor axes."""
+    """``q_ned_chip`` maps the chip's earth frame to NED. The chip quaternion maps the sensor axes, so
+    :class:`ChipAttitude` reports sensor -> NED; rotate by the mounting (q_ns ⊗ q_sb) for body FRD."""
 
     q_ned_chip: Quat = Q_NED_ENU
     rest: RestParams = field(default_factory=RestParams)
