@@ -210,3 +210,45 @@ def test_parameters_persist_across_restarts(tmp_path):
     finally:
         _stop(p)
         conn.close()
+
+
+def test_missing_board_is_retried_and_then_used(tmp_path):
+    """No board at start: READY and HEARTBEAT anyway (no restart loop under systemd); when the board
+    appears at the configured path (a real pty from `vimu-mav sim --pty`), the service picks it up."""
+    port = _free_udp_port()
+    board = tmp_path / "board"
+    sock_path = tmp_path / "notify.sock"
+    srv = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    srv.bind(str(sock_path))
+    srv.settimeout(0.2)
+    conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=190)
+    p = _start(tmp_path, "--source", str(board), "--endpoint", f"udpout:127.0.0.1:{port}",
+               env={"NOTIFY_SOCKET": str(sock_path), "WATCHDOG_USEC": "2000000"})
+    sim = None
+    try:
+        hb = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=20)
+        assert hb is not None and p.poll() is None
+        seen: list[str] = []
+        t_end = time.monotonic() + 10
+        while time.monotonic() < t_end and not {"READY=1", "WATCHDOG=1"} <= set(seen):
+            try:
+                seen += srv.recv(4096).decode().splitlines()
+            except socket.timeout:
+                pass
+        assert {"READY=1", "WATCHDOG=1"} <= set(seen), seen
+        assert conn.recv_match(type="ATTITUDE", blocking=True, timeout=1.5) is None
+        sim = subprocess.Popen([sys.executable, "-m", "vimu_mav", "sim", "--pty", "--scenario", "static",
+                                "--duration", "60"], stdout=subprocess.PIPE, text=True)
+        pts = sim.stdout.readline().strip()
+        assert pts.startswith("/dev/")
+        board.symlink_to(pts)
+        att = conn.recv_match(type="ATTITUDE", blocking=True, timeout=30)
+        assert att is not None, "the service did not pick up the board"
+    finally:
+        rc, err = _stop(p)
+        if sim is not None:
+            sim.send_signal(signal.SIGINT)
+            sim.wait(timeout=10)
+        conn.close()
+        srv.close()
+    assert rc == 0, err[-3000:]

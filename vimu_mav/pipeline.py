@@ -47,6 +47,8 @@ class PipelineConfig:
     per_imu_attitude: bool = False
     use_mag: bool = True
     max_dt_s: float = 0.1
+    #: board IMU index (protocol ``src``) of each slot 0..N-1; empty: slot k is board IMU k
+    board_index: tuple[int, ...] = ()
 
     @property
     def output_level(self) -> bool:
@@ -107,6 +109,8 @@ class Pipeline:
         self._use_mag = cfg.use_mag
         self._out_level = cfg.output_level
         self._has_reset_count = hasattr(self.estimator, "reset_count")
+        self._slot = {b: k for k, b in enumerate(cfg.board_index)} if cfg.board_index else None
+        self._remap = self._slot is not None and any(b != k for b, k in self._slot.items())
         self.last_status: BoardStatus | None = None
         self.epochs = 0
         self.ignored_samples = 0

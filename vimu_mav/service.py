@@ -2,10 +2,11 @@
 
 One thread, one loop: read the board source (short timeout) → record the raw events in the tlog → the
 session (pure core + MAVLink component) → the router (endpoints and the tlog sink); then poll the
-endpoints for incoming MAVLink → the session → replies. systemd integration: READY when the first sample
-went through, STATUS lines, and the watchdog petted only while samples make progress, so that a stalled
-pipeline is restarted by systemd. SIGTERM / SIGINT stop the loop; the tlog is closed and the parameters
-saved on the way out.
+endpoints for incoming MAVLink → the session → replies.
+
+systemd: READY once the links are set up, STATUS lines, and the watchdog petted by the loop itself, so that
+a stalled pipeline is restarted by systemd while a missing board is only retried by its source (never a
+restart loop). SIGTERM / SIGINT stop the loop; the tlog is closed and the parameters saved on the way out.
 """
 from __future__ import annotations
 
@@ -74,7 +75,7 @@ class Service:
             try:
                 self.router.add(open_endpoint(url, signing=signing))
             except (OSError, ValueError) as e:
-                raise ConfigError(f"{cfg.file}: mavlink.endpoints: cannot open {url!r}: {e}") from e
+                raise ConfigError(cfg.file, "mavlink.endpoints", f"cannot open {url!r}: {e}") from e
         self.tlog: TlogWriter | None = None
         path = tlog_path(cfg)
         if path is not None:
@@ -84,8 +85,9 @@ class Service:
         self.source: Source | None = None
         self._last_sample_mono = time.monotonic()
         self._last_status_mono = 0.0
-        self._last_progress_samples = 0
         self._last_pet_mono = 0.0
+        self._start_mono = time.monotonic()
+        self._host_ticks = False
         wd = self.notifier.watchdog_interval_s()
         # sd_watchdog_enabled(3): pet at least twice per interval; a quarter leaves margin for a slow loop
         self._pet_interval_s = min(wd / 4.0, 1.0) if wd else 1.0
@@ -114,14 +116,17 @@ class Service:
             log.info("source %s; endpoints %s; tlog %s", self.cfg.source.url,
                      ", ".join(self.cfg.mavlink.endpoints) or "none",
                      self.tlog.path if self.tlog else "off")
-            ready = False
+            # READY once the links are set up: a board that is missing or unplugged is retried by the source
+            # and reported, never turned into a start timeout and a restart loop
+            self.notifier.ready(f"waiting for the board on {self.cfg.source.url}")
+            first = True
             while not self._stop:
                 if t_end is not None and time.monotonic() >= t_end:
                     break
                 n = self._iteration()
-                if n and not ready:
-                    self.notifier.ready(f"running: {self.cfg.source.url}")
-                    ready = True
+                if n and first:
+                    first = False
+                    self.notifier.status(f"running: {self.cfg.source.url}")
                     log.info("first sample received: running")
                 if self.source.eof:
                     log.info("source ended")
@@ -173,16 +178,29 @@ class Service:
 
     def _housekeeping(self) -> None:
         now = time.monotonic()
-        if now - self._last_sample_mono > SILENT_TICK_S and self.session.last_epoch is not None:
+        if self.session.last_epoch is None:
+            if now - self._start_mono > SILENT_TICK_S:
+                # no board yet: HEARTBEAT / SYS_STATUS (sensors unhealthy) on host time since start, so a
+                # GCS sees the component and why it has no attitude
+                out = self.session.on_tick(int((now - self._start_mono) * 1e6))
+                self._host_ticks = True
+                if out:
+                    self.stats.sent += self.router.send(out)
+        elif self._host_ticks:
+            # the board's time takes over: restart the schedules that ran on host time
+            sched = self.session.component.sched
+            for name in ("HEARTBEAT", "SYS_STATUS"):
+                sched.set_interval(name, sched.interval_us(name))
+            self._host_ticks = False
+        elif now - self._last_sample_mono > SILENT_TICK_S:
             # board silent: continue HEARTBEAT on an extrapolated board time so the GCS sees us unhealthy
             t = self.session.last_epoch.t_us + int((now - self._last_sample_mono) * 1e6)
             out = self.session.on_tick(t)
             if out:
                 self.stats.sent += self.router.send(out)
-        if (self.cfg.service.watchdog and self.stats.samples > self._last_progress_samples
-                and now - self._last_pet_mono >= self._pet_interval_s):
-            # only progress pets the watchdog: a stalled pipeline lets systemd restart us
-            self._last_progress_samples = self.stats.samples
+        if self.cfg.service.watchdog and now - self._last_pet_mono >= self._pet_interval_s:
+            # petted from the loop itself: a loop that hangs (a stalled pipeline, a blocked write) stops
+            # petting and systemd restarts the service; a silent board only makes the source reconnect
             self._last_pet_mono = now
             self.notifier.watchdog()
         if now - self._last_status_mono >= self.cfg.service.status_interval_s:

@@ -91,10 +91,11 @@ def fusion_params(cfg: Config) -> FusionParams:
 
 
 def imu_indices(cfg: Config) -> list[int]:
-    """IMU indices 0..N-1 the session fuses: those configured (and enabled), at least two."""
-    idx = [c.index for c in cfg.imu if c.enabled]
-    n = max(idx) + 1 if idx else 2
-    return list(range(n))
+    """Board indices of the IMUs the session fuses, in slot order: the configured ``[[imu]]`` tables that
+    are enabled (an IMU with ``enabled = false`` is left out entirely), or 0 and 1 when none is listed."""
+    if not cfg.imu:
+        return [0, 1]
+    return sorted(c.index for c in cfg.imu if c.enabled)
 
 
 def param_specs(cfg: Config) -> list[ParamSpec]:
@@ -156,8 +157,10 @@ def pipeline_config(cfg: Config, params: ParamRegistry | None = None,
         nav = _apply(nav, NAV_PARAMS, params)
     if calibrations is None:
         calibrations = load_calibrations(cfg)
+    slots = imu_indices(cfg)
     return PipelineConfig(mounts=tuple(mounts), estimator=cfg.estimator.method, estimator_params=est,
-                          fusion=fus, nav=nav, calibrations=calibrations, max_dt_s=max_dt_s)
+                          fusion=fus, nav=nav, calibrations=calibrations, max_dt_s=max_dt_s,
+                          board_index=tuple(slots))
 
 
 def load_calibrations(cfg: Config) -> dict[int, ImuCalibration]:
