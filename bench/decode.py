@@ -47,13 +47,13 @@ def from_sim(seconds: float, n_imu: int, full: bool) -> bytes:
 
 
 def run(wire: bytes, chunk: int | None, repeat: int) -> tuple[float, int]:
-    """Best wall time over ``repeat`` runs and the number of events."""
+    """Best CPU time (process_time: robust on a shared machine) over ``repeat`` runs; number of events."""
     best = float("inf")
     n = 0
     for _ in range(repeat):
         d = P.StreamDecoder()
         feed = d.feed
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         if chunk is None:
             n = len(feed(wire))
         elif chunk == 1:
@@ -64,7 +64,7 @@ def run(wire: bytes, chunk: int | None, repeat: int) -> tuple[float, int]:
             n = 0
             for i in range(0, len(wire), chunk):
                 n += len(feed(wire[i:i + chunk]))
-        best = min(best, time.perf_counter() - t0)
+        best = min(best, time.process_time() - t0)
         assert d.counters.errors == 0
     return best, n
 

@@ -105,6 +105,29 @@ def cobs_decode(data: bytes) -> bytes:
     return bytes(out)
 
 
+def _unstuff(wire: bytes | bytearray) -> bytearray:
+    """:func:`cobs_decode` of a segment already split on 0x00 (so it holds none): the decoder's hot path.
+
+    Every block code but the first becomes the zero it stands for, in place; a frame with a 254-byte
+    block (code 0xFF, no implied zero: bodies of 254 bytes and more) takes the general path.
+    """
+    n = len(wire)
+    i = wire[0]
+    if i == 0xFF:
+        return bytearray(cobs_decode(bytes(wire)))
+    out = bytearray(wire)
+    while i < n:
+        c = out[i]
+        if c == 0xFF:
+            return bytearray(cobs_decode(bytes(wire)))
+        out[i] = 0
+        i += c
+    if i != n:
+        raise ValueError("COBS block runs past the end of the frame")
+    del out[0]
+    return out
+
+
 def frame(body: bytes) -> bytes:
     """Wrap one body for the wire: COBS(body ‖ crc16 little-endian) ‖ 0x00."""
     return cobs_encode(body + struct.pack("<H", crc16(body))) + b"\x00"
@@ -153,6 +176,8 @@ def gyr_scale(unit_sel: int) -> float:
 
 
 MAG_SCALE = 1.0 / MAG_LSB_PER_UT  # µT per LSB (fixed)
+#: (acc m/s² per LSB, gyr rad/s per LSB) for every UNIT_SEL value (only bits 0 and 1 matter)
+_SCALES = tuple((acc_scale(u), gyr_scale(u)) for u in range(256))
 
 
 # --------------------------------------------------------------------------------------------- decoder
@@ -346,8 +371,7 @@ def sample_from_raw(imu: int, seq: int, t_us: int, raw: RawCounts, unit_sel: int
     ``flags`` / ``temp_c`` / ``mag_ut`` override the values derived from ``raw`` (the CAN decoder uses
     them for fields CAN does not carry); the serial decoder leaves them None.
     """
-    sa = acc_scale(unit_sel)
-    sg = gyr_scale(unit_sel)
+    sa, sg = _SCALES[unit_sel & 0xFF]
     a, g, m = raw.acc, raw.gyr, raw.mag
     if flags is None:
         flags = raw.flags
@@ -400,25 +424,27 @@ class StreamDecoder:
             self._discarding = False
             data = data[z + 1:]
         buf = self._buf
-        buf += data
-        start = 0
-        find = buf.find
-        while True:
-            z = find(0, start)
-            if z < 0:
-                break
-            n = z - start
-            if n == 0:
-                self.counters.empty += 1
-            elif n > MAX_WIRE:
-                self.counters.oversize += 1     # longer than any valid frame: garbage
+        if data.find(0) < 0:                    # no delimiter: only buffer (byte-at-a-time path)
+            buf += data
+        else:
+            if buf:
+                buf += data
+                parts = buf.split(b"\x00")
             else:
-                ev = self._frame(bytes(buf[start:z]), t_host_s)
-                if ev is not None:
-                    out.append(ev)
-            start = z + 1
-        if start:
-            del buf[:start]
+                parts = data.split(b"\x00")
+            buf = self._buf = bytearray(parts.pop())
+            c = self.counters
+            frame = self._frame
+            for wire in parts:
+                n = len(wire)
+                if n == 0:
+                    c.empty += 1
+                elif n > MAX_WIRE:
+                    c.oversize += 1             # longer than any valid frame: garbage
+                else:
+                    ev = frame(wire, t_host_s)
+                    if ev is not None:
+                        out.append(ev)
         if len(buf) > MAX_WIRE:
             # no delimiter for longer than any valid frame: drop it, resync on the next 0x00
             self.counters.oversize += 1
@@ -449,31 +475,31 @@ class StreamDecoder:
         return c
 
     # -- internals -----------------------------------------------------------------------------------
-    def _frame(self, wire: bytes, t_host_s: float | None) -> BoardEvent | None:
+    def _frame(self, wire: bytes | bytearray, t_host_s: float | None) -> BoardEvent | None:
         c = self.counters
         try:
-            dec = cobs_decode(wire)
+            dec = _unstuff(wire)
         except ValueError:
             c.cobs_errors += 1
             return None
-        if len(dec) < HEADER.size + 2:
+        n = len(dec) - 2                        # body length
+        if n < HEADER.size:
             c.bad_length += 1
             return None
-        body = dec[:-2]
-        if crc16(body) != (dec[-2] | (dec[-1] << 8)):
+        if crc16(dec[:n]) != (dec[n] | (dec[n + 1] << 8)):
             c.crc_errors += 1
             return None
-        mtype = body[0]
-        n = len(body)
+        mtype = dec[0]
         if mtype == MSG_IMU_RAW or mtype == MSG_IMU_FULL:
             if n != (IMU_RAW.size if mtype == MSG_IMU_RAW else IMU_FULL.size):
                 c.bad_length += 1
                 return None
-            if body[1] >= MAX_IMUS:
+            if dec[1] >= MAX_IMUS:
                 c.bad_type += 1
                 return None
             c.frames_ok += 1
-            return self._imu(body, mtype, t_host_s)
+            return self._imu(dec, mtype, t_host_s)
+        body = bytes(dec[:n])
         if mtype == MSG_STATUS:
             if n < STATUS_HEAD.size or (n - STATUS_HEAD.size) != body[12] * STATUS_IMU.size \
                     or body[12] > MAX_IMUS:
@@ -497,12 +523,13 @@ class StreamDecoder:
         c.bad_type += 1
         return None
 
-    def _imu(self, body: bytes, mtype: int, t_host_s: float | None) -> ImuSample | None:
+    def _imu(self, dec: bytearray, mtype: int, t_host_s: float | None) -> ImuSample | None:
+        """``dec``: the decoded body followed by its CRC (checked)."""
         if mtype == MSG_IMU_RAW:
-            v = IMU_RAW.unpack(body)
+            v = IMU_RAW.unpack_from(dec)
             q_raw = None
         else:
-            v = IMU_FULL.unpack(body)
+            v = IMU_FULL.unpack_from(dec)
             q_raw = v[17:21]
         src, seq = v[1], v[2]
         c = self.counters.imu.get(src)
