@@ -372,12 +372,13 @@ def test_slow_tcp_reader_loses_whole_packets_never_partial_ones():
     srv.close()
 
 
-from hypothesis import given, settings, strategies as st  # noqa: E402
+from hypothesis import example, given, settings, strategies as st  # noqa: E402
 
 
 @settings(max_examples=60, deadline=None)
 @given(st.lists(st.tuples(st.integers(0, 2000), st.binary(min_size=1, max_size=40)), max_size=6),
        st.integers(1, 97))
+@example(damage=[(0, b"\xfe\x15\x00\x00\x00\x08")], chunk=1)   # a fake v1 header of an unknown id
 def test_parser_property_damage_costs_only_the_packets_it_touches(damage, chunk):
     good = [pkt(i) for i in range(40)]
     stream = bytearray(b"".join(good))
@@ -401,3 +402,21 @@ def test_parser_property_damage_costs_only_the_packets_it_touches(damage, chunk)
     assert all(p in got for p in intact)
     # damaged regions may not swallow an intact packet: order preserved among the intact ones
     assert [p for p in got if p in intact] == intact
+
+
+def test_unknown_message_ids_are_forwarded_not_returned():
+    # a well-formed MAVLink 2 packet of an id outside the dialect (no CRC-extra known: CRC not checkable)
+    body = bytes([0xFD, 3, 0, 0, 9, 1, 1, 0x60, 0xEA, 0x00]) + b"abc"
+    unknown = body + b"\x12\x34"
+    ep_in = open_endpoint("udpin:127.0.0.1:0")
+    ep_out_peer = udp_peer()
+    ep_out = open_endpoint(f"udpout:127.0.0.1:{ep_out_peer.getsockname()[1]}")
+    src = udp_peer()
+    with Router([ep_in, ep_out]) as router:
+        src.sendto(unknown + pkt(3), ("127.0.0.1", ep_in.local_port))
+        got = pump_until(router, lambda g: len(g) == 1)
+        assert got[0][0].time_boot_ms == 3 and ep_in.parser.counters.unknown == 1
+        assert ep_out_peer.recv(4096) == unknown          # relayed unchanged
+        assert parse_all(ep_out_peer.recv(4096))[0].time_boot_ms == 3
+    src.close()
+    ep_out_peer.close()

@@ -184,6 +184,14 @@ class MavStreamParser:
                 i += 1
                 continue
             if isinstance(msg, M.MAVLink_unknown):
+                # an id the dialect does not know has no CRC-extra, so nothing vouches for it: accept it
+                # only when a start byte follows (or wait for the next byte), else resync inside it
+                if i + plen == n:
+                    break
+                if buf[i + plen] != _V1 and buf[i + plen] != _V2:
+                    c.bad_crc += 1
+                    i += 1
+                    continue
                 c.unknown += 1
             else:
                 c.packets += 1

@@ -306,7 +306,7 @@ class TlogReader:
             # at the expected place a CRC-checked packet is accepted whatever its timestamp (a clock
             # stepped by NTP is still a good record); an unknown id has no CRC to check, so it needs a
             # plausible timestamp too
-            if msg is not None and (not isinstance(msg, M.MAVLink_unknown) or self._plausible(ts, last_ts)):
+            if msg is not None and (not isinstance(msg, M.MAVLink_unknown) or self._unknown_ok(data, i + 8 + plen, ts, last_ts)):
                 i += 8 + plen
                 last_ts = ts
                 if isinstance(msg, M.MAVLink_unknown):
@@ -344,6 +344,10 @@ class TlogReader:
                             return j
             j += 1
         return n
+
+    def _unknown_ok(self, data: Any, end: int, ts: int, last: int | None) -> bool:
+        """An id outside the dialect has no CRC to check: plausible timestamp and a record boundary after."""
+        return self._plausible(ts, last) and (end == len(data) or (end + 8 < len(data) and data[end + 8] in (_V1, _V2)))
 
     def _plausible(self, ts: int, last: int | None) -> bool:
         if last is None:
