@@ -84,7 +84,8 @@ class FusionParams:
     sensor (gyro [2.5e-7 (rad/s)²], accel [2e-5 (m/s²)²], mag [0.02 µT²]); ``*_var_init`` the prior
     before data (≈ BNO055 noise at 100 Hz); ``weight_cap_factor`` [1.5]: no weight above factor/n_used.
     Offsets: running mean over the first ``offset_learn_s`` [5 s] of agreement, then ``offset_tau_s``
-    [120 s]; ``offset_max_*``: learned offsets are clipped there.
+    [120 s]; ``offset_max_*``: learned offsets are clipped there; ``offset_release_s`` [10 s]: with one
+    IMU left after an attributed exclusion its offset decays to zero (the virtual IMU becomes it).
     Consistency: ``tau_resid_s`` [0.1 s] residual low-pass; gyro gate ``gyr_thr_rads`` [0.035 rad/s =
     2 °/s] + ``gyr_thr_rel`` [0.03] × |ω|; accel gate ``acc_thr_mps2`` [0.45 m/s²] + ``acc_thr_rel``
     [0.02] × |f|; ``persist_s`` [0.1 s] accumulated excess before a gate fires, one sample adding at
@@ -120,6 +121,7 @@ class FusionParams:
     weight_cap_factor: float = 1.5
     offset_tau_s: float = 120.0
     offset_learn_s: float = 5.0
+    offset_release_s: float = 10.0
     offset_max_gyr_rads: float = 0.05
     offset_max_acc_mps2: float = 1.0
     tau_resid_s: float = 0.1
@@ -1234,6 +1236,8 @@ class VirtualImu:
                 and self._held is None and all(im.state == Health.HEALTHY and im.S_g == 0.0
                                                and im.S_a == 0.0 for im in used):
             self._update_offsets(used, fused)
+        elif n == 1 and self._n_out and self._held is None and p.offset_release_s > 0.0:
+            self._release_offsets(used[0])
         self._f = fused
         mag = self._fuse_mag(t) if self._any_mag_new else None
         self._refresh_health()
@@ -1248,6 +1252,19 @@ class VirtualImu:
             t, (fused[3], fused[4], fused[5]), (fused[0], fused[1], fused[2]), mag,
             (fvar[3], fvar[4], fvar[5]), (fvar[0], fvar[1], fvar[2]), self._health,
             self._held is not None, n, temp, host)
+
+    def _release_offsets(self, im: _Imu) -> None:
+        """With one IMU left after an attributed exclusion, its offset decays to zero (τ =
+        ``offset_release_s``): bumpless at the exclusion, then the virtual IMU becomes that IMU. The
+        other IMUs' offsets move by the same amounts, so their residuals (re-admission) do not change."""
+        a = self._dt / self.params.offset_release_s
+        d = [a * x for x in im.o]
+        if not any(d):
+            return
+        for other in self._imus:
+            o = other.o
+            for c in range(6):
+                o[c] -= d[c]
 
     def _update_offsets(self, used: list[_Imu], fused: list[float]) -> None:
         p = self.params
