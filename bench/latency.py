@@ -43,7 +43,10 @@ from typing import Any
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from vimu_mav.protocol import HEADER, MSG_IMU_FULL, MSG_IMU_RAW, frame  # noqa: E402
+from vimu_mav.align import EpochAligner  # noqa: E402
+from vimu_mav.fusion import FusionParams  # noqa: E402
+from vimu_mav.protocol import HEADER, MSG_IMU_FULL, MSG_IMU_RAW, StreamDecoder, frame  # noqa: E402
+from vimu_mav.samples import ImuSample  # noqa: E402
 from vimu_mav.sim import DEFAULT_LEVERS_M, DEFAULT_MOUNTS, BoardSim, SimConfig  # noqa: E402
 
 ATTITUDE_ID = 30
@@ -76,6 +79,31 @@ def make_frames(rate_hz: float, duration_s: float, seed: int = 1) -> list[tuple[
     return out
 
 
+def closing_frames(frames: list[tuple[float, bytes, int, int]]) -> dict[int, int]:
+    """Frame index -> ATTITUDE time_boot_ms of the epoch that frame closes.
+
+    The frames are decoded and grouped by the service's own :class:`~vimu_mav.align.EpochAligner`
+    (default fusion parameters), so that an epoch split by a long I²C clock stretch is attributed to the
+    frame that really closed it. Epochs whose ms collides with another's are left out (ambiguous).
+    """
+    fp = FusionParams()
+    dec = StreamDecoder()
+    aligner = EpochAligner(2, fp.max_skew_frac, fp.timeout_periods)
+    out: dict[int, int] = {}
+    seen: dict[int, int] = {}
+    for i, (_, wire, imu, _) in enumerate(frames):
+        if imu < 0:
+            dec.feed(wire)
+            continue
+        for ev in dec.feed(wire):
+            if isinstance(ev, ImuSample):
+                for t, _, _ in aligner.push(ev, ()):
+                    ms = (t // 1000) & 0xFFFFFFFF
+                    seen[ms] = seen.get(ms, 0) + 1
+                    out[i] = ms
+    return {i: ms for i, ms in out.items() if seen[ms] == 1}
+
+
 def cpu_s(pid: int) -> float:
     """utime + stime of a process, seconds."""
     with open(f"/proc/{pid}/stat") as f:
@@ -89,6 +117,17 @@ def rss_mb(pid: int) -> float:
             if line.startswith("VmRSS:"):
                 return int(line.split()[1]) / 1024.0
     return float("nan")
+
+
+def ctxt_switches(pid: int) -> dict[str, int]:
+    """Voluntary (waits) and involuntary (preempted) context switches of a process so far."""
+    out = {}
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith(("voluntary_ctxt_switches", "nonvoluntary_ctxt_switches")):
+                k, v = line.split(":")
+                out[k.split("_")[0]] = int(v)
+    return out
 
 
 def _has_open(pid: int, path: str) -> bool:
@@ -128,24 +167,28 @@ def _attitudes(data: bytes) -> list[int]:
     return out
 
 
-def _command() -> list[str]:
+def _command(profile: str | None = None) -> list[str]:
+    """``vimu-mav`` (the console script), or the same under cProfile writing ``profile``."""
+    if profile:
+        # CPU time (user + system, syscalls included), not wall time: where the service's CPU goes
+        code = ("import cProfile, sys, time; from vimu_mav.cli import main; "
+                "p = cProfile.Profile(time.process_time); rc = p.runcall(main, sys.argv[1:]); "
+                f"p.dump_stats({profile!r}); sys.exit(rc)")
+        return [sys.executable, "-c", code]
     exe = shutil.which("vimu-mav")
     return [exe] if exe else [sys.executable, "-m", "vimu_mav"]
 
 
-def live_run(rate_hz: float, seconds: float, warmup_s: float) -> dict[str, Any]:
-    """One live run at 2 × ``rate_hz``; see the module docstring."""
+def live_run(rate_hz: float, seconds: float, warmup_s: float, profile: str | None = None,
+             keep_series: bool = False, nice: int | None = None) -> dict[str, Any]:
+    """One live run at 2 × ``rate_hz``; see the module docstring. ``profile``: run the service under
+    cProfile and write its statistics there (latency and CPU figures are then not representative).
+    ``nice``: a diagnostic, the service's scheduling priority (negative needs root): shows how much of the
+    tail is the machine's CPU contention rather than the service. ``keep_series``: also return
+    ``series``, the (epoch ms, latency ms) pairs."""
     total = warmup_s + seconds
     frames = make_frames(rate_hz, total + 0.5)
-    # epoch of each IMU-1 frame: its board ms and which frame index closed it
-    closing: dict[int, int] = {}          # frame index -> epoch ms
-    last0: int | None = None
-    for i, (_, _, imu, t_us) in enumerate(frames):
-        if imu == 0:
-            last0 = t_us
-        elif imu == 1 and last0 is not None:
-            closing[i] = ((last0 + t_us) // 2 // 1000) & 0xFFFFFFFF
-            last0 = None
+    closing = closing_frames(frames)
     tmp = Path(tempfile.mkdtemp(prefix="vimu-lat-"))
     master, slave = os.openpty()
     tty.setraw(slave)
@@ -159,7 +202,7 @@ def live_run(rate_hz: float, seconds: float, warmup_s: float) -> dict[str, Any]:
     (tmp / "bench.toml").write_text(config_toml(rate_hz, port, tmp))
     env = dict(os.environ, STATE_DIRECTORY=str(tmp))
     log = open(tmp / "service.log", "wb")
-    proc = subprocess.Popen(_command() + ["run", "--config", str(tmp / "bench.toml"), "--source", pts,
+    proc = subprocess.Popen(_command(profile) + ["run", "--config", str(tmp / "bench.toml"), "--source", pts,
                                           "--endpoint", f"udpout:127.0.0.1:{port}",
                                           "--duration", f"{total + 30.0:g}"],
                             stdout=log, stderr=subprocess.STDOUT, env=env, cwd=tmp)
@@ -167,6 +210,7 @@ def live_run(rate_hz: float, seconds: float, warmup_s: float) -> dict[str, Any]:
     sent: dict[int, int] = {}               # epoch ms -> send ns of the closing frame
     n_att = 0
     blocked = 0
+    write_ns = 0
 
     def drain() -> None:
         nonlocal n_att
@@ -184,6 +228,8 @@ def live_run(rate_hz: float, seconds: float, warmup_s: float) -> dict[str, Any]:
                 n_att += 1
                 recv.setdefault(ms, t_rx)
 
+    if nice is not None:
+        os.setpriority(os.PRIO_PROCESS, proc.pid, nice)
     try:
         t_wait = time.monotonic() + 30.0
         while not _has_open(proc.pid, pts):
@@ -205,15 +251,19 @@ def live_run(rate_hz: float, seconds: float, warmup_s: float) -> dict[str, Any]:
                 r, _, _ = select.select([sock], [], [], left)
                 if r:
                     drain()
+            t_tx = time.time_ns()
             try:
                 os.write(master, wire)
             except BlockingIOError:
                 blocked += 1
                 continue
             if i in closing:
-                sent[closing[i]] = time.time_ns()
+                # the time just before the write: the service, woken by it, may run before we return
+                sent[closing[i]] = t_tx
+                write_ns = max(write_ns, time.time_ns() - t_tx)
         cpu1, wall1 = cpu_s(proc.pid), time.monotonic()
         rss = rss_mb(proc.pid)
+        ctxt = ctxt_switches(proc.pid)
         t_end = time.monotonic() + 0.3
         while time.monotonic() < t_end:
             r, _, _ = select.select([sock], [], [], 0.05)
@@ -233,13 +283,17 @@ def live_run(rate_hz: float, seconds: float, warmup_s: float) -> dict[str, Any]:
         os.close(slave)
     measured = [ms for i, ms in closing.items() if first_measured is not None and i >= first_measured
                 and ms in sent]
-    lat_ms = sorted((recv[ms] - sent[ms]) / 1e6 for ms in measured if ms in recv)
+    series = [(ms, (recv[ms] - sent[ms]) / 1e6) for ms in measured if ms in recv]
+    lat_ms = sorted(x for _, x in series)
     res: dict[str, Any] = {"rate_hz": rate_hz, "epochs": len(measured), "matched": len(lat_ms),
                            "attitude_coverage": len(lat_ms) / len(measured) if measured else 0.0,
                            "attitudes_received": n_att, "write_blocked": blocked,
+                           "write_max_ms": write_ns / 1e6, "ctxt_switches": ctxt,
                            "cpu_percent": 100.0 * (cpu1 - cpu0) / (wall1 - wall0) if cpu0 is not None else None,
                            "window_s": wall1 - wall0 if wall0 is not None else 0.0, "service_rss_mb": rss,
                            "exit_code": proc.returncode}
+    if keep_series:
+        res["series"] = series
     if lat_ms:
         res.update(p50_ms=statistics.median(lat_ms), p99_ms=lat_ms[min(len(lat_ms) - 1,
                                                                     int(round(0.99 * (len(lat_ms) - 1))))],
@@ -248,8 +302,14 @@ def live_run(rate_hz: float, seconds: float, warmup_s: float) -> dict[str, Any]:
     return res
 
 
-def run_all(rates: list[float], seconds: float, warmup_s: float) -> list[dict[str, Any]]:
-    return [live_run(r, seconds, warmup_s) for r in rates]
+def run_all(rates: list[float], seconds: float, warmup_s: float, nice: int | None = None
+            ) -> list[dict[str, Any]]:
+    return [live_run(r, seconds, warmup_s, nice=nice) for r in rates]
+
+
+def print_profile(path: str, top: int = 30) -> None:
+    import pstats
+    pstats.Stats(path).sort_stats("tottime").print_stats(top)
 
 
 def main() -> int:
@@ -258,8 +318,17 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=10.0, help="measured seconds per rate")
     ap.add_argument("--warmup", type=float, default=2.0)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--nice", type=int, default=None,
+                    help="diagnostic: run the service at this priority (e.g. -10, needs root)")
+    ap.add_argument("--profile", metavar="OUT.prof", help="one run (the first rate) with the service under "
+                                                          "cProfile; prints the top functions")
     args = ap.parse_args()
-    res = run_all([float(x) for x in args.rates.split(",")], args.seconds, args.warmup)
+    if args.profile:
+        r = live_run(float(args.rates.split(",")[0]), args.seconds, args.warmup, os.path.abspath(args.profile))
+        print(f"profiled run: CPU {r['cpu_percent']:.1f} % (inflated by the profiler), {r['matched']} epochs")
+        print_profile(os.path.abspath(args.profile))
+        return 0
+    res = run_all([float(x) for x in args.rates.split(",")], args.seconds, args.warmup, args.nice)
     if args.json:
         print(json.dumps(res))
         return 0
