@@ -490,6 +490,7 @@ class QuatState:
     mag_used: bool = False
     t_since_mag_s: float = math.inf
     mag_dt: float = 0.0                          # time since the last magnetometer update
+    th_prev: Vec3 = (0.0, 0.0, 0.0)              # previous rotation increment (coning term)
     rate: Vec3 = (0.0, 0.0, 0.0)                 # last bias-corrected rate, input frame (for output_lead_s)
 
 
@@ -707,14 +708,22 @@ class QuatFilter:
         if self.params.output_lead_s:
             s.rate = (wx, wy, wz)
 
-        # 1) strapdown: q6 <- q6 ⊗ exp(½ ω dt)
+        # 1) strapdown: q6 <- q6 ⊗ exp(½ θ), θ = ω dt + (1/12) θ_prev × ω dt (two-sample coning term)
         w, x, y, z = s.qw, s.qx, s.qy, s.qz
-        wn = math.sqrt(wx * wx + wy * wy + wz * wz)
-        if wn > 1e-12:
-            ha = 0.5 * wn * dt_s
+        tx_, ty_, tz_ = wx * dt_s, wy * dt_s, wz * dt_s
+        # (Ignagni/Savage: a sample is the mean rate over its interval, so consecutive increments that
+        # do not share an axis leave a non-commutativity error; measured on BROAD at 100 Hz: 9D total
+        # 1.65° -> 1.35°, at 285.7 Hz 1.094° -> 1.090°)
+        px, py, pz = s.th_prev
+        s.th_prev = (tx_, ty_, tz_)
+        tx_, ty_, tz_ = (tx_ + (py * tz_ - pz * ty_) / 12.0, ty_ + (pz * tx_ - px * tz_) / 12.0,
+                         tz_ + (px * ty_ - py * tx_) / 12.0)
+        wn = math.sqrt(tx_ * tx_ + ty_ * ty_ + tz_ * tz_)
+        if wn > 1e-15:
+            ha = 0.5 * wn
             dw = math.cos(ha)
             sk = math.sin(ha) / wn
-            dx, dy, dz = wx * sk, wy * sk, wz * sk
+            dx, dy, dz = tx_ * sk, ty_ * sk, tz_ * sk
             w, x, y, z = (w * dw - x * dx - y * dy - z * dz,
                           w * dx + x * dw + y * dz - z * dy,
                           w * dy - x * dz + y * dw + z * dx,
