@@ -127,6 +127,9 @@ def test_main_calibrate_writes_a_loadable_file(magcal, tmp_path):
         np.testing.assert_allclose(cals[i].hard_iron_ut, tr["hard_iron_ut"][i], atol=1.0)
         assert cals[i].zupt_th_mps2 == pytest.approx(C.ZUPT_FACTOR * cals[i].acc_rest_noise_mps2)
         assert cals[i].rest_s > 1.0
+        # the turn-on bias drifts slowly (random walk, temperature): compare with its mean at rest
+        np.testing.assert_allclose(cals[i].gyr_bias_rads, tr["gyr_bias_rads"][:, i].mean(0),
+                                   atol=math.radians(0.05))
 
 
 def test_main_calibrate_refuses_static_and_non_capture(tmp_path):

@@ -504,9 +504,7 @@ class QuatCoeffs:
     slow_dt_s: float
     slow_b: tuple[float, float, float, float, float]
     k_rest: float
-    k_mag: float
-    k_mag_ref: float
-    k_mag_cur: float
+    k_mag: float                 # heading gain per slow step (models the heading loop for the bias filter)
     bias_p0: float
     bias_v: float
     bias_w_motion: float
@@ -527,8 +525,7 @@ def quat_coeffs(p: QuatParams, dt_s: float) -> QuatCoeffs:
     return QuatCoeffs(
         dt_s=dt_s, acc_b=butter2_coeffs(p.tau_acc_s, dt_s), slow_n=n, slow_dt_s=ts,
         slow_b=butter2_coeffs(p.tau_acc_s, ts), k_rest=gain_from_tau(p.rest.tau_s, dt_s),
-        k_mag=gain_from_tau(p.tau_mag_s, ts), k_mag_ref=gain_from_tau(p.mag_ref_tau_s, ts),
-        k_mag_cur=gain_from_tau(p.mag_current_tau_s, ts), bias_p0=p.bias_sigma_init_rads ** 2,
+        k_mag=gain_from_tau(p.tau_mag_s, ts), bias_p0=p.bias_sigma_init_rads ** 2,
         bias_v=v, bias_w_motion=pm * pm / v + pm, bias_w_rest=pr * pr / v + pr,
         acc_lo2=lo * lo, acc_hi2=hi * hi)
 

@@ -164,15 +164,34 @@ def moving_std(x: np.ndarray, n: int) -> np.ndarray:
     return out
 
 
+def moving_mean(x: np.ndarray, n: int) -> np.ndarray:
+    """Mean over trailing windows of n samples, (N, 3); NaN for the first n - 1."""
+    x = np.asarray(x, float)
+    out = np.full(x.shape, np.nan)
+    if len(x) >= n:
+        c = np.cumsum(np.vstack([np.zeros((1, x.shape[1])), x]), axis=0)
+        out[n - 1:] = (c[n:] - c[:-n]) / n
+    return out
+
+
 def rest_segments(acc_mps2: np.ndarray, gyr_rads: np.ndarray, dt_s: float, window_s: float = 0.5,
-                  acc_th_mps2: float = 0.3, gyr_th_rads: float = math.radians(3.0)) -> np.ndarray:
-    """Boolean mask of rest samples: accelerometer moving σ under ``acc_th_mps2`` and gyro moving σ
-    under ``gyr_th_rads`` (loose bounds that only separate rest from a calibration rotation; the noise
-    level itself is then measured on these samples)."""
+                  acc_th_mps2: float = 0.3, gyr_th_rads: float = math.radians(3.0),
+                  max_rate_rads: float = math.radians(2.0)) -> np.ndarray:
+    """Boolean mask of rest samples: accelerometer moving σ under ``acc_th_mps2``, gyro moving σ under
+    ``gyr_th_rads`` and the gyro's moving mean under ``max_rate_rads`` per axis (a slow steady turn has
+    a small σ; 2 °/s is above any BNO055 zero-rate offset). Loose bounds that only separate rest from
+    a calibration rotation; the noise level itself is then measured on these samples."""
     n = max(5, int(round(window_s / dt_s)))
     sa = moving_std(acc_mps2, n)
     sg = moving_std(gyr_rads, n)
-    rest = (sa < acc_th_mps2) & (sg < gyr_th_rads)
+    mg = np.abs(moving_mean(gyr_rads, n)).max(axis=1)
+    rest = (sa < acc_th_mps2) & (sg < gyr_th_rads) & (mg < max_rate_rads)
+    if rest.any():
+        # second pass at the noise level found: the slow start and end of a motion (a rate ramping up
+        # through 1 °/s) pass the loose bounds but are not rest; keep windows near the quietest
+        ka = 2.0 * float(np.median(sa[rest]))
+        kg = 2.0 * float(np.median(sg[rest]))
+        rest &= (sa < ka) & (sg < kg)
     # the window trails: a window under threshold means all its n samples are rest
     idx = np.flatnonzero(rest)
     mask = np.zeros(len(rest), bool)
