@@ -31,7 +31,7 @@ def status(seq: int, t_us: int = 0, boot: int = BOOT) -> bytes:
 
 
 def read_samples(src: Source, n: int, limit_s: float = 10.0) -> list[ImuSample]:
-    """Read until ``n`` samples arrived (the limit only stops a broken test; it is not asserted on)."""
+    """Read until at least ``n`` samples arrived (the limit only stops a broken test; not asserted on)."""
     out: list[ImuSample] = []
     end = time.monotonic() + limit_s
     while len(out) < n and time.monotonic() < end and not src.eof:
@@ -49,14 +49,18 @@ class Board:
     the board keeps sampling and counting ``seq``.
     """
 
-    def __init__(self, lossless: bool = False) -> None:
+    def __init__(self, lossless: bool = False, frames=None) -> None:
         self.lossless = lossless
+        self.frames = frames           # an iterator of framed wire bytes (e.g. the simulator's)
+        self.pending: bytes | None = None
         self.master = -1
         self.slave = -1
         self.seq = 0
         self.sent = 0
         self.lock = threading.Lock()
         self.stop = threading.Event()
+        self.running = threading.Event()   # cleared: the board waits (powered, not yet sending)
+        self.running.set()
         self.thread = threading.Thread(target=self._run, daemon=True)
 
     def plug(self) -> str:
@@ -75,12 +79,18 @@ class Board:
 
     def _run(self) -> None:
         while not self.stop.is_set():
+            if not self.running.wait(0.05):
+                continue
             advance = True
             with self.lock:
                 if self.master >= 0:
-                    data = P.frame(body(self.seq))
-                    if self.seq % 100 == 0:
-                        data = P.frame(status(self.seq // 100)) + data
+                    if self.frames is not None:
+                        data = self.pending or next(self.frames, b"")
+                        self.pending = data if self.lossless else None
+                    else:
+                        data = P.frame(body(self.seq))
+                        if self.seq % 100 == 0:
+                            data = P.frame(status(self.seq // 100)) + data
                     try:
                         n = os.write(self.master, data)
                         if n < len(data):              # a partial write: finish it (never split a frame)
@@ -88,6 +98,7 @@ class Board:
                             os.write(self.master, data[n:])
                             os.set_blocking(self.master, False)
                         self.sent += 1
+                        self.pending = None
                     except OSError as e:
                         if e.errno not in (errno.EAGAIN, errno.EIO):
                             raise
@@ -113,13 +124,44 @@ def test_serial_through_a_real_pty():
         with open_source(path) as src:
             assert isinstance(src, SerialSource) and src.baudrate == 921600
             ss = read_samples(src, 200)
-        assert len(ss) == 200
+        assert len(ss) >= 200
         seqs = [s.seq for s in ss]
-        assert seqs == list(range(seqs[0], seqs[0] + 200))          # consecutive, nothing lost
+        assert seqs == list(range(seqs[0], seqs[0] + len(ss)))      # consecutive, nothing lost
         assert src.counters.errors <= 1                              # at most the frame cut at open
         hosts = [s.t_host_s for s in ss]
         assert all(h is not None for h in hosts) and all(b >= a for a, b in zip(hosts, hosts[1:]))
         assert src.stats.opens == 1 and src.stats.reopens == 0 and src.closed
+
+
+def test_simulator_over_a_real_pty_decodes_like_the_capture():
+    sim = pytest.importorskip("vimu_mav.sim")
+    cfg = sim.SimConfig(scenario="static", duration_s=1.0, seed=8, n_imu=2, full=True)
+    wire = [b for _, b in sim.BoardSim(cfg).wire()]
+    ref = [e for e in P.decode_all(b"".join(wire))[0] if isinstance(e, ImuSample)]
+    board = Board(lossless=True, frames=iter(wire))
+    board.running.clear()
+    with board:
+        path = board.plug()
+        with open_source(f"serial:{path}?baud=1000000") as src:
+            board.running.set()            # pyserial flushes the input at open: start sending after it
+            ss = read_samples(src, len(ref))
+    key = lambda s: (s.imu, s.seq, s.t_us, s.raw, s.quat)           # noqa: E731
+    assert [key(s) for s in ss] == [key(s) for s in ref]
+    assert src.counters.errors == 0 and src.counters.status_frames >= 1
+
+
+def test_serial_wait_for_a_device_that_appears_later(tmp_path):
+    link = tmp_path / "late"
+    with Board() as board:
+        src = open_source(str(link), wait=True, backoff_s=0.01, backoff_max_s=0.05)
+        try:
+            assert src.read(0.1) == [] and src.stats.open_failures >= 1
+            link.symlink_to(board.plug())
+            ss = read_samples(src, 20)
+        finally:
+            src.close()
+    assert len(ss) >= 20
+    assert src.stats.opens == 1 and src.stats.reopens == 0 and src.stats.disconnects == 0
 
 
 def test_serial_reopens_after_the_port_vanishes(tmp_path):
@@ -129,7 +171,7 @@ def test_serial_reopens_after_the_port_vanishes(tmp_path):
         src = open_source(str(link), backoff_s=0.01, backoff_max_s=0.1)
         try:
             before = read_samples(src, 100)
-            assert len(before) == 100
+            assert len(before) >= 100
             # USB unplugged: the device disappears; the next reads see the error and then no device
             board.unplug()
             link.unlink()
@@ -141,7 +183,7 @@ def test_serial_reopens_after_the_port_vanishes(tmp_path):
             after = read_samples(src, 100)
         finally:
             src.close()
-    assert len(after) == 100
+    assert len(after) >= 100
     st = src.stats
     assert st.reopens == 1 and st.disconnects == 1 and st.disconnected_s > 0.0
     got = before + gone + after
@@ -190,6 +232,7 @@ def test_can_through_python_can_virtual_bus():
                 board.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
         board.send(can.Message(arbitration_id=0x18DAF110, data=b"\x01", is_extended_id=True))   # not ours
         ss = read_samples(src, 100)
+    assert len(ss) == 100                                            # and no more
     assert [(s.imu, s.seq) for s in ss] == [(imu, i) for i in range(50) for imu in (0, 1)]
     serial = [e for e in P.decode_all(b"".join(P.frame(b) for b in bodies))[0] if isinstance(e, ImuSample)]
     assert [(s.acc_mps2, s.gyr_rads, s.t_us) for s in ss] == [(s.acc_mps2, s.gyr_rads, s.t_us) for s in serial]

@@ -92,6 +92,8 @@ class Source:
         self.stats = SourceStats()
         self.clock = ClockEstimator(clock_params) if clock else None
         self.eof = False
+        #: host monotonic receive time of the latest data (None before any, or for a capture)
+        self.last_rx_s: float | None = None
         self._closed = False
         self._boot_id: int | None = None
 
@@ -183,33 +185,43 @@ class _Reconnector:
         self.backoff_max = backoff_max_s
         self.backoff = backoff_s
         self.lost_at: float | None = None
+        self.never_opened = False
         self.next_try = 0.0
 
     @property
     def down(self) -> bool:
         return self.lost_at is not None
 
-    def lost(self, err: BaseException) -> None:
+    def lost(self, err: BaseException, initial: bool = False) -> None:
+        """The port went away (or, ``initial``, could not be opened the first time)."""
         now = time.monotonic()
-        self.stats.disconnects += 1
+        if not initial:
+            self.stats.disconnects += 1
+        self.never_opened = initial
         self.lost_at = now
         self.backoff = self.backoff0
         self.next_try = now + self.backoff
-        log.warning("%s lost (%s); reopening with backoff up to %.1f s", self.name, err, self.backoff_max)
+        log.warning("%s %s (%s); retrying with backoff up to %.1f s", self.name,
+                    "not available" if initial else "lost", err, self.backoff_max)
 
-    def failed(self) -> None:
+    def failed(self, err: BaseException) -> None:
         self.stats.open_failures += 1
         self.backoff = min(self.backoff * 2.0, self.backoff_max)
         self.next_try = time.monotonic() + self.backoff
+        log.debug("%s: open failed (%s); next try in %.2f s", self.name, err, self.backoff)
 
     def restored(self) -> None:
         now = time.monotonic()
         gap = now - (self.lost_at or now)
-        self.stats.disconnected_s += gap
-        self.stats.reopens += 1
         self.stats.opens += 1
+        if self.never_opened:
+            log.warning("%s opened after %.2f s", self.name, gap)
+        else:
+            self.stats.disconnected_s += gap
+            self.stats.reopens += 1
+            log.warning("%s reopened after %.2f s", self.name, gap)
         self.lost_at = None
-        log.warning("%s reopened after %.2f s", self.name, gap)
+        self.never_opened = False
 
     def wait(self, dl: _Deadline) -> bool:
         """Sleep until the next attempt is due (True) or the deadline passes first (False)."""
@@ -241,6 +253,7 @@ class ByteSource(Source):
                 events += feed(data, t_rx)
             if chunks:
                 self.stats.chunks += len(chunks)
+                self.last_rx_s = chunks[-1][1]
             if events or self.eof or dl.passed:
                 return events
 
@@ -274,8 +287,7 @@ class SerialSource(ByteSource):
         except (OSError, ValueError) as e:       # serial.SerialException is an OSError
             if not (wait and reconnect):
                 raise SourceError(f"cannot open serial port {port!r}: {e}") from e
-            self._rc.lost(e)
-            self.stats.disconnects -= 1          # never connected: not a loss
+            self._rc.lost(e, initial=True)
 
     def _open(self) -> None:
         import serial                              # lazily: only the serial backend needs pyserial
@@ -293,8 +305,8 @@ class SerialSource(ByteSource):
                     return []
                 try:
                     self._open()
-                except (OSError, ValueError):
-                    self._rc.failed()
+                except (OSError, ValueError) as e:
+                    self._rc.failed(e)
                     continue
                 self._rc.restored()
             try:
@@ -533,8 +545,8 @@ class CanSource(Source):
                     return events
                 try:
                     self._open()
-                except Exception:
-                    self._rc.failed()
+                except Exception as e:             # python-can raises CanError, OSError, ...
+                    self._rc.failed(e)
                     continue
                 self._rc.restored()
             try:
@@ -555,10 +567,11 @@ class CanSource(Source):
                     return events
                 continue
             self.stats.chunks += 1
+            self.last_rx_s = t_rx = time.monotonic()
             if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
                 dec.foreign += 1
                 continue
-            events += dec.feed(msg.arbitration_id, bytes(msg.data), time.monotonic())
+            events += dec.feed(msg.arbitration_id, bytes(msg.data), t_rx)
 
     def _close(self) -> None:
         if self._bus is not None:
