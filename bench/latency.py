@@ -54,14 +54,18 @@ SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 
 
-def config_toml(rate_hz: float, port: int, state: Path) -> str:
-    """The service configuration of one run (two IMUs mounted as the simulator mounts them)."""
+def config_toml(rate_hz: float, port: int, state: Path, attitude_hz: float | None = None) -> str:
+    """The service configuration of one run (two IMUs mounted as the simulator mounts them).
+
+    ``attitude_hz`` None: ``min(400, 2 R)`` so that every epoch is due; 0: the default rates untouched."""
+    att = min(400.0, 2.0 * rate_hz) if attitude_hz is None else attitude_hz
+    rates = f"[mavlink.rates]\nattitude_hz = {att:g}\n\n" if att else ""
     imus = "".join(f'[[imu]]\nindex = {k}\nrotation = "{DEFAULT_MOUNTS[k]}"\n'
                    f"lever_arm_m = [{', '.join(repr(float(x)) for x in DEFAULT_LEVERS_M[k])}]\n\n"
                    for k in range(2))
     return (f'[source]\nurl = "/dev/null"\n\n{imus}'
             f'[mavlink]\nmode = "standalone"\nsysid = 1\nendpoints = ["udpout:127.0.0.1:{port}"]\n\n'
-            f"[mavlink.rates]\nattitude_hz = {min(400.0, 2.0 * rate_hz):g}\n\n"
+            f"{rates}"
             f'[service]\nwatchdog = false\nstatus_interval_s = 600.0\nparam_file = "{state / "params.json"}"\n')
 
 
@@ -180,12 +184,14 @@ def _command(profile: str | None = None) -> list[str]:
 
 
 def live_run(rate_hz: float, seconds: float, warmup_s: float, profile: str | None = None,
-             keep_series: bool = False, nice: int | None = None) -> dict[str, Any]:
+             keep_series: bool = False, nice: int | None = None, attitude_hz: float | None = None
+             ) -> dict[str, Any]:
     """One live run at 2 × ``rate_hz``; see the module docstring. ``profile``: run the service under
     cProfile and write its statistics there (latency and CPU figures are then not representative).
     ``nice``: a diagnostic, the service's scheduling priority (negative needs root): shows how much of the
     tail is the machine's CPU contention rather than the service. ``keep_series``: also return
-    ``series``, the (epoch ms, latency ms) pairs."""
+    ``series``, the (epoch ms, latency ms) pairs. ``attitude_hz``: see :func:`config_toml` (0: the
+    default stream rates, for the CPU use of an ordinary configuration)."""
     total = warmup_s + seconds
     frames = make_frames(rate_hz, total + 0.5)
     closing = closing_frames(frames)
@@ -199,7 +205,7 @@ def live_run(rate_hz: float, seconds: float, warmup_s: float, profile: str | Non
     sock.bind(("127.0.0.1", 0))
     sock.setblocking(False)
     port = sock.getsockname()[1]
-    (tmp / "bench.toml").write_text(config_toml(rate_hz, port, tmp))
+    (tmp / "bench.toml").write_text(config_toml(rate_hz, port, tmp, attitude_hz))
     env = dict(os.environ, STATE_DIRECTORY=str(tmp))
     log = open(tmp / "service.log", "wb")
     proc = subprocess.Popen(_command(profile) + ["run", "--config", str(tmp / "bench.toml"), "--source", pts,
@@ -211,6 +217,7 @@ def live_run(rate_hz: float, seconds: float, warmup_s: float, profile: str | Non
     n_att = 0
     blocked = 0
     write_ns = 0
+    ctxt0: dict[str, int] = {}
 
     def drain() -> None:
         nonlocal n_att
@@ -243,6 +250,7 @@ def live_run(rate_hz: float, seconds: float, warmup_s: float, profile: str | Non
         for i, (t_due, wire, _imu, _t_us) in enumerate(frames):
             if cpu0 is None and t_due >= warmup_s:
                 cpu0, wall0 = cpu_s(proc.pid), time.monotonic()
+                ctxt0 = ctxt_switches(proc.pid)
                 first_measured = i
             while True:
                 left = t0 + t_due - time.monotonic()
@@ -264,6 +272,8 @@ def live_run(rate_hz: float, seconds: float, warmup_s: float, profile: str | Non
         cpu1, wall1 = cpu_s(proc.pid), time.monotonic()
         rss = rss_mb(proc.pid)
         ctxt = ctxt_switches(proc.pid)
+        if ctxt0:
+            ctxt = {k: v - ctxt0.get(k, 0) for k, v in ctxt.items()}
         t_end = time.monotonic() + 0.3
         while time.monotonic() < t_end:
             r, _, _ = select.select([sock], [], [], 0.05)
@@ -285,12 +295,16 @@ def live_run(rate_hz: float, seconds: float, warmup_s: float, profile: str | Non
                 and ms in sent]
     series = [(ms, (recv[ms] - sent[ms]) / 1e6) for ms in measured if ms in recv]
     lat_ms = sorted(x for _, x in series)
-    res: dict[str, Any] = {"rate_hz": rate_hz, "epochs": len(measured), "matched": len(lat_ms),
+    wall = wall1 - wall0 if wall0 is not None else 0.0
+    cpu = 100.0 * (cpu1 - cpu0) / wall if cpu0 is not None and wall > 0 else None
+    res: dict[str, Any] = {"rate_hz": rate_hz, "attitude_hz": attitude_hz, "epochs": len(measured), "matched": len(lat_ms),
                            "attitude_coverage": len(lat_ms) / len(measured) if measured else 0.0,
                            "attitudes_received": n_att, "write_blocked": blocked,
                            "write_max_ms": write_ns / 1e6, "ctxt_switches": ctxt,
-                           "cpu_percent": 100.0 * (cpu1 - cpu0) / (wall1 - wall0) if cpu0 is not None else None,
-                           "window_s": wall1 - wall0 if wall0 is not None else 0.0, "service_rss_mb": rss,
+                           "cpu_percent": cpu,
+                           # CPU per epoch: the service's CPU time over the epochs the board sent
+                           "cpu_us_per_epoch": cpu / 100.0 / rate_hz * 1e6 if cpu is not None else None,
+                           "window_s": wall, "service_rss_mb": rss,
                            "exit_code": proc.returncode}
     if keep_series:
         res["series"] = series

@@ -150,13 +150,20 @@ def render(st: dict[str, Any], live: list[dict[str, Any]], mem: dict[str, Any], 
     lines.append(f"  replay: {st['epochs_per_s']:.0f} epochs/s; sum of stages decode×2 + fusion + estimator + "
                  f"nav + mavlink = {2 * by['decode_chunk']['us'] + by['fusion']['us'] + est + by['nav']['us'] + by['mavlink']['us']:.1f} µs/epoch")
     lines.append("live: vimu-mav run on a pty → ATTITUDE over UDP on 127.0.0.1 (kernel rx timestamps)")
-    lines.append(f"  {'rate':10s} {'p50 ms':>8s} {'p99 ms':>8s} {'max ms':>8s} {'epochs':>14s} {'CPU %':>7s} "
-                 f"{'RSS MB':>7s} {'blocked':>8s}")
+    lines.append(f"  {'rate':10s} {'ATT Hz':>6s} {'p50 ms':>8s} {'p99 ms':>8s} {'max ms':>8s} {'matched/epochs':>15s} "
+                 f"{'CPU %':>6s} {'CPU µs/ep':>9s} {'preempt/s':>9s} {'RSS MB':>7s} {'blocked':>7s}")
     for r in live:
-        lines.append(f"  2 x {r['rate_hz']:<5g} {_fmt(r.get('p50_ms'), '{:.3f}'):>8s} "
+        att = r.get("attitude_hz")
+        att_s = f"{min(400.0, 2 * r['rate_hz']):g}" if att is None else ("dflt" if not att else f"{att:g}")
+        pre = r.get("ctxt_switches", {}).get("nonvoluntary")
+        lines.append(f"  2 x {r['rate_hz']:<5g} {att_s:>6s} {_fmt(r.get('p50_ms'), '{:.3f}'):>8s} "
                      f"{_fmt(r.get('p99_ms'), '{:.3f}'):>8s} {_fmt(r.get('max_ms'), '{:.3f}'):>8s} "
-                     f"{r['matched']:>6d}/{r['epochs']:<7d} {_fmt(r.get('cpu_percent'), '{:.1f}'):>7s} "
-                     f"{_fmt(r.get('service_rss_mb'), '{:.1f}'):>7s} {r['write_blocked']:>8d}")
+                     f"{r['matched']:>7d}/{r['epochs']:<7d} {_fmt(r.get('cpu_percent'), '{:.1f}'):>6s} "
+                     f"{_fmt(r.get('cpu_us_per_epoch'), '{:.0f}'):>9s} "
+                     f"{_fmt(pre / max(r['window_s'], 1e-9) if pre is not None else None, '{:.0f}'):>9s} "
+                     f"{_fmt(r.get('service_rss_mb'), '{:.1f}'):>7s} {r['write_blocked']:>7d}")
+    lines.append("  (preempt/s: the service's involuntary context switches per second in the window: other "
+                 "processes taking its core; CPU µs/ep: its CPU time per epoch, loop and sends included)")
     lines.append(f"memory: Session on sim://flight?duration={mem['duration_s']:g}&realtime=0, {mem['epochs']} "
                  f"epochs in {mem['wall_s']:.0f} s: RSS {mem['rss_startup_mb']:.1f} MB after {mem['startup_s']:g} s, "
                  f"{mem['rss_end_mb']:.1f} MB at the end: growth {mem['growth_mb']:+.2f} MB "
@@ -165,7 +172,8 @@ def render(st: dict[str, Any], live: list[dict[str, Any]], mem: dict[str, Any], 
                  f"here vs {pi['nbody_us_per_step_pi4_ref']:.1f} µs/step published for a Pi 4, /{PY311_VS_OLD_NBODY} "
                  f"for CPython 3.11 → factor {pi['factor']:.1f}")
     lines.append(f"  pipeline {summary['pi4_pipeline_us_per_epoch']:.0f} µs/epoch, live CPU at 2 x 400 Hz "
-                 f"{_fmt(summary['pi4_cpu_percent_2x400'], '{:.0f}')} % of one core")
+                 f"{_fmt(summary['pi4_cpu_percent_2x400'], '{:.0f}')} % of one core (ATTITUDE at 400 Hz), "
+                 f"{_fmt(summary['pi4_cpu_percent_2x400_default_rates'], '{:.0f}')} % (default rates)")
     return "\n".join(lines)
 
 
@@ -178,6 +186,8 @@ def main() -> int:
     st = stages.run_all(quick=q)
     pi = pi4_factor(steps=20_000 if q else 100_000, repeats=3 if q else 5)
     live = latency.run_all([100.0, 200.0, 400.0], seconds=3.0 if q else 15.0, warmup_s=1.0 if q else 2.0)
+    # the same 2 x 400 Hz with the default stream rates (ATTITUDE 50 Hz): CPU of an ordinary configuration
+    live_default = latency.live_run(400.0, seconds=3.0 if q else 15.0, warmup_s=1.0 if q else 2.0, attitude_hz=0)
     dur = 300.0 if q else 3600.0
     cp = subprocess.run([sys.executable, os.path.join(HERE, "resources.py"), "--duration", f"{dur:g}",
                          "--json", "--startup", "60" if not q else "30"],
@@ -207,6 +217,9 @@ def main() -> int:
         "latency_p99_ms_by_rate": {f"2x{r['rate_hz']:g}": r.get("p99_ms") for r in live},
         "cpu_percent_by_rate": {f"2x{r['rate_hz']:g}": r.get("cpu_percent") for r in live},
         "cpu_percent_2x400": l400.get("cpu_percent"),
+        "cpu_us_per_epoch_2x400": l400.get("cpu_us_per_epoch"),
+        "cpu_percent_2x400_default_rates": live_default.get("cpu_percent"),
+        "latency_p99_ms_2x400_default_rates": live_default.get("p99_ms"),
         "attitude_coverage_2x400": l400.get("attitude_coverage"),
         "rss_growth_mb": mem["growth_mb"],
         "rss_peak_growth_mb": mem["peak_growth_mb"],
@@ -214,12 +227,14 @@ def main() -> int:
         "pi4_factor": factor,
         "pi4_pipeline_us_per_epoch": by["replay"]["us"] * factor,
         "pi4_cpu_percent_2x400": (l400["cpu_percent"] * factor) if l400.get("cpu_percent") is not None else None,
+        "pi4_cpu_percent_2x400_default_rates": (live_default["cpu_percent"] * factor
+                                                if live_default.get("cpu_percent") is not None else None),
         "quick": q,
         "loadavg": os.getloadavg()[0],
         "elapsed_s": 0.0,
     }
     summary["elapsed_s"] = round(time.perf_counter() - t0, 1)
-    print(render(st, live, mem, pi, summary))
+    print(render(st, live + [live_default], mem, pi, summary))
     print(f"total {summary['elapsed_s']:.0f} s")
     print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in summary.items()}))
     return 0
