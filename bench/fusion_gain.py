@@ -154,10 +154,30 @@ def _qmul_rows(a: np.ndarray, B: np.ndarray) -> np.ndarray:
                      aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw), axis=1)
 
 
-def attitude_rmse(run: Run, settle_s: float = SETTLE_S, window: tuple[float, float] | None = None
-                  ) -> tuple[float, list[float], float]:
+def calm_mask(run: Run, max_acc_mps2: float = 0.3, mean_s: float = 0.25) -> np.ndarray:
+    """Epochs whose true linear acceleration (NED, 0.25 s mean, so without the motor vibration) stayed
+    below ``max_acc_mps2`` over the last second: hover and rest, where the estimator's tilt is not disturbed by manoeuvres."""
+    t_us = run.truth["t_us"]
+    acc = np.asarray(run.truth["acc_ned_mps2"])
+    k = int(round(mean_s * run.cfg.rate_hz))                # 0.25 s mean: motor vibration out
+    if k > 1:
+        acc = np.stack([np.convolve(acc[:, c], np.ones(k) / k, mode="same") for c in range(3)], axis=1)
+    a = np.linalg.norm(acc, axis=1)
+    # 1 s running max of |a| (the estimator remembers manoeuvres for a while)
+    n = max(1, int(round(run.cfg.rate_hz)))
+    pad = np.concatenate((np.full(n, a[0]), a))
+    from numpy.lib.stride_tricks import sliding_window_view
+    amax = sliding_window_view(pad, n + 1).max(axis=1)
+    i = np.clip(np.searchsorted(t_us, run.t_s * 1e6, "right") - 1, 0, len(t_us) - 1)
+    return amax[i] < max_acc_mps2
+
+
+def attitude_rmse(run: Run, settle_s: float = SETTLE_S, window: tuple[float, float] | None = None,
+                  mask: np.ndarray | None = None) -> tuple[float, list[float], float]:
     """(fused, [single k], output-level) total attitude RMSE in degrees after ``settle_s``."""
     m = run.t_s >= settle_s
+    if mask is not None:
+        m &= mask
     if window is not None:
         m &= (run.t_s >= window[0]) & (run.t_s < window[1])
     qd = _decl_quat(run.truth) if run.use_mag else np.array([1.0, 0.0, 0.0, 0.0])
@@ -214,19 +234,24 @@ def main(argv: list[str] | None = None) -> int:
     print(f"# fusion gain: {args.seeds} seeds, {args.scenario} {args.duration:g} s, {n} IMUs, "
           f"estimator {args.method}{' 6D' if args.no_mag else ' 9D'}, RMSE after {SETTLE_S:g} s (deg)")
     hdr = f"{'seed':>4} {'fused':>7} " + " ".join(f"{'imu' + str(k):>7}" for k in range(n)) + \
-        f" {'output':>7} {'ratio':>6} {'excl':>4} {'us/ep':>6}"
+        f" {'output':>7} {'ratio':>6} {'excl':>4} {'us/ep':>6}   calm-phase fused / single (share)"
     print(hdr)
     rows = []
     for seed in range(args.first_seed, args.first_seed + args.seeds):
         cfg = SimConfig(scenario=args.scenario, duration_s=args.duration, seed=seed, n_imu=n)
         run = run_session(cfg, method=args.method, use_mag=not args.no_mag)
         fused, singles, outl = attitude_rmse(run)
+        cm = calm_mask(run)
+        cf, cs, _ = attitude_rmse(run, mask=cm)
+        rm = calm_mask(run, mean_s=0.0)                        # vibration included: on the ground
+        rf, rs, _ = attitude_rmse(run, mask=rm)
         excl = sum(1 for e in run.events if e.new == Health.EXCLUDED)
         ratio = fused / float(np.mean(singles))
         us = run.push_cpu_s / max(1, len(run.t_s)) * 1e6
-        rows.append((fused, singles, outl, excl, us))
+        rows.append((fused, singles, outl, excl, us, cf, cs, rf, rs))
         print(f"{seed:>4} {fused:7.3f} " + " ".join(f"{x:7.3f}" for x in singles) +
-              f" {outl:7.3f} {ratio:6.3f} {excl:>4} {us:6.1f}")
+              f" {outl:7.3f} {ratio:6.3f} {excl:>4} {us:6.1f}   calm {cf:6.3f} " +
+              " ".join(f"{x:6.3f}" for x in cs) + f" ({100 * cm.mean():.0f} %)")
         sys.stdout.flush()
     F = np.array([r[0] for r in rows])
     S = np.array([r[1] for r in rows])
@@ -236,6 +261,14 @@ def main(argv: list[str] | None = None) -> int:
           f"(target <= 0.8); output level {O.mean():.3f} deg ({O.mean() / S.mean():.3f}); "
           f"seeds worse than the worse single IMU: {worse} (target 0); exclusions: "
           f"{sum(r[3] for r in rows)}; align+fusion CPU {np.mean([r[4] for r in rows]):.1f} us/epoch")
+    CF = np.array([r[5] for r in rows])
+    CS = np.array([r[6] for r in rows])
+    print(f"calm phases (true |a| (0.25 s mean) < 0.3 m/s² over the last second: hover, rest): mean fused {np.nanmean(CF):.3f} "
+          f"deg, mean single {np.nanmean(CS):.3f} deg, ratio {np.nanmean(CF) / np.nanmean(CS):.3f}")
+    RF = np.array([r[7] for r in rows])
+    RS = np.array([r[8] for r in rows])
+    print(f"rest phases (on the ground, no vibration): mean fused {np.nanmean(RF):.3f} deg, mean single "
+          f"{np.nanmean(RS):.3f} deg, ratio {np.nanmean(RF) / np.nanmean(RS):.3f}")
     g, a = white_noise(args.first_seed, n)
     rg = g[0].mean() / g[1:].mean()
     ra = a[0].mean() / a[1:].mean()

@@ -105,13 +105,14 @@ def test_fault_on_static_board(kind, value, max_s, reason):
 
 
 def test_gyro_bias_ramp_on_static_board():
-    """0.2 °/s per s on every axis (0.35 °/s² in norm): excluded within 1.5 s of reaching 2 °/s."""
+    """0.2 °/s per s on every axis (0.35 °/s² in norm): the slow gate (0.86 °/s) sees it before the
+    bias reaches the 2 °/s fast gate; attributed and excluded no later than 1.5 s after that."""
     cfg = SimConfig(scenario="static", duration_s=20.0, seed=4, n_imu=2, faults=("0:gyro_bias_ramp:5:20:0.2",))
     t, ef, ek, w, ev = simulate(cfg)
     e = first_attributed_exclusion(ev, 0)
     assert e is not None and e.reasons & FaultReason.DISAGREE_GYR
     t_gate = 5.0 + 2.0 / (0.2 * math.sqrt(3))
-    assert t_gate <= e.t_us * 1e-6 <= t_gate + 1.5
+    assert 6.0 <= e.t_us * 1e-6 <= t_gate + 1.5
     assert first_attributed_exclusion(ev, 1) is None
     win = t >= 5.0
     assert rms(ef[win]) <= 1.2 * rms(ek[win, 1]) + 0.05

@@ -87,11 +87,12 @@ class FusionParams:
     [120 s]; ``offset_max_*``: learned offsets are clipped there; ``offset_release_s`` [10 s]: with one
     IMU left after an attributed exclusion its offset decays to zero (the virtual IMU becomes it).
     Consistency: ``tau_resid_s`` [0.1 s] residual low-pass; gyro gate ``gyr_thr_rads`` [0.035 rad/s =
-    2 °/s] + ``gyr_thr_rel`` [0.03] × |ω|; accel gate ``acc_thr_mps2`` [0.45 m/s²] + ``acc_thr_rel``
+    2 °/s] + ``gyr_thr_rel`` [0.03] × |ω|; a slow gyro gate for ramps, low-pass ``tau_slow_s`` [1.5 s],
+    ``gyr_slow_thr_rads`` [0.015 rad/s = 0.86 °/s] + ``gyr_slow_thr_rel`` [0.01] × |ω|; accel gate ``acc_thr_mps2`` [0.45 m/s²] + ``acc_thr_rel``
     [0.02] × |f|; ``persist_s`` [0.1 s] accumulated excess before a gate fires, one sample adding at
     most ``(cusum_step − 1)·dt`` [3]: at least 5 samples at 100 Hz; ``cusum_max_s`` [0.5 s] its cap.
     Attribution (two IMUs): ``attr_ratio`` [2.5] between the two statistics, and at least
-    ``attr_min_rad`` [0.004 rad] (gyro, propagated directions), ``attr_min_rest_rads`` [0.02 rad/s]
+    ``attr_min_rad`` [0.004 rad] (gyro, propagated directions), ``attr_min_rest_rads`` [0.01 rad/s]
     (gyro at rest), ``attr_min_acc_mps2`` [0.3 m/s²] apart; ``reference_max_age_s`` [0.5 s];
     ``attr_min_dyn_s`` [2 s]: an accelerometer disagreement in motion is judged on the mean residual
     over at least this long; at rest on | |f| − g | with ``attr_min_rest_acc_mps2`` [0.15 m/s²]; a gyro
@@ -130,11 +131,14 @@ class FusionParams:
     acc_thr_mps2: float = 0.45
     acc_thr_rel: float = 0.02
     persist_s: float = 0.1
+    tau_slow_s: float = 1.5
+    gyr_slow_thr_rads: float = 0.015
+    gyr_slow_thr_rel: float = 0.01
     cusum_max_s: float = 0.5
     cusum_step: float = 3.0
     attr_ratio: float = 2.5
     attr_min_rad: float = 0.004
-    attr_min_rest_rads: float = 0.02
+    attr_min_rest_rads: float = 0.01
     attr_min_acc_mps2: float = 0.3
     reference_max_age_s: float = 0.5
     attr_min_dyn_s: float = 2.0
@@ -195,7 +199,7 @@ class _Imu:
         "lp_r", "S_g", "S_a", "e_g", "e_a", "y", "present", "fresh", "saturated", "temp_c", "t_host_s",
         "mag", "mag_t", "mag_new", "mag1", "mag2", "mag_D", "mag_nvar", "mag_lp_r", "mag_S", "mag_excl",
         "mag_clean_s", "mag_norm_s", "obs_a", "obs_m", "lp_y", "weight", "mag_weight", "sev_acc",
-        "calib_last", "acc_sum",
+        "calib_last", "acc_sum", "lp_slow", "e_slow",
     )
 
     def __init__(self, k: int, p: FusionParams) -> None:
@@ -220,6 +224,8 @@ class _Imu:
         self.calib_drop = False
         self.calib_last = -1
         self.acc_sum = [0.0, 0.0, 0.0]
+        self.lp_slow = [0.0, 0.0, 0.0]
+        self.e_slow = 0.0
         self.z1: list[float] | None = None
         self.z2: list[float] | None = None
         gi, ai = p.gyr_var_init_rads2, p.acc_var_init_mps2_2
@@ -630,6 +636,8 @@ class VirtualImu:
         f = self._f
         thr_g = p.gyr_thr_rads + p.gyr_thr_rel * math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
         thr_a = p.acc_thr_mps2 + p.acc_thr_rel * math.sqrt(f[3] * f[3] + f[4] * f[4] + f[5] * f[5])
+        ks = dt / (p.tau_slow_s + dt)
+        thr_s = p.gyr_slow_thr_rads + p.gyr_slow_thr_rel * math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
         nu = len(used)
         smax = p.cusum_max_s
         cs = p.cusum_step
@@ -637,10 +645,20 @@ class VirtualImu:
             # the common case: one residual, r_0 = y_0 − y_1 = −r_1
             a, b = used
             lp = a.lp_r
-            lp = [l + kr * ((u - v) - l) for l, u, v in zip(lp, a.y, b.y)]
+            ay, by = a.y, b.y
+            lp = [l + kr * ((u - v) - l) for l, u, v in zip(lp, ay, by)]
             a.lp_r = lp
             b.lp_r = [-x for x in lp]
             eg = math.sqrt(lp[0] * lp[0] + lp[1] * lp[1] + lp[2] * lp[2]) / thr_g
+            # slow gyro gate: a long low-pass and a tighter threshold for slowly growing faults (ramps)
+            ls = a.lp_slow
+            ls = [l + ks * ((u - v) - l) for l, u, v in zip(ls, ay, by)]
+            a.lp_slow = ls
+            b.lp_slow = [-x for x in ls]
+            es = math.sqrt(ls[0] * ls[0] + ls[1] * ls[1] + ls[2] * ls[2]) / thr_s
+            a.e_slow = b.e_slow = es
+            if es > eg:
+                eg = es
             ea = math.sqrt(lp[3] * lp[3] + lp[4] * lp[4] + lp[5] * lp[5]) / thr_a
             # accumulated excess; one sample adds at most cusum_step·dt (no gate fires on one sample)
             sg = a.S_g + dt * (eg - 1.0 if eg < cs else cs - 1.0)
@@ -673,12 +691,18 @@ class VirtualImu:
                 r = ref
                 if nu == 1 and im is used[0]:
                     im.lp_r = [0.0] * 6
+                    im.lp_slow = [0.0, 0.0, 0.0]
                     im.S_g = im.S_a = im.e_g = im.e_a = 0.0
                     continue
             lp = im.lp_r
             for c in range(6):
                 lp[c] += kr * ((y[c] - r[c]) - lp[c])
-            im.e_g = eg = _norm3(lp[0], lp[1], lp[2]) / thr_g
+            ls = im.lp_slow
+            for c in range(3):
+                ls[c] += ks * ((y[c] - r[c]) - ls[c])
+            im.e_slow = es = _norm3(ls[0], ls[1], ls[2]) / thr_s
+            eg = _norm3(lp[0], lp[1], lp[2]) / thr_g
+            im.e_g = eg = es if es > eg else eg
             im.e_a = ea = _norm3(lp[3], lp[4], lp[5]) / thr_a
             s = im.S_g + dt * (eg - 1.0 if eg < cs else cs - 1.0)
             im.S_g = 0.0 if s < 0.0 else (smax if s > smax else s)
@@ -994,11 +1018,12 @@ class VirtualImu:
     def _unresolved_step(self, dt: float, t: int) -> None:
         """While one IMU is held alone: keep trying to attribute; resume averaging if they agree."""
         held = self._imus[self._held]  # type: ignore[index]
-        others = [im for im in self._imus if im is not held and im.present
+        others = [im for im in self._imus if im is not held
                   and im.state == Health.EXCLUDED and im.excl_reasons & R_UNRESOLVED]
-        if not others or not held.present:
-            if not others:
-                self._clear_unresolved(t, None)
+        if not others:
+            self._clear_unresolved(t, None)
+            return
+        if not held.present or not others[0].present:
             return
         other = others[0]
         pair = [held, other]
@@ -1031,6 +1056,7 @@ class VirtualImu:
             restore.excl_reasons = 0
             restore.reasons = 0
             restore.lp_r = [0.0] * 6
+            restore.lp_slow = [0.0, 0.0, 0.0]
             restore.S_g = restore.S_a = 0.0
             self._set_state(restore, Health.HEALTHY, t, 0, "the other IMU was at fault")
             restore.healthy_since = t
