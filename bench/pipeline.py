@@ -317,11 +317,50 @@ def run_all(quick: bool = False) -> dict[str, Any]:
             "elapsed_s": time.perf_counter() - t0}
 
 
+def profile_replay(inp: Inputs, top: int = 30) -> list[dict[str, Any]]:
+    """cProfile of the replay loop (decode + Session.on_event): per function its share of the profiled
+    self time and that share of the *unprofiled* replay cost measured just before (µs per epoch). The
+    profiler's per-call overhead inflates functions that are called often and do little, so the µs
+    column is an attribution of the real cost, not a measurement of each function."""
+    import cProfile
+    import pstats
+    base = bench_replay(inp, 3).us
+    wire = inp.wire
+    chunks = [wire[i:i + CHUNK] for i in range(0, len(wire), CHUNK)]
+    dec, ses = StreamDecoder(), Session(inp.cfg, calibrations={})
+    pr = cProfile.Profile()
+    pr.enable()
+    for c in chunks:
+        for ev in dec.feed(c):
+            ses.on_event(ev, dec.counters.errors)
+    pr.disable()
+    st = pstats.Stats(pr).stats  # type: ignore[attr-defined]
+    total = sum(v[2] for v in st.values()) or 1.0
+    n = max(ses.epochs, 1)
+    rows = sorted(((v[2], k, v[0]) for k, v in st.items()), reverse=True)[:top]
+    out = []
+    for tt, (path, line, func), calls in rows:
+        short = "/".join(path.split("/")[-2:]) if "/" in path else path
+        out.append({"function": f"{short}:{line}({func})", "share": tt / total, "us_per_epoch": tt / total * base,
+                    "calls_per_epoch": calls / n})
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--profile", action="store_true",
+                    help="profile the replay loop instead: self-time shares scaled to the unprofiled µs/epoch")
     args = ap.parse_args()
+    if args.profile:
+        inp = make_inputs(20.0 if args.quick else 60.0)
+        rows = profile_replay(inp)
+        print(f"replay profile, {len(inp.epochs)} epochs; µs/epoch = share × unprofiled replay cost")
+        for r in rows:
+            print(f"{100 * r['share']:5.1f}%  {r['us_per_epoch']:6.2f} µs/epoch  {r['calls_per_epoch']:5.2f} "
+                  f"calls/epoch  {r['function']}")
+        return 0
     out = run_all(args.quick)
     if args.json:
         print(json.dumps(out))
