@@ -195,3 +195,23 @@ def test_envelope_slope_ignores_points_above():
     pts = [(float(x), 1e-5 * x + (0.0 if x % 3 == 0 else 0.01 * (x % 7))) for x in range(60)]
     assert envelope_slope(pts) == pytest.approx(1e-5)
     assert envelope_slope([(0.0, 1.0)]) == 0.0
+
+
+@pytest.mark.parametrize("drift_ppm", [-45.0, 20.0])
+def test_simulated_board_through_the_source_against_truth(drift_ppm: float):
+    """End to end: sim:// (receive time = true time a frame left the UART) → decoder → clock mapping.
+
+    The sim's board clock runs ``drift_ppm`` fast: true time = board time / (1 + drift). The mapped time
+    sits a constant latency (I²C burst + UART transmission, ≈ 0.9 ms) after the truth; its variation is
+    what the estimator controls.
+    """
+    pytest.importorskip("vimu_mav.sim")
+    from vimu_mav.samples import ImuSample
+    from vimu_mav.sources import open_source
+    with open_source(f"sim://flight?seed=5&duration=25&realtime=0&drift_ppm={drift_ppm}") as src:
+        ss = [e for e in src if isinstance(e, ImuSample)]
+    k = 1.0 + drift_ppm * 1e-6
+    err = [s.t_host_s - s.t_us * 1e-6 / k for s in ss if s.t_us >= 5_000_000]
+    assert 0.0 < min(err) and max(err) < 1.5e-3                  # after the truth, by the latency only
+    assert max(err) - min(err) < 0.1e-3
+    assert src.clock.skew_ppm == pytest.approx(-drift_ppm, abs=1.0)

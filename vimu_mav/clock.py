@@ -114,7 +114,7 @@ class ClockEstimator:
 
     @property
     def skew_ppm(self) -> float:
-        """Estimated board-clock rate error relative to the host clock, ppm."""
+        """d(host time)/d(board time) − 1 in ppm: about −x for a board crystal running x ppm fast."""
         return self._b * 1e6
 
     @property

@@ -157,7 +157,13 @@ class Source:
             if ev.t_host_s is None:
                 out.append(ev)
                 continue
-            out.append(replace(ev, t_host_s=clock.map(ev.t_us, ev.t_host_s)))
+            if isinstance(ev, ImuSample):
+                t = clock.map(ev.t_us, ev.t_host_s)
+            else:
+                # STATUS / LOG are stamped when sent, samples at the start of the I²C burst: a different
+                # delay population. Only samples feed the estimator; the others are mapped with it.
+                t = clock.host_s(ev.t_us)
+            out.append(replace(ev, t_host_s=t))
         return out
 
 
