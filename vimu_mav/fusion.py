@@ -98,7 +98,7 @@ class FusionParams:
     over at least this long; at rest on | |f| − g | with ``attr_min_rest_acc_mps2`` [0.15 m/s²]; a gyro
     disagreement uses the gravity direction only while | |f| − g | < ``attr_calm_mps2`` [0.3 m/s²].
     Evidence: ``stuck_s`` [0.1 s] and ``stuck_min_samples`` [5]; ``noise_ratio`` [6] variance ratio for
-    ``noise_persist_s`` [0.2 s]; ``sat_persist_s`` [0.1 s]; ``i2c_burst`` [5] errors within the leak
+    ``noise_persist_s`` [0.2 s], once ``noise_min_samples`` [50] noise updates were made; ``sat_persist_s`` [0.1 s]; ``i2c_burst`` [5] errors within the leak
     time ``i2c_window_s`` [1 s]; ``chip_err_samples`` [3] consecutive SYS_ERR.
     Magnetometer: ``mag_thr_ut`` [10 µT] disagreement gate, ``mag_persist_s`` [0.3 s],
     ``mag_field_ut`` [None: learned] calibrated |B|, ``mag_norm_tol_ut`` [8 µT], ``mag_hold_s`` [0.1 s].
@@ -148,6 +148,7 @@ class FusionParams:
     stuck_min_samples: int = 5
     noise_ratio: float = 6.0
     noise_persist_s: float = 0.2
+    noise_min_samples: int = 50
     sat_persist_s: float = 0.1
     i2c_burst: float = 5.0
     i2c_window_s: float = 1.0
@@ -575,9 +576,9 @@ class VirtualImu:
         imus = self._imus
         have: list[_Imu] = []
         dds: list[list[float]] = []
-        self._noise_tick ^= 1
-        update = self._noise_tick or k_var >= 0.5   # every other epoch (τ ≫ two periods)
-        k_var *= 2.0
+        self._noise_tick = (self._noise_tick + 1) & 3
+        update = self._noise_tick == 0 or k_var >= 0.25   # every 4th epoch (τ ≫ four periods)
+        k_var *= 4.0
         for im in imus:
             if im.present and im.fresh:
                 z = im.y
@@ -746,7 +747,7 @@ class VirtualImu:
         imus = self._imus
         pool = [im for im in imus if im.present and im.state != Health.EXCLUDED]
         nr = p.noise_ratio
-        if len(pool) == 2:
+        if len(pool) == 2 and pool[0].nvar >= p.noise_min_samples and pool[1].nvar >= p.noise_min_samples:
             a, b = pool
             va, vb = a.var, b.var
             ga, gb = va[0] + va[1] + va[2], vb[0] + vb[1] + vb[2]
@@ -760,7 +761,7 @@ class VirtualImu:
                 else 0.0
             b.noise_s = b.noise_s + dt if ((gb > nr * ga and gB > nr * gA) or (ab > nr * aa and aB > nr * aA)) \
                 else 0.0
-        elif len(pool) >= 3:
+        elif len(pool) >= 3 and all(im.nvar >= p.noise_min_samples for im in pool):
             for im in pool:
                 ratio = self._noise_ratio(im, pool)
                 im.noise_s = im.noise_s + dt if ratio > nr else 0.0
@@ -1194,13 +1195,12 @@ class VirtualImu:
         """Eqs. (9)–(10) per axis with the variance floor (already in ``var``) and the weight cap."""
         p = self.params
         n = len(used)
-        readm = [im.state == Health.READMITTING for im in used]
         if n == 1:
             im = used[0]
             fused = list(im.y)
             fvar = list(im.var)
             ws = [1.0]
-        elif n == 2 and not (readm[0] or readm[1]):
+        elif n == 2 and not self._n_out:
             a, b = used
             cap = self._cap2
             lo = 1.0 - cap
@@ -1221,9 +1221,9 @@ class VirtualImu:
             ws = [wsum, 1.0 - wsum]
         else:
             ramp = []
-            for im, r_ in zip(used, readm):
+            for im in used:
                 r = 1.0
-                if r_:
+                if im.state == Health.READMITTING:
                     r = (t - im.ramp_t0) * 1e-6 / p.ramp_s
                     r = 0.0 if r < 0.0 else (1.0 if r > 1.0 else r)
                 ramp.append(r)
@@ -1251,14 +1251,15 @@ class VirtualImu:
                 fused[c] = fc
                 fvar[c] = vc
             ws = [x / 6.0 for x in share]
-        for im in self._imus:
-            im.weight = 0.0
+        if n != self.n:
+            for im in self._imus:
+                im.weight = 0.0
         for im, w in zip(used, ws):
             im.weight = w
         # relative offsets: learned while all used IMUs agree and are healthy (running mean first),
         # updated every 8th epoch (they are slow)
         self._off_tick += 1
-        if n >= 2 and (self._off_tick & 7 == 0 or self._n_off * self._dt < p.offset_learn_s) \
+        if n >= 2 and ((self._off_tick & 7) == 0 or self._n_off * self._dt < p.offset_learn_s) \
                 and self._held is None and all(im.state == Health.HEALTHY and im.S_g == 0.0
                                                and im.S_a == 0.0 for im in used):
             self._update_offsets(used, fused)
@@ -1270,6 +1271,11 @@ class VirtualImu:
         if n == 1:
             temp = used[0].temp_c
             host = used[0].t_host_s
+        elif n == 2:
+            a, b = used
+            temp = 0.5 * (a.temp_c + b.temp_c)
+            host = a.t_host_s if b.t_host_s is None or (a.t_host_s is not None and a.t_host_s > b.t_host_s) \
+                else b.t_host_s
         else:
             temp = sum(im.temp_c for im in used) / n
             hosts = [im.t_host_s for im in used if im.t_host_s is not None]
