@@ -345,6 +345,7 @@ class VirtualImu:
         self._obs_on = False
         self._obs_g: list[float] | None = None
         self._obs_T = 0.0
+        self._obs_q: list[float] | None = None
         self._attr_bits = R_REFERENCE
         self._ref_q: Quat | None = None
         self._ref_rest = False
@@ -896,6 +897,8 @@ class VirtualImu:
             im.lp_y = list(im.y)
             im.acc_sum = [0.0, 0.0, 0.0]
         self._obs_g = list(ga)
+        # attitude at the onset (the reference's, not yet driven by the fault), propagated by the gyros
+        self._obs_q = list(self._ref_q) if g_ref is not None and self._ref_q is not None else None
         self._obs_T = 0.0
         self._obs_on = True
 
@@ -923,11 +926,28 @@ class VirtualImu:
             g[0] *= n
             g[1] *= n
             g[2] *= n
-            for im in pair:
-                y, a = im.y, im.acc_sum
-                a[0] += dt * (y[3] - g[0])
-                a[1] += dt * (y[4] - g[1])
-                a[2] += dt * (y[5] - g[2])
+            q = self._obs_q
+            if q is not None:
+                # q_nb ← q_nb ⊗ exp(ω dt / 2); the down row of R_nb projects each accelerometer
+                hx, hy, hz = 0.5 * dt * wx, 0.5 * dt * wy, 0.5 * dt * wz
+                w, x, y_, z = q
+                w, x, y_, z = (w - x * hx - y_ * hy - z * hz, x + w * hx + y_ * hz - z * hy,
+                               y_ - x * hz + w * hy + z * hx, z + x * hy - y_ * hx + w * hz)
+                nq = 1.0 / math.sqrt(w * w + x * x + y_ * y_ + z * z)
+                w, x, y_, z = w * nq, x * nq, y_ * nq, z * nq
+                q[0], q[1], q[2], q[3] = w, x, y_, z
+                r0, r1, r2 = 2.0 * (x * z - w * y_), 2.0 * (y_ * z + w * x), 1.0 - 2.0 * (x * x + y_ * y_)
+                for im in pair:
+                    y, a = im.y, im.acc_sum
+                    # vertical linear acceleration (NED down): a small tilt error does not enter it,
+                    # and its mean since the onset is Δv_down / T → 0 for a healthy accelerometer
+                    a[2] += dt * (r0 * y[3] + r1 * y[4] + r2 * y[5] + G0_MPS2)
+            else:
+                for im in pair:
+                    y, a = im.y, im.acc_sum
+                    a[0] += dt * (y[3] - g[0])
+                    a[1] += dt * (y[4] - g[1])
+                    a[2] += dt * (y[5] - g[2])
         self._obs_T += dt
 
     def _stats(self, pair: list[_Imu], kind: FaultReason) -> tuple[list[float], float]:
@@ -962,8 +982,9 @@ class VirtualImu:
             # IMU held alone, and a bias along gravity is what tilt cannot show)
             return [abs(_norm3(im.lp_y[3], im.lp_y[4], im.lp_y[5]) - G0_MPS2) if im.lp_y else 0.0
                     for im in pair], p.attr_min_rest_acc_mps2
-        # in motion: the mean, since the onset, of each accelerometer minus the predicted gravity; the
-        # common linear acceleration averages out (velocity stays bounded), a bias does not
+        # in motion: the mean, since the onset, of each accelerometer minus the predicted gravity (with
+        # an attitude reference: of its vertical NED component only); the common linear acceleration
+        # averages out (velocity stays bounded), a bias does not
         T = self._obs_T if self._obs_T > 0.0 else 1.0
         return [_norm3(*im.acc_sum) / T for im in pair], p.attr_min_acc_mps2
 
