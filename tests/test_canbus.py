@@ -237,3 +237,17 @@ def test_sim_session_over_can_equals_serial():
         if s.mag_new:
             assert c.mag_ut == s.mag_ut
     assert dec.counters.imu[0].incomplete == 0
+
+
+def test_late_mag_frame_only_updates_the_hold():
+    dec = CanDecoder()
+    b0, b1, b2 = session(3, mag_every=1)
+    f0 = body_to_can(b0)
+    mag0 = [f for f in f0 if f[0] == can_id(0, CAN_MAG)]
+    out = feed_all(dec, [f for f in f0 if f not in mag0])        # seq 0 waits for its MAG
+    out += feed_all(dec, body_to_can(b1)[:1])                     # GYR of seq 1: seq 0 goes out without it
+    out += feed_all(dec, mag0)                                    # the late MAG of seq 0
+    out += feed_all(dec, body_to_can(b1)[1:]) + feed_all(dec, body_to_can(b2))
+    assert [s.seq for s in out] == [0, 1, 2]
+    assert [s.mag_new for s in out] == [False, True, True]
+    assert dec.counters.imu[0].incomplete == 0

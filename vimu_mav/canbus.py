@@ -148,6 +148,7 @@ class _ImuState:
     mag_held: tuple[int, int, int] | None = None
     temp_held: int | None = None
     sys_held: int = 0
+    done: int | None = None                                       # seq of the latest sample given up on
     quat_slot: tuple[int, tuple[int, int, int, int]] | None = None  # early QUAT: (seq & 0xFF, counts)
 
 
@@ -228,6 +229,8 @@ class CanDecoder:
             if msg == CAN_MAG:
                 st.mag_held = part
         p = st.pend.get(seq)
+        if p is None and msg == CAN_MAG and st.done is not None and (st.done - seq) & 0xFFFF < 32768:
+            return out                  # a late MAG of a sample already emitted: it only updates the hold
         if p is None:
             self._new_seq(imu, st, out)
             p = st.pend[seq] = _Pending(seq)
@@ -274,6 +277,7 @@ class CanDecoder:
         while st.pend:
             s, p = next(iter(st.pend.items()))
             del st.pend[s]
+            st.done = s
             if p.ready:
                 ev = self._sample(imu, st, p, ic)
                 if ev is not None:
@@ -312,6 +316,8 @@ class CanDecoder:
             self._seq.clear()
             self._unwrap.rebase()
             self._status_round.clear()
+            for s in self._imus.values():
+                s.done = None
         self.boot_id = boot_id
         st = self._imus.get(imu)
         if st is None:

@@ -8,8 +8,9 @@ Grammar (``ACCEPTED``)::
     serial:/dev/ttyACM0?baud=921600  serial device with options in the URL
     loop://  socket://HOST:PORT  rfc2217://HOST:PORT  spy://...  alt://...  hwgrep://...
                                      any pyserial URL, passed to serial.serial_for_url unchanged
-    can://INTERFACE/CHANNEL?bitrate=1000000
+    can://INTERFACE/CHANNEL?bitrate=1000000&unit_sel=0
                                      python-can bus: can://virtual/vimu, can://socketcan/can0
+                                     (CAN does not carry UNIT_SEL: give the board's, default 0)
     sim://SCENARIO?seed=N&duration=S&imus=2&rate=100&full=0&t0_us=0&realtime=1&fault=SPEC
                                      &unit_sel=0&drift_ppm=D
                                      the simulated board (vimu_mav.sim), fault repeatable
@@ -503,7 +504,7 @@ class CanSource(Source):
 
     scheme = "can"
     OPTIONS = ("bitrate", "unit_sel", "reconnect", "backoff_s", "backoff_max_s")
-    QUERY = ("bitrate",)
+    QUERY = ("bitrate", "unit_sel")
 
     def __init__(self, url: str, bitrate: int | None = None, unit_sel: int | dict[int, int] = 0,
                  reconnect: bool = True, backoff_s: float = 0.05, backoff_max_s: float = 2.0,
@@ -517,8 +518,14 @@ class CanSource(Source):
             raise _bad(f"CAN URL {url!r} needs an interface and a channel")
         for k, v in parse_qsl(query, keep_blank_values=True):
             if k not in self.QUERY:
-                raise _bad(f"unknown CAN option {k!r} in {url!r} (accepted: bitrate)")
-            bitrate = int(v)
+                raise _bad(f"unknown CAN option {k!r} in {url!r} (accepted: {', '.join(self.QUERY)})")
+            try:
+                if k == "bitrate":
+                    bitrate = int(v)
+                else:
+                    unit_sel = int(v, 0)
+            except ValueError:
+                raise _bad(f"bad value {v!r} for CAN option {k!r} in {url!r}") from None
         self.interface = iface
         self.channel = channel
         self.bitrate = bitrate
