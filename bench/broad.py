@@ -78,10 +78,10 @@ def broad_errors(q_est_enu: np.ndarray, q_ref_enu: np.ndarray, mask: np.ndarray,
 # ---------------------------------------------------------------------------------------------- runners
 # each runner: (gyr, acc, mag|None, dt) -> (quaternions ENU (N,4), µs per update)
 
-def run_ours(method: str, lead_samples: float = 0.0):
+def run_ours(method: str, lead_s: float = 0.0):
     def make(dt):
-        if lead_samples:
-            return vahrs.QuatFilter(vahrs.QuatParams(output_lead_s=lead_samples * dt))
+        if lead_s:
+            return vahrs.QuatFilter(vahrs.QuatParams(output_lead_s=lead_s))
         return vahrs.make_estimator(method)
 
     def run(gyr, acc, mag, dt):
@@ -198,9 +198,10 @@ def run_ahrs(name: str, q_enu_from: np.ndarray | None):
 METHODS = {
     "ours-quaternion": run_ours("quaternion"),
     "ours-paper": run_ours("paper"),
-    # analysis only, not a default: output extrapolated by one sample (3.5 ms), the lag of BROAD's IMU data
-    # behind its optical reference that all filters show (fitted on these data; see the closing note)
-    "ours-q-lead1": run_ours("quaternion", lead_samples=1.0),
+    # analysis only, not a default: output extrapolated by 3.5 ms (one BROAD sample), the lag of BROAD's IMU
+    # data behind its optical reference that every filter shows (shifting any output by one sample lowers
+    # its inclination error on all three trials); fitted on these data, so not a result
+    "ours-q-lead3.5ms": run_ours("quaternion", lead_s=0.0035),
     "vqf-online": run_vqf_online,
     "vqf-offline": run_vqf_offline,
     "imufusion": run_fusion,
