@@ -419,3 +419,22 @@ def test_output_level_uses_health_weights():
     assert np.allclose(q, qa)                         # IMU 2 is excluded: its attitude is not used
     with pytest.raises(ValueError):
         FusionParams(level="bogus")
+
+
+def test_uncalibrated_hard_iron_difference_is_learned_not_excluded():
+    """Two magnetometers with a 20 µT hard-iron difference from power-on: the relative offset is
+    learned (no exclusion), the virtual field carries the mean offset; a later 30 µT disturbance near one
+    (no |B| reference without calibration) leaves both magnetometers out rather than the wrong one."""
+    b = Board(motion="wobble", duration_s=16, seed=16, faults=[Fault(1, "mag", 0.0, 16.0, 20.0, axis=1)])
+    out, ev, vi = run(b)
+    assert not [e for e in ev if e.reasons & FaultReason.MAG_DISTURBED], [e.text for e in ev]
+    t, w, alpha, f, q, m = truth(b)
+    last = [v for v in out if v.mag_ut is not None][-1]
+    i = min(len(m) - 1, int(round(last.t_us * 1e-6 * b.rate_hz)))
+    assert np.allclose(np.subtract(last.mag_ut, m[i]), (0.0, 10.0, 0.0), atol=1.5)
+    b = Board(motion="wobble", duration_s=16, seed=16, faults=[Fault(1, "mag", 0.0, 16.0, 20.0, axis=1),
+                                                              Fault(0, "mag", 8.0, 16.0, 30.0, axis=0)])
+    out, ev, vi = run(b)
+    assert all(h.mag_excluded for h in vi.health)
+    assert all(v.mag_ut is None for v in out if v.t_us * 1e-6 > 9.0)
+    assert all(h.state == Health.HEALTHY for h in vi.health)

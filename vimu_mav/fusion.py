@@ -100,8 +100,9 @@ class FusionParams:
     Evidence: ``stuck_s`` [0.1 s] and ``stuck_min_samples`` [5]; ``noise_ratio`` [6] variance ratio for
     ``noise_persist_s`` [0.2 s], once ``noise_min_samples`` [50] noise updates were made; ``sat_persist_s`` [0.1 s]; ``i2c_burst`` [5] errors within the leak
     time ``i2c_window_s`` [1 s]; ``chip_err_samples`` [3] consecutive SYS_ERR.
-    Magnetometer: ``mag_thr_ut`` [10 µT] disagreement gate, ``mag_persist_s`` [0.3 s],
-    ``mag_field_ut`` [None: learned] calibrated |B|, ``mag_norm_tol_ut`` [8 µT], ``mag_hold_s`` [0.1 s].
+    Magnetometer: ``mag_thr_ut`` [10 µT] disagreement gate (after learned relative offsets, the
+    hard-iron differences), ``mag_persist_s`` [0.3 s], ``mag_field_ut`` [None: learned when every mount
+    carries a magnetometer calibration, else no |B| check] calibrated |B|, ``mag_norm_tol_ut`` [8 µT], ``mag_hold_s`` [0.1 s].
     Re-admission: ``readmit_s`` [10 s], ``readmit_backoff`` [2], ``readmit_max_s`` [60 s], ``ramp_s``
     [2 s], ``readmit_frac`` [0.5].
     ``level`` ["sensor"]: "sensor" fuses samples (HIGHRES_IMU, one estimator on the virtual IMU);
@@ -200,7 +201,7 @@ class _Imu:
         "lp_r", "S_g", "S_a", "e_g", "e_a", "y", "present", "fresh", "saturated", "temp_c", "t_host_s",
         "mag", "mag_t", "mag_new", "mag1", "mag2", "mag_D", "mag_nvar", "mag_lp_r", "mag_S", "mag_excl",
         "mag_clean_s", "mag_norm_s", "obs_a", "obs_m", "lp_y", "weight", "mag_weight", "sev_acc",
-        "calib_last", "acc_sum", "lp_slow", "e_slow",
+        "calib_last", "acc_sum", "lp_slow", "e_slow", "mo",
     )
 
     def __init__(self, k: int, p: FusionParams) -> None:
@@ -227,6 +228,7 @@ class _Imu:
         self.acc_sum = [0.0, 0.0, 0.0]
         self.lp_slow = [0.0, 0.0, 0.0]
         self.e_slow = 0.0
+        self.mo = [0.0, 0.0, 0.0]      # learned relative magnetometer offset (hard-iron difference), µT
         self.z1: list[float] | None = None
         self.z2: list[float] | None = None
         gi, ai = p.gyr_var_init_rads2, p.acc_var_init_mps2_2
@@ -351,6 +353,9 @@ class VirtualImu:
         self._ref_rest = False
         self._ref_t: int | None = None
         self._B_ref = p.mag_field_ut
+        # |B| is a reference only for calibrated magnetometers (or a given field strength)
+        self._mag_norm_check = p.mag_field_ut is not None or all(
+            m.mag_matrix is not None or any(m.mag_offset_ut) for m in mounts)
         self._B_n = 0
         self._mag_unresolved = False
         self._health: tuple[ImuHealth, ...] = ()
@@ -515,7 +520,8 @@ class VirtualImu:
                 o = im.o
                 im.y = [g[0] - o[0], g[1] - o[1], g[2] - o[2], a[0] - o[3], a[1] - o[4], a[2] - o[5]]
                 if m is not None:
-                    im.mag = m
+                    mo = im.mo
+                    im.mag = (m[0] - mo[0], m[1] - mo[1], m[2] - mo[2])
                     im.mag_t = t
                     im.mag_new = any_mag = True
                 else:
@@ -1168,7 +1174,7 @@ class VirtualImu:
                 e = 0.0
             im.mag_S = min(1.0, max(0.0, im.mag_S + 0.05 * (e - 1.0)))  # ≈ 20 Hz steps
             nrm = _norm3(*im.mag)
-            if self._B_ref is not None and abs(nrm - self._B_ref) > p.mag_norm_tol_ut:
+            if self._mag_norm_check and self._B_ref is not None and abs(nrm - self._B_ref) > p.mag_norm_tol_ut:
                 im.mag_norm_s += 0.05
             else:
                 im.mag_norm_s = 0.0
@@ -1203,12 +1209,18 @@ class VirtualImu:
                     im.reasons &= ~R_MAG_DISTURBED
                     self._emit(im, t, im.state, im.state, im.reasons, "magnetometer re-admitted")
         good = [im for im in cands if not im.mag_excl]
-        if good and not fired:
-            nb = _norm3(*[sum(im.mag[c] for im in good) / len(good) for c in range(3)])
-            if self.params.mag_field_ut is None and all(im.mag_S == 0.0 for im in good):
-                self._B_n += 1
-                a = max(1.0 / self._B_n, 0.002)
+        if good and not fired and all(im.mag_S == 0.0 for im in good):
+            mean = [sum(im.mag[c] for im in good) / len(good) for c in range(3)]
+            self._B_n += 1
+            a = max(1.0 / self._B_n, 0.002)
+            if self._mag_norm_check and self.params.mag_field_ut is None:
+                nb = _norm3(*mean)
                 self._B_ref = nb if self._B_ref is None else self._B_ref + a * (nb - self._B_ref)
+            if len(good) >= 2 and all(im.mag_new for im in good):
+                # relative offsets (hard-iron differences are constant in the body frame), sum kept
+                for im in good:
+                    for c in range(3):
+                        im.mo[c] += a * (im.mag[c] - mean[c])
 
     # ------------------------------------------------------------------ weighting, eqs. (9)-(10)
 
