@@ -64,24 +64,35 @@ class Result:
     n: int              # units per repeat
     spread: float       # (max - min) / median over the repeats
     note: str = ""
+    cpu_us: float = float("nan")   # median process CPU time per unit over the same repeats
 
     def as_dict(self) -> dict[str, Any]:
-        return {"name": self.name, "us": round(self.us, 3), "unit": self.unit, "n": self.n,
-                "spread": round(self.spread, 3), "note": self.note}
+        return {"name": self.name, "us": round(self.us, 3), "cpu_us": round(self.cpu_us, 3), "unit": self.unit,
+                "n": self.n, "spread": round(self.spread, 3), "note": self.note}
 
 
 def measure(name: str, setup: Callable[[], Any], run: Callable[[Any], int], repeats: int, unit: str,
             note: str = "") -> Result:
-    """Median over ``repeats`` of the time of ``run(setup())`` (setup not timed) per returned unit."""
+    """Median over ``repeats`` of the time of ``run(setup())`` (setup not timed) per returned unit.
+
+    ``us`` is wall time (``perf_counter_ns``); ``cpu_us`` the process CPU time of the same loops
+    (``process_time_ns``), which does not count the time other processes hold the core: on a shared
+    machine it is the steadier of the two (A/B comparisons of a change use it).
+    """
     per: list[float] = []
+    cpu: list[float] = []
     n = 0
     for _ in range(repeats):
         state = setup()
+        c0 = time.process_time_ns()
         t0 = time.perf_counter_ns()
         n = run(state)
-        per.append((time.perf_counter_ns() - t0) / 1000.0 / max(n, 1))
+        t1 = time.perf_counter_ns()
+        c1 = time.process_time_ns()
+        per.append((t1 - t0) / 1000.0 / max(n, 1))
+        cpu.append((c1 - c0) / 1000.0 / max(n, 1))
     med = statistics.median(per)
-    return Result(name, med, unit, n, (max(per) - min(per)) / med if med else 0.0, note)
+    return Result(name, med, unit, n, (max(per) - min(per)) / med if med else 0.0, note, statistics.median(cpu))
 
 
 # --------------------------------------------------------------------------------------------- inputs
@@ -367,7 +378,8 @@ def main() -> int:
         return 0
     print(out["input"])
     for r in out["results"]:
-        print(f"{r['name']:22s} {r['us']:9.2f} µs/{r['unit']:7s} ±{100 * r['spread']:4.0f}%  {r['note']}")
+        print(f"{r['name']:22s} {r['us']:9.2f} µs/{r['unit']:7s} (CPU {r['cpu_us']:8.2f}) "
+              f"±{100 * r['spread']:4.0f}%  {r['note']}")
     print(f"replay: {out['epochs_per_s']:.0f} epochs/s")
     return 0
 

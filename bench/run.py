@@ -103,14 +103,15 @@ def pi4_factor(steps: int, repeats: int) -> dict[str, Any]:
 
     The n-body program above is timed here (median of ``repeats``) and compared with the published Pi 4
     time of the same benchmark, corrected to CPython 3.11 (:data:`PY311_VS_OLD_NBODY`). Pure-Python float
-    arithmetic, attribute and list access: the same mix as the pipeline's hot path. Measured under the
-    same load as the pipeline figures, so the load cancels to first order.
+    arithmetic, attribute and list access: the same mix as the pipeline's hot path. Timed in process CPU
+    time (the Pi figure is the wall time of an otherwise idle Pi), so it scales the CPU-time figures:
+    the time other processes hold this machine's core does not enter.
     """
     per = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         _nbody(steps)
-        per.append((time.perf_counter() - t0) / steps)
+        per.append((time.process_time() - t0) / steps)
     here = statistics.median(per)
     factor = PI4_NBODY_S_PER_STEP / PY311_VS_OLD_NBODY / here
     return {"nbody_us_per_step_here": here * 1e6, "nbody_us_per_step_pi4_ref": PI4_NBODY_S_PER_STEP * 1e6,
@@ -132,8 +133,8 @@ def render(st: dict[str, Any], live: list[dict[str, Any]], mem: dict[str, Any], 
     lines = [f"vimu-mav bench — {time.strftime('%Y-%m-%d %H:%M:%S')} — {os.cpu_count()} CPUs, load "
              f"{', '.join(f'{x:.2f}' for x in os.getloadavg())}",
              f"stages: {st['input']}, median of {st['repeats']} repeats",
-             f"  {'stage':22s} {'µs':>9s} {'per':8s} {'×vqf':>7s} {'spread':>7s}  note",
-             "  " + "-" * 96]
+             f"  {'stage':22s} {'µs':>9s} {'CPU µs':>9s} {'per':8s} {'×vqf':>7s} {'spread':>7s}  note",
+             "  " + "-" * 106]
     order = ["decode_chunk", "decode_frame", "est_quaternion", "est_paper", "fusion", "nav", "mavlink",
              "pipeline", "replay", "vqf", "imufusion", "ahrs_madgwick_marg", "ahrs_madgwick_imu",
              "ahrs_mahony_marg", "ahrs_mahony_imu"]
@@ -141,14 +142,18 @@ def render(st: dict[str, Any], live: list[dict[str, Any]], mem: dict[str, Any], 
         r = by.get(name)
         if r is None:
             continue
-        lines.append(f"  {name:22s} {_fmt(r['us']):>9s} {r['unit']:8s} {_fmt(r['us'] / vqf, '{:.1f}'):>7s} "
+        lines.append(f"  {name:22s} {_fmt(r['us']):>9s} {_fmt(r['cpu_us']):>9s} {r['unit']:8s} "
+                     f"{_fmt(r['us'] / vqf, '{:.1f}'):>7s} "
                      f"{_fmt(100 * r['spread'], '{:.0f}%'):>7s}  {r['note']}")
     est = by["est_quaternion"]["us"]
     ratios = [f"{n.removeprefix('ahrs_')} {by[n]['us'] / est:.1f}x" for n in
               ("ahrs_madgwick_marg", "ahrs_mahony_marg", "ahrs_madgwick_imu", "ahrs_mahony_imu") if n in by]
     lines.append(f"  default estimator vs pure-Python peers (their µs / ours): {', '.join(ratios)}")
-    lines.append(f"  replay: {st['epochs_per_s']:.0f} epochs/s; sum of stages decode×2 + fusion + estimator + "
-                 f"nav + mavlink = {2 * by['decode_chunk']['us'] + by['fusion']['us'] + est + by['nav']['us'] + by['mavlink']['us']:.1f} µs/epoch")
+    def stages_sum(k: str) -> float:
+        return 2 * by["decode_chunk"][k] + by["fusion"][k] + by["est_quaternion"][k] + by["nav"][k] + by["mavlink"][k]
+    lines.append(f"  replay: {st['epochs_per_s']:.0f} epochs/s (wall), {1e6 / by['replay']['cpu_us']:.0f} per CPU "
+                 f"second; sum of stages decode×2 + fusion + estimator + nav + mavlink = "
+                 f"{stages_sum('us'):.1f} µs/epoch wall, {stages_sum('cpu_us'):.1f} CPU")
     lines.append("live: vimu-mav run on a pty → ATTITUDE over UDP on 127.0.0.1 (kernel rx timestamps)")
     lines.append(f"  {'rate':10s} {'ATT Hz':>6s} {'p50 ms':>8s} {'p99 ms':>8s} {'max ms':>8s} {'matched/epochs':>15s} "
                  f"{'CPU %':>6s} {'CPU µs/ep':>9s} {'preempt/s':>9s} {'RSS MB':>7s} {'blocked':>7s}")
@@ -169,9 +174,10 @@ def render(st: dict[str, Any], live: list[dict[str, Any]], mem: dict[str, Any], 
                  f"{mem['rss_end_mb']:.1f} MB at the end: growth {mem['growth_mb']:+.2f} MB "
                  f"(peak {mem['peak_growth_mb']:+.2f} MB, slope {_fmt(mem['slope_mb_per_h'], '{:+.2f}')} MB/h)")
     lines.append(f"Raspberry Pi 4 (A72 @1.5 GHz) estimate: n-body proxy {pi['nbody_us_per_step_here']:.1f} µs/step "
-                 f"here vs {pi['nbody_us_per_step_pi4_ref']:.1f} µs/step published for a Pi 4, /{PY311_VS_OLD_NBODY} "
+                 f"CPU here vs {pi['nbody_us_per_step_pi4_ref']:.1f} µs/step published for a Pi 4, /{PY311_VS_OLD_NBODY} "
                  f"for CPython 3.11 → factor {pi['factor']:.1f}")
-    lines.append(f"  pipeline {summary['pi4_pipeline_us_per_epoch']:.0f} µs/epoch, live CPU at 2 x 400 Hz "
+    lines.append(f"  pipeline {summary['pi4_pipeline_us_per_epoch']:.0f} µs/epoch (replay CPU µs × factor), "
+                 f"live CPU at 2 x 400 Hz "
                  f"{_fmt(summary['pi4_cpu_percent_2x400'], '{:.0f}')} % of one core (ATTITUDE at 400 Hz), "
                  f"{_fmt(summary['pi4_cpu_percent_2x400_default_rates'], '{:.0f}')} % (default rates)")
     return "\n".join(lines)
@@ -201,6 +207,7 @@ def main() -> int:
     factor = pi["factor"]
     summary = {
         "pipeline_us_per_epoch": by["replay"]["us"],
+        "pipeline_cpu_us_per_epoch": by["replay"]["cpu_us"],
         "core_us_per_epoch": by["pipeline"]["us"],
         "epochs_per_s": st["epochs_per_s"],
         "ahrs_us_per_update": by["est_quaternion"]["us"],
@@ -225,7 +232,7 @@ def main() -> int:
         "rss_peak_growth_mb": mem["peak_growth_mb"],
         "rss_duration_s": mem["duration_s"],
         "pi4_factor": factor,
-        "pi4_pipeline_us_per_epoch": by["replay"]["us"] * factor,
+        "pi4_pipeline_us_per_epoch": by["replay"]["cpu_us"] * factor,
         "pi4_cpu_percent_2x400": (l400["cpu_percent"] * factor) if l400.get("cpu_percent") is not None else None,
         "pi4_cpu_percent_2x400_default_rates": (live_default["cpu_percent"] * factor
                                                 if live_default.get("cpu_percent") is not None else None),
