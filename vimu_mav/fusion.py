@@ -328,6 +328,7 @@ class VirtualImu:
         self._imus = [_Imu(k, p) for k in range(self.n)]
         self.events: list[FusionEvent] = []
         self._last_epoch: tuple[list, list] | None = None
+        self._closed: list[tuple[list, list]] = []
         self._t_last: int | None = None
         self._dt = 0.01
         self._f = [0.0, 0.0, 0.0, 0.0, 0.0, -G0_MPS2]   # last fused (offset-corrected) value
@@ -389,8 +390,15 @@ class VirtualImu:
 
     def push_detailed(self, sample: ImuSample
                       ) -> list[tuple[VirtualImuSample, tuple[BodyImuSample | None, ...]]]:
-        """As :meth:`push`, with the aligned per-IMU samples of each epoch."""
-        return [(v, self.last_bodies) for v in self.push(sample)]
+        """As :meth:`push`, with the aligned per-IMU samples (body FRD, reference point) of each epoch."""
+        out = []
+        for v in self.push(sample):
+            out.append((v, None))
+        if not out:
+            return []  # type: ignore[return-value]
+        # the epochs of one push: all but the last were closed by it before the last one
+        epochs = self._closed
+        return [(v, _bodies(b, r)) for (v, _), (b, r) in zip(out, epochs)]
 
     def push(self, sample: ImuSample) -> list[VirtualImuSample]:
         """Feed one decoded sample (any IMU, arrival order); return the fused epochs that closed
@@ -403,10 +411,12 @@ class VirtualImu:
         if not closed:
             return closed  # type: ignore[return-value]
         out = []
+        self._closed = []
         for t, bodies, raws in closed:
             v = self._epoch(t, bodies, raws)
             if v is not None:
                 self._last_epoch = (bodies, raws)
+                self._closed.append((bodies, raws))
                 out.append(v)
         return out
 
@@ -415,9 +425,7 @@ class VirtualImu:
         """The aligned per-IMU samples (body FRD, reference point) of the last emitted epoch."""
         if self._last_epoch is None:
             return (None,) * self.n
-        bodies, raws = self._last_epoch
-        return tuple(None if b is None else BodyImuSample(r.imu, r.t_us, b[0], b[1], b[2])
-                     for b, r in zip(bodies, raws))
+        return _bodies(*self._last_epoch)
 
     def flush(self) -> list[VirtualImuSample]:
         """Close the epoch still open (end of a recording)."""
@@ -1418,6 +1426,11 @@ class VirtualImu:
     def _build_health(self) -> tuple[ImuHealth, ...]:
         return tuple(ImuHealth(im.k, im.state, round(im.weight, 4), round(im.mag_weight, 4), FaultReason(im.reasons),
                                im.mag_excl) for im in self._imus)
+
+
+def _bodies(bodies: list, raws: list) -> tuple[BodyImuSample | None, ...]:
+    return tuple(None if b is None else BodyImuSample(r.imu, r.t_us, b[0], b[1], b[2])
+                 for b, r in zip(bodies, raws))
 
 
 def _cap_weights(w: list[float], cap: float, ramp: Sequence[float]) -> list[float]:
