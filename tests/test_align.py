@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from vimu_mav.align import AlignParams, EpochAligner, ImuAligner, MountConfig, lever_arm_accel
-from vimu_mav.rotations import ROTATION_NAMES, rotation_matrix
+from vimu_mav.rotations import rotation_matrix
 from vimu_mav.samples import ImuSample, RawCounts, SampleFlags
 
 DEG = math.pi / 180.0

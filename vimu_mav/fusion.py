@@ -3,36 +3,42 @@
 Pipeline per epoch (see :mod:`vimu_mav.align` for mounting, lever arm and epoch grouping):
 
 * **Noise** of every channel (gyro, accel, mag, per axis) is estimated online from second differences
-  ``dd = z[i] − 2 z[i−1] + z[i−2]`` (``E[dd²] = 6 u²`` for white noise, motion mostly cancels), as an
-  exponential average (``tau_var_s``). The part common to all IMUs (vibration, manoeuvres: rigid board)
-  is removed with the pairwise differences, ``u_k² = D_k − c``, ``c = mean_{i<j}(D_i + D_j − P_ij)/2``.
+  ``dd = z[i] − 2 z[i−1] + z[i−2]`` (``E[dd²] = 6 u²`` for white noise, motion mostly cancels),
+  winsorised at 3σ (a step is not noise), as an exponential average (``tau_var_s``, updated every 4th
+  epoch). The part common to all IMUs (vibration, manoeuvres: rigid board) is removed with the pairwise
+  differences, ``u_k² = D_k − c``, ``c = mean_{i<j}(D_i + D_j − P_ij)/2``.
 * **Weighting**, paper eqs. (9)–(10), per axis: ``f = (1/Γ) Σ z_k / u_k²``, ``Γ = Σ 1/u_k²``. Each
   ``u_k²`` has a floor (a stuck sensor's variance goes to zero) and each weight a cap of
   ``weight_cap_factor / n_used``, so no single sensor ever takes over; the reported fused variance is
   ``Σ w_k² u_k²`` (= 1/Γ when neither bound is active).
-* **Relative offsets** (turn-on bias differences) are learned while all IMUs agree (running mean at
-  start, then ``offset_tau_s``) and removed before averaging, so excluding one IMU does not step the
-  virtual IMU's bias; their sum is kept at zero so the fused bias is the mean of the IMUs' biases.
-* **Consistency**: residuals against the others (two IMUs: the difference; three or more: the
-  median of all used IMUs, so the faulty one alone stands out), low-passed (``tau_resid_s``) and
-  tested against ``thr = abs + rel·|signal|`` with an accumulated-excess (CUSUM) persistence of
-  ``persist_s``: a gate never fires on single samples.
+* **Relative offsets** (turn-on bias and hard-iron differences) are learned while all IMUs agree
+  (running mean at start, then ``offset_tau_s``) and removed before averaging, so excluding one IMU
+  does not step the virtual IMU's bias (their sum is kept at zero: the fused bias is the mean of the
+  IMUs' biases); after an exclusion the remaining IMU's offset is released over ``offset_release_s``.
+* **Consistency**: residuals against the others (two IMUs: the difference; three or more: the median of
+  all used IMUs, so the faulty one alone stands out), low-passed (``tau_resid_s``) and tested against
+  ``thr = abs + rel·|signal|`` with an accumulated-excess (CUSUM) persistence of ``persist_s``, one
+  sample adding a bounded amount: a gate never fires on a single sample. A second, slow gyro gate
+  (``tau_slow_s``, tighter threshold) catches ramps.
 * **Per-sensor evidence**: timeout, stuck output (no change for ``stuck_s`` while another IMU changes),
-  saturation, I2C_ERROR bursts, SYS_ERR / SYS_STATUS error, noise blow-up relative to the others,
-  CALIB_STAT drop (soft evidence only).
-* **Two IMUs**: a disagreement is attributed by per-sensor evidence, then by reference checks started
-  at its onset: each IMU's gyro propagates the gravity direction and the magnetic-field direction,
-  compared with what the (agreeing) accelerometers and magnetometers measure; each accelerometer is
-  compared with gravity predicted from the attitude reference (``set_attitude_reference``) propagated by
-  the agreeing gyros; at rest the gyros are checked against zero rate. Unresolved: the IMU that was
-  good the longest is held alone, the output is flagged ``degraded``; the two are never averaged.
+  saturation (a reading at full range is never fused while another IMU is in range), I2C_ERROR bursts,
+  SYS_ERR / SYS_STATUS error, noise blow-up relative to the others, CALIB_STAT drop (soft evidence).
+* **Two IMUs**: a disagreement is attributed first by per-sensor evidence, then by reference checks
+  started at its onset: at rest (``set_attitude_reference(q, rest=True)``) |ω| ≈ 0 and |f| ≈ g; in
+  motion each IMU's gyro propagates the magnetic-field direction (and gravity's when |f| ≈ g), compared
+  with what the agreeing sensors measure, and each accelerometer's vertical NED linear acceleration
+  (attitude reference at the onset, propagated by the agreeing gyros) is averaged since the onset (it
+  tends to zero for a healthy one). Unresolved: the IMU good for longest (else the one the checks favour)
+  is held alone, the output is flagged ``degraded``, the two are never averaged; attribution continues.
 * **Three or more**: the IMU whose residual to the median is largest is excluded; with two left, the
   two-IMU rules apply.
-* **Magnetometer** checked on its own (disagreement and |B| against the calibrated or learned field)
-  and excluded alone (``mag_excluded``).
+* **Magnetometer** checked on its own (disagreement; |B| against the calibrated field when the mounts
+  carry a magnetometer calibration or ``mag_field_ut`` is given) and excluded alone (``mag_excluded``);
+  unresolved, both are left out rather than the wrong one.
 * **Re-admission** after ``readmit_s`` clean (tighter gates: ``readmit_frac`` of the firing ones),
   longer after every exclusion (``readmit_backoff``, up to ``readmit_max_s``), weight ramped in over
-  ``ramp_s``: an intermittent fault cannot flap.
+  ``ramp_s``: an intermittent fault cannot flap. The last IMU with data is never excluded for evidence
+  (only for timeout / I²C), and an epoch with only excluded IMUs gives no output.
 
 Every transition is logged (WARNING for exclusions, INFO otherwise) and queued in :attr:`VirtualImu.events`
 for STATUSTEXT. Level ``"output"`` (the paper's Figs. 6 and 8) fuses per-IMU attitudes and positions with
@@ -200,7 +206,7 @@ class _Imu:
         "chip_n", "sat_s", "noise_s", "calib_max", "calib_drop", "z1", "z2", "D", "var", "nvar", "o",
         "lp_r", "S_g", "S_a", "e_g", "e_a", "y", "present", "fresh", "saturated", "temp_c", "t_host_s",
         "mag", "mag_t", "mag_new", "mag1", "mag2", "mag_D", "mag_nvar", "mag_lp_r", "mag_S", "mag_excl",
-        "mag_clean_s", "mag_norm_s", "obs_a", "obs_m", "lp_y", "weight", "mag_weight", "sev_acc",
+        "mag_clean_s", "mag_norm_s", "obs_a", "obs_m", "lp_y", "weight", "mag_weight",
         "calib_last", "acc_sum", "lp_slow", "e_slow", "mo",
     )
 
@@ -265,7 +271,6 @@ class _Imu:
         self.lp_y: list[float] | None = None
         self.weight = 0.0
         self.mag_weight = 0.0
-        self.sev_acc = 0.0
 
     @property
     def usable(self) -> bool:
