@@ -98,7 +98,8 @@ class FusionParams:
     [0.02] × |f|; ``persist_s`` [0.1 s] accumulated excess before a gate fires, one sample adding at
     most ``(cusum_step − 1)·dt`` [3]: at least 5 samples at 100 Hz; ``cusum_max_s`` [0.5 s] its cap.
     Attribution (two IMUs): ``attr_ratio`` [2.5] between the two statistics, and at least
-    ``attr_min_rad`` [0.004 rad] (gyro, propagated directions), ``attr_min_rest_rads`` [0.01 rad/s]
+    ``attr_min_rad`` [0.02 rad] (gyro, propagated directions, after at least ``attr_min_obs_s``
+    [0.25 s] of propagation: one noisy magnetometer sample must not decide), ``attr_min_rest_rads`` [0.01 rad/s]
     (gyro at rest), ``attr_min_acc_mps2`` [0.3 m/s²] apart; ``reference_max_age_s`` [0.5 s];
     ``attr_min_dyn_s`` [2 s]: an accelerometer disagreement in motion is judged on the mean residual
     over at least this long; at rest on | |f| − g | with ``attr_min_rest_acc_mps2`` [0.15 m/s²]; a gyro
@@ -144,7 +145,8 @@ class FusionParams:
     cusum_max_s: float = 0.5
     cusum_step: float = 3.0
     attr_ratio: float = 2.5
-    attr_min_rad: float = 0.004
+    attr_min_rad: float = 0.02
+    attr_min_obs_s: float = 0.25
     attr_min_rest_rads: float = 0.01
     attr_min_acc_mps2: float = 0.3
     reference_max_age_s: float = 0.5
@@ -1019,6 +1021,8 @@ class VirtualImu:
             return None
         if not (kind & R_DISAGREE_GYR) and not self._ref_rest and self._obs_T < p.attr_min_dyn_s:
             return None  # accelerometers in motion: wait for the linear acceleration to average out
+        if kind & R_DISAGREE_GYR and not self._ref_rest and self._obs_T < p.attr_min_obs_s:
+            return None  # gyros in motion: let the propagated directions separate beyond the noise
         st, dmin = self._stats(pair, kind)
         hi = 0 if st[0] >= st[1] else 1
         lo = 1 - hi
