@@ -127,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
         ex = [e for e in run.events if e.new == Health.EXCLUDED]
         fused, singles, _ = attitude_rmse(run)
         print(f"nominal {args.scenario} {args.nominal:g} s (seed 1234, {args.imus} IMUs, vibration, lever "
-              f"arms {', '.join(str(tuple(np.round(r, 3))) for r in run.truth['lever_m'])} m): "
+              f"arms {np.round(run.truth['lever_m'], 3).tolist()} m): "
               f"{len(ex)} exclusions, {len(run.events)} events; RMSE fused {fused:.3f} deg, single "
               + ", ".join(f"{x:.3f}" for x in singles) + f"; {run.push_cpu_s / len(run.t_s) * 1e6:.1f} us/epoch")
         for e in run.events[:10]:

@@ -105,7 +105,9 @@ class FusionParams:
     over at least this long; at rest on | |f| − g | with ``attr_min_rest_acc_mps2`` [0.15 m/s²]; a gyro
     disagreement uses the gravity direction only while | |f| − g | < ``attr_calm_mps2`` [0.3 m/s²].
     Evidence: ``stuck_s`` [0.1 s] and ``stuck_min_samples`` [5]; ``noise_ratio`` [6] variance ratio for
-    ``noise_persist_s`` [0.2 s], once ``noise_min_samples`` [50] noise updates were made; ``sat_persist_s`` [0.1 s]; ``i2c_burst`` [5] errors within the leak
+    ``noise_persist_s`` [0.2 s], once ``noise_min_samples`` [50] noise updates were made, and only while
+    the other IMU's power stays below ``noise_other_stable`` [3] × its own baseline (τ
+    ``noise_base_tau_s`` [10 s]): vibration starting raises both; ``sat_persist_s`` [0.1 s]; ``i2c_burst`` [5] errors within the leak
     time ``i2c_window_s`` [1 s]; ``chip_err_samples`` [3] consecutive SYS_ERR.
     Magnetometer: ``mag_thr_ut`` [10 µT] disagreement gate (after learned relative offsets, the
     hard-iron differences), ``mag_persist_s`` [0.3 s], ``mag_field_ut`` [None: learned when every mount
@@ -158,6 +160,8 @@ class FusionParams:
     noise_ratio: float = 6.0
     noise_persist_s: float = 0.2
     noise_min_samples: int = 50
+    noise_base_tau_s: float = 10.0
+    noise_other_stable: float = 3.0
     sat_persist_s: float = 0.1
     i2c_burst: float = 5.0
     i2c_window_s: float = 1.0
@@ -209,7 +213,7 @@ class _Imu:
         "lp_r", "S_g", "S_a", "e_g", "e_a", "y", "present", "fresh", "saturated", "temp_c", "t_host_s",
         "mag", "mag_t", "mag_new", "mag1", "mag2", "mag_D", "mag_nvar", "mag_lp_r", "mag_S", "mag_excl",
         "mag_clean_s", "mag_norm_s", "obs_a", "obs_m", "lp_y", "weight", "mag_weight",
-        "calib_last", "acc_sum", "lp_slow", "e_slow", "mo",
+        "calib_last", "acc_sum", "lp_slow", "e_slow", "mo", "Dbase",
     )
 
     def __init__(self, k: int, p: FusionParams) -> None:
@@ -237,6 +241,7 @@ class _Imu:
         self.lp_slow = [0.0, 0.0, 0.0]
         self.e_slow = 0.0
         self.mo = [0.0, 0.0, 0.0]      # learned relative magnetometer offset (hard-iron difference), µT
+        self.Dbase = (3 * p.gyr_var_init_rads2, 3 * p.acc_var_init_mps2_2)  # slow baseline of the gyro / accel second-difference powers
         self.z1: list[float] | None = None
         self.z2: list[float] | None = None
         gi, ai = p.gyr_var_init_rads2, p.acc_var_init_mps2_2
@@ -779,10 +784,19 @@ class VirtualImu:
             Da, Db = a.D, b.D
             gA, gB = Da[0] + Da[1] + Da[2], Db[0] + Db[1] + Db[2]
             aA, aB = Da[3] + Da[4] + Da[5], Db[3] + Db[4] + Db[5]
-            a.noise_s = a.noise_s + dt if ((ga > nr * gb and gA > nr * gB) or (aa > nr * ab and aA > nr * aB)) \
-                else 0.0
-            b.noise_s = b.noise_s + dt if ((gb > nr * ga and gB > nr * gA) or (ab > nr * aa and aB > nr * aA)) \
-                else 0.0
+            # ... and the other IMU's must have stayed near its own slow baseline: vibration starting
+            # (take-off) grows both, one chip sooner than the other; a noise blow-up grows one only
+            kb = dt / p.noise_base_tau_s
+            st = p.noise_other_stable
+            bga, baa = a.Dbase
+            bgb, bab = b.Dbase
+            a.noise_s = a.noise_s + dt if ((ga > nr * gb and gA > nr * gB and gB < st * bgb)
+                                           or (aa > nr * ab and aA > nr * aB and aB < st * bab)) else 0.0
+            b.noise_s = b.noise_s + dt if ((gb > nr * ga and gB > nr * gA and gA < st * bga)
+                                           or (ab > nr * aa and aB > nr * aA and aA < st * baa)) else 0.0
+            if not (a.noise_s or b.noise_s):
+                a.Dbase = (bga + kb * (gA - bga), baa + kb * (aA - baa))
+                b.Dbase = (bgb + kb * (gB - bgb), bab + kb * (aB - bab))
         elif len(pool) >= 3 and all(im.nvar >= p.noise_min_samples for im in pool):
             for im in pool:
                 ratio = self._noise_ratio(im, pool)
