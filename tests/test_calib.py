@@ -9,6 +9,7 @@ import pytest
 
 from vimu_mav import calib as C
 from vimu_mav import protocol, sim
+from vimu_mav.calibrate import main_calibrate
 from vimu_mav.samples import ImuSample
 
 
@@ -119,7 +120,7 @@ def test_toml_round_trip(tmp_path):
 def test_main_calibrate_writes_a_loadable_file(magcal, tmp_path):
     path, tr = magcal
     out = tmp_path / "calib.toml"
-    rc = C.main_calibrate(argparse.Namespace(source=str(path), out=str(out), imu=None, duration=0.0))
+    rc = main_calibrate(argparse.Namespace(source=str(path), out=str(out), imu=None, duration=0.0))
     assert rc == 0
     cals = C.load_calibration(out)
     assert sorted(cals) == [0, 1]
@@ -135,7 +136,29 @@ def test_main_calibrate_writes_a_loadable_file(magcal, tmp_path):
 def test_main_calibrate_refuses_static_and_non_capture(tmp_path):
     path, _ = capture(tmp_path, "static", 4.0)
     out = tmp_path / "x.toml"
-    assert C.main_calibrate(argparse.Namespace(source=str(path), out=str(out), imu=None, duration=0.0)) == 3
+    assert main_calibrate(argparse.Namespace(source=str(path), out=str(out), imu=None, duration=0.0)) == 3
     assert not out.exists()
-    assert C.main_calibrate(argparse.Namespace(source="sim://static", out=str(out), imu=None,
-                                               duration=0.0)) == 2
+    # a live source needs a recording time
+    assert main_calibrate(argparse.Namespace(source="/dev/ttyNOPE0", out=str(out), imu=None,
+                                             duration=0.0)) == 2
+    assert not out.exists()
+
+
+def test_calibrate_from_our_tlog_and_from_a_live_source(magcal, tmp_path):
+    """The same fit from a tlog recorded by the service (raw board frames) and from a sim:// source."""
+    path, tr = magcal
+    from vimu_mav.tlog import TlogWriter
+    tl = tmp_path / "session.tlog"
+    events, _ = protocol.decode_all(path.read_bytes())
+    with TlogWriter(tl) as w:
+        for k, ev in enumerate(events):
+            w.write_board_event(ev, 1_700_000_000_000_000 + k * 1000)
+    out = tmp_path / "from_tlog.toml"
+    assert main_calibrate(argparse.Namespace(source=str(tl), out=str(out), imu=[1], duration=0.0)) == 0
+    cals = C.load_calibration(out)
+    assert sorted(cals) == [1]
+    np.testing.assert_allclose(cals[1].hard_iron_ut, tr["hard_iron_ut"][1], atol=1.0)
+    out2 = tmp_path / "from_sim.toml"
+    url = "sim://mag_cal?duration=60&seed=7&realtime=0"
+    assert main_calibrate(argparse.Namespace(source=url, out=str(out2), imu=None, duration=0.0)) == 0
+    assert sorted(C.load_calibration(out2)) == [0, 1]

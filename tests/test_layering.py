@@ -20,7 +20,7 @@ RANK = {
 }
 # The I/O shell: may import anything, but no algorithm module may import it.
 SHELL = {"sources", "endpoints", "service", "replay", "cli", "config", "sdnotify", "plot", "status",
-         "estimate", "__main__", "__init__", "tlog"}
+         "estimate", "calibrate", "__main__", "__init__", "tlog"}
 # The session translates the configuration's values into the core's parameters: config is the one shell
 # module it may read (it only uses its frozen dataclasses and identity helpers).
 CORE_MAY_IMPORT = {"session": {"config"}}

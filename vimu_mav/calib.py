@@ -10,7 +10,7 @@
 * Gyroscope bias and rest noise from the rest segments (:func:`rest_segments`).
 
 A calibration per IMU (:class:`ImuCalibration`) is written to TOML by a small writer here and read back
-with ``tomllib`` (:func:`load_calibration`). ``vimu-mav calibrate`` calls :func:`main_calibrate`.
+with ``tomllib`` (:func:`load_calibration`). ``vimu-mav calibrate`` (:mod:`vimu_mav.calibrate`, the I/O shell) calls :func:`calibrate_imu`.
 """
 from __future__ import annotations
 
@@ -297,57 +297,3 @@ def load_calibration(path: str | pathlib.Path) -> dict[int, ImuCalibration]:
 
 
 # ------------------------------------------------------------------------------------------ CLI
-
-def _samples_from_capture(path: str) -> dict[int, list]:
-    from .protocol import decode_all
-    from .samples import ImuSample
-    data = pathlib.Path(path).read_bytes()
-    events, counters = decode_all(data)
-    per: dict[int, list] = {}
-    for e in events:
-        if isinstance(e, ImuSample) and e.valid:
-            per.setdefault(e.imu, []).append(e)
-    log.info("decoded %d IMU samples from %s", sum(len(v) for v in per.values()), path)
-    return per
-
-
-def main_calibrate(args: Any) -> int:
-    """``vimu-mav calibrate SOURCE --out CALIB.toml [--imu N ...]``.
-
-    SOURCE is a raw board capture (``PATH.bin`` or ``file:PATH``), decoded with
-    :func:`vimu_mav.protocol.decode_all`. tlog and live sources are not read here: calib is a core
-    module and may not import the I/O shell (sources, tlog); record a capture first
-    (``vimu-mav sim --out`` or the service's capture) and calibrate from it.
-    """
-    src = str(args.source)
-    if src.startswith("file:"):
-        src = src[5:]
-    p = pathlib.Path(src)
-    if "://" in src or not p.is_file():
-        log.error("calibrate reads a board capture file; %r is not one (tlog/live sources: record a "
-                  "capture first)", args.source)
-        return 2
-    per = _samples_from_capture(src)
-    if args.imu:
-        per = {k: v for k, v in per.items() if k in set(args.imu)}
-    if not per:
-        log.error("no IMU samples in %s", src)
-        return 2
-    cals = []
-    for imu, ss in sorted(per.items()):
-        t = np.array([s.t_us for s in ss], float) * 1e-6
-        acc = np.array([s.acc_mps2 for s in ss])
-        gyr = np.array([s.gyr_rads for s in ss])
-        mag = np.array([s.mag_ut for s in ss])
-        try:
-            cal = calibrate_imu(imu, t, acc, gyr, mag)
-        except CoverageError as e:
-            log.error("IMU %d: %s", imu, e)
-            return 3
-        log.info("IMU %d: hard iron %s µT, field %.1f µT, gyro bias %s rad/s, rest noise %.4f m/s²",
-                 imu, np.round(cal.hard_iron_ut, 2), cal.field_ut, np.round(cal.gyr_bias_rads, 5),
-                 cal.acc_rest_noise_mps2)
-        cals.append(cal)
-    write_calibration(args.out, cals)
-    print(f"wrote {args.out}: {len(cals)} IMU(s)")
-    return 0

@@ -65,7 +65,7 @@ def _add_calibrate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, metavar="CALIB.toml")
     p.add_argument("--imu", type=int, action="append", help="only these IMU indices (repeatable)")
     p.add_argument("--duration", type=float, default=0.0, help="for live sources: seconds to record")
-    p.set_defaults(module="calib")
+    p.set_defaults(module="calibrate")
 
 
 def _add_run(sub: argparse._SubParsersAction) -> None:
