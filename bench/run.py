@@ -118,6 +118,23 @@ def pi4_factor(steps: int, repeats: int) -> dict[str, Any]:
             "factor": factor}
 
 
+def wakeup_cpu_us(rate_hz: float = 800.0, seconds: float = 2.0) -> float:
+    """CPU time (user + system) one sleep → wake-up cycle costs a process on this machine, µs.
+
+    The live service wakes once per frame that arrives (2 per epoch with two IMUs on a pty); on a VM
+    every wake-up costs far more than on bare metal, and this is the figure that separates that cost
+    from the pipeline's own in the live CPU use.
+    """
+    n = int(rate_hz * seconds)
+    c0 = time.process_time()
+    t0 = time.monotonic()
+    for i in range(n):
+        d = t0 + i / rate_hz - time.monotonic()
+        if d > 0:
+            time.sleep(d)
+    return (time.process_time() - c0) / n * 1e6
+
+
 # --------------------------------------------------------------------------------------------- table
 
 def _fmt(x: Any, f: str = "{:.2f}") -> str:
@@ -169,6 +186,8 @@ def render(st: dict[str, Any], live: list[dict[str, Any]], mem: dict[str, Any], 
                      f"{_fmt(r.get('service_rss_mb'), '{:.1f}'):>7s} {r['write_blocked']:>7d}")
     lines.append("  (preempt/s: the service's involuntary context switches per second in the window: other "
                  "processes taking its core; CPU µs/ep: its CPU time per epoch, loop and sends included)")
+    lines.append(f"  a sleep → wake-up cycle costs {summary['wakeup_cpu_us']:.1f} µs CPU here (800 Hz sleep loop): the "
+                 f"service wakes once per frame, 2 per epoch")
     lines.append(f"memory: Session on sim://flight?duration={mem['duration_s']:g}&realtime=0, {mem['epochs']} "
                  f"epochs in {mem['wall_s']:.0f} s: RSS {mem['rss_startup_mb']:.1f} MB after {mem['startup_s']:g} s, "
                  f"{mem['rss_end_mb']:.1f} MB at the end: growth {mem['growth_mb']:+.2f} MB "
@@ -191,6 +210,7 @@ def main() -> int:
     t0 = time.perf_counter()
     st = stages.run_all(quick=q)
     pi = pi4_factor(steps=20_000 if q else 100_000, repeats=3 if q else 5)
+    wake_us = wakeup_cpu_us(seconds=1.0 if q else 3.0)
     live = latency.run_all([100.0, 200.0, 400.0], seconds=3.0 if q else 15.0, warmup_s=1.0 if q else 2.0)
     # the same 2 x 400 Hz with the default stream rates (ATTITUDE 50 Hz): CPU of an ordinary configuration
     live_default = latency.live_run(400.0, seconds=3.0 if q else 15.0, warmup_s=1.0 if q else 2.0, attitude_hz=0)
@@ -236,6 +256,7 @@ def main() -> int:
         "pi4_cpu_percent_2x400": (l400["cpu_percent"] * factor) if l400.get("cpu_percent") is not None else None,
         "pi4_cpu_percent_2x400_default_rates": (live_default["cpu_percent"] * factor
                                                 if live_default.get("cpu_percent") is not None else None),
+        "wakeup_cpu_us": wake_us,
         "quick": q,
         "loadavg": os.getloadavg()[0],
         "elapsed_s": 0.0,
