@@ -328,14 +328,14 @@ def run_all(quick: bool = False) -> dict[str, Any]:
             "elapsed_s": time.perf_counter() - t0}
 
 
-def profile_replay(inp: Inputs, top: int = 30) -> list[dict[str, Any]]:
+def profile_replay(inp: Inputs, top: int = 40) -> list[dict[str, Any]]:
     """cProfile of the replay loop (decode + Session.on_event): per function its share of the profiled
-    self time and that share of the *unprofiled* replay cost measured just before (µs per epoch). The
+    self time and that share of the *unprofiled* replay CPU cost measured just before (µs per epoch). The
     profiler's per-call overhead inflates functions that are called often and do little, so the µs
     column is an attribution of the real cost, not a measurement of each function."""
     import cProfile
     import pstats
-    base = bench_replay(inp, 3).us
+    base = bench_replay(inp, 5).cpu_us
     wire = inp.wire
     chunks = [wire[i:i + CHUNK] for i in range(0, len(wire), CHUNK)]
     dec, ses = StreamDecoder(), Session(inp.cfg, calibrations={})
@@ -367,7 +367,7 @@ def main() -> int:
     if args.profile:
         inp = make_inputs(20.0 if args.quick else 60.0)
         rows = profile_replay(inp)
-        print(f"replay profile, {len(inp.epochs)} epochs; µs/epoch = share × unprofiled replay cost")
+        print(f"replay profile, {len(inp.epochs)} epochs; µs/epoch = share × unprofiled replay CPU µs/epoch")
         for r in rows:
             print(f"{100 * r['share']:5.1f}%  {r['us_per_epoch']:6.2f} µs/epoch  {r['calls_per_epoch']:5.2f} "
                   f"calls/epoch  {r['function']}")
