@@ -1176,16 +1176,18 @@ class VirtualImu:
         cands = [im for im in self._imus if im.state != Health.EXCLUDED and im.mag is not None
                  and t - im.mag_t <= hold_us]
         # variances from second differences of fresh mags
+        k_mag = min(1.0, 0.05 / p.tau_var_s)
         for im in self._imus:
-            if im.mag_new and im.mag is not None:
+            if im.mag_new:
                 m = im.mag
-                if im.mag1 is not None and im.mag2 is not None:
-                    a = max(min(1.0, 0.05 / p.tau_var_s), 1.0 / (im.mag_nvar + 2))
+                m1, m2 = im.mag1, im.mag2
+                if m1 is not None and m2 is not None:
+                    a = 1.0 / (im.mag_nvar + 2)
+                    if a < k_mag:
+                        a = k_mag
                     im.mag_nvar += 1
-                    for c in range(3):
-                        dd = m[c] - 2.0 * im.mag1[c] + im.mag2[c]
-                        im.mag_D[c] += a * (dd * dd / 6.0 - im.mag_D[c])
-                im.mag2, im.mag1 = im.mag1, m
+                    im.mag_D = _ewma_wins(im.mag_D, [u - 2.0 * v + w for u, v, w in zip(m, m1, m2)], a)
+                im.mag2, im.mag1 = m1, m
         if not cands:
             return
         newc = [im for im in cands if im.mag_new]
@@ -1196,11 +1198,11 @@ class VirtualImu:
         for im in newc:
             others = [o for o in good if o is not im]
             if others:
-                ref = [_median([o.mag[c] for o in others]) for c in range(3)]
-                lp = im.mag_lp_r
-                for c in range(3):
-                    lp[c] += 0.3 * ((im.mag[c] - ref[c]) - lp[c])
-                e = _norm3(*lp) / p.mag_thr_ut
+                ref = others[0].mag if len(others) == 1 else \
+                    [_median([o.mag[c] for o in others]) for c in range(3)]
+                m = im.mag
+                lp = im.mag_lp_r = [l + 0.3 * ((u - v) - l) for l, u, v in zip(im.mag_lp_r, m, ref)]
+                e = math.sqrt(lp[0] * lp[0] + lp[1] * lp[1] + lp[2] * lp[2]) / p.mag_thr_ut
             else:
                 e = 0.0
             im.mag_S = min(1.0, max(0.0, im.mag_S + 0.05 * (e - 1.0)))  # ≈ 20 Hz steps
@@ -1247,8 +1249,9 @@ class VirtualImu:
             if self._mag_norm_check and self.params.mag_field_ut is None:
                 nb = _norm3(*mean)
                 self._B_ref = nb if self._B_ref is None else self._B_ref + a * (nb - self._B_ref)
-            if len(good) >= 2 and all(im.mag_new for im in good):
-                # relative offsets (hard-iron differences are constant in the body frame), sum kept
+            if len(good) >= 2:
+                # relative offsets (hard-iron differences are constant in the body frame), sum kept;
+                # the other magnetometers' latest readings are up to mag_hold_s old: small gain
                 for im in good:
                     for c in range(3):
                         im.mo[c] += a * (im.mag[c] - mean[c])
@@ -1365,6 +1368,20 @@ class VirtualImu:
     def _update_offsets(self, used: list[_Imu], fused: list[float]) -> None:
         p = self.params
         n = len(used)
+        if n == 2 and self._n_off * self._dt >= p.offset_learn_s:
+            # two IMUs: the increments are ±a·(y_0 − y_1)/2 around the fused value, sum zero
+            self._n_off += 8
+            a = 8.0 * self._dt / p.offset_tau_s
+            u, v = used
+            lim = self._off_lim
+            uo, vo = u.o, v.o
+            for c in range(6):
+                d = 0.5 * a * (u.y[c] - v.y[c])
+                x, y = uo[c] + d, vo[c] - d
+                L = lim[c]
+                uo[c] = x if -L < x < L else (L if x > 0 else -L)
+                vo[c] = y if -L < y < L else (L if y > 0 else -L)
+            return
         learning = self._n_off * self._dt < p.offset_learn_s
         self._n_off += 1 if learning else 8
         a = (self._dt if learning else 8.0 * self._dt) / p.offset_tau_s
@@ -1394,6 +1411,25 @@ class VirtualImu:
         for im in self._imus:
             im.mag_weight = 0.0
         fl = p.mag_var_floor_ut2
+        if len(mu) == 2:
+            a, b = mu
+            cap = self._cap2
+            lo = 1.0 - cap
+            out = [0.0, 0.0, 0.0]
+            wsum = 0.0
+            for c in range(3):
+                va = a.mag_D[c] if a.mag_D[c] > fl else fl
+                vb = b.mag_D[c] if b.mag_D[c] > fl else fl
+                wa = vb / (va + vb)
+                wa = cap if wa > cap else (lo if wa < lo else wa)
+                out[c] = wa * a.mag[c] + (1.0 - wa) * b.mag[c]
+                wsum += wa
+            if self.n != 2:
+                for im in self._imus:
+                    im.mag_weight = 0.0
+            a.mag_weight = wsum / 3.0
+            b.mag_weight = 1.0 - wsum / 3.0
+            return (out[0], out[1], out[2])
         out = [0.0, 0.0, 0.0]
         share = [0.0] * len(mu)
         for c in range(3):
