@@ -370,6 +370,7 @@ class VirtualImu:
         self._mag_norm_check = p.mag_field_ut is not None or all(
             m.mag_matrix is not None or any(m.mag_offset_ut) for m in mounts)
         self._B_n = 0
+        self._mag_learn_n = 0
         self._mag_unresolved = False
         self._health: tuple[ImuHealth, ...] = ()
         self._health_key: tuple | None = None
@@ -1193,8 +1194,18 @@ class VirtualImu:
         newc = [im for im in cands if im.mag_new]
         if not newc:
             return
-        # |B| reference: calibrated, else learned while the magnetometers agree
         good = [im for im in cands if not im.mag_excl]
+        if self._mag_learn_n * 0.05 < p.offset_learn_s and len(good) >= 2:
+            # start: the relative offsets (uncalibrated hard-iron differences, tens of µT) are learned
+            # first, by a running mean over offset_learn_s of magnetometer readings; no test meanwhile
+            self._mag_learn_n += 1
+            a = 1.0 / self._mag_learn_n
+            mean = [sum(im.mag[c] for im in good) / len(good) for c in range(3)]
+            for im in good:
+                for c in range(3):
+                    im.mo[c] += a * (im.mag[c] - mean[c])
+            return
+        # |B| reference: calibrated, else learned while the magnetometers agree
         for im in newc:
             others = [o for o in good if o is not im]
             if others:
