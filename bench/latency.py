@@ -318,7 +318,15 @@ def live_run(rate_hz: float, seconds: float, warmup_s: float, profile: str | Non
 
 def run_all(rates: list[float], seconds: float, warmup_s: float, nice: int | None = None
             ) -> list[dict[str, Any]]:
-    return [live_run(r, seconds, warmup_s, nice=nice) for r in rates]
+    """One :func:`live_run` per rate; a run that fails is reported (``error``), the others still run."""
+    out = []
+    for r in rates:
+        try:
+            out.append(live_run(r, seconds, warmup_s, nice=nice))
+        except (OSError, RuntimeError, subprocess.SubprocessError) as e:
+            out.append({"rate_hz": r, "error": str(e), "epochs": 0, "matched": 0, "write_blocked": 0,
+                        "window_s": 0.0})
+    return out
 
 
 def print_profile(path: str, top: int = 30) -> None:
@@ -347,6 +355,9 @@ def main() -> int:
         print(json.dumps(res))
         return 0
     for r in res:
+        if "error" in r:
+            print(f"2 x {r['rate_hz']:g} Hz: failed: {r['error']}")
+            continue
         print(f"2 x {r['rate_hz']:g} Hz: latency p50 {r.get('p50_ms', float('nan')):.3f} ms, p99 "
               f"{r.get('p99_ms', float('nan')):.3f} ms, max {r.get('max_ms', float('nan')):.3f} ms over "
               f"{r['matched']}/{r['epochs']} epochs; CPU {r['cpu_percent']:.1f} % of a core; "

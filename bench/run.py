@@ -1,6 +1,6 @@
 """All vimu-mav performance figures in one run: one table, then one line of JSON.
 
-    python bench/run.py            # ~5 min: 60 s input, 7 repeats, 15 s live per rate, 1 h simulated RSS run
+    python bench/run.py            # ~4-6 min: 60 s input, 7 repeats, 15 s live per rate, 1 h simulated RSS run
     python bench/run.py --quick    # under a minute: 20 s input, 3 repeats, 3 s live per rate, 5 min RSS run
 
 Sections (each measured in this run, on this machine, with whatever else runs on it):
@@ -175,6 +175,9 @@ def render(st: dict[str, Any], live: list[dict[str, Any]], mem: dict[str, Any], 
     lines.append(f"  {'rate':10s} {'ATT Hz':>6s} {'p50 ms':>8s} {'p99 ms':>8s} {'max ms':>8s} {'matched/epochs':>15s} "
                  f"{'CPU %':>6s} {'CPU µs/ep':>9s} {'preempt/s':>9s} {'RSS MB':>7s} {'blocked':>7s}")
     for r in live:
+        if "error" in r:
+            lines.append(f"  2 x {r['rate_hz']:<5g} failed: {r['error'][:200]}")
+            continue
         att = r.get("attitude_hz")
         att_s = f"{min(400.0, 2 * r['rate_hz']):g}" if att is None else ("dflt" if not att else f"{att:g}")
         pre = r.get("ctxt_switches", {}).get("nonvoluntary")
@@ -213,7 +216,12 @@ def main() -> int:
     wake_us = wakeup_cpu_us(seconds=1.0 if q else 3.0)
     live = latency.run_all([100.0, 200.0, 400.0], seconds=3.0 if q else 15.0, warmup_s=1.0 if q else 2.0)
     # the same 2 x 400 Hz with the default stream rates (ATTITUDE 50 Hz): CPU of an ordinary configuration
-    live_default = latency.live_run(400.0, seconds=3.0 if q else 15.0, warmup_s=1.0 if q else 2.0, attitude_hz=0)
+    try:
+        live_default = latency.live_run(400.0, seconds=3.0 if q else 15.0, warmup_s=1.0 if q else 2.0,
+                                        attitude_hz=0)
+    except (OSError, RuntimeError, subprocess.SubprocessError) as e:
+        live_default = {"rate_hz": 400.0, "attitude_hz": 0, "error": str(e), "epochs": 0, "matched": 0,
+                        "write_blocked": 0, "window_s": 0.0}
     dur = 300.0 if q else 3600.0
     cp = subprocess.run([sys.executable, os.path.join(HERE, "resources.py"), "--duration", f"{dur:g}",
                          "--json", "--startup", "60" if not q else "30"],
@@ -254,6 +262,7 @@ def main() -> int:
         "pi4_factor": factor,
         "pi4_pipeline_us_per_epoch": by["replay"]["cpu_us"] * factor,
         "pi4_cpu_percent_2x400": (l400["cpu_percent"] * factor) if l400.get("cpu_percent") is not None else None,
+        "live_errors": [r["error"] for r in live + [live_default] if "error" in r],
         "pi4_cpu_percent_2x400_default_rates": (live_default["cpu_percent"] * factor
                                                 if live_default.get("cpu_percent") is not None else None),
         "wakeup_cpu_us": wake_us,
