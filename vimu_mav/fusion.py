@@ -93,25 +93,29 @@ class FusionParams:
     [120 s]; ``offset_max_*``: learned offsets are clipped there; ``offset_release_s`` [10 s]: with one
     IMU left after an attributed exclusion its offset decays to zero (the virtual IMU becomes it).
     Consistency: ``tau_resid_s`` [0.1 s] residual low-pass; gyro gate ``gyr_thr_rads`` [0.035 rad/s =
-    2 °/s] + ``gyr_thr_rel`` [0.03] × |ω|; a slow gyro gate for ramps, low-pass ``tau_slow_s`` [1.5 s],
-    ``gyr_slow_thr_rads`` [0.015 rad/s = 0.86 °/s] + ``gyr_slow_thr_rel`` [0.01] × |ω|; accel gate ``acc_thr_mps2`` [0.45 m/s²] + ``acc_thr_rel``
-    [0.02] × |f|; ``persist_s`` [0.1 s] accumulated excess before a gate fires, one sample adding at
-    most ``(cusum_step − 1)·dt`` [3]: at least 5 samples at 100 Hz; ``cusum_max_s`` [0.5 s] its cap.
-    Attribution (two IMUs): ``attr_ratio`` [2.5] between the two statistics, and at least
-    ``attr_min_rad`` [0.02 rad] (gyro, propagated directions, after at least ``attr_min_obs_s``
-    [0.25 s] of propagation: one noisy magnetometer sample must not decide), ``attr_min_rest_rads`` [0.01 rad/s]
-    (gyro at rest), ``attr_min_acc_mps2`` [0.3 m/s²] apart; ``reference_max_age_s`` [0.5 s];
-    ``attr_min_dyn_s`` [2 s]: an accelerometer disagreement in motion is judged on the mean residual
-    over at least this long; at rest on | |f| − g | with ``attr_min_rest_acc_mps2`` [0.15 m/s²]; a gyro
-    disagreement uses the gravity direction only while | |f| − g | < ``attr_calm_mps2`` [0.3 m/s²].
+    2 °/s] + ``gyr_thr_rel`` [0.03] × |ω|; a slow gyro gate for ramps: low-pass ``tau_slow_s``
+    [1.5 s], ``gyr_slow_thr_rads`` [0.015 rad/s = 0.86 °/s] + ``gyr_slow_thr_rel`` [0.01] × |ω|; accel
+    gate ``acc_thr_mps2`` [0.45 m/s²] + ``acc_thr_rel`` [0.02] × |f|; ``persist_s`` [0.1 s] accumulated
+    excess before a gate fires, one sample adding at most ``(cusum_step − 1)·dt`` [3] (at least 5
+    samples at 100 Hz); ``cusum_max_s`` [0.5 s] its cap.
+    Attribution (two IMUs): ``attr_ratio`` [2.5] between the two statistics and at least
+    ``attr_min_rad`` [0.02 rad] apart (gyro in motion: propagated directions, after at least
+    ``attr_min_obs_s`` [0.25 s] of propagation, so one noisy magnetometer sample cannot decide);
+    ``attr_min_rest_rads`` [0.01 rad/s] (gyro at rest); ``attr_min_acc_mps2`` [0.3 m/s²] (accel in
+    motion, judged on the mean since the onset over at least ``attr_min_dyn_s`` [2 s]);
+    ``attr_min_rest_acc_mps2`` [0.15 m/s²] (accel at rest, on | |f| − g |); a gyro disagreement uses
+    the gravity direction only while | |f| − g | < ``attr_calm_mps2`` [0.3 m/s²];
+    ``reference_max_age_s`` [0.5 s]: an older attitude reference is not used.
     Evidence: ``stuck_s`` [0.1 s] and ``stuck_min_samples`` [5]; ``noise_ratio`` [6] variance ratio for
-    ``noise_persist_s`` [0.2 s], once ``noise_min_samples`` [50] noise updates were made, and only while
-    the other IMU's power stays below ``noise_other_stable`` [3] × its own baseline (τ
-    ``noise_base_tau_s`` [10 s]): vibration starting raises both; ``sat_persist_s`` [0.1 s]; ``i2c_burst`` [5] errors within the leak
-    time ``i2c_window_s`` [1 s]; ``chip_err_samples`` [3] consecutive SYS_ERR.
-    Magnetometer: ``mag_thr_ut`` [10 µT] disagreement gate (after learned relative offsets, the
-    hard-iron differences), ``mag_persist_s`` [0.3 s], ``mag_field_ut`` [None: learned when every mount
-    carries a magnetometer calibration, else no |B| check] calibrated |B|, ``mag_norm_tol_ut`` [8 µT], ``mag_hold_s`` [0.1 s].
+    ``noise_persist_s`` [0.2 s], once ``noise_min_samples`` [50] noise updates were made and only while
+    the other IMU's power stays below ``noise_other_stable`` [3] × its own baseline (time constant
+    ``noise_base_tau_s`` [10 s]; vibration starting raises both); ``sat_persist_s`` [0.1 s];
+    ``i2c_burst`` [5] errors within the leak time ``i2c_window_s`` [1 s]; ``chip_err_samples`` [3]
+    consecutive SYS_ERR / SYS_STATUS error.
+    Magnetometer: ``mag_thr_ut`` [10 µT] disagreement gate (after the learned relative offsets, the
+    hard-iron differences), ``mag_persist_s`` [0.3 s]; ``mag_field_ut`` [None] calibrated |B| (None:
+    learned when every mount carries a magnetometer calibration, else no |B| check);
+    ``mag_norm_tol_ut`` [8 µT]; ``mag_hold_s`` [0.1 s] age limit of another IMU's latest reading.
     Re-admission: ``readmit_s`` [10 s], ``readmit_backoff`` [2], ``readmit_max_s`` [60 s], ``ramp_s``
     [2 s], ``readmit_frac`` [0.5].
     ``level`` ["sensor"]: "sensor" fuses samples (HIGHRES_IMU, one estimator on the virtual IMU);
@@ -241,7 +245,8 @@ class _Imu:
         self.lp_slow = [0.0, 0.0, 0.0]
         self.e_slow = 0.0
         self.mo = [0.0, 0.0, 0.0]      # learned relative magnetometer offset (hard-iron difference), µT
-        self.Dbase = (3 * p.gyr_var_init_rads2, 3 * p.acc_var_init_mps2_2)  # slow baseline of the gyro / accel second-difference powers
+        # slow baseline of the gyro / accel second-difference powers (noise test)
+        self.Dbase = (3 * p.gyr_var_init_rads2, 3 * p.acc_var_init_mps2_2)
         self.z1: list[float] | None = None
         self.z2: list[float] | None = None
         gi, ai = p.gyr_var_init_rads2, p.acc_var_init_mps2_2
