@@ -17,6 +17,7 @@ Stages (µs per unit; ``unit`` says which):
 * ``nav`` — Navigator.update, per epoch;
 * ``mavlink`` — MavComponent.on_epoch at the default ``Rates()``, per epoch;
 * ``pipeline`` — Pipeline.step over the decoded events (the pure core without decode or MAVLink);
+  ``pipeline_output_level`` — the same with ``fusion.level = "output"`` (per-IMU estimators and navigators);
 * ``replay`` — decode (4096-byte chunks) + Session.on_event (the embedded default configuration, i.e.
   the core and the MAVLink outputs of that epoch), per two-IMU epoch; also epochs per second;
 * peers, per update on the same virtual-IMU samples: ``vqf`` (VQF online, C++, 9D), ``imufusion``
@@ -26,6 +27,7 @@ Stages (µs per unit; ``unit`` says which):
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -277,16 +279,21 @@ def bench_mavlink(inp: Inputs, repeats: int) -> Result:
                    "MavComponent.on_epoch, default Rates()")
 
 
-def bench_pipeline(inp: Inputs, repeats: int) -> Result:
+def bench_pipeline(inp: Inputs, repeats: int) -> list[Result]:
+    """The pure core as configured (sensor level: one estimator on the virtual IMU), and at output level
+    (paper Figs. 6, 8: an estimator and a navigator per IMU as well, outputs fused)."""
     pc = pipeline_config(inp.cfg, calibrations={})
+    po = dataclasses.replace(pc, fusion=dataclasses.replace(pc.fusion, level="output"))
 
     def run(p: Pipeline) -> int:
         step = p.step
         for ev in inp.events:
             step(ev)
         return p.epochs
-    return measure("pipeline", lambda: Pipeline(pc), run, repeats, "epoch",
-                   "Pipeline.step: fusion + estimator + nav, no decode/MAVLink")
+    return [measure("pipeline", lambda: Pipeline(pc), run, repeats, "epoch",
+                    "Pipeline.step: fusion + estimator + nav, no decode/MAVLink"),
+            measure("pipeline_output_level", lambda: Pipeline(po), run, repeats, "epoch",
+                    "the same at fusion level 'output': + an estimator and a navigator per IMU")]
 
 
 def bench_replay(inp: Inputs, repeats: int) -> Result:
@@ -318,7 +325,7 @@ def run_all(quick: bool = False) -> dict[str, Any]:
     res.append(bench_fusion(inp, repeats))
     res.append(bench_nav(inp, repeats))
     res.append(bench_mavlink(inp, repeats))
-    res.append(bench_pipeline(inp, repeats))
+    res += bench_pipeline(inp, repeats)
     res.append(bench_replay(inp, repeats))
     res += bench_peers(inp, repeats, ahrs_limit=500 if quick else 2000)
     by = {r.name: r for r in res}
