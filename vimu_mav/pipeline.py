@@ -170,7 +170,7 @@ class Pipeline:
             dt = self._imu_period[k].step(b.t_us)
             if dt is None:
                 continue
-            est.update(b.gyr_rads, b.acc_mps2, b.mag_ut if self.config.use_mag else None, dt)
+            est.update(b.gyr_rads, b.acc_mps2, b.mag_ut if self._use_mag else None, dt)
             self._imu_att[k] = AttitudeEstimate(b.t_us, est.quat, est.gyr_bias_rads, est.rest, est.att_var)
             nav = self.imu_navs[k]
             if nav is not None:
