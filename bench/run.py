@@ -247,6 +247,7 @@ def main() -> int:
         "nav_us_per_epoch": by["nav"]["us"],
         "mavlink_us_per_epoch": by["mavlink"]["us"],
         "peers_us_per_update": {n: by[n]["us"] for n in by if n in ("vqf", "imufusion") or n.startswith("ahrs_")},
+        "cpu_us": {n: r["cpu_us"] for n, r in by.items()},      # the same stages in process CPU time
         "latency_p50_ms": l400.get("p50_ms"),
         "latency_p99_ms": l400.get("p99_ms"),
         "latency_max_ms": l400.get("max_ms"),
