@@ -1,6 +1,7 @@
 """Per-stage cost of the vimu-mav core, and the peers' per-sample cost, measured in one run.
 
     nice python bench/pipeline.py [--quick] [--json]
+    nice python bench/pipeline.py --compare DIR [--rounds 3] [--quick]   # A/B against a patched copy
 
 Inputs are made once, outside every timed loop: a simulated two-IMU ``flight`` capture (2 × 100 Hz,
 ``vimu_mav.sim``), its decoded events, and the virtual-IMU samples, estimator outputs and epochs a
@@ -38,7 +39,8 @@ from dataclasses import dataclass
 from typing import Any, Callable
 
 os.environ.setdefault("MAVLINK20", "1")
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+#: VIMU_TREE=DIR benchmarks the vimu_mav package in DIR instead of this checkout (``--compare``)
+sys.path.insert(0, os.environ.get("VIMU_TREE") or os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 import numpy as np  # noqa: E402
 
@@ -364,13 +366,45 @@ def profile_replay(inp: Inputs, top: int = 40) -> list[dict[str, Any]]:
     return out
 
 
+def compare(tree: str, rounds: int, quick: bool) -> int:
+    """A/B of this checkout against the package in ``tree`` (a patched copy): ``rounds`` alternating
+    child runs each, CPU µs per stage (process time: steadier than wall time on a shared machine),
+    median over the rounds, and the change in %."""
+    import subprocess
+    here = os.path.abspath(__file__)
+    runs: dict[str, list[dict[str, float]]] = {"this": [], "tree": []}
+    for _ in range(rounds):
+        for key in ("tree", "this"):
+            env = dict(os.environ)
+            env.pop("VIMU_TREE", None)
+            if key == "tree":
+                env["VIMU_TREE"] = os.path.abspath(tree)
+            cp = subprocess.run([sys.executable, here, "--json"] + (["--quick"] if quick else []), env=env,
+                                capture_output=True, text=True, timeout=1800)
+            if cp.returncode != 0:
+                print(cp.stderr[-2000:], file=sys.stderr)
+                return 1
+            out = json.loads(cp.stdout.strip().splitlines()[-1])
+            runs[key].append({r["name"]: r["cpu_us"] for r in out["results"]})
+    print(f"CPU µs per unit, median of {rounds} alternating runs: this checkout vs {tree}")
+    for name in runs["this"][0]:
+        a = statistics.median(r[name] for r in runs["this"])
+        b = statistics.median(r[name] for r in runs["tree"])
+        print(f"  {name:22s} {a:9.2f} {b:9.2f}  {100 * (b - a) / a:+6.1f} %")
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--compare", metavar="DIR", help="A/B against the vimu_mav package under DIR (CPU time)")
+    ap.add_argument("--rounds", type=int, default=3, help="alternating runs per side for --compare")
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--profile", action="store_true",
                     help="profile the replay loop instead: self-time shares scaled to the unprofiled µs/epoch")
     args = ap.parse_args()
+    if args.compare:
+        return compare(args.compare, args.rounds, args.quick)
     if args.profile:
         inp = make_inputs(20.0 if args.quick else 60.0)
         rows = profile_replay(inp)
