@@ -184,14 +184,16 @@ def _command(profile: str | None = None) -> list[str]:
 
 
 def live_run(rate_hz: float, seconds: float, warmup_s: float, profile: str | None = None,
-             keep_series: bool = False, nice: int | None = None, attitude_hz: float | None = None
-             ) -> dict[str, Any]:
+             keep_series: bool = False, nice: int | None = None, attitude_hz: float | None = None,
+             fifo: int | None = None) -> dict[str, Any]:
     """One live run at 2 × ``rate_hz``; see the module docstring. ``profile``: run the service under
     cProfile and write its statistics there (latency and CPU figures are then not representative).
     ``nice``: a diagnostic, the service's scheduling priority (negative needs root): shows how much of the
     tail is the machine's CPU contention rather than the service. ``keep_series``: also return
     ``series``, the (epoch ms, latency ms) pairs. ``attitude_hz``: see :func:`config_toml` (0: the
-    default stream rates, for the CPU use of an ordinary configuration)."""
+    default stream rates, for the CPU use of an ordinary configuration). ``fifo``: a diagnostic, run the
+    service under SCHED_FIFO at this priority (root), as a systemd unit can with CPUSchedulingPolicy=fifo:
+    separates the scheduler's share of the tail from the service's."""
     total = warmup_s + seconds
     frames = make_frames(rate_hz, total + 0.5)
     closing = closing_frames(frames)
@@ -213,7 +215,8 @@ def live_run(rate_hz: float, seconds: float, warmup_s: float, profile: str | Non
                                           "--duration", f"{total + 30.0:g}"],
                             stdout=log, stderr=subprocess.STDOUT, env=env, cwd=tmp)
     recv: dict[int, int] = {}               # epoch ms -> receive ns (first ATTITUDE with it)
-    sent: dict[int, int] = {}               # epoch ms -> send ns of the closing frame
+    sent: dict[int, int] = {}               # epoch ms -> send ns of the closing frame (before its write)
+    sent_after: dict[int, int] = {}         # epoch ms -> the time its write returned
     n_att = 0
     blocked = 0
     write_ns = 0
@@ -237,6 +240,12 @@ def live_run(rate_hz: float, seconds: float, warmup_s: float, profile: str | Non
 
     if nice is not None:
         os.setpriority(os.PRIO_PROCESS, proc.pid, nice)
+    fifo_error = None
+    if fifo is not None:
+        try:
+            os.sched_setscheduler(proc.pid, os.SCHED_FIFO, os.sched_param(fifo))
+        except OSError as e:                # not root: the run goes on with normal scheduling
+            fifo_error = str(e)
     try:
         t_wait = time.monotonic() + 30.0
         while not _has_open(proc.pid, pts):
@@ -266,9 +275,12 @@ def live_run(rate_hz: float, seconds: float, warmup_s: float, profile: str | Non
                 blocked += 1
                 continue
             if i in closing:
-                # the time just before the write: the service, woken by it, may run before we return
+                # the time just before the write: the service, woken by it, may run before we return;
+                # the time after it bounds the latency from below (the frame was readable by then)
+                t_after = time.time_ns()
                 sent[closing[i]] = t_tx
-                write_ns = max(write_ns, time.time_ns() - t_tx)
+                sent_after[closing[i]] = t_after
+                write_ns = max(write_ns, t_after - t_tx)
         cpu1, wall1 = cpu_s(proc.pid), time.monotonic()
         rss = rss_mb(proc.pid)
         ctxt = ctxt_switches(proc.pid)
@@ -295,9 +307,11 @@ def live_run(rate_hz: float, seconds: float, warmup_s: float, profile: str | Non
                 and ms in sent]
     series = [(ms, (recv[ms] - sent[ms]) / 1e6) for ms in measured if ms in recv]
     lat_ms = sorted(x for _, x in series)
+    low_ms = sorted((recv[ms] - sent_after[ms]) / 1e6 for ms in measured if ms in recv)
     wall = wall1 - wall0 if wall0 is not None else 0.0
     cpu = 100.0 * (cpu1 - cpu0) / wall if cpu0 is not None and wall > 0 else None
-    res: dict[str, Any] = {"rate_hz": rate_hz, "attitude_hz": attitude_hz, "epochs": len(measured), "matched": len(lat_ms),
+    res: dict[str, Any] = {"rate_hz": rate_hz, "attitude_hz": attitude_hz, "fifo": fifo, "fifo_error": fifo_error,
+                           "epochs": len(measured), "matched": len(lat_ms),
                            "attitude_coverage": len(lat_ms) / len(measured) if measured else 0.0,
                            "attitudes_received": n_att, "write_blocked": blocked,
                            "write_max_ms": write_ns / 1e6, "ctxt_switches": ctxt,
@@ -311,18 +325,23 @@ def live_run(rate_hz: float, seconds: float, warmup_s: float, profile: str | Non
     if lat_ms:
         res.update(p50_ms=statistics.median(lat_ms), p99_ms=lat_ms[min(len(lat_ms) - 1,
                                                                     int(round(0.99 * (len(lat_ms) - 1))))],
-                   max_ms=lat_ms[-1], min_ms=lat_ms[0])
+                   max_ms=lat_ms[-1], min_ms=lat_ms[0],
+                   # the same from the end of the write: a lower bound when the bench itself was
+                   # preempted around its write (the figures above are the conservative ones)
+                   p99_ms_lower=low_ms[min(len(low_ms) - 1, int(round(0.99 * (len(low_ms) - 1))))],
+                   slow_writes=sum(1 for ms in measured if ms in sent_after
+                                   and sent_after[ms] - sent[ms] > 100_000))
     shutil.rmtree(tmp, ignore_errors=True)
     return res
 
 
-def run_all(rates: list[float], seconds: float, warmup_s: float, nice: int | None = None
-            ) -> list[dict[str, Any]]:
+def run_all(rates: list[float], seconds: float, warmup_s: float, nice: int | None = None,
+            fifo: int | None = None) -> list[dict[str, Any]]:
     """One :func:`live_run` per rate; a run that fails is reported (``error``), the others still run."""
     out = []
     for r in rates:
         try:
-            out.append(live_run(r, seconds, warmup_s, nice=nice))
+            out.append(live_run(r, seconds, warmup_s, nice=nice, fifo=fifo))
         except (OSError, RuntimeError, subprocess.SubprocessError) as e:
             out.append({"rate_hz": r, "error": str(e), "epochs": 0, "matched": 0, "write_blocked": 0,
                         "window_s": 0.0})
@@ -342,6 +361,8 @@ def main() -> int:
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--nice", type=int, default=None,
                     help="diagnostic: run the service at this priority (e.g. -10, needs root)")
+    ap.add_argument("--fifo", type=int, default=None, metavar="PRIO",
+                    help="diagnostic: run the service under SCHED_FIFO at PRIO (e.g. 10, needs root)")
     ap.add_argument("--profile", metavar="OUT.prof", help="one run (the first rate) with the service under "
                                                           "cProfile; prints the top functions")
     args = ap.parse_args()
@@ -350,7 +371,7 @@ def main() -> int:
         print(f"profiled run: CPU {r['cpu_percent']:.1f} % (inflated by the profiler), {r['matched']} epochs")
         print_profile(os.path.abspath(args.profile))
         return 0
-    res = run_all([float(x) for x in args.rates.split(",")], args.seconds, args.warmup, args.nice)
+    res = run_all([float(x) for x in args.rates.split(",")], args.seconds, args.warmup, args.nice, args.fifo)
     if args.json:
         print(json.dumps(res))
         return 0

@@ -172,7 +172,7 @@ def render(st: dict[str, Any], live: list[dict[str, Any]], mem: dict[str, Any], 
                  f"second; sum of stages decode×2 + fusion + estimator + nav + mavlink = "
                  f"{stages_sum('us'):.1f} µs/epoch wall, {stages_sum('cpu_us'):.1f} CPU")
     lines.append("live: vimu-mav run on a pty → ATTITUDE over UDP on 127.0.0.1 (kernel rx timestamps)")
-    lines.append(f"  {'rate':10s} {'ATT Hz':>6s} {'p50 ms':>8s} {'p99 ms':>8s} {'max ms':>8s} {'matched/epochs':>15s} "
+    lines.append(f"  {'rate':10s} {'ATT Hz':>11s} {'p50 ms':>8s} {'p99 ms':>8s} {'max ms':>8s} {'matched/epochs':>15s} "
                  f"{'CPU %':>6s} {'CPU µs/ep':>9s} {'preempt/s':>9s} {'RSS MB':>7s} {'blocked':>7s}")
     for r in live:
         if "error" in r:
@@ -180,15 +180,18 @@ def render(st: dict[str, Any], live: list[dict[str, Any]], mem: dict[str, Any], 
             continue
         att = r.get("attitude_hz")
         att_s = f"{min(400.0, 2 * r['rate_hz']):g}" if att is None else ("dflt" if not att else f"{att:g}")
+        if r.get("fifo") is not None:
+            att_s += " FIFO" if not r.get("fifo_error") else " (FIFO refused)"
         pre = r.get("ctxt_switches", {}).get("nonvoluntary")
-        lines.append(f"  2 x {r['rate_hz']:<5g} {att_s:>6s} {_fmt(r.get('p50_ms'), '{:.3f}'):>8s} "
+        lines.append(f"  2 x {r['rate_hz']:<5g} {att_s:>11s} {_fmt(r.get('p50_ms'), '{:.3f}'):>8s} "
                      f"{_fmt(r.get('p99_ms'), '{:.3f}'):>8s} {_fmt(r.get('max_ms'), '{:.3f}'):>8s} "
                      f"{r['matched']:>7d}/{r['epochs']:<7d} {_fmt(r.get('cpu_percent'), '{:.1f}'):>6s} "
                      f"{_fmt(r.get('cpu_us_per_epoch'), '{:.0f}'):>9s} "
                      f"{_fmt(pre / max(r['window_s'], 1e-9) if pre is not None else None, '{:.0f}'):>9s} "
                      f"{_fmt(r.get('service_rss_mb'), '{:.1f}'):>7s} {r['write_blocked']:>7d}")
     lines.append("  (preempt/s: the service's involuntary context switches per second in the window: other "
-                 "processes taking its core; CPU µs/ep: its CPU time per epoch, loop and sends included)")
+                 "processes taking its core; CPU µs/ep: its CPU time per epoch, loop and sends included;\n"
+                 "   dflt: default stream rates, ATTITUDE 50 Hz; FIFO: the service under SCHED_FIFO 10, a diagnostic)")
     lines.append(f"  a sleep → wake-up cycle costs {summary['wakeup_cpu_us']:.1f} µs CPU here (800 Hz sleep loop): the "
                  f"service wakes once per frame, 2 per epoch")
     lines.append(f"memory: Session on sim://flight?duration={mem['duration_s']:g}&realtime=0, {mem['epochs']} "
@@ -222,6 +225,9 @@ def main() -> int:
     except (OSError, RuntimeError, subprocess.SubprocessError) as e:
         live_default = {"rate_hz": 400.0, "attitude_hz": 0, "error": str(e), "epochs": 0, "matched": 0,
                         "write_blocked": 0, "window_s": 0.0}
+    # diagnostic: 2 x 400 Hz with the service under SCHED_FIFO (what a systemd unit can ask for): the
+    # share of the latency tail that is other processes holding the core
+    fifo = latency.run_all([400.0], seconds=3.0 if q else 10.0, warmup_s=1.0 if q else 2.0, fifo=10)[0]
     dur = 300.0 if q else 3600.0
     cp = subprocess.run([sys.executable, os.path.join(HERE, "resources.py"), "--duration", f"{dur:g}",
                          "--json", "--startup", "60" if not q else "30"],
@@ -257,6 +263,8 @@ def main() -> int:
         "cpu_us_per_epoch_2x400": l400.get("cpu_us_per_epoch"),
         "cpu_percent_2x400_default_rates": live_default.get("cpu_percent"),
         "latency_p99_ms_2x400_default_rates": live_default.get("p99_ms"),
+        "latency_p99_ms_2x400_fifo": fifo.get("p99_ms") if not fifo.get("fifo_error") else None,
+        "latency_p99_ms_lower_2x400": l400.get("p99_ms_lower"),
         "attitude_coverage_2x400": l400.get("attitude_coverage"),
         "rss_growth_mb": mem["growth_mb"],
         "rss_peak_growth_mb": mem["peak_growth_mb"],
@@ -264,7 +272,7 @@ def main() -> int:
         "pi4_factor": factor,
         "pi4_pipeline_us_per_epoch": by["replay"]["cpu_us"] * factor,
         "pi4_cpu_percent_2x400": (l400["cpu_percent"] * factor) if l400.get("cpu_percent") is not None else None,
-        "live_errors": [r["error"] for r in live + [live_default] if "error" in r],
+        "live_errors": [r["error"] for r in live + [live_default, fifo] if "error" in r],
         "pi4_cpu_percent_2x400_default_rates": (live_default["cpu_percent"] * factor
                                                 if live_default.get("cpu_percent") is not None else None),
         "wakeup_cpu_us": wake_us,
@@ -273,7 +281,7 @@ def main() -> int:
         "elapsed_s": 0.0,
     }
     summary["elapsed_s"] = round(time.perf_counter() - t0, 1)
-    print(render(st, live + [live_default], mem, pi, summary))
+    print(render(st, live + [live_default, fifo], mem, pi, summary))
     print(f"total {summary['elapsed_s']:.0f} s")
     print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in summary.items()}))
     return 0
