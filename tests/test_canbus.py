@@ -2,9 +2,12 @@
 from __future__ import annotations
 
 import math
+import random
 import struct
 
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from vimu_mav import protocol as P
 from vimu_mav.canbus import (CAN_ACC, CAN_GYR, CAN_MAG, CAN_QUAT, CAN_STATUS, CAN_TIME, CanDecoder,
@@ -251,3 +254,47 @@ def test_late_mag_frame_only_updates_the_hold():
     assert [s.seq for s in out] == [0, 1, 2]
     assert [s.mag_new for s in out] == [False, True, True]
     assert dec.counters.imu[0].incomplete == 0
+
+
+@given(st.integers(0, 2**32 - 1), st.floats(0.0, 0.6))
+def test_fuzz_lost_duplicated_swapped_frames_and_junk_never_corrupt(seed: int, p_damage: float):
+    """Whatever is lost, repeated, swapped or injected, every emitted sample is one that was sent."""
+    rng = random.Random(seed)
+    bodies = [P.encode_status(0, 0, 1, 9, [cfg(), cfg()])] + \
+        session(12, full=True, mag_every=2) + session(12, src=1, seq0=65530, mag_every=3)
+    sent = {}
+    for b in bodies[1:]:
+        v = (P.IMU_FULL if b[0] == P.MSG_IMU_FULL else P.IMU_RAW).unpack(b)
+        sent[(v[1], v[2])] = (v[3], v[4:7], v[10:13], v[14], v[16])
+    frames = [f for b in bodies for f in body_to_can(b)]
+    dec = CanDecoder()
+    out = []
+    i = 0
+    while i < len(frames):
+        arb, data = frames[i]
+        r = rng.random()
+        if r < p_damage:
+            op = rng.choice(["drop", "dup", "swap", "junk", "short"])
+            if op == "drop":
+                i += 1
+                continue
+            if op == "swap" and i + 1 < len(frames):
+                frames[i], frames[i + 1] = frames[i + 1], frames[i]
+                arb, data = frames[i]
+            elif op == "dup":
+                out += dec.feed(arb, data)
+            elif op == "junk":                   # unknown message nibble, or another node's id
+                out += dec.feed(rng.choice([0x105, 0x13A, 0x7DF, 0x0FF]), rng.randbytes(8))
+            elif op == "short":
+                data = data[:rng.randint(0, 7)]
+        out += dec.feed(arb, data)
+        i += 1
+    got = [s for s in out if isinstance(s, ImuSample)]
+    for s in got:
+        t, acc, gyr, calib, flags = sent[(s.imu, s.seq)]
+        assert (s.t_us & 0xFFFFFFFF, s.raw.acc, s.raw.gyr, s.calib_stat, s.raw.flags) == (t, acc, gyr, calib, flags)
+        assert s.flags & ~flags == 0                                     # flags can only be cleared
+    keys = [(s.imu, s.seq) for s in got]
+    assert len(keys) == len(set(keys))                                   # never twice
+    if p_damage == 0.0:
+        assert len(got) == len(sent)
