@@ -170,3 +170,22 @@ def test_valid_stream_after_garbage_is_fully_recovered(frames, garbage):
     stream = garbage + b"\x00" + b"".join(f.wire for f in frames)
     events, _ = P.decode_all(stream)
     assert [key_of(e) for e in events][-len(frames):] == [(f.kind, f.key) for f in frames]
+
+
+@given(st.binary(max_size=700))
+def test_fast_unstuffing_equals_the_reference_decoder(data):
+    """The decoder's in-place COBS path agrees with :func:`cobs_decode` on valid and invalid input."""
+    enc = P.cobs_encode(data)
+    assert bytes(P._unstuff(enc)) == data
+    for seg in data.split(b"\x00"):            # arbitrary zero-free segments, as the splitter gives them
+        if not seg:
+            continue
+        try:
+            ref = P.cobs_decode(seg)
+        except ValueError:
+            ref = None
+        try:
+            fast = bytes(P._unstuff(seg))
+        except ValueError:
+            fast = None
+        assert fast == ref
