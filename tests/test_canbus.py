@@ -10,7 +10,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from vimu_mav import protocol as P
-from vimu_mav.canbus import (CAN_ACC, CAN_GYR, CAN_MAG, CAN_QUAT, CAN_STATUS, CAN_TIME, CanDecoder,
+from vimu_mav.canbus import (CAN_ACC, CAN_GYR, CAN_MAG, CAN_QUAT, CAN_STATUS, CanDecoder,
                              body_to_can, can_id, quat_w)
 from vimu_mav.samples import BoardStatus, ImuConfigStatus, ImuSample, RawCounts, SampleFlags
 
