@@ -21,6 +21,8 @@ Stages (µs per unit; ``unit`` says which):
   ``pipeline_output_level`` — the same with ``fusion.level = "output"`` (per-IMU estimators and navigators);
 * ``replay`` — decode (4096-byte chunks) + Session.on_event (the embedded default configuration, i.e.
   the core and the MAVLink outputs of that epoch), per two-IMU epoch; also epochs per second;
+* ``replay_paced`` / ``paced_wakeups`` — the replay loop paced at 800 frames/s with sleeps in between
+  (as the live loop runs): CPU per epoch outside the sleeps, and in the sleep/wake-up cycles;
 * peers, per update on the same virtual-IMU samples: ``vqf`` (VQF online, C++, 9D), ``imufusion``
   (Fusion Ahrs.update, °/s and g, 9D), ``ahrs_madgwick_marg`` / ``_imu``, ``ahrs_mahony_marg`` / ``_imu``
   (pure Python + numpy).
@@ -316,6 +318,35 @@ def bench_replay(inp: Inputs, repeats: int) -> Result:
                    "decode + Session.on_event (core + MAVLink), 2-IMU epoch")
 
 
+def bench_paced(inp: Inputs, seconds: float, frame_rate_hz: float = 800.0) -> list[Result]:
+    """The replay loop paced like the live service: one frame every 1/800 s (2 × 400 Hz), sleeping in
+    between, in this process. Process CPU time per epoch outside the sleeps (the same code as ``replay``
+    but started cold after every sleep: other processes and the kernel have used the caches meanwhile),
+    and inside them (the sleep → wake-up cycles). Wall-clock paced: a single run of ``seconds``."""
+    frames = inp.frames[:max(2, int(seconds * frame_rate_hz))]
+    dec, ses = StreamDecoder(), Session(inp.cfg, calibrations={})
+    feed, on = dec.feed, ses.on_event
+    c_sleep = 0
+    t0 = time.monotonic()
+    c0 = time.process_time_ns()
+    for i, f in enumerate(frames):
+        d = t0 + i / frame_rate_hz - time.monotonic()
+        if d > 0:
+            cs = time.process_time_ns()
+            time.sleep(d)
+            c_sleep += time.process_time_ns() - cs
+        for ev in feed(f, 0.0):
+            on(ev, 0)
+    c = time.process_time_ns() - c0
+    n = max(ses.epochs, 1)
+    work = (c - c_sleep) / 1000.0 / n
+    wake = c_sleep / 1000.0 / n
+    return [Result("replay_paced", work, "epoch", n, 0.0, "replay paced at 800 frames/s: CPU outside the sleeps",
+                   work),
+            Result("paced_wakeups", wake, "epoch", n, 0.0, "... and in its sleep/wake-up cycles (2 per epoch)",
+                   wake)]
+
+
 def run_all(quick: bool = False) -> dict[str, Any]:
     duration = 20.0 if quick else 60.0
     repeats = 3 if quick else 7
@@ -329,6 +360,7 @@ def run_all(quick: bool = False) -> dict[str, Any]:
     res.append(bench_mavlink(inp, repeats))
     res += bench_pipeline(inp, repeats)
     res.append(bench_replay(inp, repeats))
+    res += bench_paced(inp, 2.5 if quick else 7.5)
     res += bench_peers(inp, repeats, ahrs_limit=500 if quick else 2000)
     by = {r.name: r for r in res}
     return {"input": f"sim flight {duration:g} s, 2 IMU x {inp.rate_hz:g} Hz, {len(inp.epochs)} epochs, "

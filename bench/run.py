@@ -153,7 +153,7 @@ def render(st: dict[str, Any], live: list[dict[str, Any]], mem: dict[str, Any], 
              f"  {'stage':22s} {'µs':>9s} {'CPU µs':>9s} {'per':8s} {'×vqf':>7s} {'spread':>7s}  note",
              "  " + "-" * 106]
     order = ["decode_chunk", "decode_frame", "est_quaternion", "est_paper", "fusion", "nav", "mavlink",
-             "pipeline", "pipeline_output_level", "replay", "vqf", "imufusion", "ahrs_madgwick_marg", "ahrs_madgwick_imu",
+             "pipeline", "pipeline_output_level", "replay", "replay_paced", "paced_wakeups", "vqf", "imufusion", "ahrs_madgwick_marg", "ahrs_madgwick_imu",
              "ahrs_mahony_marg", "ahrs_mahony_imu"]
     for name in order:
         r = by.get(name)
@@ -244,6 +244,8 @@ def main() -> int:
         "pipeline_cpu_us_per_epoch": by["replay"]["cpu_us"],
         "core_us_per_epoch": by["pipeline"]["us"],
         "core_output_level_us_per_epoch": by["pipeline_output_level"]["us"],
+        "replay_paced_cpu_us_per_epoch": by["replay_paced"]["cpu_us"],
+        "paced_wakeups_cpu_us_per_epoch": by["paced_wakeups"]["cpu_us"],
         "epochs_per_s": st["epochs_per_s"],
         "ahrs_us_per_update": by["est_quaternion"]["us"],
         "paper_us_per_update": by["est_paper"]["us"],
