@@ -8,7 +8,9 @@ with the embedded default configuration, as ``vimu-mav run`` does minus the sock
 process's RSS (``/proc/self/statm``) every N epochs. Start-up is the first ``--startup`` simulated
 seconds (imports, first allocations, filters' windows filling); the growth is measured from the RSS at
 that point: ``growth_mb`` to the end, ``peak_growth_mb`` to the highest sample after it, and the slope of
-a least-squares line through the samples after start-up, in MB per simulated hour.
+a least-squares line through the samples after start-up, in MB per simulated hour, and
+``second_half_growth_mb`` over the second half of the run (the last sample, taken after
+``Session.finish``, left out): a leak keeps growing there, a warm-up has stopped.
 """
 from __future__ import annotations
 
@@ -70,7 +72,9 @@ def long_run(duration_s: float = 3600.0, every: int = 2000, startup_s: float = 6
         den = sum((t - mt) ** 2 for t, _ in after)
         if den > 0:
             slope = sum((t - mt) * (r - mr) for t, r in after) / den * 3600.0
-    return {"duration_s": duration_s, "epochs": session.epochs, "messages": msgs, "link_errors": errors,
+    # a leak keeps growing; a warm-up (dicts and arenas reaching their size) stops: the second half tells
+    half = [r for t, r in samples[:-1] if t >= samples[-1][0] / 2] or [samples[-1][1]]
+    return {"second_half_growth_mb": half[-1] - half[0], "duration_s": duration_s, "epochs": session.epochs, "messages": msgs, "link_errors": errors,
             "wall_s": wall, "rss_before_mb": rss0, "rss_startup_mb": base, "rss_end_mb": samples[-1][1],
             "rss_peak_mb": max(r for _, r in samples), "growth_mb": samples[-1][1] - base,
             "peak_growth_mb": max(r for _, r in after) - base, "slope_mb_per_h": slope,
@@ -92,7 +96,7 @@ def main() -> int:
     print(f"{r['duration_s']:g} s simulated, {r['epochs']} epochs in {r['wall_s']:.0f} s wall: RSS "
           f"{r['rss_startup_mb']:.1f} MB after start-up, {r['rss_end_mb']:.1f} MB at the end "
           f"(growth {r['growth_mb']:+.2f} MB, peak {r['peak_growth_mb']:+.2f} MB, "
-          f"slope {r['slope_mb_per_h']:+.2f} MB/h)")
+          f"slope {r['slope_mb_per_h']:+.2f} MB/h, second half {r['second_half_growth_mb']:+.2f} MB)")
     print("trace (s, MB):", r["trace"])
     return 0
 

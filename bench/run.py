@@ -197,7 +197,8 @@ def render(st: dict[str, Any], live: list[dict[str, Any]], mem: dict[str, Any], 
     lines.append(f"memory: Session on sim://flight?duration={mem['duration_s']:g}&realtime=0, {mem['epochs']} "
                  f"epochs in {mem['wall_s']:.0f} s: RSS {mem['rss_startup_mb']:.1f} MB after {mem['startup_s']:g} s, "
                  f"{mem['rss_end_mb']:.1f} MB at the end: growth {mem['growth_mb']:+.2f} MB "
-                 f"(peak {mem['peak_growth_mb']:+.2f} MB, slope {_fmt(mem['slope_mb_per_h'], '{:+.2f}')} MB/h)")
+                 f"(peak {mem['peak_growth_mb']:+.2f} MB, slope {_fmt(mem['slope_mb_per_h'], '{:+.2f}')} MB/h; "
+                 f"second half of the run {mem['second_half_growth_mb']:+.2f} MB)")
     lines.append(f"Raspberry Pi 4 (A72 @1.5 GHz) estimate: n-body proxy {pi['nbody_us_per_step_here']:.1f} µs/step "
                  f"CPU here vs {pi['nbody_us_per_step_pi4_ref']:.1f} µs/step published for a Pi 4, /{PY311_VS_OLD_NBODY} "
                  f"for CPython 3.11 → factor {pi['factor']:.1f}")
@@ -270,6 +271,7 @@ def main() -> int:
         "attitude_coverage_2x400": l400.get("attitude_coverage"),
         "rss_growth_mb": mem["growth_mb"],
         "rss_peak_growth_mb": mem["peak_growth_mb"],
+        "rss_second_half_growth_mb": mem["second_half_growth_mb"],
         "rss_duration_s": mem["duration_s"],
         "pi4_factor": factor,
         "pi4_pipeline_us_per_epoch": by["replay"]["cpu_us"] * factor,
