@@ -202,10 +202,11 @@ def render(st: dict[str, Any], live: list[dict[str, Any]], mem: dict[str, Any], 
     lines.append(f"Raspberry Pi 4 (A72 @1.5 GHz) estimate: n-body proxy {pi['nbody_us_per_step_here']:.1f} µs/step "
                  f"CPU here vs {pi['nbody_us_per_step_pi4_ref']:.1f} µs/step published for a Pi 4, /{PY311_VS_OLD_NBODY} "
                  f"for CPython 3.11 → factor {pi['factor']:.1f}")
-    lines.append(f"  pipeline {summary['pi4_pipeline_us_per_epoch']:.0f} µs/epoch (replay CPU µs × factor), "
-                 f"live CPU at 2 x 400 Hz "
-                 f"{_fmt(summary['pi4_cpu_percent_2x400'], '{:.0f}')} % of one core (ATTITUDE at 400 Hz), "
-                 f"{_fmt(summary['pi4_cpu_percent_2x400_default_rates'], '{:.0f}')} % (default rates)")
+    lines.append(f"  pipeline {summary['pi4_pipeline_us_per_epoch']:.0f} µs/epoch (replay CPU µs × factor); CPU at "
+                 f"2 x 400 Hz in % of one A72 core: {summary['pi4_cpu_percent_2x400_hot']:.0f} (hot replay, lower "
+                 f"bound), {summary['pi4_cpu_percent_2x400_paced']:.0f} (paced replay), "
+                 f"{_fmt(summary['pi4_cpu_percent_2x400_default_rates'], '{:.0f}')} (live, default rates), "
+                 f"{_fmt(summary['pi4_cpu_percent_2x400'], '{:.0f}')} (live, ATTITUDE 400 Hz)")
     return "\n".join(lines)
 
 
@@ -276,6 +277,11 @@ def main() -> int:
         "pi4_factor": factor,
         "pi4_pipeline_us_per_epoch": by["replay"]["cpu_us"] * factor,
         "pi4_cpu_percent_2x400": (l400["cpu_percent"] * factor) if l400.get("cpu_percent") is not None else None,
+        # the same CPU at 400 epochs/s from the replay figures: hot (a lower bound: caches warm), and
+        # paced like the live loop (cold starts and wake-ups of this VM included, the loop's I/O not)
+        "pi4_cpu_percent_2x400_hot": by["replay"]["cpu_us"] * factor * 400.0 / 1e4,
+        "pi4_cpu_percent_2x400_paced": (by["replay_paced"]["cpu_us"] + by["paced_wakeups"]["cpu_us"])
+        * factor * 400.0 / 1e4,
         "live_errors": [r["error"] for r in live + [live_default, fifo] if "error" in r],
         "pi4_cpu_percent_2x400_default_rates": (live_default["cpu_percent"] * factor
                                                 if live_default.get("cpu_percent") is not None else None),
