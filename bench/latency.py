@@ -50,6 +50,7 @@ from vimu_mav.samples import ImuSample  # noqa: E402
 from vimu_mav.sim import DEFAULT_LEVERS_M, DEFAULT_MOUNTS, BoardSim, SimConfig  # noqa: E402
 
 ATTITUDE_ID = 30
+SYS_STATUS_ID = 1
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 
@@ -147,8 +148,9 @@ def _has_open(pid: int, path: str) -> bool:
     return False
 
 
-def _attitudes(data: bytes) -> list[int]:
-    """time_boot_ms of every ATTITUDE packet in a datagram (MAVLink 1 or 2; one or more packets)."""
+def _attitudes(data: bytes, sys_status: list[int] | None = None) -> list[int]:
+    """time_boot_ms of every ATTITUDE packet in a datagram (MAVLink 1 or 2; one or more packets);
+    SYS_STATUS ``errors_comm`` (the board link's damaged frames) appended to ``sys_status``."""
     out = []
     i, n = 0, len(data)
     while i < n:
@@ -167,6 +169,8 @@ def _attitudes(data: bytes) -> list[int]:
             break
         if msgid == ATTITUDE_ID:
             out.append(struct.unpack("<I", (pay + b"\x00" * 4)[:4])[0])
+        elif msgid == SYS_STATUS_ID and sys_status is not None:
+            sys_status.append(struct.unpack_from("<H", pay + b"\x00" * 32, 20)[0])
         i += size
     return out
 
@@ -221,6 +225,7 @@ def live_run(rate_hz: float, seconds: float, warmup_s: float, profile: str | Non
     blocked = 0
     write_ns = 0
     ctxt0: dict[str, int] = {}
+    link_errors: list[int] = []             # SYS_STATUS errors_comm as the service reported it
 
     def drain() -> None:
         nonlocal n_att
@@ -234,7 +239,7 @@ def live_run(rate_hz: float, seconds: float, warmup_s: float, profile: str | Non
                 if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS:
                     sec, nsec = struct.unpack("qq", val[:16])
                     t_rx = sec * 1_000_000_000 + nsec
-            for ms in _attitudes(data):
+            for ms in _attitudes(data, link_errors):
                 n_att += 1
                 recv.setdefault(ms, t_rx)
 
@@ -315,6 +320,9 @@ def live_run(rate_hz: float, seconds: float, warmup_s: float, profile: str | Non
                            "attitude_coverage": len(lat_ms) / len(measured) if measured else 0.0,
                            "attitudes_received": n_att, "write_blocked": blocked,
                            "write_max_ms": write_ns / 1e6, "ctxt_switches": ctxt,
+                           # damaged frames the service's decoder counted (last SYS_STATUS): a host that
+                           # lost bytes would show them here; with write_blocked 0 no frame was refused
+                           "link_errors": link_errors[-1] if link_errors else None,
                            "cpu_percent": cpu,
                            # CPU per epoch: the service's CPU time over the epochs the board sent
                            "cpu_us_per_epoch": cpu / 100.0 / rate_hz * 1e6 if cpu is not None else None,

@@ -188,10 +188,12 @@ def render(st: dict[str, Any], live: list[dict[str, Any]], mem: dict[str, Any], 
                      f"{r['matched']:>7d}/{r['epochs']:<7d} {_fmt(r.get('cpu_percent'), '{:.1f}'):>6s} "
                      f"{_fmt(r.get('cpu_us_per_epoch'), '{:.0f}'):>9s} "
                      f"{_fmt(pre / max(r['window_s'], 1e-9) if pre is not None else None, '{:.0f}'):>9s} "
-                     f"{_fmt(r.get('service_rss_mb'), '{:.1f}'):>7s} {r['write_blocked']:>7d}")
+                     f"{_fmt(r.get('service_rss_mb'), '{:.1f}'):>7s} {r['write_blocked']:>7d} "
+                     f"{_fmt(r.get('link_errors'), '{:d}'):>7s}")
     lines.append("  (preempt/s: the service's involuntary context switches per second in the window: other "
                  "processes taking its core; CPU µs/ep: its CPU time per epoch, loop and sends included;\n"
-                 "   dflt: default stream rates, ATTITUDE 50 Hz; FIFO: the service under SCHED_FIFO 10, a diagnostic)")
+                 "   dflt: default stream rates, ATTITUDE 50 Hz; FIFO: the service under SCHED_FIFO 10, a diagnostic;\n"
+                 "   blocked: frames the pty refused; linkerr: damaged frames in the service's SYS_STATUS errors_comm)")
     lines.append(f"  a sleep → wake-up cycle costs {summary['wakeup_cpu_us']:.1f} µs CPU here (800 Hz sleep loop): the "
                  f"service wakes once per frame, 2 per epoch")
     lines.append(f"memory: Session on sim://flight?duration={mem['duration_s']:g}&realtime=0, {mem['epochs']} "
@@ -270,6 +272,8 @@ def main() -> int:
         "latency_p99_ms_2x400_fifo": fifo.get("p99_ms") if not fifo.get("fifo_error") else None,
         "latency_p99_ms_lower_2x400": l400.get("p99_ms_lower"),
         "attitude_coverage_2x400": l400.get("attitude_coverage"),
+        "link_errors_2x400": l400.get("link_errors"),
+        "write_blocked_2x400": l400.get("write_blocked"),
         "rss_growth_mb": mem["growth_mb"],
         "rss_peak_growth_mb": mem["peak_growth_mb"],
         "rss_second_half_growth_mb": mem["second_half_growth_mb"],
