@@ -173,7 +173,7 @@ def render(st: dict[str, Any], live: list[dict[str, Any]], mem: dict[str, Any], 
                  f"{stages_sum('us'):.1f} µs/epoch wall, {stages_sum('cpu_us'):.1f} CPU")
     lines.append("live: vimu-mav run on a pty → ATTITUDE over UDP on 127.0.0.1 (kernel rx timestamps)")
     lines.append(f"  {'rate':10s} {'ATT Hz':>11s} {'p50 ms':>8s} {'p99 ms':>8s} {'max ms':>8s} {'matched/epochs':>15s} "
-                 f"{'CPU %':>6s} {'CPU µs/ep':>9s} {'preempt/s':>9s} {'RSS MB':>7s} {'blocked':>7s}")
+                 f"{'CPU %':>6s} {'CPU µs/ep':>9s} {'preempt/s':>9s} {'RSS MB':>7s} {'blocked':>7s} {'linkerr':>7s}")
     for r in live:
         if "error" in r:
             lines.append(f"  2 x {r['rate_hz']:<5g} failed: {r['error'][:200]}")
