@@ -9,6 +9,10 @@ accel against one IMU's, measured at rest (static scenario: the error against tr
 
     python bench/fusion_gain.py                 # 20 seeds x 40 s flight, 2 IMUs
     python bench/fusion_gain.py --seeds 5 --duration 30 --imus 3
+    python bench/fusion_gain.py --library-defaults   # the estimator's own defaults (tau_acc_s 3 s)
+
+The estimator runs with the service's settings (config/sim.toml: ``tau_acc_s = 10`` for a flying
+vehicle) unless ``--library-defaults``.
 
 Targets (issue 6): mean fused RMSE <= 0.8 x mean single-IMU RMSE, no seed worse than the worse single
 IMU, virtual white noise <= 0.75 x one IMU's.
@@ -77,6 +81,18 @@ def quat_angle_deg(qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
     return np.degrees(2.0 * np.arccos(np.clip(d, 0.0, 1.0)))
 
 
+def service_estimator_params(method: str):
+    """The estimator tunables of the service's embedded configuration (config/sim.toml) when it uses
+    ``method``, else the library defaults: the benchmark measures what the service runs."""
+    from vimu_mav.config import load_config
+    est = load_config(None).estimator
+    return est.params if est.method == method else None
+
+
+#: estimator tunables for run_session: "service" (config/sim.toml, the default) or "library" (Params())
+ESTIMATOR_SETTINGS = "service"
+
+
 def run_session(cfg: SimConfig, params: FusionParams | None = None, method: str = "quaternion",
                 use_mag: bool = True, reference: bool = True) -> Run:
     sim = BoardSim(cfg)
@@ -85,8 +101,9 @@ def run_session(cfg: SimConfig, params: FusionParams | None = None, method: str 
     mounts = mounts_from_sim(sim, truth)
     vi = VirtualImu(mounts, params or FusionParams())
     n = cfg.n_imu
-    est_f = make_estimator(method)
-    est_k = [make_estimator(method) for _ in range(n)]
+    ep = service_estimator_params(method) if ESTIMATOR_SETTINGS == "service" else None
+    est_f = make_estimator(method, ep)
+    est_k = [make_estimator(method, ep) for _ in range(n)]
     last_k: list[int | None] = [None] * n
     q_k_last: list[tuple | None] = [None] * n
     t_us_truth = truth["t_us"]
@@ -229,10 +246,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenario", default="flight")
     ap.add_argument("--method", default="quaternion", choices=("quaternion", "paper"))
     ap.add_argument("--no-mag", action="store_true")
+    ap.add_argument("--library-defaults", action="store_true",
+                    help="the estimator's library defaults instead of the service's config/sim.toml settings")
     args = ap.parse_args(argv)
+    global ESTIMATOR_SETTINGS
+    ESTIMATOR_SETTINGS = "library" if args.library_defaults else "service"
     n = args.imus
     print(f"# fusion gain: {args.seeds} seeds, {args.scenario} {args.duration:g} s, {n} IMUs, "
-          f"estimator {args.method}{' 6D' if args.no_mag else ' 9D'}, RMSE after {SETTLE_S:g} s (deg)")
+          f"estimator {args.method}{' 6D' if args.no_mag else ' 9D'} ({ESTIMATOR_SETTINGS} settings: "
+          f"tau_acc_s {getattr(service_estimator_params(args.method) if ESTIMATOR_SETTINGS == 'service' else None, 'tau_acc_s', 'default')}), "
+          f"RMSE after {SETTLE_S:g} s (deg)")
     hdr = f"{'seed':>4} {'fused':>7} " + " ".join(f"{'imu' + str(k):>7}" for k in range(n)) + \
         f" {'output':>7} {'ratio':>6} {'excl':>4} {'us/ep':>6}   calm-phase fused / single (share)"
     print(hdr)
