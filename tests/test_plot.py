@@ -13,6 +13,10 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as M  # noqa: E402
 
 from vimu_mav import plot  # noqa: E402
+
+from pathlib import Path  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
 from vimu_mav.rotations import quat_from_euler, quat_rotate, quat_conj  # noqa: E402
 from vimu_mav.tlog import TlogWriter  # noqa: E402
 
@@ -195,3 +199,31 @@ def test_plot_from_a_simulated_service_run(tmp_path):
                      "fig7_velocity_zupt.png", "fig8_xy_position.png"]
     assert all(p.stat().st_size > 10_000 for p in out.glob("*.png"))
     assert any(series.hb_rest)                          # the scenario's rests: ZUPT intervals drawn
+
+
+def test_per_imu_rerun_from_recorded_raw_samples():
+    """Figs. 6 and 8 from one of our tlogs: the recorded raw samples re-run at output level give each
+    IMU's own attitude and position beside the fused ones, at the full sample rate."""
+    from vimu_mav.plot import rerun_raw
+    tl = ROOT / "tlogs" / "sim_flight.tlog"
+    r = rerun_raw(tl)
+    assert r is not None and len(r.t_s) > 1500
+    assert sorted(r.imu_pos_ned_m) == [0, 1]
+    for k in (0, 1):
+        assert len(r.imu_pos_ned_m[k]) == len(r.t_s) == len(r.imu_rpy_rad[k])
+        rpy = np.asarray(r.imu_rpy_rad[k])
+        assert np.all(np.abs(np.degrees(rpy[100:, :2])) < 10.0)     # a level flight: small roll, pitch
+    # the fused track lies between the single-IMU tracks on average (output-level eqs. 9-10)
+    f = np.asarray(r.fused_pos_ned_m)
+    p0, p1 = np.asarray(r.imu_pos_ned_m[0]), np.asarray(r.imu_pos_ned_m[1])
+    lo, hi = np.minimum(p0, p1), np.maximum(p0, p1)
+    inside = np.mean(np.all((f[:, :2] >= lo[:, :2] - 1e-9) & (f[:, :2] <= hi[:, :2] + 1e-9), axis=1))
+    assert inside > 0.9
+
+
+def test_a_third_party_tlog_has_no_rerun():
+    from vimu_mav.plot import rerun_raw
+    src = ROOT.parent / "shared" / "tlogs-public" / "dronekit_test.tlog"
+    if not src.exists():
+        pytest.skip("../shared is not available")
+    assert rerun_raw(src) is None

@@ -97,6 +97,8 @@ def _add_plot(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("plot", help="draw the paper's figures and a fault timeline from a tlog")
     p.add_argument("tlog")
     p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("--config", metavar="FILE", help="the session's configuration (IMU mountings) for the "
+                                                   "per-IMU re-run of recorded samples; default: embedded")
     p.set_defaults(module="plot")
 
 

@@ -59,6 +59,18 @@ class Imu:
 
 
 @dataclass
+class Rerun:
+    """The recorded raw board samples run again through the pipeline at output level (paper Figs. 6, 8):
+    each IMU's own attitude and position next to the fused ones, at the full sample rate. Times are
+    sample time (s), shifted like the rest of the series."""
+
+    t_s: list[float] = field(default_factory=list)
+    fused_pos_ned_m: list[tuple[float, float, float]] = field(default_factory=list)
+    imu_rpy_rad: dict[int, list[tuple[float, float, float]]] = field(default_factory=lambda: defaultdict(list))
+    imu_pos_ned_m: dict[int, list[tuple[float, float, float]]] = field(default_factory=lambda: defaultdict(list))
+
+
+@dataclass
 class Series:
     """What the figures need, pulled out of a tlog once."""
 
@@ -74,6 +86,7 @@ class Series:
     texts: list[tuple[float, int, str]] = field(default_factory=list)
     counts: dict[str, int] = field(default_factory=lambda: defaultdict(int))
     t0_s: float = 0.0          # sample time of the plots' zero
+    rerun: Rerun | None = None  # output-level re-run of the recorded raw samples (rerun_raw)
 
     def named_series(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         t, v = self.named.get(name, ([], []))
@@ -201,6 +214,46 @@ def _relative(s: Series) -> None:
     s.texts[:] = [(t - t0, sev, txt) for t, sev, txt in s.texts]
 
 
+def rerun_raw(path: str | os.PathLike[str], cfg: Any = None, t0_s: float = 0.0) -> Rerun | None:
+    """Run the raw board samples recorded in one of our tlogs through the pipeline at fusion level
+    "output" (each IMU estimated and navigated on its own, then fused; paper Figs. 6 and 8), with the
+    mountings of ``cfg`` (a :class:`~vimu_mav.config.Config`; None: the embedded default). None when the
+    tlog holds no raw samples (recorded with ``tlog.record_raw = false``, or a third-party tlog)."""
+    import dataclasses
+    from .config import load_config
+    from .pipeline import Pipeline
+    from .protocol import StreamDecoder
+    from .session import pipeline_config
+    from .tlog import board_wire
+    cfg = cfg or load_config(None)
+    pc = pipeline_config(cfg)
+    pipe = Pipeline(dataclasses.replace(pc, fusion=dataclasses.replace(pc.fusion, level="output")))
+    dec = StreamDecoder()
+    r = Rerun()
+    for t, chunk in board_wire(path):
+        for ev in dec.feed(chunk, t):
+            for e in pipe.step(ev):
+                r.t_s.append(e.t_us * 1e-6 - t0_s)
+                r.fused_pos_ned_m.append(e.nav.pos_ned_m)
+                for k, a in enumerate(e.per_imu_att):
+                    nav = pipe.imu_navs[k]
+                    if a is None or nav is None:
+                        r.imu_rpy_rad[k].append((math.nan,) * 3)
+                        r.imu_pos_ned_m[k].append((math.nan,) * 3)
+                        continue
+                    r.imu_rpy_rad[k].append(_euler(a.q))
+                    r.imu_pos_ned_m[k].append((nav.pos[0], nav.pos[1], nav.pos[2]))
+    return r if r.t_s else None
+
+
+def _euler(q: tuple[float, float, float, float]) -> tuple[float, float, float]:
+    w, x, y, z = q
+    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    pitch = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
+    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return roll, pitch, yaw
+
+
 # ------------------------------------------------------------------------------------- computations
 
 def gyro_only_attitude(q0: tuple[float, float, float, float], t_sample_s: np.ndarray,
@@ -299,6 +352,8 @@ def _fig5(plt: Any, s: Series, out: Path) -> Path | None:
 
 
 def _fig6(plt: Any, s: Series, out: Path) -> Path | None:
+    if s.rerun is not None and s.att_t_s:
+        return _fig6_rerun(plt, s, out)
     per = sorted(i for i in s.imu if i >= 1 and len(s.imu[i].t_s) >= 2)
     if not per or not s.att_t_s:
         logger.info("fig6 skipped: needs HIGHRES_IMU id 1..N (record with mavlink.rates.highres_imu_per_imu_hz "
@@ -317,6 +372,25 @@ def _fig6(plt: Any, s: Series, out: Path) -> Path | None:
     axes[0].legend(loc="best", fontsize=8)
     axes[-1].set_xlabel(TIME_LABEL)
     axes[0].set_title("Fig. 6: attitude of each IMU and the fused attitude")
+    return _save(plt, fig, out / "fig6_attitude_per_imu.png")
+
+
+def _fig6_rerun(plt: Any, s: Series, out: Path) -> Path:
+    r = s.rerun
+    assert r is not None
+    att = np.asarray(s.att_rpy_rad)
+    fig, axes = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
+    for k in sorted(r.imu_rpy_rad):
+        rpy = np.asarray(r.imu_rpy_rad[k], float)
+        for j in range(3):
+            axes[j].plot(r.t_s, _deg(rpy[:, j]), lw=1.0, label=f"IMU{k + 1} alone")
+    for j, name in enumerate(("roll", "pitch", "yaw")):
+        axes[j].plot(s.att_t_s, _deg(att[:, j]), color="k", lw=1.4, ls="--", label="fused (ATTITUDE)")
+        axes[j].set_ylabel(f"{name} (°)")
+        axes[j].grid(alpha=0.3)
+    axes[0].legend(loc="best", fontsize=8)
+    axes[-1].set_xlabel(TIME_LABEL)
+    axes[0].set_title("Fig. 6: attitude of each IMU (recorded samples re-run per IMU) and the fused attitude")
     return _save(plt, fig, out / "fig6_attitude_per_imu.png")
 
 
@@ -349,6 +423,8 @@ def _fig7(plt: Any, s: Series, out: Path) -> Path | None:
 
 
 def _fig8(plt: Any, s: Series, out: Path) -> Path | None:
+    if s.rerun is not None:
+        return _fig8_rerun(plt, s, out)
     pos = np.asarray(s.odo_pos_ned_m, float).reshape(-1, 3)
     ok = np.all(np.isfinite(pos[:, :2]), axis=1)
     if not ok.any():
@@ -363,6 +439,25 @@ def _fig8(plt: Any, s: Series, out: Path) -> Path | None:
     ax.set_ylabel("north (m)")
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_title("Fig. 8: horizontal position")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    return _save(plt, fig, out / "fig8_xy_position.png")
+
+
+def _fig8_rerun(plt: Any, s: Series, out: Path) -> Path:
+    r = s.rerun
+    assert r is not None
+    fig, ax = plt.subplots(figsize=(7, 7))
+    for k in sorted(r.imu_pos_ned_m):
+        p = np.asarray(r.imu_pos_ned_m[k], float)
+        ax.plot(p[:, 1], p[:, 0], lw=1.0, label=f"IMU{k + 1} alone")
+    f = np.asarray(r.fused_pos_ned_m, float)
+    ax.plot(f[:, 1], f[:, 0], color="k", lw=1.4, label="fused (output level, eqs. 9-10)")
+    ax.plot(f[:1, 1], f[:1, 0], "o", color="k", ms=5, label="start")
+    ax.set_xlabel("east (m)")
+    ax.set_ylabel("north (m)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_title("Fig. 8: x-y position of each IMU and the fused one (ZUPT dead reckoning)")
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize=8)
     return _save(plt, fig, out / "fig8_xy_position.png")
@@ -445,6 +540,15 @@ def main_plot(args) -> int:
     if not sum(series.counts.values()):
         print(f"error: {path}: no MAVLink messages")
         return 1
+    from .config import ConfigError, load_config
+    try:
+        cfg = load_config(getattr(args, "config", None))
+    except ConfigError as e:
+        print(f"error: {e}")
+        return 2
+    series.rerun = rerun_raw(path, cfg, series.t0_s)     # None without recorded raw samples
+    if series.rerun is None:
+        logger.info("no raw samples in %s: Fig. 6 re-runs the filter on HIGHRES_IMU, Fig. 8 needs ODOMETRY", path)
     written = render_all(series, args.out)
     for p in written:
         print(p)
