@@ -715,3 +715,21 @@ def test_without_a_registry_a_gcs_still_gets_parameters_and_storage_commands_wor
     r = decode(comp.on_message(cmd(M.MAV_CMD_PREFLIGHT_STORAGE, 2)))
     assert r[0].result == M.MAV_RESULT_ACCEPTED and comp.params.get("MAV_R_ATT") == 20.0
     assert len([m for m in run(comp, 100) if m.get_type() == "ATTITUDE"]) == 20
+
+
+def test_block_covariance_upper_triangle_matches_the_full_matrix():
+    import math as _m
+    import random
+    import numpy as np
+    from vimu_mav.mavlink import _block_cov_ut, upper_triangle
+    rng = random.Random(5)
+    for _ in range(50):
+        a = [[rng.random() for _ in range(3)] for _ in range(3)]
+        b = [[rng.random() for _ in range(3)] for _ in range(3)]
+        for x, y in ((a, b), (None, b), (a, None), (None, None)):
+            full = np.zeros((6, 6))
+            full[:3, :3] = x if x is not None else _m.nan
+            full[3:, 3:] = y if y is not None else _m.nan
+            if x is None or y is None:
+                full[:3, 3:] = full[3:, :3] = _m.nan
+            np.testing.assert_array_equal(np.array(_block_cov_ut(x, y)), np.array(upper_triangle(full)))

@@ -233,18 +233,20 @@ def upper_triangle(cov: Sequence[Sequence[float]]) -> list[float]:
     return [float(cov[i][j]) for i in range(6) for j in range(i, 6)]
 
 
-def _block_cov(a: Sequence[Sequence[float]] | None, b: Sequence[Sequence[float]] | None) -> list[list[float]]:
-    """6×6 block-diagonal covariance of two 3×3 blocks; an unknown block (None) and its cross terms NaN."""
+#: (row, column, block of the row, block of the column) of the 21 upper-triangle entries, row-major
+_UT_BLOCKS = tuple((i % 3, j % 3, i // 3, j // 3) for i in range(6) for j in range(i, 6))
+
+
+def _block_cov_ut(a: Sequence[Sequence[float]] | None, b: Sequence[Sequence[float]] | None) -> list[float]:
+    """Upper triangle (MAVLink layout, :func:`upper_triangle`) of the 6×6 block-diagonal covariance of two 3×3
+    blocks, without building the matrix (the ODOMETRY hot path); an unknown block (None) and its cross
+    terms are NaN."""
     blocks = (a, b)
-    c = [[0.0] * 6 for _ in range(6)]
-    for i in range(6):
-        for j in range(6):
-            bi, bj = blocks[i // 3], blocks[j // 3]
-            if bi is None or bj is None:
-                c[i][j] = NAN
-            elif i // 3 == j // 3:
-                c[i][j] = float(bi[i % 3][j % 3])
-    return c
+    out = []
+    for r, c, bi, bj in _UT_BLOCKS:
+        x, y = blocks[bi], blocks[bj]
+        out.append(NAN if x is None or y is None else float(x[r][c]) if bi == bj else 0.0)
+    return out
 
 
 def _diag(v: Sequence[float]) -> list[list[float]]:
@@ -658,17 +660,17 @@ class MavComponent:
         if cfg.dead_reckoning:
             x, y, z = n.pos_ned_m
             vb = [sum(r_nb[k][i] * n.vel_ned_mps[k] for k in range(3)) for i in range(3)]   # Rᵀ v_ned
-            pose = _block_cov(_diag(n.pos_var), att_block)
-            vel = _block_cov(_rotate_cov_to_body(r_nb, n.vel_var), rate_block)
+            pose = _block_cov_ut(_diag(n.pos_var), att_block)
+            vel = _block_cov_ut(_rotate_cov_to_body(r_nb, n.vel_var), rate_block)
         else:
             x = y = z = NAN
             vb = [NAN, NAN, NAN]
-            pose = _block_cov(None, att_block)
-            vel = _block_cov(None, rate_block)
+            pose = _block_cov_ut(None, att_block)
+            vel = _block_cov_ut(None, rate_block)
         w = n.rate_body_rads
         return M.MAVLink_odometry_message(
             e.t_us, frame, M.MAV_FRAME_BODY_FRD, x, y, z, list(n.q_nb), vb[0], vb[1], vb[2], w[0], w[1], w[2],
-            upper_triangle(pose), upper_triangle(vel), n.reset_counter & 0xFF, cfg.estimator_type,
+            pose, vel, n.reset_counter & 0xFF, cfg.estimator_type,
             self.odometry_quality(e))
 
     def _named_values(self, e: Epoch) -> list[M.MAVLink_named_value_float_message]:
