@@ -45,8 +45,19 @@ def _stop(p: subprocess.Popen, timeout: float = 10.0) -> tuple[int, str]:
     return p.returncode, err
 
 
-def _own(msgs, sysid=1, compid=1):
-    return [m for m in msgs if (m.get_srcSystem(), m.get_srcComponent()) == (sysid, compid)]
+def _outputs(path: Path, ident=(1, 1)) -> list[bytes]:
+    """The packets our component sent, in order; the parameter snapshot at the head of a live tlog (written
+    for replays, never sent on a link) is left out."""
+    out, head = [], True
+    for _, m in TlogReader(path):
+        t = m.get_type()
+        if head and t == "PARAM_VALUE":
+            continue
+        head = False
+        if (m.get_srcSystem(), m.get_srcComponent()) == ident and t != "TUNNEL":
+            out.append(bytes(m.get_msgbuf()))
+    return out
+
 
 
 def test_service_streams_commands_and_stops_cleanly(tmp_path):
@@ -127,11 +138,7 @@ def test_record_then_replay_reproduces_live_outputs(tmp_path):
     st = replay(tlog, out)
     assert st.kind == "vimu" and st.inputs >= 1
 
-    def ours(path):
-        return [bytes(m.get_msgbuf()) for _, m in TlogReader(path)
-                if (m.get_srcSystem(), m.get_srcComponent()) == (1, 1) and m.get_type() != "TUNNEL"]
-
-    live, again = ours(tlog), ours(out)
+    live, again = _outputs(tlog), _outputs(out)
     assert len(live) > 300
     assert again == live
 
@@ -175,41 +182,54 @@ def test_bad_config_is_refused_with_the_key(tmp_path):
     assert "readmit_s" in (r.stdout + r.stderr)
 
 
-def test_parameters_persist_across_restarts(tmp_path):
+def _param(conn, name: str, timeout: float = 10.0):
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        v = conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=1)
+        if v is not None and v.param_id == name:
+            return v
+    return None
+
+
+def test_parameters_persist_across_restarts_and_replay(tmp_path):
+    """PARAM_SET persists; the next session runs with it, and a replay of that session's tlog (which
+    starts with the parameter snapshot) reproduces its outputs — here a changed ATTITUDE rate."""
     port = _free_udp_port()
     conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=190)
     args = ("--source", "sim://static?duration=60&seed=1", "--endpoint", f"udpout:127.0.0.1:{port}")
     p = _start(tmp_path, *args)
     try:
-        m = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=20)
-        assert m is not None
+        assert conn.recv_match(type="HEARTBEAT", blocking=True, timeout=20) is not None
         conn.mav.param_set_send(1, 1, b"FU_READMIT_S", 25.0, M.MAV_PARAM_TYPE_REAL32)
-        v = None
-        t_end = time.monotonic() + 10
-        while time.monotonic() < t_end:
-            v = conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=1)
-            if v is not None and v.param_id == "FU_READMIT_S":
-                break
+        v = _param(conn, "FU_READMIT_S")
         assert v is not None and abs(v.param_value - 25.0) < 1e-6
+        conn.mav.param_set_send(1, 1, b"MAV_R_ATT", 10.0, M.MAV_PARAM_TYPE_REAL32)
+        v = _param(conn, "MAV_R_ATT")
+        assert v is not None and abs(v.param_value - 10.0) < 1e-6
     finally:
         rc, _ = _stop(p)
     assert rc == 0
     saved = json.loads((tmp_path / "params.json").read_text())
-    assert json.dumps(saved).find("FU_READMIT_S") >= 0
-    p = _start(tmp_path, *args)
+    assert "FU_READMIT_S" in json.dumps(saved) and "MAV_R_ATT" in json.dumps(saved)
+    tlog = tmp_path / "second.tlog"
+    p = _start(tmp_path, "--source", "sim://oscillation_z?duration=10&seed=2", "--endpoint",
+               f"udpout:127.0.0.1:{port}", "--tlog", str(tlog))
     try:
         conn.recv_match(type="HEARTBEAT", blocking=True, timeout=20)
         conn.mav.param_request_read_send(1, 1, b"FU_READMIT_S", -1)
-        v = None
-        t_end = time.monotonic() + 10
-        while time.monotonic() < t_end:
-            v = conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=1)
-            if v is not None and v.param_id == "FU_READMIT_S":
-                break
+        v = _param(conn, "FU_READMIT_S")
         assert v is not None and abs(v.param_value - 25.0) < 1e-6
+        p.wait(timeout=60)                       # the finite sim source ends the run
     finally:
         _stop(p)
         conn.close()
+    out = tmp_path / "replay.tlog"
+    replay(tlog, out)
+
+    att = [m for _, m in TlogReader(tlog) if m.get_type() == "ATTITUDE"]
+    rate = (len(att) - 1) / ((att[-1].time_boot_ms - att[0].time_boot_ms) / 1000.0)
+    assert 8.0 < rate < 12.0, rate              # the persisted 10 Hz, not the configured 50 Hz
+    assert _outputs(out) == _outputs(tlog)
 
 
 def test_missing_board_is_retried_and_then_used(tmp_path):

@@ -26,7 +26,8 @@ from typing import Any, Iterator
 from .config import Config, ConfigError, ImuConfig, load_config
 from .protocol import StreamDecoder, frame
 from .samples import BodyImuSample, ImuSample, RawCounts, SampleFlags
-from .session import Session
+from .params import ParamRegistry, f32
+from .session import Session, param_specs
 from .tlog import TUNNEL_PAYLOAD_BOARD, TlogReader, TlogWriter, read_autopilot_tlog, unpack_records
 
 log = logging.getLogger(__name__)
@@ -109,9 +110,27 @@ class Replayer:
         self.stats.outputs += len(msgs)
 
     # -- our tlog ---------------------------------------------------------------------------------------
+    def _recorded_parameters(self, path: Path) -> ParamRegistry:
+        """The parameters the live session ran with: the PARAM_VALUE snapshot the service writes at the
+        head of its tlog (values differing from this configuration's only beyond float32 rounding are
+        the configuration's own and are kept exactly)."""
+        from .config import mavlink_identity
+        params = ParamRegistry(param_specs(self.cfg))
+        ident = mavlink_identity(self.cfg)
+        for _, msg in TlogReader(path):
+            mtype = msg.get_type()
+            if mtype == "TUNNEL":
+                break
+            if mtype == "PARAM_VALUE" and msg.get_srcComponent() == ident.compid:
+                name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
+                name = name.rstrip("\0")
+                if name in params and f32(params.get(name)) != msg.param_value:
+                    params.set(name, msg.param_value, persist=False)
+        return params
+
     def our_tlog(self, path: Path) -> None:
         self.stats.kind = "vimu"
-        session = self.session = Session(self.cfg)
+        session = self.session = Session(self.cfg, self._recorded_parameters(path))
         dec = StreamDecoder()
         reader = TlogReader(path)
         n = 0

@@ -82,6 +82,7 @@ class Service:
             rot_b = int(cfg.tlog.rotate_mb * 1e6) or None
             self.tlog = TlogWriter(path, rotate_bytes=rot_b, rotate_s=cfg.tlog.rotate_s or None)
             self.router.add_sink(lambda data, _src: self.tlog.write(data))  # type: ignore[union-attr]
+            self._record_parameters()
         self.source: Source | None = None
         self._last_sample_mono = time.monotonic()
         self._last_status_mono = 0.0
@@ -91,6 +92,16 @@ class Service:
         wd = self.notifier.watchdog_interval_s()
         # sd_watchdog_enabled(3): pet at least twice per interval; a quarter leaves margin for a slow loop
         self._pet_interval_s = min(wd / 4.0, 1.0) if wd else 1.0
+
+    def _record_parameters(self) -> None:
+        """The parameter values in force, as PARAM_VALUE at the head of the tlog (never sent on a link):
+        a replay starts from them, so a session run with persisted changes replays exactly."""
+        from pymavlink.dialects.v20 import ardupilotmega as mav2
+        assert self.tlog is not None
+        comp = self.session.component
+        packer = mav2.MAVLink(None, comp.sysid, comp.compid)
+        for name in self.params.names():
+            self.tlog.write(self.params.param_value(name).pack(packer))
 
     # -- lifecycle --------------------------------------------------------------------------------------
     def stop(self, *_: Any) -> None:
