@@ -19,6 +19,7 @@ from .align import MountConfig
 from .calib import ImuCalibration
 from .fusion import FusionParams, VirtualImu, fuse_vectors
 from .nav import Navigator, NavParams
+from .rotations import quat_conj, quat_from_matrix
 from .samples import (BoardEvent, BoardStatus, BodyImuSample, Epoch, ImuSample, NavState, AttitudeEstimate,
                       VirtualImuSample)
 
@@ -80,6 +81,13 @@ class _PeriodTracker:
         return self.dt
 
 
+def _qmul(a: Sequence[float], b: Sequence[float]) -> tuple[float, float, float, float]:
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return (aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw)
+
+
 def _calibrated(s: ImuSample, cal: ImuCalibration) -> ImuSample:
     g = s.gyr_rads
     b = cal.gyr_bias_rads
@@ -96,13 +104,16 @@ class Pipeline:
         self.fusion = VirtualImu(cfg.mounts, cfg.fusion)
         self.estimator = make_estimator(cfg.estimator, cfg.estimator_params)
         self.nav = Navigator(cfg.nav)
-        self._per_imu = cfg.per_imu_attitude or cfg.output_level
+        self._chip = cfg.estimator == "chip"
+        self._per_imu = cfg.per_imu_attitude or cfg.output_level or self._chip
         self.imu_estimators = [make_estimator(cfg.estimator, cfg.estimator_params) if self._per_imu else None
                                for _ in range(self.n_imu)]
-        self.imu_navs = [Navigator(cfg.nav) if cfg.output_level else None for _ in range(self.n_imu)]
+        # body -> sensor rotation of each mount (the chip method turns q_ns into q_nb)
+        self._q_sb = [tuple(float(x) for x in quat_conj(quat_from_matrix(m.R_bs))) for m in cfg.mounts]
+        self.imu_navs = [Navigator(cfg.nav) if cfg.output_level and not self._chip else None
+                         for _ in range(self.n_imu)]
         self._imu_period = [_PeriodTracker(cfg.max_dt_s) for _ in range(self.n_imu)]
         self._period = _PeriodTracker(cfg.max_dt_s)
-        self._chip = cfg.estimator == "chip"
         self._imu_att: list[AttitudeEstimate | None] = [None] * self.n_imu
         # per-epoch constants, looked up once (bench/README.md: the core's own share of an epoch)
         self._cals = cfg.calibrations
@@ -135,16 +146,20 @@ class Pipeline:
 
     # ------------------------------------------------------------------------------------------ internals
     def _sample(self, s: ImuSample) -> list[Epoch]:
-        if s.imu >= self.n_imu:
+        board = s.imu
+        slot = board if self._slot is None else self._slot.get(board)
+        if slot is None or slot >= self.n_imu:
             self.ignored_samples += 1
             if self.ignored_samples == 1:
-                log.warning("samples from IMU %d, but only %d are configured: ignored", s.imu, self.n_imu)
+                log.warning("samples from board IMU %d, which is not configured or is disabled: ignored", board)
             return []
+        if self._remap:
+            s = dataclasses.replace(s, imu=slot)
         if self._cals:
-            cal = self._cals.get(s.imu)
+            cal = self._cals.get(board)
             if cal is not None and s.valid:
                 s = _calibrated(s, cal)
-        if self._chip and s.quat is not None:
+        if self._chip and s.valid:
             self._chip_sample(s)
         closed = self.fusion.push_detailed(s)
         if not closed:
@@ -157,10 +172,19 @@ class Pipeline:
         return out
 
     def _chip_sample(self, s: ImuSample) -> None:
-        """The chip method: the IMU's own NDOF quaternion, rotated into the body frame (ahrs.ChipAttitude)."""
-        est = self.imu_estimators[s.imu] if self._per_imu else None
-        if est is not None and hasattr(est, "update_quat"):
-            est.update_quat(s.quat, s.gyr_rads)
+        """The chip method: each IMU's own NDOF quaternion (IMU_FULL), propagated with its gyro between chip
+        outputs (ahrs.ChipAttitude, sensor axes), rotated into the body frame: q_nb = q_ns ⊗ q_sb."""
+        k = s.imu
+        est = self.imu_estimators[k]
+        dt = self._imu_period[k].step(s.t_us)
+        if s.quat is not None:
+            est.update_quat(s.quat, s.gyr_rads, s.acc_mps2, dt or 0.0)
+        elif dt is not None:
+            est.update(s.gyr_rads, s.acc_mps2, None, dt)
+        else:
+            return
+        q = _qmul(est.quat, self._q_sb[k])
+        self._imu_att[k] = AttitudeEstimate(s.t_us, q, est.gyr_bias_rads, est.rest, est.att_var)
 
     def _per_imu_step(self, bodies: Sequence[BodyImuSample | None]) -> None:
         for k, b in enumerate(bodies):
@@ -177,14 +201,19 @@ class Pipeline:
                 nav.update(b.t_us, est.quat, b.acc_mps2, dt, b.gyr_rads, est.att_var)
 
     def _epoch(self, v: VirtualImuSample, bodies: Sequence[BodyImuSample | None]) -> Epoch | None:
-        if self._per_imu:
+        if self._per_imu and not self._chip:
             self._per_imu_step(bodies)
         dt = self._period.step(v.t_us)
         if dt is None:
             return None                                  # the first epoch only sets the clock
         est = self.estimator
-        est.update(v.gyr_rads, v.acc_mps2, v.mag_ut if self._use_mag else None, dt)
-        nav = self.nav.update(v.t_us, est.quat, v.acc_mps2, dt, v.gyr_rads, est.att_var,
+        chip = self._chip_attitude() if self._chip else None
+        if chip is None:
+            est.update(v.gyr_rads, v.acc_mps2, v.mag_ut if self._use_mag else None, dt)
+            q, att_var = est.quat, est.att_var
+        else:
+            q, att_var = chip
+        nav = self.nav.update(v.t_us, q, v.acc_mps2, dt, v.gyr_rads, att_var,
                               est.reset_count if self._has_reset_count else 0)
         if self._out_level:
             nav = self._output_level(nav)
@@ -198,6 +227,15 @@ class Pipeline:
                 break
         return Epoch(v.t_us, v, nav, tuple(bodies), tuple(self._imu_att) if self._per_imu else (),
                      v.t_host_s, events)
+
+    def _chip_attitude(self) -> tuple[Any, Any] | None:
+        """The chip method's attitude: the IMUs' own (body-frame) NDOF attitudes fused by their health
+        weights (output level, eqs. (9)-(10)); None before any IMU_FULL quaternion arrived."""
+        quats = [a.q if a is not None else None for a in self._imu_att]
+        w = self.fusion.output_weights()
+        if not any(q is not None and w[k] > 0.0 for k, q in enumerate(quats)):
+            return None
+        return self.fusion.fuse_outputs(quats, None)
 
     def _output_level(self, nav: NavState) -> NavState:
         """Paper Figs. 6 and 8: each IMU's own attitude and position, fused by the health weights."""
