@@ -89,6 +89,11 @@ def service_estimator_params(method: str):
     return est.params if est.method == method else None
 
 
+def _settings_text(method: str) -> str:
+    p = service_estimator_params(method) if ESTIMATOR_SETTINGS == "service" else None
+    return f"tau_acc_s {p.tau_acc_s}" if p is not None and hasattr(p, "tau_acc_s") else "library defaults"
+
+
 #: estimator tunables for run_session: "service" (config/sim.toml, the default) or "library" (Params())
 ESTIMATOR_SETTINGS = "service"
 
@@ -254,7 +259,7 @@ def main(argv: list[str] | None = None) -> int:
     n = args.imus
     print(f"# fusion gain: {args.seeds} seeds, {args.scenario} {args.duration:g} s, {n} IMUs, "
           f"estimator {args.method}{' 6D' if args.no_mag else ' 9D'} ({ESTIMATOR_SETTINGS} settings: "
-          f"tau_acc_s {getattr(service_estimator_params(args.method) if ESTIMATOR_SETTINGS == 'service' else None, 'tau_acc_s', 'default')}), "
+          f"{_settings_text(args.method)}), "
           f"RMSE after {SETTLE_S:g} s (deg)")
     hdr = f"{'seed':>4} {'fused':>7} " + " ".join(f"{'imu' + str(k):>7}" for k in range(n)) + \
         f" {'output':>7} {'ratio':>6} {'excl':>4} {'us/ep':>6}   calm-phase fused / single (share)"

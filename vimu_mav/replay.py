@@ -21,7 +21,7 @@ import logging
 import os
 import sys
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 from .config import Config, ConfigError, ImuConfig, load_config
 from .protocol import StreamDecoder, frame
@@ -252,8 +252,3 @@ def main_replay(args: Any) -> int:
           f"{stats.outputs} messages out, {stats.inputs} inputs re-injected, "
           f"{stats.decode_errors} link errors -> {args.out}")
     return 0
-
-
-def iter_messages(path: str | os.PathLike[str]) -> Iterator[tuple[int, Any]]:
-    """(timestamp_us, message) of a tlog (tests and tools)."""
-    return iter(TlogReader(path))
