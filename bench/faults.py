@@ -27,6 +27,7 @@ import sys
 
 import numpy as np
 
+import fusion_gain
 from fusion_gain import attitude_rmse, run_session
 from vimu_mav.samples import FaultReason, Health
 from vimu_mav.sim import SimConfig
@@ -84,7 +85,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--imus", type=int, default=2)
     ap.add_argument("--nominal", type=float, default=1800.0, help="seconds of nominal flight (0: skip)")
     ap.add_argument("--scenario", default="flight")
+    ap.add_argument("--no-recovery", action="store_true", help="without the pipeline's LaneRecovery")
     args = ap.parse_args(argv)
+    fusion_gain.RECOVERY = not args.no_recovery
     print(f"# fault table: {args.scenario} {args.duration:g} s, {args.imus} IMUs, fault on IMU k in "
           f"[{T0:g}, {T1:g}) s, seeds 0..{args.seeds - 1}, every IMU in turn")
     print(f"{'fault':<22} {'runs':>4} {'detected':>8} {'lat mean s':>10} {'lat max s':>9} {'extra':>14} "

@@ -30,6 +30,7 @@ import numpy as np
 from vimu_mav.ahrs import make_estimator
 from vimu_mav.align import MountConfig
 from vimu_mav.fusion import FusionParams, VirtualImu
+from vimu_mav.pipeline import LaneRecovery
 from vimu_mav.protocol import decode_all
 from vimu_mav.samples import Health, ImuSample
 from vimu_mav.sim import BoardSim, SimConfig
@@ -94,6 +95,9 @@ def _settings_text(method: str) -> str:
     return f"tau_acc_s {p.tau_acc_s}" if p is not None and hasattr(p, "tau_acc_s") else "library defaults"
 
 
+#: run the pipeline's LaneRecovery on the virtual IMU's estimator, as the service does (--no-recovery)
+RECOVERY = True
+
 #: estimator tunables for run_session: "service" (config/sim.toml, the default) or "library" (Params())
 ESTIMATOR_SETTINGS = "service"
 
@@ -116,6 +120,8 @@ def run_session(cfg: SimConfig, params: FusionParams | None = None, method: str 
     qs: list[list] = [[] for _ in range(n)]
     t_prev = None
     cpu = 0.0
+    rec = LaneRecovery() if RECOVERY and n >= 2 else None    # the pipeline's own recovery, same code
+    n_ev = 0
     for s in samples:
         c0 = time.process_time()
         out = vi.push(s)
@@ -125,10 +131,7 @@ def run_session(cfg: SimConfig, params: FusionParams | None = None, method: str 
         for v in out:
             dt = 0.01 if t_prev is None else max(1e-4, (v.t_us - t_prev) * 1e-6)
             t_prev = v.t_us
-            est_f.update(v.gyr_rads, v.acc_mps2, v.mag_ut if use_mag else None, dt)
-            if reference:
-                vi.set_attitude_reference(est_f.quat, est_f.rest)
-            # single-IMU baselines: the same estimator on each aligned IMU alone
+            # single-IMU baselines: the same estimator on each aligned IMU alone (also the recovery's lanes)
             for k, b in enumerate(vi.last_bodies):
                 if b is None:
                     continue
@@ -138,6 +141,14 @@ def run_session(cfg: SimConfig, params: FusionParams | None = None, method: str 
                     dk = 0.01
                 est_k[k].update(b.gyr_rads, b.acc_mps2, b.mag_ut if use_mag else None, dk)
                 q_k_last[k] = est_k[k].quat
+            if rec is not None and len(vi.events) > n_ev:
+                rec.on_events(est_f, vi.events[n_ev:], q_k_last, vi.output_weights(), v.t_us)
+            n_ev = len(vi.events)
+            est_f.update(v.gyr_rads, v.acc_mps2, v.mag_ut if use_mag else None, dt)
+            if rec is not None:
+                rec.observe(v.t_us, est_f.quat, q_k_last)
+            if reference:
+                vi.set_attitude_reference(est_f.quat, est_f.rest)
             # the poll round this epoch belongs to (round start <= epoch time)
             i = int(np.clip(np.searchsorted(t_us_truth, v.t_us, "right") - 1, 0, len(t_us_truth) - 1))
             ts.append(v.t_us * 1e-6)
@@ -253,9 +264,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-mag", action="store_true")
     ap.add_argument("--library-defaults", action="store_true",
                     help="the estimator's library defaults instead of the service's config/sim.toml settings")
+    ap.add_argument("--no-recovery", action="store_true", help="without the pipeline's LaneRecovery")
     args = ap.parse_args(argv)
-    global ESTIMATOR_SETTINGS
+    global ESTIMATOR_SETTINGS, RECOVERY
     ESTIMATOR_SETTINGS = "library" if args.library_defaults else "service"
+    RECOVERY = not args.no_recovery
     n = args.imus
     print(f"# fusion gain: {args.seeds} seeds, {args.scenario} {args.duration:g} s, {n} IMUs, "
           f"estimator {args.method}{' 6D' if args.no_mag else ' 9D'} ({ESTIMATOR_SETTINGS} settings: "

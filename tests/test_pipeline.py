@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -23,13 +24,18 @@ def _run(scenario: str, method: str, full: bool = False, seed: int = 3, duration
     return eps, sim.truth()
 
 
-def _attitude_errors_deg(eps, truth, settle_s: float = 5.0):
+def _attitude_errors_deg(eps, truth, settle_s: float = 5.0, inclination: bool = False):
     t = np.array([e.t_us for e in eps])
     q = np.array([e.nav.q_nb for e in eps])
     k = np.searchsorted(truth["t_us"], t).clip(0, len(truth["t_us"]) - 1)
     qt = truth["q_nb"][k]
-    w = np.abs(np.sum(q * qt, axis=1)).clip(0.0, 1.0)      # |q_est · q_true| = cos(angle / 2)
-    ang = np.degrees(2.0 * np.arccos(w))
+    if inclination:     # BROAD's metric on q_est ⊗ q_true*: 2·acos(√(w² + z²)), heading left out
+        w = np.sum(q * qt, axis=1)
+        z = -q[:, 0] * qt[:, 3] - q[:, 1] * qt[:, 2] + q[:, 2] * qt[:, 1] + q[:, 3] * qt[:, 0]
+        ang = np.degrees(2.0 * np.arccos(np.sqrt(w * w + z * z).clip(0.0, 1.0)))
+    else:
+        w = np.abs(np.sum(q * qt, axis=1)).clip(0.0, 1.0)  # |q_est · q_true| = cos(angle / 2)
+        ang = np.degrees(2.0 * np.arccos(w))
     return ang[t > t[0] + settle_s * 1e6]
 
 
@@ -67,3 +73,66 @@ def test_the_core_is_deterministic():
     a, _ = _run("flight", "quaternion", seed=5, duration=20.0)
     b, _ = _run("flight", "quaternion", seed=5, duration=20.0)
     assert [e.nav for e in a] == [e.nav for e in b]
+
+
+def _fault_window_rmse(lane_recovery_s: float, seed: int, imu: int) -> tuple[float, int]:
+    """Inclination RMSE (deg) from the fault onset to the end, and the number of recoveries."""
+    cfg = SimConfig(scenario="flight", duration_s=40.0, seed=seed, faults=(f"{imu}:gyro_bias_ramp:15:40:0.35",))
+    sim = BoardSim(cfg)
+    truth = sim.truth()
+    events, _ = decode_all(b"".join(b for _, b in sim.wire()))
+    # calibrated magnetometers (the simulator's true hard/soft iron), as after `vimu-mav calibrate`
+    mounts = tuple(MountConfig(rotation=R.tolist(), lever_arm_m=tuple(arm),
+                               mag_offset_ut=tuple(truth["hard_iron_ut"][k]),
+                               mag_matrix=np.linalg.inv(truth["soft_iron"][k]).tolist())
+                   for k, (R, arm) in enumerate(sim.mounts))
+    est = load_config(None).estimator.params             # the service's settings (tau_acc_s 10 s)
+    p = Pipeline(PipelineConfig(mounts=mounts, estimator_params=est, lane_recovery_s=lane_recovery_s))
+    eps = [e for ev in events for e in p.step(ev)]
+    err = _attitude_errors_deg(eps, truth, settle_s=0.0, inclination=True)
+    t = np.array([e.t_us for e in eps]) * 1e-6
+    t = t[t > t[0]]                                    # as _attitude_errors_deg keeps them
+    return float(np.sqrt(np.mean(err[t >= 15.0] ** 2))), (p.recovery.recoveries if p.recovery else 0)
+
+
+def test_lane_recovery_reduces_the_error_of_a_slow_gyro_ramp():
+    """A 0.35 °/s² gyro ramp on the second IMU is conclusive only after seconds; meanwhile it tilts the
+    fused attitude. Rebuilding the attitude from the healthy IMU's own lane at the exclusion removes part
+    of that: on average over four boards (it is not better on every one)."""
+    without, with_rec = [], []
+    for seed in range(4):
+        a, n0 = _fault_window_rmse(0.0, seed=seed, imu=1)
+        b, n1 = _fault_window_rmse(3.0, seed=seed, imu=1)
+        assert n0 == 0 and n1 >= 1
+        without.append(a)
+        with_rec.append(b)
+    assert np.mean(with_rec) < 0.9 * np.mean(without), (with_rec, without)
+
+
+def test_lane_recovery_rebuilds_from_the_lanes_relative_motion():
+    from vimu_mav.fusion import FusionEvent
+    from vimu_mav.pipeline import LaneRecovery
+    from vimu_mav.rotations import quat_from_euler, quat_mul
+    from vimu_mav.samples import FaultReason, Health
+
+    class Est:
+        q = (1.0, 0.0, 0.0, 0.0)
+
+        def set_attitude(self, q):
+            self.q = tuple(q)
+
+    rec = LaneRecovery(lookback_s=1.0, period_s=0.1)
+    offset = quat_from_euler(0.02, -0.01, 0.5)           # the lane's own constant offset and heading
+    for k in range(30):                                  # 3 s of yaw rotation at 0.2 rad/s
+        q_true = quat_from_euler(0.0, 0.0, 0.2 * k * 0.1)
+        rec.observe(k * 100_000, q_true, [tuple(quat_mul(offset, q_true)), None])
+    est = Est()
+    lanes_now = [tuple(quat_mul(offset, quat_from_euler(0.0, 0.0, 0.2 * 3.0))), None]
+    excl = [FusionEvent(3_000_000, 1, Health.SUSPECT, Health.EXCLUDED, FaultReason.TIMEOUT, "")]
+    assert not rec.on_events(est, excl, lanes_now, (1.0, 0.0), 3_000_000)   # a timeout fused nothing bad
+    excl = [FusionEvent(3_000_000, 1, Health.SUSPECT, Health.EXCLUDED, FaultReason.DISAGREE_GYR, "")]
+    assert rec.on_events(est, excl, lanes_now, (1.0, 0.0), 3_000_000)
+    # the relative rotation of a lane with a constant offset in the earth frame is not its true body
+    # rotation; here offset and motion commute (both about z, plus a small tilt), so the check is on yaw
+    yaw = math.atan2(2 * (est.q[0] * est.q[3] + est.q[1] * est.q[2]), 1 - 2 * (est.q[2] ** 2 + est.q[3] ** 2))
+    assert yaw == pytest.approx(0.6, abs=0.03)

@@ -615,6 +615,17 @@ class QuatFilter:
         s = self.s
         return (s.qw, s.qx, s.qy, s.qz)
 
+    def set_attitude(self, q: Sequence[float]) -> None:
+        """Replace the attitude (input frame -> NED), keeping the heading offset δ, the gyro bias and the
+        low-pass states: the pipeline's lane recovery after a faulty IMU is excluded (pipeline.py)."""
+        s = self.s
+        h = -0.5 * s.delta
+        c, sn = math.cos(h), math.sin(h)
+        w, x, y, z = q
+        qw, qx, qy, qz = c * w - sn * z, c * x - sn * y, c * y + sn * x, c * z + sn * w   # Rz(-δ) ⊗ q
+        n = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        s.qw, s.qx, s.qy, s.qz = qw * n, qx * n, qy * n, qz * n
+
     @property
     def quat(self) -> Quat:
         """Input frame -> NED (9D when a magnetometer has been used, else the 6D estimate)."""

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
@@ -20,8 +21,8 @@ from .calib import ImuCalibration
 from .fusion import FusionParams, VirtualImu, fuse_vectors
 from .nav import Navigator, NavParams
 from .rotations import quat_conj, quat_from_matrix
-from .samples import (BoardEvent, BoardStatus, BodyImuSample, Epoch, ImuSample, NavState, AttitudeEstimate,
-                      VirtualImuSample)
+from .samples import (AttitudeEstimate, BoardEvent, BoardStatus, BodyImuSample, Epoch, FaultReason, Health,
+                      ImuSample, NavState, Quat, VirtualImuSample)
 
 log = logging.getLogger(__name__)
 
@@ -48,6 +49,8 @@ class PipelineConfig:
     per_imu_attitude: bool = False
     use_mag: bool = True
     max_dt_s: float = 0.1
+    #: LaneRecovery look-back (s) after an exclusion; 0 disables it (and the per-IMU lanes it needs)
+    lane_recovery_s: float = 3.0
     #: board IMU index (protocol ``src``) of each slot 0..N-1; empty: slot k is board IMU k
     board_index: tuple[int, ...] = ()
 
@@ -81,6 +84,60 @@ class _PeriodTracker:
         return self.dt
 
 
+#: exclusion reasons whose samples reached the virtual IMU before the exclusion (a timeout, an I²C error
+#: or a saturated reading never does: nothing to undo)
+CONTAMINATING = (FaultReason.STUCK | FaultReason.NOISE | FaultReason.DISAGREE_GYR | FaultReason.DISAGREE_ACC
+                 | FaultReason.REFERENCE | FaultReason.UNRESOLVED | FaultReason.CHIP_ERROR)
+
+
+class LaneRecovery:
+    """Undo the attitude error a faulty IMU caused before it was excluded, as an autopilot switches lanes.
+
+    Every IMU also runs its own estimator on its own body-frame samples (a *lane*; the pipeline has them
+    for output-level fusion). Until the evidence against an IMU is conclusive (0.1–0.5 s for a bias step,
+    seconds for a slow ramp) the virtual IMU carries part of its error and the fused attitude drifts. On an
+    acc/gyro exclusion the fused attitude is rebuilt from its value ``lookback_s`` ago propagated by the
+    healthy lane's own rotation since then, q ← q_fused(t−L) ⊗ q_lane(t−L)* ⊗ q_lane(t): the lane never saw
+    the faulty IMU, and only its relative motion is used, so its own constant tilt offset does not enter.
+    """
+
+    def __init__(self, lookback_s: float = 3.0, period_s: float = 0.05) -> None:
+        self.lookback_us = int(lookback_s * 1e6)
+        self.period_us = int(period_s * 1e6)
+        self._hist: deque[tuple[int, Quat, tuple[Quat | None, ...]]] = deque()
+        self.recoveries = 0
+
+    def observe(self, t_us: int, q_fused: Sequence[float], lanes: Sequence[Sequence[float] | None]) -> None:
+        h = self._hist
+        if h and t_us - h[-1][0] < self.period_us:
+            return
+        h.append((t_us, tuple(q_fused), tuple(tuple(q) if q is not None else None for q in lanes)))
+        while len(h) > 2 and t_us - h[1][0] >= self.lookback_us:
+            h.popleft()
+
+    def on_events(self, est: Any, events: Sequence[Any], lanes: Sequence[Sequence[float] | None],
+                  weights: Sequence[float], t_us: int) -> bool:
+        """Rebuild ``est``'s attitude when ``events`` (fusion.FusionEvent) hold an acc/gyro exclusion."""
+        out = {e.imu for e in events if e.new == Health.EXCLUDED and (e.reasons & CONTAMINATING)}
+        if not out or not self._hist or not hasattr(est, "set_attitude"):
+            return False
+        donors = [k for k, q in enumerate(lanes) if k not in out and q is not None and weights[k] > 0.0]
+        if not donors:
+            return False
+        k = max(donors, key=lambda i: weights[i])
+        t0, q0, lanes0 = self._hist[0]
+        if lanes0[k] is None or t_us - t0 < self.period_us:
+            return False
+        l0 = lanes0[k]
+        rel = _qmul((l0[0], -l0[1], -l0[2], -l0[3]), lanes[k])        # the lane's rotation since t0
+        est.set_attitude(_qmul(q0, rel))
+        self._hist.clear()                                            # the history before is superseded
+        self.recoveries += 1
+        log.info("t=%.3f s: fused attitude rebuilt from IMU%d's lane over the last %.1f s after an exclusion",
+                 t_us * 1e-6, k + 1, (t_us - t0) * 1e-6)
+        return True
+
+
 def _qmul(a: Sequence[float], b: Sequence[float]) -> tuple[float, float, float, float]:
     aw, ax, ay, az = a
     bw, bx, by, bz = b
@@ -105,7 +162,10 @@ class Pipeline:
         self.estimator = make_estimator(cfg.estimator, cfg.estimator_params)
         self.nav = Navigator(cfg.nav)
         self._chip = cfg.estimator == "chip"
-        self._per_imu = cfg.per_imu_attitude or cfg.output_level or self._chip
+        self.recovery = (LaneRecovery(cfg.lane_recovery_s)
+                         if cfg.lane_recovery_s > 0 and len(cfg.mounts) >= 2 and not self._chip
+                         and cfg.fusion.level == "sensor" else None)
+        self._per_imu = cfg.per_imu_attitude or cfg.output_level or self._chip or self.recovery is not None
         self.imu_estimators = [make_estimator(cfg.estimator, cfg.estimator_params) if self._per_imu else None
                                for _ in range(self.n_imu)]
         # body -> sensor rotation of each mount (the chip method turns q_ns into q_nb)
@@ -207,12 +267,18 @@ class Pipeline:
         if dt is None:
             return None                                  # the first epoch only sets the clock
         est = self.estimator
+        rec = self.recovery
+        if rec is not None and self.fusion.events:
+            rec.on_events(est, self.fusion.events, [a.q if a is not None else None for a in self._imu_att],
+                          self.fusion.output_weights(), v.t_us)
         chip = self._chip_attitude() if self._chip else None
         if chip is None:
             est.update(v.gyr_rads, v.acc_mps2, v.mag_ut if self._use_mag else None, dt)
             q, att_var = est.quat, est.att_var
         else:
             q, att_var = chip
+        if rec is not None:
+            rec.observe(v.t_us, q, [a.q if a is not None else None for a in self._imu_att])
         nav = self.nav.update(v.t_us, q, v.acc_mps2, dt, v.gyr_rads, att_var,
                               est.reset_count if self._has_reset_count else 0)
         if self._out_level:
