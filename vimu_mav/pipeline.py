@@ -106,12 +106,14 @@ class LaneRecovery:
         self.period_us = int(period_s * 1e6)
         self._hist: deque[tuple[int, Quat, tuple[Quat | None, ...]]] = deque()
         self.recoveries = 0
+        self.last_t_us = -(1 << 62)             # time of the newest history entry
 
     def observe(self, t_us: int, q_fused: Sequence[float], lanes: Sequence[Sequence[float] | None]) -> None:
         h = self._hist
         if h and t_us - h[-1][0] < self.period_us:
             return
         h.append((t_us, tuple(q_fused), tuple(tuple(q) if q is not None else None for q in lanes)))
+        self.last_t_us = t_us
         while len(h) > 2 and t_us - h[1][0] >= self.lookback_us:
             h.popleft()
 
@@ -132,6 +134,7 @@ class LaneRecovery:
         rel = _qmul((l0[0], -l0[1], -l0[2], -l0[3]), lanes[k])        # the lane's rotation since t0
         est.set_attitude(_qmul(q0, rel))
         self._hist.clear()                                            # the history before is superseded
+        self.last_t_us = -(1 << 62)
         self.recoveries += 1
         log.info("t=%.3f s: fused attitude rebuilt from IMU%d's lane over the last %.1f s after an exclusion",
                  t_us * 1e-6, k + 1, (t_us - t0) * 1e-6)
@@ -165,9 +168,12 @@ class Pipeline:
         self.recovery = (LaneRecovery(cfg.lane_recovery_s)
                          if cfg.lane_recovery_s > 0 and len(cfg.mounts) >= 2 and not self._chip
                          and cfg.fusion.level == "sensor" else None)
-        self._per_imu = cfg.per_imu_attitude or cfg.output_level or self._chip or self.recovery is not None
-        self.imu_estimators = [make_estimator(cfg.estimator, cfg.estimator_params) if self._per_imu else None
-                               for _ in range(self.n_imu)]
+        # per-IMU attitudes in the Epoch (output level, chip, on request); the lanes need only the estimators
+        self._per_imu = cfg.per_imu_attitude or cfg.output_level or self._chip
+        self._lanes = self.recovery is not None
+        self._lane_q: list[Quat | None] = [None] * len(cfg.mounts)
+        self.imu_estimators = [make_estimator(cfg.estimator, cfg.estimator_params)
+                               if self._per_imu or self._lanes else None for _ in range(self.n_imu)]
         # body -> sensor rotation of each mount (the chip method turns q_ns into q_nb)
         self._q_sb = [tuple(float(x) for x in quat_conj(quat_from_matrix(m.R_bs))) for m in cfg.mounts]
         self.imu_navs = [Navigator(cfg.nav) if cfg.output_level and not self._chip else None
@@ -255,13 +261,16 @@ class Pipeline:
             if dt is None:
                 continue
             est.update(b.gyr_rads, b.acc_mps2, b.mag_ut if self._use_mag else None, dt)
-            self._imu_att[k] = AttitudeEstimate(b.t_us, est.quat, est.gyr_bias_rads, est.rest, est.att_var)
+            q = self._lane_q[k] = est.quat
+            if not self._per_imu:
+                continue                                 # a lane only: its attitude is all the recovery needs
+            self._imu_att[k] = AttitudeEstimate(b.t_us, q, est.gyr_bias_rads, est.rest, est.att_var)
             nav = self.imu_navs[k]
             if nav is not None:
                 nav.update(b.t_us, est.quat, b.acc_mps2, dt, b.gyr_rads, est.att_var)
 
     def _epoch(self, v: VirtualImuSample, bodies: Sequence[BodyImuSample | None]) -> Epoch | None:
-        if self._per_imu and not self._chip:
+        if (self._per_imu or self._lanes) and not self._chip:
             self._per_imu_step(bodies)
         dt = self._period.step(v.t_us)
         if dt is None:
@@ -269,16 +278,15 @@ class Pipeline:
         est = self.estimator
         rec = self.recovery
         if rec is not None and self.fusion.events:
-            rec.on_events(est, self.fusion.events, [a.q if a is not None else None for a in self._imu_att],
-                          self.fusion.output_weights(), v.t_us)
+            rec.on_events(est, self.fusion.events, self._lane_q, self.fusion.output_weights(), v.t_us)
         chip = self._chip_attitude() if self._chip else None
         if chip is None:
             est.update(v.gyr_rads, v.acc_mps2, v.mag_ut if self._use_mag else None, dt)
             q, att_var = est.quat, est.att_var
         else:
             q, att_var = chip
-        if rec is not None:
-            rec.observe(v.t_us, q, [a.q if a is not None else None for a in self._imu_att])
+        if rec is not None and v.t_us - rec.last_t_us >= rec.period_us:
+            rec.observe(v.t_us, q, self._lane_q)
         nav = self.nav.update(v.t_us, q, v.acc_mps2, dt, v.gyr_rads, att_var,
                               est.reset_count if self._has_reset_count else 0)
         if self._out_level:
