@@ -359,39 +359,35 @@ def _fig6(plt: Any, s: Series, out: Path) -> Path | None:
         logger.info("fig6 skipped: needs HIGHRES_IMU id 1..N (record with mavlink.rates.highres_imu_per_imu_hz "
                     "> 0) and ATTITUDE; tlog has per-IMU ids %s, %d ATTITUDE", per, len(s.att_t_s))
         return None
-    att = np.asarray(s.att_rpy_rad)
-    fig, axes = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
+    traces = []
     for i in per:
-        rpy = _rerun("quaternion", s.imu[i])
-        for k in range(3):
-            axes[k].plot(s.imu[i].t_s, _deg(rpy[:, k]), lw=1.0, label=f"IMU{i} (id {i}, filter re-run)")
-    for k, name in enumerate(("roll", "pitch", "yaw")):
-        axes[k].plot(s.att_t_s, _deg(att[:, k]), color="k", lw=1.4, ls="--", label="fused (ATTITUDE)")
-        axes[k].set_ylabel(f"{name} (°)")
-        axes[k].grid(alpha=0.3)
-    axes[0].legend(loc="best", fontsize=8)
-    axes[-1].set_xlabel(TIME_LABEL)
-    axes[0].set_title("Fig. 6: attitude of each IMU and the fused attitude")
-    return _save(plt, fig, out / "fig6_attitude_per_imu.png")
+        traces.append((s.imu[i].t_s, _rerun("quaternion", s.imu[i]), f"IMU{i} (id {i}, filter re-run)"))
+    return _draw_fig6(plt, s, out, traces, "Fig. 6: attitude of each IMU and the fused attitude")
 
 
-def _fig6_rerun(plt: Any, s: Series, out: Path) -> Path:
-    r = s.rerun
-    assert r is not None
+def _draw_fig6(plt: Any, s: Series, out: Path, traces: list[tuple[Any, np.ndarray, str]], title: str) -> Path:
+    """Roll, pitch, yaw of each (time s, rpy rad (N,3), label) trace and the fused ATTITUDE."""
     att = np.asarray(s.att_rpy_rad)
     fig, axes = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
-    for k in sorted(r.imu_rpy_rad):
-        rpy = np.asarray(r.imu_rpy_rad[k], float)
+    for t, rpy, label in traces:
         for j in range(3):
-            axes[j].plot(r.t_s, _deg(rpy[:, j]), lw=1.0, label=f"IMU{k + 1} alone")
+            axes[j].plot(t, _deg(rpy[:, j]), lw=1.0, label=label)
     for j, name in enumerate(("roll", "pitch", "yaw")):
         axes[j].plot(s.att_t_s, _deg(att[:, j]), color="k", lw=1.4, ls="--", label="fused (ATTITUDE)")
         axes[j].set_ylabel(f"{name} (°)")
         axes[j].grid(alpha=0.3)
     axes[0].legend(loc="best", fontsize=8)
     axes[-1].set_xlabel(TIME_LABEL)
-    axes[0].set_title("Fig. 6: attitude of each IMU (recorded samples re-run per IMU) and the fused attitude")
+    axes[0].set_title(title)
     return _save(plt, fig, out / "fig6_attitude_per_imu.png")
+
+
+def _fig6_rerun(plt: Any, s: Series, out: Path) -> Path:
+    r = s.rerun
+    assert r is not None
+    traces = [(r.t_s, np.asarray(r.imu_rpy_rad[k], float), f"IMU{k + 1} alone") for k in sorted(r.imu_rpy_rad)]
+    return _draw_fig6(plt, s, out, traces,
+                      "Fig. 6: attitude of each IMU (recorded samples re-run per IMU) and the fused attitude")
 
 
 def _rest_spans(s: Series) -> list[tuple[float, float]]:
