@@ -16,10 +16,39 @@ Conventions, once for the whole package:
 from __future__ import annotations
 
 import enum
-from dataclasses import dataclass, field
+from dataclasses import MISSING, dataclass, field, fields
 
 Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]
+
+
+def fast_init(cls: type) -> type:
+    """Give a ``frozen=True, slots=True`` dataclass an ``__init__`` that fills its slots directly.
+
+    The generated frozen ``__init__`` goes through ``object.__setattr__`` by name for every field; this
+    one calls each slot's own descriptor, which halves the cost of making a sample (about 1 µs for an
+    :class:`ImuSample`, several per epoch). Same signature, defaults and immutability (assignment after
+    construction still raises ``FrozenInstanceError``).
+    """
+    names = [f.name for f in fields(cls)]
+    params = []
+    env: dict[str, object] = {}
+    for f in fields(cls):
+        if f.default is not MISSING:
+            env[f"_d_{f.name}"] = f.default
+            params.append(f"{f.name}=_d_{f.name}")
+        elif f.default_factory is not MISSING:       # not used by these types; keep the generated init
+            return cls
+        else:
+            params.append(f.name)
+        env[f"_s_{f.name}"] = cls.__dict__[f.name].__set__
+    body = "".join(f"    _s_{n}(self, {n})\n" for n in names) or "    pass\n"
+    exec(f"def __init__(self, {', '.join(params)}):\n{body}", env)
+    init = env["__init__"]
+    init.__qualname__ = f"{cls.__qualname__}.__init__"
+    init.__doc__ = cls.__init__.__doc__
+    cls.__init__ = init
+    return cls
 
 
 class SampleFlags(enum.IntFlag):
@@ -34,6 +63,7 @@ class SampleFlags(enum.IntFlag):
     SATURATED = 0x40
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class RawCounts:
     """The register values of one sample exactly as the board sent them (lossless recording)."""
@@ -48,6 +78,7 @@ class RawCounts:
     quat: tuple[int, int, int, int] | None = None
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class ImuSample:
     """One decoded BNO055 reading, SI units, **sensor axes**.
@@ -95,6 +126,7 @@ class ImuSample:
         return (c >> 6) & 3, (c >> 4) & 3, (c >> 2) & 3, c & 3
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class ImuConfigStatus:
     """Per-IMU block of a STATUS frame (14 bytes on the wire)."""
@@ -112,6 +144,7 @@ class ImuConfigStatus:
     rate_hz: int
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class BoardStatus:
     """A STATUS frame from the board (src 0xFF), sent at 1 Hz and on change."""
@@ -128,6 +161,7 @@ class BoardStatus:
         return len(self.imus)
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class BoardLog:
     """A LOG frame: firmware diagnostic text."""
@@ -169,6 +203,7 @@ class FaultReason(enum.IntFlag):
     UNRESOLVED = 1 << 12       # two IMUs disagree and the culprit is not known
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class ImuHealth:
     """Fusion state of one physical IMU, as the MAVLink layer reports it."""
@@ -181,6 +216,7 @@ class ImuHealth:
     mag_excluded: bool = False
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class BodyImuSample:
     """One IMU's sample rotated into the body frame FRD and moved to the reference point."""
@@ -192,6 +228,7 @@ class BodyImuSample:
     mag_ut: Vec3 | None
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class VirtualImuSample:
     """The fused (virtual) IMU at one epoch: body FRD, reference point, eq. (9)–(10) weighting.
@@ -213,6 +250,7 @@ class VirtualImuSample:
     t_host_s: float | None = None
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class AttitudeEstimate:
     """Output of one attitude estimator (ahrs.py) after an update.
@@ -229,6 +267,7 @@ class AttitudeEstimate:
     mag_used: bool = False
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class NavState:
     """Navigation solution (nav.py): attitude body→NED, velocity/position NED, covariances.
@@ -250,6 +289,7 @@ class NavState:
     zupt_count: int = 0
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class Epoch:
     """Everything the pure core produced for one fused epoch; the MAVLink layer encodes from this."""
