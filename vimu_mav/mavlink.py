@@ -163,6 +163,10 @@ def mavlink_param_specs(rates: Rates = Rates(), odometry: OdometryConfig = Odome
 
 # --------------------------------------------------------------------------------------------- helpers
 
+#: :meth:`RateScheduler.next_us` of a stream that is due at its next call, whatever the time
+DUE_NOW = -(1 << 62)
+
+
 class RateScheduler:
     """Per-stream due times on sample time ``t_us`` (not the wall clock).
 
@@ -174,11 +178,14 @@ class RateScheduler:
     def __init__(self) -> None:
         self._interval: dict[str, int] = {}
         self._next: dict[str, int | None] = {}
+        #: stream set → earliest due time (:meth:`earliest_us`), cleared whenever a due time moves
+        self._earliest: dict[tuple[str, ...], int | None] = {}
 
     def set_interval(self, name: str, interval_us: int) -> None:
         """``interval_us`` ≤ 0 disables the stream."""
         self._interval[name] = int(interval_us)
         self._next[name] = None
+        self._earliest.clear()
 
     def set_rate(self, name: str, hz: float) -> None:
         self.set_interval(name, int(round(1e6 / hz)) if hz > 0 else 0)
@@ -193,6 +200,7 @@ class RateScheduler:
         nxt = self._next.get(name)
         if nxt is None:
             self._next[name] = t_us + iv
+            self._earliest.clear()
             return True
         if t_us < nxt:
             return False
@@ -200,7 +208,28 @@ class RateScheduler:
         if nxt <= t_us:
             nxt = t_us + iv
         self._next[name] = nxt
+        self._earliest.clear()
         return True
+
+    def next_us(self, name: str) -> int | None:
+        """Sample time from which ``name`` is due: None when it is off, :data:`DUE_NOW` when it fires at
+        the next call whatever its time (never fired since its interval was set)."""
+        if self._interval.get(name, 0) <= 0:
+            return None
+        nxt = self._next.get(name)
+        return DUE_NOW if nxt is None else nxt
+
+    def earliest_us(self, names: tuple[str, ...]) -> int | None:
+        """The earliest :meth:`next_us` of ``names`` (None: all off). Cached until a due time moves, so
+        asking it every epoch costs a dictionary look-up."""
+        try:
+            return self._earliest[names]
+        except KeyError:
+            pass
+        ts = [t for t in map(self.next_us, names) if t is not None]
+        e = min(ts) if ts else None
+        self._earliest[names] = e
+        return e
 
 
 def quat_to_euler(q: Sequence[float]) -> tuple[float, float, float]:
@@ -358,6 +387,7 @@ class MavComponent:
         self._tokens = float(text_limit.burst)
         self._token_t_us: int | None = None
         self._boot_id: int | None = None
+        self._stream_sets: dict[tuple[bool, bool, bool], tuple[str, ...]] = {}
         if version is None:
             from . import __version__
             parts = [int(p) if p.isdigit() else 0 for p in __version__.split(".")[:3]]
@@ -423,6 +453,9 @@ class MavComponent:
             self._queue_text(M.MAV_SEVERITY_INFO, ev)
         out = self._flush_texts(t)
         s = self.sched
+        due_at = s.earliest_us(self._streams(bool(epoch.per_imu)))
+        if due_at is None or t < due_at:
+            return out                 # no stream due (most epochs): the calls below would all be False
         if s.due("HEARTBEAT", t):
             out.append(self._pack(self._heartbeat()))
         if s.due("SYS_STATUS", t):
@@ -442,6 +475,37 @@ class MavComponent:
         if self.autopilot is not None and not self.identity.standalone and s.due("TIMESYNC", t):
             out.append(self._pack(M.MAVLink_timesync_message(0, self.timesync.request(t * 1000))))
         return out
+
+    def _streams(self, per_imu: bool) -> tuple[str, ...]:
+        """The streams :meth:`on_epoch` asks the scheduler about, in its order (the gated ones only when
+        their condition holds)."""
+        key = (per_imu, self.odometry.mode != ODOM_OFF,
+               self.autopilot is not None and not self.identity.standalone)
+        names = self._stream_sets.get(key)
+        if names is None:
+            names = tuple(n for n in STREAMS
+                          if (n != "HIGHRES_IMU_N" or key[0]) and (n != "ODOMETRY" or key[1])
+                          and (n != "TIMESYNC" or key[2]))
+            self._stream_sets[key] = names
+        return names
+
+    def next_due_us(self) -> int | None:
+        """Sample time from which the next epoch carries an output: the earliest due stream (gated as for
+        the last epoch) or a waiting STATUSTEXT once the bucket has a token; :data:`DUE_NOW`: the next
+        epoch; None: nothing scheduled. An I/O shell may leave the epochs before it unprocessed until
+        then — nothing would leave for them (the live loop's batching, service.py)."""
+        e = self.last_epoch
+        t = self.sched.earliest_us(self._streams(bool(e.per_imu) if e is not None else False))
+        if self._texts or self.stats.texts_dropped:
+            if self._tokens >= 1.0 or self._token_t_us is None:
+                tt = DUE_NOW
+            elif self.text_limit.per_s > 0:
+                tt = self._token_t_us + math.ceil((1.0 - self._tokens) / self.text_limit.per_s * 1e6)
+            else:
+                tt = None
+            if tt is not None:
+                t = tt if t is None else min(t, tt)
+        return t
 
     def on_tick(self, t_us: int, stale_after_us: int = 500_000) -> list[M.MAVLink_message]:
         """Keep HEARTBEAT and SYS_STATUS going when no epoch arrives (board silent); ``t_us`` on board time.
@@ -864,5 +928,5 @@ def packet_bytes(msgs: Iterable[M.MAVLink_message]) -> list[bytes]:
 
 
 __all__ = ["Identity", "Rates", "OdometryConfig", "TextLimit", "MavComponent", "RateScheduler",
-           "TimesyncEstimator", "mavlink_param_specs", "quat_to_euler", "upper_triangle", "ut_index",
+           "TimesyncEstimator", "DUE_NOW", "mavlink_param_specs", "quat_to_euler", "upper_triangle", "ut_index",
            "packet_bytes", "STREAMS", "ODOM_OFF", "ODOM_PX4", "ODOM_ARDUPILOT"]
