@@ -18,6 +18,7 @@ translations with 30° tilts, lever arms): the number of exclusions (target 0).
 
     python bench/faults.py                       # full table + 1800 s nominal run
     python bench/faults.py --seeds 1 --nominal 120
+    python bench/faults.py --uncalibrated        # mounts without magnetometer calibration
 """
 from __future__ import annotations
 
@@ -86,10 +87,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--nominal", type=float, default=1800.0, help="seconds of nominal flight (0: skip)")
     ap.add_argument("--scenario", default="flight")
     ap.add_argument("--no-recovery", action="store_true", help="without the pipeline's LaneRecovery")
+    ap.add_argument("--uncalibrated", action="store_true",
+                    help="mounts without magnetometer calibration (raw hard/soft-iron errors in the fields, as "
+                         "the service runs without a configured calibration)")
     args = ap.parse_args(argv)
     fusion_gain.RECOVERY = not args.no_recovery
+    fusion_gain.MAG_CALIBRATED = not args.uncalibrated
     print(f"# fault table: {args.scenario} {args.duration:g} s, {args.imus} IMUs, fault on IMU k in "
-          f"[{T0:g}, {T1:g}) s, seeds 0..{args.seeds - 1}, every IMU in turn")
+          f"[{T0:g}, {T1:g}) s, seeds 0..{args.seeds - 1}, every IMU in turn, mags "
+          f"{'uncalibrated' if args.uncalibrated else 'calibrated (truth)'}")
     print(f"{'fault':<22} {'runs':>4} {'detected':>8} {'lat mean s':>10} {'lat max s':>9} {'extra':>14} "
           f"{'wrong excl':>10} {'wrong hold':>10} {'RMSE fused':>10} {'RMSE healthy':>12} {'ratio max':>9}")
     ok_all = True

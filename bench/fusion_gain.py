@@ -59,10 +59,15 @@ class Run:
     use_mag: bool = True
 
 
-def mounts_from_sim(sim: BoardSim, truth: dict) -> list[MountConfig]:
-    """Mounting, lever arm and the (truth) magnetometer calibration of every simulated chip."""
+def mounts_from_sim(sim: BoardSim, truth: dict, mag_calibrated: bool = True) -> list[MountConfig]:
+    """Mounting, lever arm and the (truth) magnetometer calibration of every simulated chip; without
+    ``mag_calibrated`` no magnetometer calibration (raw fields with their hard- and soft-iron errors, as
+    the service runs when no calibration is configured)."""
     out = []
     for k, (R, lever) in enumerate(sim.mounts):
+        if not mag_calibrated:
+            out.append(MountConfig(rotation=R.tolist(), lever_arm_m=tuple(lever.tolist())))
+            continue
         A = np.asarray(truth["soft_iron"][k])
         out.append(MountConfig(rotation=R.tolist(), lever_arm_m=tuple(lever.tolist()),
                                mag_offset_ut=tuple(np.asarray(truth["hard_iron_ut"][k]).tolist()),
@@ -98,6 +103,9 @@ def _settings_text(method: str) -> str:
 #: run the pipeline's LaneRecovery on the virtual IMU's estimator, as the service does (--no-recovery)
 RECOVERY = True
 
+#: give run_session's virtual IMU the truth magnetometer calibration (False: --uncalibrated)
+MAG_CALIBRATED = True
+
 #: estimator tunables for run_session: "service" (config/sim.toml, the default) or "library" (Params())
 ESTIMATOR_SETTINGS = "service"
 
@@ -107,7 +115,7 @@ def run_session(cfg: SimConfig, params: FusionParams | None = None, method: str 
     sim = BoardSim(cfg)
     samples = decode(sim)
     truth = sim.truth()
-    mounts = mounts_from_sim(sim, truth)
+    mounts = mounts_from_sim(sim, truth, MAG_CALIBRATED)
     vi = VirtualImu(mounts, params or FusionParams())
     n = cfg.n_imu
     ep = service_estimator_params(method) if ESTIMATOR_SETTINGS == "service" else None
@@ -265,14 +273,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--library-defaults", action="store_true",
                     help="the estimator's library defaults instead of the service's config/sim.toml settings")
     ap.add_argument("--no-recovery", action="store_true", help="without the pipeline's LaneRecovery")
+    ap.add_argument("--uncalibrated", action="store_true",
+                    help="mounts without magnetometer calibration (raw hard/soft-iron errors in the fields)")
     args = ap.parse_args(argv)
-    global ESTIMATOR_SETTINGS, RECOVERY
+    global ESTIMATOR_SETTINGS, RECOVERY, MAG_CALIBRATED
+    MAG_CALIBRATED = not args.uncalibrated
     ESTIMATOR_SETTINGS = "library" if args.library_defaults else "service"
     RECOVERY = not args.no_recovery
     n = args.imus
     print(f"# fusion gain: {args.seeds} seeds, {args.scenario} {args.duration:g} s, {n} IMUs, "
           f"estimator {args.method}{' 6D' if args.no_mag else ' 9D'} ({ESTIMATOR_SETTINGS} settings: "
-          f"{_settings_text(args.method)}), "
+          f"{_settings_text(args.method)}), mags {'uncalibrated' if args.uncalibrated else 'calibrated'}, "
           f"RMSE after {SETTLE_S:g} s (deg)")
     hdr = f"{'seed':>4} {'fused':>7} " + " ".join(f"{'imu' + str(k):>7}" for k in range(n)) + \
         f" {'output':>7} {'ratio':>6} {'excl':>4} {'us/ep':>6}   calm-phase fused / single (share)"

@@ -159,6 +159,9 @@ class FusionParams:
     attr_min_dyn_s: float = 2.0
     attr_min_rest_acc_mps2: float = 0.15
     attr_calm_mps2: float = 0.3
+    attr_mag_max_err_rad: float = 0.05
+    attr_persist_s: float = 0.1
+    attr_max_lo_rad: float = 0.05
     stuck_s: float = 0.1
     stuck_min_samples: int = 5
     noise_ratio: float = 6.0
@@ -175,6 +178,12 @@ class FusionParams:
     mag_field_ut: float | None = None
     mag_norm_tol_ut: float = 8.0
     mag_hold_s: float = 0.1
+    mag_ref_window_s: float = 3.0
+    mag_ref_min_rot_rad: float = 0.3
+    mag_ref_max_rate: float = 0.12
+    mag_ref_min_windows: int = 4
+    mag_ref_validate_rate: float = 0.05
+    mag_ref_noise_rad: float = 0.015
     readmit_s: float = 10.0
     readmit_backoff: float = 2.0
     readmit_max_s: float = 60.0
@@ -323,6 +332,72 @@ def _median(vals: list[float]) -> float:
     return s[m] if n % 2 else 0.5 * (s[m - 1] + s[m])
 
 
+class _MagRefMonitor:
+    """Whether the fused magnetometer is a valid *direction reference* for gyro attribution.
+
+    The two-IMU gyro attribution propagates the field direction with each gyro and compares it with the
+    measured one; that assumes the measured field is fixed in NED. An uncalibrated magnetometer measures
+    ``R_bn·m_n + h`` with a hard-iron offset ``h`` fixed in the body, which the gyros do not rotate: the
+    comparison then errs by up to ``|h|/|B|`` per radian of rotation, for both IMUs alike, and can point
+    at the healthy one. So the reference is checked on the data while the IMUs agree: over windows that
+    end after ``mag_ref_min_rot_rad`` of rotation (within ``mag_ref_window_s``, else they are dropped), the fused field direction
+    propagated by the fused gyro is compared with the measured one (rad of direction error per rad of
+    rotation, less ``mag_ref_noise_rad``; the largest seen, decaying by 10 % per window). Without a
+    configured calibration it is trusted after ``mag_ref_min_windows`` windows while that stays below
+    ``mag_ref_validate_rate`` (untrusted before: no rotation seen yet); with one (``configured``) it is
+    trusted at ``mag_ref_max_rate``/2 until the first window, then while below ``mag_ref_max_rate``.
+    """
+
+    __slots__ = ("p", "v", "T", "rot", "rate", "n", "trusted", "configured")
+
+    def __init__(self, p: FusionParams, configured: bool) -> None:
+        self.p = p
+        self.v: list[float] | None = None
+        self.T = 0.0
+        self.rot = 0.0
+        self.configured = configured
+        self.rate = 0.5 * p.mag_ref_max_rate if configured else math.inf
+        self.n = 0
+        self.trusted = configured
+
+    def reset_window(self) -> None:
+        """Drop the current window (a disagreement or an exclusion: the fused gyro is not trusted)."""
+        self.v = None
+
+    def step(self, dt: float, wx: float, wy: float, wz: float, mag: Vec3 | None) -> None:
+        """One epoch: fused gyro (rad/s, body FRD) and the fused field (µT, body FRD) when fresh."""
+        v = self.v
+        if v is not None:
+            _propagate(v, wx, wy, wz, dt)
+            self.T += dt
+            self.rot += dt * _norm3(wx, wy, wz)
+        if mag is None:
+            return
+        u = _unit(mag)
+        if u is None:
+            return
+        p = self.p
+        if v is not None and (self.T >= p.mag_ref_window_s or self.rot >= p.mag_ref_min_rot_rad):
+            if self.rot >= p.mag_ref_min_rot_rad:
+                e = _norm3(v[0] - u[0], v[1] - u[1], v[2] - u[2]) - p.mag_ref_noise_rad
+                r = (e if e > 0.0 else 0.0) / self.rot
+                self.n += 1
+                # rises at once, decays slowly: the bound must hold for the worst rotation seen
+                self.rate = r if self.n == 1 or r > self.rate else self.rate + 0.1 * (r - self.rate)
+                ok = self.rate <= p.mag_ref_max_rate if self.configured else \
+                    (self.n >= p.mag_ref_min_windows and self.rate <= p.mag_ref_validate_rate)
+                if ok != self.trusted:
+                    self.trusted = ok
+                    log.info("magnetometer %s as a direction reference for attribution (%.3f rad/rad over "
+                             "%d windows)", "trusted" if ok else "NOT trusted", self.rate, self.n)
+                log.debug("mag reference window: %.3f rad over %.2f rad of rotation", r * self.rot, self.rot)
+            v = None
+        if v is None:
+            self.v = list(u)
+            self.T = 0.0
+            self.rot = 0.0
+
+
 class VirtualImu:
     """N physical IMUs → one virtual IMU (body FRD, reference point), see the module docstring.
 
@@ -365,6 +440,11 @@ class VirtualImu:
         self._obs_on = False
         self._obs_g: list[float] | None = None
         self._obs_T = 0.0
+        self._obs_rot = 0.0            # rotation (rad) since the observers started
+        self._obs_a_anchored = False   # gravity observers seeded at a calm epoch
+        self._attr_cand = -1           # IMU designated by the last reference checks
+        self._attr_cand_s = 0.0
+        self._n_terms = 0              # reference terms in the last gyro statistic
         self._obs_q: list[float] | None = None
         self._attr_bits = R_REFERENCE
         self._ref_q: Quat | None = None
@@ -377,6 +457,7 @@ class VirtualImu:
         self._B_n = 0
         self._mag_learn_n = 0
         self._mag_unresolved = False
+        self._mref = _MagRefMonitor(p, self._mag_norm_check)
         self._health: tuple[ImuHealth, ...] = ()
         self._health_key: tuple | None = None
         self._var_floor = (p.gyr_var_floor_rads2,) * 3 + (p.acc_var_floor_mps2_2,) * 3
@@ -928,23 +1009,41 @@ class VirtualImu:
     def _start_observers(self, pair: list[_Imu]) -> None:
         g_ref = self._reference_gravity()
         ga = g_ref if g_ref is not None else self._f[3:6]
-        # the gyro observers start from the measured specific force (what they are compared with)
-        ua = _unit([sum(im.y[3 + c] for im in pair) / len(pair) for c in range(3)])
-        mags = [im.mag for im in pair if im.mag is not None and not im.mag_excl]
-        um = _unit([sum(m[c] for m in mags) / len(mags) for c in range(3)]) if mags else None
+        # each IMU's gyro observers start from its own specific force and field directions (what they
+        # are compared with: a healthy IMU is self-consistent whatever the other's sensors do); the
+        # gravity direction is a reference only from a calm epoch on (else it holds the linear
+        # acceleration of the onset, common to both and mistaken for a gyro error): re-anchored later
         for im in pair:
-            im.obs_a = list(ua) if ua is not None else None
-            im.obs_m = list(um) if um is not None else None
             im.lp_y = list(im.y)
+        self._obs_a_anchored = self._calm(pair)
+        for im in pair:
+            im.obs_a = _unit(im.y[3:6])
+            im.obs_m = _unit(im.mag) if im.mag is not None and not im.mag_excl else None
             im.acc_sum = [0.0, 0.0, 0.0]
+        self._obs_rot = 0.0
+        self._attr_cand = -1
+        self._attr_cand_s = 0.0
         self._obs_g = list(ga)
         # attitude at the onset (the reference's, not yet driven by the fault), propagated by the gyros
         self._obs_q = list(self._ref_q) if g_ref is not None and self._ref_q is not None else None
         self._obs_T = 0.0
         self._obs_on = True
 
+    def _calm(self, pair: list[_Imu]) -> bool:
+        """| |f| − g | < ``attr_calm_mps2`` on each of the pair's low-passed accelerometers (m/s²): the
+        measured specific force may stand for gravity's direction."""
+        thr = self.params.attr_calm_mps2
+        for im in pair:
+            y = im.lp_y if im.lp_y is not None else im.y
+            if not abs(_norm3(y[3], y[4], y[5]) - G0_MPS2) < thr:
+                return False
+        return True
+
     def _step_observers(self, dt: float, pair: list[_Imu]) -> None:
         kr = dt / (self.params.tau_resid_s + dt)
+        n = len(pair)
+        self._obs_rot += dt * _norm3(sum(im.y[0] for im in pair) / n, sum(im.y[1] for im in pair) / n,
+                                     sum(im.y[2] for im in pair) / n)
         for im in pair:
             y = im.y
             lp = im.lp_y
@@ -956,6 +1055,10 @@ class VirtualImu:
                 _propagate(im.obs_a, y[0], y[1], y[2], dt)
             if im.obs_m is not None:
                 _propagate(im.obs_m, y[0], y[1], y[2], dt)
+        if not self._obs_a_anchored and self._calm(pair):
+            for im in pair:
+                im.obs_a = _unit(im.y[3:6])
+            self._obs_a_anchored = True
         g = self._obs_g
         if g is not None:
             # the accelerometers' reference is propagated by the mean gyro (the gyros agree then)
@@ -999,22 +1102,31 @@ class VirtualImu:
                 return [_norm3(*im.lp_y[0:3]) if im.lp_y else 0.0 for im in pair], p.attr_min_rest_rads
             # measured directions, unfiltered (a low-pass would lag the propagated ones): mean of both
             # IMUs' accelerometers and latest magnetometers (they agree on a gyro disagreement)
-            acc = [sum(im.y[3 + c] for im in pair) / len(pair) for c in range(3)]
-            ua = _unit(acc)
-            mags = [im.mag for im in pair if im.mag is not None and not im.mag_excl]
-            um = _unit([sum(m[c] for m in mags) / len(mags) for c in range(3)]) if mags else None
-            # the specific force is fixed in NED only without linear acceleration: use it when |f| ≈ g
-            # (or when no magnetometer is there to use instead)
-            calm = abs(_norm3(*acc) - G0_MPS2) < p.attr_calm_mps2 or um is None
+            # the field direction is a reference within a bound on its own error (rad): the monitored
+            # error per radian of rotation (uncalibrated, or not yet checked: 1) times the rotation
+            # since the onset; a common reference error e moves the two statistics apart by at most 2e
+            b_m = self._mag_budget()
+            use_m = b_m <= p.attr_mag_max_err_rad and all(
+                im.obs_m is not None and im.mag is not None and not im.mag_excl for im in pair)
+            # the specific force is fixed in NED only without linear acceleration: used when |f| ≈ g now
+            # and at the observers' anchor
+            calm = self._obs_a_anchored and self._calm(pair) and all(im.obs_a is not None for im in pair)
             st = []
             for im in pair:
                 e = 0.0
-                if calm and im.obs_a is not None and ua is not None:
-                    e += _norm3(im.obs_a[0] - ua[0], im.obs_a[1] - ua[1], im.obs_a[2] - ua[2])
-                if im.obs_m is not None and um is not None and not im.mag_excl:
-                    e += _norm3(im.obs_m[0] - um[0], im.obs_m[1] - um[1], im.obs_m[2] - um[2])
+                if calm:
+                    ua = _unit(im.y[3:6])
+                    if ua is not None:
+                        e += _norm3(im.obs_a[0] - ua[0], im.obs_a[1] - ua[1], im.obs_a[2] - ua[2])
+                if use_m:
+                    um = _unit(im.mag)
+                    if um is not None:
+                        e += _norm3(im.obs_m[0] - um[0], im.obs_m[1] - um[1], im.obs_m[2] - um[2])
                 st.append(e)
-            return st, p.attr_min_rad
+            self._n_terms = int(calm) + int(use_m)
+            if not self._n_terms:
+                return [0.0] * len(pair), math.inf      # no trusted reference now: no attribution
+            return st, p.attr_min_rad + (2.0 * b_m if use_m else 0.0)
         g = self._obs_g
         if g is None:
             return [0.0] * len(pair), p.attr_min_acc_mps2
@@ -1028,6 +1140,12 @@ class VirtualImu:
         # averages out (velocity stays bounded), a bias does not
         T = self._obs_T if self._obs_T > 0.0 else 1.0
         return [_norm3(*im.acc_sum) / T for im in pair], p.attr_min_acc_mps2
+
+    def _mag_budget(self) -> float:
+        """Bound (rad) on the field-direction reference's own error since the observers' start."""
+        m = self._mref
+        rate = m.rate if m.trusted else 1.0
+        return rate * self._obs_rot
 
     def _attribute(self, pair: list[_Imu], kind: FaultReason) -> _Imu | None:
         p = self.params
@@ -1046,8 +1164,22 @@ class VirtualImu:
         st, dmin = self._stats(pair, kind)
         hi = 0 if st[0] >= st[1] else 1
         lo = 1 - hi
-        if st[hi] - st[lo] >= dmin and st[hi] >= p.attr_ratio * st[lo]:
-            return pair[hi]
+        if st[hi] - st[lo] >= dmin and st[hi] >= p.attr_ratio * st[lo] and \
+                (not kind & R_DISAGREE_GYR or self._ref_rest or st[lo] <= p.attr_max_lo_rad * self._n_terms):
+            # (a gyro judged healthy must itself agree with the references: when both are far off, the
+            # reference is what errs); the same IMU designated for attr_persist_s (a leaky count: a failed
+            # check takes half a period off, designating the other restarts it), so a reference that
+            # swings with the motion does not decide on one epoch
+            if self._attr_cand != pair[hi].k:
+                self._attr_cand = pair[hi].k
+                self._attr_cand_s = 0.0
+            else:
+                self._attr_cand_s += self._dt
+            if self._attr_cand_s >= p.attr_persist_s:
+                return pair[hi]
+            return None
+        if self._attr_cand_s > 0.0:
+            self._attr_cand_s = max(0.0, self._attr_cand_s - 0.5 * self._dt)
         return None
 
     def _soft_evidence(self, im: _Imu) -> int:
@@ -1350,6 +1482,10 @@ class VirtualImu:
             self._release_offsets(used[0])
         self._f = fused
         mag = self._fuse_mag(t) if self._any_mag_new else None
+        if n >= 2 and self._held is None and not self._obs_on and not self._n_out:
+            self._mref.step(self._dt, fused[0], fused[1], fused[2], mag)
+        else:
+            self._mref.reset_window()
         self._refresh_health()
         if n == 1:
             temp = used[0].temp_c
