@@ -93,9 +93,11 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     fusion_gain.RECOVERY = not args.no_recovery
     fusion_gain.MAG_CALIBRATED = not args.uncalibrated
+    # an uncalibrated field corrupts any 9D estimator's heading: compare the inclination only
+    fusion_gain.ERROR_METRIC = "inclination" if args.uncalibrated else "total"
     print(f"# fault table: {args.scenario} {args.duration:g} s, {args.imus} IMUs, fault on IMU k in "
           f"[{T0:g}, {T1:g}) s, seeds 0..{args.seeds - 1}, every IMU in turn, mags "
-          f"{'uncalibrated' if args.uncalibrated else 'calibrated (truth)'}")
+          f"{'uncalibrated (RMSE: inclination)' if args.uncalibrated else 'calibrated (truth; RMSE: total angle)'}")
     print(f"{'fault':<22} {'runs':>4} {'detected':>8} {'lat mean s':>10} {'lat max s':>9} {'extra':>14} "
           f"{'wrong excl':>10} {'wrong hold':>10} {'RMSE fused':>10} {'RMSE healthy':>12} {'ratio max':>9}")
     ok_all = True

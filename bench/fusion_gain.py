@@ -213,9 +213,23 @@ def calm_mask(run: Run, max_acc_mps2: float = 0.3, mean_s: float = 0.25) -> np.n
     return amax[i] < max_acc_mps2
 
 
+def inclination_deg(qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
+    """Angle between the NED down axes seen in the body by two attitudes (rows), degrees: the tilt error,
+    without heading (which an uncalibrated magnetometer corrupts in a 9D estimator)."""
+    def down(q: np.ndarray) -> np.ndarray:
+        w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+        return np.stack((2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)), axis=1)
+    return np.degrees(np.arccos(np.clip(np.sum(down(qa) * down(qb), axis=1), -1.0, 1.0)))
+
+
+#: attitude_rmse measures the total rotation angle ("total") or the inclination only ("inclination")
+ERROR_METRIC = "total"
+
+
 def attitude_rmse(run: Run, settle_s: float = SETTLE_S, window: tuple[float, float] | None = None,
                   mask: np.ndarray | None = None) -> tuple[float, list[float], float]:
-    """(fused, [single k], output-level) total attitude RMSE in degrees after ``settle_s``."""
+    """(fused, [single k], output-level) attitude RMSE in degrees after ``settle_s`` (total rotation
+    angle, or the inclination when ``ERROR_METRIC`` is "inclination")."""
     m = run.t_s >= settle_s
     if mask is not None:
         m &= mask
@@ -223,9 +237,10 @@ def attitude_rmse(run: Run, settle_s: float = SETTLE_S, window: tuple[float, flo
         m &= (run.t_s >= window[0]) & (run.t_s < window[1])
     qd = _decl_quat(run.truth) if run.use_mag else np.array([1.0, 0.0, 0.0, 0.0])
     qt = run.q_true[m]
-    fused = rmse(quat_angle_deg(_qmul_rows(qd, run.q_fused[m]), qt))
-    singles = [rmse(quat_angle_deg(_qmul_rows(qd, q[m]), qt)) for q in run.q_single]
-    out = rmse(quat_angle_deg(_qmul_rows(qd, run.q_output[m]), qt))
+    ang = inclination_deg if ERROR_METRIC == "inclination" else quat_angle_deg
+    fused = rmse(ang(_qmul_rows(qd, run.q_fused[m]), qt))
+    singles = [rmse(ang(_qmul_rows(qd, q[m]), qt)) for q in run.q_single]
+    out = rmse(ang(_qmul_rows(qd, run.q_output[m]), qt))
     return fused, singles, out
 
 
@@ -276,14 +291,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--uncalibrated", action="store_true",
                     help="mounts without magnetometer calibration (raw hard/soft-iron errors in the fields)")
     args = ap.parse_args(argv)
-    global ESTIMATOR_SETTINGS, RECOVERY, MAG_CALIBRATED
+    global ESTIMATOR_SETTINGS, RECOVERY, MAG_CALIBRATED, ERROR_METRIC
     MAG_CALIBRATED = not args.uncalibrated
+    ERROR_METRIC = "inclination" if args.uncalibrated else "total"
     ESTIMATOR_SETTINGS = "library" if args.library_defaults else "service"
     RECOVERY = not args.no_recovery
     n = args.imus
     print(f"# fusion gain: {args.seeds} seeds, {args.scenario} {args.duration:g} s, {n} IMUs, "
           f"estimator {args.method}{' 6D' if args.no_mag else ' 9D'} ({ESTIMATOR_SETTINGS} settings: "
-          f"{_settings_text(args.method)}), mags {'uncalibrated' if args.uncalibrated else 'calibrated'}, "
+          f"{_settings_text(args.method)}), mags {'uncalibrated (inclination RMSE)' if args.uncalibrated else 'calibrated'}, "
           f"RMSE after {SETTLE_S:g} s (deg)")
     hdr = f"{'seed':>4} {'fused':>7} " + " ".join(f"{'imu' + str(k):>7}" for k in range(n)) + \
         f" {'output':>7} {'ratio':>6} {'excl':>4} {'us/ep':>6}   calm-phase fused / single (share)"

@@ -1,0 +1,62 @@
+"""Two-IMU gyro attribution with magnetometers that carry no calibration (as the service runs when none
+is configured): the hard-iron offsets make the field direction a wrong reference under rotation, and it
+must never attribute a gyro fault to the healthy IMU (regression: seed 1, a 0.35 °/s² ramp per axis on
+IMU 0 made the healthy IMU 1 "the culprit" and the fused inclination error grew to ~80°)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vimu_mav.align import MountConfig
+from vimu_mav.config import load_config
+from vimu_mav.protocol import decode_all
+from vimu_mav.pipeline import Pipeline, PipelineConfig
+from vimu_mav.samples import FaultReason, Health, ImuSample
+from vimu_mav.sim import BoardSim, SimConfig
+
+T_FAULT_S = 15.0
+
+
+def _down(q: np.ndarray) -> np.ndarray:
+    """NED down axis in body FRD for quaternions q_nb (rows, w x y z)."""
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    return np.stack((2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)), axis=1)
+
+
+def run_uncalibrated(imu: int, seed: int = 1):
+    """The flight profile with the ramp on ``imu`` from 15 s, through the Pipeline whose mounts carry
+    no magnetometer calibration. Returns (epoch times s, inclination error deg, fusion events)."""
+    cfg = SimConfig(scenario="flight", duration_s=40.0, seed=seed, n_imu=2,
+                    faults=(f"{imu}:gyro_bias_ramp:{T_FAULT_S:g}:40:0.35",))
+    sim = BoardSim(cfg)
+    events, _ = decode_all(b"".join(w for _, w in sim.wire()))
+    truth = sim.truth()
+    mounts = tuple(MountConfig(rotation=R.tolist(), lever_arm_m=tuple(lever.tolist())) for R, lever in sim.mounts)
+    est = load_config(None).estimator             # the service's estimator settings (tau_acc_s 10 s)
+    pipe = Pipeline(PipelineConfig(mounts=mounts, estimator=est.method, estimator_params=est.params))
+    ts, qs, health = [], [], []
+    for ev in (e for e in events if isinstance(e, ImuSample)):
+        for ep in pipe.step(ev):
+            ts.append(ep.t_us * 1e-6)
+            qs.append(ep.nav.q_nb)
+            health.append(ep.virtual.health)
+    t = np.array(ts)
+    i = np.clip(np.searchsorted(truth["t_us"], t * 1e6, "right") - 1, 0, len(truth["t_us"]) - 1)
+    inc = np.degrees(np.arccos(np.clip(np.sum(_down(np.array(qs)) * _down(truth["q_nb"][i]), axis=1), -1, 1)))
+    return t, inc, health
+
+
+@pytest.mark.parametrize("imu", [0, 1])
+def test_uncalibrated_mags_never_attribute_a_gyro_ramp_to_the_healthy_imu(imu):
+    t, inc, health = run_uncalibrated(imu)
+    healthy = 1 - imu
+    # the healthy IMU is never excluded as the culprit (an unresolved hold-out is flagged, not attributed)
+    blamed = [t[j] for j, h in enumerate(health)
+              if h[healthy].state == Health.EXCLUDED and not h[healthy].reasons & FaultReason.UNRESOLVED]
+    assert not blamed, f"healthy IMU{healthy + 1} excluded as the culprit from t={blamed[0]:.2f} s"
+    # ... and is in use at the end, while the faulty one (its bias 15 °/s by then) is out
+    assert health[-1][healthy].weight > 0.99 and health[-1][imu].state == Health.EXCLUDED
+    # the fused inclination stays bounded against truth (the old attribution let it reach ~80°)
+    m = t >= 5.0
+    rmse = float(np.sqrt(np.mean(inc[m] ** 2)))
+    assert rmse < 3.0 and inc[m].max() < 10.0, (rmse, inc[m].max())
