@@ -111,9 +111,14 @@ def closing_frames(frames: list[tuple[float, bytes, int, int]]) -> dict[int, int
 
 def cpu_s(pid: int) -> float:
     """utime + stime of a process, seconds."""
+    return sum(cpu_split_s(pid))
+
+
+def cpu_split_s(pid: int) -> tuple[float, float]:
+    """(utime, stime) of a process, seconds."""
     with open(f"/proc/{pid}/stat") as f:
         fields = f.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / CLK_TCK
+    return int(fields[11]) / CLK_TCK, int(fields[12]) / CLK_TCK
 
 
 def rss_mb(pid: int) -> float:
@@ -260,10 +265,12 @@ def live_run(rate_hz: float, seconds: float, warmup_s: float, profile: str | Non
             time.sleep(0.02)
         t0 = time.monotonic()
         cpu0 = wall0 = None
+        sys0 = sys1 = 0.0
         first_measured = None
         for i, (t_due, wire, _imu, _t_us) in enumerate(frames):
             if cpu0 is None and t_due >= warmup_s:
                 cpu0, wall0 = cpu_s(proc.pid), time.monotonic()
+                sys0 = cpu_split_s(proc.pid)[1]
                 ctxt0 = ctxt_switches(proc.pid)
                 first_measured = i
             while True:
@@ -287,6 +294,7 @@ def live_run(rate_hz: float, seconds: float, warmup_s: float, profile: str | Non
                 sent_after[closing[i]] = t_after
                 write_ns = max(write_ns, t_after - t_tx)
         cpu1, wall1 = cpu_s(proc.pid), time.monotonic()
+        sys1 = cpu_split_s(proc.pid)[1]
         rss = rss_mb(proc.pid)
         ctxt = ctxt_switches(proc.pid)
         if ctxt0:
@@ -324,6 +332,12 @@ def live_run(rate_hz: float, seconds: float, warmup_s: float, profile: str | Non
                            # lost bytes would show them here; with write_blocked 0 no frame was refused
                            "link_errors": link_errors[-1] if link_errors else None,
                            "cpu_percent": cpu,
+                           # of which in the kernel (stime: syscalls, wake-ups, the pty and UDP paths)
+                           "cpu_sys_percent": 100.0 * (sys1 - sys0) / wall if cpu0 is not None and wall > 0
+                           else None,
+                           # the service's waits that ended (voluntary context switches) per second:
+                           # its wake-ups, whether a frame, a datagram or a timeout woke it
+                           "wakeups_per_s": ctxt.get("voluntary", 0) / wall if ctxt0 and wall > 0 else None,
                            # CPU per epoch: the service's CPU time over the epochs the board sent
                            "cpu_us_per_epoch": cpu / 100.0 / rate_hz * 1e6 if cpu is not None else None,
                            "window_s": wall, "service_rss_mb": rss,
@@ -344,12 +358,12 @@ def live_run(rate_hz: float, seconds: float, warmup_s: float, profile: str | Non
 
 
 def run_all(rates: list[float], seconds: float, warmup_s: float, nice: int | None = None,
-            fifo: int | None = None) -> list[dict[str, Any]]:
+            fifo: int | None = None, attitude_hz: float | None = None) -> list[dict[str, Any]]:
     """One :func:`live_run` per rate; a run that fails is reported (``error``), the others still run."""
     out = []
     for r in rates:
         try:
-            out.append(live_run(r, seconds, warmup_s, nice=nice, fifo=fifo))
+            out.append(live_run(r, seconds, warmup_s, nice=nice, fifo=fifo, attitude_hz=attitude_hz))
         except (OSError, RuntimeError, subprocess.SubprocessError) as e:
             out.append({"rate_hz": r, "error": str(e), "epochs": 0, "matched": 0, "write_blocked": 0,
                         "window_s": 0.0})
@@ -371,15 +385,21 @@ def main() -> int:
                     help="diagnostic: run the service at this priority (e.g. -10, needs root)")
     ap.add_argument("--fifo", type=int, default=None, metavar="PRIO",
                     help="diagnostic: run the service under SCHED_FIFO at PRIO (e.g. 10, needs root)")
+    ap.add_argument("--default-rates", action="store_true",
+                    help="the service's default stream rates (ATTITUDE 50 Hz) instead of ATTITUDE at every "
+                         "epoch; latency over the epochs that carried an ATTITUDE")
     ap.add_argument("--profile", metavar="OUT.prof", help="one run (the first rate) with the service under "
                                                           "cProfile; prints the top functions")
     args = ap.parse_args()
+    att = 0.0 if args.default_rates else None
     if args.profile:
-        r = live_run(float(args.rates.split(",")[0]), args.seconds, args.warmup, os.path.abspath(args.profile))
+        r = live_run(float(args.rates.split(",")[0]), args.seconds, args.warmup, os.path.abspath(args.profile),
+                     attitude_hz=att)
         print(f"profiled run: CPU {r['cpu_percent']:.1f} % (inflated by the profiler), {r['matched']} epochs")
         print_profile(os.path.abspath(args.profile))
         return 0
-    res = run_all([float(x) for x in args.rates.split(",")], args.seconds, args.warmup, args.nice, args.fifo)
+    res = run_all([float(x) for x in args.rates.split(",")], args.seconds, args.warmup, args.nice, args.fifo,
+                  attitude_hz=att)
     if args.json:
         print(json.dumps(res))
         return 0
@@ -387,10 +407,14 @@ def main() -> int:
         if "error" in r:
             print(f"2 x {r['rate_hz']:g} Hz: failed: {r['error']}")
             continue
-        print(f"2 x {r['rate_hz']:g} Hz: latency p50 {r.get('p50_ms', float('nan')):.3f} ms, p99 "
+        w = r.get("wakeups_per_s")
+        print(f"2 x {r['rate_hz']:g} Hz{' (default rates)' if args.default_rates else ''}: latency p50 "
+              f"{r.get('p50_ms', float('nan')):.3f} ms, p99 "
               f"{r.get('p99_ms', float('nan')):.3f} ms, max {r.get('max_ms', float('nan')):.3f} ms over "
-              f"{r['matched']}/{r['epochs']} epochs; CPU {r['cpu_percent']:.1f} % of a core; "
-              f"RSS {r['service_rss_mb']:.1f} MB; blocked writes {r['write_blocked']}")
+              f"{r['matched']}/{r['epochs']} epochs; CPU {r['cpu_percent']:.1f} % of a core "
+              f"({r['cpu_us_per_epoch']:.0f} µs/epoch, kernel {r['cpu_sys_percent']:.1f} %); wake-ups {w if w is None else round(w)}/s; "
+              f"RSS {r['service_rss_mb']:.1f} MB; blocked writes {r['write_blocked']}; "
+              f"link errors {r['link_errors']}")
     return 0
 
 

@@ -799,9 +799,10 @@ class Router:
         another endpoint may be waiting for them). Kept separate so a router policy can narrow it."""
         return self.send(packets)
 
-    def poll(self, timeout_s: float = 0.0) -> list[tuple[Any, Endpoint]]:
+    def poll(self, timeout_s: float = 0.0, wake_fds: Iterable[int] = ()) -> list[tuple[Any, Endpoint]]:
         """Wait up to ``timeout_s`` for input, read every ready endpoint, forward, and return the
-        ``(message, source endpoint)`` pairs received (unknown message ids are forwarded, not returned)."""
+        ``(message, source endpoint)`` pairs received (unknown message ids are forwarded, not returned).
+        ``wake_fds``: other descriptors (the board's) that end the wait too when readable; they are not read."""
         now = time.monotonic()
         for ep in list(self.endpoints):
             if ep.closed:
@@ -814,17 +815,20 @@ class Router:
             fd = ep.fileno()
             if fd is not None:
                 fds[fd] = ep
-        if not fds:
+        wake = [fd for fd in wake_fds if fd not in fds]
+        if not fds and not wake:
             if timeout_s > 0:
                 time.sleep(timeout_s)
             return []
         try:
-            ready, _, _ = select.select(list(fds), [], [], max(0.0, timeout_s))
+            ready, _, _ = select.select([*fds, *wake], [], [], max(0.0, timeout_s))
         except (OSError, ValueError):
             ready = list(fds)   # a descriptor died between listing and select: let recv find out
         out: list[tuple[Any, Endpoint]] = []
         for fd in ready:
-            ep = fds[fd]
+            ep = fds.get(fd)
+            if ep is None:
+                continue        # a wake descriptor: its owner reads it
             if isinstance(ep, TcpServerEndpoint):
                 for peer in ep.accept():
                     self.add(peer)

@@ -1,8 +1,19 @@
 """The live service: ``vimu-mav run``. The I/O shell around :class:`~vimu_mav.session.Session`.
 
-One thread, one loop: read the board source (short timeout) → record the raw events in the tlog → the
-session (pure core + MAVLink component) → the router (endpoints and the tlog sink); then poll the
-endpoints for incoming MAVLink → the session → replies.
+One thread, one loop: read the board source → record the raw events in the tlog → the session (pure core
++ MAVLink component) → the router (endpoints and the tlog sink); incoming MAVLink → the session → replies.
+
+Batching (a board with a descriptor, i.e. a tty): outputs are scheduled on sample time, so between two
+due outputs nothing leaves the service and the board's frames can wait in the kernel. After each pass the
+loop predicts the host time at which the frame closing the next epoch with an output can arrive (the
+clock-mapped host time of the frame that closed the last epoch, plus the board time to that epoch rounded
+to whole epoch periods) and sleeps until ``COAST_MARGIN_S`` before it, in select on the MAVLink endpoints
+only (a GCS command still wakes it at once), at most ``MAX_SLEEP_S``; then it reads everything buffered
+in one go, processes it with warm caches, and blocks in select on the board and the endpoints until the
+due epoch has been processed. A frame that closes a due epoch is therefore read as soon as it arrives,
+as before; the frames in between are read in batches. Sources without a descriptor (simulator, capture
+files, CAN, pyserial URLs) and a port that is down (reopen with backoff) use the plain loop: a read with
+a short timeout, then a non-blocking poll of the endpoints.
 
 systemd: READY once the links are set up, STATUS lines, and the watchdog petted by the loop itself, so that
 a stalled pipeline is restarted by systemd while a missing board is only retried by its source (never a
@@ -11,6 +22,7 @@ restart loop). SIGTERM / SIGINT stop the loop; the tlog is closed and the parame
 from __future__ import annotations
 
 import logging
+import math
 import signal
 import time
 from dataclasses import dataclass
@@ -28,8 +40,23 @@ from .tlog import TlogWriter
 
 log = logging.getLogger(__name__)
 
-#: how long the loop waits for the board per iteration (bounds the MAVLink receive latency)
+#: plain loop: how long it waits for the board per iteration (bounds the MAVLink receive latency)
 READ_TIMEOUT_S = 0.005
+#: batched loop (module docstring) on a board with a descriptor; False: the plain loop everywhere
+BATCH = True
+#: the longest sleep of the batched loop: housekeeping, the watchdog and host-timed heartbeats keep their
+#: timing, and the kernel never holds much: 20 ms is 1.8 kB at 921600 baud (the line's maximum; 2 × 400
+#: raw frames/s are 0.55 kB), under half of the 4 KiB n_tty buffer behind a tty
+MAX_SLEEP_S = 0.02
+#: the batched loop stops sleeping this long before the predicted arrival of the frame that closes the
+#: next epoch with an output (covers its own wake-up delay and the jitter of the I²C bursts)
+COAST_MARGIN_S = 0.0005
+#: a shorter sleep is not worth a wake-up of its own: wait on the board instead
+MIN_COAST_S = 0.0002
+#: an epoch's measured processing time counts at most this much (a long preemption is not the norm)
+MAX_EPOCH_COST_S = 0.002
+#: the predicted epoch may fall this share of an epoch period before the due time (rounds down, never past it)
+EPOCH_TOLERANCE = 0.3
 #: with no sample for this long, HEARTBEAT/SYS_STATUS continue from the loop (reported unhealthy)
 SILENT_TICK_S = 0.5
 
@@ -42,6 +69,8 @@ class LoopStats:
     sent: int = 0
     received: int = 0
     source_errors: int = 0
+    coasts: int = 0              # batched loop: sleeps on the endpoints only (the board's frames wait)
+    board_waits: int = 0         # batched loop: waits on the board (and the endpoints)
 
 
 def tlog_path(cfg: Config) -> Path | None:
@@ -89,6 +118,18 @@ class Service:
         self._last_pet_mono = 0.0
         self._start_mono = time.monotonic()
         self._host_ticks = False
+        self.batch = BATCH
+        self.max_sleep_s = MAX_SLEEP_S
+        self.coast_margin_s = COAST_MARGIN_S
+        # batching state, all from the samples processed: the last epoch's board time, the latest sample's
+        # (board µs, clock-mapped host monotonic s), the smoothed epoch period and closing-sample offset
+        self._epoch_t_us: int | None = None
+        self._sample_ref: tuple[int, float] | None = None
+        self._epoch_period_us = 0.0     # board time between epochs (0: not known yet)
+        self._close_off_us = 0.0        # board time from an epoch to the sample that closes it
+        self._epoch_regular = False     # the last epoch came one period after the one before
+        self._period_rejects = 0
+        self._epoch_cost_s = 0.0        # smoothed wall time to process one epoch (the batch's lead)
         wd = self.notifier.watchdog_interval_s()
         # sd_watchdog_enabled(3): pet at least twice per interval; a quarter leaves margin for a slow loop
         self._pet_interval_s = min(wd / 4.0, 1.0) if wd else 1.0
@@ -153,39 +194,143 @@ class Service:
         return 0
 
     def _iteration(self) -> int:
-        """One pass: board events → session → router; incoming MAVLink → session → router."""
+        """One pass; returns the number of samples processed (see the module docstring)."""
         assert self.source is not None
-        st = self.stats
-        st.iterations += 1
+        self.stats.iterations += 1
+        fd = self.source.fileno() if self.batch else None
+        if fd is None:
+            # the plain loop: the board (short timeout), then the endpoints without waiting
+            n = self._process(self._read_source(READ_TIMEOUT_S))
+            self._poll(0.0)
+            return n
+        wait_s = self._coast_s()
+        if wait_s > MIN_COAST_S:
+            # nothing is due before then: sleep on the endpoints only, then take what the board buffered
+            self.stats.coasts += 1
+            self._poll(min(wait_s, self.max_sleep_s))
+        else:
+            # the next frame may close a due epoch: wait for it (or a GCS message), read it at once
+            self.stats.board_waits += 1
+            self._poll(self.max_sleep_s, (fd,))
+        return self._process(self._read_source(0.0))
+
+    def _coast_s(self) -> float:
+        """Host seconds the loop may sleep before the frame closing the next epoch with an output can
+        arrive, minus the margin and the time to process what will be waiting; 0 when that frame may come
+        any time (or nothing is known yet).
+
+        The due epoch is the first at or after the component's next due time: a whole number of epoch
+        periods after the last epoch, rounded so that jitter only makes the prediction early. Its closing
+        sample's board time maps to host time on the line of the latest sample (board time ≈ host time
+        over a few ms); the mapped time is the clock model's lower envelope of the receive times, so the
+        frame cannot arrive before it."""
+        t_epoch_us, ref = self._epoch_t_us, self._sample_ref
+        if t_epoch_us is None or ref is None:
+            return 0.0
+        due_us = self.session.component.next_due_us()
+        if due_us is None:
+            return self.max_sleep_s              # no output scheduled: housekeeping only
+        ahead_us = float(due_us - t_epoch_us)
+        if ahead_us <= 0.0:
+            return 0.0                           # the next epoch carries an output
+        period = self._epoch_period_us
+        lead_s = 0.0
+        off_us = 0.0
+        if period > 0.0 and self._epoch_regular:
+            k = max(1, math.ceil(ahead_us / period - EPOCH_TOLERANCE))
+            ahead_us = k * period
+            off_us = self._close_off_us
+            # the k - 1 epochs before it will be waiting when we wake: their processing must be done
+            # before the due frame arrives, or it would wait behind them
+            lead_s = (k - 1) * self._epoch_cost_s
+        # (after an irregular epoch — split by a long I²C clock stretch, closed by a timeout — the grid is
+        # not trusted: the due time itself is the earliest the due epoch can be)
+        t_close_us = t_epoch_us + ahead_us + off_us
+        t_s_us, host_s = ref
+        arrival_s = host_s + (t_close_us - t_s_us) * 1e-6
+        return arrival_s - self.coast_margin_s - lead_s - time.monotonic()
+
+    def _read_source(self, timeout_s: float) -> list:
+        assert self.source is not None
         try:
-            events = self.source.read(READ_TIMEOUT_S)
+            return self.source.read(timeout_s)
         except OSError as e:        # a backend that gave up: log once per failure, keep the loop alive
-            st.source_errors += 1
+            self.stats.source_errors += 1
             log.warning("source read failed: %s", e)
             time.sleep(0.2)
-            events = []
+            return []
+
+    def _process(self, events: list) -> int:
+        """Board events → session → router; returns the number of samples."""
+        if not events:
+            return 0
+        t_start = time.perf_counter()
+        st = self.stats
+        session = self.session
+        epochs0 = session.epochs
+        errors = self.source.counters.errors if self.source is not None else None
+        tlog = self.tlog if self.cfg.tlog.record_raw else None
         samples = 0
-        if events:
-            errors = self.source.counters.errors
-            tlog = self.tlog if self.cfg.tlog.record_raw else None
-            for ev in events:
-                if tlog is not None:
-                    tlog.write_board_event(ev)
-                out = self.session.on_event(ev, errors)
-                if out:
-                    st.sent += self.router.send(out)
-                if isinstance(ev, ImuSample):
-                    samples += 1
-            st.events += len(events)
-            st.samples += samples
-            if samples:
-                self._last_sample_mono = time.monotonic()
-        for msg, ep in self.router.poll(0.0):
+        for ev in events:
+            if tlog is not None:
+                tlog.write_board_event(ev)
+            n_epochs = session.epochs
+            out = session.on_event(ev, errors)
+            if out:
+                st.sent += self.router.send(out)
+            if isinstance(ev, ImuSample):
+                samples += 1
+                if ev.t_host_s is not None:
+                    self._sample_ref = (ev.t_us, ev.t_host_s)
+                if session.epochs != n_epochs and session.last_epoch is not None:
+                    self._epoch_closed(session.last_epoch.t_us, ev.t_us)
+        st.events += len(events)
+        st.samples += samples
+        if samples:
+            self._last_sample_mono = time.monotonic()
+        n = session.epochs - epochs0
+        if n:
+            # wall time per epoch of this batch (preemption included: it makes the loop wake earlier)
+            cost = min((time.perf_counter() - t_start) / n, MAX_EPOCH_COST_S)
+            self._epoch_cost_s += (cost - self._epoch_cost_s) / 8.0
+        return samples
+
+    def _epoch_closed(self, t_us: int, t_sample_us: int) -> None:
+        """An epoch at board time ``t_us`` closed with the sample stamped ``t_sample_us``: learn the epoch
+        period and the closing offset from the regular epochs (a gap, a split epoch or one closed by a
+        timeout does not count)."""
+        prev = self._epoch_t_us
+        self._epoch_t_us = t_us
+        self._epoch_regular = False
+        if prev is None:
+            return
+        dt = float(t_us - prev)
+        p = self._epoch_period_us
+        if p <= 0.0:
+            if 0.0 < dt <= 100_000.0:
+                self._epoch_period_us = dt
+            return
+        if abs(dt - p) < 0.1 * p:
+            self._epoch_regular = True
+            self._epoch_period_us = p + (dt - p) / 16.0
+            self._period_rejects = 0
+            off = float(t_sample_us - t_us)
+            if 0.0 <= off < 0.5 * p:
+                self._close_off_us += (off - self._close_off_us) / 8.0
+        else:
+            self._period_rejects += 1
+            if self._period_rejects >= 8 and 0.0 < dt <= 100_000.0:
+                self._epoch_period_us = dt                       # the board's rate changed: start again
+                self._period_rejects = 0
+
+    def _poll(self, timeout_s: float, wake_fds: tuple[int, ...] = ()) -> None:
+        """Incoming MAVLink (waiting up to ``timeout_s``, or until a ``wake_fds`` is readable) → replies."""
+        st = self.stats
+        for msg, ep in self.router.poll(timeout_s, wake_fds):
             st.received += 1
             replies = self.session.on_message(msg, ep)
             if replies:
                 st.sent += self.router.reply(replies, ep)
-        return samples
 
     def _housekeeping(self) -> None:
         now = time.monotonic()
@@ -232,6 +377,9 @@ class Service:
 
     def _shutdown(self) -> None:
         self.notifier.stopping()
+        st = self.stats
+        log.info("loop: %d passes (%d sleeps on the endpoints, %d waits on the board), %d samples, %d epochs",
+                 st.iterations, st.coasts, st.board_waits, st.samples, self.session.epochs)
         try:
             out = self.session.finish()
             if out:

@@ -27,11 +27,13 @@ python-can's interfaces; third-party libraries are imported only when their back
 from __future__ import annotations
 
 import dataclasses
+import errno
 import importlib
 import json
 import logging
 import math
 import os
+import select
 import signal
 import sys
 import threading
@@ -106,6 +108,12 @@ class Source:
     @property
     def closed(self) -> bool:
         return self._closed
+
+    def fileno(self) -> int | None:
+        """A descriptor that select() reports readable when :meth:`read` has data (or an error) to return
+        at once; None when the backend has none (simulator, capture, CAN, pyserial URLs) or is
+        disconnected. With a descriptor, ``read(0)`` never blocks: a caller may wait in its own select."""
+        return None
 
     def read(self, timeout: float | None = None) -> list[BoardEvent]:
         """Events decoded within ``timeout`` s (None: until some arrive or the end); [] on timeout/end."""
@@ -276,6 +284,7 @@ class SerialSource(ByteSource):
     OPTIONS = ("baudrate", "reconnect", "backoff_s", "backoff_max_s", "wait")
     QUERY = {"baud": "baudrate", "baudrate": "baudrate"}
     POLL_S = 0.05
+    READ_MAX = 1 << 16
 
     def __init__(self, url: str, baudrate: int | None = None, reconnect: bool = True,
                  backoff_s: float = 0.05, backoff_max_s: float = 2.0, wait: bool = False,
@@ -288,6 +297,7 @@ class SerialSource(ByteSource):
         self.baudrate = int(baudrate or DEFAULT_BAUD)
         self.reconnect = reconnect
         self._port: Any = None
+        self._fd: int | None = None
         self._rc = _Reconnector(f"serial port {port}", self.stats, backoff_s, backoff_max_s)
         try:
             self._open()
@@ -302,8 +312,15 @@ class SerialSource(ByteSource):
                                   do_not_open=True)
         p.open()
         self._port = p
+        # a POSIX port (a tty) is read through its descriptor, which pyserial opens O_NONBLOCK; pyserial
+        # URLs (loop://, socket:// …) have none and are read through pyserial
+        fd = getattr(p, "fd", None)
+        self._fd = fd if isinstance(fd, int) and fd >= 0 else None
         if not self._rc.down:
             self.stats.opens += 1
+
+    def fileno(self) -> int | None:
+        return self._fd if self._port is not None else None
 
     def _read_chunks(self, dl: _Deadline) -> list[tuple[bytes, float | None]]:
         while True:
@@ -317,6 +334,11 @@ class SerialSource(ByteSource):
                     continue
                 self._rc.restored()
             try:
+                if self._fd is not None:
+                    data = self._read_fd(self._fd, dl)
+                    if data:
+                        return [(data, time.monotonic())]
+                    return []
                 port = self._port
                 data = port.read(1)
                 if data:
@@ -334,12 +356,36 @@ class SerialSource(ByteSource):
             if dl.passed:
                 return []
 
+    def _read_fd(self, fd: int, dl: _Deadline) -> bytes:
+        """Everything the tty has buffered, waiting in select until ``dl`` when it has nothing; b"" on
+        timeout. One read returns at most ``READ_MAX`` bytes (the kernel's n_tty buffer is 4 KiB). pyserial
+        sets VMIN = VTIME = 0, so an empty tty reads 0 bytes: a descriptor that select reports readable
+        and that still reads 0 bytes is a device that went away (USB unplugged), as pyserial decides too."""
+        readable = False
+        while True:
+            try:
+                data = os.read(fd, self.READ_MAX)
+            except (BlockingIOError, InterruptedError):
+                data = b""
+            if data:
+                return data
+            if readable:
+                raise OSError(errno.ENODEV, "device reports readiness to read but returned no data "
+                                            "(device disconnected?)")
+            left = dl.left()
+            r, _, _ = select.select([fd], [], [], min(left, self.POLL_S))
+            if r:
+                readable = True
+            elif dl.passed:
+                return b""
+
     def _lose(self, err: BaseException) -> None:
         try:
             self._port.close()
         except Exception:                          # the device is gone; closing is best effort
             pass
         self._port = None
+        self._fd = None
         self._decoder.interrupt()
         self._rc.lost(err)
 
@@ -347,6 +393,7 @@ class SerialSource(ByteSource):
         if self._port is not None:
             self._port.close()
             self._port = None
+            self._fd = None
 
 
 def _split_serial(url: str) -> tuple[str, dict[str, str]]:
