@@ -162,6 +162,7 @@ class FusionParams:
     attr_mag_max_err_rad: float = 0.05
     attr_persist_s: float = 0.1
     attr_max_lo_rad: float = 0.05
+    attr_hold_wait_s: float = 0.5
     stuck_s: float = 0.1
     stuck_min_samples: int = 5
     noise_ratio: float = 6.0
@@ -436,6 +437,8 @@ class VirtualImu:
         self._w_rep = [(0.0, 0.0)] * self.n
         self._n_off = 0
         self._held: int | None = None  # unresolved two-IMU disagreement: the IMU held alone
+        self._wait_t0: int | None = None  # unresolved, waiting for evidence before holding one (µs)
+        self._tentative = 0               # the IMU used alone meanwhile
         self._unres_kind = 0
         self._obs_on = False
         self._obs_g: list[float] | None = None
@@ -444,7 +447,6 @@ class VirtualImu:
         self._obs_a_anchored = False   # gravity observers seeded at a calm epoch
         self._attr_cand = -1           # IMU designated by the last reference checks
         self._attr_cand_s = 0.0
-        self._n_terms = 0              # reference terms in the last gyro statistic
         self._obs_q: list[float] | None = None
         self._attr_bits = R_REFERENCE
         self._ref_q: Quat | None = None
@@ -474,7 +476,8 @@ class VirtualImu:
 
     @property
     def degraded(self) -> bool:
-        return self._held is not None
+        """An unresolved two-IMU disagreement: one IMU held alone, or waiting for evidence to choose."""
+        return self._held is not None or self._wait_t0 is not None
 
     def set_attitude_reference(self, q_nb: Sequence[float], rest: bool) -> None:
         """The virtual attitude (body → NED) and the rest flag of the estimator that runs on the virtual
@@ -659,7 +662,7 @@ class VirtualImu:
             self._readmission(dt, t)
         if any_mag:
             self._mag_checks(dt, t)
-        held = self._held
+        held = self._single()
         used = [im for im in imus if im.present and im.state != Health.EXCLUDED
                 and (held is None or im.k == held)
                 and not (im.state == Health.SUSPECT and im.reasons & _HARD)]
@@ -955,9 +958,11 @@ class VirtualImu:
                 bad = max(fired, key=lambda im: max(im.e_g, im.e_a))
                 self._exclude(bad, t, self._gate_bits_fired(bad))
             self._obs_on = False
+            self._wait_t0 = None
             return
         if len(used) != 2:
             self._obs_on = False
+            self._wait_t0 = None
             return
         a, b = used
         onset = a.S_g > 0.0 or a.S_a > 0.0
@@ -968,15 +973,25 @@ class VirtualImu:
         if self._obs_on:
             self._step_observers(dt, used)
         if not (a.S_g > h or a.S_a > h):
+            self._wait_t0 = None
             return
         kind = self._gate_bits_fired(a)
         self._attr_bits = R_REFERENCE
         culprit = self._attribute(used, kind)
         if culprit is not None:
+            self._wait_t0 = None
             self._exclude(culprit, t, kind | self._attr_bits)
             self._obs_on = False
             return
-        # unresolved: hold the IMU that was good the longest, never average the two
+        # unresolved: which one to hold alone? Without evidence for either, the decision (an exclusion)
+        # waits up to attr_hold_wait_s: meanwhile the favoured one is used alone, tentatively (flagged
+        # degraded, never averaged), and the choice is made again at the end with the evidence then
+        if self._wait_t0 is None:
+            self._wait_t0 = t
+            self._tentative = self._choose_held(used, kind).k
+        if (t - self._wait_t0) * 1e-6 < p.attr_hold_wait_s and not self._choice_supported(used, kind):
+            return
+        self._wait_t0 = None
         held = self._choose_held(used, kind)
         other = b if held is a else a
         self._held = held.k
@@ -1009,16 +1024,19 @@ class VirtualImu:
     def _start_observers(self, pair: list[_Imu]) -> None:
         g_ref = self._reference_gravity()
         ga = g_ref if g_ref is not None else self._f[3:6]
-        # each IMU's gyro observers start from its own specific force and field directions (what they
-        # are compared with: a healthy IMU is self-consistent whatever the other's sensors do); the
+        # each IMU's gyro observers start from its own specific force direction (what it is compared
+        # with: a healthy IMU is self-consistent whatever the other's accelerometer does) and the
+        # pair's mean field direction; the
         # gravity direction is a reference only from a calm epoch on (else it holds the linear
         # acceleration of the onset, common to both and mistaken for a gyro error): re-anchored later
+        mags = [im.mag for im in pair if im.mag is not None and not im.mag_excl]
+        um = _unit([sum(m[c] for m in mags) / len(mags) for c in range(3)]) if mags else None
         for im in pair:
             im.lp_y = list(im.y)
         self._obs_a_anchored = self._calm(pair)
         for im in pair:
             im.obs_a = _unit(im.y[3:6])
-            im.obs_m = _unit(im.mag) if im.mag is not None and not im.mag_excl else None
+            im.obs_m = list(um) if um is not None else None
             im.acc_sum = [0.0, 0.0, 0.0]
         self._obs_rot = 0.0
         self._attr_cand = -1
@@ -1100,33 +1118,41 @@ class VirtualImu:
         if kind & R_DISAGREE_GYR:
             if self._ref_rest and self._reference_gravity() is not None:
                 return [_norm3(*im.lp_y[0:3]) if im.lp_y else 0.0 for im in pair], p.attr_min_rest_rads
-            # measured directions, unfiltered (a low-pass would lag the propagated ones): mean of both
-            # IMUs' accelerometers and latest magnetometers (they agree on a gyro disagreement)
-            # the field direction is a reference within a bound on its own error (rad): the monitored
-            # error per radian of rotation (uncalibrated, or not yet checked: 1) times the rotation
-            # since the onset; a common reference error e moves the two statistics apart by at most 2e
-            b_m = self._mag_budget()
-            use_m = b_m <= p.attr_mag_max_err_rad and all(
-                im.obs_m is not None and im.mag is not None and not im.mag_excl for im in pair)
-            # the specific force is fixed in NED only without linear acceleration: used when |f| ≈ g now
-            # and at the observers' anchor
-            calm = self._obs_a_anchored and self._calm(pair) and all(im.obs_a is not None for im in pair)
-            st = []
-            for im in pair:
-                e = 0.0
-                if calm:
+            # measured directions, unfiltered (a low-pass would lag the propagated ones). Gravity: each
+            # IMU's own accelerometer (a faulty one cannot corrupt the healthy one's reference), only
+            # when |f| ≈ g now and at the observers' anchor. Field: the pair's mean (magnetometers agree
+            # on a gyro fault; the common noise cancels in the difference), within a bound b_m (rad) on
+            # its own error: the monitored error per radian of rotation (uncalibrated, or not yet
+            # checked: 1) times the rotation since the onset; a common reference error e moves the two
+            # statistics apart by at most 2e. A term whose smaller value exceeds attr_max_lo_rad is
+            # not credible (the reference disagrees with both IMUs) and is left out.
+            st = [0.0] * len(pair)
+            n_terms = 0
+            extra = 0.0
+            if self._obs_a_anchored and self._calm(pair) and all(im.obs_a is not None for im in pair):
+                ga = []
+                for im in pair:
                     ua = _unit(im.y[3:6])
-                    if ua is not None:
-                        e += _norm3(im.obs_a[0] - ua[0], im.obs_a[1] - ua[1], im.obs_a[2] - ua[2])
-                if use_m:
-                    um = _unit(im.mag)
-                    if um is not None:
-                        e += _norm3(im.obs_m[0] - um[0], im.obs_m[1] - um[1], im.obs_m[2] - um[2])
-                st.append(e)
-            self._n_terms = int(calm) + int(use_m)
-            if not self._n_terms:
-                return [0.0] * len(pair), math.inf      # no trusted reference now: no attribution
-            return st, p.attr_min_rad + (2.0 * b_m if use_m else 0.0)
+                    ga.append(_norm3(im.obs_a[0] - ua[0], im.obs_a[1] - ua[1], im.obs_a[2] - ua[2])
+                              if ua is not None else math.inf)
+                if min(ga) <= p.attr_max_lo_rad and max(ga) < math.inf:
+                    st = [x + y for x, y in zip(st, ga)]
+                    n_terms += 1
+            b_m = self._mag_budget()
+            mags = [im.mag for im in pair if im.mag is not None and not im.mag_excl]
+            if b_m <= p.attr_mag_max_err_rad and len(mags) == len(pair) and \
+                    all(im.obs_m is not None for im in pair):
+                um = _unit([sum(m[c] for m in mags) / len(mags) for c in range(3)])
+                if um is not None:
+                    gm = [_norm3(im.obs_m[0] - um[0], im.obs_m[1] - um[1], im.obs_m[2] - um[2]) for im in pair]
+                    if min(gm) <= p.attr_max_lo_rad + b_m:
+                        st = [x + y for x, y in zip(st, gm)]
+                        n_terms += 1
+                        extra = 2.0 * b_m
+
+            if not n_terms:
+                return st, math.inf      # no credible reference now: no attribution
+            return st, p.attr_min_rad + extra
         g = self._obs_g
         if g is None:
             return [0.0] * len(pair), p.attr_min_acc_mps2
@@ -1164,10 +1190,8 @@ class VirtualImu:
         st, dmin = self._stats(pair, kind)
         hi = 0 if st[0] >= st[1] else 1
         lo = 1 - hi
-        if st[hi] - st[lo] >= dmin and st[hi] >= p.attr_ratio * st[lo] and \
-                (not kind & R_DISAGREE_GYR or self._ref_rest or st[lo] <= p.attr_max_lo_rad * self._n_terms):
-            # (a gyro judged healthy must itself agree with the references: when both are far off, the
-            # reference is what errs); the same IMU designated for attr_persist_s (a leaky count: a failed
+        if st[hi] - st[lo] >= dmin and st[hi] >= p.attr_ratio * st[lo]:
+            # the same IMU designated for attr_persist_s (a leaky count: a failed
             # check takes half a period off, designating the other restarts it), so a reference that
             # swings with the motion does not decide on one epoch
             if self._attr_cand != pair[hi].k:
@@ -1199,6 +1223,24 @@ class VirtualImu:
         if im.i2c_bucket >= 0.5 * p.i2c_burst:
             r |= R_I2C_ERRORS
         return r
+
+    def _single(self) -> int | None:
+        """The one IMU in use during an unresolved disagreement (held, or tentatively while waiting)."""
+        if self._held is not None:
+            return self._held
+        return self._tentative if self._wait_t0 is not None else None
+
+    def _choice_supported(self, pair: list[_Imu], kind: FaultReason) -> bool:
+        """Whether evidence favours one IMU to hold: good for clearly longer, or reference statistics at
+        least half the attribution separation apart (and 1.5× in ratio)."""
+        a, b = pair
+        if abs(a.healthy_since - b.healthy_since) > 1_000_000:
+            return True
+        if not self._obs_on:
+            return False
+        st, dmin = self._stats(pair, kind)
+        hi, lo = (st[0], st[1]) if st[0] >= st[1] else (st[1], st[0])
+        return dmin < math.inf and hi - lo >= 0.5 * dmin and hi >= 1.5 * lo
 
     def _choose_held(self, pair: list[_Imu], kind: FaultReason) -> _Imu:
         a, b = pair
@@ -1502,7 +1544,7 @@ class VirtualImu:
         return VirtualImuSample(
             t, (fused[3], fused[4], fused[5]), (fused[0], fused[1], fused[2]), mag,
             (fvar[3], fvar[4], fvar[5]), (fvar[0], fvar[1], fvar[2]), self._health,
-            self._held is not None, n, temp, host)
+            self._held is not None or self._wait_t0 is not None, n, temp, host)
 
     def _release_offsets(self, im: _Imu) -> None:
         """With one IMU left after an attributed exclusion, its offset decays to zero (τ =
@@ -1552,8 +1594,9 @@ class VirtualImu:
     def _fuse_mag(self, t: int) -> Vec3 | None:
         p = self.params
         hold_us = p.mag_hold_s * 1e6
+        sel = self._single()
         mu = [im for im in self._imus if im.state != Health.EXCLUDED and not im.mag_excl and im.mag is not None
-              and t - im.mag_t <= hold_us and (self._held is None or im.k == self._held)]
+              and t - im.mag_t <= hold_us and (sel is None or im.k == sel)]
         if not mu:
             for im in self._imus:
                 im.mag_weight = 0.0
