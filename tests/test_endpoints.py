@@ -187,6 +187,37 @@ def test_failed_endpoint_does_not_stop_others_and_late_tcp_gcs_is_picked_up(capl
     peer.close()
 
 
+def test_router_poll_ends_on_a_wake_descriptor_without_reading_it():
+    """The live loop waits on the endpoints and the board in one select: a readable extra descriptor ends
+    the wait (bounded here by a generous timeout), is left unread, and endpoints keep working."""
+    r_fd, w_fd = os.pipe()
+    gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    gcs.bind(("127.0.0.1", 0))
+    gcs.settimeout(5.0)
+    try:
+        with Router([open_endpoint(f"udpout:127.0.0.1:{gcs.getsockname()[1]}")]) as router:
+            assert router.poll(0.0, (r_fd,)) == []
+            os.write(w_fd, b"x")
+            t0 = time.monotonic()
+            assert router.poll(30.0, (r_fd,)) == []
+            assert time.monotonic() - t0 < 20.0, "the readable wake descriptor did not end the wait"
+            assert os.read(r_fd, 10) == b"x"                  # not consumed by the router
+            ep = router.endpoints[0]
+            hb = M.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3).pack(M.MAVLink(None, 255, 190))
+            router.send(b"\x00")                             # learn our port: the GCS answers to it
+            _, addr = gcs.recvfrom(100)
+            gcs.sendto(bytes(hb), addr)
+            msgs = []
+            end = time.monotonic() + 10
+            while not msgs and time.monotonic() < end:
+                msgs = router.poll(0.5, (r_fd,))
+            assert [m.get_type() for m, _ in msgs] == ["HEARTBEAT"] and msgs[0][1] is ep
+    finally:
+        os.close(r_fd)
+        os.close(w_fd)
+        gcs.close()
+
+
 def test_udpin_gcs_appearing_later():
     ep = open_endpoint("udpin:127.0.0.1:0")
     with Router([ep]) as router:

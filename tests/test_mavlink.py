@@ -97,6 +97,40 @@ def test_scheduler_rate_exact_on_sample_time_and_restarts_after_gap():
     assert len(burst) <= 4
 
 
+def test_next_due_us_says_exactly_which_epochs_carry_an_output():
+    """The live loop leaves the epochs before ``next_due_us`` unprocessed until then: it must be exact —
+    an epoch before it sends nothing, the first at or after it sends a scheduled stream."""
+    from vimu_mav.mavlink import DUE_NOW
+    comp = MavComponent(Identity.vehicle(), Rates(attitude_hz=50, odometry_hz=30, highres_imu_per_imu_hz=7))
+    assert comp.next_due_us() == DUE_NOW                 # nothing fired yet: the first epoch sends
+    carried = 0
+    for i in range(3000):                                # 7.5 s of 400 Hz epochs with jitter
+        t = T0 + i * 2500 + (37 * i) % 23
+        due = comp.next_due_us()
+        out = comp.on_epoch(make_epoch(t))
+        assert bool(out) == (t >= due), (i, t, due, [m.get_type() for m in out])
+        carried += bool(out)
+    assert 450 < carried < 700                           # 50, 30, 7 and 1 Hz streams, partly on the same epochs
+    # a command that resets a schedule, and a waiting STATUSTEXT, make the next epoch due
+    comp.on_message(msg_from(cmd(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_ATTITUDE, 10_000)))
+    assert comp.next_due_us() == DUE_NOW
+    comp.on_epoch(make_epoch(T0 + 3000 * 2500))
+    assert comp.next_due_us() > T0 + 3000 * 2500
+    comp.statustext(M.MAV_SEVERITY_INFO, "hello")
+    assert comp.next_due_us() == DUE_NOW
+    assert any(m.get_type() == "STATUSTEXT" for m in comp.on_epoch(make_epoch(T0 + 3001 * 2500)))
+    # the scheduler's view: off streams never count; the cached earliest follows every change
+    s = RateScheduler()
+    s.set_rate("A", 0.0)
+    assert s.earliest_us(("A",)) is None and s.next_us("A") is None
+    s.set_rate("B", 100.0)
+    assert s.earliest_us(("A", "B")) == DUE_NOW
+    assert s.due("B", 1000) and s.earliest_us(("A", "B")) == 11_000
+    assert not s.due("B", 10_999) and s.earliest_us(("A", "B")) == 11_000
+    s.set_rate("A", 1000.0)
+    assert s.earliest_us(("A", "B")) == DUE_NOW
+
+
 def test_streams_at_configured_rates_measured_on_time_fields():
     comp = MavComponent(Identity.vehicle(), Rates(attitude_hz=25, highres_imu_hz=50, highres_imu_per_imu_hz=10,
                                                   odometry_hz=20, sys_status_hz=2))

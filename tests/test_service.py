@@ -272,3 +272,99 @@ def test_missing_board_is_retried_and_then_used(tmp_path):
         conn.close()
         srv.close()
     assert rc == 0, err[-3000:]
+
+
+def _has_open(pid: int, path: str) -> bool:
+    try:
+        return any(os.readlink(f"/proc/{pid}/fd/{fd}") == path for fd in os.listdir(f"/proc/{pid}/fd"))
+    except OSError:                              # an fd closed while listing: look again next time
+        return False
+
+
+def test_batched_loop_on_a_tty_delivers_every_sample_and_answers_the_gcs(tmp_path):
+    """A board streaming 2 x 400 Hz into a real pty: the batched loop (it sleeps between due outputs and
+    reads the frames in batches) still hands every sample to the session, sends ATTITUDE at its configured
+    rate, and answers a GCS while the board streams."""
+    import threading
+    import tty
+
+    from vimu_mav.protocol import decode_all
+    from vimu_mav.samples import ImuSample
+    from vimu_mav.sim import BoardSim, SimConfig
+    from vimu_mav.tlog import board_wire
+
+    wire = list(BoardSim(SimConfig(scenario="static", duration_s=4.0, seed=3, rate_hz=400.0,
+                                   odr_hz=400.0)).wire())
+    sent = [e for e in decode_all(b"".join(b for _, b in wire))[0] if isinstance(e, ImuSample)]
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    pts = os.ttyname(slave)
+    port = _free_udp_port()
+    tlog = tmp_path / "live.tlog"
+    conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=190)
+    p = _start(tmp_path, "--source", pts, "--endpoint", f"udpout:127.0.0.1:{port}", "--tlog", str(tlog))
+    done = threading.Event()
+
+    def board() -> None:                         # the board's UART: every frame at its time, none dropped
+        t0 = time.monotonic()
+        for t, data in wire:
+            delay = t0 + t - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            os.write(master, data)               # blocking master: a full pty waits, never loses a frame
+        done.set()
+
+    writer = threading.Thread(target=board, daemon=True)
+    try:
+        t_end = time.monotonic() + 30
+        while not _has_open(p.pid, pts):
+            assert p.poll() is None and time.monotonic() < t_end, p.stderr.read()[-3000:]
+            time.sleep(0.02)
+        time.sleep(0.3)                          # pyserial flushes the input after opening: start after it
+        writer.start()
+        att, param, ack, interval = [], None, None, None
+        asked = False
+        t_end = time.monotonic() + 30
+        while time.monotonic() < t_end and not (done.is_set() and param and ack and interval):
+            m = conn.recv_match(blocking=True, timeout=0.5)
+            if m is None or (m.get_srcSystem(), m.get_srcComponent()) != (1, 1):
+                continue
+            t = m.get_type()
+            if t == "ATTITUDE":
+                att.append(m.time_boot_ms)
+                if not asked and len(att) >= 20:     # the board is streaming: ask, as a GCS does
+                    conn.mav.param_request_read_send(1, 1, b"MAV_R_ATT", -1)
+                    conn.mav.command_long_send(1, 1, M.MAV_CMD_GET_MESSAGE_INTERVAL, 0,
+                                               M.MAVLINK_MSG_ID_ATTITUDE, 0, 0, 0, 0, 0, 0)
+                    asked = True
+            elif t == "PARAM_VALUE" and m.param_id == "MAV_R_ATT":
+                param = m
+            elif t == "COMMAND_ACK" and m.command == M.MAV_CMD_GET_MESSAGE_INTERVAL:
+                ack = m
+            elif t == "MESSAGE_INTERVAL" and m.message_id == M.MAVLINK_MSG_ID_ATTITUDE:
+                interval = m
+        assert done.is_set(), "the board thread did not finish writing"
+        assert param is not None and abs(param.param_value - 50.0) < 1e-6
+        assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED
+        assert interval is not None and interval.interval_us == 20_000
+        time.sleep(0.5)                          # the last frames reach the service
+    finally:
+        rc, err = _stop(p)
+        conn.close()
+        os.close(master)
+        os.close(slave)
+    assert rc == 0, err[-3000:]
+    # every sample the board sent reached the session, in order, none lost on the way
+    got = [e for e in decode_all(b"".join(c for _, c in board_wire(tlog)))[0] if isinstance(e, ImuSample)]
+    key = lambda s: (s.imu, s.seq, s.t_us)       # noqa: E731
+    assert [key(s) for s in got] == [key(s) for s in sent]
+    assert f"{len(sent)} samples" in err
+    # the loop batched: it slept on the endpoints while frames waited in the kernel
+    coasts = int(err.split(" sleeps on the endpoints")[0].rsplit("(", 1)[1])
+    assert coasts > 0
+    # ATTITUDE at the configured 50 Hz on sample time, one per 20 ms
+    assert len(att) > 100
+    rate = (len(att) - 1) / ((att[-1] - att[0]) / 1000.0)
+    assert 47.0 < rate < 53.0, rate
+    steps = [b - a for a, b in zip(att, att[1:])]
+    assert all(15 <= d <= 25 for d in steps), sorted(steps)[-5:]

@@ -195,6 +195,32 @@ def test_serial_reopens_after_the_port_vanishes(tmp_path):
     assert src.counters.board_resets == 0
 
 
+def test_serial_tty_descriptor_for_a_callers_select():
+    """A tty port gives its descriptor: select on it says when ``read(0)`` has data, and ``read(0)`` never
+    waits; a pyserial URL has none (the loop falls back to reads with a timeout)."""
+    import select
+    with Board(lossless=True) as board:
+        board.running.clear()
+        path = board.plug()
+        with open_source(path) as src:
+            fd = src.fileno()
+            assert isinstance(fd, int)
+            assert src.read(0.0) == []                        # nothing buffered: returns at once
+            board.running.set()
+            got: list[ImuSample] = []
+            end = time.monotonic() + 10
+            while len(got) < 50 and time.monotonic() < end:
+                r, _, _ = select.select([fd], [], [], 1.0)
+                if r:
+                    got += [e for e in src.read(0.0) if isinstance(e, ImuSample)]
+            assert len(got) >= 50
+            seqs = [x.seq for x in got]
+            assert seqs == list(range(seqs[0], seqs[0] + len(got)))
+        assert src.fileno() is None                           # closed
+    with open_source("loop://") as s:
+        assert s.fileno() is None
+
+
 def test_serial_url_options_and_pyserial_urls():
     with open_source("serial:loop://?baud=115200") as s:
         assert s.baudrate == 115200 and s._port.baudrate == 115200
