@@ -25,11 +25,16 @@ Pipeline per epoch (see :mod:`vimu_mav.align` for mounting, lever arm and epoch 
   SYS_ERR / SYS_STATUS error, noise blow-up relative to the others, CALIB_STAT drop (soft evidence).
 * **Two IMUs**: a disagreement is attributed first by per-sensor evidence, then by reference checks
   started at its onset: at rest (``set_attitude_reference(q, rest=True)``) |ω| ≈ 0 and |f| ≈ g; in
-  motion each IMU's gyro propagates the magnetic-field direction (and gravity's when |f| ≈ g), compared
-  with what the agreeing sensors measure, and each accelerometer's vertical NED linear acceleration
-  (attitude reference at the onset, propagated by the agreeing gyros) is averaged since the onset (it
-  tends to zero for a healthy one). Unresolved: the IMU good for longest (else the one the checks favour)
-  is held alone, the output is flagged ``degraded``, the two are never averaged; attribution continues.
+  motion each IMU's gyro propagates gravity's direction (compared with its own accelerometer, from a
+  calm anchor and only while |f| ≈ g) and the magnetic-field direction (compared with the pair's mean
+  field, within an error bound the fusion measures itself, see :class:`_MagRefMonitor`: an uncalibrated
+  field is no reference), and each accelerometer's vertical NED linear acceleration (attitude reference
+  at the onset, propagated by the agreeing gyros) is averaged since the onset (it tends to zero for a
+  healthy one). Only credible evidence attributes: a reference term that disagrees with both IMUs is
+  left out, the decision must persist ``attr_persist_s``. Unresolved: the IMU good for longest (else the
+  one the checks favour) is held alone, after waiting up to ``attr_hold_wait_s`` for evidence to favour
+  one (meanwhile the favoured one is used alone); the output is flagged ``degraded``, the two are never
+  averaged; attribution continues.
 * **Three or more**: the IMU whose residual to the median is largest is excluded; with two left, the
   two-IMU rules apply.
 * **Magnetometer** checked on its own (disagreement; |B| against the calibrated field when the mounts
@@ -105,7 +110,12 @@ class FusionParams:
     motion, judged on the mean since the onset over at least ``attr_min_dyn_s`` [2 s]);
     ``attr_min_rest_acc_mps2`` [0.15 m/s²] (accel at rest, on | |f| − g |); a gyro disagreement uses
     the gravity direction only while | |f| − g | < ``attr_calm_mps2`` [0.3 m/s²];
-    ``reference_max_age_s`` [0.5 s]: an older attitude reference is not used.
+    ``reference_max_age_s`` [0.5 s]: an older attitude reference is not used. Safety of the
+    attribution: a reference term is used only when its smaller value is at most ``attr_max_lo_rad``
+    [0.05 rad] (it must agree with the healthy IMU); the field direction only while its error bound
+    (monitored rate × rotation since the onset) is at most ``attr_mag_max_err_rad`` [0.05 rad], the
+    separation then growing by that bound; the same IMU designated for ``attr_persist_s``
+    [0.1 s]; without evidence for either, the hold waits up to ``attr_hold_wait_s`` [0.5 s].
     Evidence: ``stuck_s`` [0.1 s] and ``stuck_min_samples`` [5]; ``noise_ratio`` [6] variance ratio for
     ``noise_persist_s`` [0.2 s], once ``noise_min_samples`` [50] noise updates were made and only while
     the other IMU's power stays below ``noise_other_stable`` [3] × its own baseline (time constant
@@ -116,6 +126,11 @@ class FusionParams:
     hard-iron differences), ``mag_persist_s`` [0.3 s]; ``mag_field_ut`` [None] calibrated |B| (None:
     learned when every mount carries a magnetometer calibration, else no |B| check);
     ``mag_norm_tol_ut`` [8 µT]; ``mag_hold_s`` [0.1 s] age limit of another IMU's latest reading.
+    Field direction as an attribution reference (:class:`_MagRefMonitor`): windows ending after
+    ``mag_ref_min_rot_rad`` [0.3 rad] of rotation within ``mag_ref_window_s`` [3 s]; error per radian of
+    rotation beyond ``mag_ref_noise_rad`` [0.015 rad]; trusted below ``mag_ref_max_rate`` [0.12] with a
+    configured calibration, else after ``mag_ref_min_windows`` [4] windows below
+    ``mag_ref_validate_rate`` [0.05] (uncalibrated hard iron in the simulator: 0.1–0.9).
     Re-admission: ``readmit_s`` [10 s], ``readmit_backoff`` [2], ``readmit_max_s`` [60 s], ``ramp_s``
     [2 s], ``readmit_frac`` [0.5].
     ``level`` ["sensor"]: "sensor" fuses samples (HIGHRES_IMU, one estimator on the virtual IMU);
@@ -227,7 +242,7 @@ class _Imu:
         "lp_r", "S_g", "S_a", "e_g", "e_a", "y", "present", "fresh", "saturated", "temp_c", "t_host_s",
         "mag", "mag_t", "mag_new", "mag1", "mag2", "mag_D", "mag_nvar", "mag_lp_r", "mag_S", "mag_excl",
         "mag_clean_s", "mag_norm_s", "obs_a", "obs_m", "lp_y", "weight", "mag_weight",
-        "calib_last", "acc_sum", "lp_slow", "e_slow", "mo", "Dbase",
+        "calib_last", "acc_sum", "lp_slow", "e_slow", "mo", "Dbase", "obs_a_lp",
     )
 
     def __init__(self, k: int, p: FusionParams) -> None:
@@ -289,6 +304,7 @@ class _Imu:
         self.mag_clean_s = 0.0
         self.mag_norm_s = 0.0
         self.obs_a: list[float] | None = None
+        self.obs_a_lp: list[float] | None = None   # obs_a through the accelerometers' low-pass
         self.obs_m: list[float] | None = None
         self.lp_y: list[float] | None = None
         self.weight = 0.0
@@ -341,9 +357,10 @@ class _MagRefMonitor:
     ``R_bn·m_n + h`` with a hard-iron offset ``h`` fixed in the body, which the gyros do not rotate: the
     comparison then errs by up to ``|h|/|B|`` per radian of rotation, for both IMUs alike, and can point
     at the healthy one. So the reference is checked on the data while the IMUs agree: over windows that
-    end after ``mag_ref_min_rot_rad`` of rotation (within ``mag_ref_window_s``, else they are dropped), the fused field direction
-    propagated by the fused gyro is compared with the measured one (rad of direction error per rad of
-    rotation, less ``mag_ref_noise_rad``; the largest seen, decaying by 10 % per window). Without a
+    end after ``mag_ref_min_rot_rad`` of rotation (within ``mag_ref_window_s``, else they are dropped),
+    the fused field direction propagated by the fused gyro is compared with the measured one (rad of
+    direction error per rad of rotation, less ``mag_ref_noise_rad``; the largest seen, decaying by 10 %
+    per window: :attr:`rate`, the bound the attribution uses). Without a
     configured calibration it is trusted after ``mag_ref_min_windows`` windows while that stays below
     ``mag_ref_validate_rate`` (untrusted before: no rotation seen yet); with one (``configured``) it is
     trusted at ``mag_ref_max_rate``/2 until the first window, then while below ``mag_ref_max_rate``.
@@ -1036,6 +1053,7 @@ class VirtualImu:
         self._obs_a_anchored = self._calm(pair)
         for im in pair:
             im.obs_a = _unit(im.y[3:6])
+            im.obs_a_lp = None if im.obs_a is None else list(im.obs_a)
             im.obs_m = list(um) if um is not None else None
             im.acc_sum = [0.0, 0.0, 0.0]
         self._obs_rot = 0.0
@@ -1057,6 +1075,23 @@ class VirtualImu:
                 return False
         return True
 
+    def _gravity_terms(self, pair: list[_Imu]) -> list[float]:
+        """Per IMU: its gyro-propagated gravity direction against its own accelerometer's (rad), low-passed
+        (``tau_resid_s``: vibration through the lever arms moves one accelerometer's direction by several
+        centiradians per sample); the propagated direction goes through the same low-pass, so the lags
+        cancel."""
+        out = []
+        for im in pair:
+            ua = _unit(im.lp_y[3:6] if im.lp_y is not None else im.y[3:6])
+            oa = _unit(im.obs_a_lp) if im.obs_a_lp is not None else None
+            out.append(_norm3(oa[0] - ua[0], oa[1] - ua[1], oa[2] - ua[2])
+                       if ua is not None and oa is not None else math.inf)
+        return out
+
+    def _gravity_off(self, pair: list[_Imu]) -> bool:
+        """Both gravity terms beyond ``attr_max_lo_rad``: the gravity reference is not credible."""
+        return min(self._gravity_terms(pair)) > self.params.attr_max_lo_rad
+
     def _step_observers(self, dt: float, pair: list[_Imu]) -> None:
         kr = dt / (self.params.tau_resid_s + dt)
         n = len(pair)
@@ -1069,13 +1104,23 @@ class VirtualImu:
                 im.lp_y = lp = list(y)
             for c in range(6):
                 lp[c] += kr * (y[c] - lp[c])
-            if im.obs_a is not None:
-                _propagate(im.obs_a, y[0], y[1], y[2], dt)
+            oa = im.obs_a
+            if oa is not None:
+                _propagate(oa, y[0], y[1], y[2], dt)
+                ol = im.obs_a_lp
+                if ol is None:
+                    im.obs_a_lp = list(oa)
+                else:
+                    for c in range(3):
+                        ol[c] += kr * (oa[c] - ol[c])
             if im.obs_m is not None:
                 _propagate(im.obs_m, y[0], y[1], y[2], dt)
-        if not self._obs_a_anchored and self._calm(pair):
+        if self._calm(pair) and (not self._obs_a_anchored or self._gravity_off(pair)):
+            # (re-)anchor at a calm epoch: first, or when both IMUs' propagated gravity disagrees with
+            # their own accelerometers (the anchor held a linear acceleration: start afresh)
             for im in pair:
-                im.obs_a = _unit(im.y[3:6])
+                im.obs_a = _unit(im.lp_y[3:6] if im.lp_y is not None else im.y[3:6])
+                im.obs_a_lp = None if im.obs_a is None else list(im.obs_a)
             self._obs_a_anchored = True
         g = self._obs_g
         if g is not None:
@@ -1124,17 +1169,14 @@ class VirtualImu:
             # on a gyro fault; the common noise cancels in the difference), within a bound b_m (rad) on
             # its own error: the monitored error per radian of rotation (uncalibrated, or not yet
             # checked: 1) times the rotation since the onset; a common reference error e moves the two
-            # statistics apart by at most 2e. A term whose smaller value exceeds attr_max_lo_rad is
+            # statistics apart by at most 2e, typically by about e (the rate is already the peak seen):
+            # the separation required grows by b_m. A term whose smaller value exceeds attr_max_lo_rad is
             # not credible (the reference disagrees with both IMUs) and is left out.
             st = [0.0] * len(pair)
             n_terms = 0
             extra = 0.0
             if self._obs_a_anchored and self._calm(pair) and all(im.obs_a is not None for im in pair):
-                ga = []
-                for im in pair:
-                    ua = _unit(im.y[3:6])
-                    ga.append(_norm3(im.obs_a[0] - ua[0], im.obs_a[1] - ua[1], im.obs_a[2] - ua[2])
-                              if ua is not None else math.inf)
+                ga = self._gravity_terms(pair)
                 if min(ga) <= p.attr_max_lo_rad and max(ga) < math.inf:
                     st = [x + y for x, y in zip(st, ga)]
                     n_terms += 1
@@ -1148,7 +1190,7 @@ class VirtualImu:
                     if min(gm) <= p.attr_max_lo_rad + b_m:
                         st = [x + y for x, y in zip(st, gm)]
                         n_terms += 1
-                        extra = 2.0 * b_m
+                        extra = b_m
 
             if not n_terms:
                 return st, math.inf      # no credible reference now: no attribution
