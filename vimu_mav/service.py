@@ -51,8 +51,9 @@ MAX_SLEEP_S = 0.02
 #: the batched loop stops sleeping this long before the predicted arrival of the frame that closes the
 #: next epoch with an output (covers its own wake-up delay and the jitter of the I²C bursts)
 COAST_MARGIN_S = 0.0005
-#: a shorter sleep is not worth a wake-up of its own: wait on the board instead
-MIN_COAST_S = 0.0002
+#: a shorter sleep is not worth a wake-up of its own (about one frame interval at 2 × 400 Hz): wait on
+#: the board instead
+MIN_COAST_S = 0.0008
 #: an epoch's measured processing time counts at most this much (a long preemption is not the norm)
 MAX_EPOCH_COST_S = 0.002
 #: the predicted epoch may fall this share of an epoch period before the due time (rounds down, never past it)
@@ -231,13 +232,17 @@ class Service:
         if due_us is None:
             return self.max_sleep_s              # no output scheduled: housekeeping only
         ahead_us = float(due_us - t_epoch_us)
-        if ahead_us <= 0.0:
-            return 0.0                           # the next epoch carries an output
         period = self._epoch_period_us
+        if ahead_us <= period:
+            # the next epoch carries an output (every epoch does at a high rate): wait on the board, as
+            # the plain loop does — a timer wake-up before its frames would only add one
+            return 0.0
         lead_s = 0.0
         off_us = 0.0
         if period > 0.0 and self._epoch_regular:
             k = max(1, math.ceil(ahead_us / period - EPOCH_TOLERANCE))
+            if k == 1:
+                return 0.0
             ahead_us = k * period
             off_us = self._close_off_us
             # the k - 1 epochs before it will be waiting when we wake: their processing must be done
@@ -292,7 +297,9 @@ class Service:
         if n:
             # wall time per epoch of this batch (preemption included: it makes the loop wake earlier)
             cost = min((time.perf_counter() - t_start) / n, MAX_EPOCH_COST_S)
-            self._epoch_cost_s += (cost - self._epoch_cost_s) / 8.0
+            # weighted by the epochs: the lead is for batches, where the per-epoch cost is lower than
+            # for the single epochs read as their frames arrive
+            self._epoch_cost_s += (cost - self._epoch_cost_s) * min(0.5, n / 32.0)
         return samples
 
     def _epoch_closed(self, t_us: int, t_sample_us: int) -> None:
