@@ -136,3 +136,27 @@ def test_lane_recovery_rebuilds_from_the_lanes_relative_motion():
     # rotation; here offset and motion commute (both about z, plus a small tilt), so the check is on yaw
     yaw = math.atan2(2 * (est.q[0] * est.q[3] + est.q[1] * est.q[2]), 1 - 2 * (est.q[2] ** 2 + est.q[3] ** 2))
     assert yaw == pytest.approx(0.6, abs=0.03)
+
+
+def test_lanes_at_a_lower_rate_follow_the_every_sample_lanes():
+    """``lane_rate_hz``: the recovery lanes integrate block means at about 50 Hz instead of every sample.
+    Over a flight with yaw turns and vibration their attitude stays within a fraction of a degree of the
+    lanes run on every sample, and a lane read between two block ends includes its partial block."""
+    sim = BoardSim(SimConfig(scenario="flight", duration_s=24.0, seed=2, rate_hz=200.0))
+    events, _ = decode_all(b"".join(b for _, b in sim.wire()))
+    mounts = tuple(MountConfig(rotation=R.tolist(), lever_arm_m=tuple(arm)) for R, arm in sim.mounts)
+    slow = Pipeline(PipelineConfig(mounts=mounts, lane_rate_hz=50.0))
+    every = Pipeline(PipelineConfig(mounts=mounts, lane_rate_hz=0.0))
+    worst = 0.0
+    n_read = 0
+    for i, ev in enumerate(events):
+        slow.step(ev)
+        every.step(ev)
+        if i % 97 == 0 and i > 2000:                      # reads at arbitrary phases of the 4-sample blocks
+            for qa, qb in zip(slow._lane_quats(), every._lane_quats()):
+                assert qa is not None and qb is not None
+                c = min(1.0, abs(sum(x * y for x, y in zip(qa, qb))))
+                worst = max(worst, math.degrees(2.0 * math.acos(c)))
+                n_read += 1
+    assert n_read > 100
+    assert 0.0 < worst < 0.4, worst

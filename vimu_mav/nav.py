@@ -88,16 +88,22 @@ class MovingStd:
     def push(self, a: Sequence[float]) -> float:
         """Add one sample; returns σ, or inf until the window is full."""
         buf, s, s2 = self.buf, self.s, self.s2
-        v = (float(a[0]), float(a[1]), float(a[2]))
-        buf.append(v)
-        for i in range(3):
-            s[i] += v[i]
-            s2[i] += v[i] * v[i]
+        x, y, z = float(a[0]), float(a[1]), float(a[2])
+        buf.append((x, y, z))
+        s[0] += x
+        s[1] += y
+        s[2] += z
+        s2[0] += x * x
+        s2[1] += y * y
+        s2[2] += z * z
         if len(buf) > self.n:
-            o = buf.popleft()
-            for i in range(3):
-                s[i] -= o[i]
-                s2[i] -= o[i] * o[i]
+            x, y, z = buf.popleft()
+            s[0] -= x
+            s[1] -= y
+            s[2] -= z
+            s2[0] -= x * x
+            s2[1] -= y * y
+            s2[2] -= z * z
         self._k += 1
         if self._k >= self.n:
             self._k = 0
@@ -107,8 +113,10 @@ class MovingStd:
         m = len(buf)
         if m < self.n:
             return math.inf
-        var = sum(max(s2[i] / m - (s[i] / m) ** 2, 0.0) for i in range(3))
-        return math.sqrt(var)
+        vx = s2[0] / m - (s[0] / m) ** 2
+        vy = s2[1] / m - (s[1] / m) ** 2
+        vz = s2[2] / m - (s[2] / m) ** 2
+        return math.sqrt((vx if vx > 0.0 else 0.0) + (vy if vy > 0.0 else 0.0) + (vz if vz > 0.0 else 0.0))
 
 
 class Navigator:
@@ -118,6 +126,7 @@ class Navigator:
         self.params = params or NavParams()
         self.reset_count = 0
         self._std: MovingStd | None = None
+        self._dt = 0.0                    # the latest sample period (s): white-noise growth per step
         self._reset_state()
 
     def _reset_state(self) -> None:
@@ -150,20 +159,24 @@ class Navigator:
         return self._cov()[0]
 
     def _cov(self, att_var: Sequence[float] | None = None) -> tuple[Vec3, Vec3]:
+        """(velocity, position) variance per NED axis since the last ZUPT: white acceleration noise
+        plus a constant acceleration error (tilt × g horizontally, accelerometer bias)."""
         p = self.params
         t = self._tau_s
-        q = p.acc_noise_mps2 ** 2 * self._dt if hasattr(self, "_dt") else 0.0
+        q = p.acc_noise_mps2 ** 2 * self._dt
         if att_var is not None and math.isfinite(att_var[0]) and math.isfinite(att_var[1]):
             sb_h2 = self.g_mps2 ** 2 * 0.5 * (att_var[0] + att_var[1]) + p.acc_bias_mps2 ** 2
         else:
             sb_h2 = (self.g_mps2 * p.tilt_sigma_rad) ** 2 + p.acc_bias_mps2 ** 2
         sb_v2 = p.acc_bias_mps2 ** 2
         v0 = self._vel_var0
-        vv, pv = [], []
-        for i, sb2 in enumerate((sb_h2, sb_h2, sb_v2)):
-            vv.append(v0 + sb2 * t * t + q * t)
-            pv.append(self._pos_var0[i] + v0 * t * t + sb2 * t ** 4 / 4.0 + q * t ** 3 / 3.0)
-        return (vv[0], vv[1], vv[2]), (pv[0], pv[1], pv[2])
+        p0 = self._pos_var0
+        vh = v0 + sb_h2 * t * t + q * t
+        vz = v0 + sb_v2 * t * t + q * t
+        a, c = v0 * t * t, q * t ** 3 / 3.0
+        t4 = t ** 4
+        bh, bz = sb_h2 * t4 / 4.0, sb_v2 * t4 / 4.0
+        return (vh, vh, vz), (p0[0] + a + bh + c, p0[1] + a + bh + c, p0[2] + a + bz + c)
 
     def update(self, t_us: int, q_nb: Sequence[float], acc_mps2: Sequence[float], dt_s: float,
                gyr_rads: Sequence[float] = (0.0, 0.0, 0.0), att_var: Sequence[float] | None = None,

@@ -22,7 +22,7 @@ from .fusion import FusionParams, VirtualImu, fuse_vectors
 from .nav import Navigator, NavParams
 from .rotations import quat_conj, quat_from_matrix
 from .samples import (AttitudeEstimate, BoardEvent, BoardStatus, BodyImuSample, Epoch, FaultReason, Health,
-                      ImuSample, NavState, Quat, VirtualImuSample)
+                      ImuSample, NavState, Quat, Vec3, VirtualImuSample)
 
 log = logging.getLogger(__name__)
 
@@ -51,6 +51,9 @@ class PipelineConfig:
     max_dt_s: float = 0.1
     #: LaneRecovery look-back (s) after an exclusion; 0 disables it (and the per-IMU lanes it needs)
     lane_recovery_s: float = 3.0
+    #: the lanes LaneRecovery needs update at about this rate (Hz) on the mean of their samples since the
+    #: previous update (0: every sample); per-IMU attitudes asked for (output level, chip) run every sample
+    lane_rate_hz: float = 50.0
     #: board IMU index (protocol ``src``) of each slot 0..N-1; empty: slot k is board IMU k
     board_index: tuple[int, ...] = ()
 
@@ -141,6 +144,47 @@ class LaneRecovery:
         return True
 
 
+class _LaneBlock:
+    """Body-frame samples of one lane since its last update: summed rates and forces, newest field."""
+
+    __slots__ = ("n", "dt_s", "g", "a", "mag")
+
+    def __init__(self) -> None:
+        self.clear()
+
+    def clear(self) -> None:
+        self.n = 0
+        self.dt_s = 0.0
+        self.g = [0.0, 0.0, 0.0]
+        self.a = [0.0, 0.0, 0.0]
+        self.mag: Sequence[float] | None = None
+
+    def add(self, b: BodyImuSample, dt_s: float, use_mag: bool) -> float:
+        """Add one sample of period ``dt_s``; returns the block's length (s)."""
+        g, a = self.g, self.a
+        x, y, z = b.gyr_rads
+        g[0] += x
+        g[1] += y
+        g[2] += z
+        x, y, z = b.acc_mps2
+        a[0] += x
+        a[1] += y
+        a[2] += z
+        if use_mag and b.mag_ut is not None:
+            self.mag = b.mag_ut
+        self.n += 1
+        self.dt_s += dt_s
+        return self.dt_s
+
+    def take(self) -> tuple[Vec3, Vec3, Sequence[float] | None, float]:
+        """(mean rate rad/s, mean specific force m/s², newest field µT, block length s); then empty."""
+        k = 1.0 / self.n
+        g, a = self.g, self.a
+        out = ((g[0] * k, g[1] * k, g[2] * k), (a[0] * k, a[1] * k, a[2] * k), self.mag, self.dt_s)
+        self.clear()
+        return out
+
+
 def _qmul(a: Sequence[float], b: Sequence[float]) -> tuple[float, float, float, float]:
     aw, ax, ay, az = a
     bw, bx, by, bz = b
@@ -171,7 +215,9 @@ class Pipeline:
         # per-IMU attitudes in the Epoch (output level, chip, on request); the lanes need only the estimators
         self._per_imu = cfg.per_imu_attitude or cfg.output_level or self._chip
         self._lanes = self.recovery is not None
-        self._lane_q: list[Quat | None] = [None] * len(cfg.mounts)
+        self._lane_live = [False] * len(cfg.mounts)       # the lane has integrated at least one sample
+        self._lane_acc = [_LaneBlock() for _ in cfg.mounts]
+        self._lane_dt_s = 1.0 / cfg.lane_rate_hz if cfg.lane_rate_hz > 0.0 else 0.0
         self.imu_estimators = [make_estimator(cfg.estimator, cfg.estimator_params)
                                if self._per_imu or self._lanes else None for _ in range(self.n_imu)]
         # body -> sensor rotation of each mount (the chip method turns q_ns into q_nb)
@@ -253,17 +299,32 @@ class Pipeline:
         self._imu_att[k] = AttitudeEstimate(s.t_us, q, est.gyr_bias_rads, est.rest, est.att_var)
 
     def _per_imu_step(self, bodies: Sequence[BodyImuSample | None]) -> None:
+        lane_only = not self._per_imu
         for k, b in enumerate(bodies):
             est = self.imu_estimators[k]
             if b is None or est is None:
                 continue
             dt = self._imu_period[k].step(b.t_us)
+            if lane_only and self._lane_dt_s:
+                # a lane only: its attitude is all the recovery needs, and a lower rate on block means
+                # changes it far less than the fault it undoes (lane_rate_hz; measured in the commit)
+                blk = self._lane_acc[k]
+                if dt is None:
+                    blk.clear()                          # a gap: no integration step across it
+                    continue
+                if blk.add(b, dt, self._use_mag) < self._lane_dt_s - 0.5 * dt:
+                    continue
+                gyr, acc, mag, dt = blk.take()
+                est.update(gyr, acc, mag, dt)
+                self._lane_live[k] = True
+                continue
             if dt is None:
                 continue
             est.update(b.gyr_rads, b.acc_mps2, b.mag_ut if self._use_mag else None, dt)
-            q = self._lane_q[k] = est.quat
-            if not self._per_imu:
-                continue                                 # a lane only: its attitude is all the recovery needs
+            self._lane_live[k] = True
+            if lane_only:
+                continue
+            q = est.quat
             self._imu_att[k] = AttitudeEstimate(b.t_us, q, est.gyr_bias_rads, est.rest, est.att_var)
             nav = self.imu_navs[k]
             if nav is not None:
@@ -278,7 +339,7 @@ class Pipeline:
         est = self.estimator
         rec = self.recovery
         if rec is not None and self.fusion.events:
-            rec.on_events(est, self.fusion.events, self._lane_q, self.fusion.output_weights(), v.t_us)
+            rec.on_events(est, self.fusion.events, self._lane_quats(), self.fusion.output_weights(), v.t_us)
         chip = self._chip_attitude() if self._chip else None
         if chip is None:
             est.update(v.gyr_rads, v.acc_mps2, v.mag_ut if self._use_mag else None, dt)
@@ -286,7 +347,7 @@ class Pipeline:
         else:
             q, att_var = chip
         if rec is not None and v.t_us - rec.last_t_us >= rec.period_us:
-            rec.observe(v.t_us, q, self._lane_q)
+            rec.observe(v.t_us, q, self._lane_quats())
         nav = self.nav.update(v.t_us, q, v.acc_mps2, dt, v.gyr_rads, att_var,
                               est.reset_count if self._has_reset_count else 0)
         if self._out_level:
@@ -301,6 +362,19 @@ class Pipeline:
                 break
         return Epoch(v.t_us, v, nav, tuple(bodies), tuple(self._imu_att) if self._per_imu else (),
                      v.t_host_s, events)
+
+    def _lane_quats(self) -> list[Quat | None]:
+        """Each lane's attitude (body -> NED) up to the newest sample, None before its first; read only when
+        needed (a partial block is integrated first, so the lane does not lag by up to one block)."""
+        out: list[Quat | None] = []
+        for k, est in enumerate(self.imu_estimators):
+            blk = self._lane_acc[k]
+            if est is not None and blk.n:
+                gyr, acc, mag, dt = blk.take()
+                est.update(gyr, acc, mag, dt)
+                self._lane_live[k] = True
+            out.append(est.quat if est is not None and self._lane_live[k] else None)
+        return out
 
     def _chip_attitude(self) -> tuple[Any, Any] | None:
         """The chip method's attitude: the IMUs' own (body-frame) NDOF attitudes fused by their health
