@@ -324,3 +324,17 @@ def test_interrupt_ends_a_partial_frame():
     d.interrupt()
     (s,) = d.feed(imu_frame(0, 1, 10))
     assert s.seq == 1 and d.counters.errors == 1 and d.counters.bytes == 10 + len(f)
+
+
+@pytest.mark.parametrize("full,unit_sel", [(False, 0), (True, 0), (False, 0x03)])
+def test_serial_hot_path_scales_like_sample_from_raw(full, unit_sel):
+    """The decoder builds its samples inline; every one equals sample_from_raw of its raw counts."""
+    from vimu_mav.sim import BoardSim, SimConfig
+    sim = BoardSim(SimConfig(scenario="flight", duration_s=20.0, seed=4, full=full, unit_sel=unit_sel))
+    events, counters = P.decode_all(b"".join(b for _, b in sim.wire()))
+    samples = [e for e in events if isinstance(e, ImuSample)]
+    assert len(samples) > 3000 and counters.errors == 0
+    assert {s.unit_sel for s in samples[-100:]} == {unit_sel}
+    assert any(s.quat is not None for s in samples) == full
+    for s in samples:
+        assert s == P.sample_from_raw(s.imu, s.seq, s.t_us, s.raw, s.unit_sel, s.t_host_s, s.boot_id)

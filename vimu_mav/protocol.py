@@ -541,9 +541,20 @@ class StreamDecoder:
         count_flags(c, flags)
         if q_raw is not None:
             c.full += 1
+        unit_sel = self._unit_sel.get(src, 0)
         raw = RawCounts(v[4:7], v[7:10], v[10:13], v[13], v[14], v[15], flags, q_raw)
-        return sample_from_raw(src, seq, self._unwrap.unwrap(v[3]), raw, self._unit_sel.get(src, 0),
-                               t_host_s, self.boot_id)
+        # sample_from_raw, inlined for the serial hot path (positional, no overrides)
+        sa, sg = _SCALES[unit_sel & 0xFF]
+        quat = None
+        if q_raw is not None and flags & _F_QUAT_VALID:
+            quat = (q_raw[0] / QUAT_LSB, q_raw[1] / QUAT_LSB, q_raw[2] / QUAT_LSB, q_raw[3] / QUAT_LSB)
+        sys = v[15]
+        return ImuSample(src, seq, self._unwrap.unwrap(v[3]),
+                         (v[4] * sa, v[5] * sa, v[6] * sa),                       # acc_mps2
+                         (v[10] * sg, v[11] * sg, v[12] * sg),                    # gyr_rads
+                         (v[7] * MAG_SCALE, v[8] * MAG_SCALE, v[9] * MAG_SCALE),  # mag_ut
+                         float(v[13]), v[14], sys & 0x0F, sys >> 4, flags, raw, unit_sel, quat, t_host_s,
+                         self.boot_id)
 
     def _status(self, body: bytes, t_host_s: float | None) -> BoardStatus | None:
         c = self.counters
