@@ -151,3 +151,23 @@ def test_dropout_then_epochs_without_the_silent_imu():
     assert not ea.expected(1, 39 * 10_000)
     # while IMU 1 was still expected, IMU 0's epochs waited at most one period
     assert all(t2 > t1 for (t1, _, _), (t2, _, _) in zip(out, out[1:]))
+
+
+def test_timeout_has_a_floor_for_bus_stalls():
+    """At 400 Hz three periods are 7.5 ms, less than one BNO055 clock stretch (tails of a few ms): the
+    timeout is at least ``timeout_min_us`` (11 ms), so a stalled IMU is still expected; at 100 Hz the
+    three periods (30 ms) apply."""
+    ea = EpochAligner(2, timeout_periods=3.0)
+    for i in range(20):
+        ea.push(sample(0, i * 2500), "a")
+        ea.push(sample(1, i * 2500 + 500), "b")
+    last1 = 19 * 2500 + 500
+    assert ea.timeout_us(1) == pytest.approx(11_000.0)
+    assert ea.expected(1, last1 + 10_500)              # period + an 8 ms stretch: not a timeout
+    assert not ea.expected(1, last1 + 11_500)
+    slow = EpochAligner(2, timeout_periods=3.0)
+    for i in range(20):
+        slow.push(sample(0, i * 10_000), "a")
+        slow.push(sample(1, i * 10_000 + 500), "b")
+    assert slow.timeout_us(1) == pytest.approx(30_000.0, rel=1e-3)
+    assert EpochAligner(2, timeout_min_us=0.0).timeout_min_us == 0.0

@@ -15,7 +15,10 @@ Three jobs, in the order a sample meets them:
    an epoch closes as soon as every *expected* IMU has delivered a sample; a second sample of an IMU
    already in the open epoch, or a sample more than ``max_skew_frac`` of a period after the epoch's
    first, closes it first, so samples further apart than that are never mixed. An IMU that has been
-   silent for ``timeout_periods`` of its own period is no longer expected (fusion declares it TIMEOUT).
+   silent for ``timeout_periods`` of its own period, and at least ``timeout_min_us``, is no longer
+   expected (fusion declares it TIMEOUT). The floor is one period plus the longest normal bus stall:
+   BNO055 clock stretching has tails of a few milliseconds (protocol.md; the simulator caps them at
+   8 ms), which at 400 Hz is more than three periods and must not exclude a healthy IMU.
    The epoch time is the mean of its samples' times (the time the average of the values refers to).
 """
 from __future__ import annotations
@@ -31,6 +34,9 @@ from .samples import BodyImuSample, ImuSample, SampleFlags, Vec3
 log = logging.getLogger(__name__)
 
 _MAG_NEW = int(SampleFlags.MAG_NEW)
+
+#: default floor of the timeout (µs): a 2.5 ms period plus an 8 ms clock stretch plus margin (module docstring)
+TIMEOUT_MIN_US = 11_000.0
 
 Matrix3 = tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
 
@@ -200,16 +206,18 @@ class EpochAligner:
     e.g. I2C_ERROR) and returns the epochs that closed, oldest first: a list of ``(t_us, bodies, raws)``.
     """
 
-    __slots__ = ("n", "max_skew_frac", "timeout_periods", "_bodies", "_raws", "_count", "_first_t",
-                 "last_t", "period_us", "_t0", "initial_skew_us")
+    __slots__ = ("n", "max_skew_frac", "timeout_periods", "timeout_min_us", "_bodies", "_raws", "_count",
+                 "_first_t", "last_t", "period_us", "_t0", "initial_skew_us")
 
     def __init__(self, n_imu: int, max_skew_frac: float = 0.5, timeout_periods: float = 3.0,
-                 initial_skew_us: float = 2000.0) -> None:
+                 initial_skew_us: float = 2000.0, timeout_min_us: float | None = None) -> None:
         if n_imu < 1:
             raise ValueError("need at least one IMU")
         self.n = n_imu
         self.max_skew_frac = max_skew_frac
         self.timeout_periods = timeout_periods
+        #: silence shorter than this is never a timeout, µs: one period plus a bus stall (module docstring)
+        self.timeout_min_us = TIMEOUT_MIN_US if timeout_min_us is None else timeout_min_us
         #: skew limit before any sample period is known (the first round), µs
         self.initial_skew_us = initial_skew_us
         self._bodies: list[BodyImuSample | None] = [None] * n_imu
@@ -227,10 +235,21 @@ class EpochAligner:
         last = self.last_t[k]
         if last is None:
             last = self._t0 if self._t0 is not None else t_us
+        return (t_us - last) <= self.timeout_us(k)
+
+    def timeout_us(self, k: int) -> float:
+        """Silence (µs) after which IMU k is no longer expected: ``timeout_periods`` of its period, at
+        least ``timeout_min_us`` (``inf`` before any period is known)."""
         per = self.period_us[k] or self._typical_period()
         if per <= 0.0:
-            return True
-        return (t_us - last) <= self.timeout_periods * per
+            return math.inf
+        lim = self.timeout_periods * per
+        return lim if lim > self.timeout_min_us else self.timeout_min_us
+
+    @property
+    def first_t(self) -> int | None:
+        """Board time of the first sample of any IMU (µs), None before it."""
+        return self._t0
 
     def _typical_period(self) -> float:
         ps = [p for p in self.period_us if p > 0.0]

@@ -217,7 +217,7 @@ class _Imu:
         "lp_r", "S_g", "S_a", "e_g", "e_a", "y", "present", "fresh", "saturated", "temp_c", "t_host_s",
         "mag", "mag_t", "mag_new", "mag1", "mag2", "mag_D", "mag_nvar", "mag_lp_r", "mag_S", "mag_excl",
         "mag_clean_s", "mag_norm_s", "obs_a", "obs_m", "lp_y", "weight", "mag_weight",
-        "calib_last", "acc_sum", "lp_slow", "e_slow", "mo", "Dbase",
+        "calib_last", "acc_sum", "lp_slow", "e_slow", "mo", "Dbase", "run_t0",
     )
 
     def __init__(self, k: int, p: FusionParams) -> None:
@@ -234,6 +234,7 @@ class _Imu:
         self.stuck_n = 0
         self.stuck_t0 = 0
         self.last_sample_t: int | None = None
+        self.run_t0 = 0                # board time of the first sample of the current run without a timeout gap
         self.i2c_bucket = 0.0
         self.chip_n = 0
         self.sat_s = 0.0
@@ -476,6 +477,8 @@ class VirtualImu:
         last = im.last_sample_t
         dt = 0.0 if last is None else (t - last) * 1e-6
         im.last_sample_t = t
+        if last is None or t - last > self._epochs.timeout_us(im.k):
+            im.run_t0 = t
         if im.i2c_bucket and dt > 0.0:
             k = 1.0 - dt * self._inv_i2c_window
             im.i2c_bucket *= k if k > 0.0 else 0.0
@@ -852,12 +855,32 @@ class VirtualImu:
         return r
 
     def _can_exclude(self, im: _Imu, reasons: int) -> bool:
-        """Never exclude the last IMU with data, except when it gives no data (timeout, I²C)."""
+        """Never exclude the last IMU with data, except when it gives no data (I²C errors, or a timeout).
+
+        A timeout alone excludes an IMU only while another usable IMU delivered all along its silence:
+        a silence the IMUs share is a board, bus or link outage, not a fault of one of them, and an IMU
+        set aside for it would be lost for the whole re-admission period after the link came back."""
+        if reasons & R_TIMEOUT and not reasons & (_HARD & ~R_TIMEOUT):
+            return self._silent_alone(im)
         if reasons & (R_TIMEOUT | R_I2C_ERRORS):
             return True
         others = [o for o in self._imus if o is not im and o.state != Health.EXCLUDED
                   and not (o.reasons & R_TIMEOUT)]
         return bool(others)
+
+    def _silent_alone(self, im: _Imu) -> bool:
+        """Another usable IMU has delivered for a whole timeout of ``im`` while ``im`` was silent."""
+        t = self._t_last
+        if t is None:
+            return False
+        lim = self._epochs.timeout_us(im.k)
+        since = im.last_sample_t if im.last_sample_t is not None else self._epochs.first_t
+        for o in self._imus:
+            if o is im or o.state == Health.EXCLUDED or not o.present or o.reasons & R_TIMEOUT:
+                continue
+            if t - max(o.run_t0, since if since is not None else o.run_t0) > lim:
+                return True
+        return False
 
     # ------------------------------------------------------------------ disagreement and attribution
 

@@ -1,0 +1,68 @@
+"""Availability of the virtual IMU at the rates and outages a real board has (simulator, ground truth).
+
+Found on the simulator at 2 × 400 Hz: BNO055 clock stretches longer than three periods timed a healthy
+IMU out, and with both excluded in turn the virtual IMU gave no output for seconds. These tests keep
+both fixed: the timeout floor (align.py) and no timeout exclusion for a silence all IMUs share
+(fusion.py ``_can_exclude``).
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vimu_mav.align import MountConfig
+from vimu_mav.pipeline import Pipeline, PipelineConfig
+from vimu_mav.protocol import decode_all
+from vimu_mav.samples import Health
+from vimu_mav.sim import BoardSim, SimConfig
+
+
+def _run(rate_hz: float, faults: tuple[str, ...] = (), seed: int = 0, duration_s: float = 20.0):
+    sim = BoardSim(SimConfig(scenario="flight", duration_s=duration_s, seed=seed, rate_hz=rate_hz,
+                             odr_hz=rate_hz if rate_hz > 100.0 else None, faults=faults))
+    events, counters = decode_all(b"".join(b for _, b in sim.wire()))
+    mounts = tuple(MountConfig(rotation=R.tolist(), lever_arm_m=tuple(arm)) for R, arm in sim.mounts)
+    p = Pipeline(PipelineConfig(mounts=mounts))
+    eps = [e for ev in events for e in p.step(ev)]
+    return eps, counters
+
+
+@pytest.mark.parametrize("rate_hz", [400.0, 500.0])
+def test_fast_rates_keep_both_imus(rate_hz):
+    """2 × 400 and 2 × 500 Hz flights with the simulator's clock stretches (up to 8 ms): no exclusion,
+    and one epoch per board round."""
+    eps, counters = _run(rate_hz, seed=0)
+    assert counters.errors == 0
+    rounds = 20.0 * rate_hz
+    assert len(eps) > 0.98 * rounds
+    excluded = [x for e in eps for x in e.events if "EXCLUDED" in x]
+    assert excluded == []
+    assert all(h.state == Health.HEALTHY for h in eps[-1].virtual.health)
+
+
+@pytest.mark.parametrize("rate_hz", [100.0, 400.0])
+def test_an_outage_of_every_imu_excludes_none(rate_hz):
+    """Both IMUs silent for 200 ms together (a board or link outage): the output pauses and resumes with
+    both IMUs fused at once, instead of one of them set aside for the re-admission period."""
+    eps, _ = _run(rate_hz, faults=("0:dropout:10:10.2", "1:dropout:10:10.2"), duration_s=25.0)
+    t = np.array([e.t_us for e in eps]) * 1e-6
+    gap = np.diff(t).max()
+    assert 0.19 < gap < 0.25
+    assert not [x for e in eps for x in e.events if "EXCLUDED" in x]
+    after = [e for e in eps if 10.5 <= e.t_us * 1e-6 <= 11.0]
+    assert after and all(min(h.weight for h in e.virtual.health) > 0.2 for e in after)
+
+
+@pytest.mark.parametrize("rate_hz", [100.0, 400.0])
+def test_a_dropout_of_one_imu_is_still_a_timeout(rate_hz):
+    """One IMU silent while the other delivers: excluded within 5 sample periods of the first missing
+    sample (issue 6), and the other carries the output alone."""
+    eps, _ = _run(rate_hz, faults=("1:dropout:10:14",), duration_s=25.0)
+    period = 1.0 / rate_hz
+    w = np.array([e.virtual.health[1].weight for e in eps])
+    t = np.array([e.t_us for e in eps]) * 1e-6
+    state = [e.virtual.health[1].state for e in eps]
+    first_out = next(tt for tt, s in zip(t, state) if tt >= 10.0 and s == Health.EXCLUDED)
+    assert first_out - 10.0 <= 5 * period + 1e-3      # onset: the first sample not sent
+    inside = (t > first_out) & (t < 14.0)
+    assert inside.sum() > 0.9 * 3.9 * rate_hz and np.all(w[inside] == 0.0)
