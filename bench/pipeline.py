@@ -1,6 +1,6 @@
 """Per-stage cost of the vimu-mav core, and the peers' per-sample cost, measured in one run.
 
-    nice python bench/pipeline.py [--quick] [--json]
+    nice python bench/pipeline.py [--quick] [--rate HZ] [--json]     # input: 2 IMUs at HZ (default 100)
     nice python bench/pipeline.py --compare DIR [--rounds 3] [--quick]   # A/B against a patched copy
 
 Inputs are made once, outside every timed loop: a simulated two-IMU ``flight`` capture (2 × 100 Hz,
@@ -117,8 +117,10 @@ class Inputs:
 
 
 def make_inputs(duration_s: float, rate_hz: float = 100.0, seed: int = 0) -> Inputs:
+    # above 100 Hz the chips run in AMG mode with their ODR at the poll rate (no STALE repeats)
     wire = b"".join(w for _, w in BoardSim(SimConfig(scenario="flight", duration_s=duration_s, seed=seed,
-                                                     rate_hz=rate_hz)).wire())
+                                                     rate_hz=rate_hz,
+                                                     odr_hz=rate_hz if rate_hz > 100.0 else None)).wire())
     frames = [f + b"\x00" for f in wire.split(b"\x00") if f]
     dec = StreamDecoder()
     events = []
@@ -347,11 +349,11 @@ def bench_paced(inp: Inputs, seconds: float, frame_rate_hz: float = 800.0) -> li
                    wake)]
 
 
-def run_all(quick: bool = False) -> dict[str, Any]:
+def run_all(quick: bool = False, rate_hz: float = 100.0) -> dict[str, Any]:
     duration = 20.0 if quick else 60.0
     repeats = 3 if quick else 7
     t0 = time.perf_counter()
-    inp = make_inputs(duration)
+    inp = make_inputs(duration, rate_hz)
     res: list[Result] = []
     res += bench_decode(inp, repeats)
     res += bench_estimators(inp, repeats)
@@ -431,6 +433,7 @@ def main() -> int:
     ap.add_argument("--compare", metavar="DIR", help="A/B against the vimu_mav package under DIR (CPU time)")
     ap.add_argument("--rounds", type=int, default=3, help="alternating runs per side for --compare")
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--rate", type=float, default=100.0, help="board poll rate per IMU, Hz (input of the stages)")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--profile", action="store_true",
                     help="profile the replay loop instead: self-time shares scaled to the unprofiled µs/epoch")
@@ -438,14 +441,14 @@ def main() -> int:
     if args.compare:
         return compare(args.compare, args.rounds, args.quick)
     if args.profile:
-        inp = make_inputs(20.0 if args.quick else 60.0)
+        inp = make_inputs(20.0 if args.quick else 60.0, args.rate)
         rows = profile_replay(inp)
         print(f"replay profile, {len(inp.epochs)} epochs; µs/epoch = share × unprofiled replay CPU µs/epoch")
         for r in rows:
             print(f"{100 * r['share']:5.1f}%  {r['us_per_epoch']:6.2f} µs/epoch  {r['calls_per_epoch']:5.2f} "
                   f"calls/epoch  {r['function']}")
         return 0
-    out = run_all(args.quick)
+    out = run_all(args.quick, args.rate)
     if args.json:
         print(json.dumps(out))
         return 0
