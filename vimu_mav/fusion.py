@@ -457,6 +457,7 @@ class VirtualImu:
         self._held: int | None = None  # unresolved two-IMU disagreement: the IMU held alone
         self._wait_t0: int | None = None  # unresolved, waiting for evidence before holding one (µs)
         self._tentative = 0               # the IMU used alone meanwhile
+        self._wait_ev = 0.0               # integrated statistic difference over the wait (rad·s)
         self._unres_kind = 0
         self._obs_on = False
         self._obs_g: list[float] | None = None
@@ -1028,11 +1029,12 @@ class VirtualImu:
         # degraded, never averaged), and the choice is made again at the end with the evidence then
         if self._wait_t0 is None:
             self._wait_t0 = t
+            self._wait_ev = 0.0
             self._tentative = self._choose_held(used, kind).k
-        if (t - self._wait_t0) * 1e-6 < p.attr_hold_wait_s and not self._choice_supported(used, kind):
+        if (t - self._wait_t0) * 1e-6 < p.attr_hold_wait_s and not self._choice_supported(used, kind, dt):
             return
-        self._wait_t0 = None
         held = self._choose_held(used, kind)
+        self._wait_t0 = None
         other = b if held is a else a
         self._held = held.k
         self._unres_kind = kind
@@ -1295,23 +1297,30 @@ class VirtualImu:
             return self._held
         return self._tentative if self._wait_t0 is not None else None
 
-    def _choice_supported(self, pair: list[_Imu], kind: FaultReason) -> bool:
+    def _choice_supported(self, pair: list[_Imu], kind: FaultReason, dt: float) -> bool:
         """Whether evidence favours one IMU to hold: good for clearly longer, or reference statistics at
-        least half the attribution separation apart (and 1.5× in ratio)."""
+        least 3/4 of the attribution separation apart (and 2× in ratio). Meanwhile the difference of the
+        statistics is integrated (``_wait_ev``, rad·s, > 0: the second looks worse) for the choice."""
         a, b = pair
         if abs(a.healthy_since - b.healthy_since) > 1_000_000:
             return True
         if not self._obs_on:
             return False
         st, dmin = self._stats(pair, kind)
+        if dmin == math.inf:
+            return False
+        self._wait_ev += dt * (st[1] - st[0])
         hi, lo = (st[0], st[1]) if st[0] >= st[1] else (st[1], st[0])
-        return dmin < math.inf and hi - lo >= 0.5 * dmin and hi >= 1.5 * lo
+        return hi - lo >= 0.75 * dmin and hi >= 2.0 * lo
 
     def _choose_held(self, pair: list[_Imu], kind: FaultReason) -> _Imu:
         a, b = pair
         # the one good for longer (not recently re-admitted) ...
         if abs(a.healthy_since - b.healthy_since) > 1_000_000:
             return a if a.healthy_since < b.healthy_since else b
+        # ... else the one the reference checks favoured over the wait (integrated), ...
+        if self._wait_t0 is not None and self._wait_ev != 0.0:
+            return a if self._wait_ev > 0.0 else b
         # ... else the one the reference checks favour, else the lower index
         if self._obs_on:
             st, _ = self._stats(pair, kind)
