@@ -438,3 +438,41 @@ def test_uncalibrated_hard_iron_difference_is_learned_not_excluded():
     assert all(h.mag_excluded for h in vi.health)
     assert all(v.mag_ut is None for v in out if v.t_us * 1e-6 > 9.0)
     assert all(h.state == Health.HEALTHY for h in vi.health)
+
+
+# ---------------------------------------------------------------------------------------- field reference
+
+def _with_hard_iron(ss, offset_ut):
+    """The same samples with a hard-iron offset (µT, sensor axes) added to every magnetometer reading."""
+    import dataclasses
+    return [dataclasses.replace(s, mag_ut=tuple(m + o for m, o in zip(s.mag_ut, offset_ut))) for s in ss]
+
+
+def test_field_direction_is_trusted_only_when_it_rotates_with_the_gyros():
+    """No magnetometer calibration configured: a clean field is validated online (its direction follows
+    the gyros), one with a 35 µT hard-iron offset (fixed in the body, so the gyros do not rotate it) is not."""
+    b = Board(motion="wobble", duration_s=10, seed=1)
+    clean = samples(b)
+    for ss, trusted in ((clean, True), (_with_hard_iron(clean, (25.0, -20.0, 15.0)), False)):
+        vi = VirtualImu([b.mount(k) for k in range(b.n_imu)])
+        for s in ss:
+            vi.push(s)
+        assert vi.mag_reference_trusted is trusted, vi.mag_reference_rate
+        assert (vi.mag_reference_rate <= vi.params.mag_ref_validate_rate) is trusted
+
+
+@pytest.mark.parametrize("imu", [0, 1])
+def test_hard_iron_never_attributes_a_gyro_fault_to_the_healthy_imu(imu):
+    """A 5 °/s gyro step while wobbling, with a common uncalibrated hard-iron offset: the field is no
+    reference, yet gravity (calm: pure rotation) attributes it to the faulty IMU, never the healthy one."""
+    b = Board(motion="wobble", duration_s=14, seed=4, faults=[Fault(imu, "gyr_bias", 8.0, 14.0, 5 * DEG, axis=0)])
+    vi = VirtualImu([b.mount(k) for k in range(b.n_imu)])
+    _, _, _, _, q, _ = truth(b)
+    for s in _with_hard_iron(samples(b), (25.0, -20.0, 15.0)):
+        for v in vi.push(s):
+            vi.set_attitude_reference(q[min(len(q) - 1, int(round(v.t_us * 1e-6 * b.rate_hz)))], False)
+    assert not vi.mag_reference_trusted
+    ev = list(vi.events)
+    assert exclusion_time(ev, 1 - imu) is None, [e.text for e in ev]
+    te = exclusion_time(ev, imu, 8.0)
+    assert te is not None and te - 8.0 <= 1.0, [e.text for e in ev]

@@ -494,6 +494,17 @@ class VirtualImu:
         return self._health
 
     @property
+    def mag_reference_trusted(self) -> bool:
+        """Whether the fused field direction is currently trusted as a gyro-attribution reference (it
+        rotates with the gyros, see :class:`_MagRefMonitor`)."""
+        return self._mref.trusted
+
+    @property
+    def mag_reference_rate(self) -> float:
+        """The field direction's measured error per radian of rotation (inf before any window)."""
+        return self._mref.rate
+
+    @property
     def degraded(self) -> bool:
         """An unresolved two-IMU disagreement: one IMU held alone, or waiting for evidence to choose."""
         return self._held is not None or self._wait_t0 is not None
