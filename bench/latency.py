@@ -1,6 +1,6 @@
 """End-to-end latency and CPU use of the live service: board frame on a pty → ATTITUDE datagram on UDP.
 
-    python bench/latency.py [--rates 100,200,400] [--seconds 10] [--warmup 2] [--json]
+    python bench/latency.py [--rates 100,200,400] [--seconds 10] [--warmup 2] [--default-rates] [--json]
 
 For each rate R (Hz per IMU, two IMUs):
 
@@ -18,8 +18,12 @@ For each rate R (Hz per IMU, two IMUs):
    epoch time (``(t_IMU0 + t_IMU1) // 2``, board µs → ms, unique at ≤ 400 Hz) minus the send time of the
    frame that closed it (the later of the two). Epochs closed during the warm-up are not counted.
 
+``--default-rates``: the service's default stream rates (ATTITUDE 50 Hz) instead of ATTITUDE at every
+epoch; the latency is then that of the epochs that carried an ATTITUDE (the others send nothing).
+
 CPU: utime + stime of the service (``/proc/PID/stat``) over the measured window / wall time of the
-window, in % of one core. ``attitude_coverage`` is the share of measured epochs whose ATTITUDE arrived;
+window, in % of one core (``cpu_sys_percent``: the stime part); ``wakeups_per_s``: its voluntary context
+switches per second (each wait that ended: a frame, a datagram or a timeout woke it). ``attitude_coverage`` is the share of measured epochs whose ATTITUDE arrived;
 ``write_blocked`` counts frames the pty refused (the service not reading fast enough).
 """
 from __future__ import annotations

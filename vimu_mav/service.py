@@ -5,13 +5,17 @@ One thread, one loop: read the board source → record the raw events in the tlo
 
 Batching (a board with a descriptor, i.e. a tty): outputs are scheduled on sample time, so between two
 due outputs nothing leaves the service and the board's frames can wait in the kernel. After each pass the
-loop predicts the host time at which the frame closing the next epoch with an output can arrive (the
-clock-mapped host time of the frame that closed the last epoch, plus the board time to that epoch rounded
-to whole epoch periods) and sleeps until ``COAST_MARGIN_S`` before it, in select on the MAVLink endpoints
-only (a GCS command still wakes it at once), at most ``MAX_SLEEP_S``; then it reads everything buffered
-in one go, processes it with warm caches, and blocks in select on the board and the endpoints until the
-due epoch has been processed. A frame that closes a due epoch is therefore read as soon as it arrives,
-as before; the frames in between are read in batches. Sources without a descriptor (simulator, capture
+loop predicts when the frame closing the next epoch with an output can arrive: that epoch is a whole
+number of epoch periods after the last one (:meth:`MavComponent.next_due_us`, rounded so that jitter only
+makes it early), its closing sample lies a learnt offset after the epoch time, and board time maps to
+host time on the line of the latest sample's clock-mapped time (the clock model's lower envelope of the
+receive times: the frame cannot arrive earlier). The loop sleeps until ``COAST_MARGIN_S`` plus the time
+to process the epochs that will be waiting before that, in select on the MAVLink endpoints only (a GCS
+command still wakes it at once), at most ``MAX_SLEEP_S``; then it reads everything buffered in one go and
+processes it, and blocks in select on the board and the endpoints until the due epoch is processed. A
+frame that closes a due epoch is therefore read as soon as it arrives, as before; the frames in between
+are read in batches. When the next epoch is due (a stream at the epoch rate) the loop just waits on the
+board: one wake-up per arrival, never an extra timer. Sources without a descriptor (simulator, capture
 files, CAN, pyserial URLs) and a port that is down (reopen with backoff) use the plain loop: a read with
 a short timeout, then a non-blocking poll of the endpoints.
 
@@ -46,7 +50,7 @@ READ_TIMEOUT_S = 0.005
 BATCH = True
 #: the longest sleep of the batched loop: housekeeping, the watchdog and host-timed heartbeats keep their
 #: timing, and the kernel never holds much: 20 ms is 1.8 kB at 921600 baud (the line's maximum; 2 × 400
-#: raw frames/s are 0.55 kB), under half of the 4 KiB n_tty buffer behind a tty
+#: raw frames of 34 bytes are 0.55 kB in 20 ms), under half of the 4 KiB n_tty buffer behind a tty
 MAX_SLEEP_S = 0.02
 #: the batched loop stops sleeping this long before the predicted arrival of the frame that closes the
 #: next epoch with an output (covers its own wake-up delay and the jitter of the I²C bursts)
