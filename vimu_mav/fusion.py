@@ -242,7 +242,7 @@ class _Imu:
         "lp_r", "S_g", "S_a", "e_g", "e_a", "y", "present", "fresh", "saturated", "temp_c", "t_host_s",
         "mag", "mag_t", "mag_new", "mag1", "mag2", "mag_D", "mag_nvar", "mag_lp_r", "mag_S", "mag_excl",
         "mag_clean_s", "mag_norm_s", "obs_a", "obs_m", "lp_y", "weight", "mag_weight",
-        "calib_last", "acc_sum", "lp_slow", "e_slow", "mo", "Dbase", "obs_a_lp", "run_t0",
+        "calib_last", "acc_sum", "lp_slow", "e_slow", "mo", "Dbase", "obs_a_lp", "run_t0", "mag_pend",
     )
 
     def __init__(self, k: int, p: FusionParams) -> None:
@@ -294,6 +294,7 @@ class _Imu:
         self.mag: Vec3 | None = None
         self.mag_t = 0
         self.mag_new = False
+        self.mag_pend = False      # a reading not yet in an emitted fused field
         self.mag1: Vec3 | None = None
         self.mag2: Vec3 | None = None
         mi = p.mag_var_init_ut2
@@ -665,7 +666,7 @@ class VirtualImu:
                     mo = im.mo
                     im.mag = (m[0] - mo[0], m[1] - mo[1], m[2] - mo[2])
                     im.mag_t = t
-                    im.mag_new = any_mag = True
+                    im.mag_new = im.mag_pend = any_mag = True
                 else:
                     im.mag_new = False
                 if im.reasons & R_TIMEOUT:
@@ -1686,8 +1687,14 @@ class VirtualImu:
             for im in self._imus:
                 im.mag_weight = 0.0
             return None
-        if not any(im.mag_new for im in mu):
+        # one fused field per round of the chips' readings (each used once): the magnetometers run at
+        # their own unsynchronised rate, and a field emitted on every new reading of either would mix a
+        # fresh and a held one at twice the chip rate (the estimator's heading then differs from both
+        # IMUs': fusion gain seed 18, 1.63 vs 1.41/1.57 deg)
+        if not all(im.mag_pend for im in mu):
             return None
+        for im in mu:
+            im.mag_pend = False
         for im in self._imus:
             im.mag_weight = 0.0
         fl = p.mag_var_floor_ut2
