@@ -284,7 +284,7 @@ def _has_open(pid: int, path: str) -> bool:
 def test_batched_loop_on_a_tty_delivers_every_sample_and_answers_the_gcs(tmp_path):
     """A board streaming 2 x 400 Hz into a real pty: the batched loop (it sleeps between due outputs and
     reads the frames in batches) still hands every sample to the session, sends ATTITUDE at its configured
-    rate, and answers a GCS while the board streams."""
+    rate, answers a GCS while the board streams, and sends ATTITUDE at every epoch once the GCS asks."""
     import threading
     import tty
 
@@ -293,7 +293,7 @@ def test_batched_loop_on_a_tty_delivers_every_sample_and_answers_the_gcs(tmp_pat
     from vimu_mav.sim import BoardSim, SimConfig
     from vimu_mav.tlog import board_wire
 
-    wire = list(BoardSim(SimConfig(scenario="static", duration_s=4.0, seed=3, rate_hz=400.0,
+    wire = list(BoardSim(SimConfig(scenario="static", duration_s=5.0, seed=3, rate_hz=400.0,
                                    odr_hz=400.0)).wire())
     sent = [e for e in decode_all(b"".join(b for _, b in wire))[0] if isinstance(e, ImuSample)]
     master, slave = os.openpty()
@@ -322,17 +322,17 @@ def test_batched_loop_on_a_tty_delivers_every_sample_and_answers_the_gcs(tmp_pat
             time.sleep(0.02)
         time.sleep(0.3)                          # pyserial flushes the input after opening: start after it
         writer.start()
-        att, param, ack, interval = [], None, None, None
+        att, param, ack, interval, set_ack = [], None, None, None, None
         asked = False
         t_end = time.monotonic() + 30
-        while time.monotonic() < t_end and not (done.is_set() and param and ack and interval):
+        while time.monotonic() < t_end and not (done.is_set() and param and ack and interval and set_ack):
             m = conn.recv_match(blocking=True, timeout=0.5)
             if m is None or (m.get_srcSystem(), m.get_srcComponent()) != (1, 1):
                 continue
             t = m.get_type()
             if t == "ATTITUDE":
                 att.append(m.time_boot_ms)
-                if not asked and len(att) >= 20:     # the board is streaming: ask, as a GCS does
+                if not asked and len(att) >= 60:     # the board is streaming: ask, as a GCS does
                     conn.mav.param_request_read_send(1, 1, b"MAV_R_ATT", -1)
                     conn.mav.command_long_send(1, 1, M.MAV_CMD_GET_MESSAGE_INTERVAL, 0,
                                                M.MAVLINK_MSG_ID_ATTITUDE, 0, 0, 0, 0, 0, 0)
@@ -341,12 +341,17 @@ def test_batched_loop_on_a_tty_delivers_every_sample_and_answers_the_gcs(tmp_pat
                 param = m
             elif t == "COMMAND_ACK" and m.command == M.MAV_CMD_GET_MESSAGE_INTERVAL:
                 ack = m
-            elif t == "MESSAGE_INTERVAL" and m.message_id == M.MAVLINK_MSG_ID_ATTITUDE:
-                interval = m
+            elif t == "COMMAND_ACK" and m.command == M.MAV_CMD_SET_MESSAGE_INTERVAL:
+                set_ack = m
+            elif t == "MESSAGE_INTERVAL" and m.message_id == M.MAVLINK_MSG_ID_ATTITUDE and interval is None:
+                interval = m                     # then the GCS raises ATTITUDE to the epoch rate
+                conn.mav.command_long_send(1, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                           M.MAVLINK_MSG_ID_ATTITUDE, 2500, 0, 0, 0, 0, 0)
         assert done.is_set(), "the board thread did not finish writing"
         assert param is not None and abs(param.param_value - 50.0) < 1e-6
         assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED
         assert interval is not None and interval.interval_us == 20_000
+        assert set_ack is not None and set_ack.result == M.MAV_RESULT_ACCEPTED
         time.sleep(0.5)                          # the last frames reach the service
     finally:
         rc, err = _stop(p)
@@ -362,9 +367,15 @@ def test_batched_loop_on_a_tty_delivers_every_sample_and_answers_the_gcs(tmp_pat
     # the loop batched: it slept on the endpoints while frames waited in the kernel
     coasts = int(err.split(" sleeps on the endpoints")[0].rsplit("(", 1)[1])
     assert coasts > 0
-    # ATTITUDE at the configured 50 Hz on sample time, one per 20 ms
-    assert len(att) > 100
-    rate = (len(att) - 1) / ((att[-1] - att[0]) / 1000.0)
-    assert 47.0 < rate < 53.0, rate
+    # ATTITUDE at the configured 50 Hz on sample time, one per 20 ms, until the GCS raised it
     steps = [b - a for a, b in zip(att, att[1:])]
-    assert all(15 <= d <= 25 for d in steps), sorted(steps)[-5:]
+    k = next(i for i, d in enumerate(steps) if d < 10)
+    before, after = att[:k + 1], att[k + 1:]
+    assert len(before) >= 60
+    rate = (len(before) - 1) / ((before[-1] - before[0]) / 1000.0)
+    assert 47.0 < rate < 53.0, rate
+    assert all(15 <= d <= 25 for d in steps[:k]), sorted(steps[:k])[-5:]
+    # then at every epoch (2.5 ms): none missing
+    epochs = (after[-1] - after[0]) / 2.5 + 1
+    assert len(after) > 400 and 0.97 * epochs <= len(after) <= 1.03 * epochs, (len(after), epochs)
+    assert max(b - a for a, b in zip(after, after[1:])) <= 6
