@@ -453,9 +453,6 @@ class MavComponent:
             self._queue_text(M.MAV_SEVERITY_INFO, ev)
         out = self._flush_texts(t)
         s = self.sched
-        due_at = s.earliest_us(self._streams(bool(epoch.per_imu)))
-        if due_at is None or t < due_at:
-            return out                 # no stream due (most epochs): the calls below would all be False
         if s.due("HEARTBEAT", t):
             out.append(self._pack(self._heartbeat()))
         if s.due("SYS_STATUS", t):
