@@ -221,6 +221,23 @@ def test_serial_tty_descriptor_for_a_callers_select():
         assert s.fileno() is None
 
 
+def test_with_host_time_is_dataclasses_replace():
+    """The clock mapping's fast copy gives exactly what ``dataclasses.replace`` gives, for every event kind."""
+    import dataclasses
+
+    from vimu_mav.sources import with_host_time
+    sim = pytest.importorskip("vimu_mav.sim")
+    wire = b"".join(b for _, b in sim.BoardSim(sim.SimConfig(scenario="static", duration_s=1.5, seed=2,
+                                                             full=True)).wire())
+    events = P.decode_all(wire)[0] + [P.decode_all(P.frame(P.encode_log(1, 5, "hello")))[0][0]]
+    assert {type(e) for e in events} >= {ImuSample, BoardStatus}
+    for ev in events:
+        got = with_host_time(ev, 123.25)
+        want = dataclasses.replace(ev, t_host_s=123.25)
+        assert type(got) is type(want) and repr(got) == repr(want)
+        assert got.t_host_s == 123.25 and ev.t_host_s is None          # the original is left alone
+
+
 def test_serial_url_options_and_pyserial_urls():
     with open_source("serial:loop://?baud=115200") as s:
         assert s.baudrate == 115200 and s._port.baudrate == 115200

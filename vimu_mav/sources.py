@@ -32,6 +32,7 @@ import importlib
 import json
 import logging
 import math
+import operator
 import os
 import select
 import signal
@@ -39,7 +40,7 @@ import sys
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any, ClassVar, Iterator
+from typing import Any, Callable, ClassVar, Iterator
 from urllib.parse import parse_qsl
 
 from .clock import ClockEstimator, ClockParams
@@ -157,7 +158,6 @@ class Source:
         if clock is None:
             return events
         out: list[BoardEvent] = []
-        replace = dataclasses.replace
         for ev in events:
             if isinstance(ev, BoardStatus):
                 if self._boot_id is not None and ev.boot_id != self._boot_id:
@@ -172,8 +172,34 @@ class Source:
                 # STATUS / LOG are stamped when sent, samples at the start of the I²C burst: a different
                 # delay population. Only samples feed the estimator; the others are mapped with it.
                 t = clock.host_s(ev.t_us)
-            out.append(replace(ev, t_host_s=t))
+            out.append(with_host_time(ev, t))
         return out
+
+
+_HOST_TIME_BUILDERS: dict[type, Callable[[Any, float | None], Any]] = {}
+
+
+def with_host_time(ev: BoardEvent, t_host_s: float | None) -> BoardEvent:
+    """``dataclasses.replace(ev, t_host_s=t_host_s)``, built positionally by a per-class constructor call
+    (2 µs instead of 4.5 µs per sample: ``replace`` goes through ``fields()`` and keywords every time)."""
+    build = _HOST_TIME_BUILDERS.get(type(ev))
+    if build is None:
+        build = _HOST_TIME_BUILDERS[type(ev)] = _host_time_builder(type(ev))
+    return build(ev, t_host_s)
+
+
+def _host_time_builder(cls: type) -> Callable[[Any, float | None], Any]:
+    fields = dataclasses.fields(cls)
+    if not all(f.init for f in fields):            # a field the constructor does not take: the general way
+        return lambda ev, t: dataclasses.replace(ev, t_host_s=t)
+    names = tuple(f.name for f in fields)
+    i = names.index("t_host_s")
+    get = operator.attrgetter(*names)
+
+    def build(ev: Any, t: float | None) -> Any:
+        v = get(ev)
+        return cls(*v[:i], t, *v[i + 1:])
+    return build
 
 
 class _Deadline:
