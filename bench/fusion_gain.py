@@ -10,6 +10,7 @@ accel against one IMU's, measured at rest (static scenario: the error against tr
     python bench/fusion_gain.py                 # 20 seeds x 40 s flight, 2 IMUs
     python bench/fusion_gain.py --seeds 5 --duration 30 --imus 3
     python bench/fusion_gain.py --library-defaults   # the estimator's own defaults (tau_acc_s 3 s)
+    python bench/fusion_gain.py --uncalibrated       # mounts without magnetometer calibration (RMSE: inclination)
 
 The estimator runs with the service's settings (config/sim.toml: ``tau_acc_s = 10`` for a flying
 vehicle) unless ``--library-defaults``.
