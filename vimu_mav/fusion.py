@@ -1200,9 +1200,9 @@ class VirtualImu:
         if kind & R_DISAGREE_GYR:
             if self._ref_rest and self._reference_gravity() is not None:
                 return [_norm3(*im.lp_y[0:3]) if im.lp_y else 0.0 for im in pair], p.attr_min_rest_rads
-            # measured directions, unfiltered (a low-pass would lag the propagated ones). Gravity: each
-            # IMU's own accelerometer (a faulty one cannot corrupt the healthy one's reference), only
-            # when |f| ≈ g now and at the observers' anchor. Field: the pair's mean (magnetometers agree
+            # Gravity: each IMU's own accelerometer (a faulty one cannot corrupt the healthy one's
+            # reference), low-passed like its propagated direction, only when |f| ≈ g now and at the
+            # observers' anchor. Field, unfiltered (a low-pass would lag the propagated one): the pair's mean (magnetometers agree
             # on a gyro fault; the common noise cancels in the difference), within a bound b_m (rad) on
             # its own error: the monitored error per radian of rotation (uncalibrated, or not yet
             # checked: 1) times the rotation since the onset; a common reference error e moves the two
@@ -1228,7 +1228,6 @@ class VirtualImu:
                         st = [x + y for x, y in zip(st, gm)]
                         n_terms += 1
                         extra = b_m
-
             if not n_terms:
                 return st, math.inf      # no credible reference now: no attribution
             return st, p.attr_min_rad + extra
