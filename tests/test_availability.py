@@ -48,7 +48,9 @@ def test_an_outage_of_every_imu_excludes_none(rate_hz):
     t = np.array([e.t_us for e in eps]) * 1e-6
     gap = np.diff(t).max()
     assert 0.19 < gap < 0.25
-    assert not [x for e in eps for x in e.events if "EXCLUDED" in x]
+    events = [x for e in eps for x in e.events]
+    assert not [x for x in events if "EXCLUDED" in x]
+    assert any("SUSPECT: silent, and no other usable IMU delivered meanwhile" in x for x in events)
     after = [e for e in eps if 10.5 <= e.t_us * 1e-6 <= 11.0]
     assert after and all(min(h.weight for h in e.virtual.health) > 0.2 for e in after)
 
@@ -66,3 +68,12 @@ def test_a_dropout_of_one_imu_is_still_a_timeout(rate_hz):
     assert first_out - 10.0 <= 5 * period + 1e-3      # onset: the first sample not sent
     inside = (t > first_out) & (t < 14.0)
     assert inside.sum() > 0.9 * 3.9 * rate_hz and np.all(w[inside] == 0.0)
+
+
+def test_the_timeout_floor_is_a_fusion_parameter():
+    from vimu_mav.fusion import FusionParams, VirtualImu
+    mounts = (MountConfig(), MountConfig())
+    assert VirtualImu(mounts, FusionParams())._epochs.timeout_min_us == pytest.approx(11_000.0)
+    assert VirtualImu(mounts, FusionParams(timeout_min_s=0.02))._epochs.timeout_min_us == pytest.approx(20_000.0)
+    with pytest.raises(ValueError, match="timeout_min_s"):
+        FusionParams(timeout_min_s=-1.0)

@@ -160,3 +160,17 @@ def test_lanes_at_a_lower_rate_follow_the_every_sample_lanes():
                 n_read += 1
     assert n_read > 100
     assert 0.0 < worst < 0.4, worst
+
+
+def test_calibration_files_give_the_fusion_its_field_strength():
+    """Calibration files are applied before fusion (sensor axes), so the pipeline passes their fitted
+    field strength on: the field is then a reference from the start (fusion.mag_reference_trusted)."""
+    from vimu_mav.calib import ImuCalibration
+    cals = {0: ImuCalibration(imu=0, field_ut=49.0), 1: ImuCalibration(imu=1, field_ut=51.0)}
+    p = Pipeline(PipelineConfig(calibrations=cals))
+    assert p.fusion.params.mag_field_ut == pytest.approx(50.0)
+    assert p.fusion.mag_reference_trusted
+    one = Pipeline(PipelineConfig(calibrations={0: cals[0]}))         # IMU 1 uncalibrated: no claim
+    assert one.fusion.params.mag_field_ut is None and not one.fusion.mag_reference_trusted
+    remapped = Pipeline(PipelineConfig(mounts=(MountConfig(),), board_index=(1,), calibrations={1: cals[1]}))
+    assert remapped.fusion.params.mag_field_ut == pytest.approx(51.0)

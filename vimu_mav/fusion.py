@@ -90,7 +90,8 @@ class FusionParams:
     """Every threshold of the virtual IMU (units in the names; defaults in brackets).
 
     Epochs: ``max_skew_frac`` [0.5] of a sample period is the most two samples of one epoch may be
-    apart; ``timeout_periods`` [3] periods of silence make an IMU TIMEOUT (target: within 5).
+    apart; ``timeout_periods`` [3] periods of silence, and at least ``timeout_min_s`` [0.011 s: a 400 Hz
+    period plus an 8 ms BNO055 clock stretch, align.py], make an IMU TIMEOUT (target: within 5 periods).
     Noise: ``tau_var_s`` [1.0 s] averaging time; ``*_var_floor`` the smallest variance credited to a
     sensor (gyro [2.5e-7 (rad/s)²], accel [2e-5 (m/s²)²], mag [0.02 µT²]); ``*_var_init`` the prior
     before data (≈ BNO055 noise at 100 Hz); ``weight_cap_factor`` [1.5]: no weight above factor/n_used.
@@ -141,6 +142,7 @@ class FusionParams:
     align: AlignParams = field(default_factory=AlignParams)
     max_skew_frac: float = 0.5
     timeout_periods: float = 3.0
+    timeout_min_s: float = 0.011
     tau_var_s: float = 1.0
     gyr_var_floor_rads2: float = 2.5e-7
     acc_var_floor_mps2_2: float = 2e-5
@@ -213,6 +215,8 @@ class FusionParams:
                      "weight_cap_factor", "noise_ratio", "attr_ratio"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"{name} must be > 0")
+        if not self.timeout_min_s >= 0.0:
+            raise ValueError("timeout_min_s must be >= 0")
         if self.weight_cap_factor < 1.0:
             raise ValueError("weight_cap_factor must be >= 1 (equal weights must be allowed)")
 
@@ -436,7 +440,8 @@ class VirtualImu:
         self._aligners = [ImuAligner(k, m, p.align) for k, m in enumerate(mounts)]
         self._align = [a.align for a in self._aligners]
         self._inv_i2c_window = 1.0 / p.i2c_window_s
-        self._epochs = EpochAligner(self.n, p.max_skew_frac, p.timeout_periods)
+        self._epochs = EpochAligner(self.n, p.max_skew_frac, p.timeout_periods,
+                                    timeout_min_us=p.timeout_min_s * 1e6)
         self._imus = [_Imu(k, p) for k in range(self.n)]
         self.events: list[FusionEvent] = []
         self._last_epoch: tuple[list, list] | None = None
@@ -944,7 +949,9 @@ class VirtualImu:
                         continue
                     im.reasons = r | soft | keep
                     if im.state != Health.SUSPECT:
-                        self._set_state(im, Health.SUSPECT, t, im.reasons, "evidence, but no other IMU")
+                        why = ("silent, and no other usable IMU delivered meanwhile" if r == R_TIMEOUT
+                               else "evidence, but no other IMU")
+                        self._set_state(im, Health.SUSPECT, t, im.reasons, why)
                     continue
                 new_r = soft | keep | (im.reasons & R_TIMEOUT)
                 suspicious = bool(soft) or im.S_g > 0.0 or im.S_a > 0.0 or im.noise_s > 0.0 or \

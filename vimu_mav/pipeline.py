@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Sequence
@@ -192,6 +193,21 @@ def _qmul(a: Sequence[float], b: Sequence[float]) -> tuple[float, float, float, 
             aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw)
 
 
+def _with_calibrated_field(cfg: PipelineConfig) -> FusionParams:
+    """The fusion parameters, with ``mag_field_ut`` from the calibration files when every IMU has one
+    (they are applied here, before fusion, which therefore cannot see them in the mounts): the field
+    strength and direction are then references from the start instead of after an online validation."""
+    p = cfg.fusion
+    if p.mag_field_ut is not None or not cfg.calibrations:
+        return p
+    boards = cfg.board_index or tuple(range(len(cfg.mounts)))
+    cals = [cfg.calibrations.get(b) for b in boards]
+    fields = [c.field_ut for c in cals if c is not None and math.isfinite(c.field_ut) and c.field_ut > 0.0]
+    if len(fields) != len(boards):
+        return p
+    return dataclasses.replace(p, mag_field_ut=sum(fields) / len(fields))
+
+
 def _calibrated(s: ImuSample, cal: ImuCalibration) -> ImuSample:
     g = s.gyr_rads
     b = cal.gyr_bias_rads
@@ -205,7 +221,7 @@ class Pipeline:
     def __init__(self, config: PipelineConfig | None = None) -> None:
         self.config = cfg = config or PipelineConfig()
         self.n_imu = len(cfg.mounts)
-        self.fusion = VirtualImu(cfg.mounts, cfg.fusion)
+        self.fusion = VirtualImu(cfg.mounts, _with_calibrated_field(cfg))
         self.estimator = make_estimator(cfg.estimator, cfg.estimator_params)
         self.nav = Navigator(cfg.nav)
         self._chip = cfg.estimator == "chip"
