@@ -25,6 +25,7 @@ restart loop). SIGTERM / SIGINT stop the loop; the tlog is closed and the parame
 """
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import signal
@@ -176,6 +177,11 @@ class Service:
             # READY once the links are set up: a board that is missing or unplugged is retried by the source
             # and reported, never turned into a start timeout and a restart loop
             self.notifier.ready(f"waiting for the board on {self.cfg.source.url}")
+            # the start-up objects (modules, the MAVLink dialect's classes, the session) leave the cyclic
+            # collector's view: its full collections then scan only what the run creates (~1 ms instead
+            # of ~10 ms, a pause that would land on one epoch's latency)
+            gc.collect()
+            gc.freeze()
             first = True
             while not self._stop:
                 if t_end is not None and time.monotonic() >= t_end:
