@@ -105,7 +105,7 @@ class ImuAligner:
     """
 
     __slots__ = ("imu", "mount", "params", "_R", "_identity", "_r", "_has_arm", "_prev_gyr", "_prev_t",
-                 "_alpha", "_Rm", "_moff", "_mag_plain")
+                 "_alpha", "_Rm", "_moff", "_mag_plain", "_tangential", "_tau_alpha_s", "_max_gap_s")
 
     def __init__(self, imu: int, mount: MountConfig, params: AlignParams | None = None) -> None:
         self.imu = imu
@@ -123,6 +123,10 @@ class ImuAligner:
         self._Rm = tuple(tuple(sum(R[i][k] * M[k][j] for k in range(3)) for j in range(3)) for i in range(3))
         self._moff = mount.mag_offset_ut
         self._mag_plain = mount.mag_matrix is None and not any(mount.mag_offset_ut)
+        # the parameters _transfer reads on every sample (AlignParams is frozen)
+        self._tangential = self.params.tangential
+        self._tau_alpha_s = self.params.tau_alpha_s
+        self._max_gap_s = self.params.max_gap_s
 
     def reset(self) -> None:
         self._prev_gyr = None
@@ -155,7 +159,17 @@ class ImuAligner:
             acc = (a * x + b * y + c * z, d * x + e * y + f * z, g * x + h * y + i * z)
             x, y, z = s.gyr_rads
             gyr = (a * x + b * y + c * z, d * x + e * y + f * z, g * x + h * y + i * z)
-        mag = self.mag_to_body(s.mag_ut) if s.flags & _MAG_NEW else None
+        if s.flags & _MAG_NEW:
+            m = s.mag_ut
+            if self._identity and self._mag_plain:
+                mag = (m[0], m[1], m[2])
+            else:   # R_bs · M · (m − offset), as mag_to_body
+                ox, oy, oz = self._moff
+                x, y, z = m[0] - ox, m[1] - oy, m[2] - oz
+                (a, b, c), (d, e, f), (g, h, i) = self._Rm
+                mag = (a * x + b * y + c * z, d * x + e * y + f * z, g * x + h * y + i * z)
+        else:
+            mag = None
         if self._has_arm:
             acc = self._transfer(s.t_us, acc, gyr)
         return acc, gyr, mag
@@ -169,13 +183,14 @@ class ImuAligner:
         """``f_ref = f_imu − ω×(ω×r) − α×r`` with ω the body gyro and α its low-passed derivative."""
         wx, wy, wz = gyr
         rx, ry, rz = self._r
-        p = self.params
+        tangential = self._tangential
         al = self._alpha
         prev = self._prev_gyr
-        if p.tangential and prev is not None:
+        if tangential and prev is not None:
             dt = (t_us - self._prev_t) * 1e-6
-            if 0.0 < dt <= p.max_gap_s:
-                k = 1.0 if p.tau_alpha_s <= 0.0 else dt / (p.tau_alpha_s + dt)
+            if 0.0 < dt <= self._max_gap_s:
+                tau = self._tau_alpha_s
+                k = 1.0 if tau <= 0.0 else dt / (tau + dt)
                 al[0] += k * ((wx - prev[0]) / dt - al[0])
                 al[1] += k * ((wy - prev[1]) / dt - al[1])
                 al[2] += k * ((wz - prev[2]) / dt - al[2])
@@ -190,7 +205,7 @@ class ImuAligner:
         ccx = wy * cz - wz * cy
         ccy = wz * cx - wx * cz
         ccz = wx * cy - wy * cx
-        if p.tangential:
+        if tangential:
             ax, ay, az = al
             ccx += ay * rz - az * ry
             ccy += az * rx - ax * rz
@@ -289,10 +304,17 @@ class EpochAligner:
         self._bodies[k] = body
         self._count += 1
         self.last_t[k] = t
-        if self._count == self.n or all(self._raws[j] is not None or not self.expected(j, t)
-                                        for j in range(self.n)):
+        if self._count == self.n or self._all_in(t):
             out.append(self._close())
         return out
+
+    def _all_in(self, t_us: int) -> bool:
+        """Every IMU has delivered to the open epoch or is no longer expected at ``t_us``."""
+        raws = self._raws
+        for j in range(self.n):
+            if raws[j] is None and self.expected(j, t_us):
+                return False
+        return True
 
     def flush(self) -> list[tuple[int, list[BodyImuSample | None], list[ImuSample | None]]]:
         """Close the open epoch, if any (end of a recording)."""
@@ -301,8 +323,12 @@ class EpochAligner:
     def _close(self) -> tuple[int, list[BodyImuSample | None], list[ImuSample | None]]:
         raws = self._raws
         bodies = self._bodies
-        ts = [r.t_us for r in raws if r is not None]
-        t = sum(ts) // len(ts)
+        tot = cnt = 0               # integer µs: exact
+        for r in raws:
+            if r is not None:
+                tot += r.t_us
+                cnt += 1
+        t = tot // cnt
         self._raws = [None] * self.n
         self._bodies = [None] * self.n
         self._count = 0

@@ -83,6 +83,12 @@ R_MAG_DISTURBED = int(FaultReason.MAG_DISTURBED)
 R_UNRESOLVED = int(FaultReason.UNRESOLVED)
 _HARD = R_TIMEOUT | R_STUCK | R_SATURATION | R_I2C_ERRORS | R_CHIP_ERROR | R_NOISE
 _NAN3: Vec3 = (math.nan, math.nan, math.nan)
+# Health members as module constants: looking a member up on the enum class costs ~0.1 µs, and the hot
+# path compares states dozens of times per epoch
+_HEALTHY = Health.HEALTHY
+_SUSPECT = Health.SUSPECT
+_EXCLUDED = Health.EXCLUDED
+_READMITTING = Health.READMITTING
 
 
 @dataclass(frozen=True)
@@ -246,12 +252,12 @@ class _Imu:
         "lp_r", "S_g", "S_a", "e_g", "e_a", "y", "present", "fresh", "saturated", "temp_c", "t_host_s",
         "mag", "mag_t", "mag_new", "mag1", "mag2", "mag_D", "mag_nvar", "mag_lp_r", "mag_S", "mag_excl",
         "mag_clean_s", "mag_norm_s", "obs_a", "obs_m", "lp_y", "weight", "mag_weight",
-        "calib_last", "acc_sum", "lp_slow", "e_slow", "mo", "Dbase", "obs_a_lp", "run_t0", "mag_pend",
+        "calib_last", "acc_sum", "lp_slow", "e_slow", "mo", "Dbase", "obs_a_lp", "run_t0", "mag_pend", "pw",
     )
 
     def __init__(self, k: int, p: FusionParams) -> None:
         self.k = k
-        self.state = Health.HEALTHY
+        self.state = _HEALTHY
         self.reasons = 0
         self.excl_reasons = 0
         self.n_excl = 0
@@ -282,6 +288,7 @@ class _Imu:
         gi, ai = p.gyr_var_init_rads2, p.acc_var_init_mps2_2
         self.D = [gi, gi, gi, ai, ai, ai]
         self.var = [gi, gi, gi, ai, ai, ai]
+        self.pw = _powers(self.var, self.D)
         self.nvar = 0
         self.o = [0.0] * 6
         self.lp_r = [0.0] * 6
@@ -318,7 +325,31 @@ class _Imu:
 
     @property
     def usable(self) -> bool:
-        return self.state != Health.EXCLUDED
+        return self.state != _EXCLUDED
+
+
+def _powers(var: list[float], D: list[float]) -> tuple[float, float, float, float]:
+    """Noise powers of one IMU for the noise test: (Σ gyro var, Σ accel var, Σ gyro D, Σ accel D),
+    (rad/s)² and (m/s²)²; kept with ``var`` and ``D``, which change only when the noise is updated."""
+    return (var[0] + var[1] + var[2], var[3] + var[4] + var[5], D[0] + D[1] + D[2], D[3] + D[4] + D[5])
+
+
+def _mean3(vs: Sequence[Sequence[float]]) -> list[float]:
+    """Component-wise mean of 3-vectors, ``sum(v[c] for v in vs) / len(vs)``; for two vectors without the
+    generators, with the same rounding (``sum`` starts from 0: ``0.0 + a + b``)."""
+    n = len(vs)
+    if n == 2:
+        a, b = vs
+        return [(0.0 + a[0] + b[0]) / n, (0.0 + a[1] + b[1]) / n, (0.0 + a[2] + b[2]) / n]
+    return [sum(v[c] for v in vs) / n for c in range(3)]
+
+
+def _any_gate(imus: list[_Imu]) -> bool:
+    """Whether a consistency gate of any of ``imus`` holds accumulated excess (S > 0)."""
+    for im in imus:
+        if im.S_g > 0.0 or im.S_a > 0.0:
+            return True
+    return False
 
 
 def _norm3(a: float, b: float, c: float) -> float:
@@ -617,7 +648,10 @@ class VirtualImu:
                 im.calib_max = cal
             im.calib_drop = im.calib_max >= 2 and cal == 0
         raw = s.raw
-        acc_raw, gyr_raw = (raw.acc, raw.gyr) if raw is not None else (s.acc_mps2, s.gyr_rads)
+        if raw is not None:
+            acc_raw, gyr_raw = raw.acc, raw.gyr
+        else:
+            acc_raw, gyr_raw = s.acc_mps2, s.gyr_rads
         if (flags & _STALE) or (acc_raw == im.last_acc_raw and gyr_raw == im.last_gyr_raw):
             if im.stuck_n == 0:
                 im.stuck_t0 = t
@@ -690,21 +724,22 @@ class VirtualImu:
 
         self._update_noise(dt)
         held = self._held
-        used = [im for im in imus if im.present and im.state != Health.EXCLUDED
+        used = [im for im in imus if im.present and im.state != _EXCLUDED
                 and (held is None or im.k == held)]
         self._consistency(dt, used)
         self._hard_evidence(dt, t)
-        if held is not None or any(im.S_g > 0.0 or im.S_a > 0.0 for im in used) or self._obs_on:
+        # the attribution runs only while a gate has evidence, observers run or one IMU is held
+        if held is not None or self._obs_on or _any_gate(used):
             self._disagreement(dt, t)
         if self._n_out:
             self._readmission(dt, t)
         if any_mag:
             self._mag_checks(dt, t)
         held = self._single()
-        used = [im for im in imus if im.present and im.state != Health.EXCLUDED
+        used = [im for im in imus if im.present and im.state != _EXCLUDED
                 and (held is None or im.k == held)
-                and not (im.state == Health.SUSPECT and im.reasons & _HARD)]
-        if len(used) > 1 and any(im.saturated for im in used):
+                and not (im.state == _SUSPECT and im.reasons & _HARD)]
+        if len(used) > 1:
             # a reading pinned at full range is not used while another IMU is within range
             ok = [im for im in used if not im.saturated]
             if ok:
@@ -712,7 +747,7 @@ class VirtualImu:
         if not used:
             # nothing usable: a not-excluded IMU with evidence against it (the last one, which is never
             # excluded) is still better than no output; an epoch with only excluded IMUs is skipped.
-            used = [im for im in imus if im.present and im.state != Health.EXCLUDED
+            used = [im for im in imus if im.present and im.state != _EXCLUDED
                     and (held is None or im.k == held)]
             if not used:
                 for im in imus:
@@ -731,6 +766,7 @@ class VirtualImu:
         imus = self._imus
         have: list[_Imu] = []
         dds: list[list[float]] = []
+        changed: list[_Imu] = []
         self._noise_tick = (self._noise_tick + 1) & 3
         update = self._noise_tick == 0 or k_var >= 0.25   # every 4th epoch (τ ≫ four periods)
         k_var *= 4.0
@@ -747,7 +783,8 @@ class VirtualImu:
                     # E[dd²] = 6u²; winsorised at 3σ: a step (bias fault) is not noise, while a noise
                     # blow-up still grows the estimate by ×(1 + 8a) per sample
                     im.D = _ewma_wins(im.D, dd, a)
-                    if im.state != Health.EXCLUDED:
+                    changed.append(im)
+                    if im.state != _EXCLUDED:
                         have.append(im)
                         dds.append(dd)
                 im.z2 = z1
@@ -782,6 +819,8 @@ class VirtualImu:
         else:
             for im in have:
                 im.var = [(d if d > f else f) for d, f in zip(im.D, fl)]
+        for im in changed:
+            im.pw = _powers(im.var, im.D)
 
     # ------------------------------------------------------------------ residual tests
 
@@ -790,32 +829,40 @@ class VirtualImu:
         p = self.params
         kr = dt / (p.tau_resid_s + dt)
         f = self._f
-        thr_g = p.gyr_thr_rads + p.gyr_thr_rel * math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
+        w_norm = math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])    # |ω| of the last fused epoch, rad/s
+        thr_g = p.gyr_thr_rads + p.gyr_thr_rel * w_norm
         thr_a = p.acc_thr_mps2 + p.acc_thr_rel * math.sqrt(f[3] * f[3] + f[4] * f[4] + f[5] * f[5])
         ks = dt / (p.tau_slow_s + dt)
-        thr_s = p.gyr_slow_thr_rads + p.gyr_slow_thr_rel * math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
+        thr_s = p.gyr_slow_thr_rads + p.gyr_slow_thr_rel * w_norm
         nu = len(used)
         smax = p.cusum_max_s
         cs = p.cusum_step
         if nu == 2 and self._n_present == 2:
-            # the common case: one residual, r_0 = y_0 − y_1 = −r_1
+            # the common case: one residual, r_0 = y_0 − y_1 = −r_1, low-passed in place (fast: lp_r, all
+            # six channels; slow gyro gate: lp_slow, a long low-pass and a tighter threshold for slowly
+            # growing faults, ramps)
             a, b = used
-            lp = a.lp_r
             ay, by = a.y, b.y
-            lp = [l + kr * ((u - v) - l) for l, u, v in zip(lp, ay, by)]
-            a.lp_r = lp
-            b.lp_r = [-x for x in lp]
-            eg = math.sqrt(lp[0] * lp[0] + lp[1] * lp[1] + lp[2] * lp[2]) / thr_g
-            # slow gyro gate: a long low-pass and a tighter threshold for slowly growing faults (ramps)
-            ls = a.lp_slow
-            ls = [l + ks * ((u - v) - l) for l, u, v in zip(ls, ay, by)]
-            a.lp_slow = ls
-            b.lp_slow = [-x for x in ls]
-            es = math.sqrt(ls[0] * ls[0] + ls[1] * ls[1] + ls[2] * ls[2]) / thr_s
+            lpa, lpb = a.lp_r, b.lp_r
+            lsa, lsb = a.lp_slow, b.lp_slow
+            for c in range(3):
+                r = ay[c] - by[c]
+                x = lpa[c] + kr * (r - lpa[c])
+                lpa[c] = x
+                lpb[c] = -x
+                x = lsa[c] + ks * (r - lsa[c])
+                lsa[c] = x
+                lsb[c] = -x
+            for c in range(3, 6):
+                x = lpa[c] + kr * ((ay[c] - by[c]) - lpa[c])
+                lpa[c] = x
+                lpb[c] = -x
+            eg = math.sqrt(lpa[0] * lpa[0] + lpa[1] * lpa[1] + lpa[2] * lpa[2]) / thr_g
+            es = math.sqrt(lsa[0] * lsa[0] + lsa[1] * lsa[1] + lsa[2] * lsa[2]) / thr_s
             a.e_slow = b.e_slow = es
             if es > eg:
                 eg = es
-            ea = math.sqrt(lp[3] * lp[3] + lp[4] * lp[4] + lp[5] * lp[5]) / thr_a
+            ea = math.sqrt(lpa[3] * lpa[3] + lpa[4] * lpa[4] + lpa[5] * lpa[5]) / thr_a
             # accumulated excess; one sample adds at most cusum_step·dt (no gate fires on one sample)
             sg = a.S_g + dt * (eg - 1.0 if eg < cs else cs - 1.0)
             sg = 0.0 if sg < 0.0 else (smax if sg > smax else sg)
@@ -871,7 +918,7 @@ class VirtualImu:
         """Per-sensor fault reasons active now (without disagreement)."""
         p = self.params
         r = im.reasons & R_TIMEOUT
-        others = [o for o in self._imus if o is not im and o.present and o.state != Health.EXCLUDED]
+        others = [o for o in self._imus if o is not im and o.present and o.state != _EXCLUDED]
         if im.present:
             if im.stuck_n >= p.stuck_min_samples and \
                     (im.last_sample_t or 0) - im.stuck_t0 >= p.stuck_s * 1e6 - 1 and \
@@ -900,18 +947,15 @@ class VirtualImu:
     def _hard_evidence(self, dt: float, t: int) -> None:
         p = self.params
         imus = self._imus
-        pool = [im for im in imus if im.present and im.state != Health.EXCLUDED]
+        pool = [im for im in imus if im.present and im.state != _EXCLUDED]
         nr = p.noise_ratio
-        if len(pool) == 2 and pool[0].nvar >= p.noise_min_samples and pool[1].nvar >= p.noise_min_samples:
+        nmin = p.noise_min_samples
+        if len(pool) == 2 and pool[0].nvar >= nmin and pool[1].nvar >= nmin:
             a, b = pool
-            va, vb = a.var, b.var
-            ga, gb = va[0] + va[1] + va[2], vb[0] + vb[1] + vb[2]
-            aa, ab = va[3] + va[4] + va[5], vb[3] + vb[4] + vb[5]
-            # the noise-only variances must differ, and so must the raw second-difference powers
-            # (vibration sampled at different chip instants is not common, yet not a fault)
-            Da, Db = a.D, b.D
-            gA, gB = Da[0] + Da[1] + Da[2], Db[0] + Db[1] + Db[2]
-            aA, aB = Da[3] + Da[4] + Da[5], Db[3] + Db[4] + Db[5]
+            # the noise-only variances (ga, aa) must differ, and so must the raw second-difference
+            # powers (gA, aA; vibration sampled at different chip instants is not common, yet not a fault)
+            ga, aa, gA, aA = a.pw
+            gb, ab, gB, aB = b.pw
             # ... and the other IMU's must have stayed near its own slow baseline: vibration starting
             # (take-off) grows both, one chip sooner than the other; a noise blow-up grows one only
             kb = dt / p.noise_base_tau_s
@@ -925,7 +969,7 @@ class VirtualImu:
             if not (a.noise_s or b.noise_s):
                 a.Dbase = (bga + kb * (gA - bga), baa + kb * (aA - baa))
                 b.Dbase = (bgb + kb * (gB - bgb), bab + kb * (aB - bab))
-        elif len(pool) >= 3 and all(im.nvar >= p.noise_min_samples for im in pool):
+        elif len(pool) >= 3 and all(im.nvar >= nmin for im in pool):
             for im in pool:
                 ratio = self._noise_ratio(im, pool)
                 im.noise_s = im.noise_s + dt if ratio > nr else 0.0
@@ -934,7 +978,7 @@ class VirtualImu:
         burst = p.i2c_burst
         chip = p.chip_err_samples
         for im in imus:
-            if im.state == Health.HEALTHY and not im.reasons and im.stuck_n < smin and not im.sat_s \
+            if im.state == _HEALTHY and not im.reasons and im.stuck_n < smin and not im.sat_s \
                     and im.i2c_bucket < burst and im.chip_n < chip and not im.calib_drop and not im.noise_s \
                     and im.S_g <= hp and im.S_a <= hp:
                 continue  # nothing to look at (the common case)
@@ -942,27 +986,27 @@ class VirtualImu:
             soft = R_CALIBRATION if im.calib_drop else 0
             keep = im.reasons & (R_DISAGREE_GYR | R_DISAGREE_ACC | R_UNRESOLVED
                                  | R_REFERENCE | R_MAG_DISTURBED)
-            if im.state in (Health.HEALTHY, Health.SUSPECT, Health.READMITTING):
+            if im.state in (_HEALTHY, _SUSPECT, _READMITTING):
                 if r:
                     if self._can_exclude(im, r):
                         self._exclude(im, t, r | soft)
                         continue
                     im.reasons = r | soft | keep
-                    if im.state != Health.SUSPECT:
+                    if im.state != _SUSPECT:
                         why = ("silent, and no other usable IMU delivered meanwhile" if r == R_TIMEOUT
                                else "evidence, but no other IMU")
-                        self._set_state(im, Health.SUSPECT, t, im.reasons, why)
+                        self._set_state(im, _SUSPECT, t, im.reasons, why)
                     continue
                 new_r = soft | keep | (im.reasons & R_TIMEOUT)
                 suspicious = bool(soft) or im.S_g > 0.0 or im.S_a > 0.0 or im.noise_s > 0.0 or \
                     im.stuck_n >= p.stuck_min_samples or bool(keep & R_UNRESOLVED)
                 im.reasons = new_r
-                if im.state == Health.HEALTHY and suspicious and (soft or im.S_g > 0.5 * p.persist_s
+                if im.state == _HEALTHY and suspicious and (soft or im.S_g > 0.5 * p.persist_s
                                                                     or im.S_a > 0.5 * p.persist_s):
-                    self._set_state(im, Health.SUSPECT, t, im.reasons | self._gate_bits(im),
+                    self._set_state(im, _SUSPECT, t, im.reasons | self._gate_bits(im),
                                     "evidence accumulating")
-                elif im.state == Health.SUSPECT and not suspicious and not (im.reasons & _HARD):
-                    self._set_state(im, Health.HEALTHY, t, im.reasons, "evidence cleared")
+                elif im.state == _SUSPECT and not suspicious and not (im.reasons & _HARD):
+                    self._set_state(im, _HEALTHY, t, im.reasons, "evidence cleared")
             else:  # EXCLUDED: keep the live evidence for the re-admission test
                 im.reasons = (im.excl_reasons & ~_HARD) | r | soft
 
@@ -985,7 +1029,7 @@ class VirtualImu:
             return self._silent_alone(im)
         if reasons & (R_TIMEOUT | R_I2C_ERRORS):
             return True
-        others = [o for o in self._imus if o is not im and o.state != Health.EXCLUDED
+        others = [o for o in self._imus if o is not im and o.state != _EXCLUDED
                   and not (o.reasons & R_TIMEOUT)]
         return bool(others)
 
@@ -997,7 +1041,7 @@ class VirtualImu:
         lim = self._epochs.timeout_us(im.k)
         since = im.last_sample_t if im.last_sample_t is not None else self._epochs.first_t
         for o in self._imus:
-            if o is im or o.state == Health.EXCLUDED or not o.present or o.reasons & R_TIMEOUT:
+            if o is im or o.state == _EXCLUDED or not o.present or o.reasons & R_TIMEOUT:
                 continue
             if t - max(o.run_t0, since if since is not None else o.run_t0) > lim:
                 return True
@@ -1007,7 +1051,7 @@ class VirtualImu:
 
     def _disagreement(self, dt: float, t: int) -> None:
         p = self.params
-        used = [im for im in self._imus if im.present and im.state != Health.EXCLUDED]
+        used = [im for im in self._imus if im.present and im.state != _EXCLUDED]
         h = p.persist_s
         if self._held is not None:
             self._unresolved_step(dt, t)
@@ -1058,8 +1102,8 @@ class VirtualImu:
         self._held = held.k
         self._unres_kind = kind
         held.reasons |= kind | R_UNRESOLVED
-        if held.state != Health.SUSPECT:
-            self._set_state(held, Health.SUSPECT, t, held.reasons, "disagreement unresolved: held alone")
+        if held.state != _SUSPECT:
+            self._set_state(held, _SUSPECT, t, held.reasons, "disagreement unresolved: held alone")
         self._exclude(other, t, kind | R_UNRESOLVED)
 
     def _gate_bits_fired(self, im: _Imu) -> int:
@@ -1350,7 +1394,7 @@ class VirtualImu:
         """While one IMU is held alone: keep trying to attribute; resume averaging if they agree."""
         held = self._imus[self._held]  # type: ignore[index]
         others = [im for im in self._imus if im is not held
-                  and im.state == Health.EXCLUDED and im.excl_reasons & R_UNRESOLVED]
+                  and im.state == _EXCLUDED and im.excl_reasons & R_UNRESOLVED]
         if not others:
             self._clear_unresolved(t, None)
             return
@@ -1365,7 +1409,7 @@ class VirtualImu:
         if culprit is other:
             other.excl_reasons = (other.excl_reasons & ~R_UNRESOLVED) | self._attr_bits
             other.reasons = other.excl_reasons
-            self._emit(other, t, Health.EXCLUDED, Health.EXCLUDED, other.excl_reasons, "fault attributed")
+            self._emit(other, t, _EXCLUDED, _EXCLUDED, other.excl_reasons, "fault attributed")
             self._clear_unresolved(t, None)
         elif culprit is held:
             kind = self._unres_kind
@@ -1381,28 +1425,28 @@ class VirtualImu:
         self._obs_on = False
         if held is not None:
             held.reasons &= ~(R_UNRESOLVED | R_DISAGREE_GYR | R_DISAGREE_ACC)
-            if held.state == Health.SUSPECT and not (held.reasons & _HARD):
-                self._set_state(held, Health.HEALTHY, t, held.reasons, "disagreement resolved")
+            if held.state == _SUSPECT and not (held.reasons & _HARD):
+                self._set_state(held, _HEALTHY, t, held.reasons, "disagreement resolved")
         if restore is not None:
             restore.excl_reasons = 0
             restore.reasons = 0
             restore.lp_r = [0.0] * 6
             restore.lp_slow = [0.0, 0.0, 0.0]
             restore.S_g = restore.S_a = 0.0
-            self._set_state(restore, Health.HEALTHY, t, 0, "the other IMU was at fault")
+            self._set_state(restore, _HEALTHY, t, 0, "the other IMU was at fault")
             restore.healthy_since = t
 
     # ------------------------------------------------------------------ exclusion and re-admission
 
     def _exclude(self, im: _Imu, t: int, reasons: int) -> None:
-        if im.state == Health.EXCLUDED:
+        if im.state == _EXCLUDED:
             return
         im.n_excl += 1
         im.excl_reasons = reasons
         im.reasons = reasons
         im.clean_s = 0.0
         im.weight = 0.0
-        self._set_state(im, Health.EXCLUDED, t, reasons, "excluded")
+        self._set_state(im, _EXCLUDED, t, reasons, "excluded")
         if self._held == im.k:
             self._held = None
 
@@ -1414,14 +1458,14 @@ class VirtualImu:
         p = self.params
         rf = p.readmit_frac
         for im in self._imus:
-            if im.state == Health.READMITTING:
+            if im.state == _READMITTING:
                 if im.reasons & _HARD or im.S_g > p.persist_s or im.S_a > p.persist_s:
                     self._exclude(im, t, (im.reasons & _HARD) | self._gate_bits_fired(im))
                 elif (t - im.ramp_t0) * 1e-6 >= p.ramp_s:
                     im.healthy_since = t
-                    self._set_state(im, Health.HEALTHY, t, im.reasons, "re-admitted")
+                    self._set_state(im, _HEALTHY, t, im.reasons, "re-admitted")
                 continue
-            if im.state != Health.EXCLUDED:
+            if im.state != _EXCLUDED:
                 continue
             if im.excl_reasons & R_UNRESOLVED and self._held is None:
                 # the held partner is gone: nothing left to compare with; treat as a normal exclusion
@@ -1437,7 +1481,7 @@ class VirtualImu:
                 im.excl_reasons = 0
                 im.reasons = 0
                 im.ramp_t0 = t
-                self._set_state(im, Health.READMITTING, t, 0,
+                self._set_state(im, _READMITTING, t, 0,
                                 f"clean for {im.clean_s:.1f} s, weight ramping in")
 
     # ------------------------------------------------------------------ magnetometer
@@ -1445,7 +1489,7 @@ class VirtualImu:
     def _mag_checks(self, dt: float, t: int) -> None:
         p = self.params
         hold_us = p.mag_hold_s * 1e6
-        cands = [im for im in self._imus if im.state != Health.EXCLUDED and im.mag is not None
+        cands = [im for im in self._imus if im.state != _EXCLUDED and im.mag is not None
                  and t - im.mag_t <= hold_us]
         # variances from second differences of fresh mags
         k_mag = min(1.0, 0.05 / p.tau_var_s)
@@ -1471,7 +1515,7 @@ class VirtualImu:
             # first, by a running mean over offset_learn_s of magnetometer readings; no test meanwhile
             self._mag_learn_n += 1
             a = 1.0 / self._mag_learn_n
-            mean = [sum(im.mag[c] for im in good) / len(good) for c in range(3)]
+            mean = _mean3([im.mag for im in good])
             for im in good:
                 for c in range(3):
                     im.mo[c] += a * (im.mag[c] - mean[c])
@@ -1525,7 +1569,7 @@ class VirtualImu:
                     self._emit(im, t, im.state, im.state, im.reasons, "magnetometer re-admitted")
         good = [im for im in cands if not im.mag_excl]
         if good and not fired and all(im.mag_S == 0.0 for im in good):
-            mean = [sum(im.mag[c] for im in good) / len(good) for c in range(3)]
+            mean = _mean3([im.mag for im in good])
             self._B_n += 1
             a = max(1.0 / self._B_n, 0.002)
             if self._mag_norm_check and self.params.mag_field_ut is None:
@@ -1572,7 +1616,7 @@ class VirtualImu:
             ramp = []
             for im in used:
                 r = 1.0
-                if im.state == Health.READMITTING:
+                if im.state == _READMITTING:
                     r = (t - im.ramp_t0) * 1e-6 / p.ramp_s
                     r = 0.0 if r < 0.0 else (1.0 if r > 1.0 else r)
                 ramp.append(r)
@@ -1609,7 +1653,7 @@ class VirtualImu:
         # updated every 8th epoch (they are slow)
         self._off_tick += 1
         if n >= 2 and ((self._off_tick & 7) == 0 or self._n_off * self._dt < p.offset_learn_s) \
-                and self._held is None and all(im.state == Health.HEALTHY and im.S_g == 0.0
+                and self._held is None and all(im.state == _HEALTHY and im.S_g == 0.0
                                                and im.S_a == 0.0 for im in used):
             self._update_offsets(used, fused)
         elif n == 1 and self._n_out and self._held is None and p.offset_release_s > 0.0:
@@ -1687,7 +1731,7 @@ class VirtualImu:
         p = self.params
         hold_us = p.mag_hold_s * 1e6
         sel = self._single()
-        mu = [im for im in self._imus if im.state != Health.EXCLUDED and not im.mag_excl and im.mag is not None
+        mu = [im for im in self._imus if im.state != _EXCLUDED and not im.mag_excl and im.mag is not None
               and t - im.mag_t <= hold_us and (sel is None or im.k == sel)]
         if not mu:
             for im in self._imus:
@@ -1744,8 +1788,8 @@ class VirtualImu:
     def _set_state(self, im: _Imu, new: Health, t: int, reasons: int, why: str) -> None:
         old = im.state
         im.state = new
-        self._n_out = sum(1 for x in self._imus if x.state in (Health.EXCLUDED, Health.READMITTING))
-        if new == Health.HEALTHY and old != Health.HEALTHY and old != Health.SUSPECT:
+        self._n_out = sum(1 for x in self._imus if x.state in (_EXCLUDED, _READMITTING))
+        if new == _HEALTHY and old != _HEALTHY and old != _SUSPECT:
             im.healthy_since = t
         self._emit(im, t, old, new, reasons, why)
 
@@ -1753,7 +1797,7 @@ class VirtualImu:
         text = f"IMU{im.k + 1} {new.name}: {why} ({_reason_text(reasons)})"
         self.events.append(FusionEvent(t, im.k, old, new, FaultReason(reasons), text))
         self._health_dirty = True
-        level = logging.WARNING if new == Health.EXCLUDED or reasons & R_MAG_DISTURBED \
+        level = logging.WARNING if new == _EXCLUDED or reasons & R_MAG_DISTURBED \
             else logging.INFO
         log.log(level, "t=%.3f s %s", t * 1e-6, text)
         self._health_key = None
