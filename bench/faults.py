@@ -18,6 +18,7 @@ translations with 30° tilts, lever arms): the number of exclusions (target 0).
 
     python bench/faults.py                       # full table + 1800 s nominal run
     python bench/faults.py --seeds 1 --nominal 120
+    python bench/faults.py --rate 400            # the same at 2 x 400 Hz (AMG, ODR 400 Hz)
     python bench/faults.py --uncalibrated        # mounts without magnetometer calibration
 """
 from __future__ import annotations
@@ -86,16 +87,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--imus", type=int, default=2)
     ap.add_argument("--nominal", type=float, default=1800.0, help="seconds of nominal flight (0: skip)")
     ap.add_argument("--scenario", default="flight")
+    ap.add_argument("--rate", type=float, default=100.0,
+                    help="board poll rate per IMU, Hz (above 100 Hz the chips run AMG at that ODR)")
     ap.add_argument("--no-recovery", action="store_true", help="without the pipeline's LaneRecovery")
     ap.add_argument("--uncalibrated", action="store_true",
                     help="mounts without magnetometer calibration (raw hard/soft-iron errors in the fields, as "
                          "the service runs without a configured calibration)")
     args = ap.parse_args(argv)
+    rate = dict(rate_hz=args.rate, odr_hz=args.rate if args.rate > 100.0 else None)
     fusion_gain.RECOVERY = not args.no_recovery
     fusion_gain.MAG_CALIBRATED = not args.uncalibrated
     # an uncalibrated field corrupts any 9D estimator's heading: compare the inclination only
     fusion_gain.ERROR_METRIC = "inclination" if args.uncalibrated else "total"
-    print(f"# fault table: {args.scenario} {args.duration:g} s, {args.imus} IMUs, fault on IMU k in "
+    print(f"# fault table: {args.scenario} {args.duration:g} s, {args.imus} IMUs at {args.rate:g} Hz, fault on IMU k in "
           f"[{T0:g}, {T1:g}) s, seeds 0..{args.seeds - 1}, every IMU in turn, mags "
           f"{'uncalibrated (RMSE: inclination)' if args.uncalibrated else 'calibrated (truth; RMSE: total angle)'}")
     print(f"{'fault':<22} {'runs':>4} {'detected':>8} {'lat mean s':>10} {'lat max s':>9} {'extra':>14} "
@@ -108,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
             for imu in range(args.imus):
                 spec = f"{imu}:{kind}:{T0:g}:{T1:g}" + ("" if value is None else f":{value:g}")
                 cfg = SimConfig(scenario=args.scenario, duration_s=args.duration, seed=seed,
-                                n_imu=args.imus, faults=(spec,))
+                                n_imu=args.imus, faults=(spec,), **rate)
                 run = run_session(cfg)
                 n_runs += 1
                 lat = latency(run, imu, T0, T1)
@@ -142,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
         ok_all &= len(det) == n_runs and fe == 0 and np.nanmax(ratios) <= 1.2
     print(f"targets (all detected, no wrong exclusion, ratio <= 1.2): {'met' if ok_all else 'NOT met'}")
     if args.nominal > 0:
-        cfg = SimConfig(scenario=args.scenario, duration_s=args.nominal, seed=1234, n_imu=args.imus)
+        cfg = SimConfig(scenario=args.scenario, duration_s=args.nominal, seed=1234, n_imu=args.imus, **rate)
         run = run_session(cfg)
         ex = [e for e in run.events if e.new == Health.EXCLUDED]
         fused, singles, _ = attitude_rmse(run)
