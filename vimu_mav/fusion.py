@@ -1532,8 +1532,8 @@ class VirtualImu:
             else:
                 e = 0.0
             im.mag_S = min(1.0, max(0.0, im.mag_S + 0.05 * (e - 1.0)))  # ≈ 20 Hz steps
-            nrm = _norm3(*im.mag)
-            if self._mag_norm_check and self._B_ref is not None and abs(nrm - self._B_ref) > p.mag_norm_tol_ut:
+            if self._mag_norm_check and self._B_ref is not None and \
+                    abs(_norm3(im.mag[0], im.mag[1], im.mag[2]) - self._B_ref) > p.mag_norm_tol_ut:
                 im.mag_norm_s += 0.05
             else:
                 im.mag_norm_s = 0.0
@@ -1717,9 +1717,25 @@ class VirtualImu:
         a = (self._dt if learning else 8.0 * self._dt) / p.offset_tau_s
         if learning:
             a = max(a, 1.0 / self._n_off)
+        lim = self._off_lim
+        if n == 2:
+            # the general rule below for a pair, without the nested lists: each offset moves by its
+            # increment a·(y − f) less the pair's mean increment (as sum()/2: 0.0 + x + y), clipped
+            u, v = used
+            uy, vy, uo, vo = u.y, v.y, u.o, v.o
+            for c in range(6):
+                f = fused[c]
+                iu = a * (uy[c] - f)
+                iv = a * (vy[c] - f)
+                m = (0.0 + iu + iv) / n
+                L = lim[c]
+                x = uo[c] + iu - m
+                uo[c] = x if -L < x < L else (L if x > 0 else -L)
+                x = vo[c] + iv - m
+                vo[c] = x if -L < x < L else (L if x > 0 else -L)
+            return
         inc = [[a * (y - f) for y, f in zip(im.y, fused)] for im in used]
         mean_inc = [sum(x[c] for x in inc) / n for c in range(6)]
-        lim = self._off_lim
         for im, x in zip(used, inc):
             o = im.o
             for c in range(6):
