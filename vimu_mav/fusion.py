@@ -425,7 +425,7 @@ class _MagRefMonitor:
         if v is not None:
             _propagate(v, wx, wy, wz, dt)
             self.T += dt
-            self.rot += dt * _norm3(wx, wy, wz)
+            self.rot += dt * math.sqrt(wx * wx + wy * wy + wz * wz)
         if mag is None:
             return
         u = _unit(mag)
@@ -584,8 +584,8 @@ class VirtualImu:
         for t, bodies, raws in closed:
             v = self._epoch(t, bodies, raws)
             if v is not None:
-                self._last_epoch = (bodies, raws)
-                self._closed.append((bodies, raws))
+                self._last_epoch = pair = (bodies, raws)
+                self._closed.append(pair)
                 out.append(v)
         return out
 
@@ -792,7 +792,36 @@ class VirtualImu:
             elif not im.present:
                 im.z1 = im.z2 = None
         fl = self._var_floor
-        if len(have) >= 2:
+        if len(have) == 2:
+            # the general rule below for one pair: c = (D_i + D_j − P_ij)/2 where positive (the general
+            # sum, 0.0 + x over one pair, is x where x > 0), u² = D − c above the floor
+            im_i, im_j = have
+            key = (im_i.k, im_j.k)
+            Di, Dj = im_i.D, im_j.D
+            P = self._P.get(key)
+            if P is None:
+                P = [u + v for u, v in zip(Di, Dj)]
+                self._Pn[key] = 0
+            cnt = self._Pn[key]
+            a = 1.0 / (cnt + 2)
+            if a < k_var:
+                a = k_var
+            self._Pn[key] = cnt + 1
+            dd_i, dd_j = dds
+            P = self._P[key] = _ewma_wins(P, [u - v for u, v in zip(dd_i, dd_j)], a)
+            var_i = [0.0] * 6
+            var_j = [0.0] * 6
+            for ch in range(6):
+                x = 0.5 * (Di[ch] + Dj[ch] - P[ch])
+                cc = x if x > 0.0 else 0.0
+                f = fl[ch]
+                d = Di[ch] - cc
+                var_i[ch] = d if d > f else f
+                d = Dj[ch] - cc
+                var_j[ch] = d if d > f else f
+            im_i.var = var_i
+            im_j.var = var_j
+        elif len(have) >= 3:
             # part common to all IMUs (rigid board: same vibration and manoeuvres), from the pairs:
             # P_ij = E[(dd_i − dd_j)²]/6 = u_i² + u_j², D_i = c + u_i²  →  c = (D_i + D_j − P_ij)/2
             csum = [0.0] * 6
