@@ -250,7 +250,9 @@ class EpochAligner:
         last = self.last_t[k]
         if last is None:
             last = self._t0 if self._t0 is not None else t_us
-        return (t_us - last) <= self.timeout_us(k)
+        silent = t_us - last
+        # timeout_us(k) is never below timeout_min_us: a silence within the floor needs no period
+        return silent <= self.timeout_min_us or silent <= self.timeout_us(k)
 
     def timeout_us(self, k: int) -> float:
         """Silence (µs) after which IMU k is no longer expected: ``timeout_periods`` of its period, at

@@ -627,7 +627,9 @@ class VirtualImu:
         last = im.last_sample_t
         dt = 0.0 if last is None else (t - last) * 1e-6
         im.last_sample_t = t
-        if last is None or t - last > self._epochs.timeout_us(im.k):
+        # a new run after a timeout gap (timeout_us is never below timeout_min_us: no lookup within it)
+        ep = self._epochs
+        if last is None or (t - last > ep.timeout_min_us and t - last > ep.timeout_us(im.k)):
             im.run_t0 = t
         if im.i2c_bucket and dt > 0.0:
             k = 1.0 - dt * self._inv_i2c_window
@@ -691,7 +693,6 @@ class VirtualImu:
         self._t_last = t
 
         # --- presence, values, timeouts
-        expected = self._epochs.expected
         any_mag = False
         n_present = 0
         for im, b in zip(imus, bodies):
@@ -717,7 +718,7 @@ class VirtualImu:
                 if raws[im.k] is not None:
                     if im.reasons & R_TIMEOUT:
                         im.reasons &= ~R_TIMEOUT
-                elif not expected(im.k, t):
+                elif not self._epochs.expected(im.k, t):
                     im.reasons |= R_TIMEOUT
         self._any_mag_new = any_mag
         self._n_present = n_present
