@@ -1561,7 +1561,8 @@ class VirtualImu:
                 e = math.sqrt(lp[0] * lp[0] + lp[1] * lp[1] + lp[2] * lp[2]) / p.mag_thr_ut
             else:
                 e = 0.0
-            im.mag_S = min(1.0, max(0.0, im.mag_S + 0.05 * (e - 1.0)))  # ≈ 20 Hz steps
+            S = im.mag_S + 0.05 * (e - 1.0)       # ≈ 20 Hz steps, kept within [0, 1]
+            im.mag_S = (S if S < 1.0 else 1.0) if S > 0.0 else 0.0
             if self._mag_norm_check and self._B_ref is not None and \
                     abs(_norm3(im.mag[0], im.mag[1], im.mag[2]) - self._B_ref) > p.mag_norm_tol_ut:
                 im.mag_norm_s += 0.05
@@ -1609,8 +1610,9 @@ class VirtualImu:
                 # relative offsets (hard-iron differences are constant in the body frame), sum kept;
                 # the other magnetometers' latest readings are up to mag_hold_s old: small gain
                 for im in good:
+                    mo, m = im.mo, im.mag
                     for c in range(3):
-                        im.mo[c] += a * (im.mag[c] - mean[c])
+                        mo[c] += a * (m[c] - mean[c])
 
     # ------------------------------------------------------------------ weighting, eqs. (9)-(10)
 
