@@ -379,3 +379,20 @@ def test_batched_loop_on_a_tty_delivers_every_sample_and_answers_the_gcs(tmp_pat
     epochs = (after[-1] - after[0]) / 2.5 + 1
     assert len(after) > 400 and 0.97 * epochs <= len(after) <= 1.03 * epochs, (len(after), epochs)
     assert max(b - a for a, b in zip(after, after[1:])) <= 6
+
+
+def test_batching_follows_the_configuration(tmp_path, monkeypatch):
+    """``[service] batch`` / ``max_sleep_s`` reach the loop (batch = false: the plain loop on a tty too)."""
+    import dataclasses
+
+    from vimu_mav.config import load_config
+    from vimu_mav.service import Service
+    monkeypatch.setenv("STATE_DIRECTORY", str(tmp_path))
+    monkeypatch.chdir(tmp_path)
+    cfg = load_config(None)
+    cfg = dataclasses.replace(cfg, mavlink=dataclasses.replace(cfg.mavlink, endpoints=()))
+    on = Service(cfg)
+    assert on.batch and on.max_sleep_s == pytest.approx(0.02)
+    off = Service(dataclasses.replace(cfg, service=dataclasses.replace(cfg.service, batch=False,
+                                                                       max_sleep_s=0.005)))
+    assert not off.batch and off.max_sleep_s == pytest.approx(0.005)

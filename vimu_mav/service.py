@@ -11,7 +11,7 @@ makes it early), its closing sample lies a learnt offset after the epoch time, a
 host time on the line of the latest sample's clock-mapped time (the clock model's lower envelope of the
 receive times: the frame cannot arrive earlier). The loop sleeps until ``COAST_MARGIN_S`` plus the time
 to process the epochs that will be waiting before that, in select on the MAVLink endpoints only (a GCS
-command still wakes it at once), at most ``MAX_SLEEP_S``; then it reads everything buffered in one go and
+command still wakes it at once), at most ``[service] max_sleep_s``; then it reads everything buffered in one go and
 processes it, and blocks in select on the board and the endpoints until the due epoch is processed. A
 frame that closes a due epoch is therefore read as soon as it arrives, as before; the frames in between
 are read in batches. When the next epoch is due (a stream at the epoch rate) the loop just waits on the
@@ -48,11 +48,12 @@ log = logging.getLogger(__name__)
 #: plain loop: how long it waits for the board per iteration (bounds the MAVLink receive latency)
 READ_TIMEOUT_S = 0.005
 #: batched loop (module docstring) on a board with a descriptor; False: the plain loop everywhere
+#: (``[service] batch = false`` does the same from the configuration)
 BATCH = True
-#: the longest sleep of the batched loop: housekeeping, the watchdog and host-timed heartbeats keep their
-#: timing, and the kernel never holds much: 20 ms is 1.8 kB at 921600 baud (the line's maximum; 2 × 400
-#: raw frames of 34 bytes are 0.55 kB in 20 ms), under half of the 4 KiB n_tty buffer behind a tty
-MAX_SLEEP_S = 0.02
+# The longest sleep of the batched loop is ``[service] max_sleep_s`` (20 ms): housekeeping, the watchdog
+# and host-timed heartbeats keep their timing, and the kernel never holds much: 20 ms is 1.8 kB at 921600
+# baud (the line's maximum; 2 × 400 raw frames of 34 bytes are 0.55 kB in 20 ms), under half of the 4 KiB
+# n_tty buffer behind a tty.
 #: the batched loop stops sleeping this long before the predicted arrival of the frame that closes the
 #: next epoch with an output (covers its own wake-up delay and the jitter of the I²C bursts)
 COAST_MARGIN_S = 0.0005
@@ -124,8 +125,8 @@ class Service:
         self._last_pet_mono = 0.0
         self._start_mono = time.monotonic()
         self._host_ticks = False
-        self.batch = BATCH
-        self.max_sleep_s = MAX_SLEEP_S
+        self.batch = BATCH and cfg.service.batch
+        self.max_sleep_s = cfg.service.max_sleep_s
         self.coast_margin_s = COAST_MARGIN_S
         # batching state, all from the samples processed: the last epoch's board time, the latest sample's
         # (board µs, clock-mapped host monotonic s), the smoothed epoch period and closing-sample offset
