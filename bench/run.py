@@ -121,9 +121,9 @@ def pi4_factor(steps: int, repeats: int) -> dict[str, Any]:
 def wakeup_cpu_us(rate_hz: float = 800.0, seconds: float = 2.0) -> float:
     """CPU time (user + system) one sleep → wake-up cycle costs a process on this machine, µs.
 
-    The live service wakes once per frame that arrives (2 per epoch with two IMUs on a pty); on a VM
-    every wake-up costs far more than on bare metal, and this is the figure that separates that cost
-    from the pipeline's own in the live CPU use.
+    The live service wakes at least once per due output (the batched loop, service.py) and once per frame
+    of a due epoch; on a VM every wake-up costs far more than on bare metal, and this is the figure that
+    separates that cost from the pipeline's own in the live CPU use.
     """
     n = int(rate_hz * seconds)
     c0 = time.process_time()
@@ -173,7 +173,8 @@ def render(st: dict[str, Any], live: list[dict[str, Any]], mem: dict[str, Any], 
                  f"{stages_sum('us'):.1f} µs/epoch wall, {stages_sum('cpu_us'):.1f} CPU")
     lines.append("live: vimu-mav run on a pty → ATTITUDE over UDP on 127.0.0.1 (kernel rx timestamps)")
     lines.append(f"  {'rate':10s} {'ATT Hz':>11s} {'p50 ms':>8s} {'p99 ms':>8s} {'max ms':>8s} {'matched/epochs':>15s} "
-                 f"{'CPU %':>6s} {'CPU µs/ep':>9s} {'preempt/s':>9s} {'RSS MB':>7s} {'blocked':>7s} {'linkerr':>7s}")
+                 f"{'CPU %':>6s} {'CPU µs/ep':>9s} {'wake/s':>7s} {'preempt/s':>9s} {'RSS MB':>7s} {'blocked':>7s} "
+                 f"{'linkerr':>7s}")
     for r in live:
         if "error" in r:
             lines.append(f"  2 x {r['rate_hz']:<5g} failed: {r['error'][:200]}")
@@ -186,16 +187,17 @@ def render(st: dict[str, Any], live: list[dict[str, Any]], mem: dict[str, Any], 
         lines.append(f"  2 x {r['rate_hz']:<5g} {att_s:>11s} {_fmt(r.get('p50_ms'), '{:.3f}'):>8s} "
                      f"{_fmt(r.get('p99_ms'), '{:.3f}'):>8s} {_fmt(r.get('max_ms'), '{:.3f}'):>8s} "
                      f"{r['matched']:>7d}/{r['epochs']:<7d} {_fmt(r.get('cpu_percent'), '{:.1f}'):>6s} "
-                     f"{_fmt(r.get('cpu_us_per_epoch'), '{:.0f}'):>9s} "
+                     f"{_fmt(r.get('cpu_us_per_epoch'), '{:.0f}'):>9s} {_fmt(r.get('wakeups_per_s'), '{:.0f}'):>7s} "
                      f"{_fmt(pre / max(r['window_s'], 1e-9) if pre is not None else None, '{:.0f}'):>9s} "
                      f"{_fmt(r.get('service_rss_mb'), '{:.1f}'):>7s} {r['write_blocked']:>7d} "
                      f"{_fmt(r.get('link_errors'), '{:d}'):>7s}")
-    lines.append("  (preempt/s: the service's involuntary context switches per second in the window: other "
-                 "processes taking its core; CPU µs/ep: its CPU time per epoch, loop and sends included;\n"
+    lines.append("  (wake/s: the service's voluntary context switches per second (a frame, a datagram or a timer "
+                 "woke it); preempt/s: its involuntary ones (other processes taking its core);\n"
+                 "   CPU µs/ep: its CPU time per epoch, loop and sends included;\n"
                  "   dflt: default stream rates, ATTITUDE 50 Hz; FIFO: the service under SCHED_FIFO 10, a diagnostic;\n"
                  "   blocked: frames the pty refused; linkerr: damaged frames in the service's SYS_STATUS errors_comm)")
-    lines.append(f"  a sleep → wake-up cycle costs {summary['wakeup_cpu_us']:.1f} µs CPU here (800 Hz sleep loop): the "
-                 f"service wakes once per frame, 2 per epoch")
+    lines.append(f"  a sleep → wake-up cycle costs {summary['wakeup_cpu_us']:.1f} µs CPU here (800 Hz sleep loop); "
+                 f"the batched loop wakes about once per due output plus once per frame of a due epoch")
     lines.append(f"memory: Session on sim://flight?duration={mem['duration_s']:g}&realtime=0, {mem['epochs']} "
                  f"epochs in {mem['wall_s']:.0f} s: RSS {mem['rss_startup_mb']:.1f} MB after {mem['startup_s']:g} s, "
                  f"{mem['rss_end_mb']:.1f} MB at the end: growth {mem['growth_mb']:+.2f} MB "
@@ -268,6 +270,8 @@ def main() -> int:
         "cpu_percent_2x400": l400.get("cpu_percent"),
         "cpu_us_per_epoch_2x400": l400.get("cpu_us_per_epoch"),
         "cpu_percent_2x400_default_rates": live_default.get("cpu_percent"),
+        "wakeups_per_s_by_rate": {f"2x{r['rate_hz']:g}": r.get("wakeups_per_s") for r in live},
+        "wakeups_per_s_2x400_default_rates": live_default.get("wakeups_per_s"),
         "latency_p99_ms_2x400_default_rates": live_default.get("p99_ms"),
         "latency_p99_ms_2x400_fifo": fifo.get("p99_ms") if not fifo.get("fifo_error") else None,
         "latency_p99_ms_lower_2x400": l400.get("p99_ms_lower"),
