@@ -1580,6 +1580,10 @@ class VirtualImu:
                 rest = [dev[im.k] for im in good if im is not worst]
                 if any(im.mag_norm_s >= p.mag_persist_s for im in fired):
                     bad = [im for im in fired if im.mag_norm_s >= p.mag_persist_s]
+                elif not rest:
+                    # one magnetometer left, its |B| in tolerance: its residual gate still holds the excess
+                    # against the one just excluded, which is no evidence against it
+                    bad = []
                 elif dev[worst.k] >= p.attr_ratio * max(rest) and dev[worst.k] > 0.5 * p.mag_norm_tol_ut:
                     bad = [worst]
                 else:
