@@ -77,3 +77,24 @@ def test_the_timeout_floor_is_a_fusion_parameter():
     assert VirtualImu(mounts, FusionParams(timeout_min_s=0.02))._epochs.timeout_min_us == pytest.approx(20_000.0)
     with pytest.raises(ValueError, match="timeout_min_s"):
         FusionParams(timeout_min_s=-1.0)
+
+
+def test_a_magnetic_disturbance_on_one_calibrated_imu_excludes_only_its_magnetometer():
+    """Calibrated magnetometers (the field strength is a reference) and a 40 µT disturbance near IMU1:
+    its magnetometer alone is set aside and comes back. The last magnetometer left must not be judged
+    against the excluded one (this raised ValueError inside VirtualImu.push before: flight seed 14)."""
+    sim = BoardSim(SimConfig(scenario="flight", duration_s=40.0, seed=14, faults=("0:mag_disturbance:10:25:40",)))
+    truth = sim.truth()
+    events, _ = decode_all(b"".join(b for _, b in sim.wire()))
+    mounts = tuple(MountConfig(rotation=R.tolist(), lever_arm_m=tuple(arm),
+                               mag_offset_ut=tuple(truth["hard_iron_ut"][k]),
+                               mag_matrix=np.linalg.inv(truth["soft_iron"][k]).tolist())
+                   for k, (R, arm) in enumerate(sim.mounts))
+    p = Pipeline(PipelineConfig(mounts=mounts))
+    eps = [e for ev in events for e in p.step(ev)]
+    assert eps[-1].t_us * 1e-6 > 39.0                       # ran to the end
+    during = [e for e in eps if 12.0 <= e.t_us * 1e-6 < 25.0]
+    assert sum(e.virtual.health[0].mag_excluded for e in during) > 0.8 * len(during)
+    assert not any(e.virtual.health[1].mag_excluded for e in eps)
+    assert all(h.state != Health.EXCLUDED for e in eps for h in e.virtual.health)
+    assert not eps[-1].virtual.health[0].mag_excluded       # re-admitted after the disturbance
