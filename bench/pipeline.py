@@ -1,7 +1,7 @@
 """Per-stage cost of the vimu-mav core, and the peers' per-sample cost, measured in one run.
 
     nice python bench/pipeline.py [--quick] [--rate HZ] [--json]     # input: 2 IMUs at HZ (default 100)
-    nice python bench/pipeline.py --compare DIR [--rounds 3] [--quick]   # A/B against a patched copy
+    nice python bench/pipeline.py --compare DIR [--rounds 3] [--quick] [--rate HZ]   # A/B against a patched copy
 
 Inputs are made once, outside every timed loop: a simulated two-IMU ``flight`` capture (2 × 100 Hz,
 ``vimu_mav.sim``), its decoded events, and the virtual-IMU samples, estimator outputs and epochs a
@@ -400,7 +400,7 @@ def profile_replay(inp: Inputs, top: int = 40) -> list[dict[str, Any]]:
     return out
 
 
-def compare(tree: str, rounds: int, quick: bool) -> int:
+def compare(tree: str, rounds: int, quick: bool, rate_hz: float = 100.0) -> int:
     """A/B of this checkout against the package in ``tree`` (a patched copy): ``rounds`` alternating
     child runs each, CPU µs per stage (process time: steadier than wall time on a shared machine),
     median over the rounds, and the change in %."""
@@ -413,7 +413,8 @@ def compare(tree: str, rounds: int, quick: bool) -> int:
             env.pop("VIMU_TREE", None)
             if key == "tree":
                 env["VIMU_TREE"] = os.path.abspath(tree)
-            cp = subprocess.run([sys.executable, here, "--json"] + (["--quick"] if quick else []), env=env,
+            cp = subprocess.run([sys.executable, here, "--json", "--rate", f"{rate_hz:g}"]
+                                + (["--quick"] if quick else []), env=env,
                                 capture_output=True, text=True, timeout=1800)
             if cp.returncode != 0:
                 print(cp.stderr[-2000:], file=sys.stderr)
@@ -439,7 +440,7 @@ def main() -> int:
                     help="profile the replay loop instead: self-time shares scaled to the unprofiled µs/epoch")
     args = ap.parse_args()
     if args.compare:
-        return compare(args.compare, args.rounds, args.quick)
+        return compare(args.compare, args.rounds, args.quick, args.rate)
     if args.profile:
         inp = make_inputs(20.0 if args.quick else 60.0, args.rate)
         rows = profile_replay(inp)
