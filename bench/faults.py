@@ -25,10 +25,13 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 
 import numpy as np
 
+# the tree this script is in, not whichever vimu_mav is installed (another worktree)
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 import fusion_gain
 from fusion_gain import attitude_rmse, run_session
 from vimu_mav.samples import FaultReason, Health
@@ -105,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'fault':<22} {'runs':>4} {'detected':>8} {'lat mean s':>10} {'lat max s':>9} {'extra':>14} "
           f"{'wrong excl':>10} {'wrong hold':>10} {'RMSE fused':>10} {'RMSE healthy':>12} {'ratio max':>9}")
     ok_all = True
-    for label, kind, value in KINDS:
+    for label, kind, value in (KINDS if args.seeds > 0 else ()):   # --seeds 0: the nominal run only
         lats, extra, fe, fh, rf, rh, ratios = [], [], 0, 0, [], [], []
         n_runs = 0
         for seed in range(args.seeds):

@@ -878,6 +878,8 @@ class VirtualImu:
         elif nu == 2:
             ref = None
         elif nu == 1:
+            if self._gap_pair() is not None:
+                return   # the partner skipped this epoch (not silent): gates and low-passes hold
             ref = used[0].y
         else:
             return
@@ -1065,6 +1067,13 @@ class VirtualImu:
             self._wait_t0 = None
             return
         if len(used) != 2:
+            gap = self._gap_pair()
+            if gap is not None:
+                # one epoch without the partner's sample (split epoch at 2 x 400 Hz, a clock stretch):
+                # nothing is decided, the observers propagate on its last sample (zero-order hold)
+                if self._obs_on:
+                    self._step_observers(dt, gap)
+                return
             self._obs_on = False
             self._wait_t0 = None
             return
@@ -1114,6 +1123,19 @@ class VirtualImu:
         if im.S_a > h:
             r |= R_DISAGREE_ACC
         return r
+
+    def _gap_pair(self) -> list[_Imu] | None:
+        """Two IMUs in use, one of them without a sample in this epoch but not silent (no TIMEOUT): the
+        pair, else None. At 2 × 400 Hz about 1 % of the epochs are split (the two reads more than
+        ``max_skew_frac`` of a 2.5 ms period apart); such an epoch is no evidence either way, so the
+        consistency gates, observers and re-admission timers hold instead of restarting."""
+        if self.n != 2 or self._held is not None:
+            return None
+        a, b = self._imus
+        if a.state == _EXCLUDED or b.state == _EXCLUDED or a.present == b.present:
+            return None
+        absent = b if a.present else a
+        return None if absent.reasons & R_TIMEOUT else [a, b]
 
     def _reference_gravity(self) -> list[float] | None:
         """Specific force predicted by the attitude reference, body FRD (m/s²), if recent."""
@@ -1398,10 +1420,13 @@ class VirtualImu:
         if not others:
             self._clear_unresolved(t, None)
             return
-        if not held.present or not others[0].present:
-            return
         other = others[0]
         pair = [held, other]
+        if not held.present or not other.present:
+            if self._obs_on and not ((held.reasons | other.reasons) & R_TIMEOUT) \
+                    and (held.present or other.present):
+                self._step_observers(dt, pair)   # a skipped sample: zero-order hold, as _gap_pair
+            return
         if self._obs_on:
             self._step_observers(dt, pair)
         self._attr_bits = R_REFERENCE
@@ -1470,6 +1495,8 @@ class VirtualImu:
             if im.excl_reasons & R_UNRESOLVED and self._held is None:
                 # the held partner is gone: nothing left to compare with; treat as a normal exclusion
                 im.excl_reasons &= ~R_UNRESOLVED
+            if not im.present and not im.reasons & R_TIMEOUT:
+                continue   # a skipped sample (not a silence): the clean time holds
             clean = (im.present and not (im.reasons & _HARD) and im.stuck_n < max(1, p.stuck_min_samples // 2)
                      and im.noise_s == 0.0 and im.S_g == 0.0 and im.S_a == 0.0
                      and im.e_g < rf and im.e_a < rf)
@@ -1660,7 +1687,9 @@ class VirtualImu:
             self._release_offsets(used[0])
         self._f = fused
         mag = self._fuse_mag(t) if self._any_mag_new else None
-        if n >= 2 and self._held is None and not self._obs_on and not self._n_out:
+        # a split epoch (one IMU's sample skipped, _gap_pair) continues the window on the other gyro
+        if (n >= 2 or n == 1 and self._gap_pair() is not None) and self._held is None and not self._obs_on \
+                and not self._n_out:
             self._mref.step(self._dt, fused[0], fused[1], fused[2], mag)
         else:
             self._mref.reset_window()
