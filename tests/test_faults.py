@@ -137,3 +137,22 @@ def test_nominal_flight_no_exclusion_and_three_imus():
     assert np.all(w[t > 1.0] > 0.15)
     m = t > 5.0
     assert rms(ef[m]) <= max(rms(ek[m, k]) for k in range(3))
+
+
+@pytest.mark.parametrize("imu", [0, 1])
+def test_gyro_bias_step_in_flight_at_400hz(imu):
+    """2 × 400 Hz (AMG, ODR 400 Hz), where bus stalls split about 1 % of the epochs (one IMU's sample
+    more than half a 2.5 ms period late): a 5 °/s gyro step is attributed within 1 s as at 100 Hz, the
+    healthy IMU is never set aside (not even held out by an unresolved split), and the fused attitude
+    error stays within 1.2 × the healthy IMU's alone."""
+    healthy = 1 - imu
+    cfg = SimConfig(scenario="flight", duration_s=26.0, seed=0, n_imu=2, rate_hz=400.0, odr_hz=400.0,
+                    faults=(f"{imu}:gyro_bias_step:15:24:2.887",))
+    t, ef, ek, w, ev = simulate(cfg)
+    e = first_attributed_exclusion(ev, imu)
+    assert e is not None and e.reasons & FaultReason.DISAGREE_GYR, [x.text for x in ev]
+    assert e.t_us * 1e-6 - 15.0 <= 1.0, e.text
+    assert not [x for x in ev if x.imu == healthy and x.new == Health.EXCLUDED], [x.text for x in ev]
+    assert np.all(w[(t > 16.0) & (t < 24.0), imu] == 0.0)
+    win = (t >= 15.0) & (t < 24.0)
+    assert rms(ef[win]) <= 1.2 * rms(ek[win, healthy]), (rms(ef[win]), rms(ek[win, healthy]))
