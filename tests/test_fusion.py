@@ -2,6 +2,7 @@
 gain, 2- and 3-IMU configurations, epochs, faults with latency, re-admission hysteresis, output level."""
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -476,3 +477,63 @@ def test_hard_iron_never_attributes_a_gyro_fault_to_the_healthy_imu(imu):
     assert exclusion_time(ev, 1 - imu) is None, [e.text for e in ev]
     te = exclusion_time(ev, imu, 8.0)
     assert te is not None and te - 8.0 <= 1.0, [e.text for e in ev]
+
+
+# ------------------------------------------------------------------------- split epochs (2 × 400 Hz)
+
+def _late(ss: list, imu: int, every: int, late_us: int) -> list:
+    """Every ``every``-th sample of ``imu`` read ``late_us`` late (a bus stall, BNO055 clock stretch):
+    beyond half a 400 Hz period from its partner, so the aligner splits that epoch in two."""
+    out, n = [], 0
+    for s in ss:
+        if s.imu == imu:
+            n += 1
+            if n % every == 0:
+                s = dataclasses.replace(s, t_us=s.t_us + late_us)
+        out.append(s)
+    return sorted(out, key=lambda s: (s.t_us, s.imu))
+
+
+def _run_samples(b: Board, ss: list, params: FusionParams | None = None):
+    vi = VirtualImu([b.mount(k) for k in range(b.n_imu)], params or FusionParams())
+    _, _, _, _, q, _ = truth(b)
+    n_single = 0
+    for s in ss:
+        for v in vi.push(s):
+            n_single += sum(h.weight > 0.0 for h in v.health) == 1 and not vi.degraded \
+                and all(h.state != Health.EXCLUDED for h in v.health)
+            i = min(len(q) - 1, int(round(v.t_us * 1e-6 * b.rate_hz)))
+            vi.set_attitude_reference(q[i], False)
+    return list(vi.events), n_single
+
+
+def test_split_epochs_at_400hz_keep_the_evidence():
+    """A 5 °/s gyro step on IMU 1 at 400 Hz, with one of its samples in 40 (10 Hz) read 1.4 ms late: the
+    split epochs (one IMU each) are no evidence either way, so the gate still fires and the fault is
+    attributed as without them (a split epoch used to restart the gate, which then never fired)."""
+    b = Board(rate_hz=400.0, duration_s=6.0, seed=2, faults=[Fault(1, "gyr_bias", 3.0, 6.0, 5.0 * DEG)])
+    ss = samples(b)
+    ev_ref, _ = _run_samples(b, ss)
+    ev, n_single = _run_samples(b, _late(ss, 1, 40, 1400))
+    assert n_single >= 40                       # the late reads did split epochs (60 late reads)
+    t_ref, t_split = exclusion_time(ev_ref, 1), exclusion_time(ev, 1)
+    assert t_ref is not None and t_split is not None, [e.text for e in ev]
+    assert t_split - 3.0 <= 1.0 and abs(t_split - t_ref) <= 0.15, (t_ref, t_split)
+    assert not [e for e in ev if e.imu == 0 and e.new == Health.EXCLUDED], [e.text for e in ev]
+
+
+def test_split_epochs_at_400hz_do_not_block_readmission():
+    """After the fault, IMU 1 is clean: the split epochs (every 0.1 s) hold its clean time instead of
+    restarting it (it used to be never re-admitted), so it comes back when it does without them."""
+    b = Board(rate_hz=400.0, duration_s=12.0, seed=2, faults=[Fault(1, "gyr_bias", 2.0, 3.0, 5.0 * DEG)])
+    p = FusionParams(readmit_s=4.0)
+    ss = samples(b)
+    back = []
+    for late in (False, True):
+        ev, _ = _run_samples(b, _late(ss, 1, 40, 1400) if late else ss, p)
+        t_x = exclusion_time(ev, 1)
+        assert t_x is not None and t_x < 3.0, [e.text for e in ev]
+        r = [e.t_us * 1e-6 for e in ev if e.imu == 1 and e.new == Health.READMITTING]
+        assert r and r[0] >= 3.0 + p.readmit_s, [e.text for e in ev]
+        back.append(r[0])
+    assert abs(back[1] - back[0]) <= 0.2, back
