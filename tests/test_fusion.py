@@ -507,19 +507,23 @@ def _run_samples(b: Board, ss: list, params: FusionParams | None = None):
     return list(vi.events), n_single
 
 
-def test_split_epochs_at_400hz_keep_the_evidence():
+@pytest.mark.parametrize("n_imu", [2, 3])
+def test_split_epochs_at_400hz_keep_the_evidence(n_imu):
     """A 5 °/s gyro step on IMU 1 at 400 Hz, with one of its samples in 40 (10 Hz) read 1.4 ms late: the
-    split epochs (one IMU each) are no evidence either way, so the gate still fires and the fault is
-    attributed as without them (a split epoch used to restart the gate, which then never fired)."""
-    b = Board(rate_hz=400.0, duration_s=6.0, seed=2, faults=[Fault(1, "gyr_bias", 3.0, 6.0, 5.0 * DEG)])
+    split epochs (without it) are no evidence either way, so the gate still fires and the fault is
+    attributed as without them (a split epoch used to restart the gates, or, with three IMUs, to
+    apply the two-IMU rules to the two left for one epoch)."""
+    b = Board(n_imu=n_imu, rate_hz=400.0, duration_s=6.0, seed=2,
+              faults=[Fault(1, "gyr_bias", 3.0, 6.0, 5.0 * DEG)])
     ss = samples(b)
     ev_ref, _ = _run_samples(b, ss)
     ev, n_single = _run_samples(b, _late(ss, 1, 40, 1400))
-    assert n_single >= 40                       # the late reads did split epochs (60 late reads)
+    if n_imu == 2:
+        assert n_single >= 40                   # the late reads did split epochs (60 late reads)
     t_ref, t_split = exclusion_time(ev_ref, 1), exclusion_time(ev, 1)
     assert t_ref is not None and t_split is not None, [e.text for e in ev]
     assert t_split - 3.0 <= 1.0 and abs(t_split - t_ref) <= 0.15, (t_ref, t_split)
-    assert not [e for e in ev if e.imu == 0 and e.new == Health.EXCLUDED], [e.text for e in ev]
+    assert not [e for e in ev if e.imu != 1 and e.new == Health.EXCLUDED], [e.text for e in ev]
 
 
 def test_split_epochs_at_400hz_do_not_block_readmission():

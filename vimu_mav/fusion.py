@@ -835,6 +835,8 @@ class VirtualImu:
         ks = dt / (p.tau_slow_s + dt)
         thr_s = p.gyr_slow_thr_rads + p.gyr_slow_thr_rel * w_norm
         nu = len(used)
+        if nu <= 2 and self.n > nu and self._skipped():
+            return   # a split epoch: no pair or median to compare with, gates and low-passes hold
         smax = p.cusum_max_s
         cs = p.cusum_step
         if nu == 2 and self._n_present == 2:
@@ -878,8 +880,6 @@ class VirtualImu:
         elif nu == 2:
             ref = None
         elif nu == 1:
-            if self._gap_pair() is not None:
-                return   # the partner skipped this epoch (not silent): gates and low-passes hold
             ref = used[0].y
         else:
             return
@@ -1058,6 +1058,13 @@ class VirtualImu:
         if self._held is not None:
             self._unresolved_step(dt, t)
             return
+        if len(used) <= 2 and self.n > len(used) and self._skipped():
+            # a split epoch: nothing is decided; the observers propagate on the absent IMU's last
+            # sample (zero-order hold)
+            live = [im for im in self._imus if im.state != _EXCLUDED]
+            if self._obs_on and len(live) == 2:
+                self._step_observers(dt, live)
+            return
         if len(used) >= 3:
             fired = [im for im in used if im.S_g > h or im.S_a > h]
             if fired:
@@ -1067,13 +1074,6 @@ class VirtualImu:
             self._wait_t0 = None
             return
         if len(used) != 2:
-            gap = self._gap_pair()
-            if gap is not None:
-                # one epoch without the partner's sample (split epoch at 2 x 400 Hz, a clock stretch):
-                # nothing is decided, the observers propagate on its last sample (zero-order hold)
-                if self._obs_on:
-                    self._step_observers(dt, gap)
-                return
             self._obs_on = False
             self._wait_t0 = None
             return
@@ -1124,18 +1124,23 @@ class VirtualImu:
             r |= R_DISAGREE_ACC
         return r
 
-    def _gap_pair(self) -> list[_Imu] | None:
-        """Two IMUs in use, one of them without a sample in this epoch but not silent (no TIMEOUT): the
-        pair, else None. At 2 × 400 Hz about 1 % of the epochs are split (the two reads more than
-        ``max_skew_frac`` of a 2.5 ms period apart); such an epoch is no evidence either way, so the
-        consistency gates, observers and re-admission timers hold instead of restarting."""
-        if self.n != 2 or self._held is not None:
-            return None
-        a, b = self._imus
-        if a.state == _EXCLUDED or b.state == _EXCLUDED or a.present == b.present:
-            return None
-        absent = b if a.present else a
-        return None if absent.reasons & R_TIMEOUT else [a, b]
+    def _skipped(self) -> bool:
+        """A split epoch: an IMU in use (not excluded, no hold) has no sample in it but is not silent (no
+        TIMEOUT), while another has one. At 2 × 400 Hz about 1 % of the epochs are split (a bus stall or
+        clock stretch puts the two reads more than ``max_skew_frac`` of the 2.5 ms period apart; at
+        100 Hz the same stall fits in half a period); such an epoch is no evidence either way, so the
+        consistency gates, attribution, observers and timers hold instead of restarting."""
+        if self._held is not None:
+            return False
+        present = absent = False
+        for im in self._imus:
+            if im.state == _EXCLUDED:
+                continue
+            if im.present:
+                present = True
+            elif not im.reasons & R_TIMEOUT:
+                absent = True
+        return present and absent
 
     def _reference_gravity(self) -> list[float] | None:
         """Specific force predicted by the attitude reference, body FRD (m/s²), if recent."""
@@ -1425,7 +1430,7 @@ class VirtualImu:
         if not held.present or not other.present:
             if self._obs_on and not ((held.reasons | other.reasons) & R_TIMEOUT) \
                     and (held.present or other.present):
-                self._step_observers(dt, pair)   # a skipped sample: zero-order hold, as _gap_pair
+                self._step_observers(dt, pair)   # a skipped sample: zero-order hold, as _skipped
             return
         if self._obs_on:
             self._step_observers(dt, pair)
@@ -1687,8 +1692,8 @@ class VirtualImu:
             self._release_offsets(used[0])
         self._f = fused
         mag = self._fuse_mag(t) if self._any_mag_new else None
-        # a split epoch (one IMU's sample skipped, _gap_pair) continues the window on the other gyro
-        if (n >= 2 or n == 1 and self._gap_pair() is not None) and self._held is None and not self._obs_on \
+        # a split epoch (one IMU's sample skipped, _skipped) continues the window on the other gyro
+        if (n >= 2 or n == 1 and self._skipped()) and self._held is None and not self._obs_on \
                 and not self._n_out:
             self._mref.step(self._dt, fused[0], fused[1], fused[2], mag)
         else:
