@@ -944,6 +944,13 @@ class VirtualImu:
         va = im.var[3] + im.var[4] + im.var[5]
         rg = vg / _median([o.var[0] + o.var[1] + o.var[2] for o in others])
         ra = va / _median([o.var[3] + o.var[4] + o.var[5] for o in others])
+        # as with two IMUs, the raw second-difference power must stand out too: the common-part removal
+        # can drive the others' noise-only variances to the floor while vibration (sampled at different
+        # chip instants, through different lever arms) keeps one IMU's up (3 × 400 Hz nominal flight)
+        dg = im.pw[2] / _median([o.pw[2] for o in others])
+        da = im.pw[3] / _median([o.pw[3] for o in others])
+        rg = rg if rg < dg else dg
+        ra = ra if ra < da else da
         return rg if rg > ra else ra
 
     def _hard_evidence(self, dt: float, t: int) -> None:
