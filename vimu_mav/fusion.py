@@ -865,6 +865,8 @@ class VirtualImu:
         ks = dt / (p.tau_slow_s + dt)
         thr_s = p.gyr_slow_thr_rads + p.gyr_slow_thr_rel * w_norm
         nu = len(used)
+        if nu <= 2 and self.n > nu and self._skipped():
+            return   # a split epoch: no pair or median to compare with, gates and low-passes hold
         smax = p.cusum_max_s
         cs = p.cusum_step
         if nu == 2 and self._n_present == 2:
@@ -972,6 +974,13 @@ class VirtualImu:
         va = im.var[3] + im.var[4] + im.var[5]
         rg = vg / _median([o.var[0] + o.var[1] + o.var[2] for o in others])
         ra = va / _median([o.var[3] + o.var[4] + o.var[5] for o in others])
+        # as with two IMUs, the raw second-difference power must stand out too: the common-part removal
+        # can drive the others' noise-only variances to the floor while vibration (sampled at different
+        # chip instants, through different lever arms) keeps one IMU's up (3 × 400 Hz nominal flight)
+        dg = im.pw[2] / _median([o.pw[2] for o in others])
+        da = im.pw[3] / _median([o.pw[3] for o in others])
+        rg = rg if rg < dg else dg
+        ra = ra if ra < da else da
         return rg if rg > ra else ra
 
     def _hard_evidence(self, dt: float, t: int) -> None:
@@ -1086,6 +1095,13 @@ class VirtualImu:
         if self._held is not None:
             self._unresolved_step(dt, t)
             return
+        if len(used) <= 2 and self.n > len(used) and self._skipped():
+            # a split epoch: nothing is decided; the observers propagate on the absent IMU's last
+            # sample (zero-order hold)
+            live = [im for im in self._imus if im.state != _EXCLUDED]
+            if self._obs_on and len(live) == 2:
+                self._step_observers(dt, live)
+            return
         if len(used) >= 3:
             fired = [im for im in used if im.S_g > h or im.S_a > h]
             if fired:
@@ -1144,6 +1160,24 @@ class VirtualImu:
         if im.S_a > h:
             r |= R_DISAGREE_ACC
         return r
+
+    def _skipped(self) -> bool:
+        """A split epoch: an IMU in use (not excluded, no hold) has no sample in it but is not silent (no
+        TIMEOUT), while another has one. At 2 × 400 Hz about 1 % of the epochs are split (a bus stall or
+        clock stretch puts the two reads more than ``max_skew_frac`` of the 2.5 ms period apart; at
+        100 Hz the same stall fits in half a period); such an epoch is no evidence either way, so the
+        consistency gates, attribution, observers and timers hold instead of restarting."""
+        if self._held is not None:
+            return False
+        present = absent = False
+        for im in self._imus:
+            if im.state == _EXCLUDED:
+                continue
+            if im.present:
+                present = True
+            elif not im.reasons & R_TIMEOUT:
+                absent = True
+        return present and absent
 
     def _reference_gravity(self) -> list[float] | None:
         """Specific force predicted by the attitude reference, body FRD (m/s²), if recent."""
@@ -1428,10 +1462,13 @@ class VirtualImu:
         if not others:
             self._clear_unresolved(t, None)
             return
-        if not held.present or not others[0].present:
-            return
         other = others[0]
         pair = [held, other]
+        if not held.present or not other.present:
+            if self._obs_on and not ((held.reasons | other.reasons) & R_TIMEOUT) \
+                    and (held.present or other.present):
+                self._step_observers(dt, pair)   # a skipped sample: zero-order hold, as _skipped
+            return
         if self._obs_on:
             self._step_observers(dt, pair)
         self._attr_bits = R_REFERENCE
@@ -1500,6 +1537,8 @@ class VirtualImu:
             if im.excl_reasons & R_UNRESOLVED and self._held is None:
                 # the held partner is gone: nothing left to compare with; treat as a normal exclusion
                 im.excl_reasons &= ~R_UNRESOLVED
+            if not im.present and not im.reasons & R_TIMEOUT:
+                continue   # a skipped sample (not a silence): the clean time holds
             clean = (im.present and not (im.reasons & _HARD) and im.stuck_n < max(1, p.stuck_min_samples // 2)
                      and im.noise_s == 0.0 and im.S_g == 0.0 and im.S_a == 0.0
                      and im.e_g < rf and im.e_a < rf)
@@ -1696,7 +1735,9 @@ class VirtualImu:
             self._release_offsets(used[0])
         self._f = fused
         mag = self._fuse_mag(t) if self._any_mag_new else None
-        if n >= 2 and self._held is None and not self._obs_on and not self._n_out:
+        # a split epoch (one IMU's sample skipped, _skipped) continues the window on the other gyro
+        if (n >= 2 or n == 1 and self._skipped()) and self._held is None and not self._obs_on \
+                and not self._n_out:
             self._mref.step(self._dt, fused[0], fused[1], fused[2], mag)
         else:
             self._mref.reset_window()
