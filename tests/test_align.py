@@ -171,3 +171,23 @@ def test_timeout_has_a_floor_for_bus_stalls():
         slow.push(sample(1, i * 10_000 + 500), "b")
     assert slow.timeout_us(1) == pytest.approx(30_000.0, rel=1e-3)
     assert EpochAligner(2, timeout_min_us=0.0).timeout_min_us == 0.0
+
+
+def test_an_earlier_sample_within_the_skew_joins_the_epoch():
+    """Autopilot tlogs: SCALED_IMU2 may arrive after SCALED_IMU with a time 1 ms before it. It joins that
+    epoch (the epoch time is still the mean); a sample earlier than the skew limit closes the epoch."""
+    ea = EpochAligner(2)
+    out = []
+    for i in range(10):
+        t = i * 340_000
+        out += ea.push(sample(0, t), "a")
+        out += ea.push(sample(1, t - 1_000), "b")
+    assert len(out) == 10 and all(b == ["a", "b"] for _, b, _ in out)
+    assert out[-1][0] == 9 * 340_000 - 500
+    late = EpochAligner(2)
+    for i in range(10):
+        late.push(sample(0, i * 10_000), "a")
+        late.push(sample(1, i * 10_000 + 500), "b")
+    late.push(sample(0, 100_000), "a")
+    closed = late.push(sample(1, 100_000 - 6_000), "b")      # 6 ms before: more than half a period
+    assert len(closed) == 1 and closed[0][1] == ["a", None]

@@ -121,9 +121,10 @@ def test_arducopter_flight_tilt_against_autopilot(tmp_path):
     print(f"quasi-static n={len(d_roll)}: |roll| median {med_r:.2f} p90 {p90_r:.2f}; "
           f"|pitch| median {med_p:.2f} p90 {p90_p:.2f} deg")
     assert med_r < 2.0 and med_p < 3.0
-    # p90 roll was 5.75 deg while a telemetry gap both streams share (374.8 -> 375.7 s) timed IMU2 out
-    # and the rest of the flight ran on IMU1 alone; with that fixed (no timeout exclusion for a shared
-    # silence) both are fused to the end: p90 roll 6.2 deg, pitch 4.6 deg (medians 1.6 / 1.9 deg)
+    # measured: |roll| median 0.98 p90 6.01, |pitch| median 2.03 p90 3.40 deg (SCALED_IMU2, arriving
+    # after SCALED_IMU with a time 1 ms before it, joins its epoch; IMU2 is excluded for NOISE at 135 s).
+    # Before: median 1.52 / p90 5.75 roll while every epoch held one IMU only and a telemetry gap both
+    # streams share timed IMU2 out at 375 s
     assert p90_r < 7.0 and p90_p < 7.0
 
 

@@ -14,7 +14,8 @@ Three jobs, in the order a sample meets them:
    hold without interpolation** (interpolating needs the next sample and costs one period of latency):
    an epoch closes as soon as every *expected* IMU has delivered a sample; a second sample of an IMU
    already in the open epoch, or a sample more than ``max_skew_frac`` of a period after the epoch's
-   first, closes it first, so samples further apart than that are never mixed. An IMU that has been
+   first (or before it: arrival order need not be time order in a third-party log), closes it first, so
+   samples further apart than that are never mixed. An IMU that has been
    silent for ``timeout_periods`` of its own period, and at least ``timeout_min_us``, is no longer
    expected (fusion declares it TIMEOUT). The floor is one period plus the longest normal bus stall:
    BNO055 clock stretching has tails of a few milliseconds (protocol.md; the simulator caps them at
@@ -297,10 +298,14 @@ class EpochAligner:
         if self._count:
             per = self.period_us[k] or self._typical_period()
             lim = self.max_skew_frac * per if per > 0.0 else self.initial_skew_us
-            too_far = (t - self._first_t) > lim
-            if self._raws[k] is not None or too_far or t < self._first_t:
+            # an earlier sample within the skew joins the epoch too (autopilot tlogs: SCALED_IMU2 can arrive
+            # after SCALED_IMU with a time 1 ms before it); one further away than the skew never does
+            d = t - self._first_t
+            if self._raws[k] is not None or d > lim or d < -lim:
                 out.append(self._close())
         if not self._count:
+            self._first_t = t
+        elif t < self._first_t:
             self._first_t = t
         self._raws[k] = raw
         self._bodies[k] = body
