@@ -767,3 +767,22 @@ def test_block_covariance_upper_triangle_matches_the_full_matrix():
             if x is None or y is None:
                 full[:3, 3:] = full[3:, :3] = _m.nan
             np.testing.assert_array_equal(np.array(_block_cov_ut(x, y)), np.array(upper_triangle(full)))
+
+
+def test_long_statustext_goes_out_in_mavlink2_chunks():
+    """Over 50 bytes: chunks of one text (same non-zero id, chunk_seq 0, 1, ...), the last one shorter
+    than 50 bytes so that a receiver knows it is the last; 50 bytes or fewer: one message with id 0."""
+    comp = MavComponent(text_limit=TextLimit(burst=5, per_s=1.0, queue=10))
+    long_text = "IMU2 SUSPECT: silent, and no other usable IMU delivered meanwhile (TIMEOUT) " * 2
+    comp.statustext(M.MAV_SEVERITY_WARNING, long_text)
+    comp.statustext(M.MAV_SEVERITY_INFO, "x" * 100)            # exactly two full chunks: an empty third
+    comp.statustext(M.MAV_SEVERITY_INFO, "short")
+    out = [m for m in decode(run(comp, 10)) if m.get_type() == "STATUSTEXT"]
+    first = [m for m in out if m.severity == M.MAV_SEVERITY_WARNING]
+    assert len(first) == 4 and len({m.id for m in first}) == 1 and first[0].id != 0
+    assert [m.chunk_seq for m in first] == [0, 1, 2, 3]
+    assert "".join(m.text for m in first) == long_text[:199]  # at most 4 chunks, the last NUL-terminated
+    xs = [m for m in out if m.text.startswith("x") or (m.severity == M.MAV_SEVERITY_INFO and m.text == "")]
+    assert [len(m.text) for m in xs] == [50, 50, 0] and xs[0].id != first[0].id
+    short = [m for m in out if m.text == "short"]
+    assert len(short) == 1 and short[0].id == 0 and short[0].chunk_seq == 0

@@ -145,3 +145,22 @@ named_value_hz = 2.0
     assert re.search(r"IMUs used [012]\b", out)
     assert "attitude  roll" in out and "ATTITUDE" in out and "HIGHRES_IMU[0]" in out
     assert "board-link errors 0" in out
+
+
+def test_model_reassembles_a_chunked_statustext():
+    from vimu_mav.mavlink import MavComponent
+    from vimu_mav.status import StatusModel
+    comp = MavComponent()
+    text = "IMU2 SUSPECT: silent, and no other usable IMU delivered meanwhile (TIMEOUT)"
+    comp.statustext(M.MAV_SEVERITY_INFO, "vIMU: short")         # (identifies our component first)
+    comp.statustext(M.MAV_SEVERITY_WARNING, text)
+    mav = M.MAVLink(None)
+    model = StatusModel()
+    n = 0
+    for pkt in comp.on_tick(1_000_000):
+        msg = mav.parse_char(pkt.get_msgbuf() if hasattr(pkt, "get_msgbuf") else bytes(pkt))
+        if msg is not None and msg.get_type() == "STATUSTEXT":
+            n += 1
+            model.feed(msg, 1.0)
+    assert n == 3                                   # the short one and two chunks
+    assert [t for _, _, t in model.texts] == ["vIMU: short", text]

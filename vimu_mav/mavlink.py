@@ -141,6 +141,10 @@ class OdometryConfig:
     quality_zero_deg: float = 10.0
 
 
+#: a STATUSTEXT longer than 50 bytes is sent as up to this many MAVLink 2 chunks
+MAX_TEXT_CHUNKS = 4
+
+
 @dataclass(frozen=True, slots=True)
 class TextLimit:
     """STATUSTEXT token bucket on sample time: ``burst`` at once, ``per_s`` sustained, ``queue`` pending."""
@@ -384,6 +388,7 @@ class MavComponent:
         self._prev_degraded = False
         self._prev_nused: int | None = None
         self._texts: deque[_Pending] = deque()
+        self._text_id = 0                      # id of the last chunked STATUSTEXT (1..65535, then wraps)
         self._tokens = float(text_limit.burst)
         self._token_t_us: int | None = None
         self._boot_id: int | None = None
@@ -560,18 +565,29 @@ class MavComponent:
         out = []
         while self._texts and self._tokens >= 1.0:
             p = self._texts.popleft()
-            out.append(self._pack(self._statustext_msg(p.severity, p.text)))
+            out += [self._pack(m) for m in self._statustext_msgs(p.severity, p.text)]
             self._tokens -= 1.0
         if self.stats.texts_dropped and not self._texts and self._tokens >= 1.0:
-            out.append(self._pack(self._statustext_msg(
-                M.MAV_SEVERITY_WARNING, f"vIMU: {self.stats.texts_dropped} status texts dropped")))
+            out += [self._pack(m) for m in self._statustext_msgs(
+                M.MAV_SEVERITY_WARNING, f"vIMU: {self.stats.texts_dropped} status texts dropped")]
             self.stats.texts_dropped = 0
             self._tokens -= 1.0
         return out
 
-    @staticmethod
-    def _statustext_msg(severity: int, text: str) -> M.MAVLink_statustext_message:
-        return M.MAVLink_statustext_message(severity, text.encode("utf-8", errors="replace")[:50])
+    def _statustext_msgs(self, severity: int, text: str) -> list[M.MAVLink_statustext_message]:
+        """One STATUSTEXT, or for a text over 50 bytes the MAVLink 2 chunks of one long text: the same
+        non-zero ``id``, ``chunk_seq`` from 0, the last chunk shorter than 50 bytes (NUL-terminated; an
+        empty one follows a text of exactly k × 50 bytes), as QGroundControl and MAVProxy reassemble them.
+        At most ``MAX_TEXT_CHUNKS`` chunks (a longer text is cut there)."""
+        raw = text.encode("utf-8", errors="replace")
+        if len(raw) <= 50:
+            return [M.MAVLink_statustext_message(severity, raw)]
+        raw = raw[:50 * MAX_TEXT_CHUNKS - 1]
+        self._text_id = self._text_id % 0xFFFF + 1
+        parts = [raw[i:i + 50] for i in range(0, len(raw), 50)]
+        if len(parts[-1]) == 50:
+            parts.append(b"")
+        return [M.MAVLink_statustext_message(severity, c, self._text_id, k) for k, c in enumerate(parts)]
 
     def _health_transitions(self, epoch: Epoch) -> None:
         v = epoch.virtual

@@ -69,6 +69,7 @@ class StatusModel:
     arrivals: dict[str, deque] = field(default_factory=dict)
     other_sources: set = field(default_factory=set)
     bad: int = 0
+    chunks: dict[int, list[str]] = field(default_factory=dict)   # STATUSTEXT id → chunks so far
 
     def feed(self, msg: Any, t_s: float) -> None:
         mtype = msg.get_type()
@@ -106,7 +107,20 @@ class StatusModel:
         elif mtype == "NAMED_VALUE_INT":
             self.named_int[_text(msg.name)] = int(msg.value)
         elif mtype == "STATUSTEXT":
-            self.texts.append((t_s, int(msg.severity), _text(msg.text)))
+            text = _text(msg.text)
+            tid = int(getattr(msg, "id", 0) or 0)
+            if tid:
+                # a chunk of a long text (MAVLink 2 id / chunk_seq): shown whole once its last chunk came
+                parts = self.chunks.setdefault(tid, [])
+                if int(getattr(msg, "chunk_seq", 0)) == 0:
+                    parts.clear()
+                parts.append(text)
+                if len(text) == 50:
+                    return
+                text = "".join(self.chunks.pop(tid))
+                while len(self.chunks) > 8:            # chunks whose end never came
+                    self.chunks.pop(next(iter(self.chunks)))
+            self.texts.append((t_s, int(msg.severity), text))
 
     def _reset(self) -> None:
         keep = self.other_sources
