@@ -15,9 +15,8 @@ Three jobs, in the order a sample meets them:
    an epoch closes as soon as every *expected* IMU has delivered a sample; a second sample of an IMU
    already in the open epoch, or a sample more than ``max_skew_frac`` of a period after the epoch's
    first (or before it: arrival order need not be time order in a third-party log), closes it first, so
-   samples further apart than that are never mixed. An IMU that has been
-   silent for ``timeout_periods`` of its own period, and at least ``timeout_min_us``, is no longer
-   expected (fusion declares it TIMEOUT). The floor is one period plus the longest normal bus stall:
+   samples further apart than that are never mixed. An IMU that has been silent for ``timeout_periods``
+   of its own period, and at least ``timeout_min_us``, is no longer expected (fusion declares it TIMEOUT). The floor is one period plus the longest normal bus stall:
    BNO055 clock stretching has tails of a few milliseconds (protocol.md; the simulator caps them at
    8 ms), which at 400 Hz is more than three periods and must not exclude a healthy IMU.
    The epoch time is the mean of its samples' times (the time the average of the values refers to).
