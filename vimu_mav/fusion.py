@@ -797,19 +797,9 @@ class VirtualImu:
             # the general rule below for one pair: c = (D_i + D_j − P_ij)/2 where positive (the general
             # sum, 0.0 + x over one pair, is x where x > 0), u² = D − c above the floor
             im_i, im_j = have
-            key = (im_i.k, im_j.k)
             Di, Dj = im_i.D, im_j.D
-            P = self._P.get(key)
-            if P is None:
-                P = [u + v for u, v in zip(Di, Dj)]
-                self._Pn[key] = 0
-            cnt = self._Pn[key]
-            a = 1.0 / (cnt + 2)
-            if a < k_var:
-                a = k_var
-            self._Pn[key] = cnt + 1
             dd_i, dd_j = dds
-            P = self._P[key] = _ewma_wins(P, [u - v for u, v in zip(dd_i, dd_j)], a)
+            P = self._pair_power(im_i, im_j, dd_i, dd_j, k_var)
             var_i = [0.0] * 6
             var_j = [0.0] * 6
             for ch in range(6):
@@ -830,17 +820,7 @@ class VirtualImu:
             for x in range(len(have)):
                 for yy in range(x + 1, len(have)):
                     im_i, im_j = have[x], have[yy]
-                    key = (im_i.k, im_j.k)
-                    P = self._P.get(key)
-                    if P is None:
-                        P = [u + v for u, v in zip(im_i.D, im_j.D)]
-                        self._Pn[key] = 0
-                    cnt = self._Pn[key]
-                    a = 1.0 / (cnt + 2)
-                    if a < k_var:
-                        a = k_var
-                    self._Pn[key] = cnt + 1
-                    P = self._P[key] = _ewma_wins(P, [u - v for u, v in zip(dds[x], dds[yy])], a)
+                    P = self._pair_power(im_i, im_j, dds[x], dds[yy], k_var)
                     csum = [s_ + 0.5 * (u + v - w) for s_, u, v, w in zip(csum, im_i.D, im_j.D, P)]
                     npair += 1
             c = [(x / npair if x > 0.0 else 0.0) for x in csum]
@@ -851,6 +831,23 @@ class VirtualImu:
                 im.var = [(d if d > f else f) for d, f in zip(im.D, fl)]
         for im in changed:
             im.pw = _powers(im.var, im.D)
+
+    def _pair_power(self, im_i: _Imu, im_j: _Imu, dd_i: list[float], dd_j: list[float],
+                    k_var: float) -> list[float]:
+        """P_ij = E[(dd_i − dd_j)²] per channel, updated with this epoch's second differences (running
+        mean at start, then the averaging gain ``k_var``; winsorised like D)."""
+        key = (im_i.k, im_j.k)
+        P = self._P.get(key)
+        if P is None:
+            P = [u + v for u, v in zip(im_i.D, im_j.D)]
+            self._Pn[key] = 0
+        cnt = self._Pn[key]
+        a = 1.0 / (cnt + 2)
+        if a < k_var:
+            a = k_var
+        self._Pn[key] = cnt + 1
+        P = self._P[key] = _ewma_wins(P, [u - v for u, v in zip(dd_i, dd_j)], a)
+        return P
 
     # ------------------------------------------------------------------ residual tests
 
