@@ -16,12 +16,14 @@ from vimu_mav.protocol import decode_all
 from vimu_mav.samples import Health
 from vimu_mav.sim import BoardSim, SimConfig
 
+from simmounts import sim_mounts
+
 
 def _run(rate_hz: float, faults: tuple[str, ...] = (), seed: int = 0, duration_s: float = 20.0):
     sim = BoardSim(SimConfig(scenario="flight", duration_s=duration_s, seed=seed, rate_hz=rate_hz,
                              odr_hz=rate_hz if rate_hz > 100.0 else None, faults=faults))
     events, counters = decode_all(b"".join(b for _, b in sim.wire()))
-    mounts = tuple(MountConfig(rotation=R.tolist(), lever_arm_m=tuple(arm)) for R, arm in sim.mounts)
+    mounts = sim_mounts(sim)
     p = Pipeline(PipelineConfig(mounts=mounts))
     eps = [e for ev in events for e in p.step(ev)]
     return eps, counters
@@ -86,10 +88,7 @@ def test_a_magnetic_disturbance_on_one_calibrated_imu_excludes_only_its_magnetom
     sim = BoardSim(SimConfig(scenario="flight", duration_s=40.0, seed=14, faults=("0:mag_disturbance:10:25:40",)))
     truth = sim.truth()
     events, _ = decode_all(b"".join(b for _, b in sim.wire()))
-    mounts = tuple(MountConfig(rotation=R.tolist(), lever_arm_m=tuple(arm),
-                               mag_offset_ut=tuple(truth["hard_iron_ut"][k]),
-                               mag_matrix=np.linalg.inv(truth["soft_iron"][k]).tolist())
-                   for k, (R, arm) in enumerate(sim.mounts))
+    mounts = sim_mounts(sim, truth)
     p = Pipeline(PipelineConfig(mounts=mounts))
     eps = [e for ev in events for e in p.step(ev)]
     assert eps[-1].t_us * 1e-6 > 39.0                       # ran to the end

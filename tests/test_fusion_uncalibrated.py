@@ -7,12 +7,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from vimu_mav.align import MountConfig
 from vimu_mav.config import load_config
 from vimu_mav.protocol import decode_all
 from vimu_mav.pipeline import Pipeline, PipelineConfig
 from vimu_mav.samples import FaultReason, Health, ImuSample
 from vimu_mav.sim import BoardSim, SimConfig
+
+from simmounts import sim_mounts
 
 T_FAULT_S = 15.0
 
@@ -31,7 +32,7 @@ def run_uncalibrated(imu: int, seed: int = 1):
     sim = BoardSim(cfg)
     events, _ = decode_all(b"".join(w for _, w in sim.wire()))
     truth = sim.truth()
-    mounts = tuple(MountConfig(rotation=R.tolist(), lever_arm_m=tuple(lever.tolist())) for R, lever in sim.mounts)
+    mounts = sim_mounts(sim)
     est = load_config(None).estimator             # the service's estimator settings (tau_acc_s 10 s)
     pipe = Pipeline(PipelineConfig(mounts=mounts, estimator=est.method, estimator_params=est.params))
     ts, qs, health = [], [], []

@@ -14,12 +14,14 @@ from vimu_mav.protocol import decode_all
 from vimu_mav.session import pipeline_config
 from vimu_mav.sim import BoardSim, SimConfig
 
+from simmounts import sim_mounts
+
 
 def _run(scenario: str, method: str, full: bool = False, seed: int = 3, duration: float = 30.0):
     sim = BoardSim(SimConfig(scenario=scenario, duration_s=duration, seed=seed, full=full))
     events, counters = decode_all(b"".join(b for _, b in sim.wire()))
     assert counters.errors == 0
-    mounts = tuple(MountConfig(rotation=R.tolist(), lever_arm_m=tuple(arm)) for R, arm in sim.mounts)
+    mounts = sim_mounts(sim)
     eps = pipeline_epochs(events, PipelineConfig(mounts=mounts, estimator=method))
     return eps, sim.truth()
 
@@ -82,10 +84,7 @@ def _fault_window_rmse(lane_recovery_s: float, seed: int, imu: int) -> tuple[flo
     truth = sim.truth()
     events, _ = decode_all(b"".join(b for _, b in sim.wire()))
     # calibrated magnetometers (the simulator's true hard/soft iron), as after `vimu-mav calibrate`
-    mounts = tuple(MountConfig(rotation=R.tolist(), lever_arm_m=tuple(arm),
-                               mag_offset_ut=tuple(truth["hard_iron_ut"][k]),
-                               mag_matrix=np.linalg.inv(truth["soft_iron"][k]).tolist())
-                   for k, (R, arm) in enumerate(sim.mounts))
+    mounts = sim_mounts(sim, truth)
     est = load_config(None).estimator.params             # the service's settings (tau_acc_s 10 s)
     p = Pipeline(PipelineConfig(mounts=mounts, estimator_params=est, lane_recovery_s=lane_recovery_s))
     eps = [e for ev in events for e in p.step(ev)]
@@ -144,7 +143,7 @@ def test_lanes_at_a_lower_rate_follow_the_every_sample_lanes():
     lanes run on every sample, and a lane read between two block ends includes its partial block."""
     sim = BoardSim(SimConfig(scenario="flight", duration_s=24.0, seed=2, rate_hz=200.0))
     events, _ = decode_all(b"".join(b for _, b in sim.wire()))
-    mounts = tuple(MountConfig(rotation=R.tolist(), lever_arm_m=tuple(arm)) for R, arm in sim.mounts)
+    mounts = sim_mounts(sim)
     slow = Pipeline(PipelineConfig(mounts=mounts, lane_rate_hz=50.0))
     every = Pipeline(PipelineConfig(mounts=mounts, lane_rate_hz=0.0))
     worst = 0.0
