@@ -786,3 +786,108 @@ def test_long_statustext_goes_out_in_mavlink2_chunks():
     assert [len(m.text) for m in xs] == [50, 50, 0] and xs[0].id != first[0].id
     short = [m for m in out if m.text == "short"]
     assert len(short) == 1 and short[0].id == 0 and short[0].chunk_seq == 0
+
+
+# --------------------------------------------------------------------------------------------- fast paths
+
+def _share_health(epochs: list[Epoch]) -> list[Epoch]:
+    """The same epochs with one health tuple object shared while it stays equal, as the fusion does."""
+    from dataclasses import replace
+    out, prev = [], None
+    for e in epochs:
+        h = prev if prev is not None and e.virtual.health == prev else e.virtual.health
+        prev = h
+        out.append(replace(e, virtual=replace(e.virtual, health=h)))
+    return out
+
+
+def test_shared_health_tuples_send_the_same_bytes_as_fresh_ones_and_every_transition():
+    """on_epoch skips the health bookkeeping while the tuple object, ``degraded`` and ``n_used`` stay: a
+    replay whose epochs share tuples gives the bytes of one with a fresh tuple each (always the full
+    path), with every transition text, including a degraded flip and n_used reaching 0 under an
+    unchanged tuple; the streams keep their rates."""
+    H, S, X = Health.HEALTHY, Health.SUSPECT, Health.EXCLUDED
+    epochs = []
+    for i in range(4000):                                 # 10 s of 400 Hz epochs
+        t = T0 + i * 2500
+        states = (H, S) if 1000 <= i < 1400 else (H, X) if 2000 <= i < 2100 else (H, H)
+        epochs.append(make_epoch(t, states, degraded=1500 <= i < 1700, n_used=0 if 3000 <= i < 3050 else None,
+                                 mag_excluded=(False, 2500 <= i < 2600),
+                                 events=("nav reset",) if i == 3333 else ()))
+    shared = _share_health(epochs)
+    assert sum(a.virtual.health is b.virtual.health for a, b in zip(shared, shared[1:])) > 3900
+    fresh = MavComponent(text_limit=TextLimit(burst=20))
+    a = [m for e in epochs for m in fresh.on_epoch(e)]
+    comp = MavComponent(text_limit=TextLimit(burst=20))
+    b = [m for e in shared for m in comp.on_epoch(e)]
+    assert [bytes(m.get_msgbuf()) for m in a] == [bytes(m.get_msgbuf()) for m in b]
+    texts = [m.text for m in decode(b) if m.get_type() == "STATUSTEXT"]
+    assert texts == ["vIMU: IMU2 HEALTHY->SUSPECT", "vIMU: IMU2 SUSPECT->HEALTHY", "vIMU: DEGRADED, culprit unknown",
+                     "vIMU: degraded cleared", "vIMU: IMU2 HEALTHY->EXCLUDED", "vIMU: IMU2 EXCLUDED->HEALTHY",
+                     "vIMU: IMU2 mag excluded", "vIMU: IMU2 mag readmitted", "vIMU: no IMU in use", "nav reset"]
+    n = Counter(m.get_type() for m in b)
+    assert abs(n["ATTITUDE"] - 500) <= 1 and abs(n["HIGHRES_IMU"] - 500) <= 1
+    assert abs(n["ODOMETRY"] - 300) <= 1 and abs(n["HEARTBEAT"] - 10) <= 1
+
+
+def test_a_health_change_on_an_epoch_with_nothing_due_sends_its_text_and_the_streams_keep_time():
+    comp = MavComponent()
+    dt = 2500
+    t_att = []
+    for i in range(400):                                  # 1 s of 400 Hz epochs, IMU2 SUSPECT from epoch 13
+        t = T0 + i * dt
+        states = (Health.HEALTHY, Health.SUSPECT if i >= 13 else Health.HEALTHY)
+        if i == 13:
+            assert comp.next_due_us() > t                 # nothing scheduled for this epoch ...
+        out = decode(comp.on_epoch(make_epoch(t, states)))
+        if i == 13:                                       # ... but it carries the transition
+            assert [(m.get_type(), m.text) for m in out] == [("STATUSTEXT", "vIMU: IMU2 HEALTHY->SUSPECT")]
+        t_att += [t for m in out if m.get_type() == "ATTITUDE"]
+    assert t_att == [T0 + k * 20_000 for k in range(50)]  # 50 Hz on sample time, unmoved by the text
+
+
+def test_fire_is_due_for_each_stream_in_order():
+    """RateScheduler.fire(names, t) == [n for n in names if due(n, t)], with its cached earliest due time
+    right after every change (rates set mid-run, streams off, gaps)."""
+    import random
+    from vimu_mav.mavlink import DUE_NOW
+    rng = random.Random(3)
+    names = ("A", "B", "C", "D")
+    a, b = RateScheduler(), RateScheduler()
+    for s in (a, b):
+        for n, hz in zip(names, (50.0, 30.0, 0.0, 1.0)):
+            s.set_rate(n, hz)
+    t = 1_000_000
+    fired_any = 0
+    for i in range(20_000):
+        t += rng.choice((2500, 2500, 2499, 2501, 10_000)) if i % 5000 else 3_000_000     # and gaps
+        if i % 3000 == 1500:
+            n, hz = rng.choice(names), rng.choice((0.0, 7.0, 50.0, 400.0))
+            a.set_rate(n, hz)
+            b.set_rate(n, hz)
+        got = a.fire(names, t)
+        assert got == [n for n in names if b.due(n, t)]
+        fired_any += bool(got)
+        nxt = [x for x in (b.next_us(n) for n in names) if x is not None]
+        assert a.earliest_us(names) == (min(nxt) if nxt else None) != DUE_NOW
+    assert 4000 < fired_any < 16_000
+
+
+def test_text_bucket_refills_on_sample_time_while_idle():
+    """The bucket, full and idle, still follows the epochs' time: after a quiet spell a burst goes out
+    at once, then one text per 1/per_s of sample time — not a second burst."""
+    comp = MavComponent(text_limit=TextLimit(burst=3, per_s=2.0, queue=20))
+    for k in range(3):
+        comp.statustext(M.MAV_SEVERITY_INFO, f"first{k}")
+    assert sum(m.get_type() == "STATUSTEXT" for m in run(comp, 500)) == 3   # the bucket empty, then 5 s quiet
+    for k in range(6):
+        comp.statustext(M.MAV_SEVERITY_INFO, f"t{k}")
+    when = {}
+    for i in range(500, 800):
+        t = T0 + i * 10_000
+        for m in decode(comp.on_epoch(make_epoch(t))):
+            if m.get_type() == "STATUSTEXT":
+                when[m.text] = t - (T0 + 500 * 10_000)
+    assert [when[f"t{k}"] for k in range(3)] == [0, 0, 0]
+    for k in (3, 4, 5):                                   # one token per 0.5 s (± one epoch of rounding)
+        assert abs(when[f"t{k}"] - (k - 2) * 500_000) <= 10_000, when

@@ -202,18 +202,44 @@ class RateScheduler:
         if iv <= 0:
             return False
         nxt = self._next.get(name)
-        if nxt is None:
-            self._next[name] = t_us + iv
-            self._earliest.clear()
-            return True
-        if t_us < nxt:
+        if nxt is not None and t_us < nxt:
             return False
-        nxt += iv
-        if nxt <= t_us:
-            nxt = t_us + iv
-        self._next[name] = nxt
+        self._next[name] = self._after(nxt, iv, t_us)
         self._earliest.clear()
         return True
+
+    @staticmethod
+    def _after(nxt: int | None, iv: int, t_us: int) -> int:
+        """The due time after a stream due at ``nxt`` (None: never fired) fired at ``t_us``."""
+        if nxt is None:
+            return t_us + iv
+        nxt += iv
+        return nxt if nxt > t_us else t_us + iv
+
+    def fire(self, names: tuple[str, ...], t_us: int) -> list[str]:
+        """The streams of ``names`` due at ``t_us``, in their order, each moved on as by :meth:`due`.
+
+        While none is due this is one comparison with their cached earliest due time, which the same
+        pass brings up to date when some fire."""
+        first = self.earliest_us(names)
+        if first is None or t_us < first:
+            return []
+        fired = []
+        first = None
+        for name in names:
+            iv = self._interval.get(name, 0)
+            if iv <= 0:
+                continue
+            nxt = self._next.get(name)
+            if nxt is None or t_us >= nxt:
+                nxt = self._after(nxt, iv, t_us)
+                self._next[name] = nxt
+                fired.append(name)
+            if first is None or nxt < first:
+                first = nxt
+        self._earliest.clear()
+        self._earliest[names] = first
+        return fired
 
     def next_us(self, name: str) -> int | None:
         """Sample time from which ``name`` is due: None when it is off, :data:`DUE_NOW` when it fires at
@@ -266,20 +292,26 @@ def upper_triangle(cov: Sequence[Sequence[float]]) -> list[float]:
     return [float(cov[i][j]) for i in range(6) for j in range(i, 6)]
 
 
-#: (row, column, block of the row, block of the column) of the 21 upper-triangle entries, row-major
-_UT_BLOCKS = tuple((i % 3, j % 3, i // 3, j // 3) for i in range(6) for j in range(i, 6))
+def _ut3(a: Sequence[Sequence[float]] | None) -> tuple[float, ...]:
+    """The 6 upper-triangle entries of a 3×3 block, row-major; NaN for an unknown block (None)."""
+    if a is None:
+        return (NAN,) * 6
+    return (float(a[0][0]), float(a[0][1]), float(a[0][2]), float(a[1][1]), float(a[1][2]), float(a[2][2]))
 
 
 def _block_cov_ut(a: Sequence[Sequence[float]] | None, b: Sequence[Sequence[float]] | None) -> list[float]:
     """Upper triangle (MAVLink layout, :func:`upper_triangle`) of the 6×6 block-diagonal covariance of two 3×3
     blocks, without building the matrix (the ODOMETRY hot path); an unknown block (None) and its cross
     terms are NaN."""
-    blocks = (a, b)
-    out = []
-    for r, c, bi, bj in _UT_BLOCKS:
-        x, y = blocks[bi], blocks[bj]
-        out.append(NAN if x is None or y is None else float(x[r][c]) if bi == bj else 0.0)
-    return out
+    a00, a01, a02, a11, a12, a22 = _ut3(a)
+    b00, b01, b02, b11, b12, b22 = _ut3(b)
+    z = NAN if a is None or b is None else 0.0
+    return [a00, a01, a02, z, z, z,          # row 0
+             a11, a12, z, z, z,              # row 1
+                  a22, z, z, z,              # row 2
+                       b00, b01, b02,        # row 3
+                            b11, b12,        # row 4
+                                 b22]        # row 5
 
 
 def _diag(v: Sequence[float]) -> list[list[float]]:
@@ -292,7 +324,7 @@ def _rotate_cov_to_body(r_nb: list[list[float]], var_ned: Sequence[float]) -> li
 
 
 def _finite(v: Iterable[float]) -> bool:
-    return all(math.isfinite(x) for x in v)
+    return all(map(math.isfinite, v))
 
 
 def reasons_text(r: FaultReason) -> str:
@@ -393,6 +425,19 @@ class MavComponent:
         self._token_t_us: int | None = None
         self._boot_id: int | None = None
         self._stream_sets: dict[tuple[bool, bool, bool], tuple[str, ...]] = {}
+        self._prev_health_tuple: tuple[ImuHealth, ...] | None = None
+        #: stream → the messages it sends for an epoch, packed by :meth:`on_epoch` in STREAMS order
+        self._builders: dict[str, Any] = {
+            "HEARTBEAT": lambda e: [self._heartbeat()],
+            "SYS_STATUS": lambda e: [self._sys_status(e)],
+            "ATTITUDE": lambda e: [self._attitude(e)],
+            "ATTITUDE_QUATERNION": lambda e: [self._attitude_quaternion(e)],
+            "HIGHRES_IMU": lambda e: [self._highres_virtual(e)],
+            "HIGHRES_IMU_N": self._highres_per_imu,
+            "ODOMETRY": lambda e: [self._odometry(e)],
+            "NAMED_VALUE_FLOAT": self._named_values,
+            "TIMESYNC": lambda e: [M.MAVLink_timesync_message(0, self.timesync.request(e.t_us * 1000))],
+        }
         if version is None:
             from . import __version__
             parts = [int(p) if p.isdigit() else 0 for p in __version__.split(".")[:3]]
@@ -449,33 +494,26 @@ class MavComponent:
 
     # -- epochs --------------------------------------------------------------------------------------------
     def on_epoch(self, epoch: Epoch) -> list[M.MAVLink_message]:
-        """Messages due at ``epoch.t_us``: health texts first, then the scheduled streams."""
+        """Messages due at ``epoch.t_us``: health texts first, then the scheduled streams.
+
+        Most epochs carry nothing (at 2 × 400 Hz, 80 of 400 a second carry a stream), so what they cost is
+        kept to three checks, each exact: the health transitions run only when the health tuple, the
+        degraded flag or ``n_used`` differ from the last epoch's (the fusion shares one tuple between
+        epochs while nothing moved); the text bucket is only brought up to time while it is full and
+        empty; the streams are asked only from the earliest due time of those this epoch can send."""
         self.stats.epochs += 1
         t = epoch.t_us
         self.last_epoch = epoch
-        self._health_transitions(epoch)
+        v = epoch.virtual
+        if (v.health is not self._prev_health_tuple or v.degraded != self._prev_degraded
+                or v.n_used != self._prev_nused):
+            self._health_transitions(epoch)
         for ev in epoch.events:
             self._queue_text(M.MAV_SEVERITY_INFO, ev)
         out = self._flush_texts(t)
-        s = self.sched
-        if s.due("HEARTBEAT", t):
-            out.append(self._pack(self._heartbeat()))
-        if s.due("SYS_STATUS", t):
-            out.append(self._pack(self._sys_status(epoch)))
-        if s.due("ATTITUDE", t):
-            out.append(self._pack(self._attitude(epoch)))
-        if s.due("ATTITUDE_QUATERNION", t):
-            out.append(self._pack(self._attitude_quaternion(epoch)))
-        if s.due("HIGHRES_IMU", t):
-            out.append(self._pack(self._highres_virtual(epoch)))
-        if epoch.per_imu and s.due("HIGHRES_IMU_N", t):
-            out.extend(self._pack(m) for m in self._highres_per_imu(epoch))
-        if self.odometry.mode != ODOM_OFF and s.due("ODOMETRY", t):
-            out.append(self._pack(self._odometry(epoch)))
-        if s.due("NAMED_VALUE_FLOAT", t):
-            out.extend(self._pack(m) for m in self._named_values(epoch))
-        if self.autopilot is not None and not self.identity.standalone and s.due("TIMESYNC", t):
-            out.append(self._pack(M.MAVLink_timesync_message(0, self.timesync.request(t * 1000))))
+        build = self._builders
+        for name in self.sched.fire(self._streams(bool(epoch.per_imu)), t):
+            out += map(self._pack, build[name](epoch))
         return out
 
     def _streams(self, per_imu: bool) -> tuple[str, ...]:
@@ -559,6 +597,10 @@ class MavComponent:
 
     def _flush_texts(self, t_us: int) -> list[M.MAVLink_message]:
         lim = self.text_limit
+        if not self._texts and not self.stats.texts_dropped and self._tokens >= lim.burst:
+            # nothing waiting and the bucket full (tokens == burst exactly): only its time moves
+            self._token_t_us = t_us if self._token_t_us is None else max(t_us, self._token_t_us)
+            return []
         if self._token_t_us is not None and t_us > self._token_t_us:
             self._tokens = min(float(lim.burst), self._tokens + (t_us - self._token_t_us) * 1e-6 * lim.per_s)
         self._token_t_us = t_us if self._token_t_us is None else max(t_us, self._token_t_us)
@@ -615,6 +657,7 @@ class MavComponent:
         if v.n_used == 0 and self._prev_nused != 0 and v.health:
             self._queue_text(M.MAV_SEVERITY_CRITICAL, "vIMU: no IMU in use")
         self._prev_health = cur
+        self._prev_health_tuple = v.health
         self._prev_degraded = v.degraded
         self._prev_nused = v.n_used
 
@@ -696,7 +739,7 @@ class MavComponent:
         fields_updated = HRI_ACC | HRI_GYR
         mag = (0.0, 0.0, 0.0)
         if mag_ut is not None and _finite(mag_ut):
-            mag = tuple(x * G_PER_UT for x in mag_ut)  # type: ignore[assignment]
+            mag = (mag_ut[0] * G_PER_UT, mag_ut[1] * G_PER_UT, mag_ut[2] * G_PER_UT)
             fields_updated |= HRI_MAG
         if math.isfinite(temp_c):
             fields_updated |= HRI_TEMP
@@ -731,10 +774,10 @@ class MavComponent:
         n = e.nav
         cfg = self.odometry
         frame = M.MAV_FRAME_LOCAL_FRD if cfg.mode == ODOM_ARDUPILOT else M.MAV_FRAME_LOCAL_NED
-        r_nb = quat_to_dcm(n.q_nb)
         att_block = _diag(n.att_var)
         rate_block = _diag(e.virtual.gyr_var)
         if cfg.dead_reckoning:
+            r_nb = quat_to_dcm(n.q_nb)
             x, y, z = n.pos_ned_m
             vb = [sum(r_nb[k][i] * n.vel_ned_mps[k] for k in range(3)) for i in range(3)]   # Rᵀ v_ned
             pose = _block_cov_ut(_diag(n.pos_var), att_block)
