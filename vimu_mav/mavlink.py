@@ -496,11 +496,12 @@ class MavComponent:
     def on_epoch(self, epoch: Epoch) -> list[M.MAVLink_message]:
         """Messages due at ``epoch.t_us``: health texts first, then the scheduled streams.
 
-        Most epochs carry nothing (at 2 × 400 Hz, 80 of 400 a second carry a stream), so what they cost is
-        kept to three checks, each exact: the health transitions run only when the health tuple, the
-        degraded flag or ``n_used`` differ from the last epoch's (the fusion shares one tuple between
-        epochs while nothing moved); the text bucket is only brought up to time while it is full and
-        empty; the streams are asked only from the earliest due time of those this epoch can send."""
+        Most epochs carry nothing (at 2 × 400 Hz about 80 of 400 a second carry a stream), so what they
+        cost is kept to three checks, each exact: the health transitions run only when the health tuple
+        object, the degraded flag or ``n_used`` differ from the last epoch's (the fusion shares one tuple
+        between epochs while nothing moved); a full text bucket with nothing waiting only notes the time;
+        the scheduler (:meth:`RateScheduler.fire`) compares ``t`` with the cached earliest due time of the
+        streams this epoch can send."""
         self.stats.epochs += 1
         t = epoch.t_us
         self.last_epoch = epoch
@@ -597,8 +598,9 @@ class MavComponent:
 
     def _flush_texts(self, t_us: int) -> list[M.MAVLink_message]:
         lim = self.text_limit
-        if not self._texts and not self.stats.texts_dropped and self._tokens >= lim.burst:
-            # nothing waiting and the bucket full (tokens == burst exactly): only its time moves
+        if not self._texts and not self.stats.texts_dropped and self._tokens == lim.burst:
+            # nothing waiting and the bucket full: it stays full (min(burst, burst + refill) is burst
+            # exactly), only its time moves
             self._token_t_us = t_us if self._token_t_us is None else max(t_us, self._token_t_us)
             return []
         if self._token_t_us is not None and t_us > self._token_t_us:
