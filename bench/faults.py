@@ -3,9 +3,9 @@
 For every single-IMU fault kind of the simulator, on each IMU in turn and over several seeds of the
 ``flight`` profile (fault injected while airborne), measure:
 
-* detection latency: fault onset → the faulty IMU's weight drops to zero and stays there for the rest
-  of the window (an unresolved two-IMU split that holds the healthy IMU counts; one that holds the
-  faulty IMU does not); for the timeout (dropout) also in sample periods after the last frame; for the
+* detection latency: fault onset → the faulty IMU is excluded and its weight is zero for the rest of
+  the window (an unresolved two-IMU split that holds the healthy IMU counts; one that holds the
+  faulty IMU does not); for the timeout (dropout) also in sample periods after the onset; for the
   bias ramp also from the moment the injected bias reaches the gyro gate (2 °/s);
 * wrong exclusions: the healthy IMU excluded as the culprit, or any IMU excluded outside a fault
   window; wrong holds: an unresolved two-IMU split that set the healthy IMU aside for a while (the
@@ -20,6 +20,7 @@ translations with 30° tilts, lever arms): the number of exclusions (target 0).
     python bench/faults.py --seeds 1 --nominal 120
     python bench/faults.py --rate 400            # the same at 2 x 400 Hz (AMG, ODR 400 Hz)
     python bench/faults.py --uncalibrated        # mounts without magnetometer calibration
+    python bench/faults.py --scenario static --kinds noise --nominal 0   # without vibration
 """
 from __future__ import annotations
 
@@ -53,17 +54,24 @@ GATE_DPS = 2.0
 
 
 def latency(run, imu: int, t0: float, t1: float) -> float | None:
-    """Fault onset → the faulty IMU's weight is zero for the rest of the window (s), or None."""
+    """Fault onset → the faulty IMU is EXCLUDED (an unresolved hold counts) and its weight is zero for
+    the rest of the window (s), or None. Both: an IMU that delivers nothing has weight zero in its
+    epochs from the first missing sample on, before the timeout excludes it."""
+    t_x = next((e.t_us * 1e-6 for e in run.events
+                if e.imu == imu and e.new == Health.EXCLUDED and t0 <= e.t_us * 1e-6 < t1), None)
+    if t_x is None:
+        return None
     m = (run.t_s >= t0) & (run.t_s < t1)
     w = run.weights[m, imu]
     t = run.t_s[m]
     nz = np.nonzero(w > 0.0)[0]
     if len(nz) == 0:
-        return float(t[0] - t0) if len(t) else None
-    last = nz[-1]
-    if last == len(w) - 1:
+        t_w = float(t[0]) if len(t) else t0
+    elif nz[-1] == len(w) - 1:
         return None
-    return float(t[last + 1] - t0)
+    else:
+        t_w = float(t[nz[-1] + 1])
+    return max(t_w, t_x) - t0
 
 
 def false_exclusions(run, imu: int | None, t0: float, t1: float, readmit_s: float = 10.0) -> tuple[int, int]:
@@ -90,6 +98,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--imus", type=int, default=2)
     ap.add_argument("--nominal", type=float, default=1800.0, help="seconds of nominal flight (0: skip)")
     ap.add_argument("--scenario", default="flight")
+    ap.add_argument("--kinds", default="",
+                    help="comma-separated simulator fault kinds to run (default: all), e.g. noise,gyro_bias_ramp")
     ap.add_argument("--rate", type=float, default=100.0,
                     help="board poll rate per IMU, Hz (above 100 Hz the chips run AMG at that ODR)")
     ap.add_argument("--no-recovery", action="store_true", help="without the pipeline's LaneRecovery")
@@ -108,7 +118,12 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'fault':<22} {'runs':>4} {'detected':>8} {'lat mean s':>10} {'lat max s':>9} {'extra':>14} "
           f"{'wrong excl':>10} {'wrong hold':>10} {'RMSE fused':>10} {'RMSE healthy':>12} {'ratio max':>9}")
     ok_all = True
-    for label, kind, value in (KINDS if args.seeds > 0 else ()):   # --seeds 0: the nominal run only
+    only = {k for k in args.kinds.split(",") if k}
+    unknown = only - {k for _, k, _ in KINDS}
+    if unknown:
+        ap.error(f"--kinds: unknown {', '.join(sorted(unknown))}; accepted: {', '.join(k for _, k, _ in KINDS)}")
+    kinds = [row for row in KINDS if not only or row[1] in only]
+    for label, kind, value in (kinds if args.seeds > 0 else ()):   # --seeds 0: the nominal run only
         lats, extra, fe, fh, rf, rh, ratios = [], [], 0, 0, [], [], []
         n_runs = 0
         for seed in range(args.seeds):
@@ -130,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
                 rh.append(h)
                 ratios.append(fused / h if h > 0 else math.nan)
                 if lat is not None and kind == "dropout":
-                    # latency in sample periods after the last frame before the window
+                    # latency in sample periods after the onset (the first sample not sent)
                     extra.append(lat * cfg.rate_hz)
                 elif lat is not None and kind == "gyro_bias_ramp":
                     t_gate = GATE_DPS / (value * math.sqrt(3.0))
@@ -147,7 +162,8 @@ def main(argv: list[str] | None = None) -> int:
               f"{np.mean(rf):10.3f} {np.mean(rh):12.3f} {np.nanmax(ratios):9.3f}")
         sys.stdout.flush()
         ok_all &= len(det) == n_runs and fe == 0 and np.nanmax(ratios) <= 1.2
-    print(f"targets (all detected, no wrong exclusion, ratio <= 1.2): {'met' if ok_all else 'NOT met'}")
+    if args.seeds > 0:
+        print(f"targets (all detected, no wrong exclusion, ratio <= 1.2): {'met' if ok_all else 'NOT met'}")
     if args.nominal > 0:
         cfg = SimConfig(scenario=args.scenario, duration_s=args.nominal, seed=1234, n_imu=args.imus, **rate)
         run = run_session(cfg)

@@ -153,24 +153,43 @@ def test_dropout_then_epochs_without_the_silent_imu():
     assert all(t2 > t1 for (t1, _, _), (t2, _, _) in zip(out, out[1:]))
 
 
-def test_timeout_has_a_floor_for_bus_stalls():
-    """At 400 Hz three periods are 7.5 ms, less than one BNO055 clock stretch (tails of a few ms): the
-    timeout is at least ``timeout_min_us`` (11 ms), so a stalled IMU is still expected; at 100 Hz the
-    three periods (30 ms) apply."""
+def test_a_bus_stall_is_not_a_timeout_but_a_dropout_is():
+    """At 400 Hz three periods are 7.5 ms, less than one BNO055 clock stretch (tails of a few ms). The
+    board reads both IMUs on one bus, so a stretch delays every read behind it: the other IMU delivers
+    one sample in the gap and the stalled IMU is still expected. An IMU that stopped misses whole rounds
+    the other completes: two samples of the other and three periods make it a timeout."""
     ea = EpochAligner(2, timeout_periods=3.0)
     for i in range(20):
         ea.push(sample(0, i * 2500), "a")
         ea.push(sample(1, i * 2500 + 500), "b")
-    last1 = 19 * 2500 + 500
-    assert ea.timeout_us(1) == pytest.approx(11_000.0)
-    assert ea.expected(1, last1 + 10_500)              # period + an 8 ms stretch: not a timeout
-    assert not ea.expected(1, last1 + 11_500)
+    t0 = 20 * 2500
+    ea.push(sample(0, t0), "a")                  # IMU 0's burst stretched by 8 ms: IMU 1 is read late
+    ea.push(sample(1, t0 + 8500), "b")
+    assert ea.timeout_us(0) == pytest.approx(7500.0)
+    assert ea.others_since(0) == 1
+    assert ea.expected(0, t0 + 8500)             # silent for 8.5 ms > 3 periods, yet a stall
+    ea.push(sample(0, t0 + 9000), "a")           # the next round (the ticks in between were lost)
+    ea.push(sample(1, t0 + 9500), "b")
+    assert ea.expected(0, t0 + 9500) and ea.others_since(0) == 1
+    # IMU 0 stops: IMU 1 delivers every period; timed out at the first sample past 3 periods
+    out = []
+    for j in range(1, 5):
+        ea.push(sample(1, t0 + 9500 + j * 2500), "b")
+        out.append(ea.expected(0, t0 + 9500 + j * 2500))
+    assert out == [True, True, False, False]     # silent 3.0, 5.5, 8.0 (> 7.5 ms, 3 samples of IMU 1), 10.5
     slow = EpochAligner(2, timeout_periods=3.0)
     for i in range(20):
         slow.push(sample(0, i * 10_000), "a")
         slow.push(sample(1, i * 10_000 + 500), "b")
     assert slow.timeout_us(1) == pytest.approx(30_000.0, rel=1e-3)
-    assert EpochAligner(2, timeout_min_us=0.0).timeout_min_us == 0.0
+    floor = EpochAligner(2, timeout_min_us=11_000.0)
+    for i in range(20):
+        floor.push(sample(0, i * 2500), "a")
+        floor.push(sample(1, i * 2500 + 500), "b")
+    assert floor.timeout_us(1) == pytest.approx(11_000.0)
+    for j in range(1, 5):
+        floor.push(sample(0, 19 * 2500 + j * 2500), "a")
+    assert floor.expected(1, 19 * 2500 + 500 + 10_500) and not floor.expected(1, 19 * 2500 + 500 + 11_500)
 
 
 def test_an_earlier_sample_within_the_skew_joins_the_epoch():

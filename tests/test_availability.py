@@ -2,8 +2,9 @@
 
 Found on the simulator at 2 × 400 Hz: BNO055 clock stretches longer than three periods timed a healthy
 IMU out, and with both excluded in turn the virtual IMU gave no output for seconds. These tests keep
-both fixed: the timeout floor (align.py) and no timeout exclusion for a silence all IMUs share
-(fusion.py ``_can_exclude``).
+both fixed: a timeout needs another IMU to have delivered whole rounds meanwhile (align.py; a stall of
+the shared bus lets it deliver one sample), and a silence all IMUs share excludes none (fusion.py
+``_can_exclude``).
 """
 from __future__ import annotations
 
@@ -45,14 +46,17 @@ def test_fast_rates_keep_both_imus(rate_hz):
 @pytest.mark.parametrize("rate_hz", [100.0, 400.0])
 def test_an_outage_of_every_imu_excludes_none(rate_hz):
     """Both IMUs silent for 200 ms together (a board or link outage): the output pauses and resumes with
-    both IMUs fused at once, instead of one of them set aside for the re-admission period."""
+    both IMUs fused at once, instead of one of them set aside for the re-admission period; neither is
+    even suspected (the one read first after the outage does not time the other out)."""
     eps, _ = _run(rate_hz, faults=("0:dropout:10:10.2", "1:dropout:10:10.2"), duration_s=25.0)
     t = np.array([e.t_us for e in eps]) * 1e-6
     gap = np.diff(t).max()
     assert 0.19 < gap < 0.25
     events = [x for e in eps for x in e.events]
     assert not [x for x in events if "EXCLUDED" in x]
-    assert any("SUSPECT: silent, and no other usable IMU delivered meanwhile" in x for x in events)
+    assert not [x for x in events if "SUSPECT" in x]
+    first = next(e for e in eps if e.t_us * 1e-6 >= 10.19)
+    assert all(h.weight > 0.2 for h in first.virtual.health)
     after = [e for e in eps if 10.5 <= e.t_us * 1e-6 <= 11.0]
     assert after and all(min(h.weight for h in e.virtual.health) > 0.2 for e in after)
 
@@ -72,13 +76,17 @@ def test_a_dropout_of_one_imu_is_still_a_timeout(rate_hz):
     assert inside.sum() > 0.9 * 3.9 * rate_hz and np.all(w[inside] == 0.0)
 
 
-def test_the_timeout_floor_is_a_fusion_parameter():
+def test_the_timeout_rule_is_made_of_fusion_parameters():
     from vimu_mav.fusion import FusionParams, VirtualImu
     mounts = (MountConfig(), MountConfig())
-    assert VirtualImu(mounts, FusionParams())._epochs.timeout_min_us == pytest.approx(11_000.0)
-    assert VirtualImu(mounts, FusionParams(timeout_min_s=0.02))._epochs.timeout_min_us == pytest.approx(20_000.0)
+    ep = VirtualImu(mounts, FusionParams())._epochs
+    assert (ep.timeout_min_us, ep.timeout_others) == (0.0, 2)
+    ep = VirtualImu(mounts, FusionParams(timeout_min_s=0.02, timeout_others=3))._epochs
+    assert ep.timeout_min_us == pytest.approx(20_000.0) and ep.timeout_others == 3
     with pytest.raises(ValueError, match="timeout_min_s"):
         FusionParams(timeout_min_s=-1.0)
+    with pytest.raises(ValueError, match="timeout_others"):
+        FusionParams(timeout_others=0)
 
 
 def test_a_magnetic_disturbance_on_one_calibrated_imu_excludes_only_its_magnetometer():

@@ -122,7 +122,9 @@ def test_arducopter_flight_tilt_against_autopilot(tmp_path):
           f"|pitch| median {med_p:.2f} p90 {p90_p:.2f} deg")
     assert med_r < 2.0 and med_p < 3.0
     # measured: |roll| median 0.98 p90 6.01, |pitch| median 2.03 p90 3.40 deg (SCALED_IMU2, arriving
-    # after SCALED_IMU with a time 1 ms before it, joins its epoch; IMU2 is excluded for NOISE at 135 s).
+    # after SCALED_IMU with a time 1 ms before it, joins its epoch). IMU2 is excluded for NOISE at 135 s,
+    # rightly: at rest (130-300 s) its second differences are 3-9x IMU1's in gyro and 5x in accel (rms),
+    # 10-80x in power against the 6x rule; in flight both are dominated by motion at 2.9 Hz.
     # Before: median 1.52 / p90 5.75 roll while every epoch held one IMU only and a telemetry gap both
     # streams share timed IMU2 out at 375 s
     assert p90_r < 7.0 and p90_p < 7.0

@@ -15,10 +15,15 @@ Three jobs, in the order a sample meets them:
    an epoch closes as soon as every *expected* IMU has delivered a sample; a second sample of an IMU
    already in the open epoch, or a sample more than ``max_skew_frac`` of a period after the epoch's
    first (or before it: arrival order need not be time order in a third-party log), closes it first, so
-   samples further apart than that are never mixed. An IMU that has been silent for ``timeout_periods``
-   of its own period, and at least ``timeout_min_us``, is no longer expected (fusion declares it TIMEOUT). The floor is one period plus the longest normal bus stall:
-   BNO055 clock stretching has tails of a few milliseconds (protocol.md; the simulator caps them at
-   8 ms), which at 400 Hz is more than three periods and must not exclude a healthy IMU.
+   samples further apart than that are never mixed. An IMU is no longer expected (fusion declares it
+   TIMEOUT) once it has been silent for ``timeout_periods`` of its own period *and* another IMU has
+   delivered at least ``timeout_others`` samples since its last one (and, optionally, for at least
+   ``timeout_min_us``). The second condition is what tells a dropout from a bus stall: the board reads
+   the IMUs one after another on one bus, so a BNO055 clock stretch (tails of a few milliseconds,
+   protocol.md; the simulator caps them at 8 ms, more than three periods at 400 Hz) delays every read
+   behind it, and the other IMU delivers at most one sample (the one read right after the stretched
+   burst) before the stalled IMU's next round; an IMU that stopped misses whole rounds the other
+   completes.
    The epoch time is the mean of its samples' times (the time the average of the values refers to).
 """
 from __future__ import annotations
@@ -35,8 +40,9 @@ log = logging.getLogger(__name__)
 
 _MAG_NEW = int(SampleFlags.MAG_NEW)
 
-#: default floor of the timeout (µs): a 2.5 ms period plus an 8 ms clock stretch plus margin (module docstring)
-TIMEOUT_MIN_US = 11_000.0
+#: samples another IMU must have delivered since a silent IMU's last one before it can time out (module
+#: docstring: a clock stretch on the shared bus lets the other IMU deliver one)
+TIMEOUT_OTHERS = 2
 
 Matrix3 = tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
 
@@ -221,18 +227,22 @@ class EpochAligner:
     e.g. I2C_ERROR) and returns the epochs that closed, oldest first: a list of ``(t_us, bodies, raws)``.
     """
 
-    __slots__ = ("n", "max_skew_frac", "timeout_periods", "timeout_min_us", "_bodies", "_raws", "_count",
-                 "_first_t", "last_t", "period_us", "_t0", "initial_skew_us")
+    __slots__ = ("n", "max_skew_frac", "timeout_periods", "timeout_min_us", "timeout_others", "_bodies",
+                 "_raws", "_count", "_first_t", "last_t", "period_us", "_t0", "initial_skew_us", "_n_rx",
+                 "_rx_at_last")
 
     def __init__(self, n_imu: int, max_skew_frac: float = 0.5, timeout_periods: float = 3.0,
-                 initial_skew_us: float = 2000.0, timeout_min_us: float | None = None) -> None:
+                 initial_skew_us: float = 2000.0, timeout_min_us: float = 0.0,
+                 timeout_others: int = TIMEOUT_OTHERS) -> None:
         if n_imu < 1:
             raise ValueError("need at least one IMU")
         self.n = n_imu
         self.max_skew_frac = max_skew_frac
         self.timeout_periods = timeout_periods
-        #: silence shorter than this is never a timeout, µs: one period plus a bus stall (module docstring)
-        self.timeout_min_us = TIMEOUT_MIN_US if timeout_min_us is None else timeout_min_us
+        #: silence shorter than this is never a timeout, µs (0: the periods alone)
+        self.timeout_min_us = timeout_min_us
+        #: another IMU's samples since a silent IMU's last one, at least, for a timeout (module docstring)
+        self.timeout_others = timeout_others
         #: skew limit before any sample period is known (the first round), µs
         self.initial_skew_us = initial_skew_us
         self._bodies: list[BodyImuSample | None] = [None] * n_imu
@@ -244,15 +254,31 @@ class EpochAligner:
         #: estimated sample period of each IMU, µs (0 until two samples were seen)
         self.period_us: list[float] = [0.0] * n_imu
         self._t0: int | None = None
+        #: samples received from each IMU, and those counts as they were at each IMU's latest sample
+        self._n_rx: list[int] = [0] * n_imu
+        self._rx_at_last: list[list[int]] = [[0] * n_imu for _ in range(n_imu)]
 
     def expected(self, k: int, t_us: int) -> bool:
-        """IMU k is expected in the epoch at ``t_us`` unless silent for ``timeout_periods`` periods."""
+        """IMU k is expected in the epoch at ``t_us``, i.e. not timed out: silent for at most
+        ``timeout_periods`` periods (and ``timeout_min_us``), or silent longer while no other IMU has
+        delivered ``timeout_others`` samples since its last one (a bus stall, module docstring)."""
         last = self.last_t[k]
         if last is None:
             last = self._t0 if self._t0 is not None else t_us
         silent = t_us - last
         # timeout_us(k) is never below timeout_min_us: a silence within the floor needs no period
-        return silent <= self.timeout_min_us or silent <= self.timeout_us(k)
+        return silent <= self.timeout_min_us or silent <= self.timeout_us(k) or \
+            self.others_since(k) < self.timeout_others
+
+    def others_since(self, k: int) -> int:
+        """The most samples any other IMU has delivered since IMU k's latest one (since the start if it
+        never spoke)."""
+        n_rx, at = self._n_rx, self._rx_at_last[k]
+        most = 0
+        for j in range(self.n):
+            if j != k and n_rx[j] - at[j] > most:
+                most = n_rx[j] - at[j]
+        return most
 
     def timeout_us(self, k: int) -> float:
         """Silence (µs) after which IMU k is no longer expected: ``timeout_periods`` of its period, at
@@ -310,6 +336,9 @@ class EpochAligner:
         self._bodies[k] = body
         self._count += 1
         self.last_t[k] = t
+        n_rx = self._n_rx
+        n_rx[k] += 1
+        self._rx_at_last[k] = n_rx.copy()
         if self._count == self.n or self._all_in(t):
             out.append(self._close())
         return out

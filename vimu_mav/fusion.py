@@ -96,8 +96,9 @@ class FusionParams:
     """Every threshold of the virtual IMU (units in the names; defaults in brackets).
 
     Epochs: ``max_skew_frac`` [0.5] of a sample period is the most two samples of one epoch may be
-    apart; ``timeout_periods`` [3] periods of silence, and at least ``timeout_min_s`` [0.011 s: a 400 Hz
-    period plus an 8 ms BNO055 clock stretch, align.py], make an IMU TIMEOUT (target: within 5 periods).
+    apart; ``timeout_periods`` [3] periods of silence (and at least ``timeout_min_s`` [0 s]) while another
+    IMU delivered at least ``timeout_others`` [2] samples make an IMU TIMEOUT (target: within 5 periods;
+    a BNO055 clock stretch on the shared bus lets the other deliver only one, align.py).
     Noise: ``tau_var_s`` [1.0 s] averaging time; ``*_var_floor`` the smallest variance credited to a
     sensor (gyro [2.5e-7 (rad/s)²], accel [2e-5 (m/s²)²], mag [0.02 µT²]); ``*_var_init`` the prior
     before data (≈ BNO055 noise at 100 Hz); ``weight_cap_factor`` [1.5]: no weight above factor/n_used.
@@ -148,7 +149,8 @@ class FusionParams:
     align: AlignParams = field(default_factory=AlignParams)
     max_skew_frac: float = 0.5
     timeout_periods: float = 3.0
-    timeout_min_s: float = 0.011
+    timeout_min_s: float = 0.0
+    timeout_others: int = 2
     tau_var_s: float = 1.0
     gyr_var_floor_rads2: float = 2.5e-7
     acc_var_floor_mps2_2: float = 2e-5
@@ -223,6 +225,8 @@ class FusionParams:
                 raise ValueError(f"{name} must be > 0")
         if not self.timeout_min_s >= 0.0:
             raise ValueError("timeout_min_s must be >= 0")
+        if not (isinstance(self.timeout_others, int) and self.timeout_others >= 1):
+            raise ValueError("timeout_others must be an integer >= 1")
         if self.weight_cap_factor < 1.0:
             raise ValueError("weight_cap_factor must be >= 1 (equal weights must be allowed)")
 
@@ -472,7 +476,7 @@ class VirtualImu:
         self._align = [a.align for a in self._aligners]
         self._inv_i2c_window = 1.0 / p.i2c_window_s
         self._epochs = EpochAligner(self.n, p.max_skew_frac, p.timeout_periods,
-                                    timeout_min_us=p.timeout_min_s * 1e6)
+                                    timeout_min_us=p.timeout_min_s * 1e6, timeout_others=p.timeout_others)
         self._imus = [_Imu(k, p) for k in range(self.n)]
         self.events: list[FusionEvent] = []
         self._last_epoch: tuple[list, list] | None = None
@@ -488,6 +492,7 @@ class VirtualImu:
         self._n_out = 0            # IMUs EXCLUDED or READMITTING
         self._health_dirty = True
         self._hc = 0
+        self._health_n = 0         # IMUs used in the epoch the health tuple was last checked at
         self._noise_tick = 0
         self._w_rep = [(0.0, 0.0)] * self.n
         self._n_off = 0
@@ -627,9 +632,8 @@ class VirtualImu:
         last = im.last_sample_t
         dt = 0.0 if last is None else (t - last) * 1e-6
         im.last_sample_t = t
-        # a new run after a timeout gap (timeout_us is never below timeout_min_us: no lookup within it)
-        ep = self._epochs
-        if last is None or (t - last > ep.timeout_min_us and t - last > ep.timeout_us(im.k)):
+        # a new run after a gap that was a timeout (the aligner has not seen this sample yet)
+        if last is None or not self._epochs.expected(im.k, t):
             im.run_t0 = t
         if im.i2c_bucket and dt > 0.0:
             k = 1.0 - dt * self._inv_i2c_window
@@ -1738,6 +1742,10 @@ class VirtualImu:
             self._mref.step(self._dt, fused[0], fused[1], fused[2], mag)
         else:
             self._mref.reset_window()
+        if n != self._health_n:
+            # an IMU dropped out of (or came back into) this epoch: the weights jumped, report them now
+            self._health_n = n
+            self._health_dirty = True
         self._refresh_health()
         if n == 1:
             temp = used[0].temp_c
