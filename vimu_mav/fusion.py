@@ -632,8 +632,11 @@ class VirtualImu:
         last = im.last_sample_t
         dt = 0.0 if last is None else (t - last) * 1e-6
         im.last_sample_t = t
-        # a new run after a gap that was a timeout (the aligner has not seen this sample yet)
-        if last is None or not self._epochs.expected(im.k, t):
+        # a new run after a gap that was a timeout (the aligner has not seen this sample yet; a gap within
+        # timeout_periods of the period is none, without asking it)
+        ep = self._epochs
+        per = ep.period_us[im.k]
+        if last is None or ((per == 0.0 or t - last > ep.timeout_periods * per) and not ep.expected(im.k, t)):
             im.run_t0 = t
         if im.i2c_bucket and dt > 0.0:
             k = 1.0 - dt * self._inv_i2c_window
