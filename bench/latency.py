@@ -223,7 +223,7 @@ def live_run(rate_hz: float, seconds: float, warmup_s: float, profile: str | Non
     (tmp / "bench.toml").write_text(config_toml(rate_hz, port, tmp, attitude_hz))
     env = dict(os.environ, STATE_DIRECTORY=str(tmp))
     log = open(tmp / "service.log", "wb")
-    proc = subprocess.Popen(_command(profile) + ["run", "--config", str(tmp / "bench.toml"), "--source", pts,
+    proc = subprocess.Popen(_command(profile) + ["-v", "run", "--config", str(tmp / "bench.toml"), "--source", pts,
                                           "--endpoint", f"udpout:127.0.0.1:{port}",
                                           "--duration", f"{total + 30.0:g}"],
                             stdout=log, stderr=subprocess.STDOUT, env=env, cwd=tmp)
@@ -346,6 +346,7 @@ def live_run(rate_hz: float, seconds: float, warmup_s: float, profile: str | Non
                            "cpu_us_per_epoch": cpu / 100.0 / rate_hz * 1e6 if cpu is not None else None,
                            "window_s": wall, "service_rss_mb": rss,
                            "exit_code": proc.returncode}
+    res["loop"] = loop_counts((tmp / "service.log").read_text(errors="replace"))
     if keep_series:
         res["series"] = series
     if lat_ms:
@@ -357,8 +358,36 @@ def live_run(rate_hz: float, seconds: float, warmup_s: float, profile: str | Non
                    p99_ms_lower=low_ms[min(len(low_ms) - 1, int(round(0.99 * (len(low_ms) - 1))))],
                    slow_writes=sum(1 for ms in measured if ms in sent_after
                                    and sent_after[ms] - sent[ms] > 100_000))
-    shutil.rmtree(tmp, ignore_errors=True)
+    if proc.returncode != 0 or not lat_ms:
+        # keep the service's log of a failed run (and say where it is)
+        res["service_log"] = str(tmp / "service.log")
+    else:
+        shutil.rmtree(tmp, ignore_errors=True)
     return res
+
+
+LOOP_FIELDS = ("passes", "sleeps on the endpoints", "waits on the board", "re-reads", "probes",
+               "due epochs on time", "late", "not due", "samples", "epochs")
+
+
+def loop_counts(log_text: str) -> dict[str, int]:
+    """The service's loop counters from its last ``loop:`` log line (service.py ``_shutdown``): passes,
+    sleeps on the endpoints, waits on the board, re-reads, probes, due epochs on time / late, samples,
+    epochs; {} when the line is missing."""
+    import re
+    lines = [ln for ln in log_text.splitlines() if "loop: " in ln]
+    if not lines:
+        return {}
+    line = lines[-1].split("loop: ", 1)[1]
+    out: dict[str, Any] = {}
+    m = re.search(r"margin (\d+) µs", line)
+    if m:
+        out["margin_us"] = int(m.group(1))
+    for name in LOOP_FIELDS:
+        m = re.search(r"(\d+) " + re.escape(name) + r"\b", line)
+        if m:
+            out[name] = int(m.group(1))
+    return out
 
 
 def run_all(rates: list[float], seconds: float, warmup_s: float, nice: int | None = None,
@@ -419,6 +448,12 @@ def main() -> int:
               f"({r['cpu_us_per_epoch']:.0f} µs/epoch, kernel {r['cpu_sys_percent']:.1f} %); wake-ups {w if w is None else round(w)}/s; "
               f"RSS {r['service_rss_mb']:.1f} MB; blocked writes {r['write_blocked']}; "
               f"link errors {r['link_errors']}")
+        lp = r.get("loop") or {}
+        if lp:
+            print("    loop: " + ", ".join(f"{lp[k]} {k}" for k in LOOP_FIELDS if k in lp)
+                  + (f"; arrival margin {lp['margin_us']} µs" if "margin_us" in lp else ""))
+        if "service_log" in r:
+            print(f"    service log kept: {r['service_log']}")
     return 0
 
 

@@ -367,14 +367,16 @@ def test_batched_loop_on_a_tty_delivers_every_sample_and_answers_the_gcs(tmp_pat
     # the loop batched: it slept on the endpoints while frames waited in the kernel
     coasts = int(err.split(" sleeps on the endpoints")[0].rsplit("(", 1)[1])
     assert coasts > 0
-    # ATTITUDE at the configured 50 Hz on sample time, one per 20 ms, until the GCS raised it
+    # ATTITUDE at the configured 50 Hz on sample time, one per 20 ms, until the GCS raised it (the step
+    # into the epoch rate, from the last 50 Hz ATTITUDE to the first epoch after the command, is anything
+    # up to 20 ms: the 50 Hz part ends before it)
     steps = [b - a for a, b in zip(att, att[1:])]
-    k = next(i for i, d in enumerate(steps) if d < 10)
-    before, after = att[:k + 1], att[k + 1:]
+    k = next(i for i in range(len(steps)) if all(d < 10 for d in steps[i:i + 5]))
+    before, after = att[:k], att[k:]
     assert len(before) >= 60
     rate = (len(before) - 1) / ((before[-1] - before[0]) / 1000.0)
     assert 47.0 < rate < 53.0, rate
-    assert all(15 <= d <= 25 for d in steps[:k]), sorted(steps[:k])[-5:]
+    assert all(15 <= d <= 25 for d in steps[:k - 1]), (sorted(steps[:k - 1])[:5], sorted(steps[:k - 1])[-5:])
     # then at every epoch (2.5 ms): none missing
     epochs = (after[-1] - after[0]) / 2.5 + 1
     assert len(after) > 400 and 0.97 * epochs <= len(after) <= 1.03 * epochs, (len(after), epochs)
@@ -396,3 +398,94 @@ def test_batching_follows_the_configuration(tmp_path, monkeypatch):
     off = Service(dataclasses.replace(cfg, service=dataclasses.replace(cfg.service, batch=False,
                                                                        max_sleep_s=0.005)))
     assert not off.batch and off.max_sleep_s == pytest.approx(0.005)
+
+
+def _loop_counts(err: str) -> dict[str, float]:
+    """The service's loop counters (its ``loop:`` log line at exit) and the clock skew (``clock:`` line)."""
+    import re
+    line = err.split("loop: ", 1)[1].splitlines()[0]
+    out: dict[str, float] = {}
+    for name in ("passes", "sleeps on the endpoints", "waits on the board", "re-reads", "probes",
+                 "due epochs on time", "late", "not due", "samples", "epochs"):
+        out[name] = int(re.search(r"(\d+) " + re.escape(name) + r"\b", line).group(1))
+    out["skew_ppm"] = float(re.search(r"skew (-?[\d.]+) ppm", err).group(1))
+    return out
+
+
+def test_batched_loop_wakes_once_per_due_epoch_and_keeps_the_clock_on_the_arrivals(tmp_path):
+    """2 x 400 Hz into a real pty at the default stream rates (ATTITUDE 50 Hz, ODOMETRY 30 Hz: ~80 of the
+    400 epochs per second carry an output): the loop sleeps until just after the predicted arrival of
+    each due epoch's closing frame and reads it with the frames before it, so it makes well under two
+    passes per due epoch (the loop that woke before the frame and then waited on the board made three:
+    the timer, IMU0's frame, IMU1's frame); one due epoch in every 0.2 s of board time is a probe whose
+    frames are read as they arrive, which keeps the clock model's envelope on the true arrivals (with
+    only late reads it climbs, and the wake-ups and the latency with it: bench/latency.py)."""
+    import threading
+    import tty
+
+    from vimu_mav.protocol import decode_all
+    from vimu_mav.samples import ImuSample
+    from vimu_mav.sim import BoardSim, SimConfig
+    from vimu_mav.tlog import board_wire
+
+    board_s = 5.0
+    wire = list(BoardSim(SimConfig(scenario="static", duration_s=board_s, seed=7, rate_hz=400.0,
+                                   odr_hz=400.0)).wire())
+    sent = [e for e in decode_all(b"".join(b for _, b in wire))[0] if isinstance(e, ImuSample)]
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    pts = os.ttyname(slave)
+    tlog = tmp_path / "live.tlog"
+    p = _start(tmp_path, "--source", pts, "--endpoint", f"udpout:127.0.0.1:{_free_udp_port()}",
+               "--tlog", str(tlog))
+
+    def board() -> None:                         # every frame at its time, none dropped
+        t0 = time.monotonic()
+        for t, data in wire:
+            delay = t0 + t - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            os.write(master, data)
+
+    writer = threading.Thread(target=board, daemon=True)
+    try:
+        t_end = time.monotonic() + 30
+        while not _has_open(p.pid, pts):
+            assert p.poll() is None and time.monotonic() < t_end, p.stderr.read()[-3000:]
+            time.sleep(0.02)
+        time.sleep(0.3)                          # pyserial flushes the input after opening: start after it
+        writer.start()
+        writer.join(board_s + 30.0)
+        assert not writer.is_alive(), "the board thread did not finish writing"
+        time.sleep(0.5)                          # the last frames reach the service
+    finally:
+        rc, err = _stop(p)
+        os.close(master)
+        os.close(slave)
+    assert rc == 0, err[-3000:]
+    got = [e for e in decode_all(b"".join(c for _, c in board_wire(tlog)))[0] if isinstance(e, ImuSample)]
+    assert [(s.imu, s.seq, s.t_us) for s in got] == [(s.imu, s.seq, s.t_us) for s in sent]
+    # the due epochs: the sample times (ms) of the epoch outputs the service sent
+    due: set[int] = set()
+    for _, m in TlogReader(tlog):
+        if (m.get_srcSystem(), m.get_srcComponent()) != (1, 1):
+            continue
+        t = m.get_type()
+        if t == "ATTITUDE":
+            due.add(m.time_boot_ms)
+        elif t in ("ODOMETRY", "HIGHRES_IMU", "ATTITUDE_QUATERNION"):
+            due.add(getattr(m, "time_usec", getattr(m, "time_boot_ms", 0) * 1000) // 1000)
+    c = _loop_counts(err)
+    assert c["samples"] == len(sent)
+    assert 60 * board_s <= len(due) <= 100 * board_s, len(due)
+    # one probe per 0.2 s of board time (chosen on the due times, not on any host timing)
+    assert 0.8 * board_s / 0.2 <= c["probes"] <= board_s / 0.2 + 2, c
+    # most sleeps past the arrival found the due epoch complete, and the loop made well under two passes
+    # per due epoch (three or more before)
+    assert c["due epochs on time"] > c["late"], c
+    assert c["due epochs on time"] >= 0.3 * len(due), (c, len(due))
+    assert c["passes"] < 2.2 * len(due), (c, len(due))
+    # the board's time and the host's are one clock here: the envelope's skew estimate stays near 0 (a
+    # sanity check of the mapping the prediction rests on; the climb without probes takes longer than
+    # this run to show)
+    assert abs(c["skew_ppm"]) < 200.0, c

@@ -9,15 +9,20 @@ loop predicts when the frame closing the next epoch with an output can arrive: t
 number of epoch periods after the last one (:meth:`MavComponent.next_due_us`, rounded so that jitter only
 makes it early), its closing sample lies a learnt offset after the epoch time, and board time maps to
 host time on the line of the latest sample's clock-mapped time (the clock model's lower envelope of the
-receive times: the frame cannot arrive earlier). The loop sleeps until ``COAST_MARGIN_S`` plus the time
-to process the epochs that will be waiting before that, in select on the MAVLink endpoints only (a GCS
-command still wakes it at once), at most ``[service] max_sleep_s``; then it reads everything buffered in one go and
-processes it, and blocks in select on the board and the endpoints until the due epoch is processed. A
-frame that closes a due epoch is therefore read as soon as it arrives, as before; the frames in between
-are read in batches. When the next epoch is due (a stream at the epoch rate) the loop just waits on the
-board: one wake-up per arrival, never an extra timer. Sources without a descriptor (simulator, capture
-files, CAN, pyserial URLs) and a port that is down (reopen with backoff) use the plain loop: a read with
-a short timeout, then a non-blocking poll of the endpoints.
+receive times: the frame cannot arrive earlier, and usually arrives just after). The loop sleeps in
+select on the MAVLink endpoints only (a GCS command still wakes it at once), at most ``[service]
+max_sleep_s``, until a learnt margin AFTER that arrival less the time to process the epochs that will be
+waiting before it; then it reads everything buffered, processes it, and reads again without waiting
+(after a ``sched_yield``: a tty's input reaches the line discipline from a kernel worker) until the due
+epoch is complete. One wake-up per due epoch, when the frame came in time; when it did not (late, or the
+predicted epoch was not the due one) the loop waits on the board and reads the frame as it arrives. The
+due epochs at least ``PROBE_INTERVAL_US`` apart are probes: the loop wakes BEFORE their frames and waits
+on the board, so that some frames are read as they arrive. They keep the clock model's envelope on the
+true arrivals (after a sleep past the arrival every read is late: with no prompt read the envelope, the
+prediction and the wake-ups would climb together) and measure the margin (``ARRIVAL_QUANTILE`` of the
+probes' delays after the prediction). Sources without a descriptor (simulator, capture files, CAN,
+pyserial URLs) and a port that is down (reopen with backoff) use the plain loop: a read with a short
+timeout, then a non-blocking poll of the endpoints.
 
 systemd: READY once the links are set up, STATUS lines, and the watchdog petted by the loop itself, so that
 a stalled pipeline is restarted by systemd while a missing board is only retried by its source (never a
@@ -26,10 +31,12 @@ restart loop). SIGTERM / SIGINT stop the loop; the tlog is closed and the parame
 from __future__ import annotations
 
 import gc
+import os
 import logging
 import math
 import signal
 import time
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -54,12 +61,33 @@ BATCH = True
 # and host-timed heartbeats keep their timing, and the kernel never holds much: 20 ms is 1.8 kB at 921600
 # baud (the line's maximum; 2 × 400 raw frames of 34 bytes are 0.55 kB in 20 ms), under half of the 4 KiB
 # n_tty buffer behind a tty.
-#: the batched loop stops sleeping this long before the predicted arrival of the frame that closes the
-#: next epoch with an output (covers its own wake-up delay and the jitter of the I²C bursts)
+#: the batched loop wakes this long after the predicted arrival of the frame that closes the next epoch
+#: with an output (the prediction is the clock model's lower envelope: the frame is usually there by
+#: then), so that one wake-up reads that frame with the ones before it. It covers the arrival jitter
+#: above the envelope (bench/latency.py: the share of due epochs read on time, and the latency it adds)
+ARRIVAL_MARGIN_S = 0.0004
+#: ... learnt: the ``ARRIVAL_QUANTILE`` of the delays after the predicted arrival at which the probes read
+#: the closing frame (the last ``ARRIVAL_SAMPLES``), within [``MIN_ARRIVAL_MARGIN_S``, ``MAX_ARRIVAL_MARGIN_S``]
+ARRIVAL_QUANTILE = 0.8
+ARRIVAL_SAMPLES = 32
+MIN_ARRIVAL_MARGIN_S = 0.0001
+MAX_ARRIVAL_MARGIN_S = 0.001
+#: probes and epochs off the grid: the loop stops sleeping this long before the predicted arrival and
+#: then waits on the board (covers its own wake-up delay and the jitter of the I²C bursts)
 COAST_MARGIN_S = 0.0005
-#: a shorter sleep is not worth a wake-up of its own (about one frame interval at 2 × 400 Hz): wait on
-#: the board instead
+#: a probe's sleep shorter than this is not worth a wake-up of its own (about one frame interval at
+#: 2 × 400 Hz): it waits on the board instead
 MIN_COAST_S = 0.0008
+#: a sleep until after the arrival shorter than this is not taken (select's timer slack is 50 µs): the
+#: frame is about to arrive, waiting on the board reads it as it does
+MIN_ARRIVAL_WAIT_S = 0.0002
+#: a due epoch at least this long (board time) after the last probe is a probe: the loop wakes before its
+#: frames and reads them as they arrive. After a sleep past the arrival every frame is read late, and the
+#: clock model's lower envelope (the prediction) would climb with those receive times and the wake-ups
+#: with it; the probes' prompt reads keep it on the true arrivals (at least one per 0.25 s clock bin)
+PROBE_INTERVAL_US = 200_000
+#: after a wake-up's batch, at most this many reads without waiting for what arrived while it was processed
+MAX_REREADS = 8
 #: an epoch's measured processing time counts at most this much (a long preemption is not the norm)
 MAX_EPOCH_COST_S = 0.002
 #: the predicted epoch may fall this share of an epoch period before the due time (rounds down, never past it)
@@ -78,6 +106,11 @@ class LoopStats:
     source_errors: int = 0
     coasts: int = 0              # batched loop: sleeps on the endpoints only (the board's frames wait)
     board_waits: int = 0         # batched loop: waits on the board (and the endpoints)
+    rereads: int = 0             # batched loop: reads without waiting after a batch that found frames
+    probes: int = 0              # batched loop: due epochs whose frames were waited for (clock envelope)
+    on_time: int = 0             # sleeps past the predicted arrival after which the due epoch was complete
+    late: int = 0                # ... after which its closing frame had not come: the loop waited on the board
+    not_due: int = 0             # ... after which the predicted epoch was complete but the next one was due
 
 
 def tlog_path(cfg: Config) -> Path | None:
@@ -128,6 +161,7 @@ class Service:
         self.batch = BATCH and cfg.service.batch
         self.max_sleep_s = cfg.service.max_sleep_s
         self.coast_margin_s = COAST_MARGIN_S
+        self.arrival_margin_s = ARRIVAL_MARGIN_S
         # batching state, all from the samples processed: the last epoch's board time, the latest sample's
         # (board µs, clock-mapped host monotonic s), the smoothed epoch period and closing-sample offset
         self._epoch_t_us: int | None = None
@@ -137,6 +171,15 @@ class Service:
         self._epoch_regular = False     # the last epoch came one period after the one before
         self._period_rejects = 0
         self._epoch_cost_s = 0.0        # smoothed wall time to process one epoch (the batch's lead)
+        # the due time the loop is sleeping towards, whether it is a probe, the board time of the last
+        # probe, and the host time a sleep past the arrival ends (None: the sleep ends before it)
+        self._due_us: int | None = None
+        self._probe = False
+        self._probe_us: int | None = None
+        self._after_s: float | None = None
+        self._target_us: float | None = None
+        self._arrival_s: float | None = None
+        self._arrival_delays: deque[float] = deque(maxlen=ARRIVAL_SAMPLES)
         wd = self.notifier.watchdog_interval_s()
         # sd_watchdog_enabled(3): pet at least twice per interval; a quarter leaves margin for a slow loop
         self._pet_interval_s = min(wd / 4.0, 1.0) if wd else 1.0
@@ -216,55 +259,119 @@ class Service:
             self._poll(0.0)
             return n
         wait_s = self._coast_s()
-        if wait_s > MIN_COAST_S:
+        after_s = self._after_s
+        if wait_s > 0.0:
             # nothing is due before then: sleep on the endpoints only, then take what the board buffered
             self.stats.coasts += 1
             self._poll(min(wait_s, self.max_sleep_s))
         else:
             # the next frame may close a due epoch: wait for it (or a GCS message), read it at once
+            after_s = None
             self.stats.board_waits += 1
             self._poll(self.max_sleep_s, (fd,))
-        return self._process(self._read_source(0.0))
+        t_wake = time.monotonic()
+        epoch_us = self._epoch_t_us
+        n = self._process(self._read_source(0.0))
+        due = self._due_us
+        if due is None:
+            return n
+        comp = self.session.component
+        # the frames that arrived while the batch was processed (the due epoch's closing frame, when the
+        # wake-up was timed for it): read without waiting, until the due epoch is complete or none came
+        m = n
+        for _ in range(MAX_REREADS):
+            if not m or comp.next_due_us() != due:
+                break
+            # a tty's input reaches the line discipline from a kernel worker (the flip buffer push), which
+            # on a busy CPU waits until this loop lets it run: give it the CPU before looking
+            os.sched_yield()
+            m = self._process(self._read_source(0.0))
+            if m:
+                n += m
+                self.stats.rereads += 1
+        target_us = self._target_us
+        if target_us is None or self._epoch_t_us == epoch_us:
+            if after_s is not None and time.monotonic() >= after_s:
+                self.stats.late += 1     # a sleep past the predicted arrival, and the frame was not there
+            return n
+        reached = self._epoch_t_us is not None and self._epoch_t_us > target_us - 0.5 * self._epoch_period_us
+        if after_s is not None and time.monotonic() >= after_s:
+            # a sleep past the predicted arrival that ran its course: was the due epoch complete?
+            if comp.next_due_us() != due:
+                self.stats.on_time += 1
+            elif reached:
+                self.stats.not_due += 1  # the predicted epoch came but the next one is due (jitter)
+            else:
+                self.stats.late += 1
+        elif wait_s <= 0.0 and self._probe and reached and self._arrival_s is not None:
+            # a probe read the predicted epoch's closing frame as it arrived: how long after the prediction
+            self._arrival_delay(t_wake - self._arrival_s)
+        return n
+
+    def _arrival_delay(self, delay_s: float) -> None:
+        """A probe's closing frame was read ``delay_s`` after its predicted arrival: the margin of the
+        sleeps past the arrival is the ``ARRIVAL_QUANTILE`` of the last ``ARRIVAL_SAMPLES`` of them."""
+        d = self._arrival_delays
+        d.append(delay_s)
+        if len(d) >= ARRIVAL_SAMPLES // 2:
+            q = sorted(d)[min(len(d) - 1, int(ARRIVAL_QUANTILE * len(d)))]
+            self.arrival_margin_s = min(max(q, MIN_ARRIVAL_MARGIN_S), MAX_ARRIVAL_MARGIN_S)
 
     def _coast_s(self) -> float:
-        """Host seconds the loop may sleep before the frame closing the next epoch with an output can
-        arrive, minus the margin and the time to process what will be waiting; 0 when that frame may come
-        any time (or nothing is known yet).
+        """Host seconds the loop may sleep on the endpoints before it reads the board; 0 when it should
+        wait on the board (the frame closing a due epoch may come any time, or nothing is known yet).
 
         The due epoch is the first at or after the component's next due time: a whole number of epoch
         periods after the last epoch, rounded so that jitter only makes the prediction early. Its closing
         sample's board time maps to host time on the line of the latest sample (board time ≈ host time
         over a few ms); the mapped time is the clock model's lower envelope of the receive times, so the
-        frame cannot arrive before it."""
+        frame cannot arrive before it and usually arrives just after. The loop wakes ``arrival_margin_s``
+        after that arrival, less the time to process the epochs that will be waiting before it, so that
+        one wake-up reads and processes them and then the due epoch (a probe, or an epoch off the grid:
+        ``coast_margin_s`` before it, then it waits on the board). Sets ``_after_s`` (the end of a sleep
+        past the arrival, else None), ``_target_us`` (the predicted due epoch's board time, None off the
+        grid) and ``_arrival_s`` (its closing frame's predicted host arrival)."""
+        self._after_s = None
+        self._target_us = None
         t_epoch_us, ref = self._epoch_t_us, self._sample_ref
         if t_epoch_us is None or ref is None:
             return 0.0
         due_us = self.session.component.next_due_us()
         if due_us is None:
+            self._due_us = None
             return self.max_sleep_s              # no output scheduled: housekeeping only
+        if due_us != self._due_us:
+            self._due_us = due_us
+            self._probe = self._probe_us is None or due_us - self._probe_us >= PROBE_INTERVAL_US
+            if self._probe:
+                self._probe_us = due_us
+                self.stats.probes += 1
         ahead_us = float(due_us - t_epoch_us)
         period = self._epoch_period_us
-        if ahead_us <= period:
-            # the next epoch carries an output (every epoch does at a high rate): wait on the board, as
-            # the plain loop does — a timer wake-up before its frames would only add one
-            return 0.0
-        lead_s = 0.0
-        off_us = 0.0
-        if period > 0.0 and self._epoch_regular:
-            k = max(1, math.ceil(ahead_us / period - EPOCH_TOLERANCE))
-            if k == 1:
-                return 0.0
-            ahead_us = k * period
-            off_us = self._close_off_us
-            # the k - 1 epochs before it will be waiting when we wake: their processing must be done
-            # before the due frame arrives, or it would wait behind them
-            lead_s = (k - 1) * self._epoch_cost_s
-        # (after an irregular epoch — split by a long I²C clock stretch, closed by a timeout — the grid is
-        # not trusted: the due time itself is the earliest the due epoch can be)
-        t_close_us = t_epoch_us + ahead_us + off_us
         t_s_us, host_s = ref
-        arrival_s = host_s + (t_close_us - t_s_us) * 1e-6
-        return arrival_s - self.coast_margin_s - lead_s - time.monotonic()
+        if not (period > 0.0 and self._epoch_regular):
+            # after an irregular epoch (split by a long I²C clock stretch, closed by a timeout) the grid is
+            # not trusted: the due time itself is the earliest the due epoch can be; wait on the board for it
+            if ahead_us <= period:
+                return 0.0
+            wait_s = host_s + (due_us - t_s_us) * 1e-6 - self.coast_margin_s - time.monotonic()
+            return wait_s if wait_s > MIN_COAST_S else 0.0
+        k = max(1, math.ceil(ahead_us / period - EPOCH_TOLERANCE))
+        self._target_us = t_epoch_us + k * period
+        arrival_s = self._arrival_s = host_s + (self._target_us + self._close_off_us - t_s_us) * 1e-6
+        # the k - 1 epochs before it will be waiting when we wake: they are processed first
+        lead_s = (k - 1) * self._epoch_cost_s
+        now = time.monotonic()
+        if self._probe:
+            if k == 1:
+                return 0.0      # the next epoch: waiting on the board reads its frames as they arrive
+            wait_s = arrival_s - self.coast_margin_s - lead_s - now
+            return wait_s if wait_s > MIN_COAST_S else 0.0
+        wait_s = arrival_s + self.arrival_margin_s - lead_s - now
+        if wait_s <= MIN_ARRIVAL_WAIT_S:
+            return 0.0
+        self._after_s = now + wait_s
+        return wait_s
 
     def _read_source(self, timeout_s: float) -> list:
         assert self.source is not None
@@ -396,8 +503,13 @@ class Service:
     def _shutdown(self) -> None:
         self.notifier.stopping()
         st = self.stats
-        log.info("loop: %d passes (%d sleeps on the endpoints, %d waits on the board), %d samples, %d epochs",
-                 st.iterations, st.coasts, st.board_waits, st.samples, self.session.epochs)
+        clock = self.source.clock if self.source is not None else None
+        log.info("clock: board -> host skew %.1f ppm, %d restarts", clock.skew_ppm if clock else 0.0,
+                 clock.resets if clock else 0)
+        log.info("loop: %d passes (%d sleeps on the endpoints, %d waits on the board, %d re-reads; %d probes, "
+                 "%d due epochs on time, %d late, %d not due; margin %.0f µs), %d samples, %d epochs", st.iterations,
+                 st.coasts, st.board_waits, st.rereads, st.probes, st.on_time, st.late, st.not_due,
+                 self.arrival_margin_s * 1e6, st.samples, self.session.epochs)
         try:
             out = self.session.finish()
             if out:
