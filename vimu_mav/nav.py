@@ -27,6 +27,7 @@ import logging
 import math
 from collections import deque
 from dataclasses import dataclass
+from operator import mul
 from typing import Sequence
 
 from .samples import NavState
@@ -36,6 +37,7 @@ log = logging.getLogger(__name__)
 G0_MPS2 = 9.80665
 Quat = tuple[float, float, float, float]
 Vec3 = tuple[float, float, float]
+_NAN3: Vec3 = (math.nan, math.nan, math.nan)     # att_var when the estimator gives none
 
 
 @dataclass(frozen=True)
@@ -78,55 +80,71 @@ class MovingStd:
     """σ = √(Σ_i var(a_i)) over the last ``n`` vectors, O(1) per sample (running sums, re-summed every
     ``n`` pushes against rounding drift)."""
 
+    __slots__ = ("n", "buf", "_sums", "_k")
+
     def __init__(self, n: int) -> None:
         self.n = max(2, n)
         self.buf: deque[tuple[float, float, float]] = deque()
-        self.s = [0.0, 0.0, 0.0]
-        self.s2 = [0.0, 0.0, 0.0]
+        self._sums = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)      # Σx, Σy, Σz, Σx², Σy², Σz² over buf
         self._k = 0
 
     def push(self, a: Sequence[float]) -> float:
         """Add one sample; returns σ, or inf until the window is full."""
-        buf, s, s2 = self.buf, self.s, self.s2
+        buf = self.buf
         x, y, z = float(a[0]), float(a[1]), float(a[2])
         buf.append((x, y, z))
-        s[0] += x
-        s[1] += y
-        s[2] += z
-        s2[0] += x * x
-        s2[1] += y * y
-        s2[2] += z * z
-        if len(buf) > self.n:
-            x, y, z = buf.popleft()
-            s[0] -= x
-            s[1] -= y
-            s[2] -= z
-            s2[0] -= x * x
-            s2[1] -= y * y
-            s2[2] -= z * z
-        self._k += 1
-        if self._k >= self.n:
-            self._k = 0
-            for i in range(3):
-                s[i] = sum(b[i] for b in buf)
-                s2[i] = sum(b[i] * b[i] for b in buf)
+        sx, sy, sz, qx, qy, qz = self._sums
+        sx += x
+        sy += y
+        sz += z
+        qx += x * x
+        qy += y * y
+        qz += z * z
+        n = self.n
         m = len(buf)
-        if m < self.n:
+        if m > n:
+            x, y, z = buf.popleft()
+            m = n
+            sx -= x
+            sy -= y
+            sz -= z
+            qx -= x * x
+            qy -= y * y
+            qz -= z * z
+        self._k += 1
+        if self._k >= n:
+            self._k = 0
+            xs, ys, zs = zip(*buf)
+            sx, sy, sz = sum(xs), sum(ys), sum(zs)
+            qx, qy, qz = _sum_sq(xs), _sum_sq(ys), _sum_sq(zs)
+        self._sums = (sx, sy, sz, qx, qy, qz)
+        if m < n:
             return math.inf
-        vx = s2[0] / m - (s[0] / m) ** 2
-        vy = s2[1] / m - (s[1] / m) ** 2
-        vz = s2[2] / m - (s[2] / m) ** 2
+        vx = qx / m - (sx / m) ** 2
+        vy = qy / m - (sy / m) ** 2
+        vz = qz / m - (sz / m) ** 2
         return math.sqrt((vx if vx > 0.0 else 0.0) + (vy if vy > 0.0 else 0.0) + (vz if vz > 0.0 else 0.0))
 
 
+def _sum_sq(v: Sequence[float]) -> float:
+    """Σ v_i², summed left to right as ``sum`` does."""
+    return sum(map(mul, v, v))
+
+
 class Navigator:
-    """Strapdown velocity/position with ZUPT; :meth:`update` per sample returns a :class:`NavState`."""
+    """Strapdown velocity/position with ZUPT; :meth:`update` per sample returns a :class:`NavState`.
+
+    ``params`` are read at construction (the covariance model's constants are derived from them once).
+    """
 
     def __init__(self, params: NavParams | None = None) -> None:
-        self.params = params or NavParams()
+        self.params = p = params or NavParams()
         self.reset_count = 0
         self._std: MovingStd | None = None
         self._dt = 0.0                    # the latest sample period (s): white-noise growth per step
+        self._noise2 = p.acc_noise_mps2 ** 2        # σ_n² of one sample: q = σ_n² · dt
+        self._bias2 = p.acc_bias_mps2 ** 2          # σ_b² vertically
+        self._free = p.free_inertial and not p.free_tau_s <= 0.0     # (a NaN τ keeps it on)
         self._reset_state()
 
     def _reset_state(self) -> None:
@@ -161,22 +179,55 @@ class Navigator:
     def _cov(self, att_var: Sequence[float] | None = None) -> tuple[Vec3, Vec3]:
         """(velocity, position) variance per NED axis since the last ZUPT: white acceleration noise
         plus a constant acceleration error (tilt × g horizontally, accelerometer bias)."""
-        p = self.params
         t = self._tau_s
-        q = p.acc_noise_mps2 ** 2 * self._dt
+        q = self._noise2 * self._dt
+        sb_v2 = self._bias2
         if att_var is not None and math.isfinite(att_var[0]) and math.isfinite(att_var[1]):
-            sb_h2 = self.g_mps2 ** 2 * 0.5 * (att_var[0] + att_var[1]) + p.acc_bias_mps2 ** 2
+            sb_h2 = self.g_mps2 ** 2 * 0.5 * (att_var[0] + att_var[1]) + sb_v2
         else:
-            sb_h2 = (self.g_mps2 * p.tilt_sigma_rad) ** 2 + p.acc_bias_mps2 ** 2
-        sb_v2 = p.acc_bias_mps2 ** 2
+            sb_h2 = (self.g_mps2 * self.params.tilt_sigma_rad) ** 2 + sb_v2
         v0 = self._vel_var0
         p0 = self._pos_var0
-        vh = v0 + sb_h2 * t * t + q * t
-        vz = v0 + sb_v2 * t * t + q * t
+        qt = q * t
+        vh = v0 + sb_h2 * t * t + qt
+        vz = v0 + sb_v2 * t * t + qt
         a, c = v0 * t * t, q * t ** 3 / 3.0
         t4 = t ** 4
         bh, bz = sb_h2 * t4 / 4.0, sb_v2 * t4 / 4.0
         return (vh, vh, vz), (p0[0] + a + bh + c, p0[1] + a + bh + c, p0[2] + a + bz + c)
+
+    def _free_attitude(self, q_nb: Sequence[float], gyr_rads: Sequence[float], gyr_bias_rads: Sequence[float],
+                       dt_s: float) -> tuple[float, float, float, float]:
+        """``free_inertial`` between ZUPTs: the previous attitude rotated by the bias-corrected gyro, pulled
+        towards the estimator's ``q_nb`` with the time constant ``free_tau_s``."""
+        wx = gyr_rads[0] - gyr_bias_rads[0]
+        wy = gyr_rads[1] - gyr_bias_rads[1]
+        wz = gyr_rads[2] - gyr_bias_rads[2]
+        wn = math.sqrt(wx * wx + wy * wy + wz * wz)
+        if wn > 1e-12:
+            ha = 0.5 * wn * dt_s
+            sk = math.sin(ha) / wn
+            dw, dx, dy, dz = math.cos(ha), wx * sk, wy * sk, wz * sk
+            w, x, y, z = self._q
+            q = (w * dw - x * dx - y * dy - z * dz, w * dx + x * dw + y * dz - z * dy,
+                 w * dy - x * dz + y * dw + z * dx, w * dz + x * dy - y * dx + z * dw)
+        else:
+            q = self._q
+        # pull towards the estimator: q <- exp(k/2 · θ) ⊗ q with θ the rotation from q to q_nb
+        k = dt_s / self.params.free_tau_s
+        ew, ex, ey, ez = q_nb
+        w, x, y, z = q                       # e = q_nb ⊗ q*
+        rw = ew * w + ex * x + ey * y + ez * z
+        rx = -ew * x + ex * w - ey * z + ez * y
+        ry = -ew * y + ex * z + ey * w - ez * x
+        rz = -ew * z - ex * y + ey * x + ez * w
+        if rw < 0.0:
+            rx, ry, rz = -rx, -ry, -rz
+        cx, cy, cz = k * rx, k * ry, k * rz     # small-angle half-rotation vector
+        q = (w - cx * x - cy * y - cz * z, x + cx * w + cy * z - cz * y,
+             y - cx * z + cy * w + cz * x, z + cx * y - cy * x + cz * w)
+        n = 1.0 / math.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
+        return (q[0] * n, q[1] * n, q[2] * n, q[3] * n)
 
     def update(self, t_us: int, q_nb: Sequence[float], acc_mps2: Sequence[float], dt_s: float,
                gyr_rads: Sequence[float] = (0.0, 0.0, 0.0), att_var: Sequence[float] | None = None,
@@ -185,50 +236,24 @@ class Navigator:
         estimator's gyro bias (input frame), period dt_s."""
         p = self.params
         self._dt = dt_s
-        if self._std is None:
-            self._std = MovingStd(int(round(p.window_s / dt_s)))
-        sigma = self._std.push(acc_mps2)
-        self.sigma_mps2 = sigma
+        std = self._std
+        if std is None:
+            std = self._std = MovingStd(int(round(p.window_s / dt_s)))
+        sigma = self.sigma_mps2 = std.push(acc_mps2)
         if sigma < p.zupt_th_mps2:
             self._below_s += dt_s
         else:
             self._below_s = 0.0
         was_rest = self.rest
-        self.rest = self._below_s >= p.zupt_min_s
+        rest = self.rest = self._below_s >= p.zupt_min_s
 
-        if self.rest or not p.free_inertial or self._q is None or p.free_tau_s <= 0.0:
-            self._q = tuple(q_nb)
+        if rest or not self._free or self._q is None:
+            q = tuple(q_nb)
         else:
-            wx = gyr_rads[0] - gyr_bias_rads[0]
-            wy = gyr_rads[1] - gyr_bias_rads[1]
-            wz = gyr_rads[2] - gyr_bias_rads[2]
-            wn = math.sqrt(wx * wx + wy * wy + wz * wz)
-            if wn > 1e-12:
-                ha = 0.5 * wn * dt_s
-                sk = math.sin(ha) / wn
-                dw, dx, dy, dz = math.cos(ha), wx * sk, wy * sk, wz * sk
-                w, x, y, z = self._q
-                q = (w * dw - x * dx - y * dy - z * dz, w * dx + x * dw + y * dz - z * dy,
-                     w * dy - x * dz + y * dw + z * dx, w * dz + x * dy - y * dx + z * dw)
-            else:
-                q = self._q
-            # pull towards the estimator: q <- exp(k/2 · θ) ⊗ q with θ the rotation from q to q_nb
-            k = dt_s / p.free_tau_s
-            ew, ex, ey, ez = q_nb
-            w, x, y, z = q                       # e = q_nb ⊗ q*
-            rw = ew * w + ex * x + ey * y + ez * z
-            rx = -ew * x + ex * w - ey * z + ez * y
-            ry = -ew * y + ex * z + ey * w - ez * x
-            rz = -ew * z - ex * y + ey * x + ez * w
-            if rw < 0.0:
-                rx, ry, rz = -rx, -ry, -rz
-            cx, cy, cz = k * rx, k * ry, k * rz     # small-angle half-rotation vector
-            q = (w - cx * x - cy * y - cz * z, x + cx * w + cy * z - cz * y,
-                 y - cx * z + cy * w + cz * x, z + cx * y - cy * x + cz * w)
-            n = 1.0 / math.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
-            self._q = (q[0] * n, q[1] * n, q[2] * n, q[3] * n)
-        fx, fy, fz = linear_acc_ned(self._q, acc_mps2, 0.0)     # f in NED
-        if self.rest:
+            q = self._free_attitude(q_nb, gyr_rads, gyr_bias_rads, dt_s)
+        self._q = q
+        fx, fy, fz = linear_acc_ned(q, acc_mps2, 0.0)     # f in NED
+        if rest:
             # ZUPT: velocity is zero; learn gravity and the residual acceleration from the rest samples
             rs = self._rest_sum
             if not was_rest:
@@ -255,22 +280,28 @@ class Navigator:
             self.vel = [0.0, 0.0, 0.0]
             self._tau_s = 0.0
             self._vel_var0 = p.zupt_vel_sigma_mps ** 2
+            vel = (0.0, 0.0, 0.0)
+            pos = tuple(self.pos)
         else:
             r = self.acc_res_ned
             ax, ay, az = fx - r[0], fy - r[1], fz + self.g_mps2 - r[2]
-            v = self.vel
-            pos = self.pos
-            pos[0] += (v[0] + 0.5 * ax * dt_s) * dt_s
-            pos[1] += (v[1] + 0.5 * ay * dt_s) * dt_s
-            pos[2] += (v[2] + 0.5 * az * dt_s) * dt_s
-            v[0] += ax * dt_s
-            v[1] += ay * dt_s
-            v[2] += az * dt_s
+            vx, vy, vz = self.vel
+            px, py, pz = self.pos
+            px += (vx + 0.5 * ax * dt_s) * dt_s
+            py += (vy + 0.5 * ay * dt_s) * dt_s
+            pz += (vz + 0.5 * az * dt_s) * dt_s
+            vx += ax * dt_s
+            vy += ay * dt_s
+            vz += az * dt_s
+            self.pos = [px, py, pz]
+            self.vel = [vx, vy, vz]
             self._tau_s += dt_s
+            vel = (vx, vy, vz)
+            pos = (px, py, pz)
         vel_var, pos_var = self._cov(att_var)
-        av = tuple(att_var) if att_var is not None else (math.nan, math.nan, math.nan)
         return NavState(t_us=int(t_us), q_nb=tuple(q_nb), rate_body_rads=tuple(gyr_rads),  # type: ignore[arg-type]
-                        vel_ned_mps=(self.vel[0], self.vel[1], self.vel[2]),
-                        pos_ned_m=(self.pos[0], self.pos[1], self.pos[2]),
-                        att_var=av, vel_var=vel_var, pos_var=pos_var, rest=self.rest,  # type: ignore[arg-type]
+                        vel_ned_mps=vel, pos_ned_m=pos,
+                        att_var=tuple(att_var) if att_var is not None else _NAN3,  # type: ignore[arg-type]
+                        vel_var=vel_var, pos_var=pos_var, rest=rest,
                         reset_counter=self.reset_count + int(est_reset_count), zupt_count=self.zupt_count)
+

@@ -146,44 +146,54 @@ class LaneRecovery:
 
 
 class _LaneBlock:
-    """Body-frame samples of one lane since its last update: summed rates and forces, newest field."""
+    """Body-frame samples of one lane since its last update; taken as their mean rate and force.
 
-    __slots__ = ("n", "dt_s", "g", "a", "mag")
+    The samples are kept and summed when the lane updates (lane_rate_hz), in arrival order from 0.0 as a
+    running sum would be, so the means are the same to the bit.
+    """
+
+    __slots__ = ("samples", "dt_s", "live")
 
     def __init__(self) -> None:
-        self.clear()
+        self.samples: list[BodyImuSample] = []
+        self.dt_s = 0.0
+        self.live = False          # the lane has integrated at least one sample
 
     def clear(self) -> None:
-        self.n = 0
+        self.samples = []
         self.dt_s = 0.0
-        self.g = [0.0, 0.0, 0.0]
-        self.a = [0.0, 0.0, 0.0]
-        self.mag: Sequence[float] | None = None
 
-    def add(self, b: BodyImuSample, dt_s: float, use_mag: bool) -> float:
+    def add(self, b: BodyImuSample, dt_s: float) -> float:
         """Add one sample of period ``dt_s``; returns the block's length (s)."""
-        g, a = self.g, self.a
-        x, y, z = b.gyr_rads
-        g[0] += x
-        g[1] += y
-        g[2] += z
-        x, y, z = b.acc_mps2
-        a[0] += x
-        a[1] += y
-        a[2] += z
-        if use_mag and b.mag_ut is not None:
-            self.mag = b.mag_ut
-        self.n += 1
+        self.samples.append(b)
         self.dt_s += dt_s
         return self.dt_s
 
-    def take(self) -> tuple[Vec3, Vec3, Sequence[float] | None, float]:
-        """(mean rate rad/s, mean specific force m/s², newest field µT, block length s); then empty."""
-        k = 1.0 / self.n
-        g, a = self.g, self.a
-        out = ((g[0] * k, g[1] * k, g[2] * k), (a[0] * k, a[1] * k, a[2] * k), self.mag, self.dt_s)
+    def take(self, use_mag: bool) -> tuple[Vec3, Vec3, Sequence[float] | None, float]:
+        """(mean rate rad/s, mean specific force m/s², newest field µT or None, block length s); then empty."""
+        samples = self.samples
+        k = 1.0 / len(samples)
+        gx, gy, gz = _column_sums([b.gyr_rads for b in samples])
+        ax, ay, az = _column_sums([b.acc_mps2 for b in samples])
+        mag = None
+        if use_mag:
+            for b in reversed(samples):
+                if b.mag_ut is not None:
+                    mag = b.mag_ut
+                    break
+        out = ((gx * k, gy * k, gz * k), (ax * k, ay * k, az * k), mag, self.dt_s)
         self.clear()
         return out
+
+
+def _column_sums(vs: Sequence[Sequence[float]]) -> tuple[float, float, float]:
+    """Per-axis sums of 3-vectors, left to right from 0.0."""
+    x = y = z = 0.0
+    for vx, vy, vz in vs:
+        x += vx
+        y += vy
+        z += vz
+    return x, y, z
 
 
 def _qmul(a: Sequence[float], b: Sequence[float]) -> tuple[float, float, float, float]:
@@ -231,7 +241,6 @@ class Pipeline:
         # per-IMU attitudes in the Epoch (output level, chip, on request); the lanes need only the estimators
         self._per_imu = cfg.per_imu_attitude or cfg.output_level or self._chip
         self._lanes = self.recovery is not None
-        self._lane_live = [False] * len(cfg.mounts)       # the lane has integrated at least one sample
         self._lane_acc = [_LaneBlock() for _ in cfg.mounts]
         self._lane_dt_s = 1.0 / cfg.lane_rate_hz if cfg.lane_rate_hz > 0.0 else 0.0
         self.imu_estimators = [make_estimator(cfg.estimator, cfg.estimator_params)
@@ -243,13 +252,25 @@ class Pipeline:
         self._imu_period = [_PeriodTracker(cfg.max_dt_s) for _ in range(self.n_imu)]
         self._period = _PeriodTracker(cfg.max_dt_s)
         self._imu_att: list[AttitudeEstimate | None] = [None] * self.n_imu
+        # the per-IMU step of each epoch, chosen once: none (the chip method runs its own per sample), the
+        # recovery lanes alone in blocks at lane_rate_hz, or an estimator per IMU on every sample
+        if self._chip or not (self._per_imu or self._lanes):
+            self._imu_step = None
+        elif not self._per_imu and self._lane_dt_s:
+            self._imu_step = self._lane_block_step
+        else:
+            self._imu_step = self._per_imu_step
         # per-epoch constants, looked up once (bench/README.md: the core's own share of an epoch)
         self._cals = cfg.calibrations
         self._use_mag = cfg.use_mag
         self._out_level = cfg.output_level
         self._has_reset_count = hasattr(self.estimator, "reset_count")
-        self._slot = {b: k for k, b in enumerate(cfg.board_index)} if cfg.board_index else None
-        self._remap = self._slot is not None and any(b != k for b, k in self._slot.items())
+        # board IMU index -> slot, only the slots that exist (samples from any other board IMU are ignored)
+        boards = cfg.board_index or tuple(range(self.n_imu))
+        self._slot = {b: k for k, b in enumerate(boards) if k < self.n_imu}
+        self._remap = any(b != k for b, k in self._slot.items())
+        # a sample goes to the fusion as decoded unless it is renumbered, calibrated or feeds the chip method
+        self._prepare = self._remap or bool(self._cals) or self._chip
         self.last_status: BoardStatus | None = None
         self.epochs = 0
         self.ignored_samples = 0
@@ -258,10 +279,30 @@ class Pipeline:
     def step(self, event: BoardEvent) -> list[Epoch]:
         """Feed one decoded event; returns the epochs it closed (usually zero or one)."""
         if isinstance(event, ImuSample):
-            return self._sample(event)
+            return self.step_sample(event)
         if isinstance(event, BoardStatus):
             self.last_status = event
         return []
+
+    def step_sample(self, s: ImuSample) -> list[Epoch]:
+        """:meth:`step` for an :class:`ImuSample` (the caller knows the type)."""
+        slot = self._slot.get(s.imu)
+        if slot is None:
+            self.ignored_samples += 1
+            if self.ignored_samples == 1:
+                log.warning("samples from board IMU %d, which is not configured or is disabled: ignored", s.imu)
+            return []
+        if self._prepare:
+            s = self._prepared(s, slot)
+        closed = self.fusion.push_detailed(s)
+        if not closed:
+            return []                                    # the epoch is still open (the common case)
+        out = []
+        for v, bodies in closed:
+            e = self._epoch(v, bodies)
+            if e is not None:
+                out.append(e)
+        return out
 
     def flush(self) -> list[Epoch]:
         """End of a recording: close the epoch still open."""
@@ -273,14 +314,10 @@ class Pipeline:
         return out
 
     # ------------------------------------------------------------------------------------------ internals
-    def _sample(self, s: ImuSample) -> list[Epoch]:
+    def _prepared(self, s: ImuSample, slot: int) -> ImuSample:
+        """The sample as the fusion takes it: numbered by its slot, calibrated (sensor axes); the chip
+        method also runs that IMU's own attitude on it."""
         board = s.imu
-        slot = board if self._slot is None else self._slot.get(board)
-        if slot is None or slot >= self.n_imu:
-            self.ignored_samples += 1
-            if self.ignored_samples == 1:
-                log.warning("samples from board IMU %d, which is not configured or is disabled: ignored", board)
-            return []
         if self._remap:
             s = dataclasses.replace(s, imu=slot)
         if self._cals:
@@ -289,15 +326,7 @@ class Pipeline:
                 s = _calibrated(s, cal)
         if self._chip and s.valid:
             self._chip_sample(s)
-        closed = self.fusion.push_detailed(s)
-        if not closed:
-            return []                                    # the epoch is still open (the common case)
-        out = []
-        for v, bodies in closed:
-            e = self._epoch(v, bodies)
-            if e is not None:
-                out.append(e)
-        return out
+        return s
 
     def _chip_sample(self, s: ImuSample) -> None:
         """The chip method: each IMU's own NDOF quaternion (IMU_FULL), propagated with its gyro between chip
@@ -314,30 +343,33 @@ class Pipeline:
         q = _qmul(est.quat, self._q_sb[k])
         self._imu_att[k] = AttitudeEstimate(s.t_us, q, est.gyr_bias_rads, est.rest, est.att_var)
 
+    def _lane_block_step(self, bodies: Sequence[BodyImuSample | None]) -> None:
+        """The recovery lanes alone: their attitude is all the recovery needs, and a lower rate on block means
+        changes it far less than the fault it undoes (lane_rate_hz; measured in the commit that added it)."""
+        block_s = self._lane_dt_s
+        for b, est, period, blk in zip(bodies, self.imu_estimators, self._imu_period, self._lane_acc):
+            if b is None:
+                continue
+            dt = period.step(b.t_us)
+            if dt is None:
+                blk.clear()                              # a gap: no integration step across it
+            elif blk.add(b, dt) >= block_s - 0.5 * dt:
+                gyr, acc, mag, dt = blk.take(self._use_mag)
+                est.update(gyr, acc, mag, dt)
+                blk.live = True
+
     def _per_imu_step(self, bodies: Sequence[BodyImuSample | None]) -> None:
+        """An estimator per IMU on every body-frame sample (and its navigator at output level)."""
         lane_only = not self._per_imu
         for k, b in enumerate(bodies):
             est = self.imu_estimators[k]
             if b is None or est is None:
                 continue
             dt = self._imu_period[k].step(b.t_us)
-            if lane_only and self._lane_dt_s:
-                # a lane only: its attitude is all the recovery needs, and a lower rate on block means
-                # changes it far less than the fault it undoes (lane_rate_hz; measured in the commit)
-                blk = self._lane_acc[k]
-                if dt is None:
-                    blk.clear()                          # a gap: no integration step across it
-                    continue
-                if blk.add(b, dt, self._use_mag) < self._lane_dt_s - 0.5 * dt:
-                    continue
-                gyr, acc, mag, dt = blk.take()
-                est.update(gyr, acc, mag, dt)
-                self._lane_live[k] = True
-                continue
             if dt is None:
                 continue
             est.update(b.gyr_rads, b.acc_mps2, b.mag_ut if self._use_mag else None, dt)
-            self._lane_live[k] = True
+            self._lane_acc[k].live = True
             if lane_only:
                 continue
             q = est.quat
@@ -347,28 +379,29 @@ class Pipeline:
                 nav.update(b.t_us, est.quat, b.acc_mps2, dt, b.gyr_rads, est.att_var)
 
     def _epoch(self, v: VirtualImuSample, bodies: Sequence[BodyImuSample | None]) -> Epoch | None:
-        if (self._per_imu or self._lanes) and not self._chip:
-            self._per_imu_step(bodies)
-        dt = self._period.step(v.t_us)
+        if self._imu_step is not None:
+            self._imu_step(bodies)
+        t_us = v.t_us
+        dt = self._period.step(t_us)
         if dt is None:
             return None                                  # the first epoch only sets the clock
         est = self.estimator
+        fusion = self.fusion
         rec = self.recovery
-        if rec is not None and self.fusion.events:
-            rec.on_events(est, self.fusion.events, self._lane_quats(), self.fusion.output_weights(), v.t_us)
+        if rec is not None and fusion.events:
+            rec.on_events(est, fusion.events, self._lane_quats(), fusion.output_weights(), t_us)
         chip = self._chip_attitude() if self._chip else None
         if chip is None:
             est.update(v.gyr_rads, v.acc_mps2, v.mag_ut if self._use_mag else None, dt)
             q, att_var = est.quat, est.att_var
         else:
             q, att_var = chip
-        if rec is not None and v.t_us - rec.last_t_us >= rec.period_us:
-            rec.observe(v.t_us, q, self._lane_quats())
-        nav = self.nav.update(v.t_us, q, v.acc_mps2, dt, v.gyr_rads, att_var,
+        if rec is not None and t_us - rec.last_t_us >= rec.period_us:
+            rec.observe(t_us, q, self._lane_quats())
+        nav = self.nav.update(t_us, q, v.acc_mps2, dt, v.gyr_rads, att_var,
                               est.reset_count if self._has_reset_count else 0)
         if self._out_level:
             nav = self._output_level(nav)
-        fusion = self.fusion
         fusion.set_attitude_reference(nav.q_nb, nav.rest)
         events = tuple(e.text for e in fusion.drain_events()) if fusion.events else ()
         self.epochs += 1
@@ -376,20 +409,19 @@ class Pipeline:
             if b is None:
                 bodies = tuple(b for b in bodies if b is not None)
                 break
-        return Epoch(v.t_us, v, nav, tuple(bodies), tuple(self._imu_att) if self._per_imu else (),
+        return Epoch(t_us, v, nav, tuple(bodies), tuple(self._imu_att) if self._per_imu else (),
                      v.t_host_s, events)
 
     def _lane_quats(self) -> list[Quat | None]:
         """Each lane's attitude (body -> NED) up to the newest sample, None before its first; read only when
         needed (a partial block is integrated first, so the lane does not lag by up to one block)."""
         out: list[Quat | None] = []
-        for k, est in enumerate(self.imu_estimators):
-            blk = self._lane_acc[k]
-            if est is not None and blk.n:
-                gyr, acc, mag, dt = blk.take()
+        for est, blk in zip(self.imu_estimators, self._lane_acc):
+            if est is not None and blk.samples:
+                gyr, acc, mag, dt = blk.take(self._use_mag)
                 est.update(gyr, acc, mag, dt)
-                self._lane_live[k] = True
-            out.append(est.quat if est is not None and self._lane_live[k] else None)
+                blk.live = True
+            out.append(est.quat if est is not None and blk.live else None)
         return out
 
     def _chip_attitude(self) -> tuple[Any, Any] | None:

@@ -209,7 +209,7 @@ class Session:
         """One decoded board event → the MAVLink messages due (packed with our identity)."""
         if isinstance(ev, ImuSample):
             self.samples += 1
-            epochs = self.pipeline.step(ev)
+            epochs = self.pipeline.step_sample(ev)
             if not epochs:
                 return []                    # the epoch is still open: nothing due (every other sample)
             out: list[Any] = []
