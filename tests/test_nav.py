@@ -148,3 +148,72 @@ def test_circle_error_is_within_the_reported_covariance(tmp_path):
     assert nav.zupt_count >= 2
     assert np.all(np.abs(err[:, :2]) <= 3.0 * sig[:, :2] + 0.01)
     assert np.linalg.norm(err[-1, :2]) < 2.0                      # after the final ZUPT correction
+
+
+def _moving_std_reference(xs, n):
+    """The running-sum σ as first written (lists updated in place, re-summed every n pushes with sum())."""
+    buf, s, s2, out, k = [], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [], 0
+    for v in xs:
+        x, y, z = (float(c) for c in v)
+        buf.append((x, y, z))
+        for i, c in enumerate((x, y, z)):
+            s[i] += c
+            s2[i] += c * c
+        if len(buf) > n:
+            old = buf.pop(0)
+            for i in range(3):
+                s[i] -= old[i]
+                s2[i] -= old[i] * old[i]
+        k += 1
+        if k >= n:
+            k = 0
+            for i in range(3):
+                s[i] = sum(b[i] for b in buf)
+                s2[i] = sum(b[i] * b[i] for b in buf)
+        m = len(buf)
+        if m < n:
+            out.append(math.inf)
+            continue
+        var = [s2[i] / m - (s[i] / m) ** 2 for i in range(3)]
+        out.append(math.sqrt(sum(v if v > 0.0 else 0.0 for v in var)))
+    return out
+
+
+def test_moving_std_is_bit_identical_to_the_plain_running_sums():
+    """The O(1) σ keeps its sums in locals and re-sums column-wise: the same floats as the plain running
+    sums, to the bit, across re-sums (every n pushes), on an offset signal where cancellation is large."""
+    rng = np.random.default_rng(11)
+    x = rng.normal(size=(700, 3)) * [0.05, 0.3, 2.0] + [0.1, -0.2, -9.81]
+    x[5] = (-0.0, 0.0, -9.81)
+    for n in (2, 7, 200):
+        ms = N.MovingStd(n)
+        got = [ms.push(tuple(v)) for v in x]
+        assert got == _moving_std_reference(x, n)
+
+
+def test_navstate_covariance_is_the_closed_form_of_the_module_docstring():
+    """Between ZUPTs (τ since the rest): var_v = σ_v0² + σ_b² τ² + q τ, var_p = var_p0 + σ_v0² τ² + σ_b² τ⁴/4
+    + q τ³/3, with q = σ_n² dt and σ_b² = g² (var_roll + var_pitch)/2 + σ_bias² horizontally."""
+    p = N.NavParams(window_s=0.1, zupt_min_s=0.1)
+    nav = N.Navigator(p)
+    att_var = (1e-5, 3e-5, 1e-3)
+    for _ in range(40):
+        nav.update(0, LEVEL, (0.0, 0.0, -G), 0.01, att_var=att_var)
+    assert nav.rest
+    p0 = nav._pos_var0
+    for i in range(150):
+        st = nav.update(0, LEVEL, ((-1) ** i * 1.0, 0.0, -G), 0.01, att_var=att_var)
+    tau, v0, g = 150 * 0.01, p.zupt_vel_sigma_mps ** 2, nav.g_mps2
+    q = p.acc_noise_mps2 ** 2 * 0.01
+    sb_h = g ** 2 * 0.5 * (att_var[0] + att_var[1]) + p.acc_bias_mps2 ** 2
+    sb_v = p.acc_bias_mps2 ** 2
+    assert st.vel_var == pytest.approx((v0 + sb_h * tau ** 2 + q * tau,) * 2 + (v0 + sb_v * tau ** 2 + q * tau,),
+                                       rel=1e-9)
+    exp_p = [p0[i] + v0 * tau ** 2 + sb * tau ** 4 / 4 + q * tau ** 3 / 3 for i, sb in enumerate((sb_h, sb_h, sb_v))]
+    assert st.pos_var == pytest.approx(exp_p, rel=1e-9)
+    # without an attitude variance the tilt σ of the parameters is used
+    st = nav.update(0, LEVEL, (1.0, 0.0, -G), 0.01)
+    tau += 0.01
+    sb_h = (g * p.tilt_sigma_rad) ** 2 + p.acc_bias_mps2 ** 2
+    assert all(math.isnan(x) for x in st.att_var)
+    assert st.vel_var[0] == pytest.approx(v0 + sb_h * tau ** 2 + q * tau, rel=1e-9)

@@ -173,3 +173,72 @@ def test_calibration_files_give_the_fusion_its_field_strength():
     assert one.fusion.params.mag_field_ut is None and not one.fusion.mag_reference_trusted
     remapped = Pipeline(PipelineConfig(mounts=(MountConfig(),), board_index=(1,), calibrations={1: cals[1]}))
     assert remapped.fusion.params.mag_field_ut == pytest.approx(51.0)
+
+
+def test_lane_block_means_are_the_running_sums_to_the_bit():
+    """A lane block keeps its samples and sums them at its update: the same floats as the running sums
+    the block used to keep (left to right from 0.0), and the newest magnetometer reading only if asked."""
+    from vimu_mav.pipeline import _LaneBlock
+    from vimu_mav.samples import BodyImuSample
+    rng = np.random.default_rng(5)
+    blk = _LaneBlock()
+    g = a = (0.0, 0.0, 0.0)
+    n, length = 0, 0.0
+    for i in range(9):
+        gyr = tuple(float(x) for x in rng.normal(size=3) * 0.3)
+        acc = (-0.0, 0.0, -9.81) if i == 0 else tuple(float(x) for x in rng.normal(size=3) + [0, 0, -9.81])
+        mag = (20.0 + i, 0.0, 45.0) if i in (2, 5) else None
+        assert blk.add(BodyImuSample(0, i * 2500, acc, gyr, mag), 0.0025) == length + 0.0025
+        g = tuple(x + y for x, y in zip(g, gyr))
+        a = tuple(x + y for x, y in zip(a, acc))
+        n += 1
+        length += 0.0025
+    samples = list(blk.samples)
+    mean_g, mean_a, mag, dt = blk.take(True)
+    assert mean_g == tuple(x * (1.0 / n) for x in g) and mean_a == tuple(x * (1.0 / n) for x in a)
+    assert mag == (25.0, 0.0, 45.0) and dt == length
+    assert not blk.samples and blk.dt_s == 0.0
+    blk.samples = samples
+    assert blk.take(False)[2] is None
+
+
+def test_slots_and_step_sample():
+    """Samples of a board IMU without a slot are ignored (with and without board_index); step_sample is
+    step for an ImuSample."""
+    sim = BoardSim(SimConfig(scenario="static", duration_s=3.0, seed=1))
+    events, _ = decode_all(b"".join(b for _, b in sim.wire()))
+    one = Pipeline(PipelineConfig(mounts=(MountConfig(),)))                       # board IMU 1 has no slot
+    listed = Pipeline(PipelineConfig(mounts=(MountConfig(),), board_index=(0, 1)))  # more boards than mounts
+    direct = Pipeline(PipelineConfig(mounts=(MountConfig(),)))
+    from vimu_mav.samples import ImuSample
+    a = [e for ev in events for e in one.step(ev)]
+    b = [e for ev in events for e in listed.step(ev)]
+    c = [e for ev in events if isinstance(ev, ImuSample) for e in direct.step_sample(ev)]
+    n1 = sum(1 for ev in events if isinstance(ev, ImuSample) and ev.imu == 1)
+    assert n1 > 200 and one.ignored_samples == listed.ignored_samples == direct.ignored_samples == n1
+    assert len(a) > 200 and a == b == c
+    assert all(len(e.virtual.health) == 1 for e in a)
+
+
+def test_per_imu_attitudes_and_lanes_by_configuration():
+    """The per-IMU step chosen at construction: per-IMU attitudes in every epoch when asked for (the
+    lanes then run on every sample), recovery lanes alone otherwise, neither without recovery."""
+    sim = BoardSim(SimConfig(scenario="static", duration_s=3.0, seed=2))
+    events, _ = decode_all(b"".join(b for _, b in sim.wire()))
+    mounts = sim_mounts(sim)
+    runs = {}
+    for name, kw in {"lanes": {}, "per_imu": dict(per_imu_attitude=True),
+                     "none": dict(lane_recovery_s=0.0)}.items():
+        p = Pipeline(PipelineConfig(mounts=mounts, **kw))
+        runs[name] = (p, [e for ev in events for e in p.step(ev)])
+    p, eps = runs["per_imu"]
+    assert all(len(e.per_imu_att) == 2 for e in eps)
+    assert all(a is not None and a.t_us == b.t_us for e in eps[5:] for a, b in zip(e.per_imu_att, e.per_imu))
+    assert all(q is not None for q in p._lane_quats())
+    p, eps = runs["lanes"]
+    assert p.recovery is not None and all(e.per_imu_att == () for e in eps)
+    assert all(q is not None for q in p._lane_quats()) and all(b.samples == [] for b in p._lane_acc)
+    p, eps = runs["none"]
+    assert p.recovery is None and p.imu_estimators == [None, None]
+    # the fused solution does not depend on whether per-IMU attitudes are reported
+    assert [e.nav for e in runs["lanes"][1]] == [e.nav for e in runs["per_imu"][1]]

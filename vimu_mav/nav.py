@@ -299,9 +299,10 @@ class Navigator:
             vel = (vx, vy, vz)
             pos = (px, py, pz)
         vel_var, pos_var = self._cov(att_var)
-        return NavState(t_us=int(t_us), q_nb=tuple(q_nb), rate_body_rads=tuple(gyr_rads),  # type: ignore[arg-type]
-                        vel_ned_mps=vel, pos_ned_m=pos,
-                        att_var=tuple(att_var) if att_var is not None else _NAN3,  # type: ignore[arg-type]
-                        vel_var=vel_var, pos_var=pos_var, rest=rest,
-                        reset_counter=self.reset_count + int(est_reset_count), zupt_count=self.zupt_count)
+        # positional, in field order (keyword arguments cost about 1 µs more per NavState)
+        return NavState(int(t_us), tuple(q_nb), tuple(gyr_rads),              # t_us, q_nb, rate_body_rads
+                        vel, pos,                                               # vel_ned_mps, pos_ned_m
+                        tuple(att_var) if att_var is not None else _NAN3,       # att_var
+                        vel_var, pos_var, rest,                                 # vel_var, pos_var, rest
+                        self.reset_count + int(est_reset_count), self.zupt_count)   # reset_counter, zupt_count
 
