@@ -1,6 +1,7 @@
 """End-to-end latency and CPU use of the live service: board frame on a pty → ATTITUDE datagram on UDP.
 
-    python bench/latency.py [--rates 100,200,400] [--seconds 10] [--warmup 2] [--default-rates] [--json]
+    python bench/latency.py [--rates 100,200,400] [--seconds 10] [--warmup 2] [--default-rates]
+                            [--stream-rate odometry_hz=50 ...] [--json]
 
 For each rate R (Hz per IMU, two IMUs):
 
@@ -20,6 +21,12 @@ For each rate R (Hz per IMU, two IMUs):
 
 ``--default-rates``: the service's default stream rates (ATTITUDE 50 Hz) instead of ATTITUDE at every
 epoch; the latency is then that of the epochs that carried an ATTITUDE (the others send nothing).
+``--stream-rate NAME=HZ`` (repeatable): one more ``[mavlink.rates]`` entry in the TOML (e.g.
+``odometry_hz=50``: every due epoch on the 50 Hz grid of the other streams).
+
+``loop``: the service's loop counters from its exit log (service.py: passes, sleeps on the endpoints,
+waits on the board, re-reads, probes, due epochs on time / late / not due, the learnt arrival margin) and
+``clock_skew_ppm``, the skew of its board → host clock model at exit.
 
 CPU: utime + stime of the service (``/proc/PID/stat``) over the measured window / wall time of the
 window, in % of one core (``cpu_sys_percent``: the stime part); ``wakeups_per_s``: its voluntary context
@@ -59,12 +66,16 @@ SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 
 
-def config_toml(rate_hz: float, port: int, state: Path, attitude_hz: float | None = None) -> str:
+def config_toml(rate_hz: float, port: int, state: Path, attitude_hz: float | None = None,
+                stream_rates: dict[str, float] | None = None) -> str:
     """The service configuration of one run (two IMUs mounted as the simulator mounts them).
 
-    ``attitude_hz`` None: ``min(400, 2 R)`` so that every epoch is due; 0: the default rates untouched."""
+    ``attitude_hz`` None: ``min(400, 2 R)`` so that every epoch is due; 0: the default rates untouched.
+    ``stream_rates``: more ``[mavlink.rates]`` entries (``{"odometry_hz": 50.0}``)."""
     att = min(400.0, 2.0 * rate_hz) if attitude_hz is None else attitude_hz
-    rates = f"[mavlink.rates]\nattitude_hz = {att:g}\n\n" if att else ""
+    entries = ({"attitude_hz": att} if att else {}) | dict(stream_rates or {})
+    rates = ("[mavlink.rates]\n" + "".join(f"{k} = {v:g}\n" for k, v in entries.items()) + "\n"
+             if entries else "")
     imus = "".join(f'[[imu]]\nindex = {k}\nrotation = "{DEFAULT_MOUNTS[k]}"\n'
                    f"lever_arm_m = [{', '.join(repr(float(x)) for x in DEFAULT_LEVERS_M[k])}]\n\n"
                    for k in range(2))
@@ -198,7 +209,7 @@ def _command(profile: str | None = None) -> list[str]:
 
 def live_run(rate_hz: float, seconds: float, warmup_s: float, profile: str | None = None,
              keep_series: bool = False, nice: int | None = None, attitude_hz: float | None = None,
-             fifo: int | None = None) -> dict[str, Any]:
+             fifo: int | None = None, stream_rates: dict[str, float] | None = None) -> dict[str, Any]:
     """One live run at 2 × ``rate_hz``; see the module docstring. ``profile``: run the service under
     cProfile and write its statistics there (latency and CPU figures are then not representative).
     ``nice``: a diagnostic, the service's scheduling priority (negative needs root): shows how much of the
@@ -220,7 +231,7 @@ def live_run(rate_hz: float, seconds: float, warmup_s: float, profile: str | Non
     sock.bind(("127.0.0.1", 0))
     sock.setblocking(False)
     port = sock.getsockname()[1]
-    (tmp / "bench.toml").write_text(config_toml(rate_hz, port, tmp, attitude_hz))
+    (tmp / "bench.toml").write_text(config_toml(rate_hz, port, tmp, attitude_hz, stream_rates))
     env = dict(os.environ, STATE_DIRECTORY=str(tmp))
     log = open(tmp / "service.log", "wb")
     proc = subprocess.Popen(_command(profile) + ["-v", "run", "--config", str(tmp / "bench.toml"), "--source", pts,
@@ -383,6 +394,9 @@ def loop_counts(log_text: str) -> dict[str, int]:
     m = re.search(r"margin (\d+) µs", line)
     if m:
         out["margin_us"] = int(m.group(1))
+    m = re.search(r"clock: board -> host skew (-?[\d.]+) ppm", log_text)
+    if m:
+        out["clock_skew_ppm"] = float(m.group(1))
     for name in LOOP_FIELDS:
         m = re.search(r"(\d+) " + re.escape(name) + r"\b", line)
         if m:
@@ -391,12 +405,14 @@ def loop_counts(log_text: str) -> dict[str, int]:
 
 
 def run_all(rates: list[float], seconds: float, warmup_s: float, nice: int | None = None,
-            fifo: int | None = None, attitude_hz: float | None = None) -> list[dict[str, Any]]:
+            fifo: int | None = None, attitude_hz: float | None = None,
+            stream_rates: dict[str, float] | None = None) -> list[dict[str, Any]]:
     """One :func:`live_run` per rate; a run that fails is reported (``error``), the others still run."""
     out = []
     for r in rates:
         try:
-            out.append(live_run(r, seconds, warmup_s, nice=nice, fifo=fifo, attitude_hz=attitude_hz))
+            out.append(live_run(r, seconds, warmup_s, nice=nice, fifo=fifo, attitude_hz=attitude_hz,
+                                stream_rates=stream_rates))
         except (OSError, RuntimeError, subprocess.SubprocessError) as e:
             out.append({"rate_hz": r, "error": str(e), "epochs": 0, "matched": 0, "write_blocked": 0,
                         "window_s": 0.0})
@@ -423,16 +439,19 @@ def main() -> int:
                          "epoch; latency over the epochs that carried an ATTITUDE")
     ap.add_argument("--profile", metavar="OUT.prof", help="one run (the first rate) with the service under "
                                                           "cProfile; prints the top functions")
+    ap.add_argument("--stream-rate", action="append", default=[], metavar="NAME=HZ",
+                    help="one more [mavlink.rates] entry, e.g. odometry_hz=50 (repeatable)")
     args = ap.parse_args()
     att = 0.0 if args.default_rates else None
+    streams = {k.strip(): float(v) for k, v in (a.split("=", 1) for a in args.stream_rate)}
     if args.profile:
         r = live_run(float(args.rates.split(",")[0]), args.seconds, args.warmup, os.path.abspath(args.profile),
-                     attitude_hz=att)
+                     attitude_hz=att, stream_rates=streams)
         print(f"profiled run: CPU {r['cpu_percent']:.1f} % (inflated by the profiler), {r['matched']} epochs")
         print_profile(os.path.abspath(args.profile))
         return 0
     res = run_all([float(x) for x in args.rates.split(",")], args.seconds, args.warmup, args.nice, args.fifo,
-                  attitude_hz=att)
+                  attitude_hz=att, stream_rates=streams)
     if args.json:
         print(json.dumps(res))
         return 0
@@ -441,7 +460,9 @@ def main() -> int:
             print(f"2 x {r['rate_hz']:g} Hz: failed: {r['error']}")
             continue
         w = r.get("wakeups_per_s")
-        print(f"2 x {r['rate_hz']:g} Hz{' (default rates)' if args.default_rates else ''}: latency p50 "
+        label = " (default rates)" if args.default_rates else ""
+        label += "".join(f" {k}={v:g}" for k, v in streams.items())
+        print(f"2 x {r['rate_hz']:g} Hz{label}: latency p50 "
               f"{r.get('p50_ms', float('nan')):.3f} ms, p99 "
               f"{r.get('p99_ms', float('nan')):.3f} ms, max {r.get('max_ms', float('nan')):.3f} ms over "
               f"{r['matched']}/{r['epochs']} epochs; CPU {r['cpu_percent']:.1f} % of a core "
@@ -451,7 +472,8 @@ def main() -> int:
         lp = r.get("loop") or {}
         if lp:
             print("    loop: " + ", ".join(f"{lp[k]} {k}" for k in LOOP_FIELDS if k in lp)
-                  + (f"; arrival margin {lp['margin_us']} µs" if "margin_us" in lp else ""))
+                  + (f"; arrival margin {lp['margin_us']} µs" if "margin_us" in lp else "")
+                  + (f"; clock skew {lp['clock_skew_ppm']:g} ppm" if "clock_skew_ppm" in lp else ""))
         if "service_log" in r:
             print(f"    service log kept: {r['service_log']}")
     return 0

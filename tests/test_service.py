@@ -324,6 +324,7 @@ def test_batched_loop_on_a_tty_delivers_every_sample_and_answers_the_gcs(tmp_pat
         writer.start()
         att, param, ack, interval, set_ack = [], None, None, None, None
         asked = False
+        n_before_set = 0
         t_end = time.monotonic() + 30
         while time.monotonic() < t_end and not (done.is_set() and param and ack and interval and set_ack):
             m = conn.recv_match(blocking=True, timeout=0.5)
@@ -345,6 +346,7 @@ def test_batched_loop_on_a_tty_delivers_every_sample_and_answers_the_gcs(tmp_pat
                 set_ack = m
             elif t == "MESSAGE_INTERVAL" and m.message_id == M.MAVLINK_MSG_ID_ATTITUDE and interval is None:
                 interval = m                     # then the GCS raises ATTITUDE to the epoch rate
+                n_before_set = len(att)
                 conn.mav.command_long_send(1, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
                                            M.MAVLINK_MSG_ID_ATTITUDE, 2500, 0, 0, 0, 0, 0)
         assert done.is_set(), "the board thread did not finish writing"
@@ -367,16 +369,20 @@ def test_batched_loop_on_a_tty_delivers_every_sample_and_answers_the_gcs(tmp_pat
     # the loop batched: it slept on the endpoints while frames waited in the kernel
     coasts = int(err.split(" sleeps on the endpoints")[0].rsplit("(", 1)[1])
     assert coasts > 0
-    # ATTITUDE at the configured 50 Hz on sample time, one per 20 ms, until the GCS raised it (the step
-    # into the epoch rate, from the last 50 Hz ATTITUDE to the first epoch after the command, is anything
-    # up to 20 ms: the 50 Hz part ends before it)
-    steps = [b - a for a, b in zip(att, att[1:])]
-    k = next(i for i in range(len(steps)) if all(d < 10 for d in steps[i:i + 5]))
-    before, after = att[:k], att[k:]
+    # ATTITUDE at the configured 50 Hz on sample time, one per 20 ms, until the GCS raised it: all those
+    # received before the command was sent (the step into the epoch rate, from the last 50 Hz ATTITUDE to
+    # the first epoch after the command, is anything up to 20 ms: the epoch-rate part starts at the first
+    # ATTITUDE followed by five steps of at most 6 ms)
+    before = att[:n_before_set]
+    steps = [b - a for a, b in zip(before, before[1:])]
     assert len(before) >= 60
     rate = (len(before) - 1) / ((before[-1] - before[0]) / 1000.0)
     assert 47.0 < rate < 53.0, rate
-    assert all(15 <= d <= 25 for d in steps[:k - 1]), (sorted(steps[:k - 1])[:5], sorted(steps[:k - 1])[-5:])
+    assert all(15 <= d <= 25 for d in steps), (sorted(steps)[:5], sorted(steps)[-5:])
+    tail = att[n_before_set:]
+    tail_steps = [b - a for a, b in zip(tail, tail[1:])]
+    k = next(i for i in range(len(tail_steps)) if all(d <= 6 for d in tail_steps[i:i + 5]))
+    after = tail[k:]
     # then at every epoch (2.5 ms): none missing
     epochs = (after[-1] - after[0]) / 2.5 + 1
     assert len(after) > 400 and 0.97 * epochs <= len(after) <= 1.03 * epochs, (len(after), epochs)

@@ -17,10 +17,10 @@ waiting before it; then it reads everything buffered, processes it, and reads ag
 epoch is complete. One wake-up per due epoch, when the frame came in time; when it did not (late, or the
 predicted epoch was not the due one) the loop waits on the board and reads the frame as it arrives. The
 due epochs at least ``PROBE_INTERVAL_US`` apart are probes: the loop wakes BEFORE their frames and waits
-on the board, so that some frames are read as they arrive. They keep the clock model's envelope on the
+on the board, so that some frames are read as they arrive: they keep the clock model's envelope on the
 true arrivals (after a sleep past the arrival every read is late: with no prompt read the envelope, the
-prediction and the wake-ups would climb together) and measure the margin (``ARRIVAL_QUANTILE`` of the
-probes' delays after the prediction). Sources without a descriptor (simulator, capture files, CAN,
+prediction and the wake-ups would climb together). The margin is learnt from the sleeps past the
+arrival, so that about ``ARRIVAL_LATE_SHARE`` of them find the due epoch incomplete. Sources without a descriptor (simulator, capture files, CAN,
 pyserial URLs) and a port that is down (reopen with backoff) use the plain loop: a read with a short
 timeout, then a non-blocking poll of the endpoints.
 
@@ -36,7 +36,6 @@ import logging
 import math
 import signal
 import time
-from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -63,15 +62,18 @@ BATCH = True
 # n_tty buffer behind a tty.
 #: the batched loop wakes this long after the predicted arrival of the frame that closes the next epoch
 #: with an output (the prediction is the clock model's lower envelope: the frame is usually there by
-#: then), so that one wake-up reads that frame with the ones before it. It covers the arrival jitter
-#: above the envelope (bench/latency.py: the share of due epochs read on time, and the latency it adds)
-ARRIVAL_MARGIN_S = 0.0004
-#: ... learnt: the ``ARRIVAL_QUANTILE`` of the delays after the predicted arrival at which the probes read
-#: the closing frame (the last ``ARRIVAL_SAMPLES``), within [``MIN_ARRIVAL_MARGIN_S``, ``MAX_ARRIVAL_MARGIN_S``]
-ARRIVAL_QUANTILE = 0.8
-ARRIVAL_SAMPLES = 32
-MIN_ARRIVAL_MARGIN_S = 0.0001
-MAX_ARRIVAL_MARGIN_S = 0.001
+#: then), so that one wake-up reads that frame with the ones before it: it covers the arrival jitter
+#: above the envelope. The value at start (bench/latency.py prints the learnt one and the share of due
+#: epochs read on time)
+ARRIVAL_MARGIN_S = 0.0003
+#: ... then learnt from the sleeps past the arrival: each that found the due epoch incomplete ("late") raises
+#: the margin by ``ARRIVAL_STEP_S`` × (1 − ``ARRIVAL_LATE_SHARE``), each that found it complete lowers it
+#: by ``ARRIVAL_STEP_S`` × ``ARRIVAL_LATE_SHARE``: about that share of them is late (each costs one wake-up
+#: on the board, never latency), within [``MIN_ARRIVAL_MARGIN_S``, ``MAX_ARRIVAL_MARGIN_S``]
+ARRIVAL_LATE_SHARE = 0.1
+ARRIVAL_STEP_S = 0.00002
+MIN_ARRIVAL_MARGIN_S = 0.0
+MAX_ARRIVAL_MARGIN_S = 0.0006
 #: probes and epochs off the grid: the loop stops sleeping this long before the predicted arrival and
 #: then waits on the board (covers its own wake-up delay and the jitter of the I²C bursts)
 COAST_MARGIN_S = 0.0005
@@ -178,8 +180,6 @@ class Service:
         self._probe_us: int | None = None
         self._after_s: float | None = None
         self._target_us: float | None = None
-        self._arrival_s: float | None = None
-        self._arrival_delays: deque[float] = deque(maxlen=ARRIVAL_SAMPLES)
         wd = self.notifier.watchdog_interval_s()
         # sd_watchdog_enabled(3): pet at least twice per interval; a quarter leaves margin for a slow loop
         self._pet_interval_s = min(wd / 4.0, 1.0) if wd else 1.0
@@ -292,30 +292,29 @@ class Service:
         target_us = self._target_us
         if target_us is None or self._epoch_t_us == epoch_us:
             if after_s is not None and time.monotonic() >= after_s:
-                self.stats.late += 1     # a sleep past the predicted arrival, and the frame was not there
+                self._late()             # a sleep past the predicted arrival, and no frame had come
             return n
         reached = self._epoch_t_us is not None and self._epoch_t_us > target_us - 0.5 * self._epoch_period_us
         if after_s is not None and time.monotonic() >= after_s:
             # a sleep past the predicted arrival that ran its course: was the due epoch complete?
             if comp.next_due_us() != due:
                 self.stats.on_time += 1
+                self._arrival_outcome(False)
             elif reached:
                 self.stats.not_due += 1  # the predicted epoch came but the next one is due (jitter)
             else:
-                self.stats.late += 1
-        elif wait_s <= 0.0 and self._probe and reached and self._arrival_s is not None:
-            # a probe read the predicted epoch's closing frame as it arrived: how long after the prediction
-            self._arrival_delay(t_wake - self._arrival_s)
+                self._late()
         return n
 
-    def _arrival_delay(self, delay_s: float) -> None:
-        """A probe's closing frame was read ``delay_s`` after its predicted arrival: the margin of the
-        sleeps past the arrival is the ``ARRIVAL_QUANTILE`` of the last ``ARRIVAL_SAMPLES`` of them."""
-        d = self._arrival_delays
-        d.append(delay_s)
-        if len(d) >= ARRIVAL_SAMPLES // 2:
-            q = sorted(d)[min(len(d) - 1, int(ARRIVAL_QUANTILE * len(d)))]
-            self.arrival_margin_s = min(max(q, MIN_ARRIVAL_MARGIN_S), MAX_ARRIVAL_MARGIN_S)
+    def _late(self) -> None:
+        self.stats.late += 1
+        self._arrival_outcome(True)
+
+    def _arrival_outcome(self, late: bool) -> None:
+        """The margin past the predicted arrival, stepped towards ``ARRIVAL_LATE_SHARE`` late sleeps."""
+        m = self.arrival_margin_s + (ARRIVAL_STEP_S * (1.0 - ARRIVAL_LATE_SHARE) if late
+                                     else -ARRIVAL_STEP_S * ARRIVAL_LATE_SHARE)
+        self.arrival_margin_s = min(max(m, MIN_ARRIVAL_MARGIN_S), MAX_ARRIVAL_MARGIN_S)
 
     def _coast_s(self) -> float:
         """Host seconds the loop may sleep on the endpoints before it reads the board; 0 when it should
@@ -329,8 +328,8 @@ class Service:
         after that arrival, less the time to process the epochs that will be waiting before it, so that
         one wake-up reads and processes them and then the due epoch (a probe, or an epoch off the grid:
         ``coast_margin_s`` before it, then it waits on the board). Sets ``_after_s`` (the end of a sleep
-        past the arrival, else None), ``_target_us`` (the predicted due epoch's board time, None off the
-        grid) and ``_arrival_s`` (its closing frame's predicted host arrival)."""
+        past the arrival, else None) and ``_target_us`` (the predicted due epoch's board time, None off the
+        grid)."""
         self._after_s = None
         self._target_us = None
         t_epoch_us, ref = self._epoch_t_us, self._sample_ref
@@ -358,7 +357,7 @@ class Service:
             return wait_s if wait_s > MIN_COAST_S else 0.0
         k = max(1, math.ceil(ahead_us / period - EPOCH_TOLERANCE))
         self._target_us = t_epoch_us + k * period
-        arrival_s = self._arrival_s = host_s + (self._target_us + self._close_off_us - t_s_us) * 1e-6
+        arrival_s = host_s + (self._target_us + self._close_off_us - t_s_us) * 1e-6
         # the k - 1 epochs before it will be waiting when we wake: they are processed first
         lead_s = (k - 1) * self._epoch_cost_s
         now = time.monotonic()
