@@ -170,15 +170,16 @@ class Navigator:
 
     @property
     def pos_var(self) -> Vec3:
-        return self._cov()[1]
+        return self.covariance()[1]
 
     @property
     def vel_var(self) -> Vec3:
-        return self._cov()[0]
+        return self.covariance()[0]
 
-    def _cov(self, att_var: Sequence[float] | None = None) -> tuple[Vec3, Vec3]:
+    def covariance(self, att_var: Sequence[float] | None = None) -> tuple[Vec3, Vec3]:
         """(velocity, position) variance per NED axis since the last ZUPT: white acceleration noise
-        plus a constant acceleration error (tilt × g horizontally, accelerometer bias)."""
+        plus a constant acceleration error (tilt × g horizontally from ``att_var``, or from the parameters'
+        ``tilt_sigma_rad`` without one; accelerometer bias)."""
         t = self._tau_s
         q = self._noise2 * self._dt
         sb_v2 = self._bias2
@@ -264,7 +265,7 @@ class Navigator:
                     # constant acceleration error it grew linearly, so the position drifted by v·τ/2
                     for i in range(3):
                         self.pos[i] -= 0.5 * self.vel[i] * self._tau_s
-                self._pos_var0 = list(self._cov(att_var)[1])
+                self._pos_var0 = list(self.covariance(att_var)[1])
             # running mean for the first window of the rest, then a first-order low-pass (τ = window_s):
             # the residual that counts is the one at the end of the rest, where the motion starts
             rs[4] += 1
@@ -298,7 +299,7 @@ class Navigator:
             self._tau_s += dt_s
             vel = (vx, vy, vz)
             pos = (px, py, pz)
-        vel_var, pos_var = self._cov(att_var)
+        vel_var, pos_var = self.covariance(att_var)
         # positional, in field order (keyword arguments cost about 1 µs more per NavState)
         return NavState(int(t_us), tuple(q_nb), tuple(gyr_rads),              # t_us, q_nb, rate_body_rads
                         vel, pos,                                               # vel_ned_mps, pos_ned_m

@@ -372,11 +372,11 @@ class Pipeline:
             self._lane_acc[k].live = True
             if lane_only:
                 continue
-            q = est.quat
-            self._imu_att[k] = AttitudeEstimate(b.t_us, q, est.gyr_bias_rads, est.rest, est.att_var)
+            q, att_var = est.quat, est.att_var
+            self._imu_att[k] = AttitudeEstimate(b.t_us, q, est.gyr_bias_rads, est.rest, att_var)
             nav = self.imu_navs[k]
             if nav is not None:
-                nav.update(b.t_us, est.quat, b.acc_mps2, dt, b.gyr_rads, est.att_var)
+                nav.update(b.t_us, q, b.acc_mps2, dt, b.gyr_rads, att_var)
 
     def _epoch(self, v: VirtualImuSample, bodies: Sequence[BodyImuSample | None]) -> Epoch | None:
         if self._imu_step is not None:
@@ -443,13 +443,14 @@ class Pipeline:
         w = self.fusion.output_weights()
         navs = [n if (n is not None and w[k] > 0.0) else None for k, n in enumerate(self.imu_navs)]
         if not any(n is not None for n in navs):
-            return dataclasses.replace(nav, q_nb=tuple(q), att_var=tuple(var))
-        pos, pos_var = fuse_vectors([n.pos if n else None for n in navs],
-                                    [n.pos_var if n else None for n in navs])
-        vel, vel_var = fuse_vectors([n.vel if n else None for n in navs],
-                                    [n.vel_var if n else None for n in navs])
-        return dataclasses.replace(nav, q_nb=tuple(q), att_var=tuple(var), pos_ned_m=pos, vel_ned_mps=vel,
-                                   pos_var=pos_var, vel_var=vel_var)
+            return NavState(nav.t_us, tuple(q), nav.rate_body_rads, nav.vel_ned_mps, nav.pos_ned_m, tuple(var),
+                            nav.vel_var, nav.pos_var, nav.rest, nav.reset_counter, nav.zupt_count)
+        cov = [n.covariance() if n else None for n in navs]             # (vel_var, pos_var) of each
+        pos, pos_var = fuse_vectors([n.pos if n else None for n in navs], [c[1] if c else None for c in cov])
+        vel, vel_var = fuse_vectors([n.vel if n else None for n in navs], [c[0] if c else None for c in cov])
+        # the fused attitude, position and velocity with their variances; the rest of the virtual IMU's own
+        return NavState(nav.t_us, tuple(q), nav.rate_body_rads, vel, pos, tuple(var), vel_var, pos_var, nav.rest,
+                        nav.reset_counter, nav.zupt_count)
 
 
 def pipeline_epochs(events: Sequence[BoardEvent] | Any, config: PipelineConfig | None = None) -> list[Epoch]:
