@@ -20,9 +20,9 @@ due epochs at least ``PROBE_INTERVAL_US`` apart are probes: the loop wakes BEFOR
 on the board, so that some frames are read as they arrive: they keep the clock model's envelope on the
 true arrivals (after a sleep past the arrival every read is late: with no prompt read the envelope, the
 prediction and the wake-ups would climb together). The margin is learnt from the sleeps past the
-arrival, so that about ``ARRIVAL_LATE_SHARE`` of them find the due epoch incomplete. Sources without a descriptor (simulator, capture files, CAN,
-pyserial URLs) and a port that is down (reopen with backoff) use the plain loop: a read with a short
-timeout, then a non-blocking poll of the endpoints.
+arrival, so that about ``ARRIVAL_LATE_SHARE`` of them find the due epoch incomplete. Sources without a
+descriptor (simulator, capture files, CAN, pyserial URLs) and a port that is down (reopen with backoff)
+use the plain loop: a read with a short timeout, then a non-blocking poll of the endpoints.
 
 systemd: READY once the links are set up, STATUS lines, and the watchdog petted by the loop itself, so that
 a stalled pipeline is restarted by systemd while a missing board is only retried by its source (never a
@@ -31,9 +31,9 @@ restart loop). SIGTERM / SIGINT stop the loop; the tlog is closed and the parame
 from __future__ import annotations
 
 import gc
-import os
 import logging
 import math
+import os
 import signal
 import time
 from dataclasses import dataclass
@@ -506,9 +506,9 @@ class Service:
         log.info("clock: board -> host skew %.1f ppm, %d restarts", clock.skew_ppm if clock else 0.0,
                  clock.resets if clock else 0)
         log.info("loop: %d passes (%d sleeps on the endpoints, %d waits on the board, %d re-reads; %d probes, "
-                 "%d due epochs on time, %d late, %d not due; margin %.0f µs), %d samples, %d epochs", st.iterations,
-                 st.coasts, st.board_waits, st.rereads, st.probes, st.on_time, st.late, st.not_due,
-                 self.arrival_margin_s * 1e6, st.samples, self.session.epochs)
+                 "%d due epochs on time, %d late, %d not due; margin %.0f µs), %d samples, %d epochs",
+                 st.iterations, st.coasts, st.board_waits, st.rereads, st.probes, st.on_time, st.late,
+                 st.not_due, self.arrival_margin_s * 1e6, st.samples, self.session.epochs)
         try:
             out = self.session.finish()
             if out:
