@@ -66,10 +66,11 @@ BATCH = True
 #: above the envelope. The value at start (bench/latency.py prints the learnt one and the share of due
 #: epochs read on time)
 ARRIVAL_MARGIN_S = 0.0003
-#: ... then learnt from the sleeps past the arrival: each that found the due epoch incomplete ("late") raises
-#: the margin by ``ARRIVAL_STEP_S`` × (1 − ``ARRIVAL_LATE_SHARE``), each that found it complete lowers it
-#: by ``ARRIVAL_STEP_S`` × ``ARRIVAL_LATE_SHARE``: about that share of them is late (each costs one wake-up
-#: on the board, never latency), within [``MIN_ARRIVAL_MARGIN_S``, ``MAX_ARRIVAL_MARGIN_S``]
+#: ... then learnt from the sleeps past the arrival: each that found the due epoch incomplete ("late")
+#: raises the margin by ``ARRIVAL_STEP_S`` × (1 − ``ARRIVAL_LATE_SHARE``), each that found it complete
+#: lowers it by ``ARRIVAL_STEP_S`` × ``ARRIVAL_LATE_SHARE``: about that share of them is late (each costs
+#: one more wake-up, on the board, and no latency), within [``MIN_ARRIVAL_MARGIN_S``,
+#: ``MAX_ARRIVAL_MARGIN_S``] (the upper bound keeps the latency it adds well inside the 2 ms budget)
 ARRIVAL_LATE_SHARE = 0.1
 ARRIVAL_STEP_S = 0.00002
 MIN_ARRIVAL_MARGIN_S = 0.0
@@ -269,7 +270,6 @@ class Service:
             after_s = None
             self.stats.board_waits += 1
             self._poll(self.max_sleep_s, (fd,))
-        t_wake = time.monotonic()
         epoch_us = self._epoch_t_us
         n = self._process(self._read_source(0.0))
         due = self._due_us
