@@ -7,6 +7,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -281,11 +282,35 @@ def _has_open(pid: int, path: str) -> bool:
         return False
 
 
+def _board_writer(master: int, wire, done: threading.Event | None = None) -> threading.Thread:
+    """The board's UART: every frame written at its time (s from the start), none dropped (a blocking
+    master: a full pty waits); ``done`` is set after the last frame."""
+    def board() -> None:
+        t0 = time.monotonic()
+        for t, data in wire:
+            delay = t0 + t - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            os.write(master, data)
+        if done is not None:
+            done.set()
+    return threading.Thread(target=board, daemon=True)
+
+
+def _start_board_when_open(p, pts: str, writer: threading.Thread) -> None:
+    """Start ``writer`` once the service has the pty open (and pyserial has flushed its input)."""
+    t_end = time.monotonic() + 30
+    while not _has_open(p.pid, pts):
+        assert p.poll() is None and time.monotonic() < t_end, p.stderr.read()[-3000:]
+        time.sleep(0.02)
+    time.sleep(0.3)                              # pyserial flushes the input after opening: start after it
+    writer.start()
+
+
 def test_batched_loop_on_a_tty_delivers_every_sample_and_answers_the_gcs(tmp_path):
     """A board streaming 2 x 400 Hz into a real pty: the batched loop (it sleeps between due outputs and
     reads the frames in batches) still hands every sample to the session, sends ATTITUDE at its configured
     rate, answers a GCS while the board streams, and sends ATTITUDE at every epoch once the GCS asks."""
-    import threading
     import tty
 
     from vimu_mav.protocol import decode_all
@@ -304,24 +329,9 @@ def test_batched_loop_on_a_tty_delivers_every_sample_and_answers_the_gcs(tmp_pat
     conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=190)
     p = _start(tmp_path, "--source", pts, "--endpoint", f"udpout:127.0.0.1:{port}", "--tlog", str(tlog))
     done = threading.Event()
-
-    def board() -> None:                         # the board's UART: every frame at its time, none dropped
-        t0 = time.monotonic()
-        for t, data in wire:
-            delay = t0 + t - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            os.write(master, data)               # blocking master: a full pty waits, never loses a frame
-        done.set()
-
-    writer = threading.Thread(target=board, daemon=True)
+    writer = _board_writer(master, wire, done)
     try:
-        t_end = time.monotonic() + 30
-        while not _has_open(p.pid, pts):
-            assert p.poll() is None and time.monotonic() < t_end, p.stderr.read()[-3000:]
-            time.sleep(0.02)
-        time.sleep(0.3)                          # pyserial flushes the input after opening: start after it
-        writer.start()
+        _start_board_when_open(p, pts, writer)
         att, param, ack, interval, set_ack = [], None, None, None, None
         asked = False
         n_before_set = 0
@@ -426,7 +436,6 @@ def test_batched_loop_wakes_once_per_due_epoch_and_keeps_the_clock_on_the_arriva
     the timer, IMU0's frame, IMU1's frame); one due epoch in every 0.2 s of board time is a probe whose
     frames are read as they arrive, which keeps the clock model's envelope on the true arrivals (with
     only late reads it climbs, and the wake-ups and the latency with it: bench/latency.py)."""
-    import threading
     import tty
 
     from vimu_mav.protocol import decode_all
@@ -444,23 +453,9 @@ def test_batched_loop_wakes_once_per_due_epoch_and_keeps_the_clock_on_the_arriva
     tlog = tmp_path / "live.tlog"
     p = _start(tmp_path, "--source", pts, "--endpoint", f"udpout:127.0.0.1:{_free_udp_port()}",
                "--tlog", str(tlog))
-
-    def board() -> None:                         # every frame at its time, none dropped
-        t0 = time.monotonic()
-        for t, data in wire:
-            delay = t0 + t - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            os.write(master, data)
-
-    writer = threading.Thread(target=board, daemon=True)
+    writer = _board_writer(master, wire)
     try:
-        t_end = time.monotonic() + 30
-        while not _has_open(p.pid, pts):
-            assert p.poll() is None and time.monotonic() < t_end, p.stderr.read()[-3000:]
-            time.sleep(0.02)
-        time.sleep(0.3)                          # pyserial flushes the input after opening: start after it
-        writer.start()
+        _start_board_when_open(p, pts, writer)
         writer.join(board_s + 30.0)
         assert not writer.is_alive(), "the board thread did not finish writing"
         time.sleep(0.5)                          # the last frames reach the service
