@@ -289,8 +289,8 @@ class ServiceConfig:
                                   doc="sd_notify STATUS= text and the periodic counter log line")
     param_file: str = _f("params.json", doc="persisted MAVLink parameters; relative: under "
                                             "$STATE_DIRECTORY (else the cwd)")
-    batch: bool = _f(True, doc="a tty board: sleep until the frame closing the next epoch with an output "
-                               "can arrive and read the frames in between in batches (service.py)")
+    batch: bool = _f(True, doc="a tty board: sleep until just after the frame closing the next epoch with "
+                               "an output arrives, and read it with the frames before it in one go (service.py)")
     max_sleep_s: float = _f(0.02, unit="s", range=(0.001, 0.1),
                             doc="longest sleep of the batched loop (housekeeping, watchdog, kernel buffer)")
 
