@@ -23,7 +23,8 @@ Three jobs, in the order a sample meets them:
    protocol.md; the simulator caps them at 8 ms, more than three periods at 400 Hz) delays every read
    behind it, and the other IMU delivers at most one sample (the one read right after the stretched
    burst) before the stalled IMU's next round; an IMU that stopped misses whole rounds the other
-   completes.
+   completes. (With IMUs at different rates the timeout is the later of its own periods and the other's
+   samples; a silence all IMUs share is no timeout of any, fusion.py.)
    The epoch time is the mean of its samples' times (the time the average of the values refers to).
 """
 from __future__ import annotations
