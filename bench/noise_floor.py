@@ -1,0 +1,83 @@
+"""How far a noise blow-up of one IMU stands above the vibration both see: the detectability of the noise fault.
+
+    python bench/noise_floor.py [--scenario flight] [--rate 100] [--seeds 3] [--factor 10]
+
+For each seed and each IMU in turn, the simulator multiplies that IMU's white noise by ``--factor`` in
+[15, 30) s. Over that window the script takes every epoch's aligned samples of both IMUs (body FRD, the
+virtual IMU's own ``last_bodies``) and prints the power of their second differences (E[Δ²y], summed over
+the three axes; the statistic the fusion's noise estimate is built on) for the faulty and the healthy IMU,
+gyro and accel, and their ratio. On a rigid board both IMUs see the same motion and vibration, but sampled
+at different chip instants and through different lever arms, so vibration enters each IMU's second
+differences; a blow-up is detectable when the ratio stands clearly above 1 (the fusion's rule is 6 on
+the common-part-removed variances). Compare ``--scenario static`` (no vibration) with ``flight``.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+from vimu_mav.fusion import FusionParams, VirtualImu  # noqa: E402
+from vimu_mav.protocol import decode_all  # noqa: E402
+from vimu_mav.samples import ImuSample  # noqa: E402
+from vimu_mav.sim import BoardSim, SimConfig  # noqa: E402
+
+T0, T1 = 15.0, 30.0
+
+
+def powers(scenario: str, rate_hz: float, seed: int, imu: int, factor: float) -> np.ndarray:
+    """[[gyro, accel] second-difference power of IMU 0, of IMU 1] over the fault window."""
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
+    from simmounts import sim_mounts
+    sim = BoardSim(SimConfig(scenario=scenario, duration_s=40.0, seed=seed, rate_hz=rate_hz,
+                             odr_hz=rate_hz if rate_hz > 100.0 else None,
+                             faults=(f"{imu}:noise:{T0:g}:{T1:g}:{factor:g}",)))
+    events, _ = decode_all(b"".join(b for _, b in sim.wire()))
+    vi = VirtualImu(sim_mounts(sim, sim.truth()), FusionParams())
+    rows: list[list[float]] = []
+    for s in events:
+        if not isinstance(s, ImuSample):
+            continue
+        for v in vi.push(s):
+            if not T0 <= v.t_us * 1e-6 < T1:
+                continue
+            b = vi.last_bodies
+            if all(x is not None for x in b):
+                rows.append([*b[0].gyr_rads, *b[0].acc_mps2, *b[1].gyr_rads, *b[1].acc_mps2])
+    y = np.array(rows)
+    dd = np.diff(y, 2, axis=0) ** 2
+    p = dd.mean(axis=0)
+    return np.array([[p[0:3].sum(), p[3:6].sum()], [p[6:9].sum(), p[9:12].sum()]])
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenario", default="flight")
+    ap.add_argument("--rate", type=float, default=100.0)
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--factor", type=float, default=10.0)
+    args = ap.parse_args(argv)
+    print(f"# noise x{args.factor:g} on one IMU in [{T0:g}, {T1:g}) s, {args.scenario}, 2 IMUs x {args.rate:g} Hz: "
+          "second-difference power E[dd^2] summed over axes, faulty vs healthy")
+    print(f"{'seed':>4} {'imu':>3} {'gyro faulty':>12} {'healthy':>10} {'ratio':>6} {'acc faulty':>11} {'healthy':>10} "
+          f"{'ratio':>6}")
+    rg, ra = [], []
+    for seed in range(args.seeds):
+        for imu in (0, 1):
+            p = powers(args.scenario, args.rate, seed, imu, args.factor)
+            f, h = p[imu], p[1 - imu]
+            rg.append(f[0] / h[0])
+            ra.append(f[1] / h[1])
+            print(f"{seed:>4} {imu:>3} {f[0]:12.3e} {h[0]:10.3e} {rg[-1]:6.2f} {f[1]:11.3e} {h[1]:10.3e} {ra[-1]:6.2f}",
+                  flush=True)
+    print(f"ratio faulty/healthy: gyro median {np.median(rg):.2f} (min {min(rg):.2f}), accel median "
+          f"{np.median(ra):.2f} (min {min(ra):.2f})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
