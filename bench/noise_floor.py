@@ -21,6 +21,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
+from fusion_gain import mounts_from_sim  # noqa: E402
 from vimu_mav.fusion import FusionParams, VirtualImu  # noqa: E402
 from vimu_mav.protocol import decode_all  # noqa: E402
 from vimu_mav.samples import ImuSample  # noqa: E402
@@ -31,13 +32,11 @@ T0, T1 = 15.0, 30.0
 
 def powers(scenario: str, rate_hz: float, seed: int, imu: int, factor: float) -> np.ndarray:
     """[[gyro, accel] second-difference power of IMU 0, of IMU 1] over the fault window."""
-    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
-    from simmounts import sim_mounts
     sim = BoardSim(SimConfig(scenario=scenario, duration_s=40.0, seed=seed, rate_hz=rate_hz,
                              odr_hz=rate_hz if rate_hz > 100.0 else None,
                              faults=(f"{imu}:noise:{T0:g}:{T1:g}:{factor:g}",)))
     events, _ = decode_all(b"".join(b for _, b in sim.wire()))
-    vi = VirtualImu(sim_mounts(sim, sim.truth()), FusionParams())
+    vi = VirtualImu(mounts_from_sim(sim, sim.truth(), True), FusionParams())
     rows: list[list[float]] = []
     for s in events:
         if not isinstance(s, ImuSample):
