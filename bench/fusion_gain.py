@@ -107,6 +107,11 @@ def _settings_text(method: str) -> str:
 #: run the pipeline's LaneRecovery on the virtual IMU's estimator, as the service does (--no-recovery)
 RECOVERY = True
 
+#: the recovery also hands the donor lane's gyro bias over (LaneRecovery.bias_handover), and the estimator
+#: follows the virtual IMU's offset releases (Pipeline._epoch); both as the service does
+BIAS_HANDOVER = True
+FOLLOW_BIAS = True
+
 #: give run_session's virtual IMU the truth magnetometer calibration (False: --uncalibrated)
 MAG_CALIBRATED = True
 
@@ -132,7 +137,8 @@ def run_session(cfg: SimConfig, params: FusionParams | None = None, method: str 
     qs: list[list] = [[] for _ in range(n)]
     t_prev = None
     cpu = 0.0
-    rec = LaneRecovery() if RECOVERY and n >= 2 else None    # the pipeline's own recovery, same code
+    rec = LaneRecovery(bias_handover=BIAS_HANDOVER) if RECOVERY and n >= 2 else None   # the pipeline's own
+    shift = vi.gyr_bias_shift_rads
     n_ev = 0
     for s in samples:
         c0 = time.process_time()
@@ -154,8 +160,15 @@ def run_session(cfg: SimConfig, params: FusionParams | None = None, method: str 
                 est_k[k].update(b.gyr_rads, b.acc_mps2, b.mag_ut if use_mag else None, dk)
                 q_k_last[k] = est_k[k].quat
             if rec is not None and len(vi.events) > n_ev:
-                rec.on_events(est_f, vi.events[n_ev:], q_k_last, vi.output_weights(), v.t_us)
+                rec.on_events(est_f, vi.events[n_ev:], q_k_last, vi.output_weights(), v.t_us,
+                              [e.gyr_bias_rads for e in est_k], [vi.gyr_offset_rads(k) for k in range(n)],
+                              [vi.agreed_us(k) for k in range(n)])
             n_ev = len(vi.events)
+            if vi.gyr_bias_shift_rads is not shift and FOLLOW_BIAS:
+                # as the pipeline: an offset release moved the virtual IMU's gyro bias, the estimator follows
+                d = [a - b for a, b in zip(vi.gyr_bias_shift_rads, shift)]
+                est_f.shift_gyr_bias(d)
+            shift = vi.gyr_bias_shift_rads
             est_f.update(v.gyr_rads, v.acc_mps2, v.mag_ut if use_mag else None, dt)
             if rec is not None:
                 rec.observe(v.t_us, est_f.quat, q_k_last)

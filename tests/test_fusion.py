@@ -541,3 +541,29 @@ def test_split_epochs_at_400hz_do_not_block_readmission():
         assert r and r[0] >= 3.0 + p.readmit_s, [e.text for e in ev]
         back.append(r[0])
     assert abs(back[1] - back[0]) <= 0.2, back
+
+
+def test_offset_release_moves_the_fused_gyro_bias_by_what_it_reports():
+    """After an exclusion the remaining IMU's learned offset decays (offset_release_s) and the virtual
+    IMU's gyro bias moves by the same amount: gyr_bias_shift_rads + its offset stays what the offset was at
+    the exclusion, and the shift reaches it (the estimator on the virtual IMU follows it, pipeline.py)."""
+    b = Board(motion="wobble", duration_s=40, seed=11, gyr_bias_rads=0.6 * DEG,
+              faults=[Fault(1, "dropout", 20.0, 40.0)])
+    vi = VirtualImu([b.mount(k) for k in range(b.n_imu)], FusionParams())
+    _, _, _, _, q, _ = truth(b)
+    at_excl = None
+    sums = []
+    for s in samples(b):
+        for v in vi.push(s):
+            i = min(len(q) - 1, int(round(v.t_us * 1e-6 * b.rate_hz)))
+            vi.set_attitude_reference(q[i], False)
+            if at_excl is None and vi.health[1].state == Health.EXCLUDED:
+                # the release starts in the epoch of the exclusion: one step of it is in already
+                at_excl = np.add(vi.gyr_bias_shift_rads, vi.gyr_offset_rads(0))
+                assert np.linalg.norm(vi.gyr_bias_shift_rads) < 0.01 * np.linalg.norm(at_excl)
+            if at_excl is not None:
+                sums.append(np.add(vi.gyr_bias_shift_rads, vi.gyr_offset_rads(0)))
+    assert at_excl is not None and np.linalg.norm(at_excl) > 0.1 * DEG    # turn-on biases differ
+    np.testing.assert_allclose(sums, np.broadcast_to(at_excl, (len(sums), 3)), atol=1e-12)
+    # 20 s after the exclusion (two release time constants) most of the offset has moved into the bias
+    assert np.linalg.norm(vi.gyr_offset_rads(0)) < 0.2 * np.linalg.norm(at_excl)

@@ -242,3 +242,82 @@ def test_per_imu_attitudes_and_lanes_by_configuration():
     assert p.recovery is None and p.imu_estimators == [None, None]
     # the fused solution does not depend on whether per-IMU attitudes are reported
     assert [e.nav for e in runs["lanes"][1]] == [e.nav for e in runs["per_imu"][1]]
+
+
+class _EstWithBias:
+    """The two recovery entry points of an estimator (ahrs.QuatFilter has both), recorded."""
+
+    def __init__(self) -> None:
+        self.q = (1.0, 0.0, 0.0, 0.0)
+        self.bias = (0.0, 0.0, 0.0)
+
+    def set_attitude(self, q):
+        self.q = tuple(q)
+
+    def set_gyr_bias(self, b):
+        self.bias = tuple(b)
+
+
+def test_lane_recovery_switches_to_the_lane_after_a_slowly_built_fault_and_hands_the_bias_over():
+    from vimu_mav.fusion import FusionEvent
+    from vimu_mav.pipeline import LaneRecovery
+    from vimu_mav.rotations import quat_from_euler
+    from vimu_mav.samples import FaultReason, Health
+
+    t = 10_000_000
+    lane0 = tuple(quat_from_euler(0.1, -0.05, 1.0))
+    fused_then = tuple(quat_from_euler(0.0, 0.0, 0.0))
+    excl = [FusionEvent(t, 1, Health.SUSPECT, Health.EXCLUDED, FaultReason.DISAGREE_GYR, "")]
+    biases = [(0.01, -0.02, 0.003), (0.5, 0.5, 0.5)]
+    offsets = [(0.004, 0.001, -0.002), (-0.004, -0.001, 0.002)]
+    # IMU2 had disagreed for 4 s: the fused attitude is contaminated beyond any look-back -> the lane's
+    rec = LaneRecovery(lookback_s=3.0, period_s=0.1, switch_after_s=1.5)
+    rec.observe(t - 3_000_000, fused_then, [fused_then, fused_then])
+    est = _EstWithBias()
+    assert rec.on_events(est, excl, [lane0, None], (1.0, 0.0), t, biases, offsets, [t - 100_000, t - 4_000_000])
+    assert est.q == lane0 and rec.switches == 1
+    assert est.bias == pytest.approx((0.006, -0.021, 0.005))          # lane bias less the fusion's offset
+    # a fault that built up within 0.3 s: rebuilt from the look-back (the lane's relative motion: none)
+    rec = LaneRecovery(lookback_s=3.0, period_s=0.1, switch_after_s=1.5)
+    rec.observe(t - 3_000_000, fused_then, [lane0, lane0])
+    est = _EstWithBias()
+    assert rec.on_events(est, excl, [lane0, None], (1.0, 0.0), t, biases, offsets, [t - 100_000, t - 300_000])
+    assert est.q == pytest.approx(fused_then) and rec.switches == 0
+    assert est.bias == pytest.approx((0.006, -0.021, 0.005))
+    # without the handover the bias is left alone
+    rec = LaneRecovery(lookback_s=3.0, period_s=0.1, bias_handover=False)
+    est = _EstWithBias()
+    assert rec.on_events(est, excl, [lane0, None], (1.0, 0.0), t, biases, offsets, [t, t - 4_000_000])
+    assert est.bias == (0.0, 0.0, 0.0) and est.q == lane0
+
+
+def test_the_estimator_follows_the_virtual_imus_offset_release():
+    """A dropout excludes IMU2; as IMU1's offset is released the fused gyro's bias moves, and the estimator's
+    bias estimate moves with it by exactly the reported shift (beside its own slow Kalman updates)."""
+    from vimu_mav.ahrs import QuatFilter
+
+    cfg = SimConfig(scenario="flight", duration_s=40.0, seed=2, faults=("1:dropout:15:40",))
+    sim = BoardSim(cfg)
+    events, _ = decode_all(b"".join(b for _, b in sim.wire()))
+    p = Pipeline(PipelineConfig(mounts=sim_mounts(sim)))
+    assert isinstance(p.estimator, QuatFilter)
+    shifted = []
+    orig = p.estimator.shift_gyr_bias
+    p.estimator.shift_gyr_bias = lambda d: (shifted.append(tuple(d)), orig(d))[1]
+    for ev in events:
+        p.step(ev)
+    total = np.sum(shifted, axis=0)
+    assert len(shifted) > 100                                          # every epoch of the release
+    np.testing.assert_allclose(total, p.fusion.gyr_bias_shift_rads, atol=1e-12)
+    assert np.linalg.norm(total) > 0.01 * math.pi / 180               # it did move the bias
+
+
+def test_gyro_bias_handover_and_shift_are_clipped():
+    from vimu_mav.ahrs import QuatFilter
+
+    est = QuatFilter()
+    clip = est.params.bias_clip_rads
+    est.set_gyr_bias((0.001, -1.0, 1.0))
+    assert est.gyr_bias_rads == (0.001, -clip, clip)
+    est.shift_gyr_bias((0.002, 2 * clip, -0.5 * clip))
+    assert est.gyr_bias_rads == pytest.approx((0.003, clip, 0.5 * clip))

@@ -626,6 +626,18 @@ class QuatFilter:
         n = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
         s.qw, s.qx, s.qy, s.qz = qw * n, qx * n, qy * n, qz * n
 
+    def set_gyr_bias(self, b: Sequence[float]) -> None:
+        """Replace the gyro bias estimate (input frame, rad/s; clipped at ``bias_clip_rads``), keeping its
+        covariance: after an exclusion the pipeline hands the healthy lane's estimate over (pipeline.py)."""
+        clip = self.params.bias_clip_rads
+        self.s.bias = [min(clip, max(-clip, float(x))) for x in b]
+
+    def shift_gyr_bias(self, d: Sequence[float]) -> None:
+        """Move the gyro bias estimate by ``d`` (input frame, rad/s): the input's own bias moved by that much
+        (the virtual IMU's offset release, :attr:`vimu_mav.fusion.VirtualImu.gyr_bias_shift_rads`)."""
+        b = self.s.bias
+        self.set_gyr_bias((b[0] + d[0], b[1] + d[1], b[2] + d[2]))
+
     @property
     def quat(self) -> Quat:
         """Input frame -> NED (9D when a magnetometer has been used, else the 6D estimate)."""

@@ -14,7 +14,9 @@ Pipeline per epoch (see :mod:`vimu_mav.align` for mounting, lever arm and epoch 
 * **Relative offsets** (turn-on bias and hard-iron differences) are learned while all IMUs agree
   (running mean at start, then ``offset_tau_s``) and removed before averaging, so excluding one IMU
   does not step the virtual IMU's bias (their sum is kept at zero: the fused bias is the mean of the
-  IMUs' biases); after an exclusion the remaining IMU's offset is released over ``offset_release_s``.
+  IMUs' biases); after an exclusion the remaining IMU's offset is released over ``offset_release_s``,
+  and the resulting change of the fused gyro's bias is reported (:attr:`VirtualImu.gyr_bias_shift_rads`)
+  so the estimator on the virtual IMU moves its bias estimate with it (pipeline.py).
 * **Consistency**: residuals against the others (two IMUs: the difference; three or more: the median of
   all used IMUs, so the faulty one alone stands out), low-passed (``tau_resid_s``) and tested against
   ``thr = abs + rel·|signal|`` with an accumulated-excess (CUSUM) persistence of ``persist_s``, one
@@ -107,7 +109,7 @@ class FusionParams:
     IMU left after an attributed exclusion its offset decays to zero (the virtual IMU becomes it).
     Consistency: ``tau_resid_s`` [0.1 s] residual low-pass; gyro gate ``gyr_thr_rads`` [0.035 rad/s =
     2 °/s] + ``gyr_thr_rel`` [0.03] × |ω|; a slow gyro gate for ramps: low-pass ``tau_slow_s``
-    [1.5 s], ``gyr_slow_thr_rads`` [0.015 rad/s = 0.86 °/s] + ``gyr_slow_thr_rel`` [0.01] × |ω|; accel
+    [1.2 s], ``gyr_slow_thr_rads`` [0.015 rad/s = 0.86 °/s] + ``gyr_slow_thr_rel`` [0.01] × |ω|; accel
     gate ``acc_thr_mps2`` [0.45 m/s²] + ``acc_thr_rel`` [0.02] × |f|; ``persist_s`` [0.1 s] accumulated
     excess before a gate fires, one sample adding at most ``(cusum_step − 1)·dt`` [3] (at least 5
     samples at 100 Hz); ``cusum_max_s`` [0.5 s] its cap.
@@ -170,7 +172,7 @@ class FusionParams:
     acc_thr_mps2: float = 0.45
     acc_thr_rel: float = 0.02
     persist_s: float = 0.1
-    tau_slow_s: float = 1.5
+    tau_slow_s: float = 1.2
     gyr_slow_thr_rads: float = 0.015
     gyr_slow_thr_rel: float = 0.01
     cusum_max_s: float = 0.5
@@ -257,6 +259,7 @@ class _Imu:
         "mag", "mag_t", "mag_new", "mag1", "mag2", "mag_D", "mag_nvar", "mag_lp_r", "mag_S", "mag_excl",
         "mag_clean_s", "mag_norm_s", "obs_a", "obs_m", "lp_y", "weight", "mag_weight",
         "calib_last", "acc_sum", "lp_slow", "e_slow", "mo", "Dbase", "obs_a_lp", "run_t0", "mag_pend", "pw",
+        "agreed_t",
     )
 
     def __init__(self, k: int, p: FusionParams) -> None:
@@ -284,6 +287,7 @@ class _Imu:
         self.acc_sum = [0.0, 0.0, 0.0]
         self.lp_slow = [0.0, 0.0, 0.0]
         self.e_slow = 0.0
+        self.agreed_t = 0              # board time its residuals were last all below half their gates (µs)
         self.mo = [0.0, 0.0, 0.0]      # learned relative magnetometer offset (hard-iron difference), µT
         # slow baseline of the gyro / accel second-difference powers (noise test)
         self.Dbase = (3 * p.gyr_var_init_rads2, 3 * p.acc_var_init_mps2_2)
@@ -487,6 +491,7 @@ class VirtualImu:
         self._cap2 = min(1.0, p.weight_cap_factor / 2.0)
         self._off_tick = 0
         self._off_lim = (p.offset_max_gyr_rads,) * 3 + (p.offset_max_acc_mps2,) * 3
+        self._gyr_shift: Vec3 = (0.0, 0.0, 0.0)   # the fused gyro's bias change by offset releases, rad/s
         self._any_mag_new = False
         self._n_present = 0
         self._n_out = 0            # IMUs EXCLUDED or READMITTING
@@ -528,6 +533,29 @@ class VirtualImu:
         self._Pn: dict[tuple[int, int], int] = {}
 
     # ------------------------------------------------------------------ public API
+
+    @property
+    def gyr_bias_shift_rads(self) -> Vec3:
+        """How much the offset releases have moved the virtual IMU's gyro bias so far (body FRD, rad/s).
+
+        While all IMUs agree the fused gyro's bias is the mean of theirs; after an exclusion the remaining
+        IMU's offset decays (``offset_release_s``) and the bias moves to that IMU's own. An estimator on the
+        virtual IMU follows by shifting its bias estimate by each change (pipeline.py). A new tuple only
+        when it changes."""
+        return self._gyr_shift
+
+    def agreed_us(self, k: int) -> int:
+        """Board time (µs) IMU ``k`` last agreed with the others: every low-passed residual (fast and slow
+        gyro, accel) below half its gate. An exclusion for disagreement long after it tells that the fault
+        built up slowly (a ramp) and had long been in the virtual IMU (pipeline.LaneRecovery)."""
+        return self._imus[k].agreed_t
+
+    def gyr_offset_rads(self, k: int) -> Vec3:
+        """The relative offset removed from IMU ``k``'s gyro (body FRD, rad/s): its input to the fusion is
+        its gyro minus this, so an estimator on IMU ``k`` alone whose bias is ``b`` has ``b − offset`` for
+        the virtual IMU once ``k`` is the only one used."""
+        o = self._imus[k].o
+        return (o[0], o[1], o[2])
 
     @property
     def health(self) -> tuple[ImuHealth, ...]:
@@ -695,7 +723,7 @@ class VirtualImu:
             self._dt = dt
         else:
             for im in imus:
-                im.healthy_since = t
+                im.healthy_since = im.agreed_t = t
         dt = self._dt
         self._t_last = t
 
@@ -735,6 +763,9 @@ class VirtualImu:
         used = [im for im in imus if im.present and im.state != _EXCLUDED
                 and (held is None or im.k == held)]
         self._consistency(dt, used)
+        for im in used:
+            if im.e_g < 0.5 and im.e_a < 0.5:
+                im.agreed_t = t
         self._hard_evidence(dt, t)
         # the attribution runs only while a gate has evidence, observers run or one IMU is held
         if held is not None or self._obs_on or _any_gate(used):
@@ -1779,6 +1810,8 @@ class VirtualImu:
             o = other.o
             for c in range(6):
                 o[c] -= d[c]
+        sh = self._gyr_shift
+        self._gyr_shift = (sh[0] + d[0], sh[1] + d[1], sh[2] + d[2])
 
     def _update_offsets(self, used: list[_Imu], fused: list[float]) -> None:
         p = self.params

@@ -100,16 +100,29 @@ class LaneRecovery:
     Every IMU also runs its own estimator on its own body-frame samples (a *lane*; the pipeline has them
     for output-level fusion). Until the evidence against an IMU is conclusive (0.1–0.5 s for a bias step,
     seconds for a slow ramp) the virtual IMU carries part of its error and the fused attitude drifts. On an
-    acc/gyro exclusion the fused attitude is rebuilt from its value ``lookback_s`` ago propagated by the
-    healthy lane's own rotation since then, q ← q_fused(t−L) ⊗ q_lane(t−L)* ⊗ q_lane(t): the lane never saw
-    the faulty IMU, and only its relative motion is used, so its own constant tilt offset does not enter.
+    acc/gyro exclusion, with ``k`` the healthy lane:
+
+    * a fault that built up quickly (the excluded IMU agreed with the others until at most ``switch_after_s``
+      before): the fused attitude is rebuilt from its value ``lookback_s`` ago propagated by the lane's own
+      rotation since then, q ← q_fused(t−L) ⊗ q_lane(t−L)* ⊗ q_lane(t). The lane never saw the faulty IMU,
+      and only its relative motion is used, so the virtual IMU's better attitude from before the fault is
+      kept (and the lane's own constant tilt offset does not enter);
+    * a fault that built up slowly (a bias ramp: the fused attitude was contaminated for longer than any
+      look-back could reach): the fused estimator switches to the lane's attitude, q ← q_lane(t).
+
+    Either way the lane's gyro bias estimate, less the relative offset the fusion removes from that IMU
+    (its input to the virtual IMU), replaces the one the fault contaminated (``bias_handover``).
     """
 
-    def __init__(self, lookback_s: float = 3.0, period_s: float = 0.05) -> None:
+    def __init__(self, lookback_s: float = 3.0, period_s: float = 0.05, bias_handover: bool = True,
+                 switch_after_s: float = 1.5) -> None:
         self.lookback_us = int(lookback_s * 1e6)
         self.period_us = int(period_s * 1e6)
+        self.bias_handover = bias_handover
+        self.switch_after_us = switch_after_s * 1e6
         self._hist: deque[tuple[int, Quat, tuple[Quat | None, ...]]] = deque()
         self.recoveries = 0
+        self.switches = 0                        # of them, switches to the lane's attitude
         self.last_t_us = -(1 << 62)             # time of the newest history entry
 
     def observe(self, t_us: int, q_fused: Sequence[float], lanes: Sequence[Sequence[float] | None]) -> None:
@@ -122,26 +135,44 @@ class LaneRecovery:
             h.popleft()
 
     def on_events(self, est: Any, events: Sequence[Any], lanes: Sequence[Sequence[float] | None],
-                  weights: Sequence[float], t_us: int) -> bool:
-        """Rebuild ``est``'s attitude when ``events`` (fusion.FusionEvent) hold an acc/gyro exclusion."""
+                  weights: Sequence[float], t_us: int, lane_biases: Sequence[Sequence[float] | None] = (),
+                  offsets: Sequence[Sequence[float]] = (), agreed_us: Sequence[int] = ()) -> bool:
+        """Rebuild ``est``'s attitude when ``events`` (fusion.FusionEvent) hold an acc/gyro exclusion.
+
+        ``lane_biases[k]`` and ``offsets[k]`` (body FRD, rad/s): each lane's gyro bias estimate and the
+        fusion's relative offset of that IMU, for the bias handover; ``agreed_us[k]``: when IMU k last agreed
+        with the others (fusion.VirtualImu.agreed_us), for the choice between look-back and switch."""
         out = {e.imu for e in events if e.new == Health.EXCLUDED and (e.reasons & CONTAMINATING)}
-        if not out or not self._hist or not hasattr(est, "set_attitude"):
+        if not out or not hasattr(est, "set_attitude"):
             return False
         donors = [k for k, q in enumerate(lanes) if k not in out and q is not None and weights[k] > 0.0]
         if not donors:
             return False
         k = max(donors, key=lambda i: weights[i])
-        t0, q0, lanes0 = self._hist[0]
-        if lanes0[k] is None or t_us - t0 < self.period_us:
-            return False
-        l0 = lanes0[k]
-        rel = _qmul((l0[0], -l0[1], -l0[2], -l0[3]), lanes[k])        # the lane's rotation since t0
-        est.set_attitude(_qmul(q0, rel))
+        slow = any(t_us - agreed_us[j] > self.switch_after_us for j in out if j < len(agreed_us))
+        if slow:
+            est.set_attitude(lanes[k])
+            self.switches += 1
+            how = "switched to IMU%d's lane (the fault had built up for %.1f s)" % (
+                k + 1, max((t_us - agreed_us[j]) * 1e-6 for j in out if j < len(agreed_us)))
+        else:
+            if not self._hist:
+                return False
+            t0, q0, lanes0 = self._hist[0]
+            if lanes0[k] is None or t_us - t0 < self.period_us:
+                return False
+            l0 = lanes0[k]
+            rel = _qmul((l0[0], -l0[1], -l0[2], -l0[3]), lanes[k])        # the lane's rotation since t0
+            est.set_attitude(_qmul(q0, rel))
+            how = "rebuilt from IMU%d's lane over the last %.1f s" % (k + 1, (t_us - t0) * 1e-6)
+        if self.bias_handover and len(lane_biases) > k and lane_biases[k] is not None and len(offsets) > k \
+                and hasattr(est, "set_gyr_bias"):
+            b, o = lane_biases[k], offsets[k]
+            est.set_gyr_bias((b[0] - o[0], b[1] - o[1], b[2] - o[2]))
         self._hist.clear()                                            # the history before is superseded
         self.last_t_us = -(1 << 62)
         self.recoveries += 1
-        log.info("t=%.3f s: fused attitude rebuilt from IMU%d's lane over the last %.1f s after an exclusion",
-                 t_us * 1e-6, k + 1, (t_us - t0) * 1e-6)
+        log.info("t=%.3f s: fused attitude %s after an exclusion", t_us * 1e-6, how)
         return True
 
 
@@ -265,6 +296,8 @@ class Pipeline:
         self._use_mag = cfg.use_mag
         self._out_level = cfg.output_level
         self._has_reset_count = hasattr(self.estimator, "reset_count")
+        self._gyr_shift = self.fusion.gyr_bias_shift_rads
+        self._follow_bias = hasattr(self.estimator, "shift_gyr_bias") and not self._chip
         # board IMU index -> slot, only the slots that exist (samples from any other board IMU are ignored)
         boards = cfg.board_index or tuple(range(self.n_imu))
         self._slot = {b: k for k, b in enumerate(boards) if k < self.n_imu}
@@ -389,7 +422,17 @@ class Pipeline:
         fusion = self.fusion
         rec = self.recovery
         if rec is not None and fusion.events:
-            rec.on_events(est, fusion.events, self._lane_quats(), fusion.output_weights(), t_us)
+            n = self.n_imu
+            rec.on_events(est, fusion.events, self._lane_quats(), fusion.output_weights(), t_us,
+                          self._lane_biases(), [fusion.gyr_offset_rads(k) for k in range(n)],
+                          [fusion.agreed_us(k) for k in range(n)])
+        shift = fusion.gyr_bias_shift_rads
+        if shift is not self._gyr_shift:
+            # an offset release moved the virtual IMU's gyro bias: the estimator's estimate moves with it
+            old = self._gyr_shift
+            self._gyr_shift = shift
+            if self._follow_bias:
+                est.shift_gyr_bias((shift[0] - old[0], shift[1] - old[1], shift[2] - old[2]))
         chip = self._chip_attitude() if self._chip else None
         if chip is None:
             est.update(v.gyr_rads, v.acc_mps2, v.mag_ut if self._use_mag else None, dt)
@@ -423,6 +466,12 @@ class Pipeline:
                 blk.live = True
             out.append(est.quat if est is not None and blk.live else None)
         return out
+
+    def _lane_biases(self) -> list[Vec3 | None]:
+        """Each lane's gyro bias estimate (body FRD, rad/s), None before its first update (after
+        :meth:`_lane_quats`, which integrates a partial block)."""
+        return [est.gyr_bias_rads if est is not None and blk.live and hasattr(est, "gyr_bias_rads") else None
+                for est, blk in zip(self.imu_estimators, self._lane_acc)]
 
     def _chip_attitude(self) -> tuple[Any, Any] | None:
         """The chip method's attitude: the IMUs' own (body-frame) NDOF attitudes fused by their health
