@@ -137,7 +137,8 @@ def run_session(cfg: SimConfig, params: FusionParams | None = None, method: str 
     qs: list[list] = [[] for _ in range(n)]
     t_prev = None
     cpu = 0.0
-    rec = LaneRecovery(bias_handover=BIAS_HANDOVER) if RECOVERY and n >= 2 else None   # the pipeline's own
+    # the pipeline's own recovery, the same code
+    rec = LaneRecovery(bias_handover=BIAS_HANDOVER) if RECOVERY and n >= 2 else None
     shift = vi.gyr_bias_shift_rads
     n_ev = 0
     for s in samples:
