@@ -34,7 +34,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 from vimu_mav.ahrs import make_estimator
 from vimu_mav.align import MountConfig
 from vimu_mav.fusion import FusionParams, VirtualImu
-from vimu_mav.pipeline import LaneRecovery
+from vimu_mav.pipeline import LaneRecovery, follow_bias_shift
 from vimu_mav.protocol import decode_all
 from vimu_mav.samples import Health, ImuSample
 from vimu_mav.sim import BoardSim, SimConfig
@@ -167,8 +167,7 @@ def run_session(cfg: SimConfig, params: FusionParams | None = None, method: str 
             n_ev = len(vi.events)
             if vi.gyr_bias_shift_rads is not shift and FOLLOW_BIAS:
                 # as the pipeline: an offset release moved the virtual IMU's gyro bias, the estimator follows
-                d = [a - b for a, b in zip(vi.gyr_bias_shift_rads, shift)]
-                est_f.shift_gyr_bias(d)
+                follow_bias_shift(est_f, shift, vi.gyr_bias_shift_rads)
             shift = vi.gyr_bias_shift_rads
             est_f.update(v.gyr_rads, v.acc_mps2, v.mag_ut if use_mag else None, dt)
             if rec is not None:

@@ -176,6 +176,12 @@ class LaneRecovery:
         return True
 
 
+def follow_bias_shift(est: Any, old: Sequence[float], new: Sequence[float]) -> None:
+    """An offset release moved the virtual IMU's gyro bias from ``old`` to ``new``
+    (fusion.VirtualImu.gyr_bias_shift_rads, body FRD, rad/s): move ``est``'s bias estimate with it."""
+    est.shift_gyr_bias((new[0] - old[0], new[1] - old[1], new[2] - old[2]))
+
+
 class _LaneBlock:
     """Body-frame samples of one lane since its last update; taken as their mean rate and force.
 
@@ -432,7 +438,7 @@ class Pipeline:
             old = self._gyr_shift
             self._gyr_shift = shift
             if self._follow_bias:
-                est.shift_gyr_bias((shift[0] - old[0], shift[1] - old[1], shift[2] - old[2]))
+                follow_bias_shift(est, old, shift)
         chip = self._chip_attitude() if self._chip else None
         if chip is None:
             est.update(v.gyr_rads, v.acc_mps2, v.mag_ut if self._use_mag else None, dt)
