@@ -159,3 +159,30 @@ def test_gyro_bias_step_in_flight_at_400hz(imu):
     assert np.all(w[(t > 16.0) & (t < 24.0), imu] == 0.0)
     win = (t >= 15.0) & (t < 24.0)
     assert rms(ef[win]) <= 1.2 * rms(ek[win, healthy]), (rms(ef[win]), rms(ek[win, healthy]))
+
+
+@pytest.mark.parametrize("imu,n_imu", [(0, 2), (1, 2), (1, 3)])
+def test_noise_blow_up_under_flight_vibration_is_excluded(imu, n_imu):
+    """×10 white noise in flight at 100 Hz, where the motor vibration (aliased near Nyquist, sampled at
+    unsynchronised chip instants) dominates the second differences of both IMUs and hides the blow-up
+    from the variance test: the spectral noise floors (noisefloor.py) see it within 1 s, and no healthy
+    IMU is excluded."""
+    cfg = SimConfig(scenario="flight", duration_s=26.0, seed=0, n_imu=n_imu, faults=(f"{imu}:noise:15:24:10",))
+    t, ef, ek, w, ev = simulate(cfg)
+    e = first_attributed_exclusion(ev, imu)
+    assert e is not None and e.reasons & FaultReason.NOISE, [x.text for x in ev]
+    assert 0.0 <= e.t_us * 1e-6 - 15.0 <= 1.0, e.text
+    assert not [x for x in ev if x.imu != imu and x.new == Health.EXCLUDED], [x.text for x in ev]
+    assert np.all(w[(t > 16.0) & (t < 24.0), imu] == 0.0)
+
+
+def test_an_imu_excluded_for_noise_is_readmitted_once_the_blow_up_ends():
+    """The noise evidence of an excluded IMU is judged against the IMUs in use, so it ends with the
+    blow-up and the clean period (readmit_s 10 s, then the 2 s weight ramp) can run."""
+    cfg = SimConfig(scenario="static", duration_s=26.0, seed=3, n_imu=2, faults=("1:noise:5:9:10",))
+    t, ef, ek, w, ev = simulate(cfg)
+    e = first_attributed_exclusion(ev, 1)
+    assert e is not None and e.reasons & FaultReason.NOISE, [x.text for x in ev]
+    back = [x for x in ev if x.imu == 1 and x.new == Health.HEALTHY and x.t_us > e.t_us]
+    assert back and 9.0 + 10.0 + 2.0 <= back[0].t_us * 1e-6 <= 26.0, [x.text for x in ev]
+    assert np.all(w[t > back[0].t_us * 1e-6 + 0.1, 1] > 0.3)

@@ -12,7 +12,7 @@ RANK = {
     "protocol": 1, "clock": 1, "canbus": 2,
     "sim": 3, "motion": 3, "bno055": 3,
     "calib": 4, "ahrs": 4,
-    "align": 5, "fusion": 6,
+    "align": 5, "noisefloor": 5, "fusion": 6,
     "nav": 7,
     "pipeline": 8,
     "params": 9, "mavlink": 9,

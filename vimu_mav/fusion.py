@@ -24,7 +24,9 @@ Pipeline per epoch (see :mod:`vimu_mav.align` for mounting, lever arm and epoch 
   (``tau_slow_s``, tighter threshold) catches ramps.
 * **Per-sensor evidence**: timeout, stuck output (no change for ``stuck_s`` while another IMU changes),
   saturation (a reading at full range is never fused while another IMU is in range), I2C_ERROR bursts,
-  SYS_ERR / SYS_STATUS error, noise blow-up relative to the others, CALIB_STAT drop (soft evidence).
+  SYS_ERR / SYS_STATUS error, noise blow-up relative to the others (second-difference powers, and
+  spectral noise floors that see a white blow-up under vibration, :mod:`vimu_mav.noisefloor`),
+  CALIB_STAT drop (soft evidence).
 * **Two IMUs**: a disagreement is attributed first by per-sensor evidence, then by reference checks
   started at its onset: at rest (``set_attitude_reference(q, rest=True)``) |ω| ≈ 0 and |f| ≈ g; in
   motion each IMU's gyro propagates gravity's direction (compared with its own accelerometer, from a
@@ -59,6 +61,7 @@ from dataclasses import dataclass, field
 from typing import NamedTuple, Sequence
 
 from .align import AlignParams, EpochAligner, ImuAligner, MountConfig
+from .noisefloor import NoiseFloor, NoiseFloorParams
 from .samples import (BodyImuSample, FaultReason, Health, ImuHealth, ImuSample, Quat, SampleFlags, Vec3,
                       VirtualImuSample)
 
@@ -129,7 +132,12 @@ class FusionParams:
     Evidence: ``stuck_s`` [0.1 s] and ``stuck_min_samples`` [5]; ``noise_ratio`` [6] variance ratio for
     ``noise_persist_s`` [0.2 s], once ``noise_min_samples`` [50] noise updates were made and only while
     the other IMU's power stays below ``noise_other_stable`` [3] × its own baseline (time constant
-    ``noise_base_tau_s`` [10 s]; vibration starting raises both); ``sat_persist_s`` [0.1 s];
+    ``noise_base_tau_s`` [10 s]; vibration starting raises both); or while one IMU's spectral noise
+    floor (:mod:`vimu_mav.noisefloor`: blocks of ``noise_floor_block`` [32] samples, median of
+    ``noise_floor_spectra`` [5]) is ``noise_floor_ratio`` [10] × the other's (three or more: the others'
+    median), which vibration lines do not reach, while it stands ``noise_other_stable`` × above its own
+    baseline and the other's does not, for ``noise_floor_persist_s`` [0.05 s] (the median over spectra
+    is persistence already); ``sat_persist_s`` [0.1 s];
     ``i2c_burst`` [5] errors within the leak time ``i2c_window_s`` [1 s]; ``chip_err_samples`` [3]
     consecutive SYS_ERR / SYS_STATUS error.
     Magnetometer: ``mag_thr_ut`` [10 µT] disagreement gate (after the learned relative offsets, the
@@ -197,6 +205,10 @@ class FusionParams:
     noise_min_samples: int = 50
     noise_base_tau_s: float = 10.0
     noise_other_stable: float = 3.0
+    noise_floor_ratio: float = 10.0
+    noise_floor_block: int = 32
+    noise_floor_spectra: int = 5
+    noise_floor_persist_s: float = 0.05
     sat_persist_s: float = 0.1
     i2c_burst: float = 5.0
     i2c_window_s: float = 1.0
@@ -222,13 +234,18 @@ class FusionParams:
         if self.level not in ("sensor", "output"):
             raise ValueError(f"level must be 'sensor' or 'output', got {self.level!r}")
         for name in ("tau_var_s", "tau_resid_s", "persist_s", "readmit_s", "timeout_periods",
-                     "weight_cap_factor", "noise_ratio", "attr_ratio"):
+                     "weight_cap_factor", "noise_ratio", "noise_floor_ratio", "attr_ratio"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"{name} must be > 0")
         if not self.timeout_min_s >= 0.0:
             raise ValueError("timeout_min_s must be >= 0")
         if not (isinstance(self.timeout_others, int) and self.timeout_others >= 1):
             raise ValueError("timeout_others must be an integer >= 1")
+        b = self.noise_floor_block
+        if not (isinstance(b, int) and b >= 16 and b % 2 == 0):
+            raise ValueError("noise_floor_block must be an even integer >= 16")
+        if not (isinstance(self.noise_floor_spectra, int) and self.noise_floor_spectra >= 1):
+            raise ValueError("noise_floor_spectra must be an integer >= 1")
         if self.weight_cap_factor < 1.0:
             raise ValueError("weight_cap_factor must be >= 1 (equal weights must be allowed)")
 
@@ -259,7 +276,7 @@ class _Imu:
         "mag", "mag_t", "mag_new", "mag1", "mag2", "mag_D", "mag_nvar", "mag_lp_r", "mag_S", "mag_excl",
         "mag_clean_s", "mag_norm_s", "obs_a", "obs_m", "lp_y", "weight", "mag_weight",
         "calib_last", "acc_sum", "lp_slow", "e_slow", "mo", "Dbase", "obs_a_lp", "run_t0", "mag_pend", "pw",
-        "agreed_t",
+        "agreed_t", "nf", "Fbase", "noise_fl_s",
     )
 
     def __init__(self, k: int, p: FusionParams) -> None:
@@ -280,7 +297,8 @@ class _Imu:
         self.i2c_bucket = 0.0
         self.chip_n = 0
         self.sat_s = 0.0
-        self.noise_s = 0.0
+        self.noise_s = 0.0             # how long noise evidence has held (either test), s
+        self.noise_fl_s = 0.0          # ... the spectral floor test alone, s
         self.calib_max = 0
         self.calib_drop = False
         self.calib_last = -1
@@ -291,6 +309,9 @@ class _Imu:
         self.mo = [0.0, 0.0, 0.0]      # learned relative magnetometer offset (hard-iron difference), µT
         # slow baseline of the gyro / accel second-difference powers (noise test)
         self.Dbase = (3 * p.gyr_var_init_rads2, 3 * p.acc_var_init_mps2_2)
+        # spectral noise floors (gyro, accel) and their slow baselines (noise test under vibration)
+        self.nf = NoiseFloor(NoiseFloorParams(block=p.noise_floor_block, spectra=p.noise_floor_spectra))
+        self.Fbase: tuple[float, float] | None = None
         self.z1: list[float] | None = None
         self.z2: list[float] | None = None
         gi, ai = p.gyr_var_init_rads2, p.acc_var_init_mps2_2
@@ -529,6 +550,7 @@ class VirtualImu:
         self._health: tuple[ImuHealth, ...] = ()
         self._health_key: tuple | None = None
         self._var_floor = (p.gyr_var_floor_rads2,) * 3 + (p.acc_var_floor_mps2_2,) * 3
+        self._nf_min = (3.0 * p.gyr_var_floor_rads2, 3.0 * p.acc_var_floor_mps2_2)
         self._P: dict[tuple[int, int], list[float]] = {}   # pairwise second-difference variances
         self._Pn: dict[tuple[int, int], int] = {}
 
@@ -666,6 +688,8 @@ class VirtualImu:
         per = ep.period_us[im.k]
         if last is None or ((per == 0.0 or t - last > ep.timeout_periods * per) and not ep.expected(im.k, t)):
             im.run_t0 = t
+        if last is not None and per > 0.0 and t - last > 1.5 * per:
+            im.nf.reset()   # a bus stall: chip samples were lost, a spectrum's block must be contiguous
         if im.i2c_bucket and dt > 0.0:
             k = 1.0 - dt * self._inv_i2c_window
             im.i2c_bucket *= k if k > 0.0 else 0.0
@@ -812,6 +836,7 @@ class VirtualImu:
         for im in imus:
             if im.present and im.fresh:
                 z = im.y
+                im.nf.update(z)
                 z1, z2 = im.z1, im.z2
                 if update and z1 is not None and z2 is not None:
                     dd = [u - 2.0 * v + w for u, v, w in zip(z, z1, z2)]
@@ -830,6 +855,9 @@ class VirtualImu:
                 im.z1 = z
             elif not im.present:
                 im.z1 = im.z2 = None
+                im.nf.reset()
+            else:
+                im.nf.reset()   # a repeated sample: the chip's sequence is irregular around it
         fl = self._var_floor
         if len(have) == 2:
             # the general rule below for one pair: c = (D_i + D_j − P_ij)/2 where positive (the general
@@ -993,7 +1021,7 @@ class VirtualImu:
                 r |= R_STUCK
             if im.sat_s >= p.sat_persist_s and any(not o.saturated for o in others):
                 r |= R_SATURATION
-            if im.noise_s >= p.noise_persist_s:
+            if im.noise_s >= p.noise_persist_s or im.noise_fl_s >= p.noise_floor_persist_s:
                 r |= R_NOISE
         if im.i2c_bucket >= p.i2c_burst:
             r |= R_I2C_ERRORS
@@ -1018,6 +1046,21 @@ class VirtualImu:
         ra = ra if ra < da else da
         return rg if rg > ra else ra
 
+    def _floors(self, im: _Imu) -> tuple[float, float]:
+        """IMU ``im``'s spectral noise floors (Σ gyro (rad/s)², Σ accel (m/s²)²), at least the variance
+        floors (a noiseless simulated sensor)."""
+        f = im.nf.floors
+        lo = self._nf_min
+        return (f[0] if f[0] > lo[0] else lo[0], f[1] if f[1] > lo[1] else lo[1])
+
+    def _floor_ratio(self, im: _Imu, pool: list[_Imu]) -> float:
+        """The larger of IMU ``im``'s spectral noise floors (gyro, accel) over the others' median."""
+        fo = [self._floors(o) for o in pool if o is not im]
+        f = self._floors(im)
+        rg = f[0] / _median([x[0] for x in fo])
+        ra = f[1] / _median([x[1] for x in fo])
+        return rg if rg > ra else ra
+
     def _hard_evidence(self, dt: float, t: int) -> None:
         p = self.params
         imus = self._imus
@@ -1036,17 +1079,56 @@ class VirtualImu:
             st = p.noise_other_stable
             bga, baa = a.Dbase
             bgb, bab = b.Dbase
-            a.noise_s = a.noise_s + dt if ((ga > nr * gb and gA > nr * gB and gB < st * bgb)
-                                           or (aa > nr * ab and aA > nr * aB and aB < st * bab)) else 0.0
-            b.noise_s = b.noise_s + dt if ((gb > nr * ga and gB > nr * gA and gA < st * bga)
-                                           or (ab > nr * aa and aB > nr * aA and aA < st * baa)) else 0.0
+            hit_a = (ga > nr * gb and gA > nr * gB and gB < st * bgb) or \
+                (aa > nr * ab and aA > nr * aB and aB < st * bab)
+            hit_b = (gb > nr * ga and gB > nr * gA and gA < st * bga) or \
+                (ab > nr * aa and aB > nr * aA and aA < st * baa)
+            # spectral floors: a white blow-up lifts every bin of one IMU, vibration lines only a few
+            # (noisefloor.py). The other's floor must have stayed near its own baseline and this one's
+            # must have risen above its own (a frozen partner is no evidence against a healthy IMU).
+            # Being a median over spectra, the test persists by itself: noise_floor_persist_s.
+            nfa, nfb = a.nf, b.nf
+            fl_a = fl_b = False
+            floors = nfa.n >= p.noise_floor_spectra and nfb.n >= p.noise_floor_spectra
+            if floors:
+                fr = p.noise_floor_ratio
+                fa, fb = self._floors(a), self._floors(b)
+                if a.Fbase is None or b.Fbase is None:
+                    a.Fbase, b.Fbase = fa, fb
+                Ba, Bb = a.Fbase, b.Fbase
+                fl_a = (fa[0] > fr * fb[0] and fb[0] < st * Bb[0] and fa[0] > st * Ba[0]) or \
+                    (fa[1] > fr * fb[1] and fb[1] < st * Bb[1] and fa[1] > st * Ba[1])
+                fl_b = (fb[0] > fr * fa[0] and fa[0] < st * Ba[0] and fb[0] > st * Bb[0]) or \
+                    (fb[1] > fr * fa[1] and fa[1] < st * Ba[1] and fb[1] > st * Bb[1])
+            a.noise_fl_s = a.noise_fl_s + dt if fl_a else 0.0
+            b.noise_fl_s = b.noise_fl_s + dt if fl_b else 0.0
+            a.noise_s = a.noise_s + dt if hit_a or fl_a else 0.0
+            b.noise_s = b.noise_s + dt if hit_b or fl_b else 0.0
+            if floors and not (a.noise_s or b.noise_s):
+                a.Fbase = (Ba[0] + kb * (fa[0] - Ba[0]), Ba[1] + kb * (fa[1] - Ba[1]))
+                b.Fbase = (Bb[0] + kb * (fb[0] - Bb[0]), Bb[1] + kb * (fb[1] - Bb[1]))
             if not (a.noise_s or b.noise_s):
                 a.Dbase = (bga + kb * (gA - bga), baa + kb * (aA - baa))
                 b.Dbase = (bgb + kb * (gB - bgb), bab + kb * (aB - bab))
         elif len(pool) >= 3 and all(im.nvar >= nmin for im in pool):
+            fr = p.noise_floor_ratio
+            floors = all(im.nf.n >= p.noise_floor_spectra for im in pool)
             for im in pool:
-                ratio = self._noise_ratio(im, pool)
-                im.noise_s = im.noise_s + dt if ratio > nr else 0.0
+                fl = floors and self._floor_ratio(im, pool) > fr
+                im.noise_fl_s = im.noise_fl_s + dt if fl else 0.0
+                im.noise_s = im.noise_s + dt if fl or self._noise_ratio(im, pool) > nr else 0.0
+        if pool:
+            # an excluded IMU's noise evidence, against the IMUs in use: it must end when the blow-up
+            # does (readmission needs noise_s == 0); raw second-difference powers and spectral floors
+            fr = p.noise_floor_ratio
+            floors = all(o.nf.n >= p.noise_floor_spectra for o in pool)
+            for im in imus:
+                if im.state == _EXCLUDED and im.present and im.nvar >= nmin:
+                    fl = floors and im.nf.n >= p.noise_floor_spectra and self._floor_ratio(im, pool + [im]) > fr
+                    im.noise_fl_s = im.noise_fl_s + dt if fl else 0.0
+                    hit = fl or im.pw[2] > nr * _median([o.pw[2] for o in pool]) or \
+                        im.pw[3] > nr * _median([o.pw[3] for o in pool])
+                    im.noise_s = im.noise_s + dt if hit else 0.0
         hp = 0.5 * p.persist_s
         smin = p.stuck_min_samples
         burst = p.i2c_burst

@@ -38,6 +38,7 @@ FUSION_PARAMS: tuple[tuple[str, str, float, float, str, str], ...] = (
     ("FU_ACC_THR", "acc_thr_mps2", 0.01, 20.0, "m/s/s", "accelerometer disagreement gate"),
     ("FU_PERSIST_S", "persist_s", 0.01, 5.0, "s", "accumulated excess before a gate fires"),
     ("FU_NOISE_RAT", "noise_ratio", 1.5, 1000.0, "", "noise blow-up: variance ratio"),
+    ("FU_NOISE_FLR", "noise_floor_ratio", 1.5, 1000.0, "", "noise blow-up: spectral noise floor ratio"),
     ("FU_W_CAP", "weight_cap_factor", 1.0, 10.0, "", "no weight above factor/n_used"),
     ("FU_RAMP_S", "ramp_s", 0.0, 60.0, "s", "weight ramp after readmission"),
     ("FU_MAG_THR", "mag_thr_ut", 0.5, 200.0, "uT", "magnetometer disagreement gate"),
