@@ -646,7 +646,8 @@ class VirtualImu:
 
     @property
     def last_bodies(self) -> tuple[BodyImuSample | None, ...]:
-        """The aligned per-IMU samples (body FRD, reference point) of the last emitted epoch."""
+        """The aligned per-IMU samples (body FRD, reference point) of the last emitted epoch (a push that
+        closed two epochs: :meth:`push_detailed` has each one's)."""
         if self._last_epoch is None:
             return (None,) * self.n
         return _bodies(*self._last_epoch)
@@ -1307,6 +1308,32 @@ class VirtualImu:
         return [-G0_MPS2 * 2.0 * (x * z - w * y), -G0_MPS2 * 2.0 * (y * z + w * x),
                 -G0_MPS2 * (1.0 - 2.0 * (x * x + y * y))]
 
+    def _field_now(self, pair: list[_Imu]) -> list[float] | None:
+        """The pair's mean field direction (unit, body FRD) at this epoch: each magnetometer's newest
+        reading (up to a mag period old, 50 ms at 20 Hz) carried forward by the pair's mean gyro over its
+        age, dv/dt = −ω × v; at 0.5 rad/s an old reading would otherwise stand 1.4° behind."""
+        mags = [im for im in pair if im.mag is not None and not im.mag_excl]
+        if not mags:
+            return None
+        n = len(pair)
+        wx = sum(im.y[0] for im in pair) / n
+        wy = sum(im.y[1] for im in pair) / n
+        wz = sum(im.y[2] for im in pair) / n
+        t = self._t_last or 0
+        acc = [0.0, 0.0, 0.0]
+        for im in mags:
+            m = im.mag
+            u = _unit([m[0], m[1], m[2]])
+            if u is None:
+                continue
+            age = (t - im.mag_t) * 1e-6
+            if age > 0.0:
+                _propagate(u, wx, wy, wz, age)
+            acc[0] += u[0]
+            acc[1] += u[1]
+            acc[2] += u[2]
+        return _unit(acc)
+
     def _start_observers(self, pair: list[_Imu]) -> None:
         g_ref = self._reference_gravity()
         ga = g_ref if g_ref is not None else self._f[3:6]
@@ -1315,8 +1342,7 @@ class VirtualImu:
         # pair's mean field direction; the
         # gravity direction is a reference only from a calm epoch on (else it holds the linear
         # acceleration of the onset, common to both and mistaken for a gyro error): re-anchored later
-        mags = [im.mag for im in pair if im.mag is not None and not im.mag_excl]
-        um = _unit([sum(m[c] for m in mags) / len(mags) for c in range(3)]) if mags else None
+        um = self._field_now(pair)
         for im in pair:
             im.lp_y = list(im.y)
         self._obs_a_anchored = self._calm(pair)
@@ -1453,7 +1479,7 @@ class VirtualImu:
             mags = [im.mag for im in pair if im.mag is not None and not im.mag_excl]
             if b_m <= p.attr_mag_max_err_rad and len(mags) == len(pair) and \
                     all(im.obs_m is not None for im in pair):
-                um = _unit([sum(m[c] for m in mags) / len(mags) for c in range(3)])
+                um = self._field_now(pair)
                 if um is not None:
                     gm = [_norm3(im.obs_m[0] - um[0], im.obs_m[1] - um[1], im.obs_m[2] - um[2]) for im in pair]
                     if min(gm) <= p.attr_max_lo_rad + b_m:
