@@ -143,15 +143,15 @@ def run_session(cfg: SimConfig, params: FusionParams | None = None, method: str 
     n_ev = 0
     for s in samples:
         c0 = time.process_time()
-        out = vi.push(s)
+        out = vi.push_detailed(s)      # each epoch with its own per-IMU samples (a push may close two)
         cpu += time.process_time() - c0
         if not out:
             continue
-        for v in out:
+        for v, bodies in out:
             dt = 0.01 if t_prev is None else max(1e-4, (v.t_us - t_prev) * 1e-6)
             t_prev = v.t_us
             # single-IMU baselines: the same estimator on each aligned IMU alone (also the recovery's lanes)
-            for k, b in enumerate(vi.last_bodies):
+            for k, b in enumerate(bodies):
                 if b is None:
                     continue
                 dk = 0.01 if last_k[k] is None else max(1e-4, (b.t_us - last_k[k]) * 1e-6)
@@ -160,16 +160,19 @@ def run_session(cfg: SimConfig, params: FusionParams | None = None, method: str 
                     dk = 0.01
                 est_k[k].update(b.gyr_rads, b.acc_mps2, b.mag_ut if use_mag else None, dk)
                 q_k_last[k] = est_k[k].quat
+            recovered = False
             if rec is not None and len(vi.events) > n_ev:
-                rec.on_events(est_f, vi.events[n_ev:], q_k_last, vi.output_weights(), v.t_us,
+                # as the pipeline: the lanes and the attitude recovered from them have this epoch already
+                recovered = rec.on_events(est_f, vi.events[n_ev:], q_k_last, vi.output_weights(), v.t_us,
                               [e.gyr_bias_rads for e in est_k], [vi.gyr_offset_rads(k) for k in range(n)],
-                              [vi.agreed_us(k) for k in range(n)])
+                              [vi.agreed_us(k) for k in range(n)], est_k)
             n_ev = len(vi.events)
             if vi.gyr_bias_shift_rads is not shift and FOLLOW_BIAS:
                 # as the pipeline: an offset release moved the virtual IMU's gyro bias, the estimator follows
                 follow_bias_shift(est_f, shift, vi.gyr_bias_shift_rads)
             shift = vi.gyr_bias_shift_rads
-            est_f.update(v.gyr_rads, v.acc_mps2, v.mag_ut if use_mag else None, dt)
+            if not recovered:
+                est_f.update(v.gyr_rads, v.acc_mps2, v.mag_ut if use_mag else None, dt)
             if rec is not None:
                 rec.observe(v.t_us, est_f.quat, q_k_last)
             if reference:
@@ -274,7 +277,7 @@ def white_noise(seed: int, n_imu: int, duration_s: float = 20.0) -> tuple[np.nda
     a = [[] for _ in range(n_imu + 1)]
     f_true = None
     for s in samples:
-        for v in vi.push(s):
+        for v, bodies in vi.push_detailed(s):
             if v.t_us * 1e-6 < 3.0:
                 continue
             i = int(np.clip(np.searchsorted(truth["t_us"], v.t_us, "right") - 1, 0, len(truth["t_us"]) - 1))
@@ -284,7 +287,7 @@ def white_noise(seed: int, n_imu: int, duration_s: float = 20.0) -> tuple[np.nda
                                -9.80665 * (1 - 2 * (x * x + y * y))])
             g[0].append(np.asarray(v.gyr_rads))
             a[0].append(np.asarray(v.acc_mps2) - f_true)
-            for k, b in enumerate(vi.last_bodies):
+            for k, b in enumerate(bodies):
                 if b is not None:
                     g[k + 1].append(np.asarray(b.gyr_rads))
                     a[k + 1].append(np.asarray(b.acc_mps2) - f_true)

@@ -4,8 +4,8 @@
 
 For each seed and each IMU in turn, the simulator multiplies that IMU's white noise by ``--factor`` in
 [15, 30) s. Over that window the script takes every epoch's aligned samples of both IMUs (body FRD, the
-virtual IMU's own ``last_bodies``) and prints the power of their second differences (E[Δ²y], summed over
-the three axes; the statistic the fusion's noise estimate is built on) for the faulty and the healthy IMU,
+virtual IMU's own per-epoch samples, ``push_detailed``) and prints the power of their second differences
+(E[Δ²y], summed over the three axes; the statistic the fusion's noise estimate is built on) for the faulty and the healthy IMU,
 gyro and accel, and their ratio. On a rigid board both IMUs see the same motion and vibration, but sampled
 at different chip instants and through different lever arms, so vibration enters each IMU's second
 differences; a blow-up is detectable when the ratio stands clearly above 1 (the fusion's rule is 6 on
@@ -41,10 +41,9 @@ def powers(scenario: str, rate_hz: float, seed: int, imu: int, factor: float) ->
     for s in events:
         if not isinstance(s, ImuSample):
             continue
-        for v in vi.push(s):
+        for v, b in vi.push_detailed(s):
             if not T0 <= v.t_us * 1e-6 < T1:
                 continue
-            b = vi.last_bodies
             if all(x is not None for x in b):
                 rows.append([*b[0].gyr_rads, *b[0].acc_mps2, *b[1].gyr_rads, *b[1].acc_mps2])
     y = np.array(rows)

@@ -42,12 +42,12 @@ def simulate(cfg: SimConfig, params: FusionParams | None = None):
         return math.degrees(2 * math.acos(min(1.0, abs(float(np.dot(qw, qt))))))
 
     for s in (e for e in events if isinstance(e, ImuSample)):
-        for v in vi.push(s):
+        for v, bodies in vi.push_detailed(s):      # a push may close two epochs: each has its own samples
             dt = 0.01 if t_prev is None else max(1e-4, (v.t_us - t_prev) * 1e-6)
             t_prev = v.t_us
             est.update(v.gyr_rads, v.acc_mps2, v.mag_ut, dt)
             vi.set_attitude_reference(est.quat, est.rest)
-            for k, b in enumerate(vi.last_bodies):
+            for k, b in enumerate(bodies):
                 if b is not None:
                     dk = 0.01 if last[k] is None or b.t_us - last[k] > 50_000 else (b.t_us - last[k]) * 1e-6
                     last[k] = b.t_us

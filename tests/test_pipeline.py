@@ -120,7 +120,7 @@ def test_lane_recovery_rebuilds_from_the_lanes_relative_motion():
         def set_attitude(self, q):
             self.q = tuple(q)
 
-    rec = LaneRecovery(lookback_s=1.0, period_s=0.1)
+    rec = LaneRecovery(lookback_s=1.0, period_s=0.1, switch_after_s=1.5)     # look-back for quick faults
     offset = quat_from_euler(0.02, -0.01, 0.5)           # the lane's own constant offset and heading
     for k in range(30):                                  # 3 s of yaw rotation at 0.2 rad/s
         q_true = quat_from_euler(0.0, 0.0, 0.2 * k * 0.1)
@@ -289,6 +289,45 @@ def test_lane_recovery_switches_to_the_lane_after_a_slowly_built_fault_and_hands
     est = _EstWithBias()
     assert rec.on_events(est, excl, [lane0, None], (1.0, 0.0), t, biases, offsets, [t, t - 4_000_000])
     assert est.bias == (0.0, 0.0, 0.0) and est.q == lane0
+
+
+def test_lane_recovery_switches_by_default_for_every_exclusion_and_adopts_the_lanes_state():
+    """The default hands the output to the healthy lane whatever the reason (a timeout too: the fused
+    state was built on both IMUs), taking the lane estimator's whole state where it is the same filter."""
+    from vimu_mav.ahrs import QuatFilter
+    from vimu_mav.fusion import FusionEvent
+    from vimu_mav.pipeline import LaneRecovery
+    from vimu_mav.samples import FaultReason, Health
+
+    t = 10_000_000
+    lane, fused = QuatFilter(), QuatFilter()
+    for k in range(300):                  # the lane tilted and turning, the fused filter level and still
+        lane.update((0.0, 0.0, 0.3), (-2.0, 1.0, -9.5), None, 0.01)
+        fused.update((0.0, 0.0, 0.0), (0.0, 0.0, -9.81), None, 0.005)
+    excl = [FusionEvent(t, 1, Health.HEALTHY, Health.EXCLUDED, FaultReason.TIMEOUT, "")]
+    offsets = [(0.004, 0.001, -0.002), (-0.004, -0.001, 0.002)]
+    rec = LaneRecovery()
+    assert rec.on_events(fused, excl, [lane.quat, None], (1.0, 0.0), t, [lane.gyr_bias_rads, None], offsets,
+                         [t, t], [lane, QuatFilter()])
+    assert rec.switches == rec.recoveries == 1
+    assert fused.quat == pytest.approx(lane.quat, abs=1e-12)
+    assert fused.s.delta == lane.s.delta and fused.s.lp1 == lane.s.lp1
+    assert fused.s.dt_nom == pytest.approx(0.005)                       # its own sample period kept
+    assert fused.gyr_bias_rads == pytest.approx(np.subtract(lane.gyr_bias_rads, offsets[0]))
+
+
+def test_a_lane_switch_counts_as_an_estimate_reset_in_odometry():
+    """A stuck IMU is excluded in flight: the pipeline switches to the other lane once, and the navigation
+    state's reset_counter (ODOMETRY.reset_counter) counts it."""
+    cfg = SimConfig(scenario="flight", duration_s=22.0, seed=1, faults=("0:stuck:15:22",))
+    sim = BoardSim(cfg)
+    events, _ = decode_all(b"".join(b for _, b in sim.wire()))
+    p = Pipeline(PipelineConfig(mounts=sim_mounts(sim)))
+    eps = [e for ev in events for e in p.step(ev)]
+    assert p.recovery.switches == 1
+    t = np.array([e.t_us for e in eps]) * 1e-6
+    rc = np.array([e.nav.reset_counter for e in eps])
+    assert rc[t < 15.0].max() == rc[0] and rc[-1] == rc[0] + 1
 
 
 def test_the_estimator_follows_the_virtual_imus_offset_release():

@@ -626,6 +626,15 @@ class QuatFilter:
         n = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
         s.qw, s.qx, s.qy, s.qz = qw * n, qx * n, qy * n, qz * n
 
+    def adopt(self, other: "QuatFilter") -> None:
+        """Take over ``other``'s whole state (attitude, heading offset, low-pass, bias and its covariance,
+        magnetometer references), keeping this filter's own nominal sample period: the pipeline's lane
+        switch after an exclusion (pipeline.py), as an autopilot switches to another EKF lane."""
+        dt_nom = self.s.dt_nom
+        self.state = other.state
+        if dt_nom:
+            self.s.dt_nom = dt_nom
+
     def set_gyr_bias(self, b: Sequence[float]) -> None:
         """Replace the gyro bias estimate (input frame, rad/s; clipped at ``bias_clip_rads``), keeping its
         covariance: after an exclusion the pipeline hands the healthy lane's estimate over (pipeline.py)."""

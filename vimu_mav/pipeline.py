@@ -50,7 +50,8 @@ class PipelineConfig:
     per_imu_attitude: bool = False
     use_mag: bool = True
     max_dt_s: float = 0.1
-    #: LaneRecovery look-back (s) after an exclusion; 0 disables it (and the per-IMU lanes it needs)
+    #: LaneRecovery after an exclusion (a switch to a healthy lane; the look-back length in s where it
+    #: rebuilds instead); 0 disables it (and the per-IMU lanes it needs)
     lane_recovery_s: float = 3.0
     #: the lanes LaneRecovery needs update at about this rate (Hz) on the mean of their samples since the
     #: previous update (0: every sample); per-IMU attitudes asked for (output level, chip) run every sample
@@ -89,40 +90,44 @@ class _PeriodTracker:
 
 
 #: exclusion reasons whose samples reached the virtual IMU before the exclusion (a timeout, an I²C error
-#: or a saturated reading never does: nothing to undo)
+#: or a saturated reading never does: nothing for a look-back to undo; a switch happens for any reason)
 CONTAMINATING = (FaultReason.STUCK | FaultReason.NOISE | FaultReason.DISAGREE_GYR | FaultReason.DISAGREE_ACC
                  | FaultReason.REFERENCE | FaultReason.UNRESOLVED | FaultReason.CHIP_ERROR)
 
 
 class LaneRecovery:
-    """Undo the attitude error a faulty IMU caused before it was excluded, as an autopilot switches lanes.
+    """Hand the output over to a healthy IMU's lane when an IMU is excluded, as an autopilot switches lanes.
 
     Every IMU also runs its own estimator on its own body-frame samples (a *lane*; the pipeline has them
-    for output-level fusion). Until the evidence against an IMU is conclusive (0.1–0.5 s for a bias step,
-    seconds for a slow ramp) the virtual IMU carries part of its error and the fused attitude drifts. On an
-    acc/gyro exclusion, with ``k`` the healthy lane:
+    for output-level fusion). The fused estimator's state was built on all IMUs; until the evidence
+    against one is conclusive (0.1–0.5 s for a bias step, seconds for a slow ramp) it also carries part of
+    its error. On an acc/gyro exclusion, with ``k`` the healthy lane of largest weight:
 
-    * a fault that built up quickly (the excluded IMU agreed with the others until at most ``switch_after_s``
-      before): the fused attitude is rebuilt from its value ``lookback_s`` ago propagated by the lane's own
-      rotation since then, q ← q_fused(t−L) ⊗ q_lane(t−L)* ⊗ q_lane(t). The lane never saw the faulty IMU,
-      and only its relative motion is used, so the virtual IMU's better attitude from before the fault is
-      kept (and the lane's own constant tilt offset does not enter);
-    * a fault that built up slowly (a bias ramp: the fused attitude was contaminated for longer than any
-      look-back could reach): the fused estimator switches to the lane's attitude, q ← q_lane(t).
+    * **switch** (default, ``switch_after_s`` = 0): the fused estimator takes over the lane's whole state
+      (``est.adopt(lane)`` where the estimator has it, else its attitude, q ← q_lane(t)), as ArduPilot's
+      EKF3 and PX4's EKF2 selector switch to the lane of a healthy IMU. From then on the output is what
+      that IMU alone gives, whatever the fused history was: on a board whose healthy IMU alone beats the
+      fusion of both (seeds 3–5 of bench/faults.py) keeping that history cost up to 1.7 × its error;
+    * **look-back** (``switch_after_s`` > 0, for a fault that built up quickly: the excluded IMU agreed
+      with the others until less than ``switch_after_s`` before, and its samples reached the virtual IMU):
+      the fused attitude is rebuilt from its value ``lookback_s`` ago propagated by the lane's own rotation
+      since then, q ← q_fused(t−L) ⊗ q_lane(t−L)* ⊗ q_lane(t), keeping the fused attitude from before the
+      fault. Lower error on average over many boards, but not on every board; slowly built faults switch.
 
     Either way the lane's gyro bias estimate, less the relative offset the fusion removes from that IMU
-    (its input to the virtual IMU), replaces the one the fault contaminated (``bias_handover``).
+    (its input to the virtual IMU), replaces the one the fault contaminated (``bias_handover``). Every
+    recovery is an estimate reset (``recoveries``, counted in ODOMETRY's ``reset_counter``).
     """
 
     def __init__(self, lookback_s: float = 3.0, period_s: float = 0.05, bias_handover: bool = True,
-                 switch_after_s: float = 1.5) -> None:
+                 switch_after_s: float = 0.0) -> None:
         self.lookback_us = int(lookback_s * 1e6)
         self.period_us = int(period_s * 1e6)
         self.bias_handover = bias_handover
         self.switch_after_us = switch_after_s * 1e6
         self._hist: deque[tuple[int, Quat, tuple[Quat | None, ...]]] = deque()
         self.recoveries = 0
-        self.switches = 0                        # of them, switches to the lane's attitude
+        self.switches = 0                        # of them, switches to the lane
         self.last_t_us = -(1 << 62)             # time of the newest history entry
 
     def observe(self, t_us: int, q_fused: Sequence[float], lanes: Sequence[Sequence[float] | None]) -> None:
@@ -136,26 +141,35 @@ class LaneRecovery:
 
     def on_events(self, est: Any, events: Sequence[Any], lanes: Sequence[Sequence[float] | None],
                   weights: Sequence[float], t_us: int, lane_biases: Sequence[Sequence[float] | None] = (),
-                  offsets: Sequence[Sequence[float]] = (), agreed_us: Sequence[int] = ()) -> bool:
-        """Rebuild ``est``'s attitude when ``events`` (fusion.FusionEvent) hold an acc/gyro exclusion.
+                  offsets: Sequence[Sequence[float]] = (), agreed_us: Sequence[int] = (),
+                  lane_estimators: Sequence[Any] = ()) -> bool:
+        """Switch ``est`` to a healthy lane (or rebuild its attitude) when ``events`` (fusion.FusionEvent)
+        hold an acc/gyro exclusion.
 
-        ``lane_biases[k]`` and ``offsets[k]`` (body FRD, rad/s): each lane's gyro bias estimate and the
-        fusion's relative offset of that IMU, for the bias handover; ``agreed_us[k]``: when IMU k last agreed
-        with the others (fusion.VirtualImu.agreed_us), for the choice between look-back and switch."""
-        out = {e.imu for e in events if e.new == Health.EXCLUDED and (e.reasons & CONTAMINATING)}
+        ``lanes[k]``: lane k's attitude (body -> NED); ``lane_estimators[k]``: its estimator, whose whole
+        state a switch adopts when ``est`` has ``adopt``; ``lane_biases[k]`` and ``offsets[k]`` (body FRD,
+        rad/s): each lane's gyro bias estimate and the fusion's relative offset of that IMU, for the bias
+        handover; ``agreed_us[k]``: when IMU k last agreed with the others (fusion.VirtualImu.agreed_us),
+        for the choice between look-back and switch."""
+        excl = [e for e in events if e.new == Health.EXCLUDED]
+        out = {e.imu for e in excl}
         if not out or not hasattr(est, "set_attitude"):
             return False
         donors = [k for k, q in enumerate(lanes) if k not in out and q is not None and weights[k] > 0.0]
         if not donors:
             return False
         k = max(donors, key=lambda i: weights[i])
-        slow = any(t_us - agreed_us[j] > self.switch_after_us for j in out if j < len(agreed_us))
-        if slow:
-            est.set_attitude(lanes[k])
+        built = max(((t_us - agreed_us[j]) for j in out if j < len(agreed_us)), default=0)
+        if built >= self.switch_after_us:
+            if len(lane_estimators) > k and type(lane_estimators[k]) is type(est) and hasattr(est, "adopt"):
+                est.adopt(lane_estimators[k])
+            else:
+                est.set_attitude(lanes[k])
             self.switches += 1
-            how = "switched to IMU%d's lane (the fault had built up for %.1f s)" % (
-                k + 1, max((t_us - agreed_us[j]) * 1e-6 for j in out if j < len(agreed_us)))
+            how = "switched to IMU%d's lane (the fault had built up for %.1f s)" % (k + 1, built * 1e-6)
         else:
+            if not any(e.reasons & CONTAMINATING for e in excl):
+                return False                 # nothing reached the virtual IMU: nothing to undo
             if not self._hist:
                 return False
             t0, q0, lanes0 = self._hist[0]
@@ -427,11 +441,13 @@ class Pipeline:
         est = self.estimator
         fusion = self.fusion
         rec = self.recovery
+        recovered = False
         if rec is not None and fusion.events:
             n = self.n_imu
-            rec.on_events(est, fusion.events, self._lane_quats(), fusion.output_weights(), t_us,
-                          self._lane_biases(), [fusion.gyr_offset_rads(k) for k in range(n)],
-                          [fusion.agreed_us(k) for k in range(n)])
+            # the lanes have this epoch's samples already, and so has the attitude recovered from them
+            recovered = rec.on_events(est, fusion.events, self._lane_quats(), fusion.output_weights(), t_us,
+                                      self._lane_biases(), [fusion.gyr_offset_rads(k) for k in range(n)],
+                                      [fusion.agreed_us(k) for k in range(n)], self.imu_estimators)
         shift = fusion.gyr_bias_shift_rads
         if shift is not self._gyr_shift:
             # an offset release moved the virtual IMU's gyro bias: the estimator's estimate moves with it
@@ -441,14 +457,15 @@ class Pipeline:
                 follow_bias_shift(est, old, shift)
         chip = self._chip_attitude() if self._chip else None
         if chip is None:
-            est.update(v.gyr_rads, v.acc_mps2, v.mag_ut if self._use_mag else None, dt)
+            if not recovered:                            # (recovered: this epoch is integrated already)
+                est.update(v.gyr_rads, v.acc_mps2, v.mag_ut if self._use_mag else None, dt)
             q, att_var = est.quat, est.att_var
         else:
             q, att_var = chip
         if rec is not None and t_us - rec.last_t_us >= rec.period_us:
             rec.observe(t_us, q, self._lane_quats())
-        nav = self.nav.update(t_us, q, v.acc_mps2, dt, v.gyr_rads, att_var,
-                              est.reset_count if self._has_reset_count else 0)
+        resets = (est.reset_count if self._has_reset_count else 0) + (rec.recoveries if rec is not None else 0)
+        nav = self.nav.update(t_us, q, v.acc_mps2, dt, v.gyr_rads, att_var, resets)
         if self._out_level:
             nav = self._output_level(nav)
         fusion.set_attitude_reference(nav.q_nb, nav.rest)
