@@ -93,7 +93,7 @@ def false_exclusions(run, imu: int | None, t0: float, t1: float, readmit_s: floa
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--seeds", type=int, default=6)
     ap.add_argument("--duration", type=float, default=40.0)
     ap.add_argument("--imus", type=int, default=2)
     ap.add_argument("--nominal", type=float, default=1800.0, help="seconds of nominal flight (0: skip)")

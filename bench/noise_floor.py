@@ -9,7 +9,9 @@ virtual IMU's own per-epoch samples, ``push_detailed``) and prints the power of 
 gyro and accel, and their ratio. On a rigid board both IMUs see the same motion and vibration, but sampled
 at different chip instants and through different lever arms, so vibration enters each IMU's second
 differences; a blow-up is detectable when the ratio stands clearly above 1 (the fusion's rule is 6 on
-the common-part-removed variances). Compare ``--scenario static`` (no vibration) with ``flight``.
+the common-part-removed variances). Beside it, the ratio of the fusion's spectral noise floors
+(noisefloor.py), which the vibration lines do not reach (its rule: 10). Compare ``--scenario static`` (no
+vibration) with ``flight``.
 """
 from __future__ import annotations
 
@@ -30,14 +32,16 @@ from vimu_mav.sim import BoardSim, SimConfig  # noqa: E402
 T0, T1 = 15.0, 30.0
 
 
-def powers(scenario: str, rate_hz: float, seed: int, imu: int, factor: float) -> np.ndarray:
-    """[[gyro, accel] second-difference power of IMU 0, of IMU 1] over the fault window."""
+def powers(scenario: str, rate_hz: float, seed: int, imu: int, factor: float) -> tuple[np.ndarray, np.ndarray]:
+    """[[gyro, accel] second-difference power of IMU 0, of IMU 1] over the fault window, and the same
+    layout of the median spectral noise floors (VirtualImu.noise_floors) over the window."""
     sim = BoardSim(SimConfig(scenario=scenario, duration_s=40.0, seed=seed, rate_hz=rate_hz,
                              odr_hz=rate_hz if rate_hz > 100.0 else None,
                              faults=(f"{imu}:noise:{T0:g}:{T1:g}:{factor:g}",)))
     events, _ = decode_all(b"".join(b for _, b in sim.wire()))
     vi = VirtualImu(mounts_from_sim(sim, sim.truth(), True), FusionParams())
     rows: list[list[float]] = []
+    floors: list[list[float]] = []
     for s in events:
         if not isinstance(s, ImuSample):
             continue
@@ -46,10 +50,14 @@ def powers(scenario: str, rate_hz: float, seed: int, imu: int, factor: float) ->
                 continue
             if all(x is not None for x in b):
                 rows.append([*b[0].gyr_rads, *b[0].acc_mps2, *b[1].gyr_rads, *b[1].acc_mps2])
+            if v.t_us * 1e-6 >= T0 + 1.0:     # the floors' spectra span about 0.6 s at 100 Hz
+                floors.append([*vi.noise_floors(0), *vi.noise_floors(1)])
     y = np.array(rows)
     dd = np.diff(y, 2, axis=0) ** 2
     p = dd.mean(axis=0)
-    return np.array([[p[0:3].sum(), p[3:6].sum()], [p[6:9].sum(), p[9:12].sum()]])
+    f = np.median(np.array(floors), axis=0)
+    return (np.array([[p[0:3].sum(), p[3:6].sum()], [p[6:9].sum(), p[9:12].sum()]]),
+            np.array([[f[0], f[1]], [f[2], f[3]]]))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -59,21 +67,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--factor", type=float, default=10.0)
     args = ap.parse_args(argv)
-    print(f"# noise x{args.factor:g} on one IMU in [{T0:g}, {T1:g}) s, {args.scenario}, 2 IMUs x {args.rate:g} Hz: "
-          "second-difference power E[dd^2] summed over axes, faulty vs healthy")
-    print(f"{'seed':>4} {'imu':>3} {'gyro faulty':>12} {'healthy':>10} {'ratio':>6} {'acc faulty':>11} {'healthy':>10} "
-          f"{'ratio':>6}")
-    rg, ra = [], []
+    print(f"# noise x{args.factor:g} on one IMU in [{T0:g}, {T1:g}) s, {args.scenario}, 2 IMUs x {args.rate:g} Hz, "
+          "faulty / healthy: second-difference power E[dd^2] summed over axes (dd) and the median spectral "
+          "noise floor (floor; the fusion flags NOISE above 10)")
+    print(f"{'seed':>4} {'imu':>3} {'gyro dd':>8} {'floor':>7} {'acc dd':>7} {'floor':>7}")
+    rg, ra, fg, fa = [], [], [], []
     for seed in range(args.seeds):
         for imu in (0, 1):
-            p = powers(args.scenario, args.rate, seed, imu, args.factor)
-            f, h = p[imu], p[1 - imu]
-            rg.append(f[0] / h[0])
-            ra.append(f[1] / h[1])
-            print(f"{seed:>4} {imu:>3} {f[0]:12.3e} {h[0]:10.3e} {rg[-1]:6.2f} {f[1]:11.3e} {h[1]:10.3e} {ra[-1]:6.2f}",
-                  flush=True)
-    print(f"ratio faulty/healthy: gyro median {np.median(rg):.2f} (min {min(rg):.2f}), accel median "
-          f"{np.median(ra):.2f} (min {min(ra):.2f})")
+            p, fl = powers(args.scenario, args.rate, seed, imu, args.factor)
+            rg.append(p[imu][0] / p[1 - imu][0])
+            ra.append(p[imu][1] / p[1 - imu][1])
+            fg.append(fl[imu][0] / fl[1 - imu][0])
+            fa.append(fl[imu][1] / fl[1 - imu][1])
+            print(f"{seed:>4} {imu:>3} {rg[-1]:8.2f} {fg[-1]:7.1f} {ra[-1]:7.2f} {fa[-1]:7.1f}", flush=True)
+    print(f"ratio faulty/healthy, median (min): gyro dd {np.median(rg):.2f} ({min(rg):.2f}), floor {np.median(fg):.1f} "
+          f"({min(fg):.1f}); accel dd {np.median(ra):.2f} ({min(ra):.2f}), floor {np.median(fa):.1f} ({min(fa):.1f})")
     return 0
 
 

@@ -572,6 +572,11 @@ class VirtualImu:
         built up slowly (a ramp) and had long been in the virtual IMU (pipeline.LaneRecovery)."""
         return self._imus[k].agreed_t
 
+    def noise_floors(self, k: int) -> tuple[float, float]:
+        """IMU ``k``'s spectral noise floors (Σ over the axes: gyro (rad/s)², accel (m/s²)²), the evidence
+        of the noise test under vibration (:mod:`vimu_mav.noisefloor`); NaN before its first spectrum."""
+        return self._imus[k].nf.floors
+
     def gyr_offset_rads(self, k: int) -> Vec3:
         """The relative offset removed from IMU ``k``'s gyro (body FRD, rad/s): its input to the fusion is
         its gyro minus this, so an estimator on IMU ``k`` alone whose bias is ``b`` has ``b − offset`` for
