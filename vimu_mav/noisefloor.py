@@ -63,7 +63,7 @@ class NoiseFloor:
     """
 
     __slots__ = ("params", "groups", "floors", "n", "_buf", "_since", "_ring", "_proj", "_norm", "_lo",
-                 "_iq", "_cols")
+                 "_iq", "_G", "_N", "_hop")
 
     def __init__(self, params: NoiseFloorParams = NoiseFloorParams(),
                  groups: Sequence[Sequence[int]] = ((0, 1, 2), (3, 4, 5))) -> None:
@@ -76,7 +76,11 @@ class NoiseFloor:
         win = 0.5 - 0.5 * np.cos(2.0 * math.pi * (t + 0.5) / N)
         self._proj = win[:, None] * (np.eye(N) - A @ np.linalg.solve(A.T @ A, A.T))
         self._norm = 1.0 / float(np.sum(win ** 2))
-        self._cols = [list(g) for g in self.groups]
+        n_ch = 1 + max(c for g in self.groups for c in g)
+        self._G = np.zeros((n_ch, len(self.groups)))          # channel -> group sums, one product
+        for j, g in enumerate(self.groups):
+            self._G[list(g), j] = 1.0
+        self._N, self._hop = N, N // 2
         self._lo = 2
         nb = N // 2 - self._lo             # bins 2 … N/2 − 1
         self._iq = min(nb - 1, int(params.quantile * (nb - 1) + 0.5))
@@ -84,7 +88,7 @@ class NoiseFloor:
         self.n = 0                         # spectra averaged so far
         self._buf: list[Sequence[float]] = []
         self._since = 0
-        self._ring: list[np.ndarray] = []    # the last ``spectra`` spectra, (bins, groups)
+        self._ring = np.zeros((params.spectra, nb, len(self.groups)))   # the last spectra, circular
 
     def reset(self) -> None:
         """Forget the current block (a gap in the samples); the spectra already taken are kept."""
@@ -94,21 +98,24 @@ class NoiseFloor:
     def update(self, v: Sequence[float]) -> bool:
         buf = self._buf
         buf.append(v)
-        N = self.params.block
+        N = self._N
         if len(buf) > N:
             del buf[0]
         self._since += 1
-        if len(buf) < N or self._since < N // 2:
+        if self._since < self._hop or len(buf) < N:
             return False
         self._since = 0
         x = self._proj @ np.asarray(buf, dtype=float)
-        P = np.abs(np.fft.rfft(x, axis=0)[self._lo:N // 2]) ** 2 * self._norm
+        X = np.fft.rfft(x, axis=0)[self._lo:self._hop]
         ring = self._ring
-        ring.append(np.stack([P[:, c].sum(axis=1) for c in self._cols], axis=1))
-        if len(ring) > self.params.spectra:
-            del ring[0]
+        m = ring.shape[0]
+        ring[self.n % m] = ((X.real ** 2 + X.imag ** 2) * self._norm) @ self._G
         self.n += 1
-        S = np.median(np.asarray(ring), axis=0) if len(ring) > 1 else ring[0]
+        if self.n >= m:
+            # per-bin median of the last m spectra (m odd: the middle order statistic)
+            S = np.partition(ring, m // 2, axis=0)[m // 2] if m % 2 else np.median(ring, axis=0)
+        else:
+            S = np.median(ring[:self.n], axis=0)
         iq = self._iq
         self.floors = tuple(float(f) for f in np.partition(S, iq, axis=0)[iq])
         return True
