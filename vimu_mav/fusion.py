@@ -31,14 +31,15 @@ Pipeline per epoch (see :mod:`vimu_mav.align` for mounting, lever arm and epoch 
   started at its onset: at rest (``set_attitude_reference(q, rest=True)``) |ω| ≈ 0 and |f| ≈ g; in
   motion each IMU's gyro propagates gravity's direction (compared with its own accelerometer, from a
   calm anchor and only while |f| ≈ g) and the magnetic-field direction (compared with the pair's mean
-  field, within an error bound the fusion measures itself, see :class:`_MagRefMonitor`: an uncalibrated
-  field is no reference), and each accelerometer's vertical NED linear acceleration (attitude reference
-  at the onset, propagated by the agreeing gyros) is averaged since the onset (it tends to zero for a
-  healthy one). Only credible evidence attributes: a reference term that disagrees with both IMUs is
-  left out, the decision must persist ``attr_persist_s``. Unresolved: the IMU good for longest (else the
-  one the checks favour) is held alone, after waiting up to ``attr_hold_wait_s`` for evidence to favour
-  one (meanwhile the favoured one is used alone); the output is flagged ``degraded``, the two are never
-  averaged; attribution continues.
+  field, each reading carried forward over its age, within an error bound the fusion measures itself,
+  see :class:`_MagRefMonitor`: an uncalibrated field is no reference), and each accelerometer's
+  vertical NED linear acceleration (attitude reference at the onset, propagated by the agreeing gyros)
+  is averaged since the onset (it tends to zero for a healthy one). Only credible evidence attributes:
+  a reference term that disagrees with both IMUs is left out, the decision must persist
+  ``attr_persist_s``. Unresolved: the IMU good for longest (else the one the checks favour) is held
+  alone, after waiting up to ``attr_hold_wait_s`` for evidence to favour one (meanwhile the favoured
+  one is used alone); the output is flagged ``degraded``, the two are never averaged; attribution
+  continues.
 * **Three or more**: the IMU whose residual to the median is largest is excluded; with two left, the
   two-IMU rules apply.
 * **Magnetometer** checked on its own (disagreement; |B| against the calibrated field when the mounts

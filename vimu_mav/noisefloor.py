@@ -19,8 +19,10 @@ floor is a (low-biased) white-noise variance in (unit)², blind to lines.
 The median over blocks, rather than an average, is for the chips' own clocks: a BNO055 whose oscillator
 runs faster than the board polls it loses a sample now and then (the register holds only the latest),
 unseen by the host. The vibration line then jumps in phase within a block and leaks into every bin of
-that block and the one overlapping it; the median of five ignores two such blocks. (A chip slower than
-the poll repeats a sample, which the caller leaves out: its own sequence stays uniform.)
+that block and the one overlapping it; the median of five ignores two such blocks. Where the host can
+see the irregularity, the caller starts a new block (:meth:`NoiseFloor.reset`): after a repeated
+sample (a chip slower than the poll, or poll jitter near its sample instant) and after a bus stall
+longer than 1.5 periods (fusion.py).
 
 Parameters, state and update are separate, as in VQF; pure computation, no I/O.
 """
@@ -85,7 +87,7 @@ class NoiseFloor:
         nb = N // 2 - self._lo             # bins 2 … N/2 − 1
         self._iq = min(nb - 1, int(params.quantile * (nb - 1) + 0.5))
         self.floors: tuple[float, ...] = tuple(math.nan for _ in self.groups)
-        self.n = 0                         # spectra averaged so far
+        self.n = 0                         # spectra taken so far
         self._buf: list[Sequence[float]] = []
         self._since = 0
         self._ring = np.zeros((params.spectra, nb, len(self.groups)))   # the last spectra, circular
