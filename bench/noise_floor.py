@@ -1,6 +1,7 @@
 """How far a noise blow-up of one IMU stands above the vibration both see: the detectability of the noise fault.
 
     python bench/noise_floor.py [--scenario flight] [--rate 100] [--seeds 3] [--factor 10]
+    python bench/noise_floor.py --broad      # the floor of a real IMU (BROAD) at rest and in motion
 
 For each seed and each IMU in turn, the simulator multiplies that IMU's white noise by ``--factor`` in
 [15, 30) s. Over that window the script takes every epoch's aligned samples of both IMUs (body FRD, the
@@ -60,13 +61,55 @@ def powers(scenario: str, rate_hz: float, seed: int, imu: int, factor: float) ->
             np.array([[f[0], f[1]], [f[2], f[3]]]))
 
 
+def broad_floors(paths: list[str]) -> int:
+    """The spectral floor of one real IMU (BROAD, 285.7 Hz, handheld) at rest and in motion: how much real
+    motion, unlike the simulator's narrowband vibration, reaches it (common to both IMUs of a rigid board,
+    where the noise test's other-IMU-stable guard holds it back)."""
+    from vimu_mav.noisefloor import NoiseFloor
+    print("# BROAD trials: spectral noise floor of the one IMU, sqrt(floor/3) per axis, and motion / rest")
+    print(f"{'trial':<34} {'gyro rest dps':>13} {'moving med':>10} {'p99':>6} {'max':>6} {'max/rest':>8} "
+          f"{'acc rest':>8} {'moving med':>10} {'p99':>6} {'max':>6} {'max/rest':>8}")
+    for path in paths:
+        d = np.load(path)
+        x = np.concatenate([d["imu_gyr"], d["imu_acc"]], axis=1)
+        mv = d["movement"]
+        nf = NoiseFloor()
+        fl, moving = [], []
+        for i, v in enumerate(x.tolist()):
+            if nf.update(v) and nf.n >= 5:
+                fl.append(nf.floors)
+                moving.append(bool(mv[i]))
+        f = np.array(fl)
+        m = np.array(moving)
+        cols = []
+        for g, scale in ((0, np.degrees(1.0)), (1, 1.0)):
+            rest, mov = np.median(f[~m, g]), f[m, g]
+            vals = np.sqrt(np.array([rest, np.median(mov), np.percentile(mov, 99), mov.max()]) / 3.0) * scale
+            cols.append((vals, mov.max() / rest))
+        (vg, rg), (va, ra) = cols
+        name = os.path.basename(path)[:34]
+        print(f"{name:<34} {vg[0]:13.3f} {vg[1]:10.3f} {vg[2]:6.3f} {vg[3]:6.3f} {rg:8.1f} "
+              f"{va[0]:8.4f} {va[1]:10.4f} {va[2]:6.4f} {va[3]:6.4f} {ra:8.1f}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", default="flight")
     ap.add_argument("--rate", type=float, default=100.0)
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--factor", type=float, default=10.0)
+    ap.add_argument("--broad", nargs="*", metavar="NPZ",
+                    help="instead: the floor of the real BROAD IMU at rest and in motion (default: the trials "
+                         "in ../shared/data/broad)")
     args = ap.parse_args(argv)
+    if args.broad is not None:
+        import glob
+        here = os.path.dirname(os.path.abspath(__file__))
+        paths = args.broad or sorted(glob.glob(os.path.join(here, "..", "..", "shared", "data", "broad", "*.npz")))
+        if not paths:
+            ap.error("--broad: no trials given and none in ../shared/data/broad")
+        return broad_floors(paths)
     print(f"# noise x{args.factor:g} on one IMU in [{T0:g}, {T1:g}) s, {args.scenario}, 2 IMUs x {args.rate:g} Hz, "
           "faulty / healthy: second-difference power E[dd^2] summed over axes (dd) and the median spectral "
           "noise floor (floor; the fusion flags NOISE above 10)")
