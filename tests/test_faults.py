@@ -186,3 +186,19 @@ def test_an_imu_excluded_for_noise_is_readmitted_once_the_blow_up_ends():
     back = [x for x in ev if x.imu == 1 and x.new == Health.HEALTHY and x.t_us > e.t_us]
     assert back and 9.0 + 10.0 + 2.0 <= back[0].t_us * 1e-6 <= 26.0, [x.text for x in ev]
     assert np.all(w[t > back[0].t_us * 1e-6 + 0.1, 1] > 0.3)
+
+
+def test_an_imu_is_readmitted_in_flight_after_its_fault_ends():
+    """Re-admission needs readmit_s of agreement: the fast gyro gate below its own threshold (in flight its
+    nominal residual reaches that gate's half every few seconds), the slow one and the accelerometer's
+    below readmit_frac of theirs. A 5 °/s gyro step in [12, 16) s is re-admitted while still airborne (with
+    the fast gate at half its threshold too, this board's IMU was still out at the end of the flight)."""
+    cfg = SimConfig(scenario="flight", duration_s=60.0, seed=2, n_imu=2, faults=("1:gyro_bias_step:12:16:2.887",))
+    t, ef, ek, w, ev = simulate(cfg)
+    e = first_attributed_exclusion(ev, 1)
+    assert e is not None and e.t_us * 1e-6 < 16.0, [x.text for x in ev]
+    assert not [x for x in ev if x.imu == 0 and x.new == Health.EXCLUDED and not x.reasons & FaultReason.UNRESOLVED]
+    back = [x for x in ev if x.imu == 1 and x.new == Health.HEALTHY and x.t_us > e.t_us]
+    assert back and 16.0 + 10.0 + 2.0 <= back[0].t_us * 1e-6 <= 36.0, [x.text for x in ev]
+    after = w[(t > back[0].t_us * 1e-6 + 0.1) & (t < 50.0), 1]
+    assert np.mean(after) > 0.35 and np.mean(after == 0.0) < 0.02      # in use again (but split epochs)

@@ -45,8 +45,9 @@ Pipeline per epoch (see :mod:`vimu_mav.align` for mounting, lever arm and epoch 
 * **Magnetometer** checked on its own (disagreement; |B| against the calibrated field when the mounts
   carry a magnetometer calibration or ``mag_field_ut`` is given) and excluded alone (``mag_excluded``);
   unresolved, both are left out rather than the wrong one.
-* **Re-admission** after ``readmit_s`` clean (tighter gates: ``readmit_frac`` of the firing ones),
-  longer after every exclusion (``readmit_backoff``, up to ``readmit_max_s``), weight ramped in over
+* **Re-admission** after ``readmit_s`` clean (tighter gates: the slow gyro gate and the accelerometer's
+  at ``readmit_frac`` of theirs, the fast gyro gate below its own, since in flight its nominal residual
+  reaches half of it every few seconds), longer after every exclusion (``readmit_backoff``, up to ``readmit_max_s``), weight ramped in over
   ``ramp_s``: an intermittent fault cannot flap. The last IMU with data is never excluded for evidence
   (only for timeout / I²C), and an epoch with only excluded IMUs gives no output.
 
@@ -151,7 +152,7 @@ class FusionParams:
     configured calibration, else after ``mag_ref_min_windows`` [4] windows below
     ``mag_ref_validate_rate`` [0.05] (uncalibrated hard iron in the simulator: 0.1–0.9).
     Re-admission: ``readmit_s`` [10 s], ``readmit_backoff`` [2], ``readmit_max_s`` [60 s], ``ramp_s``
-    [2 s], ``readmit_frac`` [0.5].
+    [2 s], ``readmit_frac`` [0.5] of the slow gyro and the accelerometer gates (the fast gyro gate at 1).
     ``level`` ["sensor"]: "sensor" fuses samples (HIGHRES_IMU, one estimator on the virtual IMU);
     "output" also reports the weights to fuse per-IMU attitudes/positions (:meth:`VirtualImu.fuse_outputs`).
     """
@@ -277,7 +278,7 @@ class _Imu:
         "mag", "mag_t", "mag_new", "mag1", "mag2", "mag_D", "mag_nvar", "mag_lp_r", "mag_S", "mag_excl",
         "mag_clean_s", "mag_norm_s", "obs_a", "obs_m", "lp_y", "weight", "mag_weight",
         "calib_last", "acc_sum", "lp_slow", "e_slow", "mo", "Dbase", "obs_a_lp", "run_t0", "mag_pend", "pw",
-        "agreed_t", "nf", "Fbase", "noise_fl_s",
+        "agreed_t", "nf", "Fbase", "noise_fl_s", "e_fast",
     )
 
     def __init__(self, k: int, p: FusionParams) -> None:
@@ -306,6 +307,7 @@ class _Imu:
         self.acc_sum = [0.0, 0.0, 0.0]
         self.lp_slow = [0.0, 0.0, 0.0]
         self.e_slow = 0.0
+        self.e_fast = 0.0              # the fast gyro gate's statistic alone (e_g: the larger of both)
         self.agreed_t = 0              # board time its residuals were last all below half their gates (µs)
         self.mo = [0.0, 0.0, 0.0]      # learned relative magnetometer offset (hard-iron difference), µT
         # slow baseline of the gyro / accel second-difference powers (noise test)
@@ -1006,7 +1008,7 @@ class VirtualImu:
             for c in range(3):
                 ls[c] += ks * ((y[c] - r[c]) - ls[c])
             im.e_slow = es = _norm3(ls[0], ls[1], ls[2]) / thr_s
-            eg = _norm3(lp[0], lp[1], lp[2]) / thr_g
+            im.e_fast = eg = _norm3(lp[0], lp[1], lp[2]) / thr_g
             im.e_g = eg = es if es > eg else eg
             im.e_a = ea = _norm3(lp[3], lp[4], lp[5]) / thr_a
             s = im.S_g + dt * (eg - 1.0 if eg < cs else cs - 1.0)
@@ -1690,7 +1692,7 @@ class VirtualImu:
                 continue   # a skipped sample (not a silence): the clean time holds
             clean = (im.present and not (im.reasons & _HARD) and im.stuck_n < max(1, p.stuck_min_samples // 2)
                      and im.noise_s == 0.0 and im.S_g == 0.0 and im.S_a == 0.0
-                     and im.e_g < rf and im.e_a < rf)
+                     and im.e_fast < 1.0 and im.e_slow < rf and im.e_a < rf)
             im.clean_s = im.clean_s + dt if clean else 0.0
             if im.clean_s >= self._readmit_period(im):
                 if im.excl_reasons & R_UNRESOLVED:
