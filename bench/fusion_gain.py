@@ -164,8 +164,9 @@ def run_session(cfg: SimConfig, params: FusionParams | None = None, method: str 
             if rec is not None and len(vi.events) > n_ev:
                 # as the pipeline: the lanes and the attitude recovered from them have this epoch already
                 recovered = rec.on_events(est_f, vi.events[n_ev:], q_k_last, vi.output_weights(), v.t_us,
-                              [e.gyr_bias_rads for e in est_k], [vi.gyr_offset_rads(k) for k in range(n)],
-                              [vi.agreed_us(k) for k in range(n)], est_k)
+                                          [e.gyr_bias_rads for e in est_k],
+                                          [vi.gyr_offset_rads(k) for k in range(n)],
+                                          [vi.agreed_us(k) for k in range(n)], est_k)
             n_ev = len(vi.events)
             if vi.gyr_bias_shift_rads is not shift and FOLLOW_BIAS:
                 # as the pipeline: an offset release moved the virtual IMU's gyro bias, the estimator follows

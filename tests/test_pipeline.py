@@ -317,17 +317,21 @@ def test_lane_recovery_switches_by_default_for_every_exclusion_and_adopts_the_la
 
 
 def test_a_lane_switch_counts_as_an_estimate_reset_in_odometry():
-    """A stuck IMU is excluded in flight: the pipeline switches to the other lane once, and the navigation
-    state's reset_counter (ODOMETRY.reset_counter) counts it."""
+    """A stuck IMU is excluded in flight: the pipeline switches to the other lane once, the fused attitude of
+    that epoch is the lane's (its samples are not integrated a second time), and the navigation state's
+    reset_counter (ODOMETRY.reset_counter) counts the switch."""
     cfg = SimConfig(scenario="flight", duration_s=22.0, seed=1, faults=("0:stuck:15:22",))
     sim = BoardSim(cfg)
     events, _ = decode_all(b"".join(b for _, b in sim.wire()))
-    p = Pipeline(PipelineConfig(mounts=sim_mounts(sim)))
+    p = Pipeline(PipelineConfig(mounts=sim_mounts(sim), per_imu_attitude=True))   # lanes on every sample
     eps = [e for ev in events for e in p.step(ev)]
     assert p.recovery.switches == 1
     t = np.array([e.t_us for e in eps]) * 1e-6
     rc = np.array([e.nav.reset_counter for e in eps])
     assert rc[t < 15.0].max() == rc[0] and rc[-1] == rc[0] + 1
+    i = int(np.argmax(rc > rc[0]))                    # the switch epoch
+    lane = eps[i].per_imu_att[1].q
+    assert abs(abs(float(np.dot(eps[i].nav.q_nb, lane))) - 1.0) < 1e-12
 
 
 def test_the_estimator_follows_the_virtual_imus_offset_release():
