@@ -172,7 +172,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"nominal {args.scenario} {args.nominal:g} s (seed 1234, {args.imus} IMUs, vibration, lever "
               f"arms {np.round(run.truth['lever_m'], 3).tolist()} m): "
               f"{len(ex)} exclusions, {len(run.events)} events; RMSE fused {fused:.3f} deg, single "
-              + ", ".join(f"{x:.3f}" for x in singles) + f"; {run.push_cpu_s / len(run.t_s) * 1e6:.1f} us/epoch")
+              + ", ".join(f"{x:.3f}" for x in singles) + f"; {run.push_cpu_s / len(run.t_s) * 1e6:.1f} us/epoch; "
+              f"peak spectral noise-floor ratio gyro {run.floor_peak[0]:.2f}, accel {run.floor_peak[1]:.2f} "
+              "(the noise test's gate: 10)")
         for e in run.events[:10]:
             print("   ", round(e.t_us * 1e-6, 2), e.text)
     return 0

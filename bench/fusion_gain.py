@@ -61,6 +61,9 @@ class Run:
     push_cpu_s: float
     n_samples: int
     use_mag: bool = True
+    #: largest ratio of one IMU's spectral noise floor to the others' median seen (gyro, accel); the
+    #: fusion's noise test fires above FusionParams.noise_floor_ratio (10)
+    floor_peak: tuple[float, float] = (math.nan, math.nan)
 
 
 def mounts_from_sim(sim: BoardSim, truth: dict, mag_calibrated: bool = True) -> list[MountConfig]:
@@ -141,12 +144,20 @@ def run_session(cfg: SimConfig, params: FusionParams | None = None, method: str 
     rec = LaneRecovery(bias_handover=BIAS_HANDOVER) if RECOVERY and n >= 2 else None
     shift = vi.gyr_bias_shift_rads
     n_ev = 0
+    fpeak = [0.0, 0.0]
     for s in samples:
         c0 = time.process_time()
         out = vi.push_detailed(s)      # each epoch with its own per-IMU samples (a push may close two)
         cpu += time.process_time() - c0
         if not out:
             continue
+        floors = [vi.noise_floors(k) for k in range(n)]
+        if n >= 2 and all(f[0] == f[0] for f in floors):     # (NaN before the first spectra)
+            for g in (0, 1):
+                for k in range(n):
+                    r = floors[k][g] / float(np.median([floors[j][g] for j in range(n) if j != k]))
+                    if r > fpeak[g]:
+                        fpeak[g] = r
         for v, bodies in out:
             dt = 0.01 if t_prev is None else max(1e-4, (v.t_us - t_prev) * 1e-6)
             t_prev = v.t_us
@@ -193,7 +204,7 @@ def run_session(cfg: SimConfig, params: FusionParams | None = None, method: str 
                       else (math.nan,) * 4)
     return Run(cfg, truth, np.array(ts), np.array(qt), np.array(qf), [np.array(q) for q in qs],
                np.array(qo), np.array(gf), np.array(af), np.array(ws), np.array(st), list(vi.events),
-               cpu, len(samples), use_mag)
+               cpu, len(samples), use_mag, (fpeak[0], fpeak[1]))
 
 
 def rmse(x: np.ndarray) -> float:
