@@ -168,13 +168,37 @@ def test_static_converges_fast_and_estimates_bias(tmp_path):
     q, b = run(A.QuatFilter(qp()), ss, tr)
     tot, head, inc = errors_deg(q, q_ns)
     assert inc[:100].max() < 1.0                 # roll/pitch right from the first second
-    # the turn-on gyro bias (≈0.6 °/s per axis here) integrates until rest is detected (1.5 s): ≈1° each
-    # (and without rotation no reference field is accepted, so the heading gain stays halved, τ = 18 s)
-    assert tot[200:].max() < 3.0
+    # the turn-on gyro bias (≈0.6 °/s per axis here) integrates until rest is detected (1.5 s), then the
+    # stationary alignment re-levels (heading: without rotation no reference field is accepted, so the
+    # heading gain stays halved, τ = 18 s)
+    assert tot[200:].max() < 2.0
     assert rms(tot[1500:]) < 1.3 and tot[-1] < tot[200]
     b_true = tr["gyr_bias_rads"][rows, 0]
     err = np.degrees(np.abs(b[-1] - b_true[-1]))
     assert err.max() < 0.05, err                 # °/s, at rest the Kalman filter sees the bias directly
+
+
+def test_stationary_alignment_removes_the_drift_before_rest_was_known(tmp_path):
+    """The turn-on bias (≈0.6 °/s per axis on seed 3) drifts the attitude by ≈1.3° before the rest detector
+    fires (1.5 s); the alignment at the first rest takes the bias from the rest low-pass and re-levels from
+    the accelerometer at once, instead of leaving the tilt to the τ_acc loop."""
+    ss, q_ns, tr, rows = simulate(tmp_path, "static", 20.0, seed=3)
+    i_rest = 170                                         # 1.7 s at 100 Hz: rest detected, aligned
+    err = {}
+    for align in (True, False):
+        est = A.QuatFilter(qp(align_at_rest=align))
+        q, b = run(est, ss, tr)
+        tot, head, inc = errors_deg(q, q_ns)
+        err[align] = inc[i_rest:].max()
+        assert est.state.aligned == align
+    assert err[True] < 0.45, err                         # the accelerometer bias's tilt (≈0.3°) and noise
+    assert err[False] > 1.0, err                         # the drift, left to the slow loop
+    # and the bias is the rest low-pass's from the first rest on
+    est = A.QuatFilter(qp())
+    q, b = run(est, ss, tr)
+    b_true = tr["gyr_bias_rads"][rows, 0]
+    e = np.degrees(np.abs(b[i_rest:] - b_true[i_rest:]))
+    assert e.max() < 0.06, e.max(axis=0)
 
 
 def test_rotation_yaw_oscillation(tmp_path):

@@ -414,6 +414,12 @@ class QuatParams:
     bias_clip_rads: float = 2.0 * _DEG
     # rest detection
     rest: RestParams = field(default_factory=RestParams)
+    # stationary alignment: when rest is first detected, take the gyro bias from the rest low-pass of the
+    # gyro, re-level from the rest low-pass of the accelerometer (heading kept) and restart the heading
+    # average, as an INS aligns on the ground (PX4 and ArduPilot calibrate the gyros at boot). Without it
+    # the drift of the turn-on bias before rest is known (0.5-1 °/s over min_s) stays as a tilt and heading
+    # error that only the slow loops (tau_acc_s, tau_mag_s) remove.
+    align_at_rest: bool = True
     # magnitude gate: skip the inclination correction while ||a| - g| exceeds this (off: see above), for at
     # most acc_reject_max_s, then accept again until |a| is back in range (recovery)
     acc_reject_mps2: float = math.inf
@@ -463,6 +469,7 @@ class QuatState:
     ral: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     rest_s: float = 0.0
     rest: bool = False
+    aligned: bool = False                        # stationary alignment done (QuatParams.align_at_rest)
     # slow loop accumulators
     n_slow: int = 0
     t_slow: float = 0.0
@@ -714,6 +721,42 @@ class QuatFilter:
         s.mag_reject_s = self.params.mag_max_reject_s   # until a reference field exists: reduced gain
         s.init = True
 
+    def _align(self, w: float, x: float, y: float, z: float) -> Quat:
+        """Stationary alignment at the first rest (``QuatParams.align_at_rest``); returns the re-levelled
+        q6 (heading kept).
+
+        Bias ← the rest low-pass of the gyro (input frame) with the rest variance; inclination ← the rest
+        low-pass of the specific force, by the rotation about a horizontal axis that takes it onto up (the
+        correction of step 3 applied in full); specific-force low-pass at steady state; the bias filter's
+        motion low-passes restart (they hold R·b of the old bias); the heading average restarts (1/N).
+        """
+        s, p = self.s, self.params
+        s.aligned = True
+        clip = p.bias_clip_rads
+        s.bias = [min(clip, max(-clip, g)) for g in s.rgl]
+        pr = p.bias_sigma_rest_rads ** 2
+        s.p = [pr, 0.0, 0.0, pr, 0.0, pr]
+        s.r_lp = [math.nan] * 12
+        s.rb_lp = [math.nan] * 4
+        s.r2_lp = [math.nan] * 4
+        ax, ay, az = s.ral
+        an = math.sqrt(ax * ax + ay * ay + az * az)
+        if an > 0.0:
+            vx, vy, vz = quat_rotate((w, x, y, z), (ax / an, ay / an, az / an))
+            cw2 = 0.5 * (1.0 - vz)
+            if cw2 > 1e-12:
+                cw = math.sqrt(cw2)
+                cx, cy = -0.5 * vy / cw, 0.5 * vx / cw
+                w, x, y, z = (cw * w - cx * x - cy * y, cw * x + cx * w + cy * z,
+                              cw * y - cx * z + cy * w, cw * z + cx * y - cy * x)
+                n = 1.0 / math.sqrt(w * w + x * x + y * y + z * z)
+                w, x, y, z = w * n, x * n, y * n, z * n
+            b0, b1, b2, a1, a2 = self._c.acc_b  # type: ignore[union-attr]
+            s.lp1 = [0.0, 0.0, -(1.0 - b0) * an]
+            s.lp2 = [0.0, 0.0, -(b2 - a2) * an]
+        log.debug("stationary alignment: gyro bias %s °/s", [round(b / _DEG, 3) for b in s.bias])
+        return (w, x, y, z)
+
     def update(self, gyr_rads: Sequence[float], acc_mps2: Sequence[float],
                mag_ut: Sequence[float] | None, dt_s: float) -> None:
         """One sample: gyro (rad/s), specific force (m/s²), magnetometer (µT, or None), period (s)."""
@@ -780,6 +823,8 @@ class QuatFilter:
             s.rest_s += dt_s
             if s.rest_s >= rp.min_s:
                 s.rest = True
+                if not s.aligned and self.params.align_at_rest:
+                    w, x, y, z = self._align(w, x, y, z)
 
         # 3) inclination: specific force in the 6D earth frame, low-pass there, align with up
         an2 = ax * ax + ay * ay + az * az
