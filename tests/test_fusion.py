@@ -543,6 +543,34 @@ def test_split_epochs_at_400hz_do_not_block_readmission():
     assert abs(back[1] - back[0]) <= 0.2, back
 
 
+def test_the_accelerometer_offset_is_released_at_once():
+    """After an exclusion the virtual IMU's specific force is the remaining IMU's own one epoch later
+    (offset_release_acc_s 0; the exclusion epoch's fusion precedes its release step): the estimator has no accelerometer bias to follow a gradual release with,
+    and the lane it adopts ran on that accelerometer as it is. The gyro offset still decays slowly."""
+    b = Board(motion="wobble", duration_s=30, seed=11, acc_bias_mps2=0.1, faults=[Fault(1, "dropout", 20.0, 30.0)])
+    for p, instant in ((FusionParams(), True), (FusionParams(offset_release_acc_s=10.0), False)):
+        vi = VirtualImu([b.mount(k) for k in range(b.n_imu)], p)
+        _, _, _, _, q, _ = truth(b)
+        d_acc, d_gyr, t_x = [], [], None
+        for s in samples(b):
+            for v, bodies in vi.push_detailed(s):
+                i = min(len(q) - 1, int(round(v.t_us * 1e-6 * b.rate_hz)))
+                vi.set_attitude_reference(q[i], False)
+                if vi.health[1].state == Health.EXCLUDED and bodies[0] is not None:
+                    if t_x is None:
+                        t_x = v.t_us
+                    elif v.t_us > t_x:
+                        d_acc.append(np.subtract(v.acc_mps2, bodies[0].acc_mps2))
+                        d_gyr.append(np.subtract(v.gyr_rads, bodies[0].gyr_rads))
+        assert t_x is not None and len(d_acc) > 100
+        n_acc = np.linalg.norm(d_acc, axis=1)
+        if instant:
+            assert n_acc[1:].max() < 1e-9, n_acc[:3]
+        else:
+            assert n_acc[0] > 0.01, n_acc[0]                     # the relative bias (turn-on 0.1 m/s² σ)
+        assert np.linalg.norm(d_gyr[0]) > 0.05 * DEG             # the gyro's offset is still in
+
+
 def test_offset_release_moves_the_fused_gyro_bias_by_what_it_reports():
     """After an exclusion the remaining IMU's learned offset decays (offset_release_s) and the virtual
     IMU's gyro bias moves by the same amount: gyr_bias_shift_rads + its offset stays what the offset was at

@@ -14,9 +14,10 @@ Pipeline per epoch (see :mod:`vimu_mav.align` for mounting, lever arm and epoch 
 * **Relative offsets** (turn-on bias and hard-iron differences) are learned while all IMUs agree
   (running mean at start, then ``offset_tau_s``) and removed before averaging, so excluding one IMU
   does not step the virtual IMU's bias (their sum is kept at zero: the fused bias is the mean of the
-  IMUs' biases); after an exclusion the remaining IMU's offset is released over ``offset_release_s``,
-  and the resulting change of the fused gyro's bias is reported (:attr:`VirtualImu.gyr_bias_shift_rads`)
-  so the estimator on the virtual IMU moves its bias estimate with it (pipeline.py).
+  IMUs' biases); after an exclusion the remaining IMU's gyro offset is released over
+  ``offset_release_s``, and the resulting change of the fused gyro's bias is reported
+  (:attr:`VirtualImu.gyr_bias_shift_rads`) so the estimator on the virtual IMU moves its bias estimate
+  with it (pipeline.py); its accelerometer offset is released at once (``offset_release_acc_s``).
 * **Consistency**: residuals against the others (two IMUs: the difference; three or more: the median of
   all used IMUs, so the faulty one alone stands out), low-passed (``tau_resid_s``) and tested against
   ``thr = abs + rel·|signal|`` with an accumulated-excess (CUSUM) persistence of ``persist_s``, one
@@ -111,7 +112,11 @@ class FusionParams:
     before data (≈ BNO055 noise at 100 Hz); ``weight_cap_factor`` [1.5]: no weight above factor/n_used.
     Offsets: running mean over the first ``offset_learn_s`` [5 s] of agreement, then ``offset_tau_s``
     [120 s]; ``offset_max_*``: learned offsets are clipped there; ``offset_release_s`` [10 s]: with one
-    IMU left after an attributed exclusion its offset decays to zero (the virtual IMU becomes it).
+    IMU left after an attributed exclusion its gyro offset decays to zero (the virtual IMU becomes it; an
+    estimator follows the bias shift), its accelerometer offset over ``offset_release_acc_s`` [0: at
+    once]: an estimator has no accelerometer bias to follow with, and the healthy IMU's lane it adopts at
+    the exclusion (pipeline.LaneRecovery) ran on that accelerometer as it is (a gradual release tilted
+    it by the relative bias over τ_acc: 0.28° 15 s after a stuck exclusion, 2 × 400 Hz, τ_acc 20 s).
     Consistency: ``tau_resid_s`` [0.1 s] residual low-pass; gyro gate ``gyr_thr_rads`` [0.035 rad/s =
     2 °/s] + ``gyr_thr_rel`` [0.03] × |ω|; a slow gyro gate for ramps: low-pass ``tau_slow_s``
     [1.2 s], ``gyr_slow_thr_rads`` [0.015 rad/s = 0.86 °/s] + ``gyr_slow_thr_rel`` [0.01] × |ω|; accel
@@ -174,6 +179,7 @@ class FusionParams:
     offset_tau_s: float = 120.0
     offset_learn_s: float = 5.0
     offset_release_s: float = 10.0
+    offset_release_acc_s: float = 0.0
     offset_max_gyr_rads: float = 0.05
     offset_max_acc_mps2: float = 1.0
     tau_resid_s: float = 0.1
@@ -241,6 +247,8 @@ class FusionParams:
                 raise ValueError(f"{name} must be > 0")
         if not self.timeout_min_s >= 0.0:
             raise ValueError("timeout_min_s must be >= 0")
+        if not self.offset_release_acc_s >= 0.0:
+            raise ValueError("offset_release_acc_s must be >= 0 (0: at once)")
         if not (isinstance(self.timeout_others, int) and self.timeout_others >= 1):
             raise ValueError("timeout_others must be an integer >= 1")
         b = self.noise_floor_block
@@ -1918,8 +1926,11 @@ class VirtualImu:
         """With one IMU left after an attributed exclusion, its offset decays to zero (τ =
         ``offset_release_s``): bumpless at the exclusion, then the virtual IMU becomes that IMU. The
         other IMUs' offsets move by the same amounts, so their residuals (re-admission) do not change."""
-        a = self._dt / self.params.offset_release_s
-        d = [a * x for x in im.o]
+        p = self.params
+        a = self._dt / p.offset_release_s
+        b = 1.0 if p.offset_release_acc_s <= self._dt else self._dt / p.offset_release_acc_s
+        o = im.o
+        d = [a * o[0], a * o[1], a * o[2], b * o[3], b * o[4], b * o[5]]
         if not any(d):
             return
         for other in self._imus:
