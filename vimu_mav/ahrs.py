@@ -586,7 +586,10 @@ class QuatFilter:
     accepting a new, consistent field seen while moving for ``mag_new_s``.
 
     Start-up: the first sample sets roll and pitch from the accelerometer at once; the heading gain starts
-    at 1 and falls as 1/N until it reaches the steady gain (average of the first samples).
+    at 1 and falls as 1/N until it reaches the steady gain (average of the first samples). When rest is
+    first detected, a stationary alignment (``align_at_rest``) takes the gyro bias from the rest low-pass
+    and re-levels from the accelerometer's, so the drift of the unknown turn-on bias before then does not
+    stay in the attitude for several τ_acc.
     """
 
     def __init__(self, params: QuatParams | None = None) -> None:
