@@ -415,10 +415,11 @@ class QuatParams:
     # rest detection
     rest: RestParams = field(default_factory=RestParams)
     # stationary alignment: when rest is first detected, take the gyro bias from the rest low-pass of the
-    # gyro, re-level from the rest low-pass of the accelerometer (heading kept) and restart the heading
-    # average, as an INS aligns on the ground (PX4 and ArduPilot calibrate the gyros at boot). Without it
-    # the drift of the turn-on bias before rest is known (0.5-1 °/s over min_s) stays as a tilt and heading
-    # error that only the slow loops (tau_acc_s, tau_mag_s) remove.
+    # gyro and re-level from the rest low-pass of the accelerometer (heading kept), as an INS aligns on the
+    # ground (PX4 and ArduPilot calibrate the gyros at boot). Without it the drift of the turn-on bias
+    # before rest is known (0.5-1 °/s over rest.min_s) stays as a tilt error that only the slow loop
+    # (tau_acc_s) removes. The heading average is not restarted: that put one noisy magnetometer sample's
+    # heading in at full gain (worse on 2 of 4 static simulator seeds).
     align_at_rest: bool = True
     # magnitude gate: skip the inclination correction while ||a| - g| exceeds this (off: see above), for at
     # most acc_reject_max_s, then accept again until |a| is back in range (recovery)
@@ -731,7 +732,7 @@ class QuatFilter:
         Bias ← the rest low-pass of the gyro (input frame) with the rest variance; inclination ← the rest
         low-pass of the specific force, by the rotation about a horizontal axis that takes it onto up (the
         correction of step 3 applied in full); specific-force low-pass at steady state; the bias filter's
-        motion low-passes restart (they hold R·b of the old bias); the heading average restarts (1/N).
+        motion low-passes restart (they hold R·b of the old bias).
         """
         s, p = self.s, self.params
         s.aligned = True

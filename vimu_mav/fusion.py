@@ -1923,9 +1923,11 @@ class VirtualImu:
             self._held is not None or self._wait_t0 is not None, n, temp, host)
 
     def _release_offsets(self, im: _Imu) -> None:
-        """With one IMU left after an attributed exclusion, its offset decays to zero (τ =
-        ``offset_release_s``): bumpless at the exclusion, then the virtual IMU becomes that IMU. The
-        other IMUs' offsets move by the same amounts, so their residuals (re-admission) do not change."""
+        """With one IMU left after an attributed exclusion, its gyro offset decays to zero (τ =
+        ``offset_release_s``; bumpless, the estimator follows the reported bias shift) and its
+        accelerometer offset over ``offset_release_acc_s`` (0: at once); then the virtual IMU is that
+        IMU. The other IMUs' offsets move by the same amounts, so their residuals (re-admission) do not
+        change."""
         p = self.params
         a = self._dt / p.offset_release_s
         b = 1.0 if p.offset_release_acc_s <= self._dt else self._dt / p.offset_release_acc_s
