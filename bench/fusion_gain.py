@@ -179,7 +179,7 @@ def run_session(cfg: SimConfig, params: FusionParams | None = None, method: str 
                                           [vi.gyr_offset_rads(k) for k in range(n)],
                                           [vi.agreed_us(k) for k in range(n)], est_k)
             n_ev = len(vi.events)
-            if vi.gyr_bias_shift_rads is not shift and FOLLOW_BIAS:
+            if vi.gyr_bias_shift_rads is not shift and FOLLOW_BIAS and not (recovered and rec.bias_handover):
                 # as the pipeline: an offset release moved the virtual IMU's gyro bias, the estimator follows
                 follow_bias_shift(est_f, shift, vi.gyr_bias_shift_rads)
             shift = vi.gyr_bias_shift_rads

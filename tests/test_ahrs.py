@@ -201,6 +201,40 @@ def test_stationary_alignment_removes_the_drift_before_rest_was_known(tmp_path):
     assert e.max() < 0.06, e.max(axis=0)
 
 
+def test_a_bias_shift_with_its_input_keeps_the_filter_on_the_unshifted_ones_track(tmp_path):
+    """shift_gyr_bias(d) says the input's own bias moved by d (the virtual IMU's offset release): a filter
+    fed gyro + o(t), shifted by every change of o, gives the attitude of one fed the gyro alone. With the
+    estimate shifted but not the low-passes that hold it, the bias filter's next measurements were off by
+    their lag, and the two drifted apart (0.03° here, τ_acc 20 s; 0.24° in 15 s after a lane switch on a
+    simulated 2 × 400 Hz flight)."""
+    ss, q_ns, tr, rows = simulate(tmp_path, "flight", 40.0, seed=2)
+    a = A.QuatFilter(qp(tau_acc_s=20.0))
+    b = A.QuatFilter(qp(tau_acc_s=20.0))
+    o0 = np.radians([0.3, -0.2, 0.25])
+    dt = chip_period_s(ss)
+    t0, worst, o_prev = ss[0].t_us, 0.0, None
+    for s, rep in zip(ss, repeated(ss)):
+        if rep:
+            continue
+        t = (s.t_us - t0) * 1e-6
+        m = s.mag_ut if s.mag_new else None
+        a.update(s.gyr_rads, s.acc_mps2, m, dt)
+        if t < 10.0:
+            b.update(s.gyr_rads, s.acc_mps2, m, dt)
+            continue
+        o = o0 * math.exp(-(t - 10.0) / 5.0)                      # the offset, released from t = 10 s
+        if o_prev is None:
+            b.adopt(a)                                            # as the lane switch: the state, input + o0
+            b.shift_gyr_bias(o)
+        else:
+            b.shift_gyr_bias(o - o_prev)
+            b.update(tuple(np.add(s.gyr_rads, o)), s.acc_mps2, m, dt)
+        o_prev = o
+        if o_prev is not None and t > 10.5:
+            worst = max(worst, errors_deg(np.array([b.quat]), np.array([a.quat]))[0][0])
+    assert worst < 1e-4, worst
+
+
 def test_rotation_yaw_oscillation(tmp_path):
     ss, q_ns, tr, _ = simulate(tmp_path, "oscillation_z", 20.0, seed=1)
     q, _ = run(A.QuatFilter(qp()), ss, tr)

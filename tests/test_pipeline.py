@@ -347,12 +347,19 @@ def test_the_estimator_follows_the_virtual_imus_offset_release():
     shifted = []
     orig = p.estimator.shift_gyr_bias
     p.estimator.shift_gyr_bias = lambda d: (shifted.append(tuple(d)), orig(d))[1]
+    o_excl = None
     for ev in events:
+        o = p.fusion.gyr_offset_rads(0)
+        recoveries = p.recovery.recoveries
         p.step(ev)
+        if p.recovery.recoveries > recoveries:
+            o_excl = o                      # IMU1's offset before the exclusion epoch's release step
+    # the lane switch hands over the adopted lane's bias less IMU1's offset, then the release moves it:
+    # in all, the virtual IMU's bias shift less the offset at the exclusion
     total = np.sum(shifted, axis=0)
-    assert len(shifted) > 100                                          # every epoch of the release
-    np.testing.assert_allclose(total, p.fusion.gyr_bias_shift_rads, atol=1e-12)
-    assert np.linalg.norm(total) > 0.01 * math.pi / 180               # it did move the bias
+    assert o_excl is not None and len(shifted) > 100                   # every epoch of the release
+    np.testing.assert_allclose(total, np.subtract(p.fusion.gyr_bias_shift_rads, o_excl), atol=1e-12)
+    assert np.linalg.norm(p.fusion.gyr_bias_shift_rads) > 0.01 * math.pi / 180   # it did move the bias
 
 
 def test_gyro_bias_handover_and_shift_are_clipped():

@@ -654,9 +654,33 @@ class QuatFilter:
 
     def shift_gyr_bias(self, d: Sequence[float]) -> None:
         """Move the gyro bias estimate by ``d`` (input frame, rad/s): the input's own bias moved by that much
-        (the virtual IMU's offset release, :attr:`vimu_mav.fusion.VirtualImu.gyr_bias_shift_rads`)."""
-        b = self.s.bias
-        self.set_gyr_bias((b[0] + d[0], b[1] + d[1], b[2] + d[2]))
+        (the virtual IMU's offset release, :attr:`vimu_mav.fusion.VirtualImu.gyr_bias_shift_rads`; the
+        lane switch, pipeline.py).
+
+        The filter continues as if its input had carried the shift all along: the low-passes that hold
+        the bias estimate (LP(R·b) of the bias filter's motion measurement, LP1(R row 2 · b) of the heading
+        one) and the rest low-pass of the gyro move with it. Shifting the estimate alone made the next
+        bias measurements wrong by the low-passes' lag (τ_acc): a fused attitude 0.24° from the lane it
+        adopted 15 s before (2 × 400 Hz, τ_acc 20 s)."""
+        s = self.s
+        b = s.bias
+        clip = self.params.bias_clip_rads
+        nb = [min(clip, max(-clip, b[i] + float(d[i]))) for i in range(3)]
+        e = (nb[0] - b[0], nb[1] - b[1], nb[2] - b[2])
+        s.bias = nb
+        # linear filters: the state for input R·(b + e) is the state for R·b plus the state for R times e
+        r, rb = s.r_lp, s.rb_lp
+        if rb[0] == rb[0] and r[0] == r[0]:
+            for row in (0, 1):
+                for j in (0, 1):
+                    rb[2 * row + j] += sum(r[2 * (3 * row + c) + j] * e[c] for c in range(3))
+        r2 = s.r2_lp
+        if r2[0] == r2[0]:
+            r2[3] += r2[0] * e[0] + r2[1] * e[1] + r2[2] * e[2]
+        g = s.rgl
+        g[0] += e[0]
+        g[1] += e[1]
+        g[2] += e[2]
 
     @property
     def quat(self) -> Quat:

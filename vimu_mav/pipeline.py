@@ -160,9 +160,11 @@ class LaneRecovery:
             return False
         k = max(donors, key=lambda i: weights[i])
         built = max(((t_us - agreed_us[j]) for j in out if j < len(agreed_us)), default=0)
+        adopted = False
         if built >= self.switch_after_us:
             if len(lane_estimators) > k and type(lane_estimators[k]) is type(est) and hasattr(est, "adopt"):
                 est.adopt(lane_estimators[k])
+                adopted = True
             else:
                 est.set_attitude(lanes[k])
             self.switches += 1
@@ -182,7 +184,11 @@ class LaneRecovery:
         if self.bias_handover and len(lane_biases) > k and lane_biases[k] is not None and len(offsets) > k \
                 and hasattr(est, "set_gyr_bias"):
             b, o = lane_biases[k], offsets[k]
-            est.set_gyr_bias((b[0] - o[0], b[1] - o[1], b[2] - o[2]))
+            if adopted and hasattr(est, "shift_gyr_bias"):
+                # the lane's whole state, its input less the offset: the input moved (bias filter states too)
+                est.shift_gyr_bias((-o[0], -o[1], -o[2]))
+            else:
+                est.set_gyr_bias((b[0] - o[0], b[1] - o[1], b[2] - o[2]))
         self._hist.clear()                                            # the history before is superseded
         self.last_t_us = -(1 << 62)
         self.recoveries += 1
@@ -453,7 +459,8 @@ class Pipeline:
             # an offset release moved the virtual IMU's gyro bias: the estimator's estimate moves with it
             old = self._gyr_shift
             self._gyr_shift = shift
-            if self._follow_bias:
+            if self._follow_bias and not (recovered and rec.bias_handover):
+                # (a handover has set the bias for the offset after this epoch's release step already)
                 follow_bias_shift(est, old, shift)
         chip = self._chip_attitude() if self._chip else None
         if chip is None:
