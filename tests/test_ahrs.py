@@ -235,6 +235,42 @@ def test_a_bias_shift_with_its_input_keeps_the_filter_on_the_unshifted_ones_trac
     assert worst < 1e-4, worst
 
 
+def test_adopting_a_lane_at_another_rate_converts_the_low_pass(tmp_path):
+    """The pipeline's lanes run at 50 Hz (block means), its fused filter at the sample rate: a 400 Hz
+    filter that adopts a 50 Hz lane's state then runs on the same samples as a 400 Hz filter that ran all
+    along, and must converge to it. Copied as they were, the 50 Hz low-pass states gave a transient of
+    0.38° and an RMS of 0.19° over the next 30 s; converted, 0.02°."""
+    ss, q_ns, tr, rows = simulate(tmp_path, "flight", 40.0, seed=2, rate_hz=400.0, odr_hz=400.0)
+    dt = chip_period_s(ss)
+    p = qp(tau_acc_s=20.0)
+    ref, lane, fused = A.QuatFilter(p), A.QuatFilter(p), None
+    block, diff = [], []
+    t0 = ss[0].t_us
+    for s, rep in zip(ss, repeated(ss)):
+        if rep:
+            continue
+        m = s.mag_ut if s.mag_new else None
+        ref.update(s.gyr_rads, s.acc_mps2, m, dt)
+        block.append(s)
+        if len(block) == 8:
+            mb = next((x.mag_ut for x in reversed(block) if x.mag_new), None)
+            lane.update(tuple(np.mean([x.gyr_rads for x in block], axis=0)),
+                        tuple(np.mean([x.acc_mps2 for x in block], axis=0)), mb, 8 * dt)
+            block = []
+            if fused is None and (s.t_us - t0) * 1e-6 >= 10.0:
+                fused = A.QuatFilter(p)
+                for _ in range(20):
+                    fused.update(s.gyr_rads, s.acc_mps2, None, dt)   # a 400 Hz filter, coefficients and all
+                fused.adopt(lane)
+                assert fused.s.dt_nom == pytest.approx(dt) and fused.coeffs.dt_s == pytest.approx(dt, rel=0.05)
+                continue
+        if fused is not None:
+            fused.update(s.gyr_rads, s.acc_mps2, m, dt)
+            diff.append(errors_deg(np.array([fused.quat]), np.array([ref.quat]))[0][0])
+    assert len(diff) > 1000
+    assert rms(diff) < 0.05 and max(diff) < 0.1, (rms(diff), max(diff))
+
+
 def test_rotation_yaw_oscillation(tmp_path):
     ss, q_ns, tr, _ = simulate(tmp_path, "oscillation_z", 20.0, seed=1)
     q, _ = run(A.QuatFilter(qp()), ss, tr)

@@ -311,8 +311,12 @@ def test_lane_recovery_switches_by_default_for_every_exclusion_and_adopts_the_la
                          [t, t], [lane, QuatFilter()])
     assert rec.switches == rec.recoveries == 1
     assert fused.quat == pytest.approx(lane.quat, abs=1e-12)
-    assert fused.s.delta == lane.s.delta and fused.s.lp1 == lane.s.lp1
+    assert fused.s.delta == lane.s.delta
     assert fused.s.dt_nom == pytest.approx(0.005)                       # its own sample period kept
+    # the specific-force low-pass converted to its own coefficients: the same filtered output
+    cf, cl = fused.coeffs.acc_b, lane.coeffs.acc_b
+    np.testing.assert_allclose(np.divide(fused.s.lp2, cf[2] - cf[4]), np.divide(lane.s.lp2, cl[2] - cl[4]),
+                               rtol=1e-12)
     assert fused.gyr_bias_rads == pytest.approx(np.subtract(lane.gyr_bias_rads, offsets[0]))
 
 
