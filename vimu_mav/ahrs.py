@@ -576,6 +576,13 @@ def _lp2_vec(x: Sequence[float], st: list[float], c: tuple[float, float, float, 
     return out
 
 
+#: the coefficients are recomputed when the nominal period has moved this far from theirs; where the
+#: start-up leaves them differs between filters on the same samples (2.46 and 2.61 ms for 2.50 ms at
+#: 400 Hz), which is why :meth:`QuatFilter.adopt` takes another's coefficients at a nominal rate within
+#: twice this (1 % recomputed about 3 times a second at 400 Hz, to no measurable gain)
+_COEFF_TOL = 0.05
+
+
 class QuatFilter:
     """The default per-IMU estimator: gimbal-lock-free quaternion AHRS with bias estimation.
 
@@ -642,8 +649,8 @@ class QuatFilter:
         magnetometer references): the pipeline's lane switch after an exclusion (pipeline.py), as an
         autopilot switches to another EKF lane.
 
-        At the same rate (nominal periods within the coefficients' 5 % tolerance) this filter becomes a
-        copy, coefficients included. At another (the pipeline's lanes run at ``lane_rate_hz``) it keeps its
+        At the same rate (coefficient periods within 2 × ``_COEFF_TOL``) this filter becomes a copy,
+        coefficients included. At another (the pipeline's lanes run at ``lane_rate_hz``) it keeps its
         own period and coefficients, and the specific-force low-pass's states, which belong to their
         coefficients, are converted: the last two outputs are recovered from ``other``'s states and the
         older one is placed at this filter's period on the same slope. Copied as they were, another
@@ -653,7 +660,7 @@ class QuatFilter:
         dt_nom, c = self.s.dt_nom, self._c
         co = other._c
         self.state = other.state
-        if not dt_nom or c is None or co is None or abs(co.dt_s - c.dt_s) <= 0.05 * c.dt_s:
+        if not dt_nom or c is None or co is None or abs(co.dt_s - c.dt_s) <= 2.0 * _COEFF_TOL * c.dt_s:
             self._c = co if co is not None else c
             return
         s = self.s
@@ -819,7 +826,7 @@ class QuatFilter:
         # coefficients follow the nominal period (a slow average of dt), not every jittered sample;
         # the strapdown step always uses the actual dt
         s.dt_nom = dt_s if s.dt_nom == 0.0 else s.dt_nom + 0.01 * (dt_s - s.dt_nom)
-        if c is None or abs(s.dt_nom - c.dt_s) > 0.05 * c.dt_s:
+        if c is None or abs(s.dt_nom - c.dt_s) > _COEFF_TOL * c.dt_s:
             c = self._c = quat_coeffs(self.params, s.dt_nom)
         if not s.init:
             self._start(acc_mps2, dt_s)
