@@ -375,3 +375,36 @@ def test_gyro_bias_handover_and_shift_are_clipped():
     assert est.gyr_bias_rads == (0.001, -clip, clip)
     est.shift_gyr_bias((0.002, 2 * clip, -0.5 * clip))
     assert est.gyr_bias_rads == pytest.approx((0.003, clip, 0.5 * clip))
+
+
+def test_the_recovery_lanes_at_50_hz_are_as_good_as_the_same_estimator_on_every_sample():
+    """The lanes a switch hands the output to run on 50 Hz block means; the recovery's history reads them
+    every 0.05 s without integrating the partial block into them. (It did: steps of 10 and 20 ms on
+    coefficients for their mean biased the lanes' bias filters, 1.10° instead of 0.76° here, and the fused
+    attitude after a switch was that lane's: 4.3 × the healthy IMU's error, stuck fault, 2 × 400 Hz.)"""
+    cfg = SimConfig(scenario="flight", duration_s=40.0, seed=0)
+    sim = BoardSim(cfg)
+    truth = sim.truth()
+    events, _ = decode_all(b"".join(b for _, b in sim.wire()))
+    est = load_config(None).estimator
+    pipes = [Pipeline(PipelineConfig(mounts=sim_mounts(sim, truth), estimator_params=est.params,
+                                     per_imu_attitude=every)) for every in (False, True)]
+    errs: list[list[float]] = [[], []]
+    m = truth["mag_earth_ned_ut"]
+    d = math.atan2(m[1], m[0])
+    qd = np.array([math.cos(d / 2), 0.0, 0.0, math.sin(d / 2)])            # magnetic -> true north
+    for ev in events:
+        outs = [p.step(ev) for p in pipes]
+        for e in outs[0]:
+            if e.t_us < 5_000_000:
+                continue
+            i = int(np.clip(np.searchsorted(truth["t_us"], e.t_us, "right") - 1, 0, len(truth["t_us"]) - 1))
+            for j, p in enumerate(pipes):
+                q = np.asarray(p.imu_estimators[0].quat)
+                w = qd[0] * q[0] - qd[3] * q[3]
+                v = np.array([qd[0] * q[1] - qd[3] * q[2], qd[0] * q[2] + qd[3] * q[1], qd[0] * q[3] + qd[3] * q[0]])
+                qw = np.concatenate(([w], v))
+                errs[j].append(math.degrees(2 * math.acos(min(1.0, abs(float(np.dot(qw, truth["q_nb"][i])))))))
+    lane, every = (float(np.sqrt(np.mean(np.square(x)))) for x in errs)
+    assert pipes[0]._imu_step.__name__ == "_lane_block_step" and pipes[1]._imu_step.__name__ == "_per_imu_step"
+    assert lane <= 1.1 * every, (lane, every)

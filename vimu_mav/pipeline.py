@@ -226,6 +226,12 @@ class _LaneBlock:
         self.dt_s += dt_s
         return self.dt_s
 
+    def mean_rate(self) -> Vec3:
+        """The block's mean rate so far (rad/s; the samples stay)."""
+        k = 1.0 / len(self.samples)
+        gx, gy, gz = _column_sums([b.gyr_rads for b in self.samples])
+        return (gx * k, gy * k, gz * k)
+
     def take(self, use_mag: bool) -> tuple[Vec3, Vec3, Sequence[float] | None, float]:
         """(mean rate rad/s, mean specific force m/s², newest field µT or None, block length s); then empty."""
         samples = self.samples
@@ -470,7 +476,7 @@ class Pipeline:
         else:
             q, att_var = chip
         if rec is not None and t_us - rec.last_t_us >= rec.period_us:
-            rec.observe(t_us, q, self._lane_quats())
+            rec.observe(t_us, q, self._lane_quats_now())
         resets = (est.reset_count if self._has_reset_count else 0) + (rec.recoveries if rec is not None else 0)
         nav = self.nav.update(t_us, q, v.acc_mps2, dt, v.gyr_rads, att_var, resets)
         if self._out_level:
@@ -486,8 +492,8 @@ class Pipeline:
                      v.t_host_s, events)
 
     def _lane_quats(self) -> list[Quat | None]:
-        """Each lane's attitude (body -> NED) up to the newest sample, None before its first; read only when
-        needed (a partial block is integrated first, so the lane does not lag by up to one block)."""
+        """Each lane's attitude (body -> NED) up to the newest sample, None before its first, for a switch:
+        a partial block is integrated first, so the lane handed over does not lag by up to one block."""
         out: list[Quat | None] = []
         for est, blk in zip(self.imu_estimators, self._lane_acc):
             if est is not None and blk.samples:
@@ -495,6 +501,29 @@ class Pipeline:
                 est.update(gyr, acc, mag, dt)
                 blk.live = True
             out.append(est.quat if est is not None and blk.live else None)
+        return out
+
+    def _lane_quats_now(self) -> list[Quat | None]:
+        """As :meth:`_lane_quats` for the recovery's history, without touching the lanes: a partial block
+        is applied to a copy of the attitude as a rotation by its mean rate less the lane's bias. (Integrated
+        into the lanes at every history entry, the partial blocks gave them steps of 10 and 20 ms on
+        coefficients for the mean period, which biased their bias filters: lane attitude RMSE 1.10° instead
+        of 0.76°, seed 0 flight at 100 Hz; the fused attitude after a switch inherited it.)"""
+        out: list[Quat | None] = []
+        for est, blk in zip(self.imu_estimators, self._lane_acc):
+            if est is None or not blk.live:
+                out.append(None)
+                continue
+            q = est.quat
+            if blk.samples:
+                w = blk.mean_rate()
+                b = getattr(est, "gyr_bias_rads", (0.0, 0.0, 0.0))
+                tx, ty, tz = (w[0] - b[0]) * blk.dt_s, (w[1] - b[1]) * blk.dt_s, (w[2] - b[2]) * blk.dt_s
+                n = math.sqrt(tx * tx + ty * ty + tz * tz)
+                if n > 1e-15:
+                    sk = math.sin(0.5 * n) / n
+                    q = _qmul(q, (math.cos(0.5 * n), tx * sk, ty * sk, tz * sk))
+            out.append(q)
         return out
 
     def _lane_biases(self) -> list[Vec3 | None]:
