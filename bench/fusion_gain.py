@@ -12,7 +12,7 @@ accel against one IMU's, measured at rest (static scenario: the error against tr
     python bench/fusion_gain.py --library-defaults   # the estimator's own defaults (tau_acc_s 3 s)
     python bench/fusion_gain.py --uncalibrated       # mounts without magnetometer calibration (RMSE: inclination)
 
-The estimator runs with the service's settings (config/sim.toml: ``tau_acc_s = 20`` for a flying
+The estimator runs with the service's settings (config/sim.toml: ``tau_acc_s = 10`` for a flying
 vehicle) unless ``--library-defaults``.
 
 Targets (issue 6): mean fused RMSE <= 0.8 x mean single-IMU RMSE, no seed worse than the worse single

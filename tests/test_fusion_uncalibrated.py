@@ -33,7 +33,7 @@ def run_uncalibrated(imu: int, seed: int = 1):
     events, _ = decode_all(b"".join(w for _, w in sim.wire()))
     truth = sim.truth()
     mounts = sim_mounts(sim)
-    est = load_config(None).estimator             # the service's estimator settings (tau_acc_s 20 s)
+    est = load_config(None).estimator             # the service's estimator settings (tau_acc_s 10 s)
     pipe = Pipeline(PipelineConfig(mounts=mounts, estimator=est.method, estimator_params=est.params))
     ts, qs, health = [], [], []
     for ev in (e for e in events if isinstance(e, ImuSample)):

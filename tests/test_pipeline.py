@@ -85,7 +85,7 @@ def _fault_window_rmse(lane_recovery_s: float, seed: int, imu: int) -> tuple[flo
     events, _ = decode_all(b"".join(b for _, b in sim.wire()))
     # calibrated magnetometers (the simulator's true hard/soft iron), as after `vimu-mav calibrate`
     mounts = sim_mounts(sim, truth)
-    est = load_config(None).estimator.params             # the service's settings (tau_acc_s 20 s)
+    est = load_config(None).estimator.params             # the service's settings (tau_acc_s 10 s)
     p = Pipeline(PipelineConfig(mounts=mounts, estimator_params=est, lane_recovery_s=lane_recovery_s))
     eps = [e for ev in events for e in p.step(ev)]
     err = _attitude_errors_deg(eps, truth, settle_s=0.0, inclination=True)
