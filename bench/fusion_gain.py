@@ -1,9 +1,9 @@
 """Monte-Carlo fusion gain of the virtual IMU on the board simulator, against ground truth.
 
 For each seed: simulate a board (``flight`` profile by default, each BNO055 with its own noise, turn-on
-biases, bias random walk, scale errors, mounting and lever arm), decode the wire bytes, run the virtual
-IMU, and run the same attitude estimator (``ahrs.make_estimator``) on the virtual IMU and on each
-body-frame IMU alone. Prints per seed the attitude RMSE (total rotation angle, degrees, whole run after a
+biases, bias random walk, scale errors, mounting and lever arm), decode the wire bytes, run them through
+the service's pure core (``pipeline.Pipeline``: virtual IMU, estimator, lane recovery), and run the same
+attitude estimator (``ahrs.make_estimator``) on each body-frame IMU alone. Prints per seed the attitude RMSE (total rotation angle, degrees, whole run after a
 settling time) of the fused and single-IMU solutions, and the white noise of the virtual IMU's gyro and
 accel against one IMU's, measured at rest (static scenario: the error against truth is the noise).
 
@@ -34,7 +34,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 from vimu_mav.ahrs import make_estimator
 from vimu_mav.align import MountConfig
 from vimu_mav.fusion import FusionParams, VirtualImu
-from vimu_mav.pipeline import LaneRecovery, follow_bias_shift
+from vimu_mav.pipeline import Pipeline, PipelineConfig
 from vimu_mav.protocol import decode_all
 from vimu_mav.samples import Health, ImuSample
 from vimu_mav.sim import BoardSim, SimConfig
@@ -58,7 +58,7 @@ class Run:
     weights: np.ndarray              # (N_epochs, n_imu)
     states: np.ndarray               # (N_epochs, n_imu) Health values
     events: list
-    push_cpu_s: float
+    push_cpu_s: float               # CPU of the pipeline core (Pipeline.step_sample), whole session
     n_samples: int
     use_mag: bool = True
     #: largest ratio of one IMU's spectral noise floor to the others' median seen (gyro, accel); the
@@ -107,13 +107,11 @@ def _settings_text(method: str) -> str:
     return f"tau_acc_s {p.tau_acc_s}" if p is not None and hasattr(p, "tau_acc_s") else "library defaults"
 
 
-#: run the pipeline's LaneRecovery on the virtual IMU's estimator, as the service does (--no-recovery)
+#: run the pipeline's LaneRecovery, as the service does (--no-recovery: PipelineConfig.lane_recovery_s 0)
 RECOVERY = True
 
-#: the recovery also hands the donor lane's gyro bias over (LaneRecovery.bias_handover), and the estimator
-#: follows the virtual IMU's offset releases (Pipeline._epoch); both as the service does
+#: the recovery hands the donor lane's gyro bias over (LaneRecovery.bias_handover), as the service does
 BIAS_HANDOVER = True
-FOLLOW_BIAS = True
 
 #: give run_session's virtual IMU the truth magnetometer calibration (False: --uncalibrated)
 MAG_CALIBRATED = True
@@ -123,31 +121,36 @@ ESTIMATOR_SETTINGS = "service"
 
 
 def run_session(cfg: SimConfig, params: FusionParams | None = None, method: str = "quaternion",
-                use_mag: bool = True, reference: bool = True) -> Run:
+                use_mag: bool = True) -> Run:
+    """One simulated session through the service's own pure core (:class:`vimu_mav.pipeline.Pipeline`:
+    virtual IMU, estimator, offset-release follow, LaneRecovery with its 50 Hz lanes), and beside it the
+    same estimator on each aligned IMU alone, on every sample (the single-IMU baselines)."""
     sim = BoardSim(cfg)
-    samples = decode(sim)
+    events = [e for e in decode_all(b"".join(w for _, w in sim.wire()))[0] if isinstance(e, ImuSample)]
     truth = sim.truth()
-    mounts = mounts_from_sim(sim, truth, MAG_CALIBRATED)
-    vi = VirtualImu(mounts, params or FusionParams())
     n = cfg.n_imu
     ep = service_estimator_params(method) if ESTIMATOR_SETTINGS == "service" else None
-    est_f = make_estimator(method, ep)
+    pc = PipelineConfig(mounts=tuple(mounts_from_sim(sim, truth, MAG_CALIBRATED)), estimator=method,
+                        estimator_params=ep, fusion=params or FusionParams(), use_mag=use_mag,
+                        lane_recovery_s=PipelineConfig.lane_recovery_s if RECOVERY else 0.0)
+    pipe = Pipeline(pc)
+    if pipe.recovery is not None:
+        pipe.recovery.bias_handover = BIAS_HANDOVER
+    vi = pipe.fusion
+    fev: list = []
+    drain = vi.drain_events
+    vi.drain_events = lambda: (lambda ev: (fev.extend(ev), ev)[1])(drain())     # keep the event objects
     est_k = [make_estimator(method, ep) for _ in range(n)]
     last_k: list[int | None] = [None] * n
     q_k_last: list[tuple | None] = [None] * n
     t_us_truth = truth["t_us"]
     ts, qf, qt, gf, af, ws, st, qo = [], [], [], [], [], [], [], []
     qs: list[list] = [[] for _ in range(n)]
-    t_prev = None
     cpu = 0.0
-    # the pipeline's own recovery, the same code
-    rec = LaneRecovery(bias_handover=BIAS_HANDOVER) if RECOVERY and n >= 2 else None
-    shift = vi.gyr_bias_shift_rads
-    n_ev = 0
     fpeak = [0.0, 0.0]
-    for s in samples:
+    for s in events:
         c0 = time.process_time()
-        out = vi.push_detailed(s)      # each epoch with its own per-IMU samples (a push may close two)
+        out = pipe.step_sample(s)
         cpu += time.process_time() - c0
         if not out:
             continue
@@ -158,11 +161,10 @@ def run_session(cfg: SimConfig, params: FusionParams | None = None, method: str 
                     r = floors[k][g] / float(np.median([floors[j][g] for j in range(n) if j != k]))
                     if r > fpeak[g]:
                         fpeak[g] = r
-        for v, bodies in out:
-            dt = 0.01 if t_prev is None else max(1e-4, (v.t_us - t_prev) * 1e-6)
-            t_prev = v.t_us
-            # single-IMU baselines: the same estimator on each aligned IMU alone (also the recovery's lanes)
-            for k, b in enumerate(bodies):
+        for e in out:
+            v = e.virtual
+            # single-IMU baselines: the same estimator on each aligned IMU alone, every sample
+            for k, b in enumerate(e.per_imu):
                 if b is None:
                     continue
                 dk = 0.01 if last_k[k] is None else max(1e-4, (b.t_us - last_k[k]) * 1e-6)
@@ -171,29 +173,11 @@ def run_session(cfg: SimConfig, params: FusionParams | None = None, method: str 
                     dk = 0.01
                 est_k[k].update(b.gyr_rads, b.acc_mps2, b.mag_ut if use_mag else None, dk)
                 q_k_last[k] = est_k[k].quat
-            recovered = False
-            if rec is not None and len(vi.events) > n_ev:
-                # as the pipeline: the lanes and the attitude recovered from them have this epoch already
-                recovered = rec.on_events(est_f, vi.events[n_ev:], q_k_last, vi.output_weights(), v.t_us,
-                                          [e.gyr_bias_rads for e in est_k],
-                                          [vi.gyr_offset_rads(k) for k in range(n)],
-                                          [vi.agreed_us(k) for k in range(n)], est_k)
-            n_ev = len(vi.events)
-            if vi.gyr_bias_shift_rads is not shift and FOLLOW_BIAS and not (recovered and rec.bias_handover):
-                # as the pipeline: an offset release moved the virtual IMU's gyro bias, the estimator follows
-                follow_bias_shift(est_f, shift, vi.gyr_bias_shift_rads)
-            shift = vi.gyr_bias_shift_rads
-            if not recovered:
-                est_f.update(v.gyr_rads, v.acc_mps2, v.mag_ut if use_mag else None, dt)
-            if rec is not None:
-                rec.observe(v.t_us, est_f.quat, q_k_last)
-            if reference:
-                vi.set_attitude_reference(est_f.quat, est_f.rest)
             # the poll round this epoch belongs to (round start <= epoch time)
-            i = int(np.clip(np.searchsorted(t_us_truth, v.t_us, "right") - 1, 0, len(t_us_truth) - 1))
-            ts.append(v.t_us * 1e-6)
+            i = int(np.clip(np.searchsorted(t_us_truth, e.t_us, "right") - 1, 0, len(t_us_truth) - 1))
+            ts.append(e.t_us * 1e-6)
             qt.append(truth["q_nb"][i])
-            qf.append(est_f.quat)
+            qf.append(e.nav.q_nb)
             gf.append(v.gyr_rads)
             af.append(v.acc_mps2)
             ws.append([h.weight for h in v.health])
@@ -203,8 +187,8 @@ def run_session(cfg: SimConfig, params: FusionParams | None = None, method: str 
             qo.append(vi.fuse_outputs(q_k_last)[0] if any(q is not None for q in q_k_last)
                       else (math.nan,) * 4)
     return Run(cfg, truth, np.array(ts), np.array(qt), np.array(qf), [np.array(q) for q in qs],
-               np.array(qo), np.array(gf), np.array(af), np.array(ws), np.array(st), list(vi.events),
-               cpu, len(samples), use_mag, (fpeak[0], fpeak[1]))
+               np.array(qo), np.array(gf), np.array(af), np.array(ws), np.array(st), fev + list(vi.events),
+               cpu, len(events), use_mag, (fpeak[0], fpeak[1]))
 
 
 def rmse(x: np.ndarray) -> float:
@@ -360,7 +344,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"mean fused {F.mean():.3f} deg, mean single {S.mean():.3f} deg, ratio {F.mean() / S.mean():.3f} "
           f"(target <= 0.8); output level {O.mean():.3f} deg ({O.mean() / S.mean():.3f}); "
           f"seeds worse than the worse single IMU: {worse} (target 0); exclusions: "
-          f"{sum(r[3] for r in rows)}; align+fusion CPU {np.mean([r[4] for r in rows]):.1f} us/epoch")
+          f"{sum(r[3] for r in rows)}; pipeline core CPU {np.mean([r[4] for r in rows]):.1f} us/epoch")
     CF = np.array([r[5] for r in rows])
     CS = np.array([r[6] for r in rows])
     print(f"calm phases (true |a| (0.25 s mean) < 0.3 m/s² over the last second: hover, rest): mean fused {np.nanmean(CF):.3f} "
