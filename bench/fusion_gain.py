@@ -163,10 +163,10 @@ def run_session(cfg: SimConfig, params: FusionParams | None = None, method: str 
                         fpeak[g] = r
         for e in out:
             v = e.virtual
-            # single-IMU baselines: the same estimator on each aligned IMU alone, every sample
-            for k, b in enumerate(e.per_imu):
-                if b is None:
-                    continue
+            # single-IMU baselines: the same estimator on each aligned IMU alone, every sample (Epoch.per_imu
+            # holds the IMUs that delivered, each naming its slot)
+            for b in e.per_imu:
+                k = b.imu
                 dk = 0.01 if last_k[k] is None else max(1e-4, (b.t_us - last_k[k]) * 1e-6)
                 last_k[k] = b.t_us
                 if dk > 0.05:   # after a dropout: one normal step
