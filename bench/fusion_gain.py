@@ -3,9 +3,10 @@
 For each seed: simulate a board (``flight`` profile by default, each BNO055 with its own noise, turn-on
 biases, bias random walk, scale errors, mounting and lever arm), decode the wire bytes, run them through
 the service's pure core (``pipeline.Pipeline``: virtual IMU, estimator, lane recovery), and run the same
-attitude estimator (``ahrs.make_estimator``) on each body-frame IMU alone. Prints per seed the attitude RMSE (total rotation angle, degrees, whole run after a
-settling time) of the fused and single-IMU solutions, and the white noise of the virtual IMU's gyro and
-accel against one IMU's, measured at rest (static scenario: the error against truth is the noise).
+attitude estimator (``ahrs.make_estimator``) on each body-frame IMU alone. Prints per seed the attitude
+RMSE (total rotation angle, degrees, whole run after a settling time) of the fused and single-IMU
+solutions, and the white noise of the virtual IMU's gyro and accel against one IMU's, measured at rest
+(static scenario: the error against truth is the noise).
 
     python bench/fusion_gain.py                 # 20 seeds x 40 s flight, 2 IMUs
     python bench/fusion_gain.py --seeds 5 --duration 30 --imus 3
@@ -126,7 +127,7 @@ def run_session(cfg: SimConfig, params: FusionParams | None = None, method: str 
     virtual IMU, estimator, offset-release follow, LaneRecovery with its 50 Hz lanes), and beside it the
     same estimator on each aligned IMU alone, on every sample (the single-IMU baselines)."""
     sim = BoardSim(cfg)
-    events = [e for e in decode_all(b"".join(w for _, w in sim.wire()))[0] if isinstance(e, ImuSample)]
+    events = decode(sim)
     truth = sim.truth()
     n = cfg.n_imu
     ep = service_estimator_params(method) if ESTIMATOR_SETTINGS == "service" else None
