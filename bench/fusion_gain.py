@@ -12,7 +12,7 @@ solutions, and the white noise of the virtual IMU's gyro and accel against one I
     python bench/fusion_gain.py --seeds 5 --duration 30 --imus 3
     python bench/fusion_gain.py --library-defaults   # the estimator's own defaults (tau_acc_s 3 s)
     python bench/fusion_gain.py --uncalibrated       # mounts without magnetometer calibration (RMSE: inclination)
-    python bench/fusion_gain.py --ideal-sensors      # the estimator's own error floor on the motion
+    python bench/fusion_gain.py --no-bias            # the estimator's own error floor on the motion, about
 
 The estimator runs with the service's settings (config/sim.toml: ``tau_acc_s = 10`` for a flying
 vehicle) unless ``--library-defaults``.
@@ -122,10 +122,9 @@ MAG_CALIBRATED = True
 #: estimator tunables for run_session: "service" (config/sim.toml, the default) or "library" (Params())
 ESTIMATOR_SETTINGS = "service"
 
-#: --ideal-sensors: no white noise, turn-on bias, bias random walk, temperature drift or scale error
-IDEAL_SENSORS = NoiseSpec(acc_nd_ug_rthz=0.0, gyr_nd_dps_rthz=0.0, mag_noise_ut=0.0, gyr_bias_dps=0.0,
-                          acc_bias_mps2=0.0, gyr_rw_dps_rts=0.0, acc_rw_mps2_rts=0.0, gyr_scale_sigma=0.0,
-                          acc_scale_sigma=0.0, gyr_tempco_dps_k=0.0)
+#: --no-bias: no turn-on bias, bias random walk, temperature drift or scale error (white noise kept)
+NO_BIAS = NoiseSpec(gyr_bias_dps=0.0, acc_bias_mps2=0.0, gyr_rw_dps_rts=0.0, acc_rw_mps2_rts=0.0,
+                    gyr_scale_sigma=0.0, acc_scale_sigma=0.0, gyr_tempco_dps_k=0.0)
 
 
 def run_session(cfg: SimConfig, params: FusionParams | None = None, method: str = "quaternion",
@@ -314,10 +313,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-recovery", action="store_true", help="without the pipeline's LaneRecovery")
     ap.add_argument("--uncalibrated", action="store_true",
                     help="mounts without magnetometer calibration (raw hard/soft-iron errors in the fields)")
-    ap.add_argument("--ideal-sensors", action="store_true",
-                    help="BNO055s without noise, biases, bias drift or scale errors (quantisation and timing "
-                         "stay): what is left is the estimator's own error on the motion, common to all IMUs, "
-                         "which no fusion removes")
+    ap.add_argument("--no-bias", action="store_true",
+                    help="BNO055s without turn-on biases, bias drift, temperature drift or scale errors, white "
+                         "noise (about one LSB) kept: what is left is mostly the estimator's own error on the "
+                         "motion, common to all IMUs, which no fusion removes (without noise a chip at rest "
+                         "repeats its bytes, which the board flags STALE)")
     args = ap.parse_args(argv)
     global ESTIMATOR_SETTINGS, RECOVERY, MAG_CALIBRATED, ERROR_METRIC
     MAG_CALIBRATED = not args.uncalibrated
@@ -335,7 +335,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for seed in range(args.first_seed, args.first_seed + args.seeds):
         cfg = SimConfig(scenario=args.scenario, duration_s=args.duration, seed=seed, n_imu=n,
-                        **({"noise": IDEAL_SENSORS} if args.ideal_sensors else {}))
+                        **({"noise": NO_BIAS} if args.no_bias else {}))
         run = run_session(cfg, method=args.method, use_mag=not args.no_mag)
         fused, singles, outl = attitude_rmse(run)
         cm = calm_mask(run)
@@ -366,8 +366,6 @@ def main(argv: list[str] | None = None) -> int:
     RS = np.array([r[8] for r in rows])
     print(f"rest phases (on the ground, no vibration): mean fused {np.nanmean(RF):.3f} deg, mean single "
           f"{np.nanmean(RS):.3f} deg, ratio {np.nanmean(RF) / np.nanmean(RS):.3f}")
-    if args.ideal_sensors:
-        return 0                                               # (white noise: there is none)
     g, a = white_noise(args.first_seed, n)
     rg = g[0].mean() / g[1:].mean()
     ra = a[0].mean() / a[1:].mean()
