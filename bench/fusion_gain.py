@@ -12,7 +12,7 @@ solutions, and the white noise of the virtual IMU's gyro and accel against one I
     python bench/fusion_gain.py --seeds 5 --duration 30 --imus 3
     python bench/fusion_gain.py --library-defaults   # the estimator's own defaults (tau_acc_s 3 s)
     python bench/fusion_gain.py --uncalibrated       # mounts without magnetometer calibration (RMSE: inclination)
-    python bench/fusion_gain.py --no-bias            # the estimator's own error floor on the motion, about
+    python bench/fusion_gain.py --no-bias            # no biases or scale errors: near the estimator's own floor
 
 The estimator runs with the service's settings (config/sim.toml: ``tau_acc_s = 10`` for a flying
 vehicle) unless ``--library-defaults``.
