@@ -36,7 +36,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 from vimu_mav.ahrs import make_estimator
 from vimu_mav.align import MountConfig
 from vimu_mav.fusion import FusionParams, VirtualImu
-from vimu_mav.pipeline import Pipeline, PipelineConfig
+from vimu_mav.pipeline import Pipeline, PipelineConfig, _PeriodTracker
 from vimu_mav.protocol import decode_all
 from vimu_mav.samples import Health, ImuSample
 from vimu_mav.bno055 import NoiseSpec
@@ -148,7 +148,7 @@ def run_session(cfg: SimConfig, params: FusionParams | None = None, method: str 
     drain = vi.drain_events
     vi.drain_events = lambda: (lambda ev: (fev.extend(ev), ev)[1])(drain())     # keep the event objects
     est_k = [make_estimator(method, ep) for _ in range(n)]
-    last_k: list[int | None] = [None] * n
+    period_k = [_PeriodTracker(pc.max_dt_s) for _ in range(n)]        # the period as the service takes it
     q_k_last: list[tuple | None] = [None] * n
     t_us_truth = truth["t_us"]
     ts, qf, qt, gf, af, ws, st, qo = [], [], [], [], [], [], [], []
@@ -170,16 +170,15 @@ def run_session(cfg: SimConfig, params: FusionParams | None = None, method: str 
                         fpeak[g] = r
         for e in out:
             v = e.virtual
-            # single-IMU baselines: the same estimator on each aligned IMU alone, every sample (Epoch.per_imu
-            # holds the IMUs that delivered, each naming its slot)
+            # single-IMU baselines: the same estimator on each aligned IMU alone, every sample, on the period
+            # the service gives its estimators (smoothed read times; a gap is no step); Epoch.per_imu holds
+            # the IMUs that delivered, each naming its slot
             for b in e.per_imu:
                 k = b.imu
-                dk = 0.01 if last_k[k] is None else max(1e-4, (b.t_us - last_k[k]) * 1e-6)
-                last_k[k] = b.t_us
-                if dk > 0.05:   # after a dropout: one normal step
-                    dk = 0.01
-                est_k[k].update(b.gyr_rads, b.acc_mps2, b.mag_ut if use_mag else None, dk)
-                q_k_last[k] = est_k[k].quat
+                dk = period_k[k].step(b.t_us)
+                if dk is not None:
+                    est_k[k].update(b.gyr_rads, b.acc_mps2, b.mag_ut if use_mag else None, dk)
+                    q_k_last[k] = est_k[k].quat
             # the poll round this epoch belongs to (round start <= epoch time)
             i = int(np.clip(np.searchsorted(t_us_truth, e.t_us, "right") - 1, 0, len(t_us_truth) - 1))
             ts.append(e.t_us * 1e-6)
