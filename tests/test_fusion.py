@@ -545,8 +545,9 @@ def test_split_epochs_at_400hz_do_not_block_readmission():
 
 def test_the_accelerometer_offset_is_released_at_once():
     """After an exclusion the virtual IMU's specific force is the remaining IMU's own one epoch later
-    (offset_release_acc_s 0; the exclusion epoch's fusion precedes its release step): the estimator has no accelerometer bias to follow a gradual release with,
-    and the lane it adopts ran on that accelerometer as it is. The gyro offset still decays slowly."""
+    (offset_release_acc_s 0; the exclusion epoch's fusion precedes its release step): the estimator has no
+    accelerometer bias to follow a gradual release with, and the lane it adopts ran on that accelerometer
+    as it is. The gyro offset still decays slowly."""
     b = Board(motion="wobble", duration_s=30, seed=11, acc_bias_mps2=0.1, faults=[Fault(1, "dropout", 20.0, 30.0)])
     for p, instant in ((FusionParams(), True), (FusionParams(offset_release_acc_s=10.0), False)):
         vi = VirtualImu([b.mount(k) for k in range(b.n_imu)], p)

@@ -670,7 +670,8 @@ class QuatFilter:
         r = c.dt_s / co.dt_s
         l1, l2 = s.lp1, s.lp2
         for i in range(3):
-            # DF-II transposed with a slowly varying input x ≈ y: s2 = (b2 − a2)·y1, s1 = (b1 + b2 − a1)·y1 − a2·y2
+            # DF-II transposed, slowly varying input x ≈ y:
+            # s2 = (b2 − a2)·y1, s1 = (b1 + b2 − a1)·y1 − a2·y2
             y1 = l2[i] / (b2 - a2)
             y2 = ((b1 + b2 - a1) * y1 - l1[i]) / a2
             y2 = y1 - (y1 - y2) * r
