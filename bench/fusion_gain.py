@@ -146,7 +146,12 @@ def run_session(cfg: SimConfig, params: FusionParams | None = None, method: str 
     vi = pipe.fusion
     fev: list = []
     drain = vi.drain_events
-    vi.drain_events = lambda: (lambda ev: (fev.extend(ev), ev)[1])(drain())     # keep the event objects
+
+    def keep_events() -> list:                       # the pipeline drains the fusion's events: keep them
+        ev = drain()
+        fev.extend(ev)
+        return ev
+    vi.drain_events = keep_events
     est_k = [make_estimator(method, ep) for _ in range(n)]
     period_k = [_PeriodTracker(pc.max_dt_s) for _ in range(n)]        # the period as the service takes it
     q_k_last: list[tuple | None] = [None] * n

@@ -769,17 +769,19 @@ class QuatFilter:
     def _start(self, acc: Sequence[float], dt_s: float) -> None:
         s = self.s
         s.qw, s.qx, s.qy, s.qz = tilt_quat_from_acc(acc)
-        an = math.sqrt(acc[0] ** 2 + acc[1] ** 2 + acc[2] ** 2)
-        b0, b1, b2, a1, a2 = self._c.acc_b  # type: ignore[union-attr]
-        # low-pass at steady state for a constant input (0, 0, -|a|)
-        s.lp1 = [0.0, 0.0, -(1.0 - b0) * an]
-        s.lp2 = [0.0, 0.0, -(b2 - a2) * an]
+        self._lp_steady(math.sqrt(acc[0] ** 2 + acc[1] ** 2 + acc[2] ** 2))
         s.rgl = [0.0, 0.0, 0.0]
         s.ral = list(acc)
         s.p = [self.params.bias_sigma_init_rads ** 2, 0.0, 0.0,
                self.params.bias_sigma_init_rads ** 2, 0.0, self.params.bias_sigma_init_rads ** 2]
         s.mag_reject_s = self.params.mag_max_reject_s   # until a reference field exists: reduced gain
         s.init = True
+
+    def _lp_steady(self, an: float) -> None:
+        """The specific-force low-pass at steady state for a constant input (0, 0, −an)."""
+        b0, b1, b2, a1, a2 = self._c.acc_b  # type: ignore[union-attr]
+        self.s.lp1 = [0.0, 0.0, -(1.0 - b0) * an]
+        self.s.lp2 = [0.0, 0.0, -(b2 - a2) * an]
 
     def _align(self, w: float, x: float, y: float, z: float) -> Quat:
         """Stationary alignment at the first rest (``QuatParams.align_at_rest``); returns the re-levelled
@@ -811,9 +813,7 @@ class QuatFilter:
                               cw * y - cx * z + cy * w, cw * z + cx * y - cy * x)
                 n = 1.0 / math.sqrt(w * w + x * x + y * y + z * z)
                 w, x, y, z = w * n, x * n, y * n, z * n
-            b0, b1, b2, a1, a2 = self._c.acc_b  # type: ignore[union-attr]
-            s.lp1 = [0.0, 0.0, -(1.0 - b0) * an]
-            s.lp2 = [0.0, 0.0, -(b2 - a2) * an]
+            self._lp_steady(an)
         log.debug("stationary alignment: gyro bias %s °/s", [round(b / _DEG, 3) for b in s.bias])
         return (w, x, y, z)
 
