@@ -120,14 +120,30 @@ def test_arducopter_flight_tilt_against_autopilot(tmp_path):
     p90_r, p90_p = np.percentile(np.abs(d_roll), 90), np.percentile(np.abs(d_pitch), 90)
     print(f"quasi-static n={len(d_roll)}: |roll| median {med_r:.2f} p90 {p90_r:.2f}; "
           f"|pitch| median {med_p:.2f} p90 {p90_p:.2f} deg")
-    assert med_r < 2.0 and med_p < 3.0
-    # measured: |roll| median 0.98 p90 6.01, |pitch| median 2.03 p90 3.40 deg (SCALED_IMU2, arriving
-    # after SCALED_IMU with a time 1 ms before it, joins its epoch). IMU2 is excluded for NOISE at 135 s,
-    # rightly: at rest (130-300 s) its second differences are 3-9x IMU1's in gyro and 5x in accel (rms),
-    # 10-80x in power against the 6x rule; in flight both are dominated by motion at 2.9 Hz.
-    # Before: median 1.52 / p90 5.75 roll while every epoch held one IMU only and a telemetry gap both
-    # streams share timed IMU2 out at 375 s
-    assert p90_r < 7.0 and p90_p < 7.0
+    assert med_r < 1.5 and med_p < 2.5
+    # measured: |roll| median 0.97 p90 2.40, |pitch| median 1.87 p90 2.23 deg with the estimator's
+    # tau_acc_s of 3 s for autopilot telemetry ([replay] autopilot_tau_acc_s; with the service's 10 s:
+    # p90 5.90 / 3.41, see replay.autopilot_estimator). SCALED_IMU2, arriving after SCALED_IMU with a time
+    # 1 ms before it, joins its epoch. IMU2 is excluded for NOISE at 135 s, rightly: at rest (130-300 s)
+    # its second differences are 3-9x IMU1's in gyro and 5x in accel (rms), 10-80x in power against the
+    # 6x rule; in flight both are dominated by motion at 2.9 Hz.
+    assert p90_r < 3.5 and p90_p < 3.5
+
+
+def test_autopilot_telemetry_takes_its_own_inclination_time_constant():
+    """[replay] autopilot_tau_acc_s replaces the estimator's tau_acc_s on autopilot tlogs only; 0 keeps it."""
+    from vimu_mav.config import ConfigError, parse_config
+    from vimu_mav.replay import autopilot_estimator
+    src = "[source]\nurl = \"sim://flight\"\n"
+    base = src + "[estimator]\nmethod = \"quaternion\"\ntau_acc_s = 10.0\n"
+    assert autopilot_estimator(parse_config(base)).estimator.params.tau_acc_s == 3.0
+    assert parse_config(base).estimator.params.tau_acc_s == 10.0          # the service's own run keeps it
+    kept = parse_config(base + "[replay]\nautopilot_tau_acc_s = 0.0\n")
+    assert autopilot_estimator(kept).estimator.params.tau_acc_s == 10.0
+    paper = parse_config(src + "[estimator]\nmethod = \"paper\"\n")
+    assert autopilot_estimator(paper) == paper                            # no tau_acc_s there
+    with pytest.raises(ConfigError, match="autopilot_tau_acc_s"):
+        parse_config(src + "[replay]\nautopilot_tau_acc_s = -1.0\n")
 
 
 def test_replay_cli(flight_capture, tmp_path):

@@ -42,7 +42,7 @@ logger = logging.getLogger(__name__)
 
 __all__ = [
     "ConfigError", "Config", "SourceConfig", "ImuConfig", "EstimatorConfig", "NavigationConfig",
-    "MavlinkConfig", "TlogConfig", "ServiceConfig", "load_config", "parse_config", "apply_overrides",
+    "MavlinkConfig", "TlogConfig", "ServiceConfig", "ReplayConfig", "load_config", "parse_config", "apply_overrides",
     "render_reference", "reference_keys", "update_reference", "state_directory", "mavlink_identity",
     "odometry_config", "main_check_config", "DEFAULT_CONFIG_NAME", "TUNABLES", "TUNABLES_META",
 ]
@@ -296,6 +296,17 @@ class ServiceConfig:
 
 
 @dataclass(frozen=True)
+class ReplayConfig:
+    """``[replay]``: ``vimu-mav replay`` of a third-party autopilot tlog (IMU telemetry at a few Hz)."""
+
+    autopilot_tau_acc_s: float = _f(
+        3.0, unit="s", range=(0.0, 60.0),
+        doc="the quaternion estimator's tau_acc_s on an autopilot tlog, whose IMU messages are snapshots "
+            "at a few Hz, not mean rates over the period, so the gyro integrates poorly between them; "
+            "0: the [estimator] value")
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole configuration. ``file`` is the path it was read from (``<embedded sim.toml>`` for the
     default)."""
@@ -310,6 +321,7 @@ class Config:
     mavlink: MavlinkConfig = field(default_factory=MavlinkConfig, metadata={"doc": "[mavlink]"})
     tlog: TlogConfig = field(default_factory=TlogConfig, metadata={"doc": "[tlog]"})
     service: ServiceConfig = field(default_factory=ServiceConfig, metadata={"doc": "[service]"})
+    replay: ReplayConfig = field(default_factory=ReplayConfig, metadata={"doc": "[replay]"})
     file: str = field(default="", metadata={"internal": True})
 
     def __post_init__(self) -> None:

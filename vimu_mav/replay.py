@@ -185,6 +185,7 @@ class Replayer:
         n = max(imus) + 1 if imus else 1
         # the samples are already in the body frame: identity mountings, no lever arms
         cfg = dataclasses.replace(self.cfg, imu=tuple(ImuConfig(index=k) for k in range(max(n, 1))))
+        cfg = autopilot_estimator(cfg)
         # autopilot telemetry carries IMU snapshots at a few Hz: accept their long sample periods
         session = self.session = Session(cfg, max_dt_s=AUTOPILOT_MAX_DT_S)
         seq = [0] * n
@@ -206,6 +207,24 @@ class Replayer:
         if self.session is not None:
             self.stats.epochs = self.session.epochs
         return self.stats
+
+
+def autopilot_estimator(cfg: Config) -> Config:
+    """``cfg`` with the estimator settings for autopilot telemetry (``[replay] autopilot_tau_acc_s``).
+
+    An autopilot's RAW_IMU / SCALED_IMU messages are snapshots of the rate at a few Hz, not its mean over
+    the period, so integrating them loses the motion in between; the inclination reference must correct
+    faster than on the board's 100 Hz stream. Measured on dronekit_flight.tlog (2.9 Hz, tilt against the
+    autopilot's EKF where |a| is within 5 % of g, p90 |roll| / |pitch|): tau_acc_s 1 s 2.4° / 2.3°,
+    3 s 2.4° / 2.2°, 5 s 2.9° / 2.5°, 10 s 5.9° / 3.4°, 20 s 10.1° / 8.2°."""
+    tau = cfg.replay.autopilot_tau_acc_s
+    params = cfg.estimator.params
+    if tau <= 0.0 or not hasattr(params, "tau_acc_s") or params.tau_acc_s == tau:
+        return cfg
+    log.info("autopilot tlog: estimator tau_acc_s %g s instead of %g s ([replay] autopilot_tau_acc_s)",
+                tau, params.tau_acc_s)
+    return dataclasses.replace(cfg, estimator=dataclasses.replace(
+        cfg.estimator, params=dataclasses.replace(params, tau_acc_s=tau)))
 
 
 def _imu_sample(b: BodyImuSample, seq: int) -> ImuSample:
