@@ -129,7 +129,9 @@ class FusionParams:
     ``attr_min_rest_rads`` [0.01 rad/s] (gyro at rest); ``attr_min_acc_mps2`` [0.3 m/s²] (accel in
     motion, judged on the mean since the onset over at least ``attr_min_dyn_s`` [2 s]);
     ``attr_min_rest_acc_mps2`` [0.15 m/s²] (accel at rest, on | |f| − g |); a gyro disagreement uses
-    the gravity direction only while | |f| − g | < ``attr_calm_mps2`` [0.3 m/s²];
+    the gravity direction only while | |f| − g | < ``attr_calm_mps2`` [0.3 m/s²], and has been for
+    ``attr_calm_hold_s`` [0.5 s] (the tail of a manoeuvre is still in the low-passed accelerometers:
+    anchored on it, the healthy IMU's term holds the anchor's error and a faulty one's drift can cancel it);
     ``reference_max_age_s`` [0.5 s]: an older attitude reference is not used. Safety of the
     attribution: a reference term is used only when its smaller value is at most ``attr_max_lo_rad``
     [0.05 rad] (it must agree with the healthy IMU); the field direction only while its error bound
@@ -202,6 +204,7 @@ class FusionParams:
     attr_min_dyn_s: float = 2.0
     attr_min_rest_acc_mps2: float = 0.15
     attr_calm_mps2: float = 0.3
+    attr_calm_hold_s: float = 0.5
     attr_mag_max_err_rad: float = 0.05
     attr_persist_s: float = 0.1
     attr_max_lo_rad: float = 0.05
@@ -543,6 +546,9 @@ class VirtualImu:
         self._obs_T = 0.0
         self._obs_rot = 0.0            # rotation (rad) since the observers started
         self._obs_a_anchored = False   # gravity observers seeded at a calm epoch
+        self._calm_lp = [0.0, 0.0, -G0_MPS2]   # fused specific force, low-passed (tau_resid_s), body FRD
+        self._calm_s = 0.0             # how long its norm has been within attr_calm_mps2 of g (s)
+        self._obs_calm_s = 0.0         # the same for the observed pair (each IMU's low-pass)
         self._attr_cand = -1           # IMU designated by the last reference checks
         self._attr_cand_s = 0.0
         self._obs_q: list[float] | None = None
@@ -1361,7 +1367,8 @@ class VirtualImu:
         um = self._field_now(pair)
         for im in pair:
             im.lp_y = list(im.y)
-        self._obs_a_anchored = self._calm(pair)
+        self._obs_calm_s = self._calm_s if self._calm(pair) else 0.0
+        self._obs_a_anchored = self._calm_held()
         for im in pair:
             im.obs_a = _unit(im.y[3:6])
             im.obs_a_lp = None if im.obs_a is None else list(im.obs_a)
@@ -1375,6 +1382,10 @@ class VirtualImu:
         self._obs_q = list(self._ref_q) if g_ref is not None and self._ref_q is not None else None
         self._obs_T = 0.0
         self._obs_on = True
+
+    def _calm_held(self) -> bool:
+        """The observed pair calm for ``attr_calm_hold_s``: its accelerometers may stand for gravity."""
+        return self._obs_calm_s >= self.params.attr_calm_hold_s
 
     def _calm(self, pair: list[_Imu]) -> bool:
         """| |f| − g | < ``attr_calm_mps2`` on each of the pair's low-passed accelerometers (m/s²): the
@@ -1426,7 +1437,11 @@ class VirtualImu:
                         ol[c] += kr * (oa[c] - ol[c])
             if im.obs_m is not None:
                 _propagate(im.obs_m, y[0], y[1], y[2], dt)
-        if self._calm(pair) and (not self._obs_a_anchored or self._gravity_off(pair)):
+        if self._calm(pair):
+            self._obs_calm_s += dt
+        else:
+            self._obs_calm_s = 0.0
+        if self._calm_held() and (not self._obs_a_anchored or self._gravity_off(pair)):
             # (re-)anchor at a calm epoch: first, or when both IMUs' propagated gravity disagrees with
             # their own accelerometers (the anchor held a linear acceleration: start afresh)
             for im in pair:
@@ -1486,7 +1501,7 @@ class VirtualImu:
             st = [0.0] * len(pair)
             n_terms = 0
             extra = 0.0
-            if self._obs_a_anchored and self._calm(pair) and all(im.obs_a is not None for im in pair):
+            if self._obs_a_anchored and self._calm_held() and all(im.obs_a is not None for im in pair):
                 ga = self._gravity_terms(pair)
                 if min(ga) <= p.attr_max_lo_rad and max(ga) < math.inf:
                     st = [x + y for x, y in zip(st, ga)]
@@ -1893,6 +1908,16 @@ class VirtualImu:
         elif n == 1 and self._n_out and self._held is None and p.offset_release_s > 0.0:
             self._release_offsets(used[0])
         self._f = fused
+        # how long the vehicle has been calm (|f| ≈ g), for the attribution's gravity anchor
+        cl = self._calm_lp
+        kr = self._dt / (p.tau_resid_s + self._dt)
+        cl[0] += kr * (fused[3] - cl[0])
+        cl[1] += kr * (fused[4] - cl[1])
+        cl[2] += kr * (fused[5] - cl[2])
+        if abs(math.sqrt(cl[0] * cl[0] + cl[1] * cl[1] + cl[2] * cl[2]) - G0_MPS2) < p.attr_calm_mps2:
+            self._calm_s += self._dt
+        else:
+            self._calm_s = 0.0
         mag = self._fuse_mag(t) if self._any_mag_new else None
         # a split epoch (one IMU's sample skipped, _skipped) continues the window on the other gyro
         if (n >= 2 or n == 1 and self._skipped()) and self._held is None and not self._obs_on \
