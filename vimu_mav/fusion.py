@@ -1367,7 +1367,7 @@ class VirtualImu:
         um = self._field_now(pair)
         for im in pair:
             im.lp_y = list(im.y)
-        self._obs_calm_s = self._calm_s if self._calm(pair) else 0.0
+        self._obs_calm_s = self._calm_s            # the fused history before the onset
         self._obs_a_anchored = self._calm_held()
         for im in pair:
             im.obs_a = _unit(im.y[3:6])

@@ -222,7 +222,7 @@ def autopilot_estimator(cfg: Config) -> Config:
     if tau <= 0.0 or not hasattr(params, "tau_acc_s") or params.tau_acc_s == tau:
         return cfg
     log.info("autopilot tlog: estimator tau_acc_s %g s instead of %g s ([replay] autopilot_tau_acc_s)",
-                tau, params.tau_acc_s)
+             tau, params.tau_acc_s)
     return dataclasses.replace(cfg, estimator=dataclasses.replace(
         cfg.estimator, params=dataclasses.replace(params, tau_acc_s=tau)))
 
