@@ -289,7 +289,7 @@ class _Imu:
         "mag", "mag_t", "mag_new", "mag1", "mag2", "mag_D", "mag_nvar", "mag_lp_r", "mag_S", "mag_excl",
         "mag_clean_s", "mag_norm_s", "obs_a", "obs_m", "lp_y", "weight", "mag_weight",
         "calib_last", "acc_sum", "lp_slow", "e_slow", "mo", "Dbase", "obs_a_lp", "run_t0", "mag_pend", "pw",
-        "agreed_t", "nf", "Fbase", "noise_fl_s", "e_fast",
+        "agreed_t", "nf", "Fbase", "noise_fl_s", "e_fast", "lp_a",
     )
 
     def __init__(self, k: int, p: FusionParams) -> None:
@@ -363,6 +363,8 @@ class _Imu:
         self.obs_a_lp: list[float] | None = None   # obs_a through the accelerometers' low-pass
         self.obs_m: list[float] | None = None
         self.lp_y: list[float] | None = None
+        # specific force, body FRD, carried with the IMU's gyro and low-passed (tau_resid_s), every epoch
+        self.lp_a: list[float] | None = None
         self.weight = 0.0
         self.mag_weight = 0.0
 
@@ -546,9 +548,8 @@ class VirtualImu:
         self._obs_T = 0.0
         self._obs_rot = 0.0            # rotation (rad) since the observers started
         self._obs_a_anchored = False   # gravity observers seeded at a calm epoch
-        self._calm_lp = [0.0, 0.0, -G0_MPS2]   # fused specific force, low-passed (tau_resid_s), body FRD
-        self._calm_s = 0.0             # how long its norm has been within attr_calm_mps2 of g (s)
-        self._obs_calm_s = 0.0         # the same for the observed pair (each IMU's low-pass)
+        self._calm_s = 0.0             # how long every IMU's low-passed |f| has been within attr_calm_mps2 of g
+        self._obs_calm_s = 0.0         # the same for the observed pair, s
         self._attr_cand = -1           # IMU designated by the last reference checks
         self._attr_cand_s = 0.0
         self._obs_q: list[float] | None = None
@@ -777,13 +778,28 @@ class VirtualImu:
         # --- presence, values, timeouts
         any_mag = False
         n_present = 0
+        kr = dt / (self.params.tau_resid_s + dt)
+        calm = True
         for im, b in zip(imus, bodies):
             if b is not None:
                 im.present = True
                 n_present += 1
                 a, g, m = b
                 o = im.o
-                im.y = [g[0] - o[0], g[1] - o[1], g[2] - o[2], a[0] - o[3], a[1] - o[4], a[2] - o[5]]
+                im.y = y = [g[0] - o[0], g[1] - o[1], g[2] - o[2], a[0] - o[3], a[1] - o[4], a[2] - o[5]]
+                la = im.lp_a
+                if la is None:
+                    im.lp_a = la = y[3:6]
+                else:
+                    # carried with the body's rotation (v̇ = v × ω for a vector fixed in NED), then
+                    # low-passed: the specific force's direction without vibration and without lag
+                    l0, l1, l2 = la
+                    la[0] = l0 + dt * (l1 * y[2] - l2 * y[1]) + kr * (y[3] - l0)
+                    la[1] = l1 + dt * (l2 * y[0] - l0 * y[2]) + kr * (y[4] - l1)
+                    la[2] = l2 + dt * (l0 * y[1] - l1 * y[0]) + kr * (y[5] - l2)
+                if calm and im.state != _EXCLUDED and not abs(
+                        math.sqrt(la[0] * la[0] + la[1] * la[1] + la[2] * la[2]) - G0_MPS2) < self.params.attr_calm_mps2:
+                    calm = False
                 if m is not None:
                     mo = im.mo
                     im.mag = (m[0] - mo[0], m[1] - mo[1], m[2] - mo[2])
@@ -804,6 +820,8 @@ class VirtualImu:
                     im.reasons |= R_TIMEOUT
         self._any_mag_new = any_mag
         self._n_present = n_present
+        # how long the IMUs in use have been calm (|f| ≈ g), for the attribution's gravity anchor
+        self._calm_s = self._calm_s + dt if calm else 0.0
 
         self._update_noise(dt)
         held = self._held
@@ -1366,11 +1384,13 @@ class VirtualImu:
         # acceleration of the onset, common to both and mistaken for a gyro error): re-anchored later
         um = self._field_now(pair)
         for im in pair:
-            im.lp_y = list(im.y)
-        self._obs_calm_s = self._calm_s            # the fused history before the onset
+            # gyro channels from the sample; specific force from its gyro-carried low-pass (one sample's
+            # direction carries the vibration through the lever arm, a plain low-pass lags the rotation)
+            im.lp_y = im.y[0:3] + (im.lp_a if im.lp_a is not None else im.y[3:6])
+        self._obs_calm_s = self._calm_s            # calm before the onset counts
         self._obs_a_anchored = self._calm_held()
         for im in pair:
-            im.obs_a = _unit(im.y[3:6])
+            im.obs_a = _unit(im.lp_y[3:6])
             im.obs_a_lp = None if im.obs_a is None else list(im.obs_a)
             im.obs_m = list(um) if um is not None else None
             im.acc_sum = [0.0, 0.0, 0.0]
@@ -1384,8 +1404,9 @@ class VirtualImu:
         self._obs_on = True
 
     def _calm_held(self) -> bool:
-        """The observed pair calm for ``attr_calm_hold_s``: its accelerometers may stand for gravity."""
-        return self._obs_calm_s >= self.params.attr_calm_hold_s
+        """The observed pair calm now and for ``attr_calm_hold_s``: its accelerometers may stand for
+        gravity."""
+        return 0.0 < self._obs_calm_s >= self.params.attr_calm_hold_s
 
     def _calm(self, pair: list[_Imu]) -> bool:
         """| |f| − g | < ``attr_calm_mps2`` on each of the pair's low-passed accelerometers (m/s²): the
@@ -1908,16 +1929,6 @@ class VirtualImu:
         elif n == 1 and self._n_out and self._held is None and p.offset_release_s > 0.0:
             self._release_offsets(used[0])
         self._f = fused
-        # how long the vehicle has been calm (|f| ≈ g), for the attribution's gravity anchor
-        cl = self._calm_lp
-        kr = self._dt / (p.tau_resid_s + self._dt)
-        cl[0] += kr * (fused[3] - cl[0])
-        cl[1] += kr * (fused[4] - cl[1])
-        cl[2] += kr * (fused[5] - cl[2])
-        if abs(math.sqrt(cl[0] * cl[0] + cl[1] * cl[1] + cl[2] * cl[2]) - G0_MPS2) < p.attr_calm_mps2:
-            self._calm_s += self._dt
-        else:
-            self._calm_s = 0.0
         mag = self._fuse_mag(t) if self._any_mag_new else None
         # a split epoch (one IMU's sample skipped, _skipped) continues the window on the other gyro
         if (n >= 2 or n == 1 and self._skipped()) and self._held is None and not self._obs_on \
