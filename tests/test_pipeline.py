@@ -320,6 +320,36 @@ def test_lane_recovery_switches_by_default_for_every_exclusion_and_adopts_the_la
     assert fused.gyr_bias_rads == pytest.approx(np.subtract(lane.gyr_bias_rads, offsets[0]))
 
 
+def test_with_two_healthy_imus_left_the_switch_takes_their_fused_lanes():
+    """Three IMUs, one excluded: the attitude becomes the health-weighted fusion of the two remaining lanes
+    (not the heavier lane alone, whose own errors would then be the output's); the rest of the state is
+    the heavier lane's."""
+    from vimu_mav.ahrs import QuatFilter
+    from vimu_mav.fusion import FusionEvent, fuse_attitudes
+    from vimu_mav.pipeline import LaneRecovery
+    from vimu_mav.samples import FaultReason, Health
+
+    t = 10_000_000
+    lanes = [QuatFilter(), QuatFilter(), QuatFilter()]
+    for k in range(300):                  # three lanes tilted differently, IMU3's the faulty one
+        for j, f in enumerate(((-0.3, 0.2, -9.8), (0.4, -0.1, -9.8), (3.0, 0.0, -9.3))):
+            lanes[j].update((0.0, 0.0, 0.1), f, None, 0.01)
+    fused = QuatFilter()
+    for k in range(300):
+        fused.update((0.0, 0.0, 0.0), (0.0, 0.0, -9.81), None, 0.01)
+    excl = [FusionEvent(t, 2, Health.SUSPECT, Health.EXCLUDED, FaultReason.STUCK, "")]
+    weights = (0.6, 0.4, 0.0)
+    qs = [ln.quat for ln in lanes]
+    rec = LaneRecovery()
+    assert rec.on_events(fused, excl, qs, weights, t, [ln.gyr_bias_rads for ln in lanes], [(0.0,) * 3] * 3,
+                         [t, t, t], lanes)
+    want = fuse_attitudes([qs[0], qs[1], None], None, weights)[0]
+    assert fused.quat == pytest.approx(want, abs=1e-9)
+    for q in qs:                          # neither lane alone
+        assert abs(float(np.dot(fused.quat, q))) < 1.0 - 1e-7
+    assert fused.s.delta == lanes[0].s.delta and rec.switches == 1
+
+
 def test_a_lane_switch_counts_as_an_estimate_reset_in_odometry():
     """A stuck IMU is excluded in flight: the pipeline switches to the other lane once, the fused attitude of
     that epoch is the lane's (its samples are not integrated a second time), and the navigation state's

@@ -19,7 +19,7 @@ from typing import Any, Sequence
 from .ahrs import make_estimator
 from .align import MountConfig
 from .calib import ImuCalibration
-from .fusion import FusionParams, VirtualImu, fuse_vectors
+from .fusion import FusionParams, VirtualImu, fuse_attitudes, fuse_vectors
 from .nav import Navigator, NavParams
 from .rotations import quat_conj, quat_from_matrix
 from .samples import (AttitudeEstimate, BoardEvent, BoardStatus, BodyImuSample, Epoch, FaultReason, Health,
@@ -107,7 +107,10 @@ class LaneRecovery:
       (``est.adopt(lane)`` where the estimator has it, else its attitude, q ← q_lane(t)), as ArduPilot's
       EKF3 and PX4's EKF2 selector switch to the lane of a healthy IMU. From then on the output is what
       that IMU alone gives, whatever the fused history was: on a board whose healthy IMU alone beats the
-      fusion of both (seeds 3–5 of bench/faults.py) keeping that history cost up to 1.7 × its error;
+      fusion of both (seeds 3–5 of bench/faults.py) keeping that history cost up to 1.7 × its error.
+      With two or more healthy IMUs left, the attitude is their lanes' attitudes fused
+      (:func:`fusion.fuse_attitudes`, health weights) rather than one lane's: three IMUs, one stuck,
+      2 × 100 Hz, largest fused / healthy-IMU RMSE ratio over 6 boards 1.36 with one lane;
     * **look-back** (``switch_after_s`` > 0, for a fault that built up quickly: the excluded IMU agreed
       with the others until less than ``switch_after_s`` before, and its samples reached the virtual IMU):
       the fused attitude is rebuilt from its value ``lookback_s`` ago propagated by the lane's own rotation
@@ -169,6 +172,13 @@ class LaneRecovery:
                 est.set_attitude(lanes[k])
             self.switches += 1
             how = "switched to IMU%d's lane (the fault had built up for %.1f s)" % (k + 1, built * 1e-6)
+            if len(donors) >= 2:
+                # several healthy IMUs left: their lanes' attitudes fused (output level, the health
+                # weights), not one IMU's alone; the rest of the state is lane k's
+                est.set_attitude(fuse_attitudes([lanes[j] if j in donors else None for j in range(len(lanes))],
+                                                None, weights)[0])
+                how = "switched to the fused lanes of %s (IMU%d's state; the fault had built up for %.1f s)" % (
+                    ", ".join("IMU%d" % (j + 1) for j in donors), k + 1, built * 1e-6)
         else:
             if not any(e.reasons & CONTAMINATING for e in excl):
                 return False                 # nothing reached the virtual IMU: nothing to undo
