@@ -202,3 +202,17 @@ def test_an_imu_is_readmitted_in_flight_after_its_fault_ends():
     assert back and 16.0 + 10.0 + 2.0 <= back[0].t_us * 1e-6 <= 36.0, [x.text for x in ev]
     after = w[(t > back[0].t_us * 1e-6 + 0.1) & (t < 50.0), 1]
     assert np.mean(after) > 0.35 and np.mean(after == 0.0) < 0.02      # in use again (but split epochs)
+
+
+def test_three_imus_an_accelerometer_step_under_flight_vibration_within_one_second():
+    """Three IMUs in flight, 1 m/s² accelerometer step on IMU 3: each IMU's residual is its difference to
+    its nearest partner (leave-one-out), not to the median of all three, which the faulty one pulls and
+    the vibration through the lever arms spreads (it stood at 1.1 × its gate and took 1.2 s to fire)."""
+    cfg = SimConfig(scenario="flight", duration_s=40.0, seed=3, n_imu=3,
+                    faults=(f"2:acc_bias_step:15:30:{1 / math.sqrt(3):g}",))
+    t, ef, ek, w, ev = simulate(cfg)
+    e = first_attributed_exclusion(ev, 2)
+    assert e is not None and e.reasons & FaultReason.DISAGREE_ACC, [x.text for x in ev]
+    assert 0.0 <= e.t_us * 1e-6 - 15.0 <= 1.0, e.text
+    assert not [x for x in ev if x.imu != 2 and x.new == Health.EXCLUDED], [x.text for x in ev]
+    assert np.all(w[t > e.t_us * 1e-6 + 0.05, 2] == 0.0)

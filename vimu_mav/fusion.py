@@ -18,8 +18,9 @@ Pipeline per epoch (see :mod:`vimu_mav.align` for mounting, lever arm and epoch 
   ``offset_release_s``, and the resulting change of the fused gyro's bias is reported
   (:attr:`VirtualImu.gyr_bias_shift_rads`) so the estimator on the virtual IMU moves its bias estimate
   with it (pipeline.py); its accelerometer offset is released at once (``offset_release_acc_s``).
-* **Consistency**: residuals against the others (two IMUs: the difference; three or more: the median of
-  all used IMUs, so the faulty one alone stands out), low-passed (``tau_resid_s``) and tested against
+* **Consistency**: residuals against the others (two IMUs: the difference; three or more: the low-passed
+  difference to the partner of median rank, leave-one-out, so a healthy IMU pairs with a healthy
+  one and the faulty one alone stands out), low-passed (``tau_resid_s``) and tested against
   ``thr = abs + rel·|signal|`` with an accumulated-excess (CUSUM) persistence of ``persist_s``, one
   sample adding a bounded amount: a gate never fires on a single sample. A second, slow gyro gate
   (``tau_slow_s``, tighter threshold) catches ramps.
@@ -41,7 +42,7 @@ Pipeline per epoch (see :mod:`vimu_mav.align` for mounting, lever arm and epoch 
   alone, after waiting up to ``attr_hold_wait_s`` for evidence to favour one (meanwhile the favoured
   one is used alone); the output is flagged ``degraded``, the two are never averaged; attribution
   continues.
-* **Three or more**: the IMU whose residual to the median is largest is excluded; with two left, the
+* **Three or more**: the IMU whose residual (above) is largest is excluded; with two left, the
   two-IMU rules apply.
 * **Magnetometer** checked on its own (disagreement; |B| against the calibrated field when the mounts
   carry a magnetometer calibration or ``mag_field_ut`` is given) and excluded alone (``mag_excluded``);
@@ -570,6 +571,9 @@ class VirtualImu:
         self._var_floor = (p.gyr_var_floor_rads2,) * 3 + (p.acc_var_floor_mps2_2,) * 3
         self._nf_min = (3.0 * p.gyr_var_floor_rads2, 3.0 * p.acc_var_floor_mps2_2)
         self._P: dict[tuple[int, int], list[float]] = {}   # pairwise second-difference variances
+        # three or more IMUs: low-passed pairwise residuals y_i − y_j (i < j): six fast channels, three slow
+        self._R: dict[tuple[int, int], list[float]] = {}
+        self._nu_last = 0
         self._Pn: dict[tuple[int, int], int] = {}
 
     # ------------------------------------------------------------------ public API
@@ -973,6 +977,20 @@ class VirtualImu:
             return   # a split epoch: no pair or median to compare with, gates and low-passes hold
         smax = p.cusum_max_s
         cs = p.cusum_step
+        nu_last, self._nu_last = self._nu_last, nu
+        if nu >= 3:
+            self._consistency_many(dt, used, kr, ks, thr_g, thr_s, thr_a)
+            return
+        if nu == 2 and nu_last >= 3:
+            # from three or more down to two: the pair's residual goes on from its pairwise low-pass
+            a, b = used
+            r = self._R.get((min(a.k, b.k), max(a.k, b.k)))
+            if r is not None:
+                sg = 1.0 if a.k < b.k else -1.0
+                a.lp_r = [sg * x for x in r[0:6]]
+                b.lp_r = [-x for x in a.lp_r]
+                a.lp_slow = [sg * x for x in r[6:9]]
+                b.lp_slow = [-x for x in a.lp_slow]
         if nu == 2 and self._n_present == 2:
             # the common case: one residual, r_0 = y_0 − y_1 = −r_1, low-passed in place (fast: lp_r, all
             # six channels; slow gyro gate: lp_slow, a long low-pass and a tighter threshold for slowly
@@ -1009,9 +1027,7 @@ class VirtualImu:
             a.S_g = b.S_g = sg
             a.S_a = b.S_a = sa
             return
-        if nu >= 3:
-            ref = [_median([im.y[c] for im in used]) for c in range(6)]
-        elif nu == 2:
+        if nu == 2:
             ref = None
         elif nu == 1:
             ref = used[0].y
@@ -1047,6 +1063,53 @@ class VirtualImu:
             im.S_g = 0.0 if s < 0.0 else (smax if s > smax else s)
             s = im.S_a + dt * (ea - 1.0 if ea < cs else cs - 1.0)
             im.S_a = 0.0 if s < 0.0 else (smax if s > smax else s)
+
+    def _consistency_many(self, dt: float, used: list[_Imu], kr: float, ks: float, thr_g: float,
+                          thr_s: float, thr_a: float) -> None:
+        """Three or more IMUs in use: each IMU's residual is its low-passed difference to another IMU, the
+        one of rank ⌈m/2⌉ (smallest first) among its m partners (the IMUs in use other than itself), per
+        gate (fast and slow gyro, accelerometer). A healthy IMU has enough healthy partners for that rank
+        to be a healthy pair; a faulty one has none. The residual to the median of all (itself included)
+        shrank the faulty one's by the spread of the others: a 1 m/s² accelerometer step under vibration
+        stood at 1.1 × its gate and took up to 1.2 s to fire with three IMUs."""
+        p = self.params
+        R = self._R
+        pres = [im for im in self._imus if im.present]
+        for i, a in enumerate(pres):
+            ay = a.y
+            for b in pres[i + 1:]:
+                by = b.y
+                key = (a.k, b.k)
+                r = R.get(key)
+                if r is None:
+                    R[key] = r = [0.0] * 9
+                for c in range(6):
+                    r[c] += kr * ((ay[c] - by[c]) - r[c])
+                for c in range(3):
+                    r[6 + c] += ks * ((ay[c] - by[c]) - r[6 + c])
+        smax = p.cusum_max_s
+        cs = p.cusum_step
+        for im in pres:
+            fast, slow, acc = [], [], []
+            for j in used:
+                if j is im:
+                    continue
+                r = R[(im.k, j.k) if im.k < j.k else (j.k, im.k)]
+                fast.append(_norm3(r[0], r[1], r[2]))
+                acc.append(_norm3(r[3], r[4], r[5]))
+                slow.append(_norm3(r[6], r[7], r[8]))
+            m = (len(fast) + 1) // 2 - 1
+            fast.sort()
+            slow.sort()
+            acc.sort()
+            im.e_fast = eg = fast[m] / thr_g
+            im.e_slow = es = slow[m] / thr_s
+            im.e_g = eg = es if es > eg else eg
+            im.e_a = ea = acc[m] / thr_a
+            x = im.S_g + dt * (eg - 1.0 if eg < cs else cs - 1.0)
+            im.S_g = 0.0 if x < 0.0 else (smax if x > smax else x)
+            x = im.S_a + dt * (ea - 1.0 if ea < cs else cs - 1.0)
+            im.S_a = 0.0 if x < 0.0 else (smax if x > smax else x)
 
     # ------------------------------------------------------------------ per-sensor evidence
 
