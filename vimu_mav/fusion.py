@@ -571,7 +571,8 @@ class VirtualImu:
         self._var_floor = (p.gyr_var_floor_rads2,) * 3 + (p.acc_var_floor_mps2_2,) * 3
         self._nf_min = (3.0 * p.gyr_var_floor_rads2, 3.0 * p.acc_var_floor_mps2_2)
         self._P: dict[tuple[int, int], list[float]] = {}   # pairwise second-difference variances
-        # three or more IMUs: low-passed pairwise residuals y_i − y_j (i < j): six fast channels, three slow
+        # three or more IMUs present: low-passed pairwise residuals y_i − y_j (i < j): six fast channels
+        # (tau_resid_s), three slow (tau_slow_s)
         self._R: dict[tuple[int, int], list[float]] = {}
         self._nu_last = 0
         self._Pn: dict[tuple[int, int], int] = {}
@@ -783,6 +784,7 @@ class VirtualImu:
         any_mag = False
         n_present = 0
         kr = dt / (self.params.tau_resid_s + dt)
+        calm_mps2 = self.params.attr_calm_mps2
         calm = True
         for im, b in zip(imus, bodies):
             if b is not None:
@@ -802,7 +804,7 @@ class VirtualImu:
                     la[1] = l1 + dt * (l2 * y[0] - l0 * y[2]) + kr * (y[4] - l1)
                     la[2] = l2 + dt * (l0 * y[1] - l1 * y[0]) + kr * (y[5] - l2)
                 if calm and im.state != _EXCLUDED and not abs(
-                        math.sqrt(la[0] * la[0] + la[1] * la[1] + la[2] * la[2]) - G0_MPS2) < self.params.attr_calm_mps2:
+                        math.sqrt(la[0] * la[0] + la[1] * la[1] + la[2] * la[2]) - G0_MPS2) < calm_mps2:
                     calm = False
                 if m is not None:
                     mo = im.mo
@@ -978,8 +980,10 @@ class VirtualImu:
         smax = p.cusum_max_s
         cs = p.cusum_step
         nu_last, self._nu_last = self._nu_last, nu
+        if self._n_present >= 3:
+            self._update_pairs(kr, ks)       # also while one is out: its pairs are current when it returns
         if nu >= 3:
-            self._consistency_many(dt, used, kr, ks, thr_g, thr_s, thr_a)
+            self._consistency_many(dt, used, thr_g, thr_s, thr_a)
             return
         if nu == 2 and nu_last >= 3:
             # from three or more down to two: the pair's residual goes on from its pairwise low-pass
@@ -1055,24 +1059,25 @@ class VirtualImu:
             ls = im.lp_slow
             for c in range(3):
                 ls[c] += ks * ((y[c] - r[c]) - ls[c])
-            im.e_slow = es = _norm3(ls[0], ls[1], ls[2]) / thr_s
-            im.e_fast = eg = _norm3(lp[0], lp[1], lp[2]) / thr_g
-            im.e_g = eg = es if es > eg else eg
-            im.e_a = ea = _norm3(lp[3], lp[4], lp[5]) / thr_a
-            s = im.S_g + dt * (eg - 1.0 if eg < cs else cs - 1.0)
-            im.S_g = 0.0 if s < 0.0 else (smax if s > smax else s)
-            s = im.S_a + dt * (ea - 1.0 if ea < cs else cs - 1.0)
-            im.S_a = 0.0 if s < 0.0 else (smax if s > smax else s)
+            self._gates(im, _norm3(lp[0], lp[1], lp[2]) / thr_g, _norm3(ls[0], ls[1], ls[2]) / thr_s,
+                        _norm3(lp[3], lp[4], lp[5]) / thr_a, dt)
 
-    def _consistency_many(self, dt: float, used: list[_Imu], kr: float, ks: float, thr_g: float,
-                          thr_s: float, thr_a: float) -> None:
-        """Three or more IMUs in use: each IMU's residual is its low-passed difference to another IMU, the
-        one of rank ⌈m/2⌉ (smallest first) among its m partners (the IMUs in use other than itself), per
-        gate (fast and slow gyro, accelerometer). A healthy IMU has enough healthy partners for that rank
-        to be a healthy pair; a faulty one has none. The residual to the median of all (itself included)
-        shrank the faulty one's by the spread of the others: a 1 m/s² accelerometer step under vibration
-        stood at 1.1 × its gate and took up to 1.2 s to fire with three IMUs."""
+    def _gates(self, im: _Imu, eg: float, es: float, ea: float, dt: float) -> None:
+        """One IMU's gate statistics (fast and slow gyro, accelerometer: residual / threshold) and their
+        accumulated excess (CUSUM, one sample adding at most ``(cusum_step − 1)·dt``, capped)."""
         p = self.params
+        cs, smax = p.cusum_step, p.cusum_max_s
+        im.e_fast = eg
+        im.e_slow = es
+        im.e_g = eg = es if es > eg else eg
+        im.e_a = ea
+        x = im.S_g + dt * (eg - 1.0 if eg < cs else cs - 1.0)
+        im.S_g = 0.0 if x < 0.0 else (smax if x > smax else x)
+        x = im.S_a + dt * (ea - 1.0 if ea < cs else cs - 1.0)
+        im.S_a = 0.0 if x < 0.0 else (smax if x > smax else x)
+
+    def _update_pairs(self, kr: float, ks: float) -> None:
+        """Low-passed pairwise residuals y_i − y_j of the IMUs with data (three or more present)."""
         R = self._R
         pres = [im for im in self._imus if im.present]
         for i, a in enumerate(pres):
@@ -1087,9 +1092,18 @@ class VirtualImu:
                     r[c] += kr * ((ay[c] - by[c]) - r[c])
                 for c in range(3):
                     r[6 + c] += ks * ((ay[c] - by[c]) - r[6 + c])
-        smax = p.cusum_max_s
-        cs = p.cusum_step
-        for im in pres:
+
+    def _consistency_many(self, dt: float, used: list[_Imu], thr_g: float, thr_s: float, thr_a: float) -> None:
+        """Three or more IMUs in use: each IMU's residual is its low-passed difference to another IMU, the
+        one of rank ⌈m/2⌉ (smallest first) among its m partners (the IMUs in use other than itself), per
+        gate (fast and slow gyro, accelerometer). A healthy IMU has enough healthy partners for that rank
+        to be a healthy pair; a faulty one has none. The residual to the median of all (itself included)
+        shrank the faulty one's by the spread of the others: a 1 m/s² accelerometer step under vibration
+        stood at 1.1 × its gate and took up to 1.2 s to fire with three IMUs."""
+        R = self._R
+        for im in self._imus:
+            if not im.present:
+                continue
             fast, slow, acc = [], [], []
             for j in used:
                 if j is im:
@@ -1102,14 +1116,7 @@ class VirtualImu:
             fast.sort()
             slow.sort()
             acc.sort()
-            im.e_fast = eg = fast[m] / thr_g
-            im.e_slow = es = slow[m] / thr_s
-            im.e_g = eg = es if es > eg else eg
-            im.e_a = ea = acc[m] / thr_a
-            x = im.S_g + dt * (eg - 1.0 if eg < cs else cs - 1.0)
-            im.S_g = 0.0 if x < 0.0 else (smax if x > smax else x)
-            x = im.S_a + dt * (ea - 1.0 if ea < cs else cs - 1.0)
-            im.S_a = 0.0 if x < 0.0 else (smax if x > smax else x)
+            self._gates(im, fast[m] / thr_g, slow[m] / thr_s, acc[m] / thr_a, dt)
 
     # ------------------------------------------------------------------ per-sensor evidence
 

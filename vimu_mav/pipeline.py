@@ -110,7 +110,7 @@ class LaneRecovery:
       fusion of both (seeds 3–5 of bench/faults.py) keeping that history cost up to 1.7 × its error.
       With two or more healthy IMUs left, the attitude is their lanes' attitudes fused
       (:func:`fusion.fuse_attitudes`, health weights) rather than one lane's: three IMUs, one stuck,
-      2 × 100 Hz, largest fused / healthy-IMU RMSE ratio over 6 boards 1.36 with one lane;
+      2 × 100 Hz, largest fused / healthy-IMU RMSE ratio over 6 boards 1.36 with one lane, 1.19 with the fused lanes;
     * **look-back** (``switch_after_s`` > 0, for a fault that built up quickly: the excluded IMU agreed
       with the others until less than ``switch_after_s`` before, and its samples reached the virtual IMU):
       the fused attitude is rebuilt from its value ``lookback_s`` ago propagated by the lane's own rotation
