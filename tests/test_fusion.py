@@ -333,6 +333,21 @@ def test_readmission_after_clean_period_with_ramp():
     assert vi.health[0].state == Health.HEALTHY
 
 
+def test_three_imus_readmission_after_clean_period():
+    """Three IMUs; IMU 1's gyro 40 °/s off for 2 s: excluded with its residuals charged (e ≈ 6 × the
+    gate). They keep running while it is out, so once re-admitted it is not excluded again on what the
+    fault left in them (frozen at the exclusion, they did so within 0.1 s of the re-admission)."""
+    b = Board(n_imu=3, motion="wobble", duration_s=30, seed=9,
+              faults=[Fault(0, "gyr_bias", 5.0, 7.0, 40 * DEG, axis=0)])
+    out, ev, vi = run(b)
+    ex = [e for e in ev if e.imu == 0 and e.new == Health.EXCLUDED and e.old != Health.EXCLUDED]
+    ok = [e for e in ev if e.imu == 0 and e.new == Health.HEALTHY and e.old == Health.READMITTING]
+    assert len(ex) == 1 and len(ok) == 1, [e.text for e in ev]
+    assert ex[0].t_us * 1e-6 < 5.5 and ok[0].t_us * 1e-6 >= 7.0 + 10.0
+    assert not [e for e in ev if e.imu != 0 and e.new == Health.EXCLUDED], [e.text for e in ev]
+    assert vi.health[0].state == Health.HEALTHY
+
+
 def test_intermittent_fault_does_not_flap():
     """A bias that comes and goes every 2-3 s: excluded once, never re-admitted while it recurs."""
     faults = [Fault(0, "gyr_bias", t0, t0 + 1.0, 6 * DEG, axis=2) for t0 in np.arange(5.0, 35.0, 2.5)]
