@@ -174,7 +174,9 @@ def main(argv: list[str] | None = None) -> int:
               f"{len(ex)} exclusions, {len(run.events)} events; RMSE fused {fused:.3f} deg, single "
               + ", ".join(f"{x:.3f}" for x in singles) + f"; {run.push_cpu_s / len(run.t_s) * 1e6:.1f} us/epoch; "
               f"peak spectral noise-floor ratio gyro {run.floor_peak[0]:.2f}, accel {run.floor_peak[1]:.2f} "
-              "(the noise test's gate: 10)")
+              "(the noise test's gate: 10); peak consistency statistic (residual / gate) gyro "
+              f"{run.gate_peak[0]:.2f}, slow gyro {run.gate_peak[1]:.2f}, accel {run.gate_peak[2]:.2f} (a gate "
+              "fires once the excess over 1 persists)")
         for e in run.events[:10]:
             print("   ", round(e.t_us * 1e-6, 2), e.text)
     return 0

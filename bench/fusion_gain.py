@@ -67,6 +67,9 @@ class Run:
     #: largest ratio of one IMU's spectral noise floor to the others' median seen (gyro, accel); the
     #: fusion's noise test fires above FusionParams.noise_floor_ratio (10)
     floor_peak: tuple[float, float] = (math.nan, math.nan)
+    #: largest consistency statistic (residual / threshold) of any IMU seen: gyro, slow gyro, accel
+    #: (VirtualImu.gate_statistics; a gate fires once the excess over 1 persists)
+    gate_peak: tuple[float, float, float] = (math.nan, math.nan, math.nan)
 
 
 def mounts_from_sim(sim: BoardSim, truth: dict, mag_calibrated: bool = True) -> list[MountConfig]:
@@ -160,6 +163,7 @@ def run_session(cfg: SimConfig, params: FusionParams | None = None, method: str 
     qs: list[list] = [[] for _ in range(n)]
     cpu = 0.0
     fpeak = [0.0, 0.0]
+    gpeak = [0.0, 0.0, 0.0]
     for s in events:
         c0 = time.process_time()
         out = pipe.step_sample(s)
@@ -173,6 +177,11 @@ def run_session(cfg: SimConfig, params: FusionParams | None = None, method: str 
                     r = floors[k][g] / float(np.median([floors[j][g] for j in range(n) if j != k]))
                     if r > fpeak[g]:
                         fpeak[g] = r
+        for k in range(n):
+            gs = vi.gate_statistics(k)
+            for g in (0, 1, 2):
+                if gs[g] > gpeak[g]:
+                    gpeak[g] = gs[g]
         for e in out:
             v = e.virtual
             # single-IMU baselines: the same estimator on each aligned IMU alone, every sample, on the period
@@ -199,7 +208,7 @@ def run_session(cfg: SimConfig, params: FusionParams | None = None, method: str 
                       else (math.nan,) * 4)
     return Run(cfg, truth, np.array(ts), np.array(qt), np.array(qf), [np.array(q) for q in qs],
                np.array(qo), np.array(gf), np.array(af), np.array(ws), np.array(st), fev + list(vi.events),
-               cpu, len(events), use_mag, (fpeak[0], fpeak[1]))
+               cpu, len(events), use_mag, (fpeak[0], fpeak[1]), (gpeak[0], gpeak[1], gpeak[2]))
 
 
 def rmse(x: np.ndarray) -> float:

@@ -105,8 +105,8 @@ def test_fault_on_static_board(kind, value, max_s, reason):
 
 
 def test_gyro_bias_ramp_on_static_board():
-    """0.2 °/s per s on every axis (0.35 °/s² in norm): the slow gate (0.86 °/s) sees it before the
-    bias reaches the 2 °/s fast gate; attributed and excluded no later than 1.5 s after that."""
+    """0.2 °/s per s on every axis (0.35 °/s² in norm): the slow gate (0.4 °/s at rest) sees it before
+    the bias reaches the 2 °/s fast gate; attributed and excluded no later than 1.5 s after that."""
     cfg = SimConfig(scenario="static", duration_s=20.0, seed=4, n_imu=2, faults=("0:gyro_bias_ramp:5:20:0.2",))
     t, ef, ek, w, ev = simulate(cfg)
     e = first_attributed_exclusion(ev, 0)
@@ -116,6 +116,21 @@ def test_gyro_bias_ramp_on_static_board():
     assert first_attributed_exclusion(ev, 1) is None
     win = t >= 5.0
     assert rms(ef[win]) <= 1.2 * rms(ek[win, 1]) + 0.05
+
+
+def test_gyro_bias_ramp_in_flight_is_excluded_before_it_reaches_the_fast_gate():
+    """In flight the slow gate's threshold carries the skew of the unsynchronised chips, T·LP(|ω̇|), and
+    not a fixed allowance for it: this board's 0.35 °/s² ramp is excluded 4.7 s after its onset, 1.1 s
+    before the bias reaches the 2 °/s fast gate (with a fixed 0.86 °/s: 6.0 s, after it), and the fused
+    attitude stays within 1.2 × the healthy IMU's over the fault (1.07)."""
+    cfg = SimConfig(scenario="flight", duration_s=30.0, seed=0, n_imu=2, faults=("0:gyro_bias_ramp:15:30:0.2",))
+    t, ef, ek, w, ev = simulate(cfg)
+    e = first_attributed_exclusion(ev, 0)
+    assert e is not None and e.reasons & FaultReason.DISAGREE_GYR, [x.text for x in ev]
+    assert e.t_us * 1e-6 - 15.0 <= 5.0, e.text
+    assert first_attributed_exclusion(ev, 1) is None
+    win = t >= 15.0
+    assert rms(ef[win]) <= 1.2 * rms(ek[win, 1])
 
 
 def test_gyro_bias_step_in_flight():

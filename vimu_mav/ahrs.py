@@ -560,7 +560,7 @@ def _kf_scalar(b: list[float], p: list[float], h0: float, h1: float, h2: float, 
     p[5] = p22 - k2 * ph2
 
 
-def _lp2_vec(x: Sequence[float], st: list[float], c: tuple[float, float, float, float, float]) -> list[float]:
+def lp2_vec(x: Sequence[float], st: list[float], c: tuple[float, float, float, float, float]) -> list[float]:
     """Second-order low-pass of a vector; ``st`` holds (s1, s2) per component, NaN = start at x."""
     b0, b1, b2, a1, a2 = c
     out = []
@@ -983,8 +983,8 @@ class QuatFilter:
             r2[1] += km * (r21 - r2[1])
             r2[2] += km * (r22 - r2[2])
             r2[3] += km * (r20 * b[0] + r21 * b[1] + r22 * b[2] - r2[3])
-            rl = _lp2_vec((r00, r01, r02, r10, r11, r12), s.r_lp, c.slow_b)
-            rb = _lp2_vec((r00 * b[0] + r01 * b[1] + r02 * b[2], r10 * b[0] + r11 * b[1] + r12 * b[2]),
+            rl = lp2_vec((r00, r01, r02, r10, r11, r12), s.r_lp, c.slow_b)
+            rb = lp2_vec((r00 * b[0] + r01 * b[1] + r02 * b[2], r10 * b[0] + r11 * b[1] + r12 * b[2]),
                           s.rb_lp, c.slow_b)
             v, p0 = c.bias_v, c.bias_p0
             if P[0] < p0:

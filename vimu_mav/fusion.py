@@ -47,9 +47,9 @@ Pipeline per epoch (see :mod:`vimu_mav.align` for mounting, lever arm and epoch 
 * **Magnetometer** checked on its own (disagreement; |B| against the calibrated field when the mounts
   carry a magnetometer calibration or ``mag_field_ut`` is given) and excluded alone (``mag_excluded``);
   unresolved, both are left out rather than the wrong one.
-* **Re-admission** after ``readmit_s`` clean (tighter gates: the slow gyro gate and the accelerometer's
-  at ``readmit_frac`` of theirs, the fast gyro gate below its own, since in flight its nominal residual
-  reaches half of it every few seconds), longer after every exclusion (``readmit_backoff``, up to ``readmit_max_s``), weight ramped in over
+* **Re-admission** after ``readmit_s`` clean (tighter gates: the accelerometer's at ``readmit_frac`` of
+  its own, the slow gyro gate at ``readmit_slow_frac``, the fast gyro gate below its own, since in flight
+  its nominal residual reaches half of it every few seconds), longer after every exclusion (``readmit_backoff``, up to ``readmit_max_s``), weight ramped in over
   ``ramp_s``: an intermittent fault cannot flap. The last IMU with data is never excluded for evidence
   (only for timeout / I²C), and an epoch with only excluded IMUs gives no output.
 
@@ -64,6 +64,7 @@ import math
 from dataclasses import dataclass, field
 from typing import NamedTuple, Sequence
 
+from .ahrs import butter2_coeffs, lp2_vec
 from .align import AlignParams, EpochAligner, ImuAligner, MountConfig
 from .noisefloor import NoiseFloor, NoiseFloorParams
 from .samples import (BodyImuSample, FaultReason, Health, ImuHealth, ImuSample, Quat, SampleFlags, Vec3,
@@ -120,7 +121,14 @@ class FusionParams:
     it by the relative bias over τ_acc: 0.28° 15 s after a stuck exclusion, 2 × 400 Hz, τ_acc 20 s).
     Consistency: ``tau_resid_s`` [0.1 s] residual low-pass; gyro gate ``gyr_thr_rads`` [0.035 rad/s =
     2 °/s] + ``gyr_thr_rel`` [0.03] × |ω|; a slow gyro gate for ramps: low-pass ``tau_slow_s``
-    [1.2 s], ``gyr_slow_thr_rads`` [0.015 rad/s = 0.86 °/s] + ``gyr_slow_thr_rel`` [0.01] × |ω|; accel
+    [1.2 s], ``gyr_slow_thr_rads`` [0.007 rad/s = 0.4 °/s] + ``gyr_slow_thr_rel`` [0.01] × |ω| +
+    ``gyr_slow_skew_periods`` [1] × T × LP(|ω̇|): the chips are not synchronised, so the two samples of
+    an epoch were taken up to about a sample period T apart and differ by δ·ω̇ (|δ| ≲ T); over the
+    low-pass that leaves δ·Δω/τ after a change of rate Δω, bounded by T·LP(|ω̇|) (the largest slow
+    residual in 30 simulated minutes of flight at 100 Hz, 0.75 °/s, is mostly that: 0.46 °/s once the
+    simulator's true skew times ω̇ is taken out). ω̇ is the difference of the fused gyro low-passed at
+    second order with ``alpha_tau_s`` [0.045 s: f_c 5 Hz], which keeps the manoeuvres and removes the
+    motor vibration; LP is the slow gate's low-pass; T the smoothed epoch period; accel
     gate ``acc_thr_mps2`` [0.45 m/s²] + ``acc_thr_rel`` [0.02] × |f|; ``persist_s`` [0.1 s] accumulated
     excess before a gate fires, one sample adding at most ``(cusum_step − 1)·dt`` [3] (at least 5
     samples at 100 Hz); ``cusum_max_s`` [0.5 s] its cap.
@@ -160,7 +168,9 @@ class FusionParams:
     configured calibration, else after ``mag_ref_min_windows`` [4] windows below
     ``mag_ref_validate_rate`` [0.05] (uncalibrated hard iron in the simulator: 0.1–0.9).
     Re-admission: ``readmit_s`` [10 s], ``readmit_backoff`` [2], ``readmit_max_s`` [60 s], ``ramp_s``
-    [2 s], ``readmit_frac`` [0.5] of the slow gyro and the accelerometer gates (the fast gyro gate at 1).
+    [2 s], ``readmit_frac`` [0.5] of the accelerometer gate, ``readmit_slow_frac`` [0.75] of the slow
+    gyro gate (tight already: at 0.5 a 5 °/s step in flight was re-admitted 3 s later than at 0.75), the
+    fast gyro gate at 1.
     ``level`` ["sensor"]: "sensor" fuses samples (HIGHRES_IMU, one estimator on the virtual IMU);
     "output" also reports the weights to fuse per-IMU attitudes/positions (:meth:`VirtualImu.fuse_outputs`).
     """
@@ -192,8 +202,10 @@ class FusionParams:
     acc_thr_rel: float = 0.02
     persist_s: float = 0.1
     tau_slow_s: float = 1.2
-    gyr_slow_thr_rads: float = 0.015
+    gyr_slow_thr_rads: float = 0.007
     gyr_slow_thr_rel: float = 0.01
+    gyr_slow_skew_periods: float = 1.0
+    alpha_tau_s: float = 0.045
     cusum_max_s: float = 0.5
     cusum_step: float = 3.0
     attr_ratio: float = 2.5
@@ -241,14 +253,17 @@ class FusionParams:
     readmit_max_s: float = 60.0
     ramp_s: float = 2.0
     readmit_frac: float = 0.5
+    readmit_slow_frac: float = 0.75
 
     def __post_init__(self) -> None:
         if self.level not in ("sensor", "output"):
             raise ValueError(f"level must be 'sensor' or 'output', got {self.level!r}")
         for name in ("tau_var_s", "tau_resid_s", "persist_s", "readmit_s", "timeout_periods",
-                     "weight_cap_factor", "noise_ratio", "noise_floor_ratio", "attr_ratio"):
+                     "weight_cap_factor", "noise_ratio", "noise_floor_ratio", "attr_ratio", "alpha_tau_s"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"{name} must be > 0")
+        if not self.gyr_slow_skew_periods >= 0.0:
+            raise ValueError("gyr_slow_skew_periods must be >= 0 (sample periods; 0: no skew term)")
         if not self.timeout_min_s >= 0.0:
             raise ValueError("timeout_min_s must be >= 0")
         if not self.offset_release_acc_s >= 0.0:
@@ -526,6 +541,14 @@ class VirtualImu:
         self._t_last: int | None = None
         self._dt = 0.01
         self._f = [0.0, 0.0, 0.0, 0.0, 0.0, -G0_MPS2]   # last fused (offset-corrected) value
+        # the slow gyro gate's skew term (FusionParams): the fused gyro at second order (5 Hz) and the
+        # slow low-pass of |ω̇| taken from it, with the smoothed epoch period T
+        self._wl_st = [math.nan] * 6
+        self._wl: list[float] | None = None
+        self._wl_c: tuple[float, float, float, float, float] | None = None
+        self._wl_c_T = 0.0
+        self._alpha_lp = 0.0          # LP(|ω̇|), rad/s²
+        self._T: float | None = None  # smoothed epoch period, s
         self._cap2 = min(1.0, p.weight_cap_factor / 2.0)
         self._off_tick = 0
         self._off_lim = (p.offset_max_gyr_rads,) * 3 + (p.offset_max_acc_mps2,) * 3
@@ -599,6 +622,13 @@ class VirtualImu:
         """IMU ``k``'s spectral noise floors (Σ over the axes: gyro (rad/s)², accel (m/s²)²), the evidence
         of the noise test under vibration (:mod:`vimu_mav.noisefloor`); NaN before its first spectrum."""
         return self._imus[k].nf.floors
+
+    def gate_statistics(self, k: int) -> tuple[float, float, float]:
+        """IMU ``k``'s consistency statistics, residual / threshold: gyro (the larger of the fast and slow
+        gates), slow gyro gate, accelerometer. A gate fires once its excess over 1 accumulates to
+        ``persist_s``; in nominal flight their peaks are the margin left."""
+        im = self._imus[k]
+        return im.e_g, im.e_slow, im.e_a
 
     def gyr_offset_rads(self, k: int) -> Vec3:
         """The relative offset removed from IMU ``k``'s gyro (body FRD, rad/s): its input to the fusion is
@@ -974,6 +1004,8 @@ class VirtualImu:
         thr_a = p.acc_thr_mps2 + p.acc_thr_rel * math.sqrt(f[3] * f[3] + f[4] * f[4] + f[5] * f[5])
         ks = dt / (p.tau_slow_s + dt)
         thr_s = p.gyr_slow_thr_rads + p.gyr_slow_thr_rel * w_norm
+        if self._T is not None:
+            thr_s += p.gyr_slow_skew_periods * self._T * self._alpha_lp
         nu = len(used)
         if nu <= 2 and self.n > nu and self._skipped():
             return   # a split epoch: no pair or median to compare with, gates and low-passes hold
@@ -1806,7 +1838,7 @@ class VirtualImu:
                 continue   # a skipped sample (not a silence): the clean time holds
             clean = (im.present and not (im.reasons & _HARD) and im.stuck_n < max(1, p.stuck_min_samples // 2)
                      and im.noise_s == 0.0 and im.S_g == 0.0 and im.S_a == 0.0
-                     and im.e_fast < 1.0 and im.e_slow < rf and im.e_a < rf)
+                     and im.e_fast < 1.0 and im.e_slow < 1.0 and im.e_a < rf)
             im.clean_s = im.clean_s + dt if clean else 0.0
             if im.clean_s >= self._readmit_period(im):
                 if im.excl_reasons & R_UNRESOLVED:
@@ -1999,6 +2031,7 @@ class VirtualImu:
         elif n == 1 and self._n_out and self._held is None and p.offset_release_s > 0.0:
             self._release_offsets(used[0])
         self._f = fused
+        self._track_alpha(fused)
         mag = self._fuse_mag(t) if self._any_mag_new else None
         # a split epoch (one IMU's sample skipped, _skipped) continues the window on the other gyro
         if (n >= 2 or n == 1 and self._skipped()) and self._held is None and not self._obs_on \
@@ -2027,6 +2060,24 @@ class VirtualImu:
             t, (fused[3], fused[4], fused[5]), (fused[0], fused[1], fused[2]), mag,
             (fvar[3], fvar[4], fvar[5]), (fvar[0], fvar[1], fvar[2]), self._health,
             self._held is not None or self._wait_t0 is not None, n, temp, host)
+
+    def _track_alpha(self, f: list[float]) -> None:
+        """The slow gate's skew term: LP(|ω̇|) (rad/s², low-pass ``tau_slow_s``) with ω̇ the difference of
+        the fused gyro low-passed at second order (``alpha_tau_s``), and the smoothed epoch period T."""
+        p = self.params
+        dt = self._dt
+        T = self._T
+        T = self._T = dt if T is None else T + 0.01 * (dt - T)
+        c = self._wl_c
+        if c is None or abs(T - self._wl_c_T) > 0.05 * self._wl_c_T:
+            self._wl_c = c = butter2_coeffs(p.alpha_tau_s, T)
+            self._wl_c_T = T
+        wl = lp2_vec(f[0:3], self._wl_st, c)
+        prev = self._wl
+        self._wl = wl
+        if prev is not None:
+            a = _norm3(wl[0] - prev[0], wl[1] - prev[1], wl[2] - prev[2]) / dt
+            self._alpha_lp += dt / (p.tau_slow_s + dt) * (a - self._alpha_lp)
 
     def _release_offsets(self, im: _Imu) -> None:
         """With one IMU left after an attributed exclusion, its gyro offset decays to zero (τ =
