@@ -121,14 +121,16 @@ class FusionParams:
     it by the relative bias over τ_acc: 0.28° 15 s after a stuck exclusion, 2 × 400 Hz, τ_acc 20 s).
     Consistency: ``tau_resid_s`` [0.1 s] residual low-pass; gyro gate ``gyr_thr_rads`` [0.035 rad/s =
     2 °/s] + ``gyr_thr_rel`` [0.03] × |ω|; a slow gyro gate for ramps: low-pass ``tau_slow_s``
-    [1.2 s], ``gyr_slow_thr_rads`` [0.007 rad/s = 0.4 °/s] + ``gyr_slow_thr_rel`` [0.01] × |ω| +
-    ``gyr_slow_skew_periods`` [1] × T × LP(|ω̇|): the chips are not synchronised, so the two samples of
+    [1.2 s], ``gyr_slow_thr_rads`` [0.007 rad/s = 0.4 °/s] + ``gyr_slow_thr_rel`` [0.01] × LP(|ω|) +
+    ``gyr_slow_skew_periods`` [1] × T × LP(|ω̇|) (a scale mismatch D leaves LP(D·ω) in the low-passed
+    residual, at most ‖D‖·LP(|ω|), not ‖D‖·|ω| now); the chips are not synchronised, so the two samples of
     an epoch were taken up to about a sample period T apart and differ by δ·ω̇ (|δ| ≲ T); over the
     low-pass that leaves δ·Δω/τ after a change of rate Δω, bounded by T·LP(|ω̇|) (the largest slow
     residual in 30 simulated minutes of flight at 100 Hz, 0.75 °/s, is mostly that: 0.46 °/s once the
     simulator's true skew times ω̇ is taken out). ω̇ is the difference of the fused gyro low-passed at
     second order with ``alpha_tau_s`` [0.045 s: f_c 5 Hz], which keeps the manoeuvres and removes the
-    motor vibration; LP is the slow gate's low-pass; T the smoothed epoch period; accel
+    motor vibration (ω in LP(|ω|) is that low-passed gyro too); LP is the slow gate's low-pass; T the
+    smoothed epoch period; accel
     gate ``acc_thr_mps2`` [0.45 m/s²] + ``acc_thr_rel`` [0.02] × |f|; ``persist_s`` [0.1 s] accumulated
     excess before a gate fires, one sample adding at most ``(cusum_step − 1)·dt`` [3] (at least 5
     samples at 100 Hz); ``cusum_max_s`` [0.5 s] its cap.
@@ -548,6 +550,7 @@ class VirtualImu:
         self._wl_c: tuple[float, float, float, float, float] | None = None
         self._wl_c_T = 0.0
         self._alpha_lp = 0.0          # LP(|ω̇|), rad/s²
+        self._w_lp = 0.0              # LP(|ω|) of the 5 Hz gyro, rad/s
         self._T: float | None = None  # smoothed epoch period, s
         self._cap2 = min(1.0, p.weight_cap_factor / 2.0)
         self._off_tick = 0
@@ -1003,7 +1006,9 @@ class VirtualImu:
         thr_g = p.gyr_thr_rads + p.gyr_thr_rel * w_norm
         thr_a = p.acc_thr_mps2 + p.acc_thr_rel * math.sqrt(f[3] * f[3] + f[4] * f[4] + f[5] * f[5])
         ks = dt / (p.tau_slow_s + dt)
-        thr_s = p.gyr_slow_thr_rads + p.gyr_slow_thr_rel * w_norm
+        # the slow gate's allowances on the slow low-pass of |ω| and |ω̇| (_track_alpha): a residual
+        # low-passed over tau_slow_s still holds a turn that has just ended
+        thr_s = p.gyr_slow_thr_rads + p.gyr_slow_thr_rel * self._w_lp
         if self._T is not None:
             thr_s += p.gyr_slow_skew_periods * self._T * self._alpha_lp
         nu = len(used)
@@ -2062,8 +2067,8 @@ class VirtualImu:
             self._held is not None or self._wait_t0 is not None, n, temp, host)
 
     def _track_alpha(self, f: list[float]) -> None:
-        """The slow gate's skew term: LP(|ω̇|) (rad/s², low-pass ``tau_slow_s``) with ω̇ the difference of
-        the fused gyro low-passed at second order (``alpha_tau_s``), and the smoothed epoch period T."""
+        """The slow gate's allowances: LP(|ω|) and LP(|ω̇|) (low-pass ``tau_slow_s``) of the fused gyro
+        low-passed at second order (``alpha_tau_s``), ω̇ its difference; and the smoothed epoch period T."""
         p = self.params
         dt = self._dt
         T = self._T
@@ -2075,9 +2080,11 @@ class VirtualImu:
         wl = lp2_vec(f[0:3], self._wl_st, c)
         prev = self._wl
         self._wl = wl
+        ks = dt / (p.tau_slow_s + dt)
+        self._w_lp += ks * (_norm3(wl[0], wl[1], wl[2]) - self._w_lp)
         if prev is not None:
             a = _norm3(wl[0] - prev[0], wl[1] - prev[1], wl[2] - prev[2]) / dt
-            self._alpha_lp += dt / (p.tau_slow_s + dt) * (a - self._alpha_lp)
+            self._alpha_lp += ks * (a - self._alpha_lp)
 
     def _release_offsets(self, im: _Imu) -> None:
         """With one IMU left after an attributed exclusion, its gyro offset decays to zero (τ =
