@@ -290,6 +290,28 @@ def test_gyro_bias_ramp_detected_after_gate():
     assert exclusion_time(ev, 1) is None
 
 
+def test_slow_gate_at_telemetry_rates():
+    """At 6 Hz (replayed autopilot telemetry) the 5 Hz low-pass of the slow gate's ω̇ would be above
+    Nyquist, where its second-order recursion diverges (pole 2.0) and the gate's skew allowance with it:
+    the gyro is taken as it is there, so the slow gate still sees a 1.2 °/s bias step (below the fast
+    gate's 2 °/s) and excludes the IMU, and the statistics stay finite (slow statistic 1.51 within 4 s
+    of the onset; through the diverging filter 1.09)."""
+    b = Board(rate_hz=6.0, motion="rest", duration_s=60, seed=2,
+              faults=[Fault(1, "gyr_bias", 30.0, 60.0, 1.2 * DEG, axis=0)])
+    vi = VirtualImu([b.mount(k) for k in range(b.n_imu)], FusionParams())
+    slow = []
+    for s in samples(b):
+        for v in vi.push(s):
+            stats = [vi.gate_statistics(k) for k in range(2)]
+            assert all(math.isfinite(x) for st in stats for x in st), (v.t_us, stats)
+            if 30.0 <= v.t_us * 1e-6 < 34.0:
+                slow.append(stats[1][1])
+    assert max(slow) > 1.2, max(slow)
+    te = exclusion_time(vi.events, 1, 30.0)
+    assert te is not None and te < 30.0 + 5.0, [e.text for e in vi.events]
+    assert exclusion_time(vi.events, 0) is None
+
+
 def test_unresolved_two_imu_disagreement_holds_one_and_flags_degraded():
     """Attribution disabled (no evidence, no reference): the two are never averaged."""
     b = Board(motion="wobble", duration_s=12, seed=7, faults=[Fault(1, "acc_bias", 6.0, 12.0, 1.0)])

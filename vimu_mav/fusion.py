@@ -2072,10 +2072,13 @@ class VirtualImu:
         p = self.params
         dt = self._dt
         T = self._T
-        T = self._T = dt if T is None else T + 0.01 * (dt - T)
+        T = self._T = dt if T is None else T + dt / (1.0 + dt) * (dt - T)     # τ 1 s
         c = self._wl_c
         if c is None or abs(T - self._wl_c_T) > 0.05 * self._wl_c_T:
-            self._wl_c = c = butter2_coeffs(p.alpha_tau_s, T)
+            # a cut-off near Nyquist (telemetry at a few Hz, tlog replay) has no vibration left to remove:
+            # the gyro is taken as it is
+            fc = math.sqrt(2.0) / (2.0 * math.pi * p.alpha_tau_s)
+            self._wl_c = c = butter2_coeffs(p.alpha_tau_s, T) if fc * T < 0.25 else (1.0, 0.0, 0.0, 0.0, 0.0)
             self._wl_c_T = T
         wl = lp2_vec(f[0:3], self._wl_st, c)
         prev = self._wl
