@@ -47,9 +47,9 @@ Pipeline per epoch (see :mod:`vimu_mav.align` for mounting, lever arm and epoch 
 * **Magnetometer** checked on its own (disagreement; |B| against the calibrated field when the mounts
   carry a magnetometer calibration or ``mag_field_ut`` is given) and excluded alone (``mag_excluded``);
   unresolved, both are left out rather than the wrong one.
-* **Re-admission** after ``readmit_s`` clean (tighter gates: the accelerometer's at ``readmit_frac`` of
-  its own, the slow gyro gate at ``readmit_slow_frac``, the fast gyro gate below its own, since in flight
-  its nominal residual reaches half of it every few seconds), longer after every exclusion (``readmit_backoff``, up to ``readmit_max_s``), weight ramped in over
+* **Re-admission** after ``readmit_s`` clean (tighter gates: the slow gyro gate and the accelerometer's
+  at ``readmit_frac`` of theirs, the fast gyro gate below its own, since in flight its nominal residual
+  reaches half of it every few seconds), longer after every exclusion (``readmit_backoff``, up to ``readmit_max_s``), weight ramped in over
   ``ramp_s``: an intermittent fault cannot flap. The last IMU with data is never excluded for evidence
   (only for timeout / I²C), and an epoch with only excluded IMUs gives no output.
 
@@ -170,9 +170,7 @@ class FusionParams:
     configured calibration, else after ``mag_ref_min_windows`` [4] windows below
     ``mag_ref_validate_rate`` [0.05] (uncalibrated hard iron in the simulator: 0.1–0.9).
     Re-admission: ``readmit_s`` [10 s], ``readmit_backoff`` [2], ``readmit_max_s`` [60 s], ``ramp_s``
-    [2 s], ``readmit_frac`` [0.5] of the accelerometer gate, ``readmit_slow_frac`` [0.75] of the slow
-    gyro gate (tight already: at 0.5 a 5 °/s step in flight was re-admitted 3 s later than at 0.75), the
-    fast gyro gate at 1.
+    [2 s], ``readmit_frac`` [0.5] of the slow gyro and the accelerometer gates (the fast gyro gate at 1).
     ``level`` ["sensor"]: "sensor" fuses samples (HIGHRES_IMU, one estimator on the virtual IMU);
     "output" also reports the weights to fuse per-IMU attitudes/positions (:meth:`VirtualImu.fuse_outputs`).
     """
@@ -255,7 +253,6 @@ class FusionParams:
     readmit_max_s: float = 60.0
     ramp_s: float = 2.0
     readmit_frac: float = 0.5
-    readmit_slow_frac: float = 0.75
 
     def __post_init__(self) -> None:
         if self.level not in ("sensor", "output"):
@@ -633,6 +630,14 @@ class VirtualImu:
         im = self._imus[k]
         return im.e_g, im.e_slow, im.e_a
 
+    def slow_gate_threshold(self) -> tuple[float, float, float]:
+        """The slow gyro gate's threshold now, in its three parts (rad/s; the gate is their sum): the
+        fixed ``gyr_slow_thr_rads``, the scale allowance ``gyr_slow_thr_rel``·LP(|ω|) and the skew
+        allowance ``gyr_slow_skew_periods``·T·LP(|ω̇|) (FusionParams)."""
+        p = self.params
+        skew = 0.0 if self._T is None else p.gyr_slow_skew_periods * self._T * self._alpha_lp
+        return p.gyr_slow_thr_rads, p.gyr_slow_thr_rel * self._w_lp, skew
+
     def gyr_offset_rads(self, k: int) -> Vec3:
         """The relative offset removed from IMU ``k``'s gyro (body FRD, rad/s): its input to the fusion is
         its gyro minus this, so an estimator on IMU ``k`` alone whose bias is ``b`` has ``b − offset`` for
@@ -1008,9 +1013,8 @@ class VirtualImu:
         ks = dt / (p.tau_slow_s + dt)
         # the slow gate's allowances on the slow low-pass of |ω| and |ω̇| (_track_alpha): a residual
         # low-passed over tau_slow_s still holds a turn that has just ended
-        thr_s = p.gyr_slow_thr_rads + p.gyr_slow_thr_rel * self._w_lp
-        if self._T is not None:
-            thr_s += p.gyr_slow_skew_periods * self._T * self._alpha_lp
+        base, scale, skew = self.slow_gate_threshold()
+        thr_s = base + scale + skew
         nu = len(used)
         if nu <= 2 and self.n > nu and self._skipped():
             return   # a split epoch: no pair or median to compare with, gates and low-passes hold
@@ -1843,7 +1847,7 @@ class VirtualImu:
                 continue   # a skipped sample (not a silence): the clean time holds
             clean = (im.present and not (im.reasons & _HARD) and im.stuck_n < max(1, p.stuck_min_samples // 2)
                      and im.noise_s == 0.0 and im.S_g == 0.0 and im.S_a == 0.0
-                     and im.e_fast < 1.0 and im.e_slow < 1.0 and im.e_a < rf)
+                     and im.e_fast < 1.0 and im.e_slow < rf and im.e_a < rf)
             im.clean_s = im.clean_s + dt if clean else 0.0
             if im.clean_s >= self._readmit_period(im):
                 if im.excl_reasons & R_UNRESOLVED:
