@@ -105,7 +105,7 @@ def test_fault_on_static_board(kind, value, max_s, reason):
 
 
 def test_gyro_bias_ramp_on_static_board():
-    """0.2 °/s per s on every axis (0.35 °/s² in norm): the slow gate (0.4 °/s at rest) sees it before
+    """0.2 °/s per s on every axis (0.35 °/s² in norm): the slow gate (0.5 °/s at rest) sees it before
     the bias reaches the 2 °/s fast gate; attributed and excluded no later than 1.5 s after that."""
     cfg = SimConfig(scenario="static", duration_s=20.0, seed=4, n_imu=2, faults=("0:gyro_bias_ramp:5:20:0.2",))
     t, ef, ek, w, ev = simulate(cfg)
@@ -121,9 +121,9 @@ def test_gyro_bias_ramp_on_static_board():
 def test_gyro_bias_ramp_in_flight_is_excluded_before_it_reaches_the_fast_gate():
     """In flight the slow gate's threshold carries the skew of the unsynchronised chips, T·LP(|ω̇|), and
     the scale allowance on LP(|ω|), not a fixed allowance and |ω| now: this board's 0.35 °/s² ramp is
-    excluded 4.3 s after its onset, 1.5 s before the bias reaches the 2 °/s fast gate (with 0.86 °/s +
+    excluded 4.6 s after its onset, 1.2 s before the bias reaches the 2 °/s fast gate (with 0.86 °/s +
     0.01·|ω|: 6.0 s, after it), and the fused attitude stays within 1.2 × the healthy IMU's over the
-    fault (1.05)."""
+    fault (1.07)."""
     cfg = SimConfig(scenario="flight", duration_s=30.0, seed=0, n_imu=2, faults=("0:gyro_bias_ramp:15:30:0.2",))
     t, ef, ek, w, ev = simulate(cfg)
     e = first_attributed_exclusion(ev, 0)

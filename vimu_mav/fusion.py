@@ -121,7 +121,7 @@ class FusionParams:
     it by the relative bias over τ_acc: 0.28° 15 s after a stuck exclusion, 2 × 400 Hz, τ_acc 20 s).
     Consistency: ``tau_resid_s`` [0.1 s] residual low-pass; gyro gate ``gyr_thr_rads`` [0.035 rad/s =
     2 °/s] + ``gyr_thr_rel`` [0.03] × |ω|; a slow gyro gate for ramps: low-pass ``tau_slow_s``
-    [1.2 s], ``gyr_slow_thr_rads`` [0.007 rad/s = 0.4 °/s] + ``gyr_slow_thr_rel`` [0.01] × LP(|ω|) +
+    [1.2 s], ``gyr_slow_thr_rads`` [0.0087 rad/s = 0.5 °/s] + ``gyr_slow_thr_rel`` [0.01] × LP(|ω|) +
     ``gyr_slow_skew_periods`` [1] × T × LP(|ω̇|) (a scale mismatch D leaves LP(D·ω) in the low-passed
     residual, at most ‖D‖·LP(|ω|), not ‖D‖·|ω| now); the chips are not synchronised, so the two samples of
     an epoch were taken up to about a sample period T apart and differ by δ·ω̇ (|δ| ≲ T); over the
@@ -130,7 +130,9 @@ class FusionParams:
     simulator's true skew times ω̇ is taken out). ω̇ is the difference of the fused gyro low-passed at
     second order with ``alpha_tau_s`` [0.045 s: f_c 5 Hz], which keeps the manoeuvres and removes the
     motor vibration (ω in LP(|ω|) is that low-passed gyro too); LP is the slow gate's low-pass; T the
-    smoothed epoch period; accel
+    smoothed epoch period. The fixed part keeps a margin: over 30 simulated minutes of flight with three
+    IMUs the largest slow statistic of any pair is 0.90 (at 0.4 °/s: 1.10, a pair in vibrating hover);
+    accel
     gate ``acc_thr_mps2`` [0.45 m/s²] + ``acc_thr_rel`` [0.02] × |f|; ``persist_s`` [0.1 s] accumulated
     excess before a gate fires, one sample adding at most ``(cusum_step − 1)·dt`` [3] (at least 5
     samples at 100 Hz); ``cusum_max_s`` [0.5 s] its cap.
@@ -202,7 +204,7 @@ class FusionParams:
     acc_thr_rel: float = 0.02
     persist_s: float = 0.1
     tau_slow_s: float = 1.2
-    gyr_slow_thr_rads: float = 0.007
+    gyr_slow_thr_rads: float = 0.0087
     gyr_slow_thr_rel: float = 0.01
     gyr_slow_skew_periods: float = 1.0
     alpha_tau_s: float = 0.045
