@@ -126,8 +126,8 @@ class FusionParams:
     residual, at most ‖D‖·LP(|ω|), not ‖D‖·|ω| now); the chips are not synchronised, so the two samples of
     an epoch were taken up to about a sample period T apart and differ by δ·ω̇ (|δ| ≲ T); over the
     low-pass that leaves δ·Δω/τ after a change of rate Δω, bounded by T·LP(|ω̇|) (the largest slow
-    residual in 30 simulated minutes of flight at 100 Hz, 0.75 °/s, is mostly that: 0.46 °/s once the
-    simulator's true skew times ω̇ is taken out). ω̇ is the difference of the fused gyro low-passed at
+    residual in 30 simulated minutes of flight at 100 Hz, 0.75 °/s, is mostly that: 0.39 °/s once the
+    simulator's true skew times its 5 Hz ω̇ is taken out, ``python bench/gyro_residual.py``). ω̇ is the difference of the fused gyro low-passed at
     second order with ``alpha_tau_s`` [0.045 s: f_c 5 Hz], which keeps the manoeuvres and removes the
     motor vibration (ω in LP(|ω|) is that low-passed gyro too); LP is the slow gate's low-pass; T the
     smoothed epoch period. The fixed part keeps a margin: over 30 simulated minutes of flight with three
