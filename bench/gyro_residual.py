@@ -67,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     c = butter2_coeffs(params.alpha_tau_s, 1.0 / args.rate)
     lp_st = [math.nan] * 6
     alpha = np.array([lp2_vec(a, lp_st, c) for a in truth["alpha_body_rads2"]])
-    rows, model, thr, wn = [], [], [], []
+    rows, model, thr, wn, own = [], [], [], [], []
     for s in events:
         out = pipe.step_sample(s)
         if not out:
@@ -82,6 +82,7 @@ def main(argv: list[str] | None = None) -> int:
         rows.append((t * 1e-6, *(g0 - g1)))
         model.append(alpha[i] * (st[i, 0] - st[i, 1]))
         thr.append(vi.slow_gate_threshold())
+        own.append(vi.gate_statistics(0)[1])
         wn.append(float(np.linalg.norm(out[-1].virtual.gyr_rads)))
     R = np.array(rows)
     t = R[:, 0]
@@ -99,14 +100,17 @@ def main(argv: list[str] | None = None) -> int:
         return f"max {np.degrees(x[m].max()):.3f}, p99.9 {np.degrees(np.percentile(x[m], 99.9)):.3f}, " \
                f"median {np.degrees(np.median(x[m])):.3f} deg/s"
 
+    own = np.array(own)
+    lp_own = own * tot                      # the fusion's own |low-passed residual| (holds over split epochs)
     print(f"# slow gyro residual, nominal flight {args.duration:g} s, seed {args.seed}, 2 IMUs at {args.rate:g} Hz "
           f"(tau_slow_s {params.tau_slow_s:g} s; from t >= {args.settle:g} s)")
-    print(f"slow residual |LP(r)|:                 {pk(S)}")
-    print(f"  without the chips' skew in manoeuvres, |LP(r - d.w'_5Hz)|: {pk(S_rest)}")
+    print(f"slow residual, the fusion's low-pass:   {pk(lp_own)}")
+    print(f"the same low-pass here (no hold over split epochs), of r:  {pk(S)}")
+    print(f"  and of r without the chips' skew in manoeuvres, r - d.w'_5Hz: {pk(S_rest)}")
     print(f"threshold parts: fixed {np.degrees(thr[m, 0].max()):.3f} deg/s; scale allowance {pk(thr[:, 1])}; "
           f"skew allowance {pk(thr[:, 2])}; total {pk(tot)}")
-    print(f"peak statistic |LP(r)| / threshold: {float((S / tot)[m].max()):.3f} (the gate as it is); "
-          f"{float((S / old)[m].max()):.3f} (the former 0.86 deg/s + 0.01 |w|); a gate fires once the "
+    print(f"peak statistic (residual / threshold): {float(own[m].max()):.3f} (the gate as it is); "
+          f"{float((lp_own / old)[m].max()):.3f} (the former 0.86 deg/s + 0.01 |w|); a gate fires once the "
           "excess over 1 persists")
     return 0
 
