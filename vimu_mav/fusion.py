@@ -121,18 +121,18 @@ class FusionParams:
     it by the relative bias over τ_acc: 0.28° 15 s after a stuck exclusion, 2 × 400 Hz, τ_acc 20 s).
     Consistency: ``tau_resid_s`` [0.1 s] residual low-pass; gyro gate ``gyr_thr_rads`` [0.035 rad/s =
     2 °/s] + ``gyr_thr_rel`` [0.03] × |ω|; a slow gyro gate for ramps: low-pass ``tau_slow_s``
-    [1.2 s], ``gyr_slow_thr_rads`` [0.0087 rad/s = 0.5 °/s] + ``gyr_slow_thr_rel`` [0.01] × LP(|ω|) +
-    ``gyr_slow_skew_periods`` [1] × T × LP(|ω̇|) (a scale mismatch D leaves LP(D·ω) in the low-passed
-    residual, at most ‖D‖·LP(|ω|), not ‖D‖·|ω| now); the chips are not synchronised, so the two samples of
-    an epoch were taken up to about a sample period T apart and differ by δ·ω̇ (|δ| ≲ T); over the
-    low-pass that leaves δ·Δω/τ after a change of rate Δω, bounded by T·LP(|ω̇|) (the largest slow
-    residual in 30 simulated minutes of flight at 100 Hz, 0.75 °/s, is mostly that: 0.39 °/s once the
-    simulator's true skew times its 5 Hz ω̇ is taken out, ``python bench/gyro_residual.py``). ω̇ is the difference of the fused gyro low-passed at
+    [1.2 s], threshold ``gyr_slow_thr_rads`` [0.0087 rad/s = 0.5 °/s] + ``gyr_slow_thr_rel`` [0.01] ×
+    LP(|ω|) + ``gyr_slow_skew_periods`` [1] × T × LP(|ω̇|), LP being the gate's own low-pass and T the
+    smoothed epoch period. A scale mismatch D leaves D·LP(ω) in the low-passed residual, at most
+    ‖D‖·LP(|ω|). The chips are not synchronised, so the two samples of an epoch were taken up to about
+    a sample period apart and differ by δ·ω̇ (|δ| ≲ T); over the low-pass that leaves δ·Δω/τ after a
+    change of rate Δω, at most T·LP(|ω̇|). In 30 simulated minutes of flight at 100 Hz the largest
+    slow residual, 0.75 °/s, is mostly that: 0.39 °/s once the simulator's true skew times its 5 Hz ω̇
+    is taken out (``python bench/gyro_residual.py``). ω and ω̇ come from the fused gyro low-passed at
     second order with ``alpha_tau_s`` [0.045 s: f_c 5 Hz], which keeps the manoeuvres and removes the
-    motor vibration (ω in LP(|ω|) is that low-passed gyro too); LP is the slow gate's low-pass; T the
-    smoothed epoch period. The fixed part keeps a margin: over 30 simulated minutes of flight with three
-    IMUs the largest slow statistic of any pair is 0.90 (at 0.4 °/s: 1.10, a pair in vibrating hover);
-    accel
+    motor vibration (bypassed where f_c nears Nyquist: telemetry at a few Hz). The fixed part keeps a
+    margin: in 30 simulated minutes with three IMUs the largest slow statistic is 0.74, 0.91 with 0.4 °/s
+    (in vibrating hover; ``python bench/faults.py --imus 3 --seeds 0``); accel
     gate ``acc_thr_mps2`` [0.45 m/s²] + ``acc_thr_rel`` [0.02] × |f|; ``persist_s`` [0.1 s] accumulated
     excess before a gate fires, one sample adding at most ``(cusum_step − 1)·dt`` [3] (at least 5
     samples at 100 Hz); ``cusum_max_s`` [0.5 s] its cap.
@@ -542,8 +542,8 @@ class VirtualImu:
         self._t_last: int | None = None
         self._dt = 0.01
         self._f = [0.0, 0.0, 0.0, 0.0, 0.0, -G0_MPS2]   # last fused (offset-corrected) value
-        # the slow gyro gate's skew term (FusionParams): the fused gyro at second order (5 Hz) and the
-        # slow low-pass of |ω̇| taken from it, with the smoothed epoch period T
+        # the slow gyro gate's allowances (FusionParams): the fused gyro at second order (5 Hz), the
+        # slow low-passes of its |ω| and |ω̇|, and the smoothed epoch period T
         self._wl_st = [math.nan] * 6
         self._wl: list[float] | None = None
         self._wl_c: tuple[float, float, float, float, float] | None = None
