@@ -6,9 +6,9 @@ pure core (``pipeline.Pipeline``). Per epoch: the slow low-pass (``tau_slow_s``)
 r = y₀ − y₁ between the two aligned, offset-corrected gyros, and the same low-pass of the part the
 simulator's truth explains by the chips' sampling skew in manoeuvres, δ·ω̇ (δ: the difference of the
 two chips' true sample instants in that epoch, ω̇: the true angular acceleration low-passed at 5 Hz
-as the gate's). Prints the residual's peak with and without that
-part, the threshold's parts, and the peak statistic (residual / threshold) of the gate as it is and
-of the former fixed gate (0.86 °/s + 0.01·|ω|).
+as the gate's). Prints the residual's peak with and without that part, the threshold's parts, and
+the peak statistic (residual / threshold) of the gate as it is (the fusion's own) and of the former
+fixed gate (0.86 °/s + 0.01·|ω|) on the same residual.
 
     python bench/gyro_residual.py                  # 1800 s, seed 1234 (the nominal run of faults.py)
     python bench/gyro_residual.py --duration 300 --rate 400
