@@ -49,9 +49,10 @@ Pipeline per epoch (see :mod:`vimu_mav.align` for mounting, lever arm and epoch 
   unresolved, both are left out rather than the wrong one.
 * **Re-admission** after ``readmit_s`` clean (tighter gates: the slow gyro gate and the accelerometer's
   at ``readmit_frac`` of theirs, the fast gyro gate below its own, since in flight its nominal residual
-  reaches half of it every few seconds), longer after every exclusion (``readmit_backoff``, up to ``readmit_max_s``), weight ramped in over
-  ``ramp_s``: an intermittent fault cannot flap. The last IMU with data is never excluded for evidence
-  (only for timeout / I²C), and an epoch with only excluded IMUs gives no output.
+  reaches half of it every few seconds), longer after every exclusion (``readmit_backoff``, up to
+  ``readmit_max_s``), weight ramped in over ``ramp_s``: an intermittent fault cannot flap. The last IMU
+  with data is never excluded for evidence (only for timeout / I²C), and an epoch with only excluded
+  IMUs gives no output.
 
 Every transition is logged (WARNING for exclusions, INFO otherwise) and queued in :attr:`VirtualImu.events`
 for STATUSTEXT. Level ``"output"`` (the paper's Figs. 6 and 8) fuses per-IMU attitudes and positions with
