@@ -119,16 +119,18 @@ def test_gyro_bias_ramp_on_static_board():
 
 
 def test_gyro_bias_ramp_in_flight_is_excluded_before_it_reaches_the_fast_gate():
-    """In flight the slow gate's threshold carries the skew of the unsynchronised chips, T·LP(|ω̇|), and
-    the scale allowance on LP(|ω|), not a fixed allowance and |ω| now: this board's 0.35 °/s² ramp is
-    excluded 4.6 s after its onset, 1.2 s before the bias reaches the 2 °/s fast gate (with 0.86 °/s +
-    0.01·|ω|: 6.0 s, after it), and the fused attitude stays within 1.2 × the healthy IMU's over the
-    fault (1.07)."""
+    """In flight the slow gate allows for the unsynchronised chips' skew per axis, T·LP(|ω̇_c|), and for
+    scale on LP(|ω|): this board's 0.35 °/s² ramp is set aside 3.8 s after its onset (held out while
+    unresolved, 2 s before the bias reaches the 2 °/s fast gate) and attributed later; with the skew
+    allowance on |ω̇| for every axis the hold came at 4.3 s, with 0.86 °/s + 0.01·|ω| at 6.0 s. The fused
+    attitude stays within 1.2 × the healthy IMU's over the fault (1.05)."""
     cfg = SimConfig(scenario="flight", duration_s=30.0, seed=0, n_imu=2, faults=("0:gyro_bias_ramp:15:30:0.2",))
     t, ef, ek, w, ev = simulate(cfg)
+    out = next((x for x in ev if x.new == Health.EXCLUDED), None)
+    assert out is not None and out.imu == 0 and out.reasons & FaultReason.DISAGREE_GYR, [x.text for x in ev]
+    assert out.t_us * 1e-6 - 15.0 <= 4.0, out.text
     e = first_attributed_exclusion(ev, 0)
     assert e is not None and e.reasons & FaultReason.DISAGREE_GYR, [x.text for x in ev]
-    assert e.t_us * 1e-6 - 15.0 <= 5.0, e.text
     assert first_attributed_exclusion(ev, 1) is None
     win = t >= 15.0
     assert rms(ef[win]) <= 1.2 * rms(ek[win, 1])

@@ -40,7 +40,7 @@ class Board:
     rate_hz: float = 100.0
     duration_s: float = 10.0
     seed: int = 0
-    motion: str = "wobble"      # "rest", "wobble", "spin"
+    motion: str = "wobble"      # "rest", "wobble", "spin", "yaw_swing"
     mounts: tuple = ()
     gyr_noise_rads: float = 0.0025
     acc_noise_mps2: float = 0.012
@@ -65,6 +65,9 @@ def truth(b: Board):
     elif b.motion == "spin":
         w = np.zeros((n, 3))
         w[:, 2] = b.spin_rads * np.minimum(1.0, t / 1.0)
+    elif b.motion == "yaw_swing":
+        w = np.zeros((n, 3))
+        w[:, 2] = 1.5 * np.sin(2 * np.pi * 0.3 * t)     # ±86 °/s, |ω̇| up to 2.8 rad/s², about yaw only
     else:
         w = np.stack((0.6 * np.sin(2 * np.pi * 0.5 * t), 0.5 * np.sin(2 * np.pi * 0.31 * t + 1.0),
                       0.8 * np.sin(2 * np.pi * 0.23 * t + 2.0)), axis=1)
@@ -310,6 +313,19 @@ def test_slow_gate_at_telemetry_rates():
     te = exclusion_time(vi.events, 1, 30.0)
     assert te is not None and te < 30.0 + 5.0, [e.text for e in vi.events]
     assert exclusion_time(vi.events, 0) is None
+
+
+def test_slow_gate_skew_allowance_is_per_axis():
+    """The slow gate allows for the chips' sampling skew only on the axes with angular acceleration:
+    swinging in yaw (|ω̇| up to 2.8 rad/s²), a 1.5 °/s roll-gyro bias step (below the fast gate) is
+    excluded. An isotropic allowance T·LP(|ω̇|) on every axis kept that statistic near 0.7."""
+    b = Board(motion="yaw_swing", duration_s=40, seed=3, faults=[Fault(1, "gyr_bias", 20.0, 40.0, 1.5 * DEG)])
+    out, ev, vi = run(b)
+    dz = vi.slow_skew_allowance()
+    assert dz[2] > 10.0 * max(dz[0], dz[1]), dz
+    te = exclusion_time(ev, 1, 20.0)
+    assert te is not None and te < 20.0 + 5.0, [e.text for e in ev]
+    assert exclusion_time(ev, 0) is None
 
 
 def test_unresolved_two_imu_disagreement_holds_one_and_flags_degraded():

@@ -123,17 +123,21 @@ class FusionParams:
     Consistency: ``tau_resid_s`` [0.1 s] residual low-pass; gyro gate ``gyr_thr_rads`` [0.035 rad/s =
     2 °/s] + ``gyr_thr_rel`` [0.03] × |ω|; a slow gyro gate for ramps: low-pass ``tau_slow_s``
     [1.2 s], threshold ``gyr_slow_thr_rads`` [0.0087 rad/s = 0.5 °/s] + ``gyr_slow_thr_rel`` [0.01] ×
-    LP(|ω|) + ``gyr_slow_skew_periods`` [1] × T × LP(|ω̇|), LP being the gate's own low-pass and T the
-    smoothed epoch period. A scale mismatch D leaves D·LP(ω) in the low-passed residual, at most
-    ‖D‖·LP(|ω|). The chips are not synchronised, so the two samples of an epoch were taken up to about
-    a sample period apart and differ by δ·ω̇ (|δ| ≲ T); over the low-pass that leaves δ·Δω/τ after a
-    change of rate Δω, at most T·LP(|ω̇|). In 30 simulated minutes of flight at 100 Hz the largest
-    slow residual, 0.75 °/s, is mostly that: 0.39 °/s once the simulator's true skew times its 5 Hz ω̇
-    is taken out (``python bench/gyro_residual.py``). ω and ω̇ come from the fused gyro low-passed at
-    second order with ``alpha_tau_s`` [0.045 s: f_c 5 Hz], which keeps the manoeuvres and removes the
-    motor vibration (bypassed where f_c nears Nyquist: telemetry at a few Hz). The fixed part keeps a
-    margin: in 30 simulated minutes with three IMUs the largest slow statistic is 0.74, 0.91 with 0.4 °/s
-    (in vibrating hover; ``python bench/faults.py --imus 3 --seeds 0``); accel
+    LP(|ω|), after a dead zone of ``gyr_slow_skew_periods`` [1] × T × LP(|ω̇_c|) is taken off each body
+    axis c of the residual; LP is the gate's own low-pass, T the smoothed epoch period. A scale mismatch
+    D leaves D·LP(ω) in the low-passed residual, at most ‖D‖·LP(|ω|). The chips are not synchronised,
+    so the two samples of an epoch were taken up to about a sample period apart and differ by δ·ω̇
+    (|δ| ≲ T); over the low-pass that leaves δ·Δω/τ after a change of rate Δω, on axis c at most
+    T·LP(|ω̇_c|): a yaw turn leaves no allowance on roll and pitch. In 30 simulated minutes of flight
+    at 100 Hz the largest slow residual, 0.75 °/s, is mostly that: 0.39 °/s once the simulator's true
+    skew times its 5 Hz ω̇ is taken out (``python bench/gyro_residual.py``). The dead zone per axis
+    rather than T·LP(|ω̇|) added to the threshold of every axis: 2 × 100 Hz ramps set aside 0.4 s
+    sooner (``python bench/faults.py``), nominal peaks unchanged. ω and ω̇ come from the fused gyro
+    low-passed at second order with ``alpha_tau_s`` [0.045 s: f_c 5 Hz], which keeps the manoeuvres and
+    removes the motor vibration (bypassed where f_c nears Nyquist: telemetry at a few Hz). The fixed
+    part keeps a margin: in 30 simulated minutes with three IMUs the largest slow statistic is 0.73
+    (with 0.4 °/s, before the dead zone: 0.91), in hover, where the relative offsets lag the chips'
+    bias random walk by up to 0.2 °/s per axis (``python bench/faults.py --imus 3 --seeds 0``); accel
     gate ``acc_thr_mps2`` [0.45 m/s²] + ``acc_thr_rel`` [0.02] × |f|; ``persist_s`` [0.1 s] accumulated
     excess before a gate fires, one sample adding at most ``(cusum_step − 1)·dt`` [3] (at least 5
     samples at 100 Hz); ``cusum_max_s`` [0.5 s] its cap.
@@ -419,6 +423,16 @@ def _norm3(a: float, b: float, c: float) -> float:
     return math.sqrt(a * a + b * b + c * c)
 
 
+def _dead_norm3(x: Sequence[float], dz: Sequence[float]) -> float:
+    """Length of ``x`` with a dead zone ``dz`` taken off each axis: |(max(0, |x_c| − dz_c))_c|."""
+    s = 0.0
+    for c in range(3):
+        e = abs(x[c]) - dz[c]
+        if e > 0.0:
+            s += e * e
+    return math.sqrt(s)
+
+
 def _unit(v: Sequence[float]) -> list[float] | None:
     n = _norm3(v[0], v[1], v[2])
     return [v[0] / n, v[1] / n, v[2] / n] if n > 0.0 else None
@@ -549,9 +563,10 @@ class VirtualImu:
         self._wl: list[float] | None = None
         self._wl_c: tuple[float, float, float, float, float] | None = None
         self._wl_c_T = 0.0
-        self._alpha_lp = 0.0          # LP(|ω̇|), rad/s²
+        self._alpha_lp = [0.0, 0.0, 0.0]  # LP(|ω̇_c|) per body axis, rad/s²
         self._w_lp = 0.0              # LP(|ω|) of the 5 Hz gyro, rad/s
         self._T: float | None = None  # smoothed epoch period, s
+        self._dz: Vec3 = (0.0, 0.0, 0.0)  # the slow gate's skew dead zone this epoch (slow_skew_allowance)
         self._cap2 = min(1.0, p.weight_cap_factor / 2.0)
         self._off_tick = 0
         self._off_lim = (p.offset_max_gyr_rads,) * 3 + (p.offset_max_acc_mps2,) * 3
@@ -634,12 +649,22 @@ class VirtualImu:
         return im.e_g, im.e_slow, im.e_a
 
     def slow_gate_threshold(self) -> tuple[float, float, float]:
-        """The slow gyro gate's threshold now, in its three parts (rad/s; the gate is their sum): the
-        fixed ``gyr_slow_thr_rads``, the scale allowance ``gyr_slow_thr_rel``·LP(|ω|) and the skew
-        allowance ``gyr_slow_skew_periods``·T·LP(|ω̇|) (FusionParams)."""
+        """The slow gyro gate's threshold now, in its three parts (rad/s): the fixed ``gyr_slow_thr_rads``
+        and the scale allowance ``gyr_slow_thr_rel``·LP(|ω|), whose sum divides the residual, and the
+        length of the per-axis skew dead zone ``gyr_slow_skew_periods``·T·LP(|ω̇_c|) taken off it first
+        (:meth:`slow_skew_allowance`; FusionParams)."""
         p = self.params
-        skew = 0.0 if self._T is None else p.gyr_slow_skew_periods * self._T * self._alpha_lp
-        return p.gyr_slow_thr_rads, p.gyr_slow_thr_rel * self._w_lp, skew
+        return p.gyr_slow_thr_rads, p.gyr_slow_thr_rel * self._w_lp, _norm3(*self.slow_skew_allowance())
+
+    def slow_skew_allowance(self) -> Vec3:
+        """The slow gyro gate's skew dead zone per body axis (rad/s): ``gyr_slow_skew_periods``·T·LP(|ω̇_c|).
+        The two samples of an epoch were taken up to about T apart and differ by δ·ω̇; low-passed, that
+        is LP(δ·ω̇_c) on axis c, at most |δ|·LP(|ω̇_c|). A yaw turn leaves no allowance on roll and pitch."""
+        if self._T is None:
+            return (0.0, 0.0, 0.0)
+        k = self.params.gyr_slow_skew_periods * self._T
+        a = self._alpha_lp
+        return (k * a[0], k * a[1], k * a[2])
 
     def gyr_offset_rads(self, k: int) -> Vec3:
         """The relative offset removed from IMU ``k``'s gyro (body FRD, rad/s): its input to the fusion is
@@ -1014,10 +1039,10 @@ class VirtualImu:
         thr_g = p.gyr_thr_rads + p.gyr_thr_rel * w_norm
         thr_a = p.acc_thr_mps2 + p.acc_thr_rel * math.sqrt(f[3] * f[3] + f[4] * f[4] + f[5] * f[5])
         ks = dt / (p.tau_slow_s + dt)
-        # the slow gate's allowances on the slow low-pass of |ω| and |ω̇| (_track_alpha): a residual
+        # the slow gate's allowances on the slow low-pass of |ω| and |ω̇_c| (_track_alpha): a residual
         # low-passed over tau_slow_s still holds a turn that has just ended
-        base, scale, skew = self.slow_gate_threshold()
-        thr_s = base + scale + skew
+        thr_s = self.params.gyr_slow_thr_rads + self.params.gyr_slow_thr_rel * self._w_lp
+        dz = self._dz = self.slow_skew_allowance()
         nu = len(used)
         if nu <= 2 and self.n > nu and self._skipped():
             return   # a split epoch: no pair or median to compare with, gates and low-passes hold
@@ -1060,7 +1085,7 @@ class VirtualImu:
                 lpa[c] = x
                 lpb[c] = -x
             eg = math.sqrt(lpa[0] * lpa[0] + lpa[1] * lpa[1] + lpa[2] * lpa[2]) / thr_g
-            es = math.sqrt(lsa[0] * lsa[0] + lsa[1] * lsa[1] + lsa[2] * lsa[2]) / thr_s
+            es = _dead_norm3(lsa, dz) / thr_s
             a.e_slow = b.e_slow = es
             if es > eg:
                 eg = es
@@ -1103,7 +1128,7 @@ class VirtualImu:
             ls = im.lp_slow
             for c in range(3):
                 ls[c] += ks * ((y[c] - r[c]) - ls[c])
-            self._gates(im, _norm3(lp[0], lp[1], lp[2]) / thr_g, _norm3(ls[0], ls[1], ls[2]) / thr_s,
+            self._gates(im, _norm3(lp[0], lp[1], lp[2]) / thr_g, _dead_norm3(ls, dz) / thr_s,
                         _norm3(lp[3], lp[4], lp[5]) / thr_a, dt)
 
     def _gates(self, im: _Imu, eg: float, es: float, ea: float, dt: float) -> None:
@@ -1145,6 +1170,7 @@ class VirtualImu:
         shrank the faulty one's by the spread of the others: a 1 m/s² accelerometer step under vibration
         stood at 1.1 × its gate and took up to 1.2 s to fire with three IMUs."""
         R = self._R
+        dz = self._dz
         for im in self._imus:
             if not im.present:
                 continue
@@ -1155,7 +1181,7 @@ class VirtualImu:
                 r = R[(im.k, j.k) if im.k < j.k else (j.k, im.k)]
                 fast.append(_norm3(r[0], r[1], r[2]))
                 acc.append(_norm3(r[3], r[4], r[5]))
-                slow.append(_norm3(r[6], r[7], r[8]))
+                slow.append(_dead_norm3(r[6:9], dz))
             m = (len(fast) + 1) // 2 - 1
             fast.sort()
             slow.sort()
@@ -2093,8 +2119,9 @@ class VirtualImu:
         ks = dt / (p.tau_slow_s + dt)
         self._w_lp += ks * (_norm3(wl[0], wl[1], wl[2]) - self._w_lp)
         if prev is not None:
-            a = _norm3(wl[0] - prev[0], wl[1] - prev[1], wl[2] - prev[2]) / dt
-            self._alpha_lp += ks * (a - self._alpha_lp)
+            al = self._alpha_lp
+            for c in range(3):
+                al[c] += ks * (abs(wl[c] - prev[c]) / dt - al[c])
 
     def _release_offsets(self, im: _Imu) -> None:
         """With one IMU left after an attributed exclusion, its gyro offset decays to zero (τ =
