@@ -1,14 +1,15 @@
 """What the slow gyro gate of the virtual IMU sees in nominal flight, and why its threshold has the
-parts it has (vimu_mav.fusion.FusionParams: fixed + scale·LP(|ω|) + skew·T·LP(|ω̇|)).
+parts it has (vimu_mav.fusion.FusionParams: a per-axis skew dead zone T·LP(|ω̇_c|), then fixed +
+scale·LP(|ω|)).
 
 Two IMUs, ``flight`` profile (vibration, yaw turns, translations, lever arms), through the service's
 pure core (``pipeline.Pipeline``). Per epoch: the slow low-pass (``tau_slow_s``) of the residual
 r = y₀ − y₁ between the two aligned, offset-corrected gyros, and the same low-pass of the part the
 simulator's truth explains by the chips' sampling skew in manoeuvres, δ·ω̇ (δ: the difference of the
 two chips' true sample instants in that epoch, ω̇: the true angular acceleration low-passed at 5 Hz
-as the gate's). Prints the residual's peak with and without that part, the threshold's parts, and
-the peak statistic (residual / threshold) of the gate as it is (the fusion's own) and of the former
-fixed gate (0.86 °/s + 0.01·|ω|) on the same residual.
+as the gate's). Prints the residual's peak with and without that part, the threshold's parts, the
+residual left after the dead zone, and the peak statistic of the gate as it is (the fusion's own) and
+of the former fixed gate (0.86 °/s + 0.01·|ω|) on the residual.
 
     python bench/gyro_residual.py                  # 1800 s, seed 1234 (the nominal run of faults.py)
     python bench/gyro_residual.py --duration 300 --rate 400
@@ -90,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     r = R[:, 1:4]
     model = np.array(model)
     thr = np.array(thr)
-    tot = thr.sum(axis=1)
+    tot = thr[:, 0] + thr[:, 1]             # what divides the residual left after the dead zone (thr[:, 2])
     m = t >= args.settle
     S = np.linalg.norm(lp1(r, params.tau_slow_s, dt), axis=1)
     S_rest = np.linalg.norm(lp1(r - model, params.tau_slow_s, dt), axis=1)
@@ -101,17 +102,16 @@ def main(argv: list[str] | None = None) -> int:
                f"median {np.degrees(np.median(x[m])):.3f} deg/s"
 
     own = np.array(own)
-    lp_own = own * tot                      # the fusion's own |low-passed residual| (holds over split epochs)
+    left = own * tot                        # the fusion's own residual after the dead zone (holds over split epochs)
     print(f"# slow gyro residual, nominal flight {args.duration:g} s, seed {args.seed}, 2 IMUs at {args.rate:g} Hz "
           f"(tau_slow_s {params.tau_slow_s:g} s; from t >= {args.settle:g} s)")
-    print(f"slow residual, the fusion's low-pass:   {pk(lp_own)}")
-    print(f"the same low-pass here (no hold over split epochs), of r:  {pk(S)}")
+    print(f"slow residual r, low-passed here (no hold over split epochs):  {pk(S)}")
     print(f"  and of r without the chips' skew in manoeuvres, r - d.w'_5Hz: {pk(S_rest)}")
     print(f"threshold parts: fixed {np.degrees(thr[m, 0].max()):.3f} deg/s; scale allowance {pk(thr[:, 1])}; "
-          f"skew allowance {pk(thr[:, 2])}; total {pk(tot)}")
-    print(f"peak statistic (residual / threshold): {float(own[m].max()):.3f} (the gate as it is); "
-          f"{float((lp_own / old)[m].max()):.3f} (the former 0.86 deg/s + 0.01 |w|); a gate fires once the "
-          "excess over 1 persists")
+          f"skew dead zone (length over the axes) {pk(thr[:, 2])}")
+    print(f"the fusion's slow residual after its dead zone: {pk(left)}")
+    print(f"peak statistic: {float(own[m].max()):.3f} (the gate as it is); {float((S / old)[m].max()):.3f} (the "
+          "former 0.86 deg/s + 0.01 |w| on r); a gate fires once the excess over 1 persists")
     return 0
 
 
