@@ -1652,8 +1652,9 @@ class VirtualImu:
                 return [_norm3(*im.lp_y[0:3]) if im.lp_y else 0.0 for im in pair], p.attr_min_rest_rads
             # Gravity: each IMU's own accelerometer (a faulty one cannot corrupt the healthy one's
             # reference), low-passed like its propagated direction, only when |f| ≈ g now and at the
-            # observers' anchor. Field, unfiltered (a low-pass would lag the propagated one): the pair's mean (magnetometers agree
-            # on a gyro fault; the common noise cancels in the difference), within a bound b_m (rad) on
+            # observers' anchor. Field, unfiltered (a low-pass would lag the propagated one): the pair's
+            # mean (magnetometers agree on a gyro fault; the common noise cancels in the difference),
+            # within a bound b_m (rad) on
             # its own error: the monitored error per radian of rotation (uncalibrated, or not yet
             # checked: 1) times the rotation since the onset; a common reference error e moves the two
             # statistics apart by at most 2e, typically by about e (the rate is already the peak seen):
