@@ -1041,7 +1041,7 @@ class VirtualImu:
         ks = dt / (p.tau_slow_s + dt)
         # the slow gate's allowances on the slow low-pass of |ω| and |ω̇_c| (_track_alpha): a residual
         # low-passed over tau_slow_s still holds a turn that has just ended
-        thr_s = self.params.gyr_slow_thr_rads + self.params.gyr_slow_thr_rel * self._w_lp
+        thr_s = p.gyr_slow_thr_rads + p.gyr_slow_thr_rel * self._w_lp
         dz = self._dz = self.slow_skew_allowance()
         nu = len(used)
         if nu <= 2 and self.n > nu and self._skipped():
@@ -1654,12 +1654,12 @@ class VirtualImu:
             # reference), low-passed like its propagated direction, only when |f| ≈ g now and at the
             # observers' anchor. Field, unfiltered (a low-pass would lag the propagated one): the pair's
             # mean (magnetometers agree on a gyro fault; the common noise cancels in the difference),
-            # within a bound b_m (rad) on
-            # its own error: the monitored error per radian of rotation (uncalibrated, or not yet
-            # checked: 1) times the rotation since the onset; a common reference error e moves the two
-            # statistics apart by at most 2e, typically by about e (the rate is already the peak seen):
-            # the separation required grows by b_m. A term whose smaller value exceeds attr_max_lo_rad is
-            # not credible (the reference disagrees with both IMUs) and is left out.
+            # within a bound b_m (rad) on its own error: the monitored error per radian of rotation
+            # (uncalibrated, or not yet checked: 1) times the rotation since the onset; a common
+            # reference error e moves the two statistics apart by at most 2e, typically by about e (the
+            # rate is already the peak seen): the separation required grows by b_m. A term whose
+            # smaller value exceeds attr_max_lo_rad is not credible (the reference disagrees with both
+            # IMUs) and is left out.
             st = [0.0] * len(pair)
             n_terms = 0
             extra = 0.0
@@ -2101,8 +2101,9 @@ class VirtualImu:
             self._held is not None or self._wait_t0 is not None, n, temp, host)
 
     def _track_alpha(self, f: list[float]) -> None:
-        """The slow gate's allowances: LP(|ω|) and LP(|ω̇|) (low-pass ``tau_slow_s``) of the fused gyro
-        low-passed at second order (``alpha_tau_s``), ω̇ its difference; and the smoothed epoch period T."""
+        """The slow gate's allowances: LP(|ω|) and, per body axis, LP(|ω̇_c|) (low-pass ``tau_slow_s``) of
+        the fused gyro low-passed at second order (``alpha_tau_s``), ω̇ its difference; and the smoothed
+        epoch period T."""
         p = self.params
         dt = self._dt
         T = self._T
