@@ -350,6 +350,39 @@ def test_with_two_healthy_imus_left_the_switch_takes_their_fused_lanes():
     assert fused.s.delta == lanes[0].s.delta and rec.switches == 1
 
 
+def test_with_two_healthy_imus_left_the_bias_handed_over_is_their_weighted_mean():
+    """Three IMUs, one excluded: the fused estimator's gyro bias becomes the health-weighted mean of the
+    remaining lanes' estimates, each less its relative offset (the virtual IMU's bias as each sees it),
+    not the heavier lane's alone."""
+    from vimu_mav.ahrs import QuatFilter
+    from vimu_mav.fusion import FusionEvent
+    from vimu_mav.pipeline import LaneRecovery
+    from vimu_mav.samples import FaultReason, Health
+
+    t = 10_000_000
+    d = math.pi / 180.0
+    lanes = [QuatFilter(), QuatFilter(), QuatFilter()]
+    for ln in lanes:
+        for k in range(300):
+            ln.update((0.0, 0.0, 0.1), (0.0, 0.0, -9.81), None, 0.01)
+    biases = [(0.5 * d, -0.2 * d, 0.1 * d), (-0.3 * d, 0.4 * d, 0.2 * d), (1.0 * d, 1.0 * d, 1.0 * d)]
+    for ln, b in zip(lanes, biases):
+        ln.set_gyr_bias(b)
+    offsets = [(0.3 * d, -0.1 * d, 0.0), (-0.2 * d, 0.2 * d, 0.1 * d), (-0.1 * d, -0.1 * d, -0.1 * d)]
+    fused = QuatFilter()
+    for k in range(300):
+        fused.update((0.0, 0.0, 0.0), (0.0, 0.0, -9.81), None, 0.01)
+    excl = [FusionEvent(t, 2, Health.SUSPECT, Health.EXCLUDED, FaultReason.STUCK, "")]
+    weights = (0.6, 0.4, 0.0)
+    rec = LaneRecovery()
+    assert rec.on_events(fused, excl, [ln.quat for ln in lanes], weights, t,
+                         [ln.gyr_bias_rads for ln in lanes], offsets, [t, t, t], lanes)
+    want = [sum(weights[j] * (lanes[j].gyr_bias_rads[c] - offsets[j][c]) for j in (0, 1)) for c in range(3)]
+    assert fused.gyr_bias_rads == pytest.approx(want, abs=1e-12)
+    one = [lanes[0].gyr_bias_rads[c] - offsets[0][c] for c in range(3)]     # the heavier lane's alone
+    assert max(abs(a - b) for a, b in zip(fused.gyr_bias_rads, one)) > 0.1 * d
+
+
 def test_a_lane_switch_counts_as_an_estimate_reset_in_odometry():
     """A stuck IMU is excluded in flight: the pipeline switches to the other lane once, the fused attitude of
     that epoch is the lane's (its samples are not integrated a second time), and the navigation state's

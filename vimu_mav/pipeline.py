@@ -118,8 +118,12 @@ class LaneRecovery:
       fault. Lower error on average over many boards, but not on every board; slowly built faults switch.
 
     Either way the lane's gyro bias estimate, less the relative offset the fusion removes from that IMU
-    (its input to the virtual IMU), replaces the one the fault contaminated (``bias_handover``). Every
-    recovery is an estimate reset (``recoveries``, counted in ODOMETRY's ``reset_counter``).
+    (its input to the virtual IMU), replaces the one the fault contaminated (``bias_handover``); with
+    several healthy lanes left, the health-weighted mean of theirs: one lane's alone put its own bias
+    error (0.05 °/s) into the fused estimator, which then tilted further than either lane in the next
+    manoeuvre (three IMUs, 2 × 100 Hz, largest fused / healthy-IMU RMSE ratio over 6 boards and every
+    fault kind 1.18–1.21 with one lane's, 1.11–1.18 with the mean; ``python bench/faults.py --imus 3``).
+    Every recovery is an estimate reset (``recoveries``, counted in ODOMETRY's ``reset_counter``).
     """
 
     def __init__(self, lookback_s: float = 3.0, period_s: float = 0.05, bias_handover: bool = True,
@@ -194,11 +198,16 @@ class LaneRecovery:
         if self.bias_handover and len(lane_biases) > k and lane_biases[k] is not None and len(offsets) > k \
                 and hasattr(est, "set_gyr_bias"):
             b, o = lane_biases[k], offsets[k]
+            # the virtual IMU's bias as the healthy lanes see it: each lane's estimate less its offset,
+            # health-weighted over the donors (several: their independent errors average, as the attitude)
+            js = [j for j in donors if j < len(lane_biases) and lane_biases[j] is not None and j < len(offsets)]
+            W = sum(weights[j] for j in js)
+            v = tuple(sum(weights[j] * (lane_biases[j][c] - offsets[j][c]) for j in js) / W for c in range(3))
             if adopted and hasattr(est, "shift_gyr_bias"):
                 # the lane's whole state, its input less the offset: the input moved (bias filter states too)
-                est.shift_gyr_bias((-o[0], -o[1], -o[2]))
+                est.shift_gyr_bias((v[0] - b[0], v[1] - b[1], v[2] - b[2]))
             else:
-                est.set_gyr_bias((b[0] - o[0], b[1] - o[1], b[2] - o[2]))
+                est.set_gyr_bias(v)
         self._hist.clear()                                            # the history before is superseded
         self.last_t_us = -(1 << 62)
         self.recoveries += 1
