@@ -197,14 +197,14 @@ class LaneRecovery:
             how = "rebuilt from IMU%d's lane over the last %.1f s" % (k + 1, (t_us - t0) * 1e-6)
         if self.bias_handover and len(lane_biases) > k and lane_biases[k] is not None and len(offsets) > k \
                 and hasattr(est, "set_gyr_bias"):
-            b, o = lane_biases[k], offsets[k]
+            b = lane_biases[k]
             # the virtual IMU's bias as the healthy lanes see it: each lane's estimate less its offset,
             # health-weighted over the donors (several: their independent errors average, as the attitude)
             js = [j for j in donors if j < len(lane_biases) and lane_biases[j] is not None and j < len(offsets)]
             W = sum(weights[j] for j in js)
             v = tuple(sum(weights[j] * (lane_biases[j][c] - offsets[j][c]) for j in js) / W for c in range(3))
             if adopted and hasattr(est, "shift_gyr_bias"):
-                # the lane's whole state, its input less the offset: the input moved (bias filter states too)
+                # the lane's whole state, its bias moved to v (the input moved: bias filter states too)
                 est.shift_gyr_bias((v[0] - b[0], v[1] - b[1], v[2] - b[2]))
             else:
                 est.set_gyr_bias(v)
