@@ -471,3 +471,35 @@ def test_the_recovery_lanes_at_50_hz_are_as_good_as_the_same_estimator_on_every_
     lane, every = (float(np.sqrt(np.mean(np.square(x)))) for x in errs)
     assert pipes[0]._imu_step.__name__ == "_lane_block_step" and pipes[1]._imu_step.__name__ == "_per_imu_step"
     assert lane <= 1.1 * every, (lane, every)
+
+
+@pytest.mark.parametrize("method", ["quaternion", "paper"])
+def test_a_late_sample_that_splits_a_round_into_extra_epochs_adds_no_rotation(method):
+    """One IMU's read late by 0.55 of a period (I²C jitter) falls outside the open epoch: that round gives
+    three epochs in two periods (IMU 0 alone, a pair, IMU 1 alone). The estimator on the virtual IMU
+    integrates the time that passed between epochs, not one nominal period per epoch (which added a
+    period of rotation per late read, 0.005 rad at 0.5 rad/s)."""
+    from vimu_mav.samples import ImuSample, RawCounts, SampleFlags
+    rate_z = 0.5                                      # rad/s, level yaw turn, body FRD
+    acc, gyr, mag = (0.0, 0.0, -9.80665), (0.0, 0.0, rate_z), (20.0, 0.0, 40.0)
+    raw = RawCounts((0, 0, -981), (320, 0, 640), (0, 0, int(round(rate_z * 180 / math.pi * 16))), 25, 0xFF, 0, 0)
+    samples = []
+    for i in range(400):                              # 4 s at 100 Hz
+        for k in (0, 1):
+            t = i * 10_000 + k * 500
+            if k == 1 and i % 20 == 10:
+                t += 5_500                            # a late read, then the next one on time
+            samples.append(ImuSample(k, i, t, acc, gyr, mag, 25.0, 0xFF, 5, 0, int(SampleFlags(0)), raw))
+    samples.sort(key=lambda s: s.t_us)
+    pipe = Pipeline(PipelineConfig(estimator=method, use_mag=False, lane_recovery_s=0.0))
+    eps = [e for s in samples for e in pipe.step_sample(s)]
+    assert sum(len(e.per_imu) == 1 for e in eps) >= 30          # the late reads did split rounds
+
+    def yaw(q):
+        w, x, y, z = q
+        return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    turned = math.remainder(yaw(eps[-1].nav.q_nb) - yaw(eps[0].nav.q_nb), 2 * math.pi)
+    expected = rate_z * (eps[-1].t_us - eps[0].t_us) * 1e-6
+    # the smoothed period on every epoch (the code before) turned 0.012 rad too far: each split round
+    # added 0.005 rad at once, which its average period then took back only in part
+    assert abs(turned - expected) < 0.001, (turned, expected)

@@ -65,28 +65,31 @@ class PipelineConfig:
 
 
 class _PeriodTracker:
-    """Nominal sample period from the epoch times (exponential average of the accepted steps).
+    """The integration step between consecutive epochs (or one IMU's samples): the time that passed.
 
-    Epoch times jitter with the I²C bus; the filters get the smoothed period so that their coefficients do
-    not change every sample, while a real rate change is followed within about a second.
+    Every step is the actual time between the two timestamps, so the steps add up to the elapsed time
+    whatever the epochs are: a read late by more than half a period splits a round into three epochs
+    (one IMU alone, a pair, the other alone) in two periods, and a smoothed period given to each of them
+    turned the estimator by a period of rotation too far at once (0.3° in a 30 °/s yaw turn; simulator
+    seed 14, hover: yaw RMSE 0.58° instead of 0.42°). The estimators keep their coefficients on their own
+    smoothed period (ahrs.QuatFilter) or derive them per step (ahrs.PaperFilter), so I²C jitter in the
+    steps does not change them every sample.
     """
 
-    __slots__ = ("dt", "_last", "_max")
+    __slots__ = ("_last", "_max")
 
     def __init__(self, max_dt_s: float) -> None:
-        self.dt: float | None = None
         self._last: int | None = None
         self._max = max_dt_s
 
     def step(self, t_us: int) -> float | None:
+        """Seconds since the previous call, None for the first call and for a gap (a step outside
+        [``DT_MIN_S``, ``max_dt_s``]: the caller skips the integration step)."""
         last, self._last = self._last, t_us
         if last is None:
             return None
         d = (t_us - last) * 1e-6
-        if not DT_MIN_S <= d <= self._max:
-            return None                       # a gap: the caller skips the integration step
-        self.dt = d if self.dt is None else self.dt + 0.02 * (d - self.dt)
-        return self.dt
+        return d if DT_MIN_S <= d <= self._max else None
 
 
 #: exclusion reasons whose samples reached the virtual IMU before the exclusion (a timeout, an I²C error
