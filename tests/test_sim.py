@@ -386,7 +386,7 @@ def test_link_fault_counters(kind):
 
 @pytest.mark.parametrize("name", sorted(SCENARIOS))
 def test_scenarios_truth_is_consistent(name):
-    D = 90.0 if name == "flight" else 30.0
+    D = 90.0 if name in ("flight", "hover") else 30.0
     m = make_motion(name, D, seed=1)
     t = np.linspace(0.0, D, int(D * 1000) + 1)
     s = m.eval(t)
@@ -403,6 +403,10 @@ def test_scenarios_truth_is_consistent(name):
     if name == "flight":
         tilt = np.degrees(np.arccos(np.clip(quat_to_matrix(s.q_nb)[:, 2, 2], -1, 1)))
         assert 15 < tilt.max() < 35 and s.pos_ned_m[:, 2].min() < -2.0
+    if name == "hover":     # the same take-off, turns and climbs, holding position: no translation
+        tilt = np.degrees(np.arccos(np.clip(quat_to_matrix(s.q_nb)[:, 2, 2], -1, 1)))
+        assert np.abs(s.pos_ned_m[:, :2]).max() < 1e-9 and s.pos_ned_m[:, 2].min() < -2.0
+        assert 1 < tilt.max() < 5 and np.degrees(np.ptp(s.euler_rad[:, 2])) > 80
     if name == "mag_cal":
         z = quat_to_matrix(s.q_nb)[:, 2, :]        # NED down in body axes: covers the sphere
         assert all(z[:, k].max() > 0.8 and z[:, k].min() < -0.8 for k in range(3))

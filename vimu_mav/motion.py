@@ -37,6 +37,8 @@ SCENARIOS: dict[str, str] = {
     "circle": "5 cm radius circle on a bench, 2 s per turn, attitude fixed, rests at both ends (Fig. 8)",
     "flight": "flight-like profile: rest, take-off, hover with small attitude changes, translations with "
               "tilts up to 30°, yaw turns, altitude changes, motor vibration, landing, rest (>= 20 s)",
+    "hover": "position-hold flight: the flight profile without its translations (rest, take-off, hover with "
+             "small attitude changes, yaw turns, altitude changes, motor vibration, landing, rest; >= 20 s)",
     "mag_cal": "calibration rotation covering all directions: level yaw turn, full roll, full pitch, "
                "yaw turn pitched 45°, yaw turn rolled 90°; rests at both ends (>= 20 s, 60 s advised)",
     "tumble": "large rotations with pitch through ±90° (110° amplitude), roll and yaw swings, for "
@@ -235,16 +237,19 @@ def make_motion(name: str, duration_s: float, seed: int = 0) -> Motion:
         roll = sig().osc(2.0, D - 2.0, _deg(60.0), 0.13, phase=0.5, ramp=1.5)
         yaw = sig(_deg(20.0)).osc(2.0, D - 2.0, _deg(90.0), 0.07, phase=1.0, ramp=1.5)
         return Motion(name, roll, pitch, yaw, sig(), sig(), sig())
-    if name == "flight":
-        return _flight(D, seed)
+    if name in ("flight", "hover"):
+        return _flight(D, seed, translate=name == "flight")
     raise ValueError(f"unknown scenario {name!r}; accepted: {', '.join(SCENARIOS)}")
 
 
-def _flight(D: float, seed: int) -> Motion:
-    """Flight-like profile: rests, take-off, a seeded sequence of manoeuvres, landing, vibration."""
-    _need(D, 20.0, "flight")
+def _flight(D: float, seed: int, translate: bool = True) -> Motion:
+    """Flight-like profile: rests, take-off, a seeded sequence of manoeuvres, landing, vibration; without
+    ``translate`` the sequence has no translations (``hover``: a position hold, the vehicle stays above
+    its take-off point)."""
+    name = "flight" if translate else "hover"
+    _need(D, 20.0, name)
     if not math.isfinite(D):
-        raise ValueError("flight needs a finite duration")
+        raise ValueError(f"{name} needs a finite duration")
     rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, 0x6F11])
     roll, pitch, yaw = Signal(), Signal(), Signal(_deg(rng.uniform(0, 360)))
     north, east, down = Signal(), Signal(), Signal()
@@ -262,7 +267,8 @@ def _flight(D: float, seed: int) -> Motion:
     down.osc(rest + 0.2, D - rest - 0.2, a_vib / (2 * math.pi * f_vib) ** 2, f_vib, ramp=0.5)
     roll.osc(rest + 0.2, D - rest - 0.2, _deg(0.02), 45.0, ramp=0.5)
     pitch.osc(rest + 0.2, D - rest - 0.2, _deg(0.02), 52.0, phase=1.0, ramp=0.5)
-    kinds = ("hover", "translate", "turn", "translate", "altitude", "hover", "translate", "turn")
+    kinds = (("hover", "translate", "turn", "translate", "altitude", "hover", "translate", "turn") if translate
+             else ("hover", "turn", "altitude", "hover", "turn"))
     i = 0
     while True:
         kind = kinds[i % len(kinds)]
@@ -311,4 +317,4 @@ def _flight(D: float, seed: int) -> Motion:
     if h != 3.0:   # land from the current height
         down._steps[1] = (t_land0, D - rest, h)
         down._arr = None
-    return Motion("flight", roll, pitch, yaw, north, east, down)
+    return Motion(name, roll, pitch, yaw, north, east, down)
