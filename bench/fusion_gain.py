@@ -9,6 +9,7 @@ solutions, and the white noise of the virtual IMU's gyro and accel against one I
 (static scenario: the error against truth is the noise).
 
     python bench/fusion_gain.py                 # 20 seeds x 40 s flight, 2 IMUs
+    python bench/fusion_gain.py --scenario hover    # position hold: the flight profile without translations
     python bench/fusion_gain.py --seeds 5 --duration 30 --imus 3
     python bench/fusion_gain.py --library-defaults   # the estimator's own defaults (tau_acc_s 3 s)
     python bench/fusion_gain.py --uncalibrated       # mounts without magnetometer calibration (RMSE: inclination)
