@@ -515,6 +515,34 @@ def test_field_direction_is_trusted_only_when_it_rotates_with_the_gyros():
         assert (vi.mag_reference_rate <= vi.params.mag_ref_validate_rate) is trusted
 
 
+def test_field_reference_check_carries_each_reading_over_its_age():
+    """The check of the field direction against the fused gyro compares a magnetometer reading with the
+    direction carried since the window began. A reading fused 50 ms after it arrived (the other
+    magnetometer's turn, 20 Hz) stands ω·age behind, and in a swing the rate differs between a window's
+    two ends: taken as it is, a clean field looks wrong by more than the trust limit (0.05 rad/rad);
+    carried over its age with the gyro, it is right."""
+    from vimu_mav.fusion import _MagRefMonitor
+
+    B_n = np.array([40.0, 0.0, 20.0])                  # µT, NED (a shallow dip: the yaw lag shows fully)
+    dt, age = 0.01, 0.05
+    rates = []
+    for carried in (True, False):
+        mon = _MagRefMonitor(FusionParams(), configured=False)
+        psi = 0.0
+        hist = []
+        for i in range(600):
+            w = 1.5 + 1.5 * math.sin(2 * math.pi * 1.0 * i * dt)   # rad/s about body z, |ω̇| up to 9 rad/s²
+            psi += w * dt
+            c, s_ = math.cos(psi), math.sin(psi)
+            hist.append((c * B_n[0] + s_ * B_n[1], -s_ * B_n[0] + c * B_n[1], B_n[2]))   # body FRD
+            k = i - int(round(age / dt))
+            mag = hist[k] if i % 5 == 0 and k >= 0 else None   # the reading of 50 ms ago, fused now
+            mon.step(dt, 0.0, 0.0, w, mag, age if carried else 0.0)
+        rates.append(mon.rate)
+    limit = FusionParams().mag_ref_validate_rate
+    assert rates[0] < 0.2 * limit and rates[1] > limit, rates
+
+
 @pytest.mark.parametrize("imu", [0, 1])
 def test_hard_iron_never_attributes_a_gyro_fault_to_the_healthy_imu(imu):
     """A 5 °/s gyro step while wobbling, with a common uncalibrated hard-iron offset: the field is no

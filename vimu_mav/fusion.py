@@ -496,8 +496,11 @@ class _MagRefMonitor:
         """Drop the current window (a disagreement or an exclusion: the fused gyro is not trusted)."""
         self.v = None
 
-    def step(self, dt: float, wx: float, wy: float, wz: float, mag: Vec3 | None) -> None:
-        """One epoch: fused gyro (rad/s, body FRD) and the fused field (µT, body FRD) when fresh."""
+    def step(self, dt: float, wx: float, wy: float, wz: float, mag: Vec3 | None, age_s: float = 0.0) -> None:
+        """One epoch: fused gyro (rad/s, body FRD) and the fused field (µT, body FRD) when fresh, with the
+        mean age of its readings (s): their direction is carried forward by the gyro over that age, as
+        the attribution's own field is (a reading up to a magnetometer period old stands ω·age behind:
+        0.05 rad at 1 rad/s and 20 Hz, against the 0.3 rad of rotation a window spans)."""
         v = self.v
         if v is not None:
             _propagate(v, wx, wy, wz, dt)
@@ -508,6 +511,8 @@ class _MagRefMonitor:
         u = _unit(mag)
         if u is None:
             return
+        if age_s != 0.0:
+            _propagate(u, wx, wy, wz, age_s)
         p = self.p
         if v is not None and (self.T >= p.mag_ref_window_s or self.rot >= p.mag_ref_min_rot_rad):
             if self.rot >= p.mag_ref_min_rot_rad:
@@ -607,6 +612,7 @@ class VirtualImu:
         self._mag_learn_n = 0
         self._mag_unresolved = False
         self._mref = _MagRefMonitor(p, self._mag_norm_check)
+        self._mag_age_s = 0.0              # mean age of the readings in the last fused field, s
         self._health: tuple[ImuHealth, ...] = ()
         self._health_key: tuple | None = None
         self._var_floor = (p.gyr_var_floor_rads2,) * 3 + (p.acc_var_floor_mps2_2,) * 3
@@ -2075,7 +2081,7 @@ class VirtualImu:
         # a split epoch (one IMU's sample skipped, _skipped) continues the window on the other gyro
         if (n >= 2 or n == 1 and self._skipped()) and self._held is None and not self._obs_on \
                 and not self._n_out:
-            self._mref.step(self._dt, fused[0], fused[1], fused[2], mag)
+            self._mref.step(self._dt, fused[0], fused[1], fused[2], mag, self._mag_age_s)
         else:
             self._mref.reset_window()
         if n != self._health_n:
@@ -2232,6 +2238,7 @@ class VirtualImu:
                     im.mag_weight = 0.0
             a.mag_weight = wsum / 3.0
             b.mag_weight = 1.0 - wsum / 3.0
+            self._mag_age_s = (a.mag_weight * (t - a.mag_t) + b.mag_weight * (t - b.mag_t)) * 1e-6
             return (out[0], out[1], out[2])
         out = [0.0, 0.0, 0.0]
         share = [0.0] * len(mu)
@@ -2247,6 +2254,7 @@ class VirtualImu:
                 share[i] += w[i] / 3.0
         for im, s in zip(mu, share):
             im.mag_weight = s
+        self._mag_age_s = sum(s * (t - im.mag_t) for im, s in zip(mu, share)) * 1e-6
         return (out[0], out[1], out[2])
 
     # ------------------------------------------------------------------ states, events, health
