@@ -132,7 +132,7 @@ def make_inputs(duration_s: float, rate_hz: float = 100.0, seed: int = 0) -> Inp
     epochs = []
     for ev in events:
         epochs += p.step(ev)
-    # the virtual IMU as the estimator sees it, with the pipeline's smoothed period
+    # the virtual IMU as the estimator sees it, with the pipeline's integration step (the time between epochs)
     per = _PeriodTracker(pc.max_dt_s)
     virt = []
     for e in epochs:
