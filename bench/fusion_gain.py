@@ -14,6 +14,8 @@ solutions, and the white noise of the virtual IMU's gyro and accel against one I
     python bench/fusion_gain.py --library-defaults   # the estimator's own defaults (tau_acc_s 3 s)
     python bench/fusion_gain.py --uncalibrated       # mounts without magnetometer calibration (RMSE: inclination)
     python bench/fusion_gain.py --no-bias            # no biases or scale errors: near the estimator's own floor
+    python bench/fusion_gain.py --tau-acc 20         # another tau_acc_s, for the fused and single runs alike
+    python bench/fusion_gain.py --fusion weight_cap_factor=1   # equal weights (no weight above 1/n)
 
 The estimator runs with the service's settings (config/sim.toml: ``tau_acc_s = 10`` for a flying
 vehicle) unless ``--library-defaults``.
@@ -24,6 +26,7 @@ IMU, virtual white noise <= 0.75 x one IMU's.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import os
 import sys
@@ -101,12 +104,34 @@ def quat_angle_deg(qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
     return np.degrees(2.0 * np.arccos(np.clip(d, 0.0, 1.0)))
 
 
+#: --tau-acc: the estimator's tau_acc_s for every run (fused and single alike), None: as configured
+TAU_ACC_S: float | None = None
+
+
 def service_estimator_params(method: str):
     """The estimator tunables of the service's embedded configuration (config/sim.toml) when it uses
-    ``method``, else the library defaults: the benchmark measures what the service runs."""
+    ``method``, else the library defaults: the benchmark measures what the service runs (``TAU_ACC_S``
+    replaces its tau_acc_s)."""
     from vimu_mav.config import load_config
     est = load_config(None).estimator
-    return est.params if est.method == method else None
+    p = est.params if est.method == method else None
+    if TAU_ACC_S is not None and p is not None and hasattr(p, "tau_acc_s"):
+        p = dataclasses.replace(p, tau_acc_s=TAU_ACC_S)
+    return p
+
+
+def fusion_overrides(items: list[str]) -> FusionParams:
+    """``FusionParams`` with ``NAME=VALUE`` items replacing defaults (the value takes the default's type)."""
+    base = FusionParams()
+    kw = {}
+    for it in items:
+        name, sep, text = it.partition("=")
+        if not sep or not hasattr(base, name):
+            raise SystemExit(f"--fusion {it!r}: expected NAME=VALUE with NAME a FusionParams field")
+        default = getattr(base, name)
+        kw[name] = (text.lower() in ("1", "true", "yes")) if isinstance(default, bool) else \
+            type(default)(text) if default is not None else float(text)
+    return dataclasses.replace(base, **kw)
 
 
 def _settings_text(method: str) -> str:
@@ -281,7 +306,8 @@ def attitude_rmse(run: Run, settle_s: float = SETTLE_S, window: tuple[float, flo
     return fused, singles, out
 
 
-def white_noise(seed: int, n_imu: int, duration_s: float = 20.0) -> tuple[np.ndarray, np.ndarray]:
+def white_noise(seed: int, n_imu: int, duration_s: float = 20.0,
+                params: FusionParams | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Per-axis std of (virtual − truth) and of (each IMU alone − truth) at rest, gyro and accel,
     after removing each series' mean (biases are not white noise). Returns (gyr, acc) arrays of shape
     (n_imu + 1, 3): row 0 the virtual IMU, rows 1.. the single IMUs."""
@@ -289,7 +315,7 @@ def white_noise(seed: int, n_imu: int, duration_s: float = 20.0) -> tuple[np.nda
     sim = BoardSim(cfg)
     samples = decode(sim)
     truth = sim.truth()
-    vi = VirtualImu(mounts_from_sim(sim, truth), FusionParams())
+    vi = VirtualImu(mounts_from_sim(sim, truth), params or FusionParams())
     g = [[] for _ in range(n_imu + 1)]
     a = [[] for _ in range(n_imu + 1)]
     f_true = None
@@ -332,8 +358,15 @@ def main(argv: list[str] | None = None) -> int:
                          "noise (about one LSB) kept: what is left is mostly the estimator's own error on the "
                          "motion, common to all IMUs, which no fusion removes (without noise a chip at rest "
                          "repeats its bytes, which the board flags STALE)")
+    ap.add_argument("--tau-acc", type=float, default=None, metavar="S",
+                    help="the estimator's tau_acc_s for the fused and the single-IMU runs alike")
+    ap.add_argument("--fusion", action="append", default=[], metavar="NAME=VALUE",
+                    help="a FusionParams field for the virtual IMU (repeatable), e.g. weight_cap_factor=1 "
+                         "for equal weights")
     args = ap.parse_args(argv)
-    global ESTIMATOR_SETTINGS, RECOVERY, MAG_CALIBRATED, ERROR_METRIC
+    global ESTIMATOR_SETTINGS, RECOVERY, MAG_CALIBRATED, ERROR_METRIC, TAU_ACC_S
+    TAU_ACC_S = args.tau_acc
+    fparams = fusion_overrides(args.fusion)
     MAG_CALIBRATED = not args.uncalibrated
     ERROR_METRIC = "inclination" if args.uncalibrated else "total"
     ESTIMATOR_SETTINGS = "library" if args.library_defaults else "service"
@@ -342,7 +375,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"# fusion gain: {args.seeds} seeds, {args.scenario} {args.duration:g} s, {n} IMUs, "
           f"estimator {args.method}{' 6D' if args.no_mag else ' 9D'} ({ESTIMATOR_SETTINGS} settings: "
           f"{_settings_text(args.method)}), mags {'uncalibrated (inclination RMSE)' if args.uncalibrated else 'calibrated'}, "
-          f"RMSE after {SETTLE_S:g} s (deg)")
+          f"RMSE after {SETTLE_S:g} s (deg)" + (f"; fusion {', '.join(args.fusion)}" if args.fusion else ""))
     hdr = f"{'seed':>4} {'fused':>7} " + " ".join(f"{'imu' + str(k):>7}" for k in range(n)) + \
         f" {'output':>7} {'ratio':>6} {'excl':>4} {'us/ep':>6}   calm-phase fused / single (share)"
     print(hdr)
@@ -350,7 +383,7 @@ def main(argv: list[str] | None = None) -> int:
     for seed in range(args.first_seed, args.first_seed + args.seeds):
         cfg = SimConfig(scenario=args.scenario, duration_s=args.duration, seed=seed, n_imu=n,
                         **({"noise": NO_BIAS} if args.no_bias else {}))
-        run = run_session(cfg, method=args.method, use_mag=not args.no_mag)
+        run = run_session(cfg, fparams, method=args.method, use_mag=not args.no_mag)
         fused, singles, outl = attitude_rmse(run)
         cm = calm_mask(run)
         cf, cs, _ = attitude_rmse(run, mask=cm)
@@ -380,7 +413,7 @@ def main(argv: list[str] | None = None) -> int:
     RS = np.array([r[8] for r in rows])
     print(f"rest phases (on the ground, no vibration): mean fused {np.nanmean(RF):.3f} deg, mean single "
           f"{np.nanmean(RS):.3f} deg, ratio {np.nanmean(RF) / np.nanmean(RS):.3f}")
-    g, a = white_noise(args.first_seed, n)
+    g, a = white_noise(args.first_seed, n, params=fparams)
     rg = g[0].mean() / g[1:].mean()
     ra = a[0].mean() / a[1:].mean()
     print(f"white noise at rest (static, seed {args.first_seed}): gyro virtual {g[0].mean():.5f} rad/s vs "
