@@ -11,6 +11,7 @@ from vimu_mav.align import MountConfig
 from vimu_mav.config import ImuConfig, load_config
 from vimu_mav.pipeline import Pipeline, PipelineConfig, pipeline_epochs
 from vimu_mav.protocol import decode_all
+from vimu_mav.samples import ImuSample, RawCounts, SampleFlags
 from vimu_mav.session import pipeline_config
 from vimu_mav.sim import BoardSim, SimConfig
 
@@ -479,7 +480,6 @@ def test_a_late_sample_that_splits_a_round_into_extra_epochs_adds_no_rotation(me
     three epochs in two periods (IMU 0 alone, a pair, IMU 1 alone). The estimator on the virtual IMU
     integrates the time that passed between epochs, not one nominal period per epoch (which added a
     period of rotation per late read, 0.005 rad at 0.5 rad/s)."""
-    from vimu_mav.samples import ImuSample, RawCounts, SampleFlags
     rate_z = 0.5                                      # rad/s, level yaw turn, body FRD
     acc, gyr, mag = (0.0, 0.0, -9.80665), (0.0, 0.0, rate_z), (20.0, 0.0, 40.0)
     raw = RawCounts((0, 0, -981), (320, 0, 640), (0, 0, int(round(rate_z * 180 / math.pi * 16))), 25, 0xFF, 0, 0)
