@@ -21,6 +21,7 @@ translations with 30° tilts, lever arms): the number of exclusions (target 0).
     python bench/faults.py --rate 400            # the same at 2 x 400 Hz (AMG, ODR 400 Hz)
     python bench/faults.py --uncalibrated        # mounts without magnetometer calibration
     python bench/faults.py --scenario static --kinds noise --nominal 0   # without vibration
+    python bench/faults.py --fusion weight_cap_factor=1 --nominal 0      # equal weights (FusionParams overrides)
 """
 from __future__ import annotations
 
@@ -34,7 +35,7 @@ import numpy as np
 # the tree this script is in, not whichever vimu_mav is installed (another worktree)
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 import fusion_gain
-from fusion_gain import attitude_rmse, run_session
+from fusion_gain import attitude_rmse, fusion_overrides, run_session
 from vimu_mav.samples import FaultReason, Health
 from vimu_mav.sim import SimConfig
 
@@ -106,7 +107,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--uncalibrated", action="store_true",
                     help="mounts without magnetometer calibration (raw hard/soft-iron errors in the fields, as "
                          "the service runs without a configured calibration)")
+    ap.add_argument("--fusion", action="append", default=[], metavar="NAME=VALUE",
+                    help="a FusionParams field for the virtual IMU (repeatable), as bench/fusion_gain.py takes it")
     args = ap.parse_args(argv)
+    fparams = fusion_overrides(args.fusion)
     rate = dict(rate_hz=args.rate, odr_hz=args.rate if args.rate > 100.0 else None)
     fusion_gain.RECOVERY = not args.no_recovery
     fusion_gain.MAG_CALIBRATED = not args.uncalibrated
@@ -114,7 +118,8 @@ def main(argv: list[str] | None = None) -> int:
     fusion_gain.ERROR_METRIC = "inclination" if args.uncalibrated else "total"
     print(f"# fault table: {args.scenario} {args.duration:g} s, {args.imus} IMUs at {args.rate:g} Hz, fault on IMU k in "
           f"[{T0:g}, {T1:g}) s, seeds 0..{args.seeds - 1}, every IMU in turn, mags "
-          f"{'uncalibrated (RMSE: inclination)' if args.uncalibrated else 'calibrated (truth; RMSE: total angle)'}")
+          f"{'uncalibrated (RMSE: inclination)' if args.uncalibrated else 'calibrated (truth; RMSE: total angle)'}"
+          + (f"; fusion {', '.join(args.fusion)}" if args.fusion else ""))
     print(f"{'fault':<22} {'runs':>4} {'detected':>8} {'lat mean s':>10} {'lat max s':>9} {'extra':>14} "
           f"{'wrong excl':>10} {'wrong hold':>10} {'RMSE fused':>10} {'RMSE healthy':>12} {'ratio max':>9}")
     ok_all = True
@@ -131,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
                 spec = f"{imu}:{kind}:{T0:g}:{T1:g}" + ("" if value is None else f":{value:g}")
                 cfg = SimConfig(scenario=args.scenario, duration_s=args.duration, seed=seed,
                                 n_imu=args.imus, faults=(spec,), **rate)
-                run = run_session(cfg)
+                run = run_session(cfg, fparams)
                 n_runs += 1
                 lat = latency(run, imu, T0, T1)
                 lats.append(lat)
@@ -166,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"targets (all detected, no wrong exclusion, ratio <= 1.2): {'met' if ok_all else 'NOT met'}")
     if args.nominal > 0:
         cfg = SimConfig(scenario=args.scenario, duration_s=args.nominal, seed=1234, n_imu=args.imus, **rate)
-        run = run_session(cfg)
+        run = run_session(cfg, fparams)
         ex = [e for e in run.events if e.new == Health.EXCLUDED]
         fused, singles, _ = attitude_rmse(run)
         print(f"nominal {args.scenario} {args.nominal:g} s (seed 1234, {args.imus} IMUs, vibration, lever "
