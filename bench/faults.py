@@ -107,8 +107,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--uncalibrated", action="store_true",
                     help="mounts without magnetometer calibration (raw hard/soft-iron errors in the fields, as "
                          "the service runs without a configured calibration)")
-    ap.add_argument("--fusion", action="append", default=[], metavar="NAME=VALUE",
-                    help="a FusionParams field for the virtual IMU (repeatable), as bench/fusion_gain.py takes it")
+    fusion_gain.add_fusion_option(ap)
     args = ap.parse_args(argv)
     fparams = fusion_overrides(args.fusion)
     rate = dict(rate_hz=args.rate, odr_hz=args.rate if args.rate > 100.0 else None)

@@ -121,17 +121,23 @@ def service_estimator_params(method: str):
 
 
 def fusion_overrides(items: list[str]) -> FusionParams:
-    """``FusionParams`` with ``NAME=VALUE`` items replacing defaults (the value takes the default's type)."""
-    base = FusionParams()
-    kw = {}
-    for it in items:
-        name, sep, text = it.partition("=")
-        if not sep or not hasattr(base, name):
-            raise SystemExit(f"--fusion {it!r}: expected NAME=VALUE with NAME a FusionParams field")
-        default = getattr(base, name)
-        kw[name] = (text.lower() in ("1", "true", "yes")) if isinstance(default, bool) else \
-            type(default)(text) if default is not None else float(text)
-    return dataclasses.replace(base, **kw)
+    """``FusionParams`` with ``NAME=VALUE`` items (TOML values) replacing defaults, validated as a
+    ``[fusion]`` table of the service's configuration is (a wrong key or value names the key and the fix)."""
+    if not items:
+        return FusionParams()
+    from vimu_mav.config import ConfigError, parse_config
+    text = '[source]\nurl = "sim://"\n[fusion]\n' + "\n".join(it.replace("=", " = ", 1) for it in items)
+    try:
+        return parse_config(text, "--fusion").fusion
+    except ConfigError as exc:
+        raise SystemExit(str(exc)) from None
+
+
+def add_fusion_option(ap: argparse.ArgumentParser) -> None:
+    """The ``--fusion NAME=VALUE`` option (repeatable) of the benches that run the virtual IMU."""
+    ap.add_argument("--fusion", action="append", default=[], metavar="NAME=VALUE",
+                    help="a [fusion] key for the virtual IMU (repeatable), e.g. weight_cap_factor=1 for equal "
+                         "weights")
 
 
 def _settings_text(method: str) -> str:
@@ -360,9 +366,7 @@ def main(argv: list[str] | None = None) -> int:
                          "repeats its bytes, which the board flags STALE)")
     ap.add_argument("--tau-acc", type=float, default=None, metavar="S",
                     help="the estimator's tau_acc_s for the fused and the single-IMU runs alike")
-    ap.add_argument("--fusion", action="append", default=[], metavar="NAME=VALUE",
-                    help="a FusionParams field for the virtual IMU (repeatable), e.g. weight_cap_factor=1 "
-                         "for equal weights")
+    add_fusion_option(ap)
     args = ap.parse_args(argv)
     global ESTIMATOR_SETTINGS, RECOVERY, MAG_CALIBRATED, ERROR_METRIC, TAU_ACC_S
     TAU_ACC_S = args.tau_acc
