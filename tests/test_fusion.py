@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from vimu_mav.align import MountConfig
-from vimu_mav.fusion import FusionParams, VirtualImu, fuse_attitudes, fuse_vectors
+from vimu_mav.fusion import FusionParams, VirtualImu, _SlowError, fuse_attitudes, fuse_vectors
 from vimu_mav.rotations import quat_from_rotvec, quat_mul, quat_rotate, rotation_matrix
 from vimu_mav.samples import FaultReason, Health, ImuSample, RawCounts, SampleFlags
 
@@ -225,17 +225,22 @@ def test_inverse_variance_weights_eq_9_10():
 
 
 def test_stuck_sensor_never_takes_over():
-    """A frozen output has (almost) zero variance: the floor and the cap keep its weight ≤ 0.75 even
-    with every detector disabled; with the detectors it is excluded (bit-identical: STUCK within stuck_s;
-    frozen with a toggling LSB: it stops following the motion, DISAGREE)."""
-    off = FusionParams(stuck_s=1e9, stuck_min_samples=10 ** 9, persist_s=1e9, noise_ratio=1e9)
+    """A frozen output has (almost) zero white noise: the floor and the cap keep its weight ≤ 0.75 even
+    with every detector disabled and the weighting variance its white part alone; with its share of the
+    slow residual error (the frozen one no longer follows the motion), the weight stays at ≤ 1/2; with
+    the detectors it is excluded (bit-identical: STUCK within stuck_s; frozen with a toggling LSB: it
+    stops following the motion, DISAGREE)."""
+    off = dict(stuck_s=1e9, stuck_min_samples=10 ** 9, persist_s=1e9, noise_ratio=1e9)
     b = Board(motion="wobble", duration_s=15, seed=3, faults=[Fault(0, "frozen_dither", 5.0, 15.0)])
-    out, ev, vi = run(b, off)
+    out, ev, vi = run(b, FusionParams(slow_var_tau_s=0.0, **off))
     w = np.array([v.health[0].weight for v in out])
     t = np.array([v.t_us for v in out]) * 1e-6
     assert w[t < 5].max() < 0.65
     assert w[t > 5].max() <= 0.75 + 1e-3
     assert w[t > 9].min() > 0.7          # its variance hit the floor: the cap is what holds it
+    out, ev, vi = run(b, FusionParams(**off))
+    w = np.array([v.health[0].weight for v in out])
+    assert w[t > 6].max() <= 0.5 + 1e-3   # the slow share (equal for two) outweighs the white part
     out, ev, vi = run(b)
     te = exclusion_time(ev, 0, 5.0)
     assert te is not None and te - 5.0 <= 1.0 and exclusion_time(ev, 1) is None
@@ -244,6 +249,61 @@ def test_stuck_sensor_never_takes_over():
     te = exclusion_time(ev, 0, 5.0)
     assert te is not None and te - 5.0 <= 0.2
     assert [e.reasons for e in ev if e.new == Health.EXCLUDED][0] & FaultReason.STUCK
+
+
+def test_slow_error_shares_split_the_pairs_by_three_cornered_hat():
+    """Independent slow errors of three sensors (0.1, 0.2, 0.4 rms) with white noise on top: each one's
+    share of the pairwise mean squares (a running mean over 600 s here) comes back within 15 % and
+    0.004 (a difference of mean squares: the small one carries the others' estimation error); two
+    sensors share their sum equally."""
+    rng = np.random.default_rng(1)
+    dt = 0.04
+    t = np.arange(0.0, 600.0, dt)
+    amps = (0.1, 0.2, 0.4)
+    ys = []
+    for k, a in enumerate(amps):
+        ph = rng.uniform(0, 2 * np.pi, 2)
+        f1, f2 = (0.011, 0.017, 0.023)[k], (0.031, 0.037, 0.043)[k]     # apart: uncorrelated over 600 s
+        slow = a * (np.sin(2 * np.pi * f1 * t + ph[0]) + np.sin(2 * np.pi * f2 * t + ph[1]))
+        ys.append(slow[:, None] + rng.normal(0.0, 0.1, (len(t), 2)))     # leaves 2e-4 through the low-pass
+    se = _SlowError(2, 1.0, 1e6)
+    for i in range(len(t)):
+        shares = se.update([0, 1, 2], [y[i] for y in ys], dt)
+    for a, sh in zip(amps, shares):
+        assert sh is not None
+        assert np.allclose(sh, a * a, rtol=0.15, atol=0.004), (a * a, sh)   # two unit sines: a²
+    se2 = _SlowError(2, 1.0, 1e6)
+    for i in range(len(t)):
+        s2 = se2.update([0, 2], [ys[0][i], ys[2][i]], dt)
+    assert s2[0] == s2[1]
+    assert np.allclose(s2[0], 0.5 * (amps[0] ** 2 + amps[2] ** 2), rtol=0.15)
+    sp = _SlowError(2, 1.0, 1e6, pooled=(1,))     # channel 1 pooled: the mean share for every sensor
+    for i in range(len(t)):
+        s3 = sp.update([0, 1, 2], [y[i] for y in ys], dt)
+    assert np.allclose([x[0] for x in s3], [x[0] for x in shares])
+    assert np.allclose([x[1] for x in s3], np.mean([a * a for a in amps]), rtol=0.15)
+
+
+def test_an_imu_with_an_accel_bias_below_the_gates_is_weighted_down_with_three():
+    """A 0.2 m/s² accelerometer bias on every axis of IMU 2 from 8 s, below the gate (no exclusion): its
+    share of the slow residual error takes its weight from 1/3 to under 0.25 while the others rise; with
+    the white part alone as the weighting variance (``slow_var_tau_s = 0``) it stays near 1/3. With two
+    IMUs the error cannot be attributed and the weights stay near 1/2."""
+    faults = [Fault(2, "acc_bias", 8.0, 20.0, 0.2, axis=a) for a in range(3)]
+    b = Board(n_imu=3, motion="wobble", duration_s=20, seed=5, faults=faults)
+    for params, lo, hi in ((FusionParams(), 0.0, 0.25), (FusionParams(slow_var_tau_s=0.0), 0.28, 0.4)):
+        out, ev, vi = run(b, params)
+        assert not [e for e in ev if e.new == Health.EXCLUDED]
+        t = np.array([v.t_us for v in out]) * 1e-6
+        w = np.array([[h.weight for h in v.health] for v in out])[t > 14]
+        assert lo < w[:, 2].mean() and w[:, 2].max() < hi, (w[:, 2].mean(), w[:, 2].max())
+        if hi < 0.3:
+            assert w[:, 0].mean() > 0.36 and w[:, 1].mean() > 0.36
+    faults = [Fault(1, "acc_bias", 8.0, 20.0, 0.2, axis=a) for a in range(3)]
+    out, ev, vi = run(Board(n_imu=2, motion="wobble", duration_s=20, seed=5, faults=faults))
+    t = np.array([v.t_us for v in out]) * 1e-6
+    w = np.array([v.health[1].weight for v in out])[t > 14]
+    assert abs(w.mean() - 0.5) < 0.05
 
 
 # ---------------------------------------------------------------------------------------- faults

@@ -7,8 +7,14 @@ Pipeline per epoch (see :mod:`vimu_mav.align` for mounting, lever arm and epoch 
   winsorised at 3σ (a step is not noise), as an exponential average (``tau_var_s``, updated every 4th
   epoch). The part common to all IMUs (vibration, manoeuvres: rigid board) is removed with the pairwise
   differences, ``u_k² = D_k − c``, ``c = mean_{i<j}(D_i + D_j − P_ij)/2``.
-* **Weighting**, paper eqs. (9)–(10), per axis: ``f = (1/Γ) Σ z_k / u_k²``, ``Γ = Σ 1/u_k²``. Each
-  ``u_k²`` has a floor (a stuck sensor's variance goes to zero) and each weight a cap of
+* **Slow error**: second differences see only the white part of an error. Each IMU's share ``s_k²`` of
+  the slow one (what the relative offsets leave of its bias, its bias walk, scale and misalignment
+  errors times the motion: what an estimator does not average away) comes from the mean squares of
+  the pairwise residuals low-passed over ``slow_lp_s`` (:class:`_SlowError`; equal for two, the
+  three-cornered hat for three or more, the gyro pooled).
+* **Weighting**, paper eqs. (9)–(10), per axis: ``f = (1/Γ) Σ z_k / u_k²``, ``Γ = Σ 1/u_k²``, with
+  ``u_k² = white_k + s_k²`` (the magnetometer's alike). The white part has a floor (a stuck sensor's
+  variance goes to zero) and each weight a cap of
   ``weight_cap_factor / n_used``, so no single sensor ever takes over; the reported fused variance is
   ``Σ w_k² u_k²`` (= 1/Γ when neither bound is active).
 * **Relative offsets** (turn-on bias and hard-iron differences) are learned while all IMUs agree
@@ -113,6 +119,11 @@ class FusionParams:
     Noise: ``tau_var_s`` [1.0 s] averaging time; ``*_var_floor`` the smallest variance credited to a
     sensor (gyro [2.5e-7 (rad/s)²], accel [2e-5 (m/s²)²], mag [0.02 µT²]); ``*_var_init`` the prior
     before data (≈ BNO055 noise at 100 Hz); ``weight_cap_factor`` [1.5]: no weight above factor/n_used.
+    Slow error (:class:`_SlowError`, added to the white variance in the weights): pairwise residuals
+    low-passed over ``slow_lp_s`` [1 s], their mean squares averaged over ``slow_var_tau_s`` [30 s; 0:
+    the white part alone]. Measured (``python bench/fusion_gain.py [--scenario hover]``, two IMUs, 20
+    seeds): flight 0.848 against 0.849 with the white part alone, hover 0.765 against 0.770, boards
+    worse than their worse single IMU 0 against 1 on each (``--fusion slow_var_tau_s=0``).
     Offsets: running mean over the first ``offset_learn_s`` [5 s] of agreement, then ``offset_tau_s``
     [120 s]; ``offset_max_*``: learned offsets are clipped there; ``offset_release_s`` [10 s]: with one
     IMU left after an attributed exclusion its gyro offset decays to zero (the virtual IMU becomes it; an
@@ -189,6 +200,8 @@ class FusionParams:
     timeout_min_s: float = 0.0
     timeout_others: int = 2
     tau_var_s: float = 1.0
+    slow_lp_s: float = 1.0
+    slow_var_tau_s: float = 30.0
     gyr_var_floor_rads2: float = 2.5e-7
     acc_var_floor_mps2_2: float = 2e-5
     mag_var_floor_ut2: float = 0.02
@@ -268,6 +281,10 @@ class FusionParams:
                      "weight_cap_factor", "noise_ratio", "noise_floor_ratio", "attr_ratio", "alpha_tau_s"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"{name} must be > 0")
+        if not self.slow_lp_s > 0.0:
+            raise ValueError("slow_lp_s must be > 0")
+        if not self.slow_var_tau_s >= 0.0:
+            raise ValueError("slow_var_tau_s must be >= 0 (0: weights on the white noise alone)")
         if not self.gyr_slow_skew_periods >= 0.0:
             raise ValueError("gyr_slow_skew_periods must be >= 0 (sample periods; 0: no skew term)")
         if not self.timeout_min_s >= 0.0:
@@ -311,7 +328,7 @@ class _Imu:
         "mag", "mag_t", "mag_new", "mag1", "mag2", "mag_D", "mag_nvar", "mag_lp_r", "mag_S", "mag_excl",
         "mag_clean_s", "mag_norm_s", "obs_a", "obs_m", "lp_y", "weight", "mag_weight",
         "calib_last", "acc_sum", "lp_slow", "e_slow", "mo", "Dbase", "obs_a_lp", "run_t0", "mag_pend", "pw",
-        "agreed_t", "nf", "Fbase", "noise_fl_s", "e_fast", "lp_a",
+        "agreed_t", "nf", "Fbase", "noise_fl_s", "e_fast", "lp_a", "svar", "mag_svar",
     )
 
     def __init__(self, k: int, p: FusionParams) -> None:
@@ -353,6 +370,7 @@ class _Imu:
         gi, ai = p.gyr_var_init_rads2, p.acc_var_init_mps2_2
         self.D = [gi, gi, gi, ai, ai, ai]
         self.var = [gi, gi, gi, ai, ai, ai]
+        self.svar = [0.0] * 6          # its share of the slow (bias-like) residual error (weighting)
         self.pw = _powers(self.var, self.D)
         self.nvar = 0
         self.o = [0.0] * 6
@@ -375,6 +393,7 @@ class _Imu:
         self.mag2: Vec3 | None = None
         mi = p.mag_var_init_ut2
         self.mag_D = [mi, mi, mi]
+        self.mag_svar = [0.0, 0.0, 0.0]   # its share of the slow residual field error (weighting), µT²
         self.mag_nvar = 0
         self.mag_lp_r = [0.0, 0.0, 0.0]
         self.mag_S = 0.0
@@ -535,6 +554,87 @@ class _MagRefMonitor:
             self.rot = 0.0
 
 
+class _SlowError:
+    """Each sensor's share ``s_k²`` of the slow (bias-like) error, per channel, for the weighting variance
+    ``u_k² = white_k + s_k²``. Second differences see only the white part of a sensor's error; what is
+    left of its turn-on bias after the relative offsets, its bias walk since, scale and misalignment errors
+    times the motion are slow, and with the white part averaged away by an estimator they are what sets
+    the attitude error. They show in the pairwise residuals y_i − y_j low-passed over ``lp_s``: their mean
+    square (running mean at start, then ``tau_s``) is M_ij = s_i² + s_j² for independent errors. Two
+    sensors share it equally; three or more split it by the pairs (three-cornered hat,
+    s_i² = mean over pairs j, l of (M_ij + M_il − M_jl)/2, at least 0), so a drifting one stands out,
+    except on the ``pooled`` channels, where each gets the mean share (mean M_ij / 2)."""
+
+    __slots__ = ("nch", "lp_s", "tau_s", "lp", "ms", "cnt", "pooled")
+
+    def __init__(self, nch: int, lp_s: float, tau_s: float, pooled: Sequence[int] = ()) -> None:
+        self.nch = nch
+        self.pooled = tuple(pooled)
+        self.lp_s = lp_s
+        self.tau_s = tau_s
+        self.lp: dict[tuple[int, int], list[float]] = {}
+        self.ms: dict[tuple[int, int], list[float]] = {}
+        self.cnt: dict[tuple[int, int], int] = {}
+
+    def update(self, ks: Sequence[int], ys: Sequence[Sequence[float]], dt_s: float) -> list[list[float] | None]:
+        """One step for sensors ``ks`` (values ``ys``, the same offset-corrected frame), ``dt_s`` since the
+        last step; returns each one's shares (None until its pairs have a mean square)."""
+        nch = self.nch
+        kl = dt_s / (self.lp_s + dt_s)
+        km = dt_s / self.tau_s
+        n = len(ks)
+        for x in range(n):
+            for z in range(x + 1, n):
+                i, j = (x, z) if ks[x] < ks[z] else (z, x)
+                key = (ks[i], ks[j])
+                r = [u - v for u, v in zip(ys[i], ys[j])]
+                lp = self.lp.get(key)
+                if lp is None:
+                    self.lp[key] = r[:nch]
+                    continue
+                for c in range(nch):
+                    lp[c] += kl * (r[c] - lp[c])
+                cnt = self.cnt.get(key, 0) + 1
+                self.cnt[key] = cnt
+                m = self.ms.get(key)
+                if m is None:
+                    self.ms[key] = [u * u for u in lp]
+                    continue
+                g = 1.0 / cnt if 1.0 / cnt > km else km
+                for c in range(nch):
+                    m[c] += g * (lp[c] * lp[c] - m[c])
+        ms = self.ms
+        if n == 2:
+            m = ms.get((min(ks), max(ks)))
+            return [None, None] if m is None else [[0.5 * u for u in m], [0.5 * u for u in m]]
+        out: list[list[float] | None] = []
+        for x in range(n):
+            k = ks[x]
+            others = [o for o in ks if o != k]
+            acc = [0.0] * nch
+            npair = 0
+            for y in range(len(others)):
+                for o2 in others[y + 1:]:
+                    o1 = others[y]
+                    m1 = ms.get((min(k, o1), max(k, o1)))
+                    m2 = ms.get((min(k, o2), max(k, o2)))
+                    m12 = ms.get((min(o1, o2), max(o1, o2)))
+                    if m1 is None or m2 is None or m12 is None:
+                        continue
+                    for c in range(nch):
+                        acc[c] += 0.5 * (m1[c] + m2[c] - m12[c])
+                    npair += 1
+            out.append([(u / npair if u > 0.0 else 0.0) for u in acc] if npair else None)
+        if self.pooled:
+            mine = [m for key, m in ms.items() if key[0] in ks and key[1] in ks]
+            for c in self.pooled:
+                sc = 0.5 * sum(m[c] for m in mine) / len(mine) if mine else 0.0
+                for o in out:
+                    if o is not None:
+                        o[c] = sc
+        return out
+
+
 class VirtualImu:
     """N physical IMUs → one virtual IMU (body FRD, reference point), see the module docstring.
 
@@ -623,6 +723,13 @@ class VirtualImu:
         self._R: dict[tuple[int, int], list[float]] = {}
         self._nu_last = 0
         self._Pn: dict[tuple[int, int], int] = {}
+        # each IMU's share of the slow residual error (gyro, accel; magnetometer), for the weights. The
+        # gyro's is pooled: split by the three-cornered hat it weighted the gyros worse (three IMUs, 20
+        # seeds: fusion gain 0.763 against 0.758 pooled on flight, 0.609 against 0.595 on hover; the
+        # accelerometer's and the magnetometer's hat are neutral there). Why is not established.
+        self._slow = _SlowError(6, p.slow_lp_s, p.slow_var_tau_s, pooled=(0, 1, 2))
+        self._mag_slow = _SlowError(3, p.slow_lp_s, p.slow_var_tau_s)
+        self._mag_slow_t: int | None = None
 
     # ------------------------------------------------------------------ public API
 
@@ -1016,6 +1123,13 @@ class VirtualImu:
                 im.var = [(d if d > f else f) for d, f in zip(im.D, fl)]
         for im in changed:
             im.pw = _powers(im.var, im.D)
+        if update and len(have) >= 2 and p.slow_var_tau_s > 0.0 \
+                and self._n_off * self._dt >= p.offset_learn_s:
+            shares = self._slow.update([im.k for im in have], [im.y for im in have],
+                                       4.0 * dt if self._noise_tick == 0 else dt)
+            for im, sv in zip(have, shares):
+                if sv is not None:
+                    im.svar = sv
 
     def _pair_power(self, im_i: _Imu, im_j: _Imu, dd_i: list[float], dd_j: list[float],
                     k_var: float) -> list[float]:
@@ -1931,6 +2045,14 @@ class VirtualImu:
                 for c in range(3):
                     im.mo[c] += a * (im.mag[c] - mean[c])
             return
+        if len(good) >= 2 and p.slow_var_tau_s > 0.0:
+            if self._mag_slow_t is not None:
+                shares = self._mag_slow.update([im.k for im in good], [im.mag for im in good],
+                                               (t - self._mag_slow_t) * 1e-6)
+                for im, sv in zip(good, shares):
+                    if sv is not None:
+                        im.mag_svar = sv
+            self._mag_slow_t = t
         # |B| reference: calibrated, else learned while the magnetometers agree
         for im in newc:
             others = [o for o in good if o is not im]
@@ -2008,7 +2130,7 @@ class VirtualImu:
         if n == 1:
             im = used[0]
             fused = list(im.y)
-            fvar = list(im.var)
+            fvar = list(im.var)     # (its slow share was measured against IMUs now out of use)
             ws = [1.0]
         elif n == 2 and not self._n_out:
             a, b = used
@@ -2017,7 +2139,9 @@ class VirtualImu:
             fused = []
             fvar = []
             wsum = 0.0
-            for ya, yb, va, vb in zip(a.y, b.y, a.var, b.var):
+            for ya, yb, va, vb, sa, sb in zip(a.y, b.y, a.var, b.var, a.svar, b.svar):
+                va += sa
+                vb += sb
                 wa = vb / (va + vb)          # (1/va) / (1/va + 1/vb)
                 if wa > cap:
                     wa = cap
@@ -2042,8 +2166,9 @@ class VirtualImu:
             fused = [0.0] * 6
             fvar = [0.0] * 6
             share = [0.0] * n
+            tv = [[v + s_ for v, s_ in zip(im.var, im.svar)] for im in used]
             for c in range(6):
-                inv = [ramp[i] / used[i].var[c] for i in range(n)]
+                inv = [ramp[i] / tv[i][c] for i in range(n)]
                 G = sum(inv)
                 if G <= 0.0:
                     inv = [1.0] * n
@@ -2056,7 +2181,7 @@ class VirtualImu:
                 for i in range(n):
                     wi = w[i]
                     fc += wi * used[i].y[c]
-                    vc += wi * wi * used[i].var[c]
+                    vc += wi * wi * tv[i][c]
                     share[i] += wi
                 fused[c] = fc
                 fvar[c] = vc
@@ -2227,8 +2352,8 @@ class VirtualImu:
             out = [0.0, 0.0, 0.0]
             wsum = 0.0
             for c in range(3):
-                va = a.mag_D[c] if a.mag_D[c] > fl else fl
-                vb = b.mag_D[c] if b.mag_D[c] > fl else fl
+                va = (a.mag_D[c] if a.mag_D[c] > fl else fl) + a.mag_svar[c]
+                vb = (b.mag_D[c] if b.mag_D[c] > fl else fl) + b.mag_svar[c]
                 wa = vb / (va + vb)
                 wa = cap if wa > cap else (lo if wa < lo else wa)
                 out[c] = wa * a.mag[c] + (1.0 - wa) * b.mag[c]
@@ -2243,7 +2368,7 @@ class VirtualImu:
         out = [0.0, 0.0, 0.0]
         share = [0.0] * len(mu)
         for c in range(3):
-            inv = [1.0 / max(fl, im.mag_D[c]) for im in mu]
+            inv = [1.0 / (max(fl, im.mag_D[c]) + im.mag_svar[c]) for im in mu]
             G = sum(inv)
             w = [x / G for x in inv]
             cap = min(1.0, p.weight_cap_factor / len(mu)) if len(mu) > 1 else 1.0
