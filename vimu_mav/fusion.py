@@ -583,6 +583,31 @@ class _SlowError:
         kl = dt_s / (self.lp_s + dt_s)
         km = dt_s / self.tau_s
         n = len(ks)
+        if n == 2:
+            # the common case, as the loop below for one pair (one low-pass and mean-square pass)
+            i, j = (0, 1) if ks[0] < ks[1] else (1, 0)
+            key = (ks[i], ks[j])
+            yi, yj = ys[i], ys[j]
+            lp = self.lp.get(key)
+            if lp is None:
+                self.lp[key] = [yi[c] - yj[c] for c in range(nch)]
+                return [None, None]
+            m = self.ms.get(key)
+            cnt = self.cnt.get(key, 0) + 1
+            self.cnt[key] = cnt
+            if m is None:
+                for c in range(nch):
+                    lp[c] += kl * ((yi[c] - yj[c]) - lp[c])
+                self.ms[key] = m = [u * u for u in lp]
+                sh = [0.5 * u for u in m]
+                return [sh, list(sh)]
+            g = 1.0 / cnt if 1.0 / cnt > km else km
+            for c in range(nch):
+                x = lp[c] + kl * ((yi[c] - yj[c]) - lp[c])
+                lp[c] = x
+                m[c] += g * (x * x - m[c])
+            sh = [0.5 * u for u in m]
+            return [sh, list(sh)]
         for x in range(n):
             for z in range(x + 1, n):
                 i, j = (x, z) if ks[x] < ks[z] else (z, x)
@@ -604,9 +629,6 @@ class _SlowError:
                 for c in range(nch):
                     m[c] += g * (lp[c] * lp[c] - m[c])
         ms = self.ms
-        if n == 2:
-            m = ms.get((min(ks), max(ks)))
-            return [None, None] if m is None else [[0.5 * u for u in m], [0.5 * u for u in m]]
         out: list[list[float] | None] = []
         for x in range(n):
             k = ks[x]
