@@ -576,6 +576,27 @@ class _SlowError:
         self.ms: dict[tuple[int, int], list[float]] = {}
         self.cnt: dict[tuple[int, int], int] = {}
 
+    def _pair(self, key: tuple[int, int], yi: Sequence[float], yj: Sequence[float], kl: float,
+              km: float) -> list[float] | None:
+        """Low-pass one pair's residual y_i − y_j and update its mean square M_ij (None before it has one)."""
+        nch = self.nch
+        lp = self.lp.get(key)
+        if lp is None:
+            self.lp[key] = [yi[c] - yj[c] for c in range(nch)]
+            return None
+        for c in range(nch):
+            lp[c] += kl * ((yi[c] - yj[c]) - lp[c])
+        cnt = self.cnt.get(key, 0) + 1
+        self.cnt[key] = cnt
+        m = self.ms.get(key)
+        if m is None:
+            self.ms[key] = m = [u * u for u in lp]
+            return m
+        g = 1.0 / cnt if 1.0 / cnt > km else km
+        for c in range(nch):
+            m[c] += g * (lp[c] * lp[c] - m[c])
+        return m
+
     def update(self, ks: Sequence[int], ys: Sequence[Sequence[float]], dt_s: float) -> list[list[float] | None]:
         """One step for sensors ``ks`` (values ``ys``, the same offset-corrected frame), ``dt_s`` since the
         last step; returns each one's shares (None until its pairs have a mean square)."""
@@ -583,51 +604,16 @@ class _SlowError:
         kl = dt_s / (self.lp_s + dt_s)
         km = dt_s / self.tau_s
         n = len(ks)
-        if n == 2:
-            # the common case, as the loop below for one pair (one low-pass and mean-square pass)
-            i, j = (0, 1) if ks[0] < ks[1] else (1, 0)
-            key = (ks[i], ks[j])
-            yi, yj = ys[i], ys[j]
-            lp = self.lp.get(key)
-            if lp is None:
-                self.lp[key] = [yi[c] - yj[c] for c in range(nch)]
-                return [None, None]
-            m = self.ms.get(key)
-            cnt = self.cnt.get(key, 0) + 1
-            self.cnt[key] = cnt
-            if m is None:
-                for c in range(nch):
-                    lp[c] += kl * ((yi[c] - yj[c]) - lp[c])
-                self.ms[key] = m = [u * u for u in lp]
-                sh = [0.5 * u for u in m]
-                return [sh, list(sh)]
-            g = 1.0 / cnt if 1.0 / cnt > km else km
-            for c in range(nch):
-                x = lp[c] + kl * ((yi[c] - yj[c]) - lp[c])
-                lp[c] = x
-                m[c] += g * (x * x - m[c])
-            sh = [0.5 * u for u in m]
-            return [sh, list(sh)]
+        m: list[float] | None = None
         for x in range(n):
             for z in range(x + 1, n):
                 i, j = (x, z) if ks[x] < ks[z] else (z, x)
-                key = (ks[i], ks[j])
-                r = [u - v for u, v in zip(ys[i], ys[j])]
-                lp = self.lp.get(key)
-                if lp is None:
-                    self.lp[key] = r[:nch]
-                    continue
-                for c in range(nch):
-                    lp[c] += kl * (r[c] - lp[c])
-                cnt = self.cnt.get(key, 0) + 1
-                self.cnt[key] = cnt
-                m = self.ms.get(key)
-                if m is None:
-                    self.ms[key] = [u * u for u in lp]
-                    continue
-                g = 1.0 / cnt if 1.0 / cnt > km else km
-                for c in range(nch):
-                    m[c] += g * (lp[c] * lp[c] - m[c])
+                m = self._pair((ks[i], ks[j]), ys[i], ys[j], kl, km)
+        if n == 2:
+            if m is None:
+                return [None, None]
+            sh = [0.5 * u for u in m]
+            return [sh, list(sh)]
         ms = self.ms
         out: list[list[float] | None] = []
         for x in range(n):
