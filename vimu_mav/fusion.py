@@ -124,6 +124,10 @@ class FusionParams:
     the white part alone]. Measured (``python bench/fusion_gain.py [--scenario hover]``, two IMUs, 20
     seeds): flight 0.848 against 0.849 with the white part alone, hover 0.765 against 0.770, boards
     worse than their worse single IMU 0 against 1 on each (``--fusion slow_var_tau_s=0``).
+    ``slow_gyro_pooled`` [True]: with three or more IMUs the gyro's slow shares are the mean share
+    rather than the three-cornered hat's, which weighted the gyros worse (``--imus 3
+    --fusion slow_gyro_pooled=false``: flight 0.763 against 0.758, hover 0.609 against 0.595; why is
+    not established).
     Offsets: running mean over the first ``offset_learn_s`` [5 s] of agreement, then ``offset_tau_s``
     [120 s]; ``offset_max_*``: learned offsets are clipped there; ``offset_release_s`` [10 s]: with one
     IMU left after an attributed exclusion its gyro offset decays to zero (the virtual IMU becomes it; an
@@ -202,6 +206,7 @@ class FusionParams:
     tau_var_s: float = 1.0
     slow_lp_s: float = 1.0
     slow_var_tau_s: float = 30.0
+    slow_gyro_pooled: bool = True
     gyr_var_floor_rads2: float = 2.5e-7
     acc_var_floor_mps2_2: float = 2e-5
     mag_var_floor_ut2: float = 0.02
@@ -731,11 +736,11 @@ class VirtualImu:
         self._R: dict[tuple[int, int], list[float]] = {}
         self._nu_last = 0
         self._Pn: dict[tuple[int, int], int] = {}
-        # each IMU's share of the slow residual error (gyro, accel; magnetometer), for the weights. The
-        # gyro's is pooled: split by the three-cornered hat it weighted the gyros worse (three IMUs, 20
-        # seeds: fusion gain 0.763 against 0.758 pooled on flight, 0.609 against 0.595 on hover; the
-        # accelerometer's and the magnetometer's hat are neutral there). Why is not established.
-        self._slow = _SlowError(6, p.slow_lp_s, p.slow_var_tau_s, pooled=(0, 1, 2))
+        # each IMU's share of the slow residual error (gyro, accel; magnetometer), for the weights; the
+        # gyro's pooled (slow_gyro_pooled; the accelerometer's and the magnetometer's hat are neutral on
+        # the nominal runs and weight a biased one down)
+        self._slow = _SlowError(6, p.slow_lp_s, p.slow_var_tau_s,
+                                pooled=(0, 1, 2) if p.slow_gyro_pooled else ())
         self._mag_slow = _SlowError(3, p.slow_lp_s, p.slow_var_tau_s)
         self._mag_slow_t: int | None = None
 
