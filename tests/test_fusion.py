@@ -240,6 +240,7 @@ def test_stuck_sensor_never_takes_over():
     assert w[t > 9].min() > 0.7          # its variance hit the floor: the cap is what holds it
     out, ev, vi = run(b, FusionParams(**off))
     w = np.array([v.health[0].weight for v in out])
+    t = np.array([v.t_us for v in out]) * 1e-6
     assert w[t > 6].max() <= 0.5 + 1e-3   # the slow share (equal for two) outweighs the white part
     out, ev, vi = run(b)
     te = exclusion_time(ev, 0, 5.0)
