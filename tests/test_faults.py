@@ -120,10 +120,11 @@ def test_gyro_bias_ramp_on_static_board():
 
 def test_gyro_bias_ramp_in_flight_is_excluded_before_it_reaches_the_fast_gate():
     """In flight the slow gate allows for the unsynchronised chips' skew per axis, T·LP(|ω̇_c|), and for
-    scale on LP(|ω|): this board's 0.35 °/s² ramp is set aside 3.8 s after its onset (held out while
-    unresolved, 2 s before the bias reaches the 2 °/s fast gate) and attributed later; with the skew
-    allowance on |ω̇| for every axis the hold came at 4.3 s, with 0.86 °/s + 0.01·|ω| at 6.0 s. The fused
-    attitude stays within 1.2 × the healthy IMU's over the fault (1.05)."""
+    scale on LP(|ω|): this board's 0.35 °/s² ramp is set aside 3.7 s after its onset (held out while
+    unresolved, 2 s before the bias reaches the 2 °/s fast gate; 3.8 s with attr_slow_start 0) and
+    attributed later; with the skew allowance on |ω̇| for every axis the hold came at 4.3 s, with
+    0.86 °/s + 0.01·|ω| at 6.0 s. The fused attitude stays within 1.2 × the healthy IMU's over the
+    fault (1.05)."""
     cfg = SimConfig(scenario="flight", duration_s=30.0, seed=0, n_imu=2, faults=("0:gyro_bias_ramp:15:30:0.2",))
     t, ef, ek, w, ev = simulate(cfg)
     out = next((x for x in ev if x.new == Health.EXCLUDED), None)
@@ -134,6 +135,27 @@ def test_gyro_bias_ramp_in_flight_is_excluded_before_it_reaches_the_fast_gate():
     assert first_attributed_exclusion(ev, 1) is None
     win = t >= 15.0
     assert rms(ef[win]) <= 1.2 * rms(ek[win, 1])
+
+
+def test_two_imu_ramp_is_attributed_by_the_references_started_before_the_slow_gate_fires():
+    """attr_slow_start: the reference checks start when the slow statistic passes 0.6 of its gate, and
+    attribute once it passes 1, before its accumulated excess persists. This board's ramp on IMU 0 is
+    attributed at 19.10 s, without an unresolved hold; with the checks started only once the gate holds
+    excess (attr_slow_start 0) IMU 1 was held alone at 19.74 s and the fault attributed at 20.62 s."""
+    cfg = SimConfig(scenario="flight", duration_s=40.0, seed=5, n_imu=2, faults=("0:gyro_bias_ramp:15:30:0.2",))
+    first = {}
+    for start in (0.6, 0.0):
+        t, ef, ek, w, ev = simulate(cfg, FusionParams(attr_slow_start=start))
+        out = [x for x in ev if x.new == Health.EXCLUDED]
+        assert out and all(x.imu == 0 for x in out), [x.text for x in ev]
+        first[start] = out[0]
+        win = t >= 15.0
+        assert rms(ef[win]) <= 1.2 * rms(ek[win, 1])
+    early, late = first[0.6], first[0.0]
+    assert early.reasons & FaultReason.REFERENCE and not early.reasons & FaultReason.UNRESOLVED, early.text
+    assert late.reasons & FaultReason.UNRESOLVED, late.text
+    assert early.t_us * 1e-6 - 15.0 <= 4.3
+    assert early.t_us <= late.t_us - 500_000
 
 
 def test_gyro_bias_step_in_flight():

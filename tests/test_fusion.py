@@ -230,7 +230,7 @@ def test_stuck_sensor_never_takes_over():
     slow residual error (the frozen one no longer follows the motion), the weight stays at ≤ 1/2; with
     the detectors it is excluded (bit-identical: STUCK within stuck_s; frozen with a toggling LSB: it
     stops following the motion, DISAGREE)."""
-    off = dict(stuck_s=1e9, stuck_min_samples=10 ** 9, persist_s=1e9, noise_ratio=1e9)
+    off = dict(stuck_s=1e9, stuck_min_samples=10 ** 9, persist_s=1e9, noise_ratio=1e9, attr_slow_start=0.0)
     b = Board(motion="wobble", duration_s=15, seed=3, faults=[Fault(0, "frozen_dither", 5.0, 15.0)])
     out, ev, vi = run(b, FusionParams(slow_var_tau_s=0.0, **off))
     w = np.array([v.health[0].weight for v in out])

@@ -47,7 +47,8 @@ Pipeline per epoch (see :mod:`vimu_mav.align` for mounting, lever arm and epoch 
   ``attr_persist_s``. Unresolved: the IMU good for longest (else the one the checks favour) is held
   alone, after waiting up to ``attr_hold_wait_s`` for evidence to favour one (meanwhile the favoured
   one is used alone); the output is flagged ``degraded``, the two are never averaged; attribution
-  continues.
+  continues. A slowly growing gyro disagreement (a ramp) starts the reference checks before its gate
+  fires (``attr_slow_start``), and they may attribute it as soon as its slow statistic passes 1.
 * **Three or more**: the IMU whose residual (above) is largest is excluded; with two left, the
   two-IMU rules apply.
 * **Magnetometer** checked on its own (disagreement; |B| against the calibrated field when the mounts
@@ -171,6 +172,15 @@ class FusionParams:
     (monitored rate × rotation since the onset) is at most ``attr_mag_max_err_rad`` [0.05 rad], the
     separation then growing by that bound; the same IMU designated for ``attr_persist_s``
     [0.1 s]; without evidence for either, the hold waits up to ``attr_hold_wait_s`` [0.5 s].
+    Ramps (two IMUs): the observers start once the slow gyro statistic passes ``attr_slow_start``
+    [0.6 of its gate; 0: only once a gate holds excess], and stop below 3/4 of it. From there the slow
+    statistic above 1 lets the references attribute at once (credible, for ``attr_persist_s``; the
+    low-pass over ``tau_slow_s`` is the persistence), without waiting for its accumulated excess
+    (which needs 0.8 s at 1.1–1.3); when the slow gate fires unresolved, the wait counts from the
+    observers' start and their evidence since then chooses the IMU to hold. 2 × 100 Hz ramps,
+    ``python bench/faults.py --kinds gyro_bias_ramp --nominal 0``: largest fused / healthy ratio 1.231
+    against 1.279 with 0, mean latency 4.07 s against 4.48 s (2 × 400 Hz: 1.190 against 1.208); the
+    nominal 30-minute peaks (0.43, 2 × 100 Hz; 0.32, 2 × 400 Hz) never start them.
     Evidence: ``stuck_s`` [0.1 s] and ``stuck_min_samples`` [5]; ``noise_ratio`` [6] variance ratio for
     ``noise_persist_s`` [0.2 s], once ``noise_min_samples`` [50] noise updates were made and only while
     the other IMU's power stays below ``noise_other_stable`` [3] × its own baseline (time constant
@@ -247,6 +257,7 @@ class FusionParams:
     attr_persist_s: float = 0.1
     attr_max_lo_rad: float = 0.05
     attr_hold_wait_s: float = 0.5
+    attr_slow_start: float = 0.6
     stuck_s: float = 0.1
     stuck_min_samples: int = 5
     noise_ratio: float = 6.0
@@ -290,6 +301,8 @@ class FusionParams:
             raise ValueError("slow_lp_s must be > 0")
         if not self.slow_var_tau_s >= 0.0:
             raise ValueError("slow_var_tau_s must be >= 0 (0: weights on the white noise alone)")
+        if not 0.0 <= self.attr_slow_start < 1.0:
+            raise ValueError("attr_slow_start must be in [0, 1): a fraction of the slow gyro gate (0: off)")
         if not self.gyr_slow_skew_periods >= 0.0:
             raise ValueError("gyr_slow_skew_periods must be >= 0 (sample periods; 0: no skew term)")
         if not self.timeout_min_s >= 0.0:
@@ -440,6 +453,15 @@ def _any_gate(imus: list[_Imu]) -> bool:
     for im in imus:
         if im.S_g > 0.0 or im.S_a > 0.0:
             return True
+    return False
+
+
+def _any_slow(imus: list[_Imu], level: float) -> bool:
+    """Whether the slow gyro statistic of any of ``imus`` exceeds ``level`` (> 0; 0: never)."""
+    if level > 0.0:
+        for im in imus:
+            if im.e_slow > level:
+                return True
     return False
 
 
@@ -702,6 +724,9 @@ class VirtualImu:
         self._wait_t0: int | None = None  # unresolved, waiting for evidence before holding one (µs)
         self._tentative = 0               # the IMU used alone meanwhile
         self._wait_ev = 0.0               # integrated statistic difference over the wait (rad·s)
+        self._obs_t0 = 0                  # board time the observers started (µs)
+        self._obs_early = False           # ... by the slow gyro statistic, before any gate held excess
+        self._obs_ev = 0.0                # their integrated statistic difference until a gate fires (rad·s)
         self._unres_kind = 0
         self._obs_on = False
         self._obs_g: list[float] | None = None
@@ -1031,7 +1056,7 @@ class VirtualImu:
                 im.agreed_t = t
         self._hard_evidence(dt, t)
         # the attribution runs only while a gate has evidence, observers run or one IMU is held
-        if held is not None or self._obs_on or _any_gate(used):
+        if held is not None or self._obs_on or _any_gate(used) or _any_slow(used, self.params.attr_slow_start):
             self._disagreement(dt, t)
         if self._n_out:
             self._readmission(dt, t)
@@ -1547,14 +1572,38 @@ class VirtualImu:
             return
         a, b = used
         onset = a.S_g > 0.0 or a.S_a > 0.0
+        early = p.attr_slow_start > 0.0
+        if early:
+            # a slowly growing gyro disagreement (a ramp): the observers start once the slow statistic
+            # passes attr_slow_start, before its gate holds excess, so that the references have
+            # separated when it fires (they stop below 3/4 of it)
+            es = a.e_slow
+            onset = onset or es > p.attr_slow_start or (self._obs_on and es > 0.75 * p.attr_slow_start)
         if onset and not self._obs_on:
             self._start_observers(used)
+            self._obs_t0 = t
+            self._obs_early = not (a.S_g > 0.0 or a.S_a > 0.0)
+            self._obs_ev = 0.0
         elif not onset and self._obs_on:
             self._obs_on = False
         if self._obs_on:
             self._step_observers(dt, used)
+            if self._obs_early and not (a.S_g > h or a.S_a > h):
+                # their evidence until the gate fires, for the choice of the IMU to hold
+                st, dmin = self._stats(used, R_DISAGREE_GYR)
+                if dmin < math.inf:
+                    self._obs_ev += dt * (st[1] - st[0])
         if not (a.S_g > h or a.S_a > h):
             self._wait_t0 = None
+            if early and self._obs_on and a.S_g > 0.0 and a.e_slow >= 1.0:
+                # the slow gyro statistic above its threshold, its excess not yet persistent: its
+                # tau_slow_s low-pass is persistence already, so the references alone (credible, for
+                # attr_persist_s; no soft evidence) may attribute now
+                self._attr_bits = R_REFERENCE
+                culprit = self._attribute(used, R_DISAGREE_GYR, soft=False)
+                if culprit is not None:
+                    self._exclude(culprit, t, R_DISAGREE_GYR | self._attr_bits)
+                    self._obs_on = False
             return
         kind = self._gate_bits_fired(a)
         self._attr_bits = R_REFERENCE
@@ -1570,6 +1619,11 @@ class VirtualImu:
         if self._wait_t0 is None:
             self._wait_t0 = t
             self._wait_ev = 0.0
+            if self._obs_on and self._obs_early and a.e_slow >= a.e_g:
+                # the slow gate fired, on observers started early: the wait counts from their start,
+                # and their evidence since then decides
+                self._wait_t0 = min(t, self._obs_t0)
+                self._wait_ev = self._obs_ev
             self._tentative = self._choose_held(used, kind).k
         if (t - self._wait_t0) * 1e-6 < p.attr_hold_wait_s and not self._choice_supported(used, kind, dt):
             return
@@ -1835,10 +1889,10 @@ class VirtualImu:
         rate = m.rate if m.trusted else 1.0
         return rate * self._obs_rot
 
-    def _attribute(self, pair: list[_Imu], kind: FaultReason) -> _Imu | None:
+    def _attribute(self, pair: list[_Imu], kind: FaultReason, soft: bool = True) -> _Imu | None:
         p = self.params
         # 1) per-sensor evidence on exactly one of the two
-        ev = [self._soft_evidence(im) for im in pair]
+        ev = [self._soft_evidence(im) for im in pair] if soft else [0, 0]
         if bool(ev[0]) != bool(ev[1]):
             bad = pair[0] if ev[0] else pair[1]
             self._attr_bits = ev[0] or ev[1]
