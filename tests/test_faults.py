@@ -158,6 +158,24 @@ def test_two_imu_ramp_is_attributed_by_the_references_started_before_the_slow_ga
     assert early.t_us <= late.t_us - 500_000
 
 
+def test_two_imu_ramp_with_early_checks_is_held_out_sooner_on_the_slow_gates_excess():
+    """slow_excess_gain: once the reference checks run early, the slow gate's excess over 1 counts 4×
+    (one sample still adds at most (cusum_step − 1)·dt). This board's ramp on IMU 1 is set aside (IMU 0
+    held alone, the references not yet decisive) at 18.99 s against 19.35 s with a gain of 1, IMU 0 is
+    never excluded, and the fault is attributed later."""
+    cfg = SimConfig(scenario="flight", duration_s=40.0, seed=2, n_imu=2, faults=("1:gyro_bias_ramp:15:30:0.2",))
+    first = {}
+    for gain in (4.0, 1.0):
+        t, ef, ek, w, ev = simulate(cfg, FusionParams(slow_excess_gain=gain))
+        out = [x for x in ev if x.new == Health.EXCLUDED]
+        assert out and all(x.imu == 1 for x in out), [x.text for x in ev]
+        assert first_attributed_exclusion(ev, 1) is not None
+        first[gain] = out[0]
+    fast, slow = first[4.0], first[1.0]
+    assert fast.reasons & FaultReason.UNRESOLVED and fast.reasons & FaultReason.DISAGREE_GYR, fast.text
+    assert fast.t_us <= slow.t_us - 250_000
+
+
 def test_gyro_bias_step_in_flight():
     cfg = SimConfig(scenario="flight", duration_s=26.0, seed=0, n_imu=2, faults=("0:gyro_bias_step:15:24:2.887",))
     t, ef, ek, w, ev = simulate(cfg)

@@ -177,10 +177,12 @@ class FusionParams:
     statistic above 1 lets the references attribute at once (credible, for ``attr_persist_s``; the
     low-pass over ``tau_slow_s`` is the persistence), without waiting for its accumulated excess
     (which needs 0.8 s at 1.1–1.3); when the slow gate fires unresolved, the wait counts from the
-    observers' start and their evidence since then chooses the IMU to hold. 2 × 100 Hz ramps,
-    ``python bench/faults.py --kinds gyro_bias_ramp --nominal 0``: largest fused / healthy ratio 1.231
-    against 1.279 with 0, mean latency 4.07 s against 4.48 s (2 × 400 Hz: 1.190 against 1.208); the
-    nominal 30-minute peaks (0.43, 2 × 100 Hz; 0.32, 2 × 400 Hz) never start them.
+    observers' start and their evidence since then chooses the IMU to hold. Once they run, the slow
+    gate's excess over 1 counts ``slow_excess_gain`` [4]× (one sample still adds at most
+    ``(cusum_step − 1)·dt``): the evidence a quicker hold needs is there. 2 × 100 Hz ramps,
+    ``python bench/faults.py --kinds gyro_bias_ramp --nominal 0``: largest fused / healthy ratio 1.176
+    (1.231 with a gain of 1; 1.279 with ``attr_slow_start`` 0), mean latency 3.90 s (4.07 s; 4.48 s),
+    no wrong hold; the nominal 30-minute peaks (0.43, 2 × 100 Hz; 0.32, 2 × 400 Hz) never start them.
     Evidence: ``stuck_s`` [0.1 s] and ``stuck_min_samples`` [5]; ``noise_ratio`` [6] variance ratio for
     ``noise_persist_s`` [0.2 s], once ``noise_min_samples`` [50] noise updates were made and only while
     the other IMU's power stays below ``noise_other_stable`` [3] × its own baseline (time constant
@@ -258,6 +260,7 @@ class FusionParams:
     attr_max_lo_rad: float = 0.05
     attr_hold_wait_s: float = 0.5
     attr_slow_start: float = 0.6
+    slow_excess_gain: float = 4.0
     stuck_s: float = 0.1
     stuck_min_samples: int = 5
     noise_ratio: float = 6.0
@@ -303,6 +306,8 @@ class FusionParams:
             raise ValueError("slow_var_tau_s must be >= 0 (0: weights on the white noise alone)")
         if not 0.0 <= self.attr_slow_start < 1.0:
             raise ValueError("attr_slow_start must be in [0, 1): a fraction of the slow gyro gate (0: off)")
+        if not self.slow_excess_gain >= 1.0:
+            raise ValueError("slow_excess_gain must be >= 1 (1: the slow gate's excess counts as the others')")
         if not self.gyr_slow_skew_periods >= 0.0:
             raise ValueError("gyr_slow_skew_periods must be >= 0 (sample periods; 0: no skew term)")
         if not self.timeout_min_s >= 0.0:
@@ -1245,11 +1250,15 @@ class VirtualImu:
             eg = math.sqrt(lpa[0] * lpa[0] + lpa[1] * lpa[1] + lpa[2] * lpa[2]) / thr_g
             es = _dead_norm3(lsa, dz) / thr_s
             a.e_slow = b.e_slow = es
+            kx = 1.0
             if es > eg:
                 eg = es
+                if es > 1.0 and self._obs_early and self._obs_on:
+                    kx = p.slow_excess_gain
             ea = math.sqrt(lpa[3] * lpa[3] + lpa[4] * lpa[4] + lpa[5] * lpa[5]) / thr_a
-            # accumulated excess; one sample adds at most cusum_step·dt (no gate fires on one sample)
-            sg = a.S_g + dt * (eg - 1.0 if eg < cs else cs - 1.0)
+            # accumulated excess; one sample adds at most (cusum_step − 1)·dt (no gate fires on one sample)
+            x = kx * (eg - 1.0)
+            sg = a.S_g + dt * (x if x < cs - 1.0 else cs - 1.0)
             sg = 0.0 if sg < 0.0 else (smax if sg > smax else sg)
             sa = a.S_a + dt * (ea - 1.0 if ea < cs else cs - 1.0)
             sa = 0.0 if sa < 0.0 else (smax if sa > smax else sa)
@@ -1296,9 +1305,11 @@ class VirtualImu:
         cs, smax = p.cusum_step, p.cusum_max_s
         im.e_fast = eg
         im.e_slow = es
+        kx = p.slow_excess_gain if es > 1.0 and es > eg and self._obs_early and self._obs_on else 1.0
         im.e_g = eg = es if es > eg else eg
         im.e_a = ea
-        x = im.S_g + dt * (eg - 1.0 if eg < cs else cs - 1.0)
+        x = kx * (eg - 1.0)
+        x = im.S_g + dt * (x if x < cs - 1.0 else cs - 1.0)
         im.S_g = 0.0 if x < 0.0 else (smax if x > smax else x)
         x = im.S_a + dt * (ea - 1.0 if ea < cs else cs - 1.0)
         im.S_a = 0.0 if x < 0.0 else (smax if x > smax else x)
