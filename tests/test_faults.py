@@ -137,6 +137,15 @@ def test_gyro_bias_ramp_in_flight_is_excluded_before_it_reaches_the_fast_gate():
     assert rms(ef[win]) <= 1.2 * rms(ek[win, 1])
 
 
+def first_exclusion_of(cfg: SimConfig, params: FusionParams, imu: int):
+    """Run ``cfg``; every exclusion is of IMU ``imu`` (the faulty one). Returns its first exclusion event
+    and the run (epoch times, fused and per-IMU errors, events)."""
+    t, ef, ek, w, ev = simulate(cfg, params)
+    out = [x for x in ev if x.new == Health.EXCLUDED]
+    assert out and all(x.imu == imu for x in out), [x.text for x in ev]
+    return out[0], t, ef, ek, ev
+
+
 def test_two_imu_ramp_is_attributed_by_the_references_started_before_the_slow_gate_fires():
     """attr_slow_start: the reference checks start when the slow statistic passes 0.6 of its gate, and
     attribute once it passes 1, before its accumulated excess persists. This board's ramp on IMU 0 is
@@ -145,10 +154,7 @@ def test_two_imu_ramp_is_attributed_by_the_references_started_before_the_slow_ga
     cfg = SimConfig(scenario="flight", duration_s=40.0, seed=5, n_imu=2, faults=("0:gyro_bias_ramp:15:30:0.2",))
     first = {}
     for start in (0.6, 0.0):
-        t, ef, ek, w, ev = simulate(cfg, FusionParams(attr_slow_start=start))
-        out = [x for x in ev if x.new == Health.EXCLUDED]
-        assert out and all(x.imu == 0 for x in out), [x.text for x in ev]
-        first[start] = out[0]
+        first[start], t, ef, ek, _ = first_exclusion_of(cfg, FusionParams(attr_slow_start=start), 0)
         win = t >= 15.0
         assert rms(ef[win]) <= 1.2 * rms(ek[win, 1])
     early, late = first[0.6], first[0.0]
@@ -166,11 +172,8 @@ def test_two_imu_ramp_with_early_checks_is_held_out_sooner_on_the_slow_gates_exc
     cfg = SimConfig(scenario="flight", duration_s=40.0, seed=2, n_imu=2, faults=("1:gyro_bias_ramp:15:30:0.2",))
     first = {}
     for gain in (4.0, 1.0):
-        t, ef, ek, w, ev = simulate(cfg, FusionParams(slow_excess_gain=gain))
-        out = [x for x in ev if x.new == Health.EXCLUDED]
-        assert out and all(x.imu == 1 for x in out), [x.text for x in ev]
+        first[gain], _, _, _, ev = first_exclusion_of(cfg, FusionParams(slow_excess_gain=gain), 1)
         assert first_attributed_exclusion(ev, 1) is not None
-        first[gain] = out[0]
     fast, slow = first[4.0], first[1.0]
     assert fast.reasons & FaultReason.UNRESOLVED and fast.reasons & FaultReason.DISAGREE_GYR, fast.text
     assert fast.t_us <= slow.t_us - 250_000
