@@ -167,7 +167,7 @@ def test_two_imu_ramp_is_attributed_by_the_references_started_before_the_slow_ga
 def test_two_imu_ramp_with_early_checks_is_held_out_sooner_on_the_slow_gates_excess():
     """slow_excess_gain: once the reference checks run early, the slow gate's excess over 1 counts 4×
     (one sample still adds at most (cusum_step − 1)·dt). This board's ramp on IMU 1 is set aside (IMU 0
-    held alone, the references not yet decisive) at 18.99 s against 19.35 s with a gain of 1, IMU 0 is
+    held alone, the references not yet decisive) at 19.28 s against 19.84 s with a gain of 1, IMU 0 is
     never excluded, and the fault is attributed later."""
     cfg = SimConfig(scenario="flight", duration_s=40.0, seed=2, n_imu=2, faults=("1:gyro_bias_ramp:15:30:0.2",))
     first = {}

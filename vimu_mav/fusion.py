@@ -176,13 +176,14 @@ class FusionParams:
     [0.6 of its gate; 0: only once a gate holds excess], and stop below 3/4 of it. From there the slow
     statistic above 1 lets the references attribute at once (credible, for ``attr_persist_s``; the
     low-pass over ``tau_slow_s`` is the persistence), without waiting for its accumulated excess
-    (which needs 0.8 s at 1.1–1.3); when the slow gate fires unresolved, the wait counts from the
-    observers' start and their evidence since then chooses the IMU to hold. Once they run, the slow
-    gate's excess over 1 counts ``slow_excess_gain`` [4]× (one sample still adds at most
-    ``(cusum_step − 1)·dt``): the evidence a quicker hold needs is there. 2 × 100 Hz ramps,
-    ``python bench/faults.py --kinds gyro_bias_ramp --nominal 0``: largest fused / healthy ratio 1.176
-    (1.231 with a gain of 1; 1.279 with ``attr_slow_start`` 0), mean latency 3.90 s (4.07 s; 4.48 s),
-    no wrong hold; the nominal 30-minute peaks (0.43, 2 × 100 Hz; 0.32, 2 × 400 Hz) never start them.
+    (which needs 0.8 s at 1.1–1.3). Once they run, the slow gate's excess over 1 counts
+    ``slow_excess_gain`` [4]× (one sample still adds at most ``(cusum_step − 1)·dt``). 2 × 100 Hz ramps,
+    ``python bench/faults.py --kinds gyro_bias_ramp --nominal 0 --seeds 12``: largest fused / healthy
+    ratio 1.220 against 1.820 with ``attr_slow_start`` 0, no wrong hold against 1, mean latency 4.10 s
+    against 4.65 s; in hover (``--scenario hover``) 4 wrong holds of 24 against 3, largest ratio 2.46
+    against 7.19. Their evidence integrated from the early start, rather than over the hold's wait,
+    chose worse in hover (6 wrong holds of 24). The nominal 30-minute peaks (0.43, 2 × 100 Hz; 0.32,
+    2 × 400 Hz) never start them.
     Evidence: ``stuck_s`` [0.1 s] and ``stuck_min_samples`` [5]; ``noise_ratio`` [6] variance ratio for
     ``noise_persist_s`` [0.2 s], once ``noise_min_samples`` [50] noise updates were made and only while
     the other IMU's power stays below ``noise_other_stable`` [3] × its own baseline (time constant
@@ -729,9 +730,7 @@ class VirtualImu:
         self._wait_t0: int | None = None  # unresolved, waiting for evidence before holding one (µs)
         self._tentative = 0               # the IMU used alone meanwhile
         self._wait_ev = 0.0               # integrated statistic difference over the wait (rad·s)
-        self._obs_t0 = 0                  # board time the observers started (µs)
-        self._obs_early = False           # ... by the slow gyro statistic, before any gate held excess
-        self._obs_ev = 0.0                # their integrated statistic difference until a gate fires (rad·s)
+        self._obs_early = False           # observers started by the slow gyro statistic, before any gate held excess
         self._unres_kind = 0
         self._obs_on = False
         self._obs_g: list[float] | None = None
@@ -1592,18 +1591,11 @@ class VirtualImu:
             onset = onset or es > p.attr_slow_start or (self._obs_on and es > 0.75 * p.attr_slow_start)
         if onset and not self._obs_on:
             self._start_observers(used)
-            self._obs_t0 = t
             self._obs_early = not (a.S_g > 0.0 or a.S_a > 0.0)
-            self._obs_ev = 0.0
         elif not onset and self._obs_on:
             self._obs_on = False
         if self._obs_on:
             self._step_observers(dt, used)
-            if self._obs_early and not (a.S_g > h or a.S_a > h):
-                # their evidence until the gate fires, for the choice of the IMU to hold
-                st, dmin = self._stats(used, R_DISAGREE_GYR)
-                if dmin < math.inf:
-                    self._obs_ev += dt * (st[1] - st[0])
         if not (a.S_g > h or a.S_a > h):
             self._wait_t0 = None
             if early and self._obs_on and a.S_g > 0.0 and a.e_slow >= 1.0:
@@ -1630,11 +1622,6 @@ class VirtualImu:
         if self._wait_t0 is None:
             self._wait_t0 = t
             self._wait_ev = 0.0
-            if self._obs_on and self._obs_early and a.e_slow >= a.e_g:
-                # the slow gate fired, on observers started early: the wait counts from their start,
-                # and their evidence since then decides
-                self._wait_t0 = min(t, self._obs_t0)
-                self._wait_ev = self._obs_ev
             self._tentative = self._choose_held(used, kind).k
         if (t - self._wait_t0) * 1e-6 < p.attr_hold_wait_s and not self._choice_supported(used, kind, dt):
             return
