@@ -321,6 +321,63 @@ def test_lane_recovery_switches_by_default_for_every_exclusion_and_adopts_the_la
     assert fused.gyr_bias_rads == pytest.approx(np.subtract(lane.gyr_bias_rads, offsets[0]))
 
 
+def test_a_switch_counts_a_fault_stamped_after_the_virtual_sample_as_built_up_for_no_time():
+    """The virtual sample of an epoch in which an IMU is out of use carries its used samples' time, which
+    can precede the epoch time the fusion stamps agreement with: that is a fault built up for 0 s, which
+    the default (switch_after_s 0) switches for, not a negative time that took the look-back instead."""
+    from vimu_mav.fusion import FusionEvent
+    from vimu_mav.pipeline import LaneRecovery
+    from vimu_mav.rotations import quat_from_euler
+    from vimu_mav.samples import FaultReason, Health
+
+    t = 10_000_000
+    lane0 = tuple(quat_from_euler(0.1, -0.05, 1.0))
+    excl = [FusionEvent(t, 1, Health.SUSPECT, Health.EXCLUDED, FaultReason.NOISE, "")]
+    rec = LaneRecovery()
+    rec.observe(t - 3_000_000, quat_from_euler(0.0, 0.0, 0.0), [lane0, lane0])
+    est = _EstWithBias()
+    assert rec.on_events(est, excl, [lane0, None], (1.0, 0.0), t, [(0.0, 0.0, 0.0), None],
+                         [(0.0, 0.0, 0.0)] * 2, [t, t + 250])
+    assert est.q == lane0 and rec.switches == 1
+
+
+def test_after_a_switch_the_output_is_the_healthy_imu_alone():
+    """The lanes integrate the epochs the caller is given (not the first, which only sets the clock), so a
+    single-IMU estimator fed from ``Epoch.per_imu`` is the lane, bit for bit; after a switch the virtual
+    samples carry the healthy IMU's own times, not the mean with the excluded IMU's read jitter. Measured
+    (hover, seed 2, IMU2 stuck, every-sample lanes): the fused attitude 0.005° RMS from that IMU alone
+    after the switch; 0.035° with the mean times, 0.08° with the lanes one sample ahead."""
+    from vimu_mav.ahrs import make_estimator
+    from vimu_mav.pipeline import _PeriodTracker
+
+    sim = BoardSim(SimConfig(scenario="hover", duration_s=25.0, seed=2, faults=("1:stuck:15:25",)))
+    truth = sim.truth()
+    events, _ = decode_all(b"".join(b for _, b in sim.wire()))
+    est = load_config(None).estimator
+    pipe = Pipeline(PipelineConfig(mounts=sim_mounts(sim, truth), estimator_params=est.params, lane_rate_hz=0.0))
+    single = make_estimator("quaternion", est.params)
+    period = _PeriodTracker(pipe.config.max_dt_s)
+    lane = pipe.imu_estimators[0]
+    same, stamps, diffs = [], [], []
+    for ev in events:
+        for e in pipe.step(ev):
+            b = next((b for b in e.per_imu if b.imu == 0), None)
+            if b is not None:
+                dt = period.step(b.t_us)
+                if dt is not None:
+                    single.update(b.gyr_rads, b.acc_mps2, b.mag_ut, dt)
+                if e.virtual.health[1].weight == 0.0 and any(x.imu == 1 for x in e.per_imu):
+                    stamps.append(e.t_us == b.t_us)      # IMU2 delivered, out of use
+            same.append(lane.quat == single.quat)
+            if e.t_us > 16_000_000:
+                d = abs(float(np.dot(pipe.estimator.quat, single.quat)))
+                diffs.append(math.degrees(2.0 * math.acos(min(1.0, d))))
+    assert all(same)
+    assert pipe.recovery.switches == 1
+    assert len(stamps) > 500 and all(stamps)
+    assert math.sqrt(np.mean(np.square(diffs))) < 0.015, math.sqrt(np.mean(np.square(diffs)))
+
+
 def test_with_two_healthy_imus_left_the_switch_takes_their_fused_lanes():
     """Three IMUs, one excluded: the attitude becomes the health-weighted fusion of the two remaining lanes
     (not the heavier lane alone, whose own errors would then be the output's); the rest of the state is

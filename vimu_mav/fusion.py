@@ -1085,7 +1085,16 @@ class VirtualImu:
                     im.weight = 0.0
                 self._refresh_health()
                 return None
-        return self._combine(t, used)
+        t_out = t
+        if len(used) < n_present:
+            # an IMU delivered but is not in use (excluded, set aside, saturated): the virtual sample is
+            # stamped with the mean time of the samples it is made of, so that the estimator steps on
+            # their times and not on the unused IMU's read jitter
+            tot = 0
+            for im in used:
+                tot += raws[im.k].t_us
+            t_out = tot // len(used)
+        return self._combine(t, used, t_out)
 
     # ------------------------------------------------------------------ noise (second differences)
 
@@ -2188,8 +2197,9 @@ class VirtualImu:
 
     # ------------------------------------------------------------------ weighting, eqs. (9)-(10)
 
-    def _combine(self, t: int, used: list[_Imu]) -> VirtualImuSample:
-        """Eqs. (9)–(10) per axis with the variance floor (already in ``var``) and the weight cap."""
+    def _combine(self, t: int, used: list[_Imu], t_out: int) -> VirtualImuSample:
+        """Eqs. (9)–(10) per axis with the variance floor (already in ``var``) and the weight cap; the
+        sample is stamped ``t_out`` (µs)."""
         p = self.params
         n = len(used)
         if n == 1:
@@ -2292,7 +2302,7 @@ class VirtualImu:
             hosts = [im.t_host_s for im in used if im.t_host_s is not None]
             host = max(hosts) if hosts else None
         return VirtualImuSample(
-            t, (fused[3], fused[4], fused[5]), (fused[0], fused[1], fused[2]), mag,
+            t_out, (fused[3], fused[4], fused[5]), (fused[0], fused[1], fused[2]), mag,
             (fvar[3], fvar[4], fvar[5]), (fvar[0], fvar[1], fvar[2]), self._health,
             self._held is not None or self._wait_t0 is not None, n, temp, host)
 

@@ -171,7 +171,8 @@ class LaneRecovery:
         if not donors:
             return False
         k = max(donors, key=lambda i: weights[i])
-        built = max(((t_us - agreed_us[j]) for j in out if j < len(agreed_us)), default=0)
+        # (t_us is the virtual sample's time, which can precede the epoch time agreed_us is stamped with)
+        built = max((max(0, t_us - agreed_us[j]) for j in out if j < len(agreed_us)), default=0)
         adopted = False
         if built >= self.switch_after_us:
             if len(lane_estimators) > k and type(lane_estimators[k]) is type(est) and hasattr(est, "adopt"):
@@ -468,12 +469,15 @@ class Pipeline:
                 nav.update(b.t_us, q, b.acc_mps2, dt, b.gyr_rads, att_var)
 
     def _epoch(self, v: VirtualImuSample, bodies: Sequence[BodyImuSample | None]) -> Epoch | None:
-        if self._imu_step is not None:
-            self._imu_step(bodies)
         t_us = v.t_us
         dt = self._period.step(t_us)
         if dt is None:
             return None                                  # the first epoch only sets the clock
+        if self._imu_step is not None:
+            # (the lanes see the epochs the caller sees: a single-IMU baseline fed from Epoch.per_imu is
+            # then the lane itself; one sample's head start left a lane's bias 0.002 °/s and its
+            # attitude 0.08° away from such a baseline for the whole session, simulator seed 2 hover)
+            self._imu_step(bodies)
         est = self.estimator
         fusion = self.fusion
         rec = self.recovery
