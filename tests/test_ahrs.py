@@ -271,6 +271,48 @@ def test_adopting_a_lane_at_another_rate_converts_the_low_pass(tmp_path):
     assert rms(diff) < 0.05 and max(diff) < 0.1, (rms(diff), max(diff))
 
 
+def test_a_new_inclination_time_constant_in_flight_acts_as_that_filter(tmp_path):
+    """set_tau_acc in flight (the pipeline's τ_acc·√N_eff for the virtual IMU): the filter then follows one
+    that ran at the new τ_acc all along (20 s on, 0.19° from it against 0.30° for the old τ_acc: the bias
+    estimate, made at the start-up, stays the old filter's); its low-pass states are converted with their outputs kept
+    (exactly, for a steady input, whatever the two coefficient sets); adopt takes the other's τ_acc."""
+    old, new = A.butter2_coeffs(10.0, 0.01), A.butter2_coeffs(14.0, 0.0025)
+    st = [math.nan, math.nan]
+    for _ in range(3):
+        A.lp2_vec((2.5,), st, old)
+    st[0], st[1] = A._convert_lp2(st[0], st[1], old, new, 0.25)
+    assert A.lp2_vec((2.5,), st, new)[0] == pytest.approx(2.5, rel=1e-12)
+    ss, q_ns, tr, rows = simulate(tmp_path, "flight", 40.0, seed=1)
+    dt = chip_period_s(ss)
+    ref10, ref14, f = (A.QuatFilter(qp(tau_acc_s=tau)) for tau in (10.0, 14.0, 10.0))
+    far = []
+    t_set = None
+    for s, rep in zip(ss, repeated(ss)):
+        if rep:
+            continue
+        t = (s.t_us - ss[0].t_us) * 1e-6
+        if t_set is None and t >= 12.0:
+            f.set_tau_acc(14.0, 0.5)
+            t_set = t
+            assert f.params.tau_acc_s == 14.0 and ref10.params.tau_acc_s == 10.0   # its own copy of the params
+        m = s.mag_ut if s.mag_new else None
+        for e in (ref10, ref14, f):
+            e.update(s.gyr_rads, s.acc_mps2, m, dt)
+        if t >= 32.0:
+            far.append((errors_deg(np.array([f.quat]), np.array([ref14.quat]))[0][0],
+                        errors_deg(np.array([ref10.quat]), np.array([ref14.quat]))[0][0]))
+    f14, f10 = (rms([x[i] for x in far]) for i in (0, 1))
+    assert len(far) > 500 and f14 < 0.75 * f10, (f14, f10)
+    # att_var: bias variance × τ_acc², the bias variance of N averaged gyros being 1/N of one's
+    g = A.QuatFilter(qp(tau_acc_s=10.0))
+    g.state = ref10.state
+    v10 = g.att_var[0]
+    g.set_tau_acc(10.0 * math.sqrt(2.0), 0.5)
+    assert g.att_var[0] == pytest.approx(v10, rel=1e-9)
+    g.adopt(ref10)
+    assert g.params.tau_acc_s == 10.0 and g.gyr_var_scale == 1.0 and g.att_var[0] == pytest.approx(v10, rel=1e-9)
+
+
 def test_rotation_yaw_oscillation(tmp_path):
     ss, q_ns, tr, _ = simulate(tmp_path, "oscillation_z", 20.0, seed=1)
     q, _ = run(A.QuatFilter(qp()), ss, tr)

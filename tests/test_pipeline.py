@@ -378,6 +378,35 @@ def test_after_a_switch_the_output_is_the_healthy_imu_alone():
     assert math.sqrt(np.mean(np.square(diffs))) < 0.015, math.sqrt(np.mean(np.square(diffs)))
 
 
+def test_the_estimator_on_the_virtual_imu_holds_the_inclination_longer_by_the_number_of_imus_it_averages():
+    """τ_acc·√N_eff on the virtual IMU (N_eff from the health weights), τ_acc for the lanes; after an
+    exclusion the switch hands over a lane at τ_acc; the reported attitude variance is not scaled
+    (bias variance 1/N_eff times τ_acc² N_eff); tau_acc_scaling false keeps τ_acc."""
+    sim = BoardSim(SimConfig(scenario="hover", duration_s=20.0, seed=2, faults=("1:stuck:14:20",)))
+    truth = sim.truth()
+    events, _ = decode_all(b"".join(b for _, b in sim.wire()))
+    est = load_config(None).estimator
+    tau = est.params.tau_acc_s
+    pipes = [Pipeline(PipelineConfig(mounts=sim_mounts(sim, truth), estimator_params=est.params,
+                                     tau_acc_scaling=on)) for on in (True, False)]
+    seen: list[list[float]] = [[], []]
+    var: list[tuple[float, float]] = []
+    for ev in events:
+        for j, p in enumerate(pipes):
+            for e in p.step(ev):
+                seen[j].append(p.estimator.params.tau_acc_s)
+                if j == 0 and 5e6 < e.t_us < 14e6:
+                    var.append((e.nav.att_var[0], p.imu_estimators[0].att_var[0]))
+    on, off = np.array(seen[0]), np.array(seen[1])
+    n = len(on)
+    mid = on[n // 4:n * 2 // 3]
+    assert np.all(np.abs(mid / (tau * math.sqrt(2.0)) - 1.0) < 0.05), (mid.min(), mid.max())   # both IMUs in use
+    assert pipes[0].recovery.switches == 1 and on[-1] == tau                          # IMU2 excluded
+    assert pipes[0].imu_estimators[0].params.tau_acc_s == tau and np.all(off == tau)
+    v = np.array(var)
+    assert np.all(np.abs(v[:, 0] / v[:, 1] - 1.0) < 0.2), (v[:, 0] / v[:, 1]).min()
+
+
 def test_with_two_healthy_imus_left_the_switch_takes_their_fused_lanes():
     """Three IMUs, one excluded: the attitude becomes the health-weighted fusion of the two remaining lanes
     (not the heavier lane alone, whose own errors would then be the output's); the rest of the state is

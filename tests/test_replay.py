@@ -138,6 +138,9 @@ def test_autopilot_telemetry_takes_its_own_inclination_time_constant():
     base = src + "[estimator]\nmethod = \"quaternion\"\ntau_acc_s = 10.0\n"
     assert autopilot_estimator(parse_config(base)).estimator.params.tau_acc_s == 3.0
     assert parse_config(base).estimator.params.tau_acc_s == 10.0          # the service's own run keeps it
+    # its error between snapshots is the sampling's, the same on every autopilot IMU: not scaled with them
+    assert parse_config(base).estimator.tau_acc_scaling
+    assert not autopilot_estimator(parse_config(base)).estimator.tau_acc_scaling
     kept = parse_config(base + "[replay]\nautopilot_tau_acc_s = 0.0\n")
     assert autopilot_estimator(kept).estimator.params.tau_acc_s == 10.0
     paper = parse_config(src + "[estimator]\nmethod = \"paper\"\n")

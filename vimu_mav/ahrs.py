@@ -583,6 +583,20 @@ def lp2_vec(x: Sequence[float], st: list[float], c: tuple[float, float, float, f
 _COEFF_TOL = 0.05
 
 
+def _convert_lp2(s1: float, s2: float, old: tuple[float, float, float, float, float],
+                 new: tuple[float, float, float, float, float], r: float) -> tuple[float, float]:
+    """The states (s1, s2) of a second-order low-pass (DF-II transposed, :func:`lp2_vec`) moved from
+    coefficients ``old`` to ``new``, ``r`` = new period / old period: the last two outputs are recovered
+    from the old states for a slowly varying input x ≈ y (s2 = (b2 − a2)·y1, s1 = (b1 + b2 − a1)·y1 −
+    a2·y2), the older one placed at the new period on the same slope, and the new states built from them."""
+    b0, b1, b2, a1, a2 = old
+    B0, B1, B2, A1, A2 = new
+    y1 = s2 / (b2 - a2)
+    y2 = ((b1 + b2 - a1) * y1 - s1) / a2
+    y2 = y1 - (y1 - y2) * r
+    return (B1 + B2 - A1) * y1 - A2 * y2, (B2 - A2) * y1
+
+
 class QuatFilter:
     """The default per-IMU estimator: gimbal-lock-free quaternion AHRS with bias estimation.
 
@@ -605,6 +619,8 @@ class QuatFilter:
         self._c: QuatCoeffs | None = None
         self.s = QuatState()
         self.reset_count = 0
+        #: the input gyro's bias variance relative to the one sensor ``bias_sigma_*`` describe (att_var)
+        self.gyr_var_scale = 1.0
 
     # -- protocol ------------------------------------------------------------------------------------
     def reset(self) -> None:
@@ -646,37 +662,58 @@ class QuatFilter:
 
     def adopt(self, other: "QuatFilter") -> None:
         """Take over ``other``'s whole state (attitude, heading offset, low-pass, bias and its covariance,
-        magnetometer references): the pipeline's lane switch after an exclusion (pipeline.py), as an
-        autopilot switches to another EKF lane.
+        magnetometer references) and its ``tau_acc_s``: the pipeline's lane switch after an exclusion
+        (pipeline.py), as an autopilot switches to another EKF lane.
 
         At the same rate (coefficient periods within 2 × ``_COEFF_TOL``) this filter becomes a copy,
         coefficients included. At another (the pipeline's lanes run at ``lane_rate_hz``) it keeps its
-        own period and coefficients, and the specific-force low-pass's states, which belong to their
-        coefficients, are converted: the last two outputs are recovered from ``other``'s states and the
-        older one is placed at this filter's period on the same slope. Copied as they were, another
-        rate's states gave errors up to 0.38° (RMS 0.19°) over 30 s of a simulated flight (50 Hz lane,
-        400 Hz filter, τ_acc 20 s; converted: 0.02° RMS).
+        own period, and the specific-force low-pass's states, which belong to their coefficients, are
+        converted (:func:`_convert_lp2`). Copied as they were, another rate's states gave errors up to
+        0.38° (RMS 0.19°) over 30 s of a simulated flight (50 Hz lane, 400 Hz filter, τ_acc 20 s;
+        converted: 0.02° RMS).
         """
         dt_nom, c = self.s.dt_nom, self._c
         co = other._c
         self.state = other.state
+        self.gyr_var_scale = other.gyr_var_scale
+        if self.params.tau_acc_s != other.params.tau_acc_s:
+            self.params = replace(self.params, tau_acc_s=other.params.tau_acc_s)
+            if c is not None:
+                c = quat_coeffs(self.params, c.dt_s)
         if not dt_nom or c is None or co is None or abs(co.dt_s - c.dt_s) <= 2.0 * _COEFF_TOL * c.dt_s:
             self._c = co if co is not None else c
             return
         s = self.s
         s.dt_nom = dt_nom
-        b0, b1, b2, a1, a2 = co.acc_b
-        B0, B1, B2, A1, A2 = c.acc_b
+        self._c = c
         r = c.dt_s / co.dt_s
         l1, l2 = s.lp1, s.lp2
         for i in range(3):
-            # DF-II transposed, slowly varying input x ≈ y:
-            # s2 = (b2 − a2)·y1, s1 = (b1 + b2 − a1)·y1 − a2·y2
-            y1 = l2[i] / (b2 - a2)
-            y2 = ((b1 + b2 - a1) * y1 - l1[i]) / a2
-            y2 = y1 - (y1 - y2) * r
-            l2[i] = (B2 - A2) * y1
-            l1[i] = (B1 + B2 - A1) * y1 - A2 * y2
+            l1[i], l2[i] = _convert_lp2(l1[i], l2[i], co.acc_b, c.acc_b, r)
+
+    def set_tau_acc(self, tau_s: float, gyr_var_scale: float = 1.0) -> None:
+        """Change the inclination low-pass's time constant ``tau_acc_s`` in flight: the pipeline derives it
+        from the number of IMUs the virtual IMU averages (pipeline.py, ``tau_acc_scaling``), whose gyro
+        has ``gyr_var_scale`` of one sensor's bias variance (for :attr:`att_var`). The low-passes that run
+        on τ_acc (the specific force, and the bias filter's LP(R), LP(R·b)) are converted to the new
+        coefficients with their last outputs kept (:func:`_convert_lp2`), so the attitude does not step."""
+        self.gyr_var_scale = gyr_var_scale
+        if tau_s == self.params.tau_acc_s:
+            return
+        self.params = replace(self.params, tau_acc_s=tau_s)
+        c = self._c
+        if c is None:
+            return                       # before the first sample: the coefficients come with it
+        n = quat_coeffs(self.params, c.dt_s)
+        self._c = n
+        s = self.s
+        l1, l2 = s.lp1, s.lp2
+        for i in range(3):
+            l1[i], l2[i] = _convert_lp2(l1[i], l2[i], c.acc_b, n.acc_b, 1.0)
+        for st in (s.r_lp, s.rb_lp):
+            if st[0] == st[0]:           # (NaN: not started, starts at its input)
+                for j in range(0, len(st), 2):
+                    st[j], st[j + 1] = _convert_lp2(st[j], st[j + 1], c.slow_b, n.slow_b, 1.0)
 
     def set_gyr_bias(self, b: Sequence[float]) -> None:
         """Replace the gyro bias estimate (input frame, rad/s; clipped at ``bias_clip_rads``), keeping its
@@ -755,7 +792,7 @@ class QuatFilter:
         (1°)² plus bias uncertainty over τ_mag while the magnetometer is used, growing without it."""
         s, p = self.s, self.params
         pb = s.p[0] + s.p[3] + s.p[5]
-        pb = (self.params.bias_sigma_init_rads ** 2) * 3 if pb != pb else pb
+        pb = ((self.params.bias_sigma_init_rads ** 2) * 3 if pb != pb else pb) * self.gyr_var_scale
         v_rp = (0.3 * _DEG) ** 2 + pb / 3.0 * p.tau_acc_s ** 2
         if s.mag_used and not s.mag_disturbed:
             v_y = (1.0 * _DEG) ** 2 + pb / 3.0 * p.tau_mag_s ** 2

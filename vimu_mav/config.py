@@ -212,6 +212,10 @@ class EstimatorConfig:
     method: str = _f("quaternion", choices=("quaternion", "paper", "chip"),
                      doc="quaternion: the default filter; paper: the paper's complementary filter; "
                          "chip: the BNO055's NDOF quaternion (needs IMU_FULL frames)")
+    tau_acc_scaling: bool = _f(True, doc="quaternion: the estimator on the virtual IMU runs tau_acc_s x "
+                                         "sqrt(N_eff), N_eff the number of equal IMUs its weights average "
+                                         "(its gyro holds the inclination longer); one IMU alone and the "
+                                         "lanes keep tau_acc_s; false: tau_acc_s for all")
     params: Any = field(default=None, metadata={"doc": "tunables of the method", "selector": "method",
                                                 "flat": True})
 

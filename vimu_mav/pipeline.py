@@ -56,6 +56,9 @@ class PipelineConfig:
     #: the lanes LaneRecovery needs update at about this rate (Hz) on the mean of their samples since the
     #: previous update (0: every sample); per-IMU attitudes asked for (output level, chip) run every sample
     lane_rate_hz: float = 50.0
+    #: the estimator on the virtual IMU runs its inclination low-pass with τ_acc·√N_eff, N_eff = 1 / Σ w_k²
+    #: of the health weights (the number of equal IMUs it averages); the lanes and one IMU alone keep τ_acc
+    tau_acc_scaling: bool = True
     #: board IMU index (protocol ``src``) of each slot 0..N-1; empty: slot k is board IMU k
     board_index: tuple[int, ...] = ()
 
@@ -355,6 +358,11 @@ class Pipeline:
         self._has_reset_count = hasattr(self.estimator, "reset_count")
         self._gyr_shift = self.fusion.gyr_bias_shift_rads
         self._follow_bias = hasattr(self.estimator, "shift_gyr_bias") and not self._chip
+        # τ_acc of the estimator on the virtual IMU, from the weights (PipelineConfig.tau_acc_scaling)
+        self._tau_base = 0.0
+        if cfg.tau_acc_scaling and self.n_imu >= 2 and hasattr(self.estimator, "set_tau_acc"):
+            self._tau_base = self.estimator.params.tau_acc_s
+            self.estimator.set_tau_acc(self._tau_base * math.sqrt(self.n_imu), 1.0 / self.n_imu)
         # board IMU index -> slot, only the slots that exist (samples from any other board IMU are ignored)
         boards = cfg.board_index or tuple(range(self.n_imu))
         self._slot = {b: k for k, b in enumerate(boards) if k < self.n_imu}
@@ -496,6 +504,8 @@ class Pipeline:
             if self._follow_bias and not (recovered and rec.bias_handover):
                 # (a handover has set the bias for the offset after this epoch's release step already)
                 follow_bias_shift(est, old, shift)
+        if self._tau_base:
+            self._scale_tau(est, v.health, bodies)
         chip = self._chip_attitude() if self._chip else None
         if chip is None:
             if not recovered:                            # (recovered: this epoch is integrated already)
@@ -518,6 +528,37 @@ class Pipeline:
                 break
         return Epoch(t_us, v, nav, tuple(bodies), tuple(self._imu_att) if self._per_imu else (),
                      v.t_host_s, events)
+
+    def _scale_tau(self, est: Any, health: Sequence[Any], bodies: Sequence[BodyImuSample | None]) -> None:
+        """τ_acc·√N_eff for the estimator on the virtual IMU, N_eff = (Σ w)² / Σ w² of the health weights,
+        changed when it has moved by more than 5 %, on the epochs every IMU not excluded delivered to (a
+        sample late by more than half a period splits a round into epochs of one IMU each, which leave it).
+
+        A gyro averaged over N equal IMUs has 1/N of one's noise and bias variance, and the steady-state
+        time constant of a Kalman filter weighing the integrated gyro against a disturbed reference scales
+        as 1 / √(its process noise): the virtual IMU can hold the inclination √N times longer than one IMU
+        through the linear accelerations of a manoeuvre (the term the low-pass leaves, about L / τ² for a
+        displacement L). Simulated flight, 20 boards, 2 × 100 Hz, τ_acc 10 s (bench/fusion_gain.py): fused
+        attitude RMSE 0.917° -> 0.804° (one IMU alone 1.081°); hover 0.646° -> 0.674° (one IMU 0.844°),
+        where 10 s is already longer than the inclination needs and the residual gyro bias, which the
+        low-pass turns into a tilt of about b·τ, dominates. (A fixed τ on the virtual IMU, flight / hover:
+        11.2 s 0.865° / 0.655°, 12.6 s 0.827° / 0.664°, 14.1 s 0.804° / 0.674°; no real multi-IMU flight
+        data at the board's rate exists to choose between them, √N is the Kalman filter's scaling.)
+        After an exclusion N_eff is 1, and the switch hands the output to a lane at τ_acc (QuatFilter.adopt
+        takes its τ too). The attitude variance the estimator reports (att_var: bias variance × τ_acc²) is
+        unchanged by it: the bias variance is 1 / N_eff."""
+        sw = sw2 = 0.0
+        for h, b in zip(health, bodies):
+            if b is None and h.state != Health.EXCLUDED:
+                return
+            w = h.weight
+            sw += w
+            sw2 += w * w
+        n_eff = sw * sw / sw2 if sw2 > 0.0 else 1.0
+        tau = self._tau_base * math.sqrt(n_eff)
+        cur = est.params.tau_acc_s
+        if abs(tau - cur) > 0.05 * cur:
+            est.set_tau_acc(tau, 1.0 / n_eff)
 
     def _lane_quats(self) -> list[Quat | None]:
         """Each lane's attitude (body -> NED) up to the newest sample, None before its first, for a switch:

@@ -216,15 +216,18 @@ def autopilot_estimator(cfg: Config) -> Config:
     the period, so integrating them loses the motion in between; the inclination reference must correct
     faster than on the board's 100 Hz stream. Measured on dronekit_flight.tlog (2.9 Hz, tilt against the
     autopilot's EKF where |a| is within 5 % of g, p90 |roll| / |pitch|): tau_acc_s 1 s 2.4° / 2.3°,
-    3 s 2.4° / 2.2°, 5 s 2.9° / 2.5°, 10 s 5.9° / 3.4°, 20 s 10.1° / 8.2°."""
+    3 s 2.4° / 2.2°, 5 s 2.9° / 2.5°, 10 s 5.9° / 3.4°, 20 s 10.1° / 8.2°. That error is the sampling's,
+    the same for every IMU of the autopilot, so the virtual IMU's τ_acc is not scaled with their number
+    (``[estimator] tau_acc_scaling``) either."""
     tau = cfg.replay.autopilot_tau_acc_s
     params = cfg.estimator.params
-    if tau <= 0.0 or not hasattr(params, "tau_acc_s") or params.tau_acc_s == tau:
+    if tau <= 0.0 or not hasattr(params, "tau_acc_s"):
         return cfg
-    log.info("autopilot tlog: estimator tau_acc_s %g s instead of %g s ([replay] autopilot_tau_acc_s)",
-             tau, params.tau_acc_s)
+    if params.tau_acc_s != tau:
+        log.info("autopilot tlog: estimator tau_acc_s %g s instead of %g s ([replay] autopilot_tau_acc_s)",
+                 tau, params.tau_acc_s)
     return dataclasses.replace(cfg, estimator=dataclasses.replace(
-        cfg.estimator, params=dataclasses.replace(params, tau_acc_s=tau)))
+        cfg.estimator, params=dataclasses.replace(params, tau_acc_s=tau), tau_acc_scaling=False))
 
 
 def _imu_sample(b: BodyImuSample, seq: int) -> ImuSample:

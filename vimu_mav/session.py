@@ -161,7 +161,7 @@ def pipeline_config(cfg: Config, params: ParamRegistry | None = None,
     slots = imu_indices(cfg)
     return PipelineConfig(mounts=tuple(mounts), estimator=cfg.estimator.method, estimator_params=est,
                           fusion=fus, nav=nav, calibrations=calibrations, max_dt_s=max_dt_s,
-                          board_index=tuple(slots))
+                          board_index=tuple(slots), tau_acc_scaling=cfg.estimator.tau_acc_scaling)
 
 
 def load_calibrations(cfg: Config) -> dict[int, ImuCalibration]:
