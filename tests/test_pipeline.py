@@ -407,6 +407,28 @@ def test_the_estimator_on_the_virtual_imu_holds_the_inclination_longer_by_the_nu
     assert np.all(np.abs(v[:, 0] / v[:, 1] - 1.0) < 0.2), (v[:, 0] / v[:, 1]).min()
 
 
+def test_after_a_switch_the_virtual_imus_time_constant_waits_until_the_lanes_state_is_forgotten():
+    """Three IMUs, one stuck: the switch hands over a lane's state, made at τ_acc; τ_acc·√N_eff for the two
+    left resumes 2 τ_acc later (raised at once, the largest fused / healthy RMSE ratio of bench/faults.py
+    --imus 3 was 1.26 for a stuck IMU, against 1.00)."""
+    sim = BoardSim(SimConfig(scenario="hover", duration_s=32.0, seed=1, n_imu=3, faults=("2:stuck:6:32",)))
+    truth = sim.truth()
+    events, _ = decode_all(b"".join(b for _, b in sim.wire()))
+    est = load_config(None).estimator
+    tau = est.params.tau_acc_s
+    p = Pipeline(PipelineConfig(mounts=sim_mounts(sim, truth), estimator_params=est.params))
+    seen = []
+    for ev in events:
+        for e in p.step(ev):
+            seen.append((e.t_us * 1e-6, p.estimator.params.tau_acc_s))
+    t = np.array([x[0] for x in seen])
+    v = np.array([x[1] for x in seen])
+    assert p.recovery.switches == 1
+    assert np.all(np.abs(v[(t > 2.0) & (t < 6.0)] / (tau * math.sqrt(3.0)) - 1.0) < 0.05)
+    assert np.all(v[(t > 6.2) & (t < 6.0 + 1.9 * tau)] == tau)
+    assert np.all(np.abs(v[t > 6.2 + 2.0 * tau] / (tau * math.sqrt(2.0)) - 1.0) < 0.05)
+
+
 def test_with_two_healthy_imus_left_the_switch_takes_their_fused_lanes():
     """Three IMUs, one excluded: the attitude becomes the health-weighted fusion of the two remaining lanes
     (not the heavier lane alone, whose own errors would then be the output's); the rest of the state is

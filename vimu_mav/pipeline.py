@@ -360,6 +360,7 @@ class Pipeline:
         self._follow_bias = hasattr(self.estimator, "shift_gyr_bias") and not self._chip
         # τ_acc of the estimator on the virtual IMU, from the weights (PipelineConfig.tau_acc_scaling)
         self._tau_base = 0.0
+        self._tau_hold_us = -(1 << 62)
         if cfg.tau_acc_scaling and self.n_imu >= 2 and hasattr(self.estimator, "set_tau_acc"):
             self._tau_base = self.estimator.params.tau_acc_s
             self.estimator.set_tau_acc(self._tau_base * math.sqrt(self.n_imu), 1.0 / self.n_imu)
@@ -505,7 +506,13 @@ class Pipeline:
                 # (a handover has set the bias for the offset after this epoch's release step already)
                 follow_bias_shift(est, old, shift)
         if self._tau_base:
-            self._scale_tau(est, v.health, bodies)
+            if recovered:
+                # the estimator's state is now a lane's, made at τ_acc: that τ_acc for 2 τ_acc, until the
+                # low-pass has forgotten it (raised at once, three IMUs, one stuck, 2 × 100 Hz: largest fused /
+                # healthy RMSE ratio 1.26 against 1.00 over 6 boards, bench/faults.py --imus 3)
+                self._tau_hold_us = t_us + int(2e6 * self._tau_base)
+            if t_us >= self._tau_hold_us:
+                self._scale_tau(est, v.health, bodies)
         chip = self._chip_attitude() if self._chip else None
         if chip is None:
             if not recovered:                            # (recovered: this epoch is integrated already)
