@@ -589,8 +589,8 @@ def _convert_lp2(s1: float, s2: float, old: tuple[float, float, float, float, fl
     coefficients ``old`` to ``new``, ``r`` = new period / old period: the last two outputs are recovered
     from the old states for a slowly varying input x ≈ y (s2 = (b2 − a2)·y1, s1 = (b1 + b2 − a1)·y1 −
     a2·y2), the older one placed at the new period on the same slope, and the new states built from them."""
-    b0, b1, b2, a1, a2 = old
-    B0, B1, B2, A1, A2 = new
+    _, b1, b2, a1, a2 = old
+    _, B1, B2, A1, A2 = new
     y1 = s2 / (b2 - a2)
     y2 = ((b1 + b2 - a1) * y1 - s1) / a2
     y2 = y1 - (y1 - y2) * r
