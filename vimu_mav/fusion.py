@@ -178,8 +178,9 @@ class FusionParams:
     low-pass over ``tau_slow_s`` is the persistence), without waiting for its accumulated excess
     (which needs 0.8 s at 1.1–1.3). Once they run, the slow gate's excess over 1 counts
     ``slow_excess_gain`` [4]× (one sample still adds at most ``(cusum_step − 1)·dt``). 2 × 100 Hz ramps,
-    ``python bench/faults.py --kinds gyro_bias_ramp --nominal 0 --seeds 12``: largest fused / healthy
-    ratio 1.220 against 1.820 with ``attr_slow_start`` 0, no wrong hold against 1, mean latency 4.10 s
+    ``python bench/faults.py --kinds gyro_bias_ramp --nominal 0 --seeds 12`` (measured when they were
+    added, before the virtual IMU's τ_acc scaling, pipeline.py, which makes it 1.229): largest fused /
+    healthy ratio 1.220 against 1.820 with ``attr_slow_start`` 0, no wrong hold against 1, mean latency 4.10 s
     against 4.65 s; in hover (``--scenario hover``) 4 wrong holds of 24 against 3, largest ratio 2.46
     against 7.19. Their evidence integrated from the early start, rather than over the hold's wait,
     chose worse in hover (6 wrong holds of 24). The nominal 30-minute peaks (0.43, 2 × 100 Hz; 0.32,
