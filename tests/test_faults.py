@@ -167,8 +167,9 @@ def test_two_imu_ramp_is_attributed_by_the_references_started_before_the_slow_ga
 def test_two_imu_ramp_with_early_checks_is_held_out_sooner_on_the_slow_gates_excess():
     """slow_excess_gain: once the reference checks run early, the slow gate's excess over 1 counts 4×
     (one sample still adds at most (cusum_step − 1)·dt). This board's ramp on IMU 1 is set aside (IMU 0
-    held alone, the references not yet decisive) at 19.28 s against 19.84 s with a gain of 1, IMU 0 is
-    never excluded, and the fault is attributed later."""
+    held alone, the references not yet decisive) at 19.24 s against 19.35 s with a gain of 1, IMU 0 is
+    never excluded, and the fault is attributed later. (Before the gravity reference was compared along
+    the disagreement only, which supports the choice to hold sooner: 19.28 s against 19.84 s.)"""
     cfg = SimConfig(scenario="flight", duration_s=40.0, seed=2, n_imu=2, faults=("1:gyro_bias_ramp:15:30:0.2",))
     first = {}
     for gain in (4.0, 1.0):
@@ -176,7 +177,24 @@ def test_two_imu_ramp_with_early_checks_is_held_out_sooner_on_the_slow_gates_exc
         assert first_attributed_exclusion(ev, 1) is not None
     fast, slow = first[4.0], first[1.0]
     assert fast.reasons & FaultReason.UNRESOLVED and fast.reasons & FaultReason.DISAGREE_GYR, fast.text
-    assert fast.t_us <= slow.t_us - 250_000
+    assert fast.t_us <= slow.t_us - 100_000
+
+
+def test_a_hover_ramp_is_told_apart_by_gravity_during_an_altitude_change():
+    """In this hover an altitude change (vertical acceleration up to 1.2 m/s², 15–18.5 s) keeps
+    | |f| − g | above attr_calm_mps2 through the ramp's first seconds, without tilting f. A gravity
+    reference on calm epochs only (attr_calm_only) leaves the field direction alone, whose error is as
+    large as the early separation: IMU 1, the healthy one, was set aside at 18.52 s and the faulty IMU 0
+    held alone until 20.27 s. Compared along the disagreement, with the common error across it added to
+    the separation required, gravity holds the healthy IMU from the start (fused 1.27° against 2.97°)."""
+    cfg = SimConfig(scenario="hover", duration_s=30.0, seed=6, n_imu=2, faults=("0:gyro_bias_ramp:15:30:0.2",))
+    first, t, ef, ek, _ = first_exclusion_of(cfg, FusionParams(), 0)
+    assert first.t_us * 1e-6 - 15.0 <= 3.7
+    t2, ef2, _, _, ev2 = simulate(cfg, FusionParams(attr_calm_only=True))
+    set_aside = [e for e in ev2 if e.new == Health.EXCLUDED and e.imu == 1]
+    assert set_aside and set_aside[0].reasons & FaultReason.UNRESOLVED, [e.text for e in ev2]
+    win = t >= 15.0
+    assert rms(ef[win]) <= 0.6 * rms(ef2[t2 >= 15.0])
 
 
 def test_gyro_bias_step_in_flight():

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from vimu_mav.align import MountConfig
-from vimu_mav.fusion import FusionParams, VirtualImu, _SlowError, fuse_attitudes, fuse_vectors
+from vimu_mav.fusion import FusionParams, VirtualImu, _along, _SlowError, fuse_attitudes, fuse_vectors
 from vimu_mav.rotations import quat_from_rotvec, quat_mul, quat_rotate, rotation_matrix
 from vimu_mav.samples import FaultReason, Health, ImuSample, RawCounts, SampleFlags
 
@@ -343,6 +343,26 @@ def test_dropout_timeout_within_five_periods():
     te = exclusion_time(ev, 1, 5.0)
     assert te is not None and (te - last) * b.rate_hz <= 5.0
     assert [e for e in ev if e.imu == 1 and e.new == Health.EXCLUDED][0].reasons & FaultReason.TIMEOUT
+
+
+def test_the_gravity_reference_tells_two_gyros_apart_only_along_their_disagreement():
+    """_along: a linear acceleration tilts both accelerometers' directions alike (the common error, here
+    mostly across the disagreement): the distances along it are the healthy IMU's share of that error
+    and the faulty one's drift minus it; the full distances would be nearly equal."""
+    def unit(v):
+        v = np.asarray(v, float)
+        return (v / np.linalg.norm(v)).tolist()
+    r = unit([0.0, 0.0, 1.0])
+    healthy = unit([0.002, 0.03, 1.0])          # the accelerometer's common error: 0.03 rad across, 0.002 along
+    faulty = unit([0.002 + 0.02, 0.03, 1.0])    # the faulty gyro's drift of 0.02 rad, along x
+    (a_h, a_f), across = _along([healthy, faulty], [r, r])
+    assert a_h == pytest.approx(0.002, abs=2e-4) and a_f == pytest.approx(0.022, abs=5e-4)
+    assert across == pytest.approx(0.03, abs=1e-3)
+    full = [float(np.linalg.norm(np.subtract(g, r))) for g in (healthy, faulty)]
+    assert full[1] / full[0] < 1.3 < a_f / a_h
+    # the order does not matter; a pair without a reference gives no distance
+    assert _along([faulty, healthy], [r, r])[0] == pytest.approx([a_f, a_h])
+    assert _along([healthy, None], [r, r])[0] == [math.inf, math.inf]
 
 
 def test_gyro_bias_ramp_detected_after_gate():

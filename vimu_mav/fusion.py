@@ -162,10 +162,17 @@ class FusionParams:
     ``attr_min_obs_s`` [0.25 s] of propagation, so one noisy magnetometer sample cannot decide);
     ``attr_min_rest_rads`` [0.01 rad/s] (gyro at rest); ``attr_min_acc_mps2`` [0.3 m/s²] (accel in
     motion, judged on the mean since the onset over at least ``attr_min_dyn_s`` [2 s]);
-    ``attr_min_rest_acc_mps2`` [0.15 m/s²] (accel at rest, on | |f| − g |); a gyro disagreement uses
-    the gravity direction only while | |f| − g | < ``attr_calm_mps2`` [0.3 m/s²], and has been for
-    ``attr_calm_hold_s`` [0.5 s] (the tail of a manoeuvre is still in the low-passed accelerometers:
-    anchored on it, the healthy IMU's term holds the anchor's error and a faulty one's drift can cancel it);
+    ``attr_min_rest_acc_mps2`` [0.15 m/s²] (accel at rest, on | |f| − g |); a gyro disagreement
+    compares each IMU's propagated gravity with its accelerometer along the two propagated directions'
+    disagreement (across it the error is common to both); as it is while | |f| − g | <
+    ``attr_calm_mps2`` [0.3 m/s²], and has been for ``attr_calm_hold_s`` [0.5 s], at an anchor taken
+    so (the tail of a manoeuvre is still in the low-passed accelerometers: anchored on it, the healthy
+    IMU's term holds the anchor's error and a faulty one's drift can cancel it); else, unless
+    ``attr_calm_only`` [False], with the separation required grown by the mean remainder across, which
+    measures the common error (a hover's altitude change keeps | |f| − g | above 0.3 m/s² for
+    seconds without tilting f:
+    ``python bench/faults.py --scenario hover --kinds gyro_bias_ramp --nominal 0 --seeds 12``, wrong
+    holds 4 of 24 → 0, largest fused / healthy ratio 2.47 → 1.64; uncalibrated gyro steps 2.85 → 1.68);
     ``reference_max_age_s`` [0.5 s]: an older attitude reference is not used. Safety of the
     attribution: a reference term is used only when its smaller value is at most ``attr_max_lo_rad``
     [0.05 rad] (it must agree with the healthy IMU); the field direction only while its error bound
@@ -257,6 +264,7 @@ class FusionParams:
     attr_min_rest_acc_mps2: float = 0.15
     attr_calm_mps2: float = 0.3
     attr_calm_hold_s: float = 0.5
+    attr_calm_only: bool = False
     attr_mag_max_err_rad: float = 0.05
     attr_persist_s: float = 0.1
     attr_max_lo_rad: float = 0.05
@@ -499,6 +507,28 @@ def _propagate(v: list[float], wx: float, wy: float, wz: float, dt: float) -> No
     nz = z - dt * (wx * y - wy * x)
     n = math.sqrt(nx * nx + ny * ny + nz * nz)
     v[0], v[1], v[2] = nx / n, ny / n, nz / n
+
+
+def _along(gs: Sequence[Sequence[float] | None], rs: Sequence[Sequence[float] | None]
+           ) -> tuple[list[float], float]:
+    """Two IMUs' propagated directions ``gs`` against their references ``rs`` (unit vectors, body FRD):
+    the distances |(g_k − r_k)·d̂| along their disagreement d̂ = (g_1 − g_0)/|g_1 − g_0|, the only
+    component that tells the two apart, and the mean remainder across it (rad), an error the two share
+    (a linear acceleration in the accelerometers, a common gyro bias since the anchor)."""
+    g0, g1 = gs
+    r0, r1 = rs
+    if g0 is None or g1 is None or r0 is None or r1 is None:
+        return [math.inf, math.inf], math.inf
+    d = _unit([g1[0] - g0[0], g1[1] - g0[1], g1[2] - g0[2]])
+    if d is None:
+        return [0.0, 0.0], 0.0
+    out, across = [], 0.0
+    for g, r in ((g0, r0), (g1, r1)):
+        ex, ey, ez = g[0] - r[0], g[1] - r[1], g[2] - r[2]
+        a = ex * d[0] + ey * d[1] + ez * d[2]
+        out.append(abs(a))
+        across += 0.5 * math.sqrt(max(0.0, ex * ex + ey * ey + ez * ez - a * a))
+    return out, across
 
 
 def _ewma_wins(D: list[float], dd: list[float], a: float) -> list[float]:
@@ -1760,11 +1790,17 @@ class VirtualImu:
         cancel."""
         out = []
         for im in pair:
-            ua = _unit(im.lp_y[3:6] if im.lp_y is not None else im.y[3:6])
+            ua = self._lp_dir(im)
             oa = _unit(im.obs_a_lp) if im.obs_a_lp is not None else None
             out.append(_norm3(oa[0] - ua[0], oa[1] - ua[1], oa[2] - ua[2])
                        if ua is not None and oa is not None else math.inf)
         return out
+
+    @staticmethod
+    def _lp_dir(im: _Imu) -> list[float] | None:
+        """The IMU's low-passed specific force direction (unit, body FRD), what its gyro-propagated
+        gravity is compared with."""
+        return _unit(im.lp_y[3:6] if im.lp_y is not None else im.y[3:6])
 
     def _gravity_off(self, pair: list[_Imu]) -> bool:
         """Both gravity terms beyond ``attr_max_lo_rad``: the gravity reference is not credible."""
@@ -1801,7 +1837,7 @@ class VirtualImu:
             # (re-)anchor at a calm epoch: first, or when both IMUs' propagated gravity disagrees with
             # their own accelerometers (the anchor held a linear acceleration: start afresh)
             for im in pair:
-                im.obs_a = _unit(im.lp_y[3:6] if im.lp_y is not None else im.y[3:6])
+                im.obs_a = self._lp_dir(im)
                 im.obs_a_lp = None if im.obs_a is None else list(im.obs_a)
             self._obs_a_anchored = True
         g = self._obs_g
@@ -1846,23 +1882,29 @@ class VirtualImu:
             if self._ref_rest and self._reference_gravity() is not None:
                 return [_norm3(*im.lp_y[0:3]) if im.lp_y else 0.0 for im in pair], p.attr_min_rest_rads
             # Gravity: each IMU's own accelerometer (a faulty one cannot corrupt the healthy one's
-            # reference), low-passed like its propagated direction, only when |f| ≈ g now and at the
-            # observers' anchor. Field, unfiltered (a low-pass would lag the propagated one): the pair's
-            # mean (magnetometers agree on a gyro fault; the common noise cancels in the difference),
-            # within a bound b_m (rad) on its own error: the monitored error per radian of rotation
-            # (uncalibrated, or not yet checked: 1) times the rotation since the onset; a common
-            # reference error e moves the two statistics apart by at most 2e, typically by about e (the
+            # reference), low-passed like its propagated direction, compared along the two propagated
+            # directions' disagreement only: across it the error is common (a linear acceleration, now
+            # or at the anchor; a common gyro bias) and tells nothing. When |f| ≈ g now and at the
+            # observers' anchor, as it is; else (unless attr_calm_only) the separation required grows
+            # by that remainder across, a measure of the common error along. Field, unfiltered (a
+            # low-pass would lag the propagated one): the pair's mean (magnetometers agree on a gyro
+            # fault; the common noise cancels in the difference), within a bound b_m (rad) on its own
+            # error: the monitored error per radian of rotation (uncalibrated, or not yet checked: 1)
+            # times the rotation since the onset; a common reference error e moves the two statistics apart by at most 2e, typically by about e (the
             # rate is already the peak seen): the separation required grows by b_m. A term whose
             # smaller value exceeds attr_max_lo_rad is not credible (the reference disagrees with both
             # IMUs) and is left out.
             st = [0.0] * len(pair)
             n_terms = 0
             extra = 0.0
-            if self._obs_a_anchored and self._calm_held() and all(im.obs_a is not None for im in pair):
+            calm = self._obs_a_anchored and self._calm_held()
+            if (calm or not p.attr_calm_only) and all(im.obs_a is not None for im in pair):
                 ga = self._gravity_terms(pair)
                 if min(ga) <= p.attr_max_lo_rad and max(ga) < math.inf:
-                    st = [x + y for x, y in zip(st, ga)]
+                    st, across = _along([_unit(im.obs_a_lp) for im in pair], [self._lp_dir(im) for im in pair])
                     n_terms += 1
+                    if not calm:
+                        extra += across
             b_m = self._mag_budget()
             mags = [im.mag for im in pair if im.mag is not None and not im.mag_excl]
             if b_m <= p.attr_mag_max_err_rad and len(mags) == len(pair) and \
@@ -1873,7 +1915,7 @@ class VirtualImu:
                     if min(gm) <= p.attr_max_lo_rad + b_m:
                         st = [x + y for x, y in zip(st, gm)]
                         n_terms += 1
-                        extra = b_m
+                        extra += b_m
             if not n_terms:
                 return st, math.inf      # no credible reference now: no attribution
             return st, p.attr_min_rad + extra
