@@ -197,6 +197,17 @@ def test_a_hover_ramp_is_told_apart_by_gravity_during_an_altitude_change():
     assert rms(ef[win]) <= 0.6 * rms(ef2[t2 >= 15.0])
 
 
+def test_a_gravity_anchor_taken_in_motion_is_kept_when_it_has_gathered_more_separation_than_error():
+    """attr_keep_anchor: this hover ramp's reference checks start (17.29 s) during an altitude change, the
+    gravity anchor taken in motion. At the first calm epoch (18.0 s) it had separated the two IMUs by
+    0.006 rad along their disagreement, with 0.003 rad of common error across it: kept, the faulty IMU
+    is set aside at 18.24 s; re-taken, the separation starts again from zero, 18.63 s."""
+    cfg = SimConfig(scenario="hover", duration_s=30.0, seed=2, n_imu=2, faults=("1:gyro_bias_ramp:15:30:0.2",))
+    first = {keep: first_exclusion_of(cfg, FusionParams(attr_keep_anchor=keep), 1)[0] for keep in (True, False)}
+    assert all(e.reasons & FaultReason.UNRESOLVED for e in first.values()), [e.text for e in first.values()]
+    assert first[True].t_us <= first[False].t_us - 300_000
+
+
 def test_gyro_bias_step_in_flight():
     cfg = SimConfig(scenario="flight", duration_s=26.0, seed=0, n_imu=2, faults=("0:gyro_bias_step:15:24:2.887",))
     t, ef, ek, w, ev = simulate(cfg)

@@ -173,6 +173,8 @@ class FusionParams:
     seconds without tilting f:
     ``python bench/faults.py --scenario hover --kinds gyro_bias_ramp --nominal 0 --seeds 12``, wrong
     holds 4 of 24 → 0, largest fused / healthy ratio 2.47 → 1.64; uncalibrated gyro steps 2.85 → 1.68);
+    an anchor taken in motion is re-taken at the first calm epoch only when that remainder is at least
+    the separation gathered along (``attr_keep_anchor`` [True]; else always: hover ramps 1.64 → 1.47);
     ``reference_max_age_s`` [0.5 s]: an older attitude reference is not used. Safety of the
     attribution: a reference term is used only when its smaller value is at most ``attr_max_lo_rad``
     [0.05 rad] (it must agree with the healthy IMU); the field direction only while its error bound
@@ -265,6 +267,7 @@ class FusionParams:
     attr_calm_mps2: float = 0.3
     attr_calm_hold_s: float = 0.5
     attr_calm_only: bool = False
+    attr_keep_anchor: bool = True
     attr_mag_max_err_rad: float = 0.05
     attr_persist_s: float = 0.1
     attr_max_lo_rad: float = 0.05
@@ -1802,6 +1805,15 @@ class VirtualImu:
         gravity is compared with."""
         return _unit(im.lp_y[3:6] if im.lp_y is not None else im.y[3:6])
 
+    def _anchor_poor(self, pair: list[_Imu]) -> bool:
+        """Whether a gravity anchor taken in motion should be re-taken at a calm epoch: its common error
+        (the remainder across the disagreement) at least the separation it has gathered along it (unless
+        ``attr_keep_anchor``, always)."""
+        if not self.params.attr_keep_anchor or any(im.obs_a_lp is None for im in pair):
+            return True
+        along, across = _along([_unit(im.obs_a_lp) for im in pair], [self._lp_dir(im) for im in pair])
+        return across >= abs(along[0] - along[1])
+
     def _gravity_off(self, pair: list[_Imu]) -> bool:
         """Both gravity terms beyond ``attr_max_lo_rad``: the gravity reference is not credible."""
         return min(self._gravity_terms(pair)) > self.params.attr_max_lo_rad
@@ -1833,9 +1845,11 @@ class VirtualImu:
             self._obs_calm_s += dt
         else:
             self._obs_calm_s = 0.0
-        if self._calm_held() and (not self._obs_a_anchored or self._gravity_off(pair)):
-            # (re-)anchor at a calm epoch: first, or when both IMUs' propagated gravity disagrees with
-            # their own accelerometers (the anchor held a linear acceleration: start afresh)
+        if self._calm_held() and (not self._obs_a_anchored and self._anchor_poor(pair)
+                                  or self._gravity_off(pair)):
+            # (re-)anchor at a calm epoch: first (unless the anchor taken in motion has gathered more
+            # separation than error), or when both IMUs' propagated gravity disagrees with their own
+            # accelerometers (the anchor held a linear acceleration: start afresh)
             for im in pair:
                 im.obs_a = self._lp_dir(im)
                 im.obs_a_lp = None if im.obs_a is None else list(im.obs_a)
@@ -1890,8 +1904,9 @@ class VirtualImu:
             # low-pass would lag the propagated one): the pair's mean (magnetometers agree on a gyro
             # fault; the common noise cancels in the difference), within a bound b_m (rad) on its own
             # error: the monitored error per radian of rotation (uncalibrated, or not yet checked: 1)
-            # times the rotation since the onset; a common reference error e moves the two statistics apart by at most 2e, typically by about e (the
-            # rate is already the peak seen): the separation required grows by b_m. A term whose
+            # times the rotation since the onset; a common reference error e moves the two statistics
+            # apart by at most 2e, typically by about e (the rate is already the peak seen): the
+            # separation required grows by b_m. A term whose
             # smaller value exceeds attr_max_lo_rad is not credible (the reference disagrees with both
             # IMUs) and is left out.
             st = [0.0] * len(pair)
