@@ -22,6 +22,7 @@ translations with 30° tilts, lever arms): the number of exclusions (target 0).
     python bench/faults.py --uncalibrated        # mounts without magnetometer calibration
     python bench/faults.py --scenario static --kinds noise --nominal 0   # without vibration
     python bench/faults.py --fusion weight_cap_factor=1 --nominal 0      # equal weights (FusionParams overrides)
+    python bench/faults.py --kinds gyro_bias_ramp --value gyro_bias_ramp=0.35 --nominal 0   # a faster ramp
 """
 from __future__ import annotations
 
@@ -107,6 +108,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--uncalibrated", action="store_true",
                     help="mounts without magnetometer calibration (raw hard/soft-iron errors in the fields, as "
                          "the service runs without a configured calibration)")
+    ap.add_argument("--value", action="append", default=[], metavar="KIND=VALUE",
+                    help="a fault kind's simulator VALUE instead of the table's (repeatable; per axis: °/s for "
+                         "gyro_bias_step, °/s² for gyro_bias_ramp, m/s² for acc_bias_step; noise: a factor), e.g. "
+                         "gyro_bias_ramp=0.35 (0.61 °/s² as a vector norm)")
     fusion_gain.add_fusion_option(ap)
     args = ap.parse_args(argv)
     fparams = fusion_overrides(args.fusion)
@@ -127,6 +132,18 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         ap.error(f"--kinds: unknown {', '.join(sorted(unknown))}; accepted: {', '.join(k for _, k, _ in KINDS)}")
     kinds = [row for row in KINDS if not only or row[1] in only]
+    values = {}
+    for item in args.value:
+        k, sep, v = item.partition("=")
+        if not sep or k not in {kind for _, kind, val in KINDS if val is not None}:
+            ap.error(f"--value {item!r}: expected KIND=VALUE for one of "
+                     + ", ".join(kind for _, kind, val in KINDS if val is not None))
+        try:
+            values[k] = float(v)
+        except ValueError:
+            ap.error(f"--value {item!r}: {v!r} is not a number")
+    kinds = [(f"{kind}={values[kind]:g}" if kind in values else label, kind, values.get(kind, value))
+             for label, kind, value in kinds]
     for label, kind, value in (kinds if args.seeds > 0 else ()):   # --seeds 0: the nominal run only
         lats, extra, fe, fh, rf, rh, ratios = [], [], 0, 0, [], [], []
         n_runs = 0
