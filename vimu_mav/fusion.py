@@ -1906,9 +1906,8 @@ class VirtualImu:
             # error: the monitored error per radian of rotation (uncalibrated, or not yet checked: 1)
             # times the rotation since the onset; a common reference error e moves the two statistics
             # apart by at most 2e, typically by about e (the rate is already the peak seen): the
-            # separation required grows by b_m. A term whose
-            # smaller value exceeds attr_max_lo_rad is not credible (the reference disagrees with both
-            # IMUs) and is left out.
+            # separation required grows by b_m. A term whose smaller value exceeds attr_max_lo_rad is not
+            # credible (the reference disagrees with both IMUs) and is left out.
             st = [0.0] * len(pair)
             n_terms = 0
             extra = 0.0
