@@ -81,3 +81,15 @@ def test_a_gyro_step_at_the_end_of_a_manoeuvre_is_not_attributed_to_the_healthy_
     assert not blamed, f"healthy IMU{2 - imu} excluded as the culprit from t={blamed[0]:.2f} s"
     j = int(np.searchsorted(t, 29.9))
     assert health[j][imu].state == Health.EXCLUDED and health[j][1 - imu].weight > 0.99
+
+
+def test_without_a_credible_reference_the_hold_goes_to_the_imu_gravity_favours_along_the_disagreement():
+    """Seed 0, a 5 °/s step on IMU 1 (index 0) in a manoeuvre: the field carries no calibration and the
+    accelerometers a linear acceleration of about 0.17 rad across the disagreement, so nothing can
+    attribute the fault, and the unresolved split must hold one IMU alone. Along the disagreement the
+    faulty IMU's propagated gravity stood 0.07 rad from its accelerometer, the healthy one's 0.008 rad:
+    the healthy IMU is held (by the lower index, as before, the faulty one was, until 16.8 s)."""
+    t, _, health = run_uncalibrated(0, seed=0, fault="gyro_bias_step:{t0:g}:30:2.88675")
+    out = [(t[j], k) for j, h in enumerate(health) for k in (0, 1) if h[k].state == Health.EXCLUDED]
+    assert out and out[0][1] == 0, out[:1]
+    assert not [x for x in out if x[1] == 1]

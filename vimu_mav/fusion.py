@@ -2034,11 +2034,19 @@ class VirtualImu:
         # ... else the one the reference checks favoured over the wait (integrated), ...
         if self._wait_t0 is not None and self._wait_ev != 0.0:
             return a if self._wait_ev > 0.0 else b
-        # ... else the one the reference checks favour, else the lower index
+        # ... else the one the reference checks favour, else (a gyro disagreement) the one whose
+        # propagated gravity lies nearer its accelerometer along the disagreement even where the
+        # common error makes that no attribution (uncalibrated field in a manoeuvre: 2 × 100 Hz, 12
+        # boards, 5 of 24 gyro steps held the faulty IMU by the lower index, 2 by this), else the
+        # lower index
         if self._obs_on:
             st, _ = self._stats(pair, kind)
             if st[0] != st[1]:
                 return a if st[0] < st[1] else b
+            if kind & R_DISAGREE_GYR and all(im.obs_a_lp is not None for im in pair):
+                h, _ = _along([_unit(im.obs_a_lp) for im in pair], [self._lp_dir(im) for im in pair])
+                if h[0] != h[1] and max(h) < math.inf:
+                    return a if h[0] < h[1] else b
         return a
 
     def _unresolved_step(self, dt: float, t: int) -> None:
