@@ -1805,13 +1805,18 @@ class VirtualImu:
         gravity is compared with."""
         return _unit(im.lp_y[3:6] if im.lp_y is not None else im.y[3:6])
 
+    def _gravity_along(self, pair: list[_Imu]) -> tuple[list[float], float]:
+        """:func:`_along` of the pair's gyro-propagated gravity against each IMU's own accelerometer."""
+        return _along([_unit(im.obs_a_lp) if im.obs_a_lp is not None else None for im in pair],
+                      [self._lp_dir(im) for im in pair])
+
     def _anchor_poor(self, pair: list[_Imu]) -> bool:
         """Whether a gravity anchor taken in motion should be re-taken at a calm epoch: its common error
         (the remainder across the disagreement) at least the separation it has gathered along it (unless
         ``attr_keep_anchor``, always)."""
         if not self.params.attr_keep_anchor or any(im.obs_a_lp is None for im in pair):
             return True
-        along, across = _along([_unit(im.obs_a_lp) for im in pair], [self._lp_dir(im) for im in pair])
+        along, across = self._gravity_along(pair)
         return across >= abs(along[0] - along[1])
 
     def _gravity_off(self, pair: list[_Imu]) -> bool:
@@ -1915,7 +1920,7 @@ class VirtualImu:
             if (calm or not p.attr_calm_only) and all(im.obs_a is not None for im in pair):
                 ga = self._gravity_terms(pair)
                 if min(ga) <= p.attr_max_lo_rad and max(ga) < math.inf:
-                    st, across = _along([_unit(im.obs_a_lp) for im in pair], [self._lp_dir(im) for im in pair])
+                    st, across = self._gravity_along(pair)
                     n_terms += 1
                     if not calm:
                         extra += across
@@ -2044,7 +2049,7 @@ class VirtualImu:
             if st[0] != st[1]:
                 return a if st[0] < st[1] else b
             if kind & R_DISAGREE_GYR and all(im.obs_a_lp is not None for im in pair):
-                h, _ = _along([_unit(im.obs_a_lp) for im in pair], [self._lp_dir(im) for im in pair])
+                h, _ = self._gravity_along(pair)
                 if h[0] != h[1] and max(h) < math.inf:
                     return a if h[0] < h[1] else b
         return a
