@@ -11,7 +11,12 @@ For every single-IMU fault kind of the simulator, on each IMU in turn and over s
   window; wrong holds: an unresolved two-IMU split that set the healthy IMU aside for a while (the
   faulty one held alone until the attribution succeeded);
 * attitude RMSE during the fault window of the estimator on the virtual IMU against the same estimator
-  on the healthy IMU alone (target ratio <= 1.2).
+  on the healthy IMU alone (target ratio <= 1.2); beside the largest ratio, "no fault": that board's
+  ratio over the same window without the fault (the simulator's random streams are per IMU and per
+  fault, so up to the onset it is the same run). Where one IMU is much better than the other, the
+  virtual IMU is worse than the better one without any fault, and the exclusion, which hands the
+  output to that IMU, lowers the ratio. (The virtual IMU's RMSE with the fault against its own without
+  it says little: one IMU left loses what the average of two biased IMUs cancels.)
 
 Then a long nominal run (default 30 simulated minutes of the flight profile: vibration, yaw turns,
 translations with 30° tilts, lever arms): the number of exclusions (target 0).
@@ -125,8 +130,20 @@ def main(argv: list[str] | None = None) -> int:
           f"{'uncalibrated (RMSE: inclination)' if args.uncalibrated else 'calibrated (truth; RMSE: total angle)'}"
           + (f"; fusion {', '.join(args.fusion)}" if args.fusion else ""))
     print(f"{'fault':<22} {'runs':>4} {'detected':>8} {'lat mean s':>10} {'lat max s':>9} {'extra':>14} "
-          f"{'wrong excl':>10} {'wrong hold':>10} {'RMSE fused':>10} {'RMSE healthy':>12} {'ratio max':>9}")
+          f"{'wrong excl':>10} {'wrong hold':>10} {'RMSE fused':>10} {'RMSE healthy':>12} {'ratio max':>9} "
+          f"{'no fault':>8}")
     ok_all = True
+    over_all: list[tuple[float, float]] = []   # (ratio, no-fault ratio) of the runs above 1.2
+    no_fault_runs: dict[int, tuple[float, list[float]]] = {}
+
+    def no_fault(seed: int) -> tuple[float, list[float]]:
+        """(fused, [single k]) RMSE over the fault window of the same board without the fault."""
+        if seed not in no_fault_runs:
+            cfg = SimConfig(scenario=args.scenario, duration_s=args.duration, seed=seed, n_imu=args.imus, **rate)
+            fused, singles, _ = attitude_rmse(run_session(cfg, fparams), settle_s=0.0, window=(T0, T1))
+            no_fault_runs[seed] = (fused, singles)
+        return no_fault_runs[seed]
+
     only = {k for k in args.kinds.split(",") if k}
     unknown = only - {k for _, k, _ in KINDS}
     if unknown:
@@ -145,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
     kinds = [(f"{kind}={values[kind]:g}" if kind in values else label, kind, values.get(kind, value))
              for label, kind, value in kinds]
     for label, kind, value in (kinds if args.seeds > 0 else ()):   # --seeds 0: the nominal run only
-        lats, extra, fe, fh, rf, rh, ratios = [], [], 0, 0, [], [], []
+        lats, extra, fe, fh, rf, rh, ratios, base = [], [], 0, 0, [], [], [], []
         n_runs = 0
         for seed in range(args.seeds):
             for imu in range(args.imus):
@@ -165,6 +182,9 @@ def main(argv: list[str] | None = None) -> int:
                 rf.append(fused)
                 rh.append(h)
                 ratios.append(fused / h if h > 0 else math.nan)
+                nf_fused, nf_singles = no_fault(seed)
+                nf_h = float(np.mean([nf_singles[k] for k in range(args.imus) if k != imu]))
+                base.append(nf_fused / nf_h if nf_h > 0 else math.nan)
                 if lat is not None and kind == "dropout":
                     # latency in sample periods after the onset (the first sample not sent)
                     extra.append(lat * cfg.rate_hz)
@@ -180,11 +200,17 @@ def main(argv: list[str] | None = None) -> int:
         else:
             ex = ""
         print(f"{label:<22} {n_runs:>4} {len(det):>4}/{n_runs:<3} {lat_s} {ex:>14} {fe:>10} {fh:>10} "
-              f"{np.mean(rf):10.3f} {np.mean(rh):12.3f} {np.nanmax(ratios):9.3f}")
+              f"{np.mean(rf):10.3f} {np.mean(rh):12.3f} {np.nanmax(ratios):9.3f} "
+              f"{base[int(np.nanargmax(ratios))]:8.3f}")
+        over_all += [(r, b) for r, b in zip(ratios, base) if r > 1.2]
         sys.stdout.flush()
         ok_all &= len(det) == n_runs and fe == 0 and np.nanmax(ratios) <= 1.2
     if args.seeds > 0:
         print(f"targets (all detected, no wrong exclusion, ratio <= 1.2): {'met' if ok_all else 'NOT met'}")
+        if over_all:
+            print(f"ratio above 1.2 on {len(over_all)} run(s); without the fault the same board's ratio over the window "
+                  f"is higher on {sum(r <= b for r, b in over_all)} of them, above 1.2 on "
+                  f"{sum(b > 1.2 for _, b in over_all)}")
     if args.nominal > 0:
         cfg = SimConfig(scenario=args.scenario, duration_s=args.nominal, seed=1234, n_imu=args.imus, **rate)
         run = run_session(cfg, fparams)
