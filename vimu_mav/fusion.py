@@ -54,8 +54,8 @@ Pipeline per epoch (see :mod:`vimu_mav.align` for mounting, lever arm and epoch 
 * **Magnetometer** checked on its own (disagreement; |B| against the calibrated field when the mounts
   carry a magnetometer calibration or ``mag_field_ut`` is given) and excluded alone (``mag_excluded``);
   unresolved, both are left out rather than the wrong one.
-* **Re-admission** after ``readmit_s`` clean (tighter gates: the slow gyro gate and the accelerometer's
-  at ``readmit_frac`` of theirs, the fast gyro gate below its own, since in flight its nominal residual
+* **Re-admission** after ``readmit_s`` clean (tighter gates: the accelerometer's at ``readmit_frac``
+  of its own, the slow gyro gate at ``readmit_slow_frac``, the fast gyro gate below its own, since in flight its nominal residual
   reaches half of it every few seconds), longer after every exclusion (``readmit_backoff``, up to
   ``readmit_max_s``), weight ramped in over ``ramp_s``: an intermittent fault cannot flap. The last IMU
   with data is never excluded for evidence (only for timeout / I²C), and an epoch with only excluded
@@ -130,15 +130,17 @@ class FusionParams:
     --fusion slow_gyro_pooled=false``: flight 0.763 against 0.758, hover 0.609 against 0.595; why is
     not established).
     Offsets: running mean over the first ``offset_learn_s`` [5 s] of agreement, then ``offset_tau_s``
-    [120 s]; ``offset_max_*``: learned offsets are clipped there; ``offset_release_s`` [10 s]: with one
-    IMU left after an attributed exclusion its gyro offset decays to zero (the virtual IMU becomes it; an
-    estimator follows the bias shift), its accelerometer offset over ``offset_release_acc_s`` [0: at
-    once]: an estimator has no accelerometer bias to follow with, and the healthy IMU's lane it adopts at
-    the exclusion (pipeline.LaneRecovery) ran on that accelerometer as it is (a gradual release tilted
-    it by the relative bias over τ_acc: 0.28° 15 s after a stuck exclusion, 2 × 400 Hz, τ_acc 20 s).
+    [30 s], which follows the chips' bias random walk closely enough for the slow gyro gate's 0.4 °/s
+    (with 120 s, 0.5 °/s: see the slow gate below); ``offset_max_*``: learned offsets are clipped
+    there; ``offset_release_s`` [10 s]: with one IMU left after an attributed exclusion its gyro offset
+    decays to zero (the virtual IMU becomes it; an estimator follows the bias shift), its accelerometer
+    offset over ``offset_release_acc_s`` [0: at once]: an estimator has no accelerometer bias to follow
+    with, and the healthy IMU's lane it adopts at the exclusion (pipeline.LaneRecovery) ran on that
+    accelerometer as it is (a gradual release tilted it by the relative bias over τ_acc: 0.28° 15 s
+    after a stuck exclusion, 2 × 400 Hz, τ_acc 20 s).
     Consistency: ``tau_resid_s`` [0.1 s] residual low-pass; gyro gate ``gyr_thr_rads`` [0.035 rad/s =
     2 °/s] + ``gyr_thr_rel`` [0.03] × |ω|; a slow gyro gate for ramps: low-pass ``tau_slow_s``
-    [1.2 s], threshold ``gyr_slow_thr_rads`` [0.0087 rad/s = 0.5 °/s] + ``gyr_slow_thr_rel`` [0.01] ×
+    [1.2 s], threshold ``gyr_slow_thr_rads`` [0.007 rad/s = 0.4 °/s] + ``gyr_slow_thr_rel`` [0.01] ×
     LP(|ω|), after a dead zone of ``gyr_slow_skew_periods`` [1] × T × LP(|ω̇_c|) is taken off each body
     axis c of the residual; LP is the gate's own low-pass, T the smoothed epoch period. A scale mismatch
     D leaves D·LP(ω) in the low-passed residual, at most ‖D‖·LP(|ω|). The chips are not synchronised,
@@ -151,9 +153,18 @@ class FusionParams:
     sooner (``python bench/faults.py``), nominal peaks unchanged. ω and ω̇ come from the fused gyro
     low-passed at second order with ``alpha_tau_s`` [0.045 s: f_c 5 Hz], which keeps the manoeuvres and
     removes the motor vibration (bypassed where f_c nears Nyquist: telemetry at a few Hz). The fixed
-    part keeps a margin: in 30 simulated minutes with three IMUs the largest slow statistic is 0.73
-    (with 0.4 °/s, before the dead zone: 0.91), in hover, where the relative offsets lag the chips'
-    bias random walk by up to 0.2 °/s per axis (``python bench/faults.py --imus 3 --seeds 0``); accel
+    part keeps a margin. In 30 simulated minutes (``python bench/faults.py --seeds 0 [--imus 3]
+    [--scenario hover] [--rate 400]``) the largest slow statistic is 0.57 (2 IMUs, flight), 0.69
+    (hover), 0.75 (3 IMUs), 0.27 (2 × 400 Hz). The relative offsets lag the chips' bias random walk
+    (BNO055 model: 0.005 °/s/√s), by up to 0.2 °/s per axis with ``offset_tau_s`` 120 s; at 30 s
+    less (with 0.5 °/s, three IMUs 0.73 → 0.61), which pays for 0.4 °/s: 2 × 100 Hz ramps on 24
+    boards (``python bench/faults.py --kinds gyro_bias_ramp --nominal 0 --seeds 24 [--scenario
+    hover]``), largest fused / healthy ratio 1.216 → 1.149 (flight), hover 2.80 (one wrong hold) →
+    1.44 (none), mean latency 4.17 → 3.93 s / 3.20 → 2.94 s; either alone did not (0.4 °/s at 120 s:
+    a wrong hold in hover on 12 boards; 30 s at 0.5 °/s: flight 1.217), nor did 0.35 °/s at 30 s or
+    0.4 °/s at 20 s (a wrong hold on 12 boards in flight, 1.76 / 1.72). The cost: a drift slower than
+    about (thr / √3) / ``offset_tau_s`` per axis, 0.008 °/s² (120 s: 0.0024 °/s²), is followed by the
+    offsets until they reach ``offset_max_gyr_rads`` and not by the slow gate; accel
     gate ``acc_thr_mps2`` [0.45 m/s²] + ``acc_thr_rel`` [0.02] × |f|; ``persist_s`` [0.1 s] accumulated
     excess before a gate fires, one sample adding at most ``(cusum_step − 1)·dt`` [3] (at least 5
     samples at 100 Hz); ``cusum_max_s`` [0.5 s] its cap.
@@ -192,8 +203,8 @@ class FusionParams:
     healthy ratio 1.220 against 1.820 with ``attr_slow_start`` 0, no wrong hold against 1, mean latency 4.10 s
     against 4.65 s; in hover (``--scenario hover``) 4 wrong holds of 24 against 3, largest ratio 2.46
     against 7.19. Their evidence integrated from the early start, rather than over the hold's wait,
-    chose worse in hover (6 wrong holds of 24). The nominal 30-minute peaks (0.43, 2 × 100 Hz; 0.32,
-    2 × 400 Hz) never start them.
+    chose worse in hover (6 wrong holds of 24). The nominal 30-minute flight peaks (0.57, 2 × 100 Hz;
+    0.27, 2 × 400 Hz) never start them; hover's (0.69) does, without an exclusion or an event.
     Evidence: ``stuck_s`` [0.1 s] and ``stuck_min_samples`` [5]; ``noise_ratio`` [6] variance ratio for
     ``noise_persist_s`` [0.2 s], once ``noise_min_samples`` [50] noise updates were made and only while
     the other IMU's power stays below ``noise_other_stable`` [3] × its own baseline (time constant
@@ -215,7 +226,11 @@ class FusionParams:
     configured calibration, else after ``mag_ref_min_windows`` [4] windows below
     ``mag_ref_validate_rate`` [0.05] (uncalibrated hard iron in the simulator: 0.1–0.9).
     Re-admission: ``readmit_s`` [10 s], ``readmit_backoff`` [2], ``readmit_max_s`` [60 s], ``ramp_s``
-    [2 s], ``readmit_frac`` [0.5] of the slow gyro and the accelerometer gates (the fast gyro gate at 1).
+    [2 s], ``readmit_frac`` [0.5] of the accelerometer gate, ``readmit_slow_frac`` [0.75] of the slow
+    gyro gate (0.3 °/s; 0.25 °/s before its threshold went from 0.5 to 0.4 °/s: an IMU's offset, frozen
+    at its exclusion, is now the mean over 30 s rather than 120 s, and holds more of that half-minute's
+    manoeuvres; at 0.5 of the gate, 0.2 °/s, one board of 6, ``tests/test_faults.py``'s in-flight
+    re-admission, came back 9 s later), the fast gyro gate at 1.
     ``level`` ["sensor"]: "sensor" fuses samples (HIGHRES_IMU, one estimator on the virtual IMU);
     "output" also reports the weights to fuse per-IMU attitudes/positions (:meth:`VirtualImu.fuse_outputs`).
     """
@@ -237,7 +252,7 @@ class FusionParams:
     acc_var_init_mps2_2: float = 1.1e-4
     mag_var_init_ut2: float = 0.25
     weight_cap_factor: float = 1.5
-    offset_tau_s: float = 120.0
+    offset_tau_s: float = 30.0
     offset_learn_s: float = 5.0
     offset_release_s: float = 10.0
     offset_release_acc_s: float = 0.0
@@ -250,7 +265,7 @@ class FusionParams:
     acc_thr_rel: float = 0.02
     persist_s: float = 0.1
     tau_slow_s: float = 1.2
-    gyr_slow_thr_rads: float = 0.0087
+    gyr_slow_thr_rads: float = 0.007
     gyr_slow_thr_rel: float = 0.01
     gyr_slow_skew_periods: float = 1.0
     alpha_tau_s: float = 0.045
@@ -305,6 +320,7 @@ class FusionParams:
     readmit_max_s: float = 60.0
     ramp_s: float = 2.0
     readmit_frac: float = 0.5
+    readmit_slow_frac: float = 0.75
 
     def __post_init__(self) -> None:
         if self.level not in ("sensor", "output"):
@@ -2124,6 +2140,7 @@ class VirtualImu:
     def _readmission(self, dt: float, t: int) -> None:
         p = self.params
         rf = p.readmit_frac
+        rs = p.readmit_slow_frac
         for im in self._imus:
             if im.state == _READMITTING:
                 if im.reasons & _HARD or im.S_g > p.persist_s or im.S_a > p.persist_s:
@@ -2141,7 +2158,7 @@ class VirtualImu:
                 continue   # a skipped sample (not a silence): the clean time holds
             clean = (im.present and not (im.reasons & _HARD) and im.stuck_n < max(1, p.stuck_min_samples // 2)
                      and im.noise_s == 0.0 and im.S_g == 0.0 and im.S_a == 0.0
-                     and im.e_fast < 1.0 and im.e_slow < rf and im.e_a < rf)
+                     and im.e_fast < 1.0 and im.e_slow < rs and im.e_a < rf)
             im.clean_s = im.clean_s + dt if clean else 0.0
             if im.clean_s >= self._readmit_period(im):
                 if im.excl_reasons & R_UNRESOLVED:
