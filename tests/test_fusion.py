@@ -556,6 +556,13 @@ def test_output_level_uses_health_weights():
         FusionParams(level="bogus")
 
 
+@pytest.mark.parametrize("name", ["readmit_frac", "readmit_slow_frac"])
+@pytest.mark.parametrize("value", [0.0, 1.5])
+def test_a_readmission_fraction_outside_its_range_is_refused_by_name(name, value):
+    with pytest.raises(ValueError, match=name):
+        FusionParams(**{name: value})
+
+
 def test_uncalibrated_hard_iron_difference_is_learned_not_excluded():
     """Two magnetometers with a 20 µT hard-iron difference from power-on: the relative offset is
     learned (no exclusion), the virtual field carries the mean offset; a later 30 µT disturbance near one

@@ -55,11 +55,11 @@ Pipeline per epoch (see :mod:`vimu_mav.align` for mounting, lever arm and epoch 
   carry a magnetometer calibration or ``mag_field_ut`` is given) and excluded alone (``mag_excluded``);
   unresolved, both are left out rather than the wrong one.
 * **Re-admission** after ``readmit_s`` clean (tighter gates: the accelerometer's at ``readmit_frac``
-  of its own, the slow gyro gate at ``readmit_slow_frac``, the fast gyro gate below its own, since in flight its nominal residual
-  reaches half of it every few seconds), longer after every exclusion (``readmit_backoff``, up to
-  ``readmit_max_s``), weight ramped in over ``ramp_s``: an intermittent fault cannot flap. The last IMU
-  with data is never excluded for evidence (only for timeout / I²C), and an epoch with only excluded
-  IMUs gives no output.
+  of its own, the slow gyro gate at ``readmit_slow_frac``, the fast gyro gate below its own, since in
+  flight its nominal residual reaches half of it every few seconds), longer after every exclusion
+  (``readmit_backoff``, up to ``readmit_max_s``), weight ramped in over ``ramp_s``: an intermittent
+  fault cannot flap. The last IMU with data is never excluded for evidence (only for timeout / I²C),
+  and an epoch with only excluded IMUs gives no output.
 
 Every transition is logged (WARNING for exclusions, INFO otherwise) and queued in :attr:`VirtualImu.events`
 for STATUSTEXT. Level ``"output"`` (the paper's Figs. 6 and 8) fuses per-IMU attitudes and positions with
@@ -335,6 +335,9 @@ class FusionParams:
             raise ValueError("slow_var_tau_s must be >= 0 (0: weights on the white noise alone)")
         if not 0.0 <= self.attr_slow_start < 1.0:
             raise ValueError("attr_slow_start must be in [0, 1): a fraction of the slow gyro gate (0: off)")
+        for name in ("readmit_frac", "readmit_slow_frac"):
+            if not 0.0 < getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in (0, 1]: a fraction of its gate's threshold")
         if not self.slow_excess_gain >= 1.0:
             raise ValueError("slow_excess_gain must be >= 1 (1: the slow gate's excess counts as the others')")
         if not self.gyr_slow_skew_periods >= 0.0:
