@@ -211,6 +211,20 @@ def test_a_gravity_anchor_taken_in_motion_is_kept_when_it_has_gathered_more_sepa
     assert first[True].t_us <= first[False].t_us - 200_000
 
 
+def test_a_clear_gravity_separation_chooses_the_hold_before_a_weak_integrated_evidence():
+    """attr_hold_gravity_ratio: this hover board's faster ramp (0.35 °/s² per axis) on IMU 2 is split
+    unresolved at 17.69 s. The statistics integrated over the hold's wait favoured the faulty IMU by
+    0.0006 rad·s, while gravity along the disagreement lay 0.0054 rad from IMU 1's accelerometer and
+    0.0122 rad from IMU 2's, more apart than the common error across: with the gravity comparison first
+    IMU 2 is the one set aside; without it (0) IMU 1, the healthy one, was, for 1.0 s."""
+    cfg = SimConfig(scenario="hover", duration_s=30.0, seed=8, n_imu=2, faults=("1:gyro_bias_ramp:15:30:0.35",))
+    first, t, ef, ek, _ = first_exclusion_of(cfg, FusionParams(), 1)
+    assert first.reasons & FaultReason.UNRESOLVED, first.text
+    _, _, _, _, ev0 = simulate(cfg, FusionParams(attr_hold_gravity_ratio=0.0))
+    out0 = [e for e in ev0 if e.new == Health.EXCLUDED]
+    assert out0 and out0[0].imu == 0 and out0[0].reasons & FaultReason.UNRESOLVED, [e.text for e in ev0]
+
+
 def test_gyro_bias_step_in_flight():
     cfg = SimConfig(scenario="flight", duration_s=26.0, seed=0, n_imu=2, faults=("0:gyro_bias_step:15:24:2.887",))
     t, ef, ek, w, ev = simulate(cfg)

@@ -191,7 +191,16 @@ class FusionParams:
     [0.05 rad] (it must agree with the healthy IMU); the field direction only while its error bound
     (monitored rate × rotation since the onset) is at most ``attr_mag_max_err_rad`` [0.05 rad], the
     separation then growing by that bound; the same IMU designated for ``attr_persist_s``
-    [0.1 s]; without evidence for either, the hold waits up to ``attr_hold_wait_s`` [0.5 s].
+    [0.1 s]; without evidence for either, the hold waits up to ``attr_hold_wait_s`` [0.5 s]. The hold
+    of a gyro split goes to the IMU whose gravity lies nearer its accelerometer along the disagreement
+    when that is ``attr_hold_gravity_ratio`` [2; 0: never] × and ``attr_hold_gravity_rad`` [0.005 rad]
+    apart, more than the common error across it, before the statistics integrated over the wait:
+    those decided hover seed 8's faster ramp (``python bench/faults.py --scenario hover --kinds
+    gyro_bias_ramp --value gyro_bias_ramp=0.35 --nominal 0 --seeds 12``) by −0.0006 rad·s for the
+    faulty IMU, held alone for 1.0 s, against 0.0054 / 0.0122 rad along (0 wrong holds of 24 with it;
+    every other 12-board gyro table, flight, hover, uncalibrated, 2 × 400 Hz, unchanged). Without the
+    condition on the common error, flight gyro steps on 12 boards held the faulty IMU 2 times of 24
+    rather than 1.
     Ramps (two IMUs): the observers start once the slow gyro statistic passes ``attr_slow_start``
     [0.6 of its gate; 0: only once a gate holds excess], and stop below 3/4 of it. From there the slow
     statistic above 1 lets the references attribute at once (credible, for ``attr_persist_s``; the
@@ -287,6 +296,8 @@ class FusionParams:
     attr_persist_s: float = 0.1
     attr_max_lo_rad: float = 0.05
     attr_hold_wait_s: float = 0.5
+    attr_hold_gravity_ratio: float = 2.0
+    attr_hold_gravity_rad: float = 0.005
     attr_slow_start: float = 0.6
     slow_excess_gain: float = 4.0
     stuck_s: float = 0.1
@@ -335,6 +346,10 @@ class FusionParams:
             raise ValueError("slow_var_tau_s must be >= 0 (0: weights on the white noise alone)")
         if not 0.0 <= self.attr_slow_start < 1.0:
             raise ValueError("attr_slow_start must be in [0, 1): a fraction of the slow gyro gate (0: off)")
+        if not (self.attr_hold_gravity_ratio == 0.0 or self.attr_hold_gravity_ratio >= 1.0):
+            raise ValueError("attr_hold_gravity_ratio must be >= 1 (0: the hold never goes by gravity first)")
+        if not self.attr_hold_gravity_rad >= 0.0:
+            raise ValueError("attr_hold_gravity_rad must be >= 0 (rad)")
         for name in ("readmit_frac", "readmit_slow_frac"):
             if not 0.0 < getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in (0, 1]: a fraction of its gate's threshold")
@@ -2055,6 +2070,16 @@ class VirtualImu:
         # the one good for longer (not recently re-admitted) ...
         if abs(a.healthy_since - b.healthy_since) > 1_000_000:
             return a if a.healthy_since < b.healthy_since else b
+        # ... else (a gyro disagreement) the one whose propagated gravity lies clearly nearer its
+        # accelerometer along the disagreement, apart by more than the common error across it, ...
+        p = self.params
+        if p.attr_hold_gravity_ratio > 0.0 and self._obs_on and kind & R_DISAGREE_GYR \
+                and all(im.obs_a_lp is not None for im in pair):
+            h, across = self._gravity_along(pair)
+            sep = abs(h[0] - h[1])
+            if max(h) < math.inf and max(h) >= p.attr_hold_gravity_ratio * min(h) \
+                    and sep >= p.attr_hold_gravity_rad and across < sep:
+                return a if h[0] < h[1] else b
         # ... else the one the reference checks favoured over the wait (integrated), ...
         if self._wait_t0 is not None and self._wait_ev != 0.0:
             return a if self._wait_ev > 0.0 else b
