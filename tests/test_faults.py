@@ -187,11 +187,13 @@ def test_a_hover_ramp_is_told_apart_by_gravity_during_an_altitude_change():
     separation: IMU 1, the healthy one, is set aside at 18.34 s and the faulty IMU 2 held alone until
     20.70 s. Compared along the disagreement, with the common error across it added to the separation
     required, gravity holds the healthy IMU from the start (fused 0.69° against 2.52°). (With the slow
-    gate at 0.5 °/s and offsets over 120 s, seed 6's ramp on IMU 1 showed the same, 1.27° against 2.97°.)"""
+    gate at 0.5 °/s and offsets over 120 s, seed 6's ramp on IMU 1 showed the same, 1.27° against 2.97°.)
+    The calm-only run also goes without attr_hold_gravity_ratio, which compares gravity along the
+    disagreement for the hold whatever attr_calm_only says, and with it holds the healthy IMU here too."""
     cfg = SimConfig(scenario="hover", duration_s=30.0, seed=3, n_imu=2, faults=("1:gyro_bias_ramp:15:30:0.2",))
     first, t, ef, ek, _ = first_exclusion_of(cfg, FusionParams(), 1)
     assert first.t_us * 1e-6 - 15.0 <= 3.7
-    t2, ef2, _, _, ev2 = simulate(cfg, FusionParams(attr_calm_only=True))
+    t2, ef2, _, _, ev2 = simulate(cfg, FusionParams(attr_calm_only=True, attr_hold_gravity_ratio=0.0))
     set_aside = [e for e in ev2 if e.new == Health.EXCLUDED and e.imu == 0]
     assert set_aside and set_aside[0].reasons & FaultReason.UNRESOLVED, [e.text for e in ev2]
     win = t >= 15.0
