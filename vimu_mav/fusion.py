@@ -2073,9 +2073,10 @@ class VirtualImu:
         # ... else (a gyro disagreement) the one whose propagated gravity lies clearly nearer its
         # accelerometer along the disagreement, apart by more than the common error across it, ...
         p = self.params
-        if p.attr_hold_gravity_ratio > 0.0 and self._obs_on and kind & R_DISAGREE_GYR \
-                and all(im.obs_a_lp is not None for im in pair):
-            h, across = self._gravity_along(pair)
+        grav = (self._gravity_along(pair) if self._obs_on and kind & R_DISAGREE_GYR
+                and all(im.obs_a_lp is not None for im in pair) else None)
+        if grav is not None and p.attr_hold_gravity_ratio > 0.0:
+            h, across = grav
             sep = abs(h[0] - h[1])
             if max(h) < math.inf and max(h) >= p.attr_hold_gravity_ratio * min(h) \
                     and sep >= p.attr_hold_gravity_rad and across < sep:
@@ -2092,8 +2093,8 @@ class VirtualImu:
             st, _ = self._stats(pair, kind)
             if st[0] != st[1]:
                 return a if st[0] < st[1] else b
-            if kind & R_DISAGREE_GYR and all(im.obs_a_lp is not None for im in pair):
-                h, _ = self._gravity_along(pair)
+            if grav is not None:
+                h = grav[0]
                 if h[0] != h[1] and max(h) < math.inf:
                     return a if h[0] < h[1] else b
         return a
