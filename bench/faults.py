@@ -6,7 +6,9 @@ For every single-IMU fault kind of the simulator, on each IMU in turn and over s
 * detection latency: fault onset → the faulty IMU is excluded and its weight is zero for the rest of
   the window (an unresolved two-IMU split that holds the healthy IMU counts; one that holds the
   faulty IMU does not); for the timeout (dropout) also in sample periods after the onset; for the
-  bias ramp also from the moment the injected bias reaches the gyro gate (2 °/s);
+  bias ramp also from the moment the injected bias reaches the gyro gate (2 °/s); targets: the timeout
+  within 5 sample periods, every other kind within 1 s of the onset (a line after the table names the
+  kinds whose largest latency misses it);
 * wrong exclusions: the healthy IMU excluded as the culprit, or any IMU excluded outside a fault
   window; wrong holds: an unresolved two-IMU split that set the healthy IMU aside for a while (the
   faulty one held alone until the attribution succeeded);
@@ -58,6 +60,8 @@ KINDS = (
 )
 T0, T1 = 15.0, 30.0
 GATE_DPS = 2.0
+LAT_TIMEOUT_PERIODS = 5.0   # issue 6: timeout within 5 sample periods ...
+LAT_MAX_S = 1.0             # ... the other faults within 1 s
 
 
 def latency(run, imu: int, t0: float, t1: float) -> float | None:
@@ -133,6 +137,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{'wrong excl':>10} {'wrong hold':>10} {'RMSE fused':>10} {'RMSE healthy':>12} {'ratio max':>9} "
           f"{'no fault':>8}")
     ok_all = True
+    late: list[str] = []                       # the kinds whose largest latency misses its target
     over_all: list[tuple[float, float]] = []   # (ratio, no-fault ratio) of the runs above 1.2
     no_fault_runs: dict[int, tuple[float, list[float]]] = {}
 
@@ -205,8 +210,17 @@ def main(argv: list[str] | None = None) -> int:
         over_all += [(r, b) for r, b in zip(ratios, base) if r > 1.2]
         sys.stdout.flush()
         ok_all &= len(det) == n_runs and fe == 0 and np.nanmax(ratios) <= 1.2
+        # issue 6's latency targets: the timeout within LAT_TIMEOUT_PERIODS sample periods, the others
+        # within LAT_MAX_S of the onset (a ramp's onset too: the bias is then zero)
+        if det and kind == "dropout":
+            if np.max(extra) > LAT_TIMEOUT_PERIODS:
+                late.append(f"{label} {np.max(extra):.1f} periods")
+        elif det and np.max(det) > LAT_MAX_S:
+            late.append(f"{label} {np.max(det):.2f} s ({sum(x > LAT_MAX_S for x in det)} of {len(det)})")
     if args.seeds > 0:
         print(f"targets (all detected, no wrong exclusion, ratio <= 1.2): {'met' if ok_all else 'NOT met'}")
+        print(f"latency targets (timeout <= {LAT_TIMEOUT_PERIODS:g} sample periods, the others <= {LAT_MAX_S:g} s "
+              f"after the onset): " + (f"NOT met: {'; '.join(late)}" if late else "met"))
         if over_all:
             print(f"ratio above 1.2 on {len(over_all)} run(s); without the fault the same board's ratio over the window "
                   f"is higher on {sum(r <= b for r, b in over_all)} of them, above 1.2 on "
