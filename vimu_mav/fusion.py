@@ -214,6 +214,10 @@ class FusionParams:
     against 7.19. Their evidence integrated from the early start, rather than over the hold's wait,
     chose worse in hover (6 wrong holds of 24). The nominal 30-minute flight peaks (0.57, 2 × 100 Hz;
     0.27, 2 × 400 Hz) never start them; hover's (0.69) does, without an exclusion or an event.
+    What bounds a ramp's latency is the attribution, not the gate: ``tau_slow_s`` 0.8 s fires it
+    sooner than gravity can tell the two IMUs apart (a ramp's tilt grows as r·t²/2), and held the
+    faulty IMU in 3 of 24 flight ramps on 12 boards (largest ratio 1.975, mean latency 3.87 s) and 1
+    in hover (2.269), against 0 and 0 at 1.2 s; its nominal 30-minute flight peak is 0.73.
     Evidence: ``stuck_s`` [0.1 s] and ``stuck_min_samples`` [5]; ``noise_ratio`` [6] variance ratio for
     ``noise_persist_s`` [0.2 s], once ``noise_min_samples`` [50] noise updates were made and only while
     the other IMU's power stays below ``noise_other_stable`` [3] × its own baseline (time constant
