@@ -11,7 +11,7 @@ from vimu_mav.ahrs import make_estimator
 from vimu_mav.align import MountConfig
 from vimu_mav.fusion import FusionParams, VirtualImu
 from vimu_mav.protocol import decode_all
-from vimu_mav.samples import FaultReason, Health, ImuSample
+from vimu_mav.samples import FaultReason, Health, ImuSample, SampleFlags
 from vimu_mav.sim import BoardSim, SimConfig
 
 T0, T1 = 8.0, 16.0
@@ -283,6 +283,25 @@ def test_noise_blow_up_under_flight_vibration_is_excluded(imu, n_imu):
     assert 0.0 <= e.t_us * 1e-6 - 15.0 <= 1.0, e.text
     assert not [x for x in ev if x.imu != imu and x.new == Health.EXCLUDED], [x.text for x in ev]
     assert np.all(w[(t > 16.0) & (t < 24.0), imu] == 0.0)
+
+
+def test_a_noise_blow_up_is_excluded_within_1_s_through_a_cluster_of_stale_repeats():
+    """Each repeated sample starts a new spectral block (fusion.py): on this board IMU 2's chip sampling
+    instant crosses the poll's just before the onset, its repeats come 0.23–0.30 s apart (one after a
+    read the I²C stretched by 2.2 ms, whose acc and gyro the next read repeats while its magnetometer is
+    new, so without the STALE flag), and 32-sample blocks (0.32 s) took no spectrum for 0.88 s: the ×10
+    blow-up was excluded after 1.04 s. 24-sample blocks fit between them (0.88 s)."""
+    cfg = SimConfig(scenario="flight", duration_s=26.0, seed=21, n_imu=2, faults=("1:noise:15:24:10",))
+    events, _ = decode_all(b"".join(w for _, w in BoardSim(cfg).wire()))
+    ss = [e for e in events if isinstance(e, ImuSample) and e.imu == 1 and e.raw is not None]
+    rep = [b.t_us * 1e-6 for a, b in zip(ss, ss[1:]) if 14.8 <= b.t_us * 1e-6 < 15.7
+           and (b.flags & SampleFlags.STALE or (b.raw.acc, b.raw.gyr) == (a.raw.acc, a.raw.gyr))]
+    assert len(rep) >= 3 and max(np.diff(rep)) < 0.32, rep      # the board still has its cluster
+    t, ef, ek, w, ev = simulate(cfg)
+    e = first_attributed_exclusion(ev, 1)
+    assert e is not None and e.reasons & FaultReason.NOISE, [x.text for x in ev]
+    assert 0.0 <= e.t_us * 1e-6 - 15.0 <= 1.0, e.text
+    assert not [x for x in ev if x.imu != 1 and x.new == Health.EXCLUDED], [x.text for x in ev]
 
 
 def test_an_imu_excluded_for_noise_is_readmitted_once_the_blow_up_ends():

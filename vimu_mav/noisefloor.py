@@ -39,11 +39,11 @@ __all__ = ["NoiseFloorParams", "NoiseFloor"]
 
 @dataclass(frozen=True)
 class NoiseFloorParams:
-    """``block`` [32] samples per spectrum (0.32 s at 100 Hz, 3.1 Hz bins), a new one every ``block/2``;
+    """``block`` [24] samples per spectrum (0.24 s at 100 Hz, 4.2 Hz bins), a new one every ``block/2``;
     ``spectra`` [5] blocks whose per-bin median is taken; ``quantile`` [0.25] of the bins taken as the
     floor."""
 
-    block: int = 32
+    block: int = 24
     spectra: int = 5
     quantile: float = 0.25
 
