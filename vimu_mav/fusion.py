@@ -217,7 +217,8 @@ class FusionParams:
     What bounds a ramp's latency is the attribution, not the gate: ``tau_slow_s`` 0.8 s fires it
     sooner than gravity can tell the two IMUs apart (a ramp's tilt grows as r·t²/2), and held the
     faulty IMU in 3 of 24 flight ramps on 12 boards (largest ratio 1.975, mean latency 3.87 s) and 1
-    in hover (2.269), against 0 and 0 at 1.2 s; its nominal 30-minute flight peak is 0.73.
+    in hover (2.269), against 0 and 0 at 1.2 s (1.149, 3.88 s; hover 1.409); its nominal 30-minute
+    flight peak is 0.73.
     Evidence: ``stuck_s`` [0.1 s] and ``stuck_min_samples`` [5]; ``noise_ratio`` [6] variance ratio for
     ``noise_persist_s`` [0.2 s], once ``noise_min_samples`` [50] noise updates were made and only while
     the other IMU's power stays below ``noise_other_stable`` [3] × its own baseline (time constant
