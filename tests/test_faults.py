@@ -285,7 +285,7 @@ def test_noise_blow_up_under_flight_vibration_is_excluded(imu, n_imu):
     assert np.all(w[(t > 16.0) & (t < 24.0), imu] == 0.0)
 
 
-def test_a_noise_blow_up_is_excluded_within_1_s_through_a_cluster_of_stale_repeats():
+def test_a_noise_blow_up_is_excluded_within_1_s_through_a_cluster_of_repeated_samples():
     """Each repeated sample starts a new spectral block (fusion.py): on this board IMU 2's chip sampling
     instant crosses the poll's just before the onset, its repeats come 0.23–0.30 s apart (one after a
     read the I²C stretched by 2.2 ms, whose acc and gyro the next read repeats while its magnetometer is
