@@ -233,10 +233,10 @@ class FusionParams:
     largest of 48 (24 boards, ``python bench/faults.py --kinds noise --seeds 24 --nominal 0``); with 24,
     mean / max 0.589 / 1.040 → 0.459 / 0.880 s, hover the same. Fewer bins let more of the vibration
     lines into the floor: nominal 30-minute peaks of the floor ratio (gate 10), gyro / accel, flight
-    4.04 / 3.69 → 4.54 / 5.86, hover 4.47 / 5.58, three IMUs 3.41 / 5.77, 2 × 400 Hz 3.96 / 4.33 (with
-    24), 0 exclusions in each. Rejected: bridging a repeat instead of a new block (not every repeat is a
-    slow chip's duplicate; one may follow a lost sample: 7 false exclusions in 30 minutes, peak 212) and
-    a median of 3 spectra (2, peak 163); ``sat_persist_s`` [0.1 s];
+    4.04 / 3.69 → 4.54 / 5.86, hover 4.47 / 5.58, three IMUs 3.41 / 5.77, 2 × 400 Hz 3.96 / 4.33, 3 ×
+    400 Hz 4.54 / 3.36 (with 24), 0 exclusions in each. Rejected: bridging a repeat instead of a new
+    block (not every repeat is a slow chip's duplicate; one may follow a lost sample: 7 false exclusions
+    in 30 minutes, peak 212) and a median of 3 spectra (2, peak 163); ``sat_persist_s`` [0.1 s];
     ``i2c_burst`` [5] errors within the leak time ``i2c_window_s`` [1 s]; ``chip_err_samples`` [3]
     consecutive SYS_ERR / SYS_STATUS error.
     Magnetometer: ``mag_thr_ut`` [10 µT] disagreement gate (after the learned relative offsets, the
