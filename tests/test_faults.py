@@ -289,8 +289,9 @@ def test_a_noise_blow_up_is_excluded_within_1_s_through_a_cluster_of_repeated_sa
     """Each repeated sample starts a new spectral block (fusion.py): on this board IMU 2's chip sampling
     instant crosses the poll's just before the onset, its repeats come 0.23–0.30 s apart (one after a
     read the I²C stretched by 2.2 ms, whose acc and gyro the next read repeats while its magnetometer is
-    new, so without the STALE flag), and 32-sample blocks (0.32 s) took no spectrum for 0.88 s: the ×10
-    blow-up was excluded after 1.04 s. 24-sample blocks fit between them (0.88 s)."""
+    new, so without the STALE flag), and 32-sample blocks (0.32 s) took no spectrum for 0.88 s; after the
+    last repeat the median needed three new spectra (32 + 2 × 16 samples): the ×10 blow-up was excluded
+    after 1.04 s. With 24-sample blocks (24 + 2 × 12) after 0.88 s."""
     cfg = SimConfig(scenario="flight", duration_s=26.0, seed=21, n_imu=2, faults=("1:noise:15:24:10",))
     events, _ = decode_all(b"".join(w for _, w in BoardSim(cfg).wire()))
     ss = [e for e in events if isinstance(e, ImuSample) and e.imu == 1 and e.raw is not None]

@@ -227,16 +227,18 @@ class FusionParams:
     ``noise_floor_spectra`` [5]) is ``noise_floor_ratio`` [10] × the other's (three or more: the others'
     median), which vibration lines do not reach, while it stands ``noise_other_stable`` × above its own
     baseline and the other's does not, for ``noise_floor_persist_s`` [0.05 s] (the median over spectra
-    is persistence already). A block must fit between two repeated samples, which cluster where a chip's
+    is persistence already). Each repeated sample starts a new block, and repeats cluster where a chip's
     sampling instant crosses the poll's (three within 0.53 s, 2 × 100 Hz, flight seed 21, IMU 2): with
-    32 samples that IMU took no spectrum for 0.88 s and a ×10 blow-up was excluded after 1.04 s, the
-    largest of 48 (24 boards, ``python bench/faults.py --kinds noise --seeds 24 --nominal 0``); with 24,
-    mean / max 0.589 / 1.040 → 0.459 / 0.880 s, hover the same. Fewer bins let more of the vibration
-    lines into the floor: nominal 30-minute peaks of the floor ratio (gate 10), gyro / accel, flight
-    4.04 / 3.69 → 4.54 / 5.86, hover 4.47 / 5.58, three IMUs 3.41 / 5.77, 2 × 400 Hz 3.96 / 4.33, 3 ×
-    400 Hz 4.54 / 3.36 (with 24), 0 exclusions in each. Rejected: bridging a repeat instead of a new
-    block (not every repeat is a slow chip's duplicate; one may follow a lost sample: 7 false exclusions
-    in 30 minutes, peak 212) and a median of 3 spectra (2, peak 163); ``sat_persist_s`` [0.1 s];
+    32 samples that IMU took no spectrum for 0.88 s, and after the last repeat the median needed three
+    new spectra, 32 + 2 × 16 samples (0.64 s; 24 + 2 × 12, 0.48 s, with 24), so a ×10 blow-up was
+    excluded after 1.04 s, the largest of 48 (24 boards, ``python bench/faults.py --kinds noise --seeds
+    24 --nominal 0``); with 24, mean / max 0.589 / 1.040 → 0.459 / 0.880 s, hover the same. Fewer bins
+    let more of the vibration lines into the floor: nominal 30-minute peaks of the floor ratio (gate
+    10), gyro / accel, flight 4.04 / 3.69 → 4.54 / 5.86, hover 4.47 / 5.58, three IMUs 3.41 / 5.77,
+    2 × 400 Hz 3.96 / 4.33, 3 × 400 Hz 4.54 / 3.36 (with 24), 0 exclusions in each. Rejected: bridging
+    a repeat instead of a new block (not every repeat is a slow chip's duplicate; one may follow a lost
+    sample: 7 false exclusions in 30 minutes, peak 212) and a median of 3 spectra (2, peak 163);
+    ``sat_persist_s`` [0.1 s];
     ``i2c_burst`` [5] errors within the leak time ``i2c_window_s`` [1 s]; ``chip_err_samples`` [3]
     consecutive SYS_ERR / SYS_STATUS error.
     Magnetometer: ``mag_thr_ut`` [10 µT] disagreement gate (after the learned relative offsets, the
