@@ -227,6 +227,24 @@ def test_a_clear_gravity_separation_chooses_the_hold_before_a_weak_integrated_ev
     assert out0 and out0[0].imu == 0 and out0[0].reasons & FaultReason.UNRESOLVED, [e.text for e in ev0]
 
 
+@pytest.mark.parametrize("seed,imu", [(9, 1), (4, 0)])
+def test_a_hover_accelerometer_step_holds_the_imu_under_which_the_common_acceleration_is_likelier(seed, imu):
+    """attr_hold_acc_ratio: a 1 m/s² step split unresolved in hover, 0.1 s after the gate's onset. The
+    vertical mean since the onset, which the attribution uses after attr_min_dyn_s, is then still the
+    altitude change's acceleration: seed 9 had 0.59 m/s² on the healthy IMU 1 and 0.005 on the faulty
+    IMU 2, whose bias cancelled it. In NED, against what the linear acceleration looked like before
+    (hover: σ 0.05 m/s² north and east, 0.29 m/s² down), the healthy IMU's mean is the likely one by
+    60× in squared distance: it is held, and the faulty IMU set aside at once. Without (0) the healthy
+    IMU was set aside until the attribution, for 1.8 s (seed 9) and 2.0 s (seed 4)."""
+    cfg = SimConfig(scenario="hover", duration_s=30.0, seed=seed, n_imu=2,
+                    faults=(f"{imu}:acc_bias_step:15:30:{1 / math.sqrt(3):g}",))
+    first, *_ = first_exclusion_of(cfg, FusionParams(), imu)
+    assert first.reasons & FaultReason.DISAGREE_ACC and first.t_us * 1e-6 - 15.0 <= 1.0, first.text
+    _, _, _, _, ev0 = simulate(cfg, FusionParams(attr_hold_acc_ratio=0.0))
+    out0 = [e for e in ev0 if e.new == Health.EXCLUDED]
+    assert out0 and out0[0].imu == 1 - imu and out0[0].reasons & FaultReason.UNRESOLVED, [e.text for e in ev0]
+
+
 def test_gyro_bias_step_in_flight():
     cfg = SimConfig(scenario="flight", duration_s=26.0, seed=0, n_imu=2, faults=("0:gyro_bias_step:15:24:2.887",))
     t, ef, ek, w, ev = simulate(cfg)

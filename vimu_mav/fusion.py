@@ -201,6 +201,18 @@ class FusionParams:
     every other 12-board gyro table, flight, hover, uncalibrated, 2 × 400 Hz, unchanged). Without the
     condition on the common error, flight gyro steps on 12 boards held the faulty IMU 2 times of 24
     rather than 1.
+    The hold of an accelerometer split in motion goes first by a likelihood ratio: were IMU k the
+    faulty one, the other's mean NED linear acceleration since the onset would be the common one, and
+    each is scored by its squared distance against the fused linear acceleration's mean square per
+    NED axis while no split was observed (low-passed over ``attr_lin_lp_s`` [0.2 s], mean square over
+    ``attr_lin_var_tau_s`` [10 s]); it decides when one score is ``attr_hold_acc_ratio`` [8; 0: never]
+    × the other. The vertical mean alone, which attributes after ``attr_min_dyn_s``, is still a hover's
+    altitude change when the hold is chosen, 0.1 s after the gate's onset (hover: σ 0.05 m/s² north
+    and east, 0.29 m/s² down): 1 m/s² steps in hover on 12 boards held the faulty IMU 2 times of 24
+    for 2.2–2.5 s, 0 with the ratio. Offline, at the hold of 24 boards × both IMUs, the healthy IMU's
+    score was the smaller on every hover run, at least 23× apart, and in flight, whose translations
+    reach beyond their 10 s of statistics, on all but 4 of 48, those within 2.0×; 20 flight runs
+    were 8× apart, all right.
     Ramps (two IMUs): the observers start once the slow gyro statistic passes ``attr_slow_start``
     [0.6 of its gate; 0: only once a gate holds excess], and stop below 3/4 of it. From there the slow
     statistic above 1 lets the references attribute at once (credible, for ``attr_persist_s``; the
@@ -314,6 +326,9 @@ class FusionParams:
     attr_hold_wait_s: float = 0.5
     attr_hold_gravity_ratio: float = 2.0
     attr_hold_gravity_rad: float = 0.005
+    attr_hold_acc_ratio: float = 8.0
+    attr_lin_lp_s: float = 0.2
+    attr_lin_var_tau_s: float = 10.0
     attr_slow_start: float = 0.6
     slow_excess_gain: float = 4.0
     stuck_s: float = 0.1
@@ -366,6 +381,12 @@ class FusionParams:
             raise ValueError("attr_hold_gravity_ratio must be >= 1 (0: the hold never goes by gravity first)")
         if not self.attr_hold_gravity_rad >= 0.0:
             raise ValueError("attr_hold_gravity_rad must be >= 0 (rad)")
+        if not (self.attr_hold_acc_ratio == 0.0 or self.attr_hold_acc_ratio >= 1.0):
+            raise ValueError("attr_hold_acc_ratio must be >= 1 (0: an accelerometer split's hold never goes "
+                             "by the linear acceleration's likelihood)")
+        for name in ("attr_lin_lp_s", "attr_lin_var_tau_s"):
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"{name} must be > 0 (s)")
         for name in ("readmit_frac", "readmit_slow_frac"):
             if not 0.0 < getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in (0, 1]: a fraction of its gate's threshold")
@@ -830,6 +851,12 @@ class VirtualImu:
         self._ref_q: Quat | None = None
         self._ref_rest = False
         self._ref_t: int | None = None
+        # the virtual IMU's linear acceleration R_nb·f + g (NED, m/s²) by the attitude reference, low-passed
+        # over attr_lin_lp_s, and its mean square per NED axis over attr_lin_var_tau_s (m²/s⁴), while no
+        # disagreement is observed: what a common linear acceleration looks like, for the hold of an
+        # accelerometer split (start: 0.3 m/s² on every axis, attr_min_acc_mps2's scale)
+        self._lin_lp: list[float] | None = None
+        self._lin_var = [0.09, 0.09, 0.09]
         self._B_ref = p.mag_field_ut
         # |B| is a reference only for calibrated magnetometers (or a given field strength)
         self._mag_norm_check = p.mag_field_ut is not None or all(
@@ -937,9 +964,33 @@ class VirtualImu:
     def set_attitude_reference(self, q_nb: Sequence[float], rest: bool) -> None:
         """The virtual attitude (body → NED) and the rest flag of the estimator that runs on the virtual
         IMU, as of the last emitted epoch; used to attribute a two-IMU disagreement."""
-        self._ref_q = (float(q_nb[0]), float(q_nb[1]), float(q_nb[2]), float(q_nb[3]))
+        self._ref_q = q = (float(q_nb[0]), float(q_nb[1]), float(q_nb[2]), float(q_nb[3]))
         self._ref_rest = bool(rest)
         self._ref_t = self._t_last
+        if not self._obs_on and self._held is None and self.params.attr_hold_acc_ratio > 0.0:
+            self._track_linear_acc(q)
+
+    def _track_linear_acc(self, q: Quat) -> None:
+        """Low-pass the fused linear acceleration R_nb·f + g (NED) and its mean square per axis."""
+        p = self.params
+        w, x, y, z = q
+        f = self._f
+        fx, fy, fz = f[3], f[4], f[5]
+        c = ((1.0 - 2.0 * (y * y + z * z)) * fx + 2.0 * (x * y - w * z) * fy + 2.0 * (x * z + w * y) * fz,
+             2.0 * (x * y + w * z) * fx + (1.0 - 2.0 * (x * x + z * z)) * fy + 2.0 * (y * z - w * x) * fz,
+             2.0 * (x * z - w * y) * fx + 2.0 * (y * z + w * x) * fy + (1.0 - 2.0 * (x * x + y * y)) * fz
+             + G0_MPS2)
+        lp = self._lin_lp
+        if lp is None:
+            self._lin_lp = list(c)
+            return
+        dt = self._dt
+        kl = dt / (p.attr_lin_lp_s + dt)
+        kv = dt / (p.attr_lin_var_tau_s + dt)
+        v = self._lin_var
+        for i in range(3):
+            lp[i] += kl * (c[i] - lp[i])
+            v[i] += kv * (lp[i] * lp[i] - v[i])
 
     def drain_events(self) -> list[FusionEvent]:
         ev, self.events = self.events, []
@@ -1930,11 +1981,16 @@ class VirtualImu:
                 nq = 1.0 / math.sqrt(w * w + x * x + y_ * y_ + z * z)
                 w, x, y_, z = w * nq, x * nq, y_ * nq, z * nq
                 q[0], q[1], q[2], q[3] = w, x, y_, z
+                n0, n1, n2 = 1.0 - 2.0 * (y_ * y_ + z * z), 2.0 * (x * y_ - w * z), 2.0 * (x * z + w * y_)
+                e0, e1, e2 = 2.0 * (x * y_ + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y_ * z - w * x)
                 r0, r1, r2 = 2.0 * (x * z - w * y_), 2.0 * (y_ * z + w * x), 1.0 - 2.0 * (x * x + y_ * y_)
                 for im in pair:
                     y, a = im.y, im.acc_sum
-                    # vertical linear acceleration (NED down): a small tilt error does not enter it,
-                    # and its mean since the onset is Δv_down / T → 0 for a healthy accelerometer
+                    # linear acceleration (NED): the vertical (down) one does not hold a small tilt
+                    # error, and its mean since the onset is Δv_down / T → 0 for a healthy accelerometer;
+                    # the horizontal ones serve the hold (_lin_scores)
+                    a[0] += dt * (n0 * y[3] + n1 * y[4] + n2 * y[5])
+                    a[1] += dt * (e0 * y[3] + e1 * y[4] + e2 * y[5])
                     a[2] += dt * (r0 * y[3] + r1 * y[4] + r2 * y[5] + G0_MPS2)
             else:
                 for im in pair:
@@ -2000,7 +2056,27 @@ class VirtualImu:
         # an attitude reference: of its vertical NED component only); the common linear acceleration
         # averages out (velocity stays bounded), a bias does not
         T = self._obs_T if self._obs_T > 0.0 else 1.0
+        if self._obs_q is not None:
+            return [abs(im.acc_sum[2]) / T for im in pair], p.attr_min_acc_mps2
         return [_norm3(*im.acc_sum) / T for im in pair], p.attr_min_acc_mps2
+
+    def _lin_scores(self, pair: list[_Imu], kind: FaultReason) -> list[float] | None:
+        """An accelerometer split in motion, with an attitude reference: per IMU, the squared Mahalanobis
+        distance Σ_c m_c² / σ_c² of the mean since the onset of its NED linear acceleration m (m/s²,
+        by the reference's attitude at the onset, carried by the mean gyro) against what the fused
+        linear acceleration looked like before (σ_c², ``attr_lin_var_tau_s``). If IMU k is the faulty
+        one, the other's m is the common linear acceleration: its likelihood is exp(−score/2), so the
+        larger score marks the likelier culprit. Else None."""
+        if kind & R_DISAGREE_GYR or self._ref_rest or self._obs_q is None or not self._obs_T > 0.0 \
+                or self.params.attr_hold_acc_ratio <= 0.0:
+            return None
+        T = self._obs_T
+        v = [max(x, 1e-6) for x in self._lin_var]
+        return [sum((im.acc_sum[c] / T) ** 2 / v[c] for c in range(3)) for im in pair]
+
+    def _lin_decisive(self, sc: list[float] | None) -> bool:
+        r = self.params.attr_hold_acc_ratio
+        return sc is not None and max(sc) > 0.0 and max(sc) >= r * min(sc)
 
     def _mag_budget(self) -> float:
         """Bound (rad) on the field-direction reference's own error since the observers' start."""
@@ -2074,6 +2150,8 @@ class VirtualImu:
             return True
         if not self._obs_on:
             return False
+        if self._lin_decisive(self._lin_scores(pair, kind)):
+            return True
         st, dmin = self._stats(pair, kind)
         if dmin == math.inf:
             return False
@@ -2086,6 +2164,11 @@ class VirtualImu:
         # the one good for longer (not recently re-admitted) ...
         if abs(a.healthy_since - b.healthy_since) > 1_000_000:
             return a if a.healthy_since < b.healthy_since else b
+        # ... else (an accelerometer disagreement in motion) the one under whose health the common linear
+        # acceleration is clearly likelier, ...
+        sc = self._lin_scores(pair, kind) if self._obs_on else None
+        if self._lin_decisive(sc):
+            return a if sc[0] < sc[1] else b  # type: ignore[index]
         # ... else (a gyro disagreement) the one whose propagated gravity lies clearly nearer its
         # accelerometer along the disagreement, apart by more than the common error across it, ...
         p = self.params
