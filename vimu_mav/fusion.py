@@ -976,21 +976,26 @@ class VirtualImu:
         w, x, y, z = q
         f = self._f
         fx, fy, fz = f[3], f[4], f[5]
-        c = ((1.0 - 2.0 * (y * y + z * z)) * fx + 2.0 * (x * y - w * z) * fy + 2.0 * (x * z + w * y) * fz,
-             2.0 * (x * y + w * z) * fx + (1.0 - 2.0 * (x * x + z * z)) * fy + 2.0 * (y * z - w * x) * fz,
-             2.0 * (x * z - w * y) * fx + 2.0 * (y * z + w * x) * fy + (1.0 - 2.0 * (x * x + y * y)) * fz
-             + G0_MPS2)
+        xx, yy, zz = x * x, y * y, z * z
+        xy, xz, yz, wx, wy, wz = x * y, x * z, y * z, w * x, w * y, w * z
+        cn = (1.0 - 2.0 * (yy + zz)) * fx + 2.0 * ((xy - wz) * fy + (xz + wy) * fz)
+        ce = (1.0 - 2.0 * (xx + zz)) * fy + 2.0 * ((xy + wz) * fx + (yz - wx) * fz)
+        cd = (1.0 - 2.0 * (xx + yy)) * fz + 2.0 * ((xz - wy) * fx + (yz + wx) * fy) + G0_MPS2
         lp = self._lin_lp
         if lp is None:
-            self._lin_lp = list(c)
+            self._lin_lp = [cn, ce, cd]
             return
         dt = self._dt
         kl = dt / (p.attr_lin_lp_s + dt)
         kv = dt / (p.attr_lin_var_tau_s + dt)
         v = self._lin_var
-        for i in range(3):
-            lp[i] += kl * (c[i] - lp[i])
-            v[i] += kv * (lp[i] * lp[i] - v[i])
+        ln = lp[0] + kl * (cn - lp[0])
+        le = lp[1] + kl * (ce - lp[1])
+        ld = lp[2] + kl * (cd - lp[2])
+        lp[0], lp[1], lp[2] = ln, le, ld
+        v[0] += kv * (ln * ln - v[0])
+        v[1] += kv * (le * le - v[1])
+        v[2] += kv * (ld * ld - v[2])
 
     def drain_events(self) -> list[FusionEvent]:
         ev, self.events = self.events, []
