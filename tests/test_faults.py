@@ -229,9 +229,9 @@ def test_a_clear_gravity_separation_chooses_the_hold_before_a_weak_integrated_ev
 
 @pytest.mark.parametrize("seed,imu", [(9, 1), (4, 0)])
 def test_a_hover_accelerometer_step_holds_the_imu_under_which_the_common_acceleration_is_likelier(seed, imu):
-    """attr_hold_acc_ratio: a 1 m/s² step split unresolved in hover, 0.1 s after the gate's onset. The
-    vertical mean since the onset, which the attribution uses after attr_min_dyn_s, is then still the
-    altitude change's acceleration: seed 9 had 0.59 m/s² on the healthy IMU 1 and 0.005 on the faulty
+    """attr_hold_acc_ratio: a 1 m/s² step split unresolved in hover, the hold chosen 0.39 s after the
+    step, after 0.3 s of observation. The vertical mean since the observers' start, which the attribution
+    uses after attr_min_dyn_s, is then still the altitude change's acceleration: seed 9 had 0.59 m/s² on the healthy IMU 1 and 0.005 on the faulty
     IMU 2, whose bias cancelled it. In NED, against what the linear acceleration looked like before
     (hover: σ 0.05 m/s² north and east, 0.29 m/s² down), the healthy IMU's mean is the likely one by
     60× in squared distance: it is held, and the faulty IMU set aside at once. Without (0) the healthy

@@ -207,8 +207,8 @@ class FusionParams:
     NED axis while no split was observed (low-passed over ``attr_lin_lp_s`` [0.2 s], mean square over
     ``attr_lin_var_tau_s`` [10 s]); it decides when one score is ``attr_hold_acc_ratio`` [8; 0: never]
     × the other. The vertical mean alone, which attributes after ``attr_min_dyn_s``, is still a hover's
-    altitude change when the hold is chosen, 0.1 s after the gate's onset (hover: σ 0.05 m/s² north
-    and east, 0.29 m/s² down): 1 m/s² steps in hover on 12 boards held the faulty IMU 2 times of 24
+    altitude change when the hold is chosen, after 0.3 s of observation (0.4 s after a step; hover: σ
+    0.05 m/s² north and east, 0.29 m/s² down): 1 m/s² steps in hover on 12 boards held the faulty IMU 2 times of 24
     for 2.2–2.5 s, 0 with the ratio. Offline, at the hold of 24 boards × both IMUs, the healthy IMU's
     score was the smaller on every hover run, at least 23× apart, and in flight, whose translations
     reach beyond their 10 s of statistics, on all but 4 of 48, those within 2.0×; 20 flight runs
