@@ -230,12 +230,13 @@ def test_a_clear_gravity_separation_chooses_the_hold_before_a_weak_integrated_ev
 @pytest.mark.parametrize("seed,imu", [(9, 1), (4, 0)])
 def test_a_hover_accelerometer_step_holds_the_imu_under_which_the_common_acceleration_is_likelier(seed, imu):
     """attr_hold_acc_ratio: a 1 m/s² step split unresolved in hover, the hold chosen 0.39 s after the
-    step, after 0.3 s of observation. The vertical mean since the observers' start, which the attribution
-    uses after attr_min_dyn_s, is then still the altitude change's acceleration: seed 9 had 0.59 m/s² on the healthy IMU 1 and 0.005 on the faulty
-    IMU 2, whose bias cancelled it. In NED, against what the linear acceleration looked like before
-    (hover: σ 0.05 m/s² north and east, 0.29 m/s² down), the healthy IMU's mean is the likely one by
-    60× in squared distance: it is held, and the faulty IMU set aside at once. Without (0) the healthy
-    IMU was set aside until the attribution, for 1.8 s (seed 9) and 2.0 s (seed 4)."""
+    step, after 0.3 s of observation. The vertical mean since the observers' start, which the
+    attribution uses after attr_min_dyn_s, is then still the altitude change's acceleration: seed 9 had
+    0.59 m/s² on the healthy IMU 1 and 0.005 on the faulty IMU 2, whose bias cancelled it. In NED,
+    against what the linear acceleration looked like before (hover: σ 0.02 m/s² north and east, 0.37
+    m/s² down), the healthy IMU's mean is the likelier one by two orders of magnitude in squared
+    distance: it is held, and the faulty IMU set aside at once. Without (0) the healthy IMU was set
+    aside until the attribution, for 1.8 s (seed 9) and 2.0 s (seed 4)."""
     cfg = SimConfig(scenario="hover", duration_s=30.0, seed=seed, n_imu=2,
                     faults=(f"{imu}:acc_bias_step:15:30:{1 / math.sqrt(3):g}",))
     first, *_ = first_exclusion_of(cfg, FusionParams(), imu)

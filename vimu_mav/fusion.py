@@ -208,11 +208,14 @@ class FusionParams:
     ``attr_lin_var_tau_s`` [10 s]); it decides when one score is ``attr_hold_acc_ratio`` [8; 0: never]
     × the other. The vertical mean alone, which attributes after ``attr_min_dyn_s``, is still a hover's
     altitude change when the hold is chosen, after 0.3 s of observation (0.4 s after a step; hover: σ
-    0.05 m/s² north and east, 0.29 m/s² down): 1 m/s² steps in hover on 12 boards held the faulty IMU 2 times of 24
-    for 2.2–2.5 s, 0 with the ratio. Offline, at the hold of 24 boards × both IMUs, the healthy IMU's
-    score was the smaller on every hover run, at least 23× apart, and in flight, whose translations
-    reach beyond their 10 s of statistics, on all but 4 of 48, those within 2.0×; 20 flight runs
-    were 8× apart, all right.
+    0.01–0.07 m/s² north and east, 0.37 m/s² down): 1 m/s² steps in hover on 12 boards held the faulty
+    IMU 2 times of 24 for 2.2–2.5 s, 0 with the ratio (24 boards, flight and hover: 0 of 48, at most
+    0.43 s). At the hold of 24 boards × both IMUs the healthy IMU's score was the smaller on every
+    hover run, at least 21× apart, and in flight, whose translations reach beyond their 10 s of
+    statistics, on all but 5 of 48, those within 2.1×; the 20 flight runs 8× apart or more (35–4800×)
+    were all right. Before its first 10 s the mean square is the plain mean of the updates (a fixed
+    start value, 0.3 m/s², held hover's north and east at 0.14 m/s² at 15 s: the same holds, hover
+    ratios from 23×).
     Ramps (two IMUs): the observers start once the slow gyro statistic passes ``attr_slow_start``
     [0.6 of its gate; 0: only once a gate holds excess], and stop below 3/4 of it. From there the slow
     statistic above 1 lets the references attribute at once (credible, for ``attr_persist_s``; the
@@ -852,11 +855,13 @@ class VirtualImu:
         self._ref_rest = False
         self._ref_t: int | None = None
         # the virtual IMU's linear acceleration R_nb·f + g (NED, m/s²) by the attitude reference, low-passed
-        # over attr_lin_lp_s, and its mean square per NED axis over attr_lin_var_tau_s (m²/s⁴), while no
-        # disagreement is observed: what a common linear acceleration looks like, for the hold of an
-        # accelerometer split (start: 0.3 m/s² on every axis, attr_min_acc_mps2's scale)
+        # over attr_lin_lp_s, and its mean square per NED axis over attr_lin_var_tau_s (m²/s⁴; the plain
+        # mean of the first updates until they span it), while no disagreement is observed: what a common
+        # linear acceleration looks like, for the hold of an accelerometer split (before the first
+        # update: 0.3 m/s² on every axis, attr_min_acc_mps2's scale)
         self._lin_lp: list[float] | None = None
         self._lin_var = [0.09, 0.09, 0.09]
+        self._lin_n = 0
         self._B_ref = p.mag_field_ut
         # |B| is a reference only for calibrated magnetometers (or a given field strength)
         self._mag_norm_check = p.mag_field_ut is not None or all(
@@ -987,7 +992,8 @@ class VirtualImu:
             return
         dt = self._dt
         kl = dt / (p.attr_lin_lp_s + dt)
-        kv = dt / (p.attr_lin_var_tau_s + dt)
+        n = self._lin_n = self._lin_n + 1
+        kv = max(dt / (p.attr_lin_var_tau_s + dt), 1.0 / n)
         v = self._lin_var
         ln = lp[0] + kl * (cn - lp[0])
         le = lp[1] + kl * (ce - lp[1])
