@@ -214,8 +214,8 @@ class FusionParams:
     hover run, at least 21× apart, and in flight, whose translations reach beyond their 10 s of
     statistics, on all but 5 of 48, those within 2.1×; the 20 flight runs 8× apart or more (35–4800×)
     were all right. Before its first 10 s the mean square is the plain mean of the updates (a fixed
-    start value, 0.3 m/s², held hover's north and east at 0.14 m/s² at 15 s: the same holds, hover
-    ratios from 23×).
+    start value, 0.3 m/s², held hover's north and east at 0.14 m/s² at 15 s; the holds were the same on
+    those 24 boards).
     Ramps (two IMUs): the observers start once the slow gyro statistic passes ``attr_slow_start``
     [0.6 of its gate; 0: only once a gate holds excess], and stop below 3/4 of it. From there the slow
     statistic above 1 lets the references attribute at once (credible, for ``attr_persist_s``; the
