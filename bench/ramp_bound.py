@@ -131,7 +131,8 @@ def fmt(xs: list[float]) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=6)
-    ap.add_argument("--nominal", type=float, default=330.0, help="nominal seconds per board (the first --settle left out)")
+    ap.add_argument("--nominal", type=float, default=330.0,
+                    help="nominal seconds per board (the first --settle left out)")
     ap.add_argument("--scenario", default="flight")
     ap.add_argument("--rate", type=float, default=100.0)
     ap.add_argument("--settle", type=float, default=30.0, help="nominal seconds left out at the start")
