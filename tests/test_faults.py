@@ -180,6 +180,23 @@ def test_two_imu_ramp_with_early_checks_is_held_out_sooner_on_the_slow_gates_exc
     assert fast.t_us <= slow.t_us - 100_000
 
 
+def test_three_imu_ramp_is_excluded_sooner_on_the_ranked_slow_residuals_excess():
+    """slow_excess_gain with three IMUs: each one's slow residual is to its partner of middle rank, which
+    attributes the fault by itself, so once it passes 1 its excess counts 4× as the two-IMU rule's does
+    after an early start. This board's ramp on IMU 0 passes 1 at 18.04 s and is excluded, attributed,
+    at 18.27 s, against 18.53 s when the excess counted once."""
+    cfg = SimConfig(scenario="flight", duration_s=30.0, seed=0, n_imu=3, faults=("0:gyro_bias_ramp:15:30:0.2",))
+    first = {}
+    for gain in (4.0, 1.0):
+        first[gain], t, ef, ek, _ = first_exclusion_of(cfg, FusionParams(slow_excess_gain=gain), 0)
+        win = t >= 15.0
+        assert rms(ef[win]) <= 1.2 * min(rms(ek[win, 1]), rms(ek[win, 2]))
+    fast, slow = first[4.0], first[1.0]
+    assert fast.reasons & FaultReason.DISAGREE_GYR and not fast.reasons & FaultReason.UNRESOLVED, fast.text
+    assert fast.t_us * 1e-6 - 15.0 <= 3.4, fast.text
+    assert fast.t_us <= slow.t_us - 150_000, (fast.text, slow.text)
+
+
 def test_a_hover_ramp_is_told_apart_by_gravity_during_an_altitude_change():
     """In this hover an altitude change (vertical acceleration 0.4–0.9 m/s², 14–20 s) keeps | |f| − g |
     above attr_calm_mps2 through the ramp's first seconds, without tilting f. A gravity reference on calm

@@ -221,7 +221,10 @@ class FusionParams:
     statistic above 1 lets the references attribute at once (credible, for ``attr_persist_s``; the
     low-pass over ``tau_slow_s`` is the persistence), without waiting for its accumulated excess
     (which needs 0.8 s at 1.1–1.3). Once they run, the slow gate's excess over 1 counts
-    ``slow_excess_gain`` [4]× (one sample still adds at most ``(cusum_step − 1)·dt``). 2 × 100 Hz ramps,
+    ``slow_excess_gain`` [4]× (one sample still adds at most ``(cusum_step − 1)·dt``); with three or more
+    IMUs in use always, since the residual to the partner of middle rank attributes by itself (3 × 100 Hz
+    ramps, ``python bench/faults.py --imus 3``: mean latency 4.17 → 3.82 s, largest 5.40 → 5.01 s,
+    nominal 30 minutes unchanged: slow peak 0.75, no exclusion). 2 × 100 Hz ramps,
     ``python bench/faults.py --kinds gyro_bias_ramp --nominal 0 --seeds 12`` (measured when they were
     added, before the virtual IMU's τ_acc scaling, pipeline.py, which makes it 1.229): largest fused /
     healthy ratio 1.220 against 1.820 with ``attr_slow_start`` 0, no wrong hold against 1, mean latency 4.10 s
@@ -1452,14 +1455,17 @@ class VirtualImu:
             self._gates(im, _norm3(lp[0], lp[1], lp[2]) / thr_g, _dead_norm3(ls, dz) / thr_s,
                         _norm3(lp[3], lp[4], lp[5]) / thr_a, dt)
 
-    def _gates(self, im: _Imu, eg: float, es: float, ea: float, dt: float) -> None:
+    def _gates(self, im: _Imu, eg: float, es: float, ea: float, dt: float, ranked: bool = False) -> None:
         """One IMU's gate statistics (fast and slow gyro, accelerometer: residual / threshold) and their
-        accumulated excess (CUSUM, one sample adding at most ``(cusum_step − 1)·dt``, capped)."""
+        accumulated excess (CUSUM, one sample adding at most ``(cusum_step − 1)·dt``, capped). The slow
+        gate's excess counts ``slow_excess_gain``× where the residual attributes itself (``ranked``: three
+        or more in use, to a partner of middle rank) or the two-IMU observers run since its early start."""
         p = self.params
         cs, smax = p.cusum_step, p.cusum_max_s
         im.e_fast = eg
         im.e_slow = es
-        kx = p.slow_excess_gain if es > 1.0 and es > eg and self._obs_early and self._obs_on else 1.0
+        kx = (p.slow_excess_gain if es > 1.0 and es > eg and (ranked or self._obs_early and self._obs_on)
+              else 1.0)
         im.e_g = eg = es if es > eg else eg
         im.e_a = ea
         x = kx * (eg - 1.0)
@@ -1509,7 +1515,7 @@ class VirtualImu:
             fast.sort()
             slow.sort()
             acc.sort()
-            self._gates(im, fast[m] / thr_g, slow[m] / thr_s, acc[m] / thr_a, dt)
+            self._gates(im, fast[m] / thr_g, slow[m] / thr_s, acc[m] / thr_a, dt, ranked=True)
 
     # ------------------------------------------------------------------ per-sensor evidence
 
