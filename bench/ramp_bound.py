@@ -5,10 +5,10 @@ A ramp starts from zero, so its latency is set by the healthy IMUs' own disagree
 measures that bound on the boards of ``bench/faults.py``. Per board (seeds 0..N−1):
 
 * a nominal run of ``--nominal`` seconds (default 330, of which the first 30 s are left out: 6 boards
-  are 30 minutes). It records the largest
-  slow statistic e_slow that two healthy IMUs reach: |LP_τ(r) − dead zone| / threshold, the service's
-  own, ``VirtualImu.gate_statistics``. r is the residual between the two aligned, offset-corrected
-  gyros; the gate fires once e_slow's excess over 1 persists;
+  are 30 minutes). It records the largest slow statistic e_slow that two healthy IMUs reach:
+  |LP_τ(r) − dead zone| / threshold, the service's own, ``VirtualImu.gate_statistics``. r is the
+  residual between the two aligned, offset-corrected gyros; the gate fires once e_slow's excess over 1
+  persists;
 * a ramp run on each IMU in turn: the simulator's ``gyro_bias_ramp`` at 0.2 °/s per s per axis
   (0.35 °/s² as a norm), from 15 s. It records e_slow from the onset until an IMU is excluded (the
   healthy one set aside by a hold included).
@@ -19,7 +19,7 @@ Per ramp it prints:
 * when it passes the largest nominal value of any board: the lowest threshold that stayed silent through
   those minutes, with no margin and no persistence, so no threshold on this statistic can detect sooner;
 * e_slow's value 1 s after the onset, against that peak;
-* when the service actually set the faulty IMU aside.
+* when the service actually set an IMU aside (excluded it, or held the other alone).
 
 The same bound is then printed for statistics shaped like the ramp. The first-order low-pass is replaced
 by a filter matched to a ramp that began L s ago (FIR weights ∝ L − age over the last L s, scaled so
@@ -102,8 +102,8 @@ def matched(tr: Trace, length_s: float, rate_hz: float) -> np.ndarray:
     (L − j·T) = L); then the gate's own dead zone and threshold."""
     T = 1.0 / rate_hz
     n = int(round(length_s * rate_hz))
-    age = length_s - np.arange(n) * T
-    w = age * length_s / np.sum(age * age)
+    ramp = length_s - np.arange(n) * T          # a ramp begun L s ago, newest sample first
+    w = ramp * length_s / np.sum(ramp * ramp)
     y = np.stack([np.convolve(tr.r[:, c], w, mode="full")[: len(tr.r)] for c in range(3)], axis=1)
     y = np.sign(y) * np.maximum(np.abs(y) - tr.dz, 0.0)
     return np.linalg.norm(y, axis=1) / tr.thr
