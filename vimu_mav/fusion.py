@@ -224,7 +224,7 @@ class FusionParams:
     ``slow_excess_gain`` [4]× (one sample still adds at most ``(cusum_step − 1)·dt``); with three or more
     IMUs in use always, since the residual to the partner of middle rank attributes by itself (3 × 100 Hz
     ramps, ``python bench/faults.py --imus 3``: mean latency 4.17 → 3.82 s, largest 5.40 → 5.01 s,
-    nominal 30 minutes unchanged: slow peak 0.75, no exclusion). 2 × 100 Hz ramps,
+    30 nominal minutes unchanged: slow peaks 0.75, hover 0.86, no exclusion). 2 × 100 Hz ramps,
     ``python bench/faults.py --kinds gyro_bias_ramp --nominal 0 --seeds 12`` (measured when they were
     added, before the virtual IMU's τ_acc scaling, pipeline.py, which makes it 1.229): largest fused /
     healthy ratio 1.220 against 1.820 with ``attr_slow_start`` 0, no wrong hold against 1, mean latency 4.10 s
