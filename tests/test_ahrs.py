@@ -235,6 +235,36 @@ def test_a_bias_shift_with_its_input_keeps_the_filter_on_the_unshifted_ones_trac
     assert worst < 1e-4, worst
 
 
+def test_setting_the_attitude_turns_the_earth_frame_states_with_it(tmp_path):
+    """set_attitude (the lane switch to several healthy lanes' fused attitude) turns the states kept in
+    the 6D earth frame with it. Without a magnetometer the filter cannot tell one heading from another,
+    so a filter set to a's attitude turned 40° about the vertical mid-flight must go on as a does, turned
+    40° (to 7e-5° here; the bias filter clips its innovations per axis, which no turn keeps exactly).
+    Left in the old frame, the low-passed specific force of the manoeuvres pointed elsewhere, and the
+    attitude drifted 1.5° from a's. On three IMUs with uncalibrated magnetometers, whose lanes' headings
+    differ by tens of degrees, that was a fused / healthy RMSE ratio of up to 2.6 after an exclusion
+    (bench/faults.py --imus 3 --uncalibrated)."""
+    ss, q_ns, tr, rows = simulate(tmp_path, "flight", 30.0, seed=2)
+    a = A.QuatFilter(qp())
+    b = A.QuatFilter(qp())
+    yaw = (math.cos(math.radians(20.0)), 0.0, 0.0, math.sin(math.radians(20.0)))     # Rz(40°)
+    dt = chip_period_s(ss)
+    t0, worst, turned = ss[0].t_us, 0.0, False
+    for s, rep in zip(ss, repeated(ss)):
+        if rep:
+            continue
+        t = (s.t_us - t0) * 1e-6
+        a.update(s.gyr_rads, s.acc_mps2, None, dt)
+        b.update(s.gyr_rads, s.acc_mps2, None, dt)
+        if t < 16.0:
+            continue
+        if not turned:
+            b.set_attitude(A.quat_mul(yaw, a.quat))
+            turned = True
+        worst = max(worst, errors_deg(np.array([b.quat]), np.array([A.quat_mul(yaw, a.quat)]))[0][0])
+    assert turned and worst < 0.01, worst
+
+
 def test_adopting_a_lane_at_another_rate_converts_the_low_pass(tmp_path):
     """The pipeline's lanes run at 50 Hz (block means), its fused filter at the sample rate: a 400 Hz
     filter that adopts a 50 Hz lane's state then runs on the same samples as a 400 Hz filter that ran all

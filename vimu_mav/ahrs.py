@@ -650,15 +650,43 @@ class QuatFilter:
         return (s.qw, s.qx, s.qy, s.qz)
 
     def set_attitude(self, q: Sequence[float]) -> None:
-        """Replace the attitude (input frame -> NED), keeping the heading offset δ, the gyro bias and the
-        low-pass states: the pipeline's lane recovery after a faulty IMU is excluded (pipeline.py)."""
+        """Replace the attitude (input frame -> NED), keeping the heading offset δ and the gyro bias: the
+        pipeline's lane recovery after a faulty IMU is excluded (pipeline.py).
+
+        The 6D earth frame turns with q6 by Δ = q6_new ⊗ q6_old*, and the states kept in it turn with it,
+        as they do with every correction: the specific-force low-pass exactly, the bias filter's
+        low-passed rows 0 and 1 of R (and R·b) and its accumulated corrections by Δ's upper-left 2 × 2
+        block (its heading part; row 2, low-passed otherwise, is not kept at that order). Left in the old frame, the low-pass's horizontal
+        part (a manoeuvre's linear acceleration over τ_acc) pointed elsewhere after a heading change and
+        tilted the estimate for about τ_acc (three IMUs with uncalibrated magnetometers, whose lanes'
+        headings differ by tens of degrees)."""
         s = self.s
         h = -0.5 * s.delta
         c, sn = math.cos(h), math.sin(h)
         w, x, y, z = q
         qw, qx, qy, qz = c * w - sn * z, c * x - sn * y, c * y + sn * x, c * z + sn * w   # Rz(-δ) ⊗ q
         n = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-        s.qw, s.qx, s.qy, s.qz = qw * n, qx * n, qy * n, qz * n
+        qw, qx, qy, qz = qw * n, qx * n, qy * n, qz * n
+        d = quat_mul((qw, qx, qy, qz), (s.qw, -s.qx, -s.qy, -s.qz))
+        s.qw, s.qx, s.qy, s.qz = qw, qx, qy, qz
+        for st in (s.lp1, s.lp2):
+            st[0], st[1], st[2] = quat_rotate(d, st)
+        dw, dx, dy, dz = d
+        a00 = 1.0 - 2.0 * (dy * dy + dz * dz)
+        a01 = 2.0 * (dx * dy - dw * dz)
+        a10 = 2.0 * (dx * dy + dw * dz)
+        a11 = 1.0 - 2.0 * (dx * dx + dz * dz)
+        rl, rb = s.r_lp, s.rb_lp
+        if rl[0] == rl[0]:               # (NaN: not started)
+            for j in range(6):           # (s1, s2) of R[0][c] at 2c + k, R[1][c] at 6 + 2c + k
+                r0, r1 = rl[j], rl[6 + j]
+                rl[j], rl[6 + j] = a00 * r0 + a01 * r1, a10 * r0 + a11 * r1
+        if rb[0] == rb[0]:
+            for k in range(2):
+                r0, r1 = rb[k], rb[2 + k]
+                rb[k], rb[2 + k] = a00 * r0 + a01 * r1, a10 * r0 + a11 * r1
+        cx, cy = s.corr_x, s.corr_y          # the corrections since the last slow step (E frame x, y)
+        s.corr_x, s.corr_y = a00 * cx + a01 * cy, a10 * cx + a11 * cy
 
     def adopt(self, other: "QuatFilter") -> None:
         """Take over ``other``'s whole state (attitude, heading offset, low-pass, bias and its covariance,
