@@ -653,13 +653,14 @@ class QuatFilter:
         """Replace the attitude (input frame -> NED), keeping the heading offset δ and the gyro bias: the
         pipeline's lane recovery after a faulty IMU is excluded (pipeline.py).
 
-        The 6D earth frame turns with q6 by Δ = q6_new ⊗ q6_old*, and the states kept in it turn with it,
-        as they do with every correction: the specific-force low-pass exactly, the bias filter's
-        low-passed rows 0 and 1 of R (and R·b) and its accumulated corrections by Δ's upper-left 2 × 2
-        block (its heading part; row 2, low-passed otherwise, is not kept at that order). Left in the old frame, the low-pass's horizontal
-        part (a manoeuvre's linear acceleration over τ_acc) pointed elsewhere after a heading change and
-        tilted the estimate for about τ_acc (three IMUs with uncalibrated magnetometers, whose lanes'
-        headings differ by tens of degrees)."""
+        The 6D earth frame turns with q6 by Δ = q6_new ⊗ q6_old*. The states kept in it (the specific-force
+        low-pass; the bias filter's low-passed rows 0 and 1 of R, R·b, and its accumulated corrections)
+        turn with Δ's twist about the vertical, its heading part. Left in the old frame, the low-pass's
+        horizontal part (a manoeuvre's linear acceleration over τ_acc) pointed elsewhere after a heading
+        change and tilted the estimate for about τ_acc (three IMUs with uncalibrated magnetometers, whose
+        lanes' headings differ by tens of degrees). Δ's tilt is not applied to them: the low-pass would
+        then still hold the old inclination and pull the new one back to it over τ_acc (three IMUs,
+        calibrated: largest fused / healthy ratio 0.99–1.03 → 1.06–1.13)."""
         s = self.s
         h = -0.5 * s.delta
         c, sn = math.cos(h), math.sin(h)
@@ -667,15 +668,17 @@ class QuatFilter:
         qw, qx, qy, qz = c * w - sn * z, c * x - sn * y, c * y + sn * x, c * z + sn * w   # Rz(-δ) ⊗ q
         n = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
         qw, qx, qy, qz = qw * n, qx * n, qy * n, qz * n
-        d = quat_mul((qw, qx, qy, qz), (s.qw, -s.qx, -s.qy, -s.qz))
+        dw, _, _, dz = quat_mul((qw, qx, qy, qz), (s.qw, -s.qx, -s.qy, -s.qz))
         s.qw, s.qx, s.qy, s.qz = qw, qx, qy, qz
+        n = math.hypot(dw, dz)
+        if n == 0.0:
+            return                       # a half turn about a horizontal axis: no heading part
+        dw, dz = dw / n, dz / n          # the turn's twist about the vertical (swing-twist)
         for st in (s.lp1, s.lp2):
-            st[0], st[1], st[2] = quat_rotate(d, st)
-        dw, dx, dy, dz = d
-        a00 = 1.0 - 2.0 * (dy * dy + dz * dz)
-        a01 = 2.0 * (dx * dy - dw * dz)
-        a10 = 2.0 * (dx * dy + dw * dz)
-        a11 = 1.0 - 2.0 * (dx * dx + dz * dz)
+            st[0], st[1], st[2] = quat_rotate((dw, 0.0, 0.0, dz), st)
+        a00 = a11 = 1.0 - 2.0 * dz * dz  # cos ψ
+        a10 = 2.0 * dw * dz              # sin ψ
+        a01 = -a10
         rl, rb = s.r_lp, s.rb_lp
         if rl[0] == rl[0]:               # (NaN: not started)
             for j in range(6):           # (s1, s2) of R[0][c] at 2c + k, R[1][c] at 6 + 2c + k
