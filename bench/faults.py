@@ -12,6 +12,11 @@ For every single-IMU fault kind of the simulator, on each IMU in turn and over s
 * wrong exclusions: the healthy IMU excluded as the culprit, or any IMU excluded outside a fault
   window; wrong holds: an unresolved two-IMU split that set the healthy IMU aside for a while (the
   faulty one held alone until the attribution succeeded);
+* a magnetic disturbance near one IMU (``mag_disturbance``: 30 µT fixed in its body frame) excludes
+  that IMU's magnetometer alone (issue 6): its latency is the onset → that magnetometer excluded; a
+  wrong exclusion is any whole IMU excluded, or a healthy magnetometer excluded without the disturbed
+  one; a wrong hold is an unresolved split that set every magnetometer aside (no heading reference
+  until the disturbed one is told apart; never the wrong one alone);
 * attitude RMSE during the fault window of the estimator on the virtual IMU against the same estimator
   on the healthy IMU alone (target ratio <= 1.2); beside the largest ratio, "no fault": that board's
   ratio over the same window without the fault (the simulator's random streams are per IMU and per
@@ -57,7 +62,11 @@ KINDS = (
     ("gyro ramp 0.35 dps/s", "gyro_bias_ramp", 0.2),
     ("i2c errors", "i2c_error", 1.0),
     ("saturation", "saturation", None),
+    ("mag disturbance 30 uT", "mag_disturbance", 30.0),
 )
+#: kinds that set a magnetometer aside, not the whole IMU
+MAG_KINDS = frozenset({"mag_disturbance"})
+MAG_EXCLUDED = ": magnetometer excluded ("      # FusionEvent.text of a magnetometer's exclusion
 T0, T1 = 15.0, 30.0
 GATE_DPS = 2.0
 LAT_TIMEOUT_PERIODS = 5.0   # issue 6: timeout within 5 sample periods ...
@@ -83,6 +92,35 @@ def latency(run, imu: int, t0: float, t1: float) -> float | None:
     else:
         t_w = float(t[nz[-1] + 1])
     return max(t_w, t_x) - t0
+
+
+def mag_exclusions(run, t0: float, t1: float) -> list[tuple[float, int]]:
+    """(time s, IMU) of every magnetometer exclusion in [t0, t1]."""
+    return [(e.t_us * 1e-6, e.imu) for e in run.events
+            if MAG_EXCLUDED in e.text and t0 <= e.t_us * 1e-6 <= t1]
+
+
+def mag_latency(run, imu: int, t0: float, t1: float) -> float | None:
+    """Fault onset → IMU ``imu``'s magnetometer excluded (s), or None."""
+    return next((t - t0 for t, k in mag_exclusions(run, t0, t1) if k == imu), None)
+
+
+def mag_false_exclusions(run, imu: int, t0: float, t1: float, readmit_s: float = 10.0) -> tuple[int, int]:
+    """(wrong: any IMU excluded as a whole, a healthy magnetometer excluded in the window while the
+    disturbed one is not, any magnetometer excluded outside it; holds: healthy magnetometers set aside
+    together with the disturbed one, an unresolved split)."""
+    wrong = sum(1 for e in run.events if e.new == Health.EXCLUDED and e.old != Health.EXCLUDED)
+    held = 0
+    inside = mag_exclusions(run, t0, t1 + readmit_s)
+    faulty = [t for t, k in inside if k == imu]
+    for t, k in mag_exclusions(run, 0.0, math.inf):
+        if k == imu and t0 <= t <= t1 + readmit_s:
+            continue
+        if t0 <= t <= t1 and faulty and min(faulty) <= t + 0.05:
+            held += 1        # set aside with (or after) the disturbed one: no heading reference for a while
+        else:
+            wrong += 1
+    return wrong, held
 
 
 def false_exclusions(run, imu: int | None, t0: float, t1: float, readmit_s: float = 10.0) -> tuple[int, int]:
@@ -176,9 +214,10 @@ def main(argv: list[str] | None = None) -> int:
                                 n_imu=args.imus, faults=(spec,), **rate)
                 run = run_session(cfg, fparams)
                 n_runs += 1
-                lat = latency(run, imu, T0, T1)
+                mag = kind in MAG_KINDS
+                lat = (mag_latency if mag else latency)(run, imu, T0, T1)
                 lats.append(lat)
-                w_, h_ = false_exclusions(run, imu, T0, T1)
+                w_, h_ = (mag_false_exclusions if mag else false_exclusions)(run, imu, T0, T1)
                 fe += w_
                 fh += h_
                 fused, singles, _ = attitude_rmse(run, settle_s=0.0, window=(T0, T1))
