@@ -613,3 +613,58 @@ def test_a_late_sample_that_splits_a_round_into_extra_epochs_adds_no_rotation(me
     # the smoothed period on every epoch (the code before) turned 0.012 rad too far: each split round
     # added 0.005 rad at once, which its average period then took back only in part
     assert abs(turned - expected) < 0.001, (turned, expected)
+
+
+
+def _mag_disturbance_runs(level: str, rewind: bool = True) -> list[tuple[dict, Pipeline]]:
+    """Hover seed 2 without, then with, 30 µT near IMU2 from 15 s: per epoch time the fused attitude,
+    IMU2's own (output level) and the reset counter; and the pipeline."""
+    from vimu_mav.fusion import FusionParams
+
+    out = []
+    for faults in ((), ("1:mag_disturbance:15:25:30",)):
+        sim = BoardSim(SimConfig(scenario="hover", duration_s=25.0, seed=2, faults=faults))
+        events, _ = decode_all(b"".join(b for _, b in sim.wire()))
+        p = Pipeline(PipelineConfig(mounts=sim_mounts(sim, sim.truth()), fusion=FusionParams(level=level)))
+        if faults and not rewind:
+            p.heading_rewind = None
+        eps = [e for ev in events for e in p.step(ev)]
+        out.append(({e.t_us: (e.nav.q_nb, e.per_imu_att[1].q if e.per_imu_att and e.per_imu_att[1] else None,
+                                  e.nav.reset_counter)
+                     for e in eps}, p))
+    return out
+
+
+def _apart_deg(a: dict, b: dict, which: int, t0_s: float = 15.5) -> np.ndarray:
+    """Angle between the two runs' attitudes (``which``: 0 fused, 1 IMU2's own) at the epochs after t0_s."""
+    ts = [t for t in a if t in b and t > t0_s * 1e6 and a[t][which] is not None and b[t][which] is not None]
+    return np.array([math.degrees(2.0 * math.acos(min(1.0, abs(float(np.dot(a[t][which], b[t][which]))))))
+                     for t in ts])
+
+
+def test_the_heading_corrections_of_a_magnetometer_set_aside_are_undone():
+    """30 µT near IMU2 in hover: until the fusion sets its magnetometer aside (0.28 s) half of it reached
+    the virtual IMU's field, and at τ_mag = 20 s that turned the heading by 0.8°, kept for tens of seconds
+    (0.68° RMS from the undisturbed run over the next 10 s). The heading offset from just before the
+    disturbance is restored, so the run goes on as the undisturbed one (0.016° RMS), and the rewind counts
+    as an estimate reset (ODOMETRY reset_counter)."""
+    (clean, _), (hit, p) = _mag_disturbance_runs("sensor")
+    d = _apart_deg(clean, hit, 0)
+    assert p.heading_rewind.rewinds == 1
+    assert math.sqrt(np.mean(d ** 2)) < 0.05 and d.max() < 0.1, (math.sqrt(np.mean(d ** 2)), d.max())
+    (_, _), (kept, _) = _mag_disturbance_runs("sensor", rewind=False)
+    assert math.sqrt(np.mean(_apart_deg(clean, kept, 0) ** 2)) > 0.5
+    rc = [x[2] for x in hit.values()]
+    assert rc[-1] == rc[0] + 1
+
+
+def test_at_output_level_an_imus_own_estimator_leaves_its_magnetometer_when_the_fusion_does():
+    """Output level fuses each IMU's own attitude: IMU2's estimator kept taking its disturbed field, its
+    heading went tens of degrees astray and pulled the fused one with its weight (bench/faults.py
+    --fusion 'level="output"' --kinds mag_disturbance: fused / healthy RMSE 8.3 on the worst board). While
+    the fusion has a magnetometer set aside its lane runs without it, from the heading it had just before."""
+    (clean, _), (hit, p) = _mag_disturbance_runs("output")
+    lane = _apart_deg(clean, hit, 1)
+    fused = _apart_deg(clean, hit, 0)
+    assert lane.max() < 0.3, lane.max()
+    assert math.sqrt(np.mean(fused ** 2)) < 0.05 and fused.max() < 0.1, (math.sqrt(np.mean(fused ** 2)), fused.max())

@@ -691,6 +691,16 @@ class QuatFilter:
         cx, cy = s.corr_x, s.corr_y          # the corrections since the last slow step (E frame x, y)
         s.corr_x, s.corr_y = a00 * cx + a01 * cy, a10 * cx + a11 * cy
 
+    @property
+    def heading_offset_rad(self) -> float:
+        """δ, the heading offset of the output Rz(δ) ⊗ q6 (rad): only magnetometer corrections move it."""
+        return self.s.delta
+
+    def set_heading_offset(self, delta_rad: float) -> None:
+        """Replace δ, the rest of the state kept: the pipeline undoes the heading corrections of a
+        magnetometer the fusion set aside (pipeline.HeadingRewind)."""
+        self.s.delta = (float(delta_rad) + math.pi) % (2.0 * math.pi) - math.pi
+
     def adopt(self, other: "QuatFilter") -> None:
         """Take over ``other``'s whole state (attitude, heading offset, low-pass, bias and its covariance,
         magnetometer references) and its ``tau_acc_s``: the pipeline's lane switch after an exclusion

@@ -439,7 +439,7 @@ class _Imu:
         "chip_n", "sat_s", "noise_s", "calib_max", "calib_drop", "z1", "z2", "D", "var", "nvar", "o",
         "lp_r", "S_g", "S_a", "e_g", "e_a", "y", "present", "fresh", "saturated", "temp_c", "t_host_s",
         "mag", "mag_t", "mag_new", "mag1", "mag2", "mag_D", "mag_nvar", "mag_lp_r", "mag_S", "mag_excl",
-        "mag_clean_s", "mag_norm_s", "obs_a", "obs_m", "lp_y", "weight", "mag_weight",
+        "mag_clean_s", "mag_norm_s", "mag_ok_t", "obs_a", "obs_m", "lp_y", "weight", "mag_weight",
         "calib_last", "acc_sum", "lp_slow", "e_slow", "mo", "Dbase", "obs_a_lp", "run_t0", "mag_pend", "pw",
         "agreed_t", "nf", "Fbase", "noise_fl_s", "e_fast", "lp_a", "svar", "mag_svar",
     )
@@ -513,6 +513,7 @@ class _Imu:
         self.mag_excl = False
         self.mag_clean_s = 0.0
         self.mag_norm_s = 0.0
+        self.mag_ok_t = 0                 # board time (µs) of its newest field with no excess against the rest
         self.obs_a: list[float] | None = None
         self.obs_a_lp: list[float] | None = None   # obs_a through the accelerometers' low-pass
         self.obs_m: list[float] | None = None
@@ -909,6 +910,16 @@ class VirtualImu:
         gyro, accel) below half its gate. An exclusion for disagreement long after it tells that the fault
         built up slowly (a ramp) and had long been in the virtual IMU (pipeline.LaneRecovery)."""
         return self._imus[k].agreed_t
+
+    def mag_agreed_us(self, k: int) -> int:
+        """Board time (µs) of IMU ``k``'s newest magnetometer reading with no excess over its gates (the
+        disagreement with the others' field, |B| against the reference): a disturbance excluded
+        ``mag_persist_s`` later had reached the fused field from about then (pipeline.HeadingRewind)."""
+        return self._imus[k].mag_ok_t
+
+    def mag_excluded(self, k: int) -> bool:
+        """Whether IMU ``k``'s magnetometer is set aside (MAG_DISTURBED), its IMU otherwise in use or not."""
+        return self._imus[k].mag_excl
 
     def noise_floors(self, k: int) -> tuple[float, float]:
         """IMU ``k``'s spectral noise floors (Σ over the axes: gyro (rad/s)², accel (m/s²)²), the evidence
@@ -2377,6 +2388,8 @@ class VirtualImu:
                 im.mag_norm_s += 0.05
             else:
                 im.mag_norm_s = 0.0
+            if im.mag_S == 0.0 and im.mag_norm_s == 0.0:
+                im.mag_ok_t = t
         fired = [im for im in newc if not im.mag_excl and (im.mag_S >= p.mag_persist_s
                                                            or im.mag_norm_s >= p.mag_persist_s)]
         if fired:

@@ -224,6 +224,77 @@ class LaneRecovery:
         return True
 
 
+class HeadingRewind:
+    """Undo the heading corrections a magnetometer made before the fusion set it aside.
+
+    The fusion excludes a disturbed magnetometer (``MAG_DISTURBED``, fusion.VirtualImu) once its
+    disagreement with the others' field has persisted for ``mag_persist_s`` (0.3 s); until then its field
+    reached the estimator on the virtual IMU with its weight, and its own lane wholly. The heading gain
+    of τ_mag = 20 s turns a 45° heading disagreement into 2.3 °/s, which the estimator then keeps for
+    τ_mag: 30 µT on one of two IMUs, hover, 6 boards, tilted the virtual IMU's heading by up to 0.77° (its
+    error 4.6 × the undisturbed IMU's alone over the next 15 s, bench/faults.py --kinds mag_disturbance).
+    Only the magnetometer moves the heading offset δ of ahrs.QuatFilter (the output is Rz(δ) ⊗ q6), so the
+    estimators' δ are kept every ``period_s`` and, on the exclusion, the virtual IMU's estimator and the
+    excluded IMUs' lanes take the δ they had ``margin_s`` before that magnetometer last agreed
+    (fusion.VirtualImu.mag_agreed_us; the margin covers the gate's low-pass, which lets a first disturbed
+    reading through). The healthy magnetometers' corrections over those tenths of a second are undone
+    with it, about (0.4 s / τ_mag) of their small disagreement. An estimator whose state was replaced in
+    between (a reset, a lane switch) or that has no δ, and a disturbance older than ``keep_s``, are left
+    alone. Each rewind of the virtual IMU's estimator counts as an estimate reset (ODOMETRY reset_counter).
+    """
+
+    def __init__(self, period_s: float = 0.05, keep_s: float = 2.0, margin_s: float = 0.1) -> None:
+        self.period_us = int(period_s * 1e6)
+        self.keep_us = int(keep_s * 1e6)
+        self.margin_us = int(margin_s * 1e6)
+        # (t_us, δ of the estimator on the virtual IMU and of each lane (None: none), their state stamps)
+        self._hist: deque[tuple[int, tuple[float | None, ...], tuple[int, ...]]] = deque()
+        self.rewinds = 0                          # of the estimator on the virtual IMU
+        self.last_t_us = -(1 << 62)
+
+    @staticmethod
+    def _delta(est: Any) -> float | None:
+        return est.heading_offset_rad if est is not None and hasattr(est, "heading_offset_rad") else None
+
+    def observe(self, t_us: int, ests: Sequence[Any], stamps: Sequence[int]) -> None:
+        """Keep the δ of ``ests`` (the virtual IMU's estimator first, then the lanes) at ``t_us``; ``stamps``
+        change whenever an estimator's state is replaced."""
+        h = self._hist
+        h.append((t_us, tuple(self._delta(e) for e in ests), tuple(stamps)))
+        self.last_t_us = t_us
+        while len(h) > 2 and t_us - h[1][0] >= self.keep_us:
+            h.popleft()
+
+    def on_mag_exclusions(self, t_us: int, new: Sequence[int], agreed_us: Sequence[int],
+                          ests: Sequence[Any], stamps: Sequence[int]) -> bool:
+        """Rewind for the magnetometers of the IMUs ``new`` just excluded; ``agreed_us[k]``: when IMU k's
+        magnetometer last agreed; ``ests``/``stamps`` as for :meth:`observe`. True when the virtual IMU's
+        estimator was rewound."""
+        if not new:
+            return False
+        t_r = min(agreed_us[k] for k in new) - self.margin_us
+        h = self._hist
+        if not h or h[0][0] > t_r:
+            return False                         # no history that old: a slow build-up, nothing to rewind
+        then = next(e for e in reversed(h) if e[0] <= t_r)
+        _, deltas, stamps0 = then
+        fused = False
+        for j in [0] + [k + 1 for k in new]:     # the virtual IMU's estimator, the excluded IMUs' lanes
+            est = ests[j] if j < len(ests) else None
+            d0 = deltas[j] if j < len(deltas) else None
+            if d0 is None or stamps0[j] != stamps[j] or self._delta(est) is None:
+                continue
+            turn = (est.heading_offset_rad - d0 + math.pi) % (2.0 * math.pi) - math.pi
+            est.set_heading_offset(d0)
+            if j == 0:
+                fused = True
+                self.rewinds += 1
+                log.info("t=%.3f s: heading %+.2f° undone, the corrections of the magnetometer(s) of %s since "
+                         "%.2f s", t_us * 1e-6, -math.degrees(turn), ", ".join("IMU%d" % (k + 1) for k in new),
+                         then[0] * 1e-6)
+        return fused
+
+
 def follow_bias_shift(est: Any, old: Sequence[float], new: Sequence[float]) -> None:
     """An offset release moved the virtual IMU's gyro bias from ``old`` to ``new``
     (fusion.VirtualImu.gyr_bias_shift_rads, body FRD, rad/s): move ``est``'s bias estimate with it."""
@@ -340,6 +411,10 @@ class Pipeline:
         self._q_sb = [tuple(float(x) for x in quat_conj(quat_from_matrix(m.R_bs))) for m in cfg.mounts]
         self.imu_navs = [Navigator(cfg.nav) if cfg.output_level and not self._chip else None
                          for _ in range(self.n_imu)]
+        # the magnetometers the fusion has set aside: not given to their lanes; their corrections undone
+        self._mag_out = [False] * self.n_imu
+        self.heading_rewind = (HeadingRewind() if cfg.use_mag and self.n_imu >= 2
+                               and hasattr(self.estimator, "heading_offset_rad") else None)
         self._imu_period = [_PeriodTracker(cfg.max_dt_s) for _ in range(self.n_imu)]
         self._period = _PeriodTracker(cfg.max_dt_s)
         self._imu_att: list[AttitudeEstimate | None] = [None] * self.n_imu
@@ -446,14 +521,15 @@ class Pipeline:
         """The recovery lanes alone: their attitude is all the recovery needs, and a lower rate on block means
         changes it far less than the fault it undoes (lane_rate_hz; measured in the commit that added it)."""
         block_s = self._lane_dt_s
-        for b, est, period, blk in zip(bodies, self.imu_estimators, self._imu_period, self._lane_acc):
+        for k, (b, est, period, blk) in enumerate(zip(bodies, self.imu_estimators, self._imu_period,
+                                                       self._lane_acc)):
             if b is None:
                 continue
             dt = period.step(b.t_us)
             if dt is None:
                 blk.clear()                              # a gap: no integration step across it
             elif blk.add(b, dt) >= block_s - 0.5 * dt:
-                gyr, acc, mag, dt = blk.take(self._use_mag)
+                gyr, acc, mag, dt = blk.take(self._use_mag and not self._mag_out[k])
                 est.update(gyr, acc, mag, dt)
                 blk.live = True
 
@@ -467,7 +543,7 @@ class Pipeline:
             dt = self._imu_period[k].step(b.t_us)
             if dt is None:
                 continue
-            est.update(b.gyr_rads, b.acc_mps2, b.mag_ut if self._use_mag else None, dt)
+            est.update(b.gyr_rads, b.acc_mps2, b.mag_ut if self._use_mag and not self._mag_out[k] else None, dt)
             self._lane_acc[k].live = True
             if lane_only:
                 continue
@@ -482,13 +558,20 @@ class Pipeline:
         dt = self._period.step(t_us)
         if dt is None:
             return None                                  # the first epoch only sets the clock
+        fusion = self.fusion
+        mag_new: list[int] = []
+        if fusion.events and self._use_mag:
+            for k in range(self.n_imu):
+                out = fusion.mag_excluded(k)
+                if out and not self._mag_out[k]:
+                    mag_new.append(k)
+                self._mag_out[k] = out
         if self._imu_step is not None:
             # (the lanes see the epochs the caller sees: a single-IMU baseline fed from Epoch.per_imu is
             # then the lane itself; one sample's head start left a lane's bias 0.002 °/s and its
             # attitude 0.08° away from such a baseline for the whole session, simulator seed 2 hover)
             self._imu_step(bodies)
         est = self.estimator
-        fusion = self.fusion
         rec = self.recovery
         recovered = False
         if rec is not None and fusion.events:
@@ -497,6 +580,10 @@ class Pipeline:
             recovered = rec.on_events(est, fusion.events, self._lane_quats(), fusion.output_weights(), t_us,
                                       self._lane_biases(), [fusion.gyr_offset_rads(k) for k in range(n)],
                                       [fusion.agreed_us(k) for k in range(n)], self.imu_estimators)
+        rw = self.heading_rewind
+        if mag_new and rw is not None:
+            ests, stamps = self._rewind_targets()
+            rw.on_mag_exclusions(t_us, mag_new, [fusion.mag_agreed_us(k) for k in range(self.n_imu)], ests, stamps)
         shift = fusion.gyr_bias_shift_rads
         if shift is not self._gyr_shift:
             # an offset release moved the virtual IMU's gyro bias: the estimator's estimate moves with it
@@ -522,7 +609,10 @@ class Pipeline:
             q, att_var = chip
         if rec is not None and t_us - rec.last_t_us >= rec.period_us:
             rec.observe(t_us, q, self._lane_quats_now())
-        resets = (est.reset_count if self._has_reset_count else 0) + (rec.recoveries if rec is not None else 0)
+        if rw is not None and t_us - rw.last_t_us >= rw.period_us:
+            rw.observe(t_us, *self._rewind_targets())
+        resets = (est.reset_count if self._has_reset_count else 0) + (rec.recoveries if rec is not None else 0) \
+            + (rw.rewinds if rw is not None else 0)
         nav = self.nav.update(t_us, q, v.acc_mps2, dt, v.gyr_rads, att_var, resets)
         if self._out_level:
             nav = self._output_level(nav)
@@ -535,6 +625,16 @@ class Pipeline:
                 break
         return Epoch(t_us, v, nav, tuple(bodies), tuple(self._imu_att) if self._per_imu else (),
                      v.t_host_s, events)
+
+    def _rewind_targets(self) -> tuple[list[Any], list[int]]:
+        """The estimators HeadingRewind keeps δ of (the virtual IMU's, then each lane, None where there is
+        none) and a stamp of each that changes when its state is replaced (resets, lane switches)."""
+        est, rec = self.estimator, self.recovery
+        ests = [est] + list(self.imu_estimators)
+        stamps = [getattr(e, "reset_count", 0) if e is not None else 0 for e in ests]
+        if rec is not None:
+            stamps[0] += rec.recoveries
+        return ests, stamps
 
     def _scale_tau(self, est: Any, health: Sequence[Any], bodies: Sequence[BodyImuSample | None]) -> None:
         """τ_acc·√N_eff for the estimator on the virtual IMU, N_eff = (Σ w)² / Σ w² of the health weights,
@@ -571,9 +671,9 @@ class Pipeline:
         """Each lane's attitude (body -> NED) up to the newest sample, None before its first, for a switch:
         a partial block is integrated first, so the lane handed over does not lag by up to one block."""
         out: list[Quat | None] = []
-        for est, blk in zip(self.imu_estimators, self._lane_acc):
+        for k, (est, blk) in enumerate(zip(self.imu_estimators, self._lane_acc)):
             if est is not None and blk.samples:
-                gyr, acc, mag, dt = blk.take(self._use_mag)
+                gyr, acc, mag, dt = blk.take(self._use_mag and not self._mag_out[k])
                 est.update(gyr, acc, mag, dt)
                 blk.live = True
             out.append(est.quat if est is not None and blk.live else None)
