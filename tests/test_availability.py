@@ -105,3 +105,21 @@ def test_a_magnetic_disturbance_on_one_calibrated_imu_excludes_only_its_magnetom
     assert not any(e.virtual.health[1].mag_excluded for e in eps)
     assert all(h.state != Health.EXCLUDED for e in eps for h in e.virtual.health)
     assert not eps[-1].virtual.health[0].mag_excluded       # re-admitted after the disturbance
+
+
+@pytest.mark.parametrize("seed,imu", [(0, 1), (2, 0)])
+def test_without_a_calibration_the_disturbed_magnetometer_is_the_one_whose_field_moved_in_ned(seed, imu):
+    """Uncalibrated magnetometers (|B| is no reference) and 30 µT near one of two IMUs: both residuals
+    against the other are the same, and the one set aside was the first whose reading crossed the gate,
+    here the undisturbed one. The disturbed field moved in NED, by the attitude reference, since the two
+    last agreed (28-32 µT on 6 boards); the other's by the common hard iron turned with the body, at most
+    4 µT. That one is set aside, and only it."""
+    sim = BoardSim(SimConfig(scenario="flight", duration_s=40.0, seed=seed,
+                             faults=(f"{imu}:mag_disturbance:15:30:30",)))
+    events, _ = decode_all(b"".join(b for _, b in sim.wire()))
+    p = Pipeline(PipelineConfig(mounts=sim_mounts(sim)))            # no magnetometer calibration
+    eps = [e for ev in events for e in p.step(ev)]
+    during = [e for e in eps if 15.5 <= e.t_us * 1e-6 < 30.0]
+    assert all(e.virtual.health[imu].mag_excluded for e in during)
+    assert not any(e.virtual.health[1 - imu].mag_excluded for e in eps)
+    assert all(h.state != Health.EXCLUDED for e in eps for h in e.virtual.health)

@@ -72,7 +72,7 @@ import math
 from dataclasses import dataclass, field
 from typing import NamedTuple, Sequence
 
-from .ahrs import butter2_coeffs, lp2_vec
+from .ahrs import butter2_coeffs, lp2_vec, quat_rotate
 from .align import AlignParams, EpochAligner, ImuAligner, MountConfig
 from .noisefloor import NoiseFloor, NoiseFloorParams
 from .samples import (BodyImuSample, FaultReason, Health, ImuHealth, ImuSample, Quat, SampleFlags, Vec3,
@@ -439,7 +439,7 @@ class _Imu:
         "chip_n", "sat_s", "noise_s", "calib_max", "calib_drop", "z1", "z2", "D", "var", "nvar", "o",
         "lp_r", "S_g", "S_a", "e_g", "e_a", "y", "present", "fresh", "saturated", "temp_c", "t_host_s",
         "mag", "mag_t", "mag_new", "mag1", "mag2", "mag_D", "mag_nvar", "mag_lp_r", "mag_S", "mag_excl",
-        "mag_clean_s", "mag_norm_s", "mag_ok_t", "obs_a", "obs_m", "lp_y", "weight", "mag_weight",
+        "mag_clean_s", "mag_norm_s", "mag_ok_t", "mag_ok_n", "obs_a", "obs_m", "lp_y", "weight", "mag_weight",
         "calib_last", "acc_sum", "lp_slow", "e_slow", "mo", "Dbase", "obs_a_lp", "run_t0", "mag_pend", "pw",
         "agreed_t", "nf", "Fbase", "noise_fl_s", "e_fast", "lp_a", "svar", "mag_svar",
     )
@@ -514,6 +514,7 @@ class _Imu:
         self.mag_clean_s = 0.0
         self.mag_norm_s = 0.0
         self.mag_ok_t = 0                 # board time (µs) of its newest field with no excess against the rest
+        self.mag_ok_n: Vec3 | None = None # that field in NED by the attitude reference (µT)
         self.obs_a: list[float] | None = None
         self.obs_a_lp: list[float] | None = None   # obs_a through the accelerometers' low-pass
         self.obs_m: list[float] | None = None
@@ -2379,8 +2380,11 @@ class VirtualImu:
                 m = im.mag
                 lp = im.mag_lp_r = [l + 0.3 * ((u - v) - l) for l, u, v in zip(im.mag_lp_r, m, ref)]
                 e = math.sqrt(lp[0] * lp[0] + lp[1] * lp[1] + lp[2] * lp[2]) / p.mag_thr_ut
+                # (this reading alone: the low-pass lets the first of a disturbance pass under the gate)
+                calm = _norm3(m[0] - ref[0], m[1] - ref[1], m[2] - ref[2]) < p.mag_thr_ut
             else:
                 e = 0.0
+                calm = True
             S = im.mag_S + 0.05 * (e - 1.0)       # ≈ 20 Hz steps, kept within [0, 1]
             im.mag_S = (S if S < 1.0 else 1.0) if S > 0.0 else 0.0
             if self._mag_norm_check and self._B_ref is not None and \
@@ -2388,14 +2392,17 @@ class VirtualImu:
                 im.mag_norm_s += 0.05
             else:
                 im.mag_norm_s = 0.0
-            if im.mag_S == 0.0 and im.mag_norm_s == 0.0:
+            if im.mag_S == 0.0 and im.mag_norm_s == 0.0 and calm:
                 im.mag_ok_t = t
+                if self._ref_q is not None:
+                    im.mag_ok_n = quat_rotate(self._ref_q, im.mag)
         fired = [im for im in newc if not im.mag_excl and (im.mag_S >= p.mag_persist_s
                                                            or im.mag_norm_s >= p.mag_persist_s)]
         if fired:
+            moved = self._mag_moved(good) if len(good) == 2 else None
             if len(good) >= 3 or self._B_ref is None:
                 bad = [max(fired, key=lambda im: (im.mag_norm_s, _norm3(*im.mag_lp_r)))] if len(good) >= 3 \
-                    else [im for im in fired if im.mag_norm_s >= p.mag_persist_s] or fired
+                    else [im for im in fired if im.mag_norm_s >= p.mag_persist_s] or ([moved] if moved else fired)
             else:
                 dev = {im.k: abs(_norm3(*im.mag) - self._B_ref) for im in good}
                 worst = max(good, key=lambda im: dev[im.k])
@@ -2408,6 +2415,8 @@ class VirtualImu:
                     bad = []
                 elif dev[worst.k] >= p.attr_ratio * max(rest) and dev[worst.k] > 0.5 * p.mag_norm_tol_ut:
                     bad = [worst]
+                elif moved is not None:
+                    bad = [moved]
                 else:
                     bad = list(good)  # unresolved: use no magnetometer rather than the wrong one
             for im in bad:
@@ -2643,6 +2652,27 @@ class VirtualImu:
                 v = o[c] + x[c] - mean_inc[c]
                 L = lim[c]
                 o[c] = v if -L < v < L else (L if v > 0 else -L)
+
+    def _mag_moved(self, pair: Sequence[_Imu]) -> _Imu | None:
+        """Of two disagreeing magnetometers, the one whose field moved in NED since it last agreed, by the
+        attitude reference: a disturbance near one IMU moves its field by the disturbance, the other's
+        stays, up to the common hard iron turned with the body (uncalibrated) and the reference's own
+        small error. The one that moved by at least ``attr_ratio`` × the other's change and by
+        ``mag_thr_ut``, else None (|B| is the evidence where calibrated; without it the first to fire)."""
+        q = self._ref_q
+        if q is None:
+            return None
+        moved = []
+        for im in pair:
+            n0 = im.mag_ok_n
+            if n0 is None:
+                return None
+            n = quat_rotate(q, im.mag)
+            moved.append(_norm3(n[0] - n0[0], n[1] - n0[1], n[2] - n0[2]))
+        i = 0 if moved[0] >= moved[1] else 1
+        big, small = moved[i], moved[1 - i]
+        p = self.params
+        return pair[i] if big >= p.mag_thr_ut and big >= p.attr_ratio * small else None
 
     def _fuse_mag(self, t: int) -> Vec3 | None:
         p = self.params
