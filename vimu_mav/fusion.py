@@ -52,8 +52,11 @@ Pipeline per epoch (see :mod:`vimu_mav.align` for mounting, lever arm and epoch 
 * **Three or more**: the IMU whose residual (above) is largest is excluded; with two left, the
   two-IMU rules apply.
 * **Magnetometer** checked on its own (disagreement; |B| against the calibrated field when the mounts
-  carry a magnetometer calibration or ``mag_field_ut`` is given) and excluded alone (``mag_excluded``);
-  unresolved, both are left out rather than the wrong one.
+  carry a magnetometer calibration or ``mag_field_ut`` is given) and excluded alone (``mag_excluded``).
+  Of two, the one whose |B| is off, else the one whose field moved in NED since they last agreed (the
+  attitude reference; needs no calibration); unresolved, both are left out rather than the wrong one.
+  The pipeline then undoes the heading corrections made since it last agreed (pipeline.HeadingRewind,
+  :meth:`VirtualImu.mag_agreed_us`) and keeps that IMU's lane off it.
 * **Re-admission** after ``readmit_s`` clean (tighter gates: the accelerometer's at ``readmit_frac``
   of its own, the slow gyro gate at ``readmit_slow_frac``, the fast gyro gate below its own, since in
   flight its nominal residual reaches half of it every few seconds), longer after every exclusion
