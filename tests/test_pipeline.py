@@ -11,7 +11,7 @@ from vimu_mav.align import MountConfig
 from vimu_mav.config import ImuConfig, load_config
 from vimu_mav.pipeline import Pipeline, PipelineConfig, pipeline_epochs
 from vimu_mav.protocol import decode_all
-from vimu_mav.samples import ImuSample, RawCounts, SampleFlags
+from vimu_mav.samples import Health, ImuSample, RawCounts, SampleFlags
 from vimu_mav.session import pipeline_config
 from vimu_mav.sim import BoardSim, SimConfig
 
@@ -412,13 +412,15 @@ def test_the_estimator_on_the_virtual_imu_holds_the_inclination_longer_by_the_nu
 def test_after_a_switch_the_virtual_imus_time_constant_waits_until_the_lanes_state_is_forgotten():
     """Three IMUs, one stuck: the switch hands over a lane's state, made at τ_acc; τ_acc·√N_eff for the two
     left resumes 2 τ_acc later (raised at once, the largest fused / healthy RMSE ratio of bench/faults.py
-    --imus 3 was 1.26 for a stuck IMU, against 1.00)."""
-    sim = BoardSim(SimConfig(scenario="hover", duration_s=32.0, seed=1, n_imu=3, faults=("2:stuck:6:32",)))
+    --imus 3 was 1.26 for a stuck IMU, against 1.00), rising by at most ``tau_acc_rise_per_s`` (here 5 %/s,
+    in steps of 5 %)."""
+    sim = BoardSim(SimConfig(scenario="hover", duration_s=36.0, seed=1, n_imu=3, faults=("2:stuck:6:36",)))
     truth = sim.truth()
     events, _ = decode_all(b"".join(b for _, b in sim.wire()))
     est = load_config(None).estimator
     tau = est.params.tau_acc_s
-    p = Pipeline(PipelineConfig(mounts=sim_mounts(sim, truth), estimator_params=est.params))
+    p = Pipeline(PipelineConfig(mounts=sim_mounts(sim, truth), estimator_params=est.params,
+                                tau_acc_rise_per_s=0.05))
     seen = []
     for ev in events:
         for e in p.step(ev):
@@ -428,7 +430,14 @@ def test_after_a_switch_the_virtual_imus_time_constant_waits_until_the_lanes_sta
     assert p.recovery.switches == 1
     assert np.all(np.abs(v[(t > 2.0) & (t < 6.0)] / (tau * math.sqrt(3.0)) - 1.0) < 0.05)
     assert np.all(v[(t > 6.2) & (t < 6.0 + 1.9 * tau)] == tau)
-    assert np.all(np.abs(v[t > 6.2 + 2.0 * tau] / (tau * math.sqrt(2.0)) - 1.0) < 0.05)
+    after = (t > 6.2 + 2.0 * tau)
+    ta, va = t[after], v[after]
+    assert np.all(np.diff(va) >= 0.0)
+    steps = np.nonzero(np.diff(va))[0]
+    assert len(steps) >= 5                                   # 5 % steps: 10 s -> 14.1 s
+    ts = ta[steps + 1]
+    assert np.all(np.diff(ts) > 0.8)                         # 5 % each at 5 %/s: about 1 s apart
+    assert 0.9 < va[-1] / (tau * math.sqrt(2.0)) < 1.05      # (within 5 % of its target: steps of 5 %)
 
 
 def test_with_two_healthy_imus_left_the_switch_takes_their_fused_lanes():
@@ -668,3 +677,27 @@ def test_at_output_level_an_imus_own_estimator_leaves_its_magnetometer_when_the_
     fused = _apart_deg(clean, hit, 0)
     assert lane.max() < 0.3, lane.max()
     assert math.sqrt(np.mean(fused ** 2)) < 0.05 and fused.max() < 0.1, (math.sqrt(np.mean(fused ** 2)), fused.max())
+
+
+def test_after_a_re_admission_the_time_constant_rises_slowly_and_leaves_no_tilt():
+    """Flight seed 1: IMU1's accelerometer biased from 15 to 25 s, excluded, re-admitted at 35.7 s while
+    the vehicle manoeuvres. Raised to τ_acc·√2 within the 2 s weight ramp, the low-pass kept the part of
+    that manoeuvre's linear acceleration it had taken at τ_acc and the rest undid less of it: the
+    inclination over 40–70 s was 1.40° RMS against 0.58° on the same board without the fault. Rising by
+    0.5 %/s it is 0.54°."""
+    def inclination_rms(faults: tuple[str, ...], rise: float) -> float:
+        sim = BoardSim(SimConfig(scenario="flight", duration_s=70.0, seed=1, faults=faults))
+        truth = sim.truth()
+        events, _ = decode_all(b"".join(b for _, b in sim.wire()))
+        est = load_config(None).estimator
+        p = Pipeline(PipelineConfig(mounts=sim_mounts(sim, truth), estimator_params=est.params,
+                                    tau_acc_rise_per_s=rise))
+        eps = [e for ev in events for e in p.step(ev) if e.t_us >= 40_000_000]
+        if faults:
+            assert [h.state for h in eps[0].virtual.health] == [Health.HEALTHY, Health.HEALTHY]
+        return math.sqrt(np.mean(_attitude_errors_deg(eps, truth, settle_s=0.0, inclination=True) ** 2))
+
+    clean = inclination_rms((), 0.005)
+    fault = ("0:acc_bias_step:15:25:0.577",)
+    assert inclination_rms(fault, 0.005) < 1.1 * clean
+    assert inclination_rms(fault, 0.0) > 2.0 * clean

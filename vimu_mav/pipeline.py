@@ -59,6 +59,9 @@ class PipelineConfig:
     #: the estimator on the virtual IMU runs its inclination low-pass with τ_acc·√N_eff, N_eff = 1 / Σ w_k²
     #: of the health weights (the number of equal IMUs it averages); the lanes and one IMU alone keep τ_acc
     tau_acc_scaling: bool = True
+    #: with it, τ_acc rises (an IMU re-admitted) by at most this fraction per second (0: at once);
+    #: it falls at once (Pipeline._scale_tau)
+    tau_acc_rise_per_s: float = 0.005
     #: board IMU index (protocol ``src``) of each slot 0..N-1; empty: slot k is board IMU k
     board_index: tuple[int, ...] = ()
 
@@ -439,6 +442,8 @@ class Pipeline:
         if cfg.tau_acc_scaling and self.n_imu >= 2 and hasattr(self.estimator, "set_tau_acc"):
             self._tau_base = self.estimator.params.tau_acc_s
             self.estimator.set_tau_acc(self._tau_base * math.sqrt(self.n_imu), 1.0 / self.n_imu)
+        self._tau_lim = self.estimator.params.tau_acc_s if self._tau_base else 0.0   # the rising τ, s
+        self._tau_limited = False                        # rises are limited from the first exclusion on
         # board IMU index -> slot, only the slots that exist (samples from any other board IMU are ignored)
         boards = cfg.board_index or tuple(range(self.n_imu))
         self._slot = {b: k for k, b in enumerate(boards) if k < self.n_imu}
@@ -598,8 +603,10 @@ class Pipeline:
                 # low-pass has forgotten it (raised at once, three IMUs, one stuck, 2 × 100 Hz: largest fused /
                 # healthy RMSE ratio 1.26 against 1.00 over 6 boards, bench/faults.py --imus 3)
                 self._tau_hold_us = t_us + int(2e6 * self._tau_base)
+                self._tau_lim = est.params.tau_acc_s             # (and from it, rising as below)
+                self._tau_limited = True
             if t_us >= self._tau_hold_us:
-                self._scale_tau(est, v.health, bodies)
+                self._scale_tau(est, v.health, bodies, dt)
         chip = self._chip_attitude() if self._chip else None
         if chip is None:
             if not recovered:                            # (recovered: this epoch is integrated already)
@@ -636,7 +643,8 @@ class Pipeline:
             stamps[0] += rec.recoveries
         return ests, stamps
 
-    def _scale_tau(self, est: Any, health: Sequence[Any], bodies: Sequence[BodyImuSample | None]) -> None:
+    def _scale_tau(self, est: Any, health: Sequence[Any], bodies: Sequence[BodyImuSample | None],
+                   dt_s: float) -> None:
         """τ_acc·√N_eff for the estimator on the virtual IMU, N_eff = (Σ w)² / Σ w² of the health weights,
         changed when it has moved by more than 5 %, on the epochs every IMU not excluded delivered to (a
         sample late by more than half a period splits a round into epochs of one IMU each, which leave it).
@@ -653,10 +661,24 @@ class Pipeline:
         data at the board's rate exists to choose between them, √N is the Kalman filter's scaling.)
         After an exclusion N_eff is 1, and the switch hands the output to a lane at τ_acc (QuatFilter.adopt
         takes its τ too). The attitude variance the estimator reports (att_var: bias variance × τ_acc²) is
-        unchanged by it: the bias variance is 1 / N_eff."""
+        unchanged by it: the bias variance is 1 / N_eff.
+
+        τ_acc rises (an IMU re-admitted, its weight ramped in over 2 s) by at most ``tau_acc_rise_per_s``
+        (0.5 %/s: from τ to τ·√2 in 70 s). The low-pass holds the linear acceleration of the manoeuvre under
+        way, low-passed at the old τ, and the rest of that manoeuvre then undoes only its share at the new
+        one: raised within the ramp, the estimator on the virtual IMU was left tilted for tens of seconds,
+        worse than either IMU alone. bench/readmit.py (3 boards, each IMU, 45–100 s, the fault 15–25 s):
+        fused RMSE 1.244° → 0.996° on average over stuck, noise, gyro and accelerometer steps, against
+        0.905° on the same boards without a fault; per kind the mean ratio to that 1.07–1.75 → 1.05–1.12,
+        the largest 1.25–2.05 → 1.26–1.35 (stuck 1.25 → 1.35, the others lower). It falls at once (an
+        exclusion: the switch adopts a lane anyway). The limit applies from the first exclusion on: until
+        then τ follows the weights as they settle."""
         sw = sw2 = 0.0
+        out = False
         for h, b in zip(health, bodies):
-            if b is None and h.state != Health.EXCLUDED:
+            if h.state == Health.EXCLUDED:
+                out = True
+            elif b is None:
                 return
             w = h.weight
             sw += w
@@ -664,6 +686,16 @@ class Pipeline:
         n_eff = sw * sw / sw2 if sw2 > 0.0 else 1.0
         tau = self._tau_base * math.sqrt(n_eff)
         cur = est.params.tau_acc_s
+        if out and not self._tau_limited:
+            self._tau_limited = True                     # from the first exclusion on
+            self._tau_lim = min(cur, tau)
+        if self._tau_limited:
+            rise = self.config.tau_acc_rise_per_s
+            lim = self._tau_lim
+            if rise > 0.0 and tau > lim:
+                tau = self._tau_lim = min(tau, lim * (1.0 + rise * dt_s))
+            else:
+                self._tau_lim = tau
         if abs(tau - cur) > 0.05 * cur:
             est.set_tau_acc(tau, 1.0 / n_eff)
 
