@@ -36,6 +36,14 @@ def repeated(ss) -> list[bool]:
     return out
 
 
+def fresh(ss):
+    """(t s from the first sample, sample) for every sample that is not a repeat (:func:`repeated`)."""
+    t0 = ss[0].t_us
+    for s, rep in zip(ss, repeated(ss)):
+        if not rep:
+            yield (s.t_us - t0) * 1e-6, s
+
+
 def chip_period_s(ss) -> float:
     """The chip's own sample period from the fresh samples: each stands for one chip period."""
     t = [s.t_us for s, r in zip(ss, repeated(ss)) if not r]
@@ -212,11 +220,8 @@ def test_a_bias_shift_with_its_input_keeps_the_filter_on_the_unshifted_ones_trac
     b = A.QuatFilter(qp(tau_acc_s=20.0))
     o0 = np.radians([0.3, -0.2, 0.25])
     dt = chip_period_s(ss)
-    t0, worst, o_prev = ss[0].t_us, 0.0, None
-    for s, rep in zip(ss, repeated(ss)):
-        if rep:
-            continue
-        t = (s.t_us - t0) * 1e-6
+    worst, o_prev = 0.0, None
+    for t, s in fresh(ss):
         m = s.mag_ut if s.mag_new else None
         a.update(s.gyr_rads, s.acc_mps2, m, dt)
         if t < 10.0:
@@ -237,8 +242,9 @@ def test_a_bias_shift_with_its_input_keeps_the_filter_on_the_unshifted_ones_trac
 
 def test_setting_the_attitude_turns_the_earth_frame_states_with_it(tmp_path):
     """set_attitude (the lane switch to several healthy lanes' fused attitude) turns the states kept in
-    the 6D earth frame with the heading part of its turn. Without a magnetometer the filter cannot tell one heading from another,
-    so a filter set to a's attitude turned 40° about the vertical mid-flight must go on as a does, turned
+    the 6D earth frame with the heading part of its turn. Without a magnetometer the filter cannot tell
+    one heading from another, so a filter set to a's attitude turned 40° about the vertical mid-flight
+    must go on as a does, turned
     40° (to 7e-5° here; the bias filter clips its innovations per axis, which no turn keeps exactly).
     Left in the old frame, the low-passed specific force of the manoeuvres pointed elsewhere, and the
     attitude drifted 1.5° from a's. On three IMUs with uncalibrated magnetometers, whose lanes' headings
@@ -249,11 +255,8 @@ def test_setting_the_attitude_turns_the_earth_frame_states_with_it(tmp_path):
     b = A.QuatFilter(qp())
     yaw = (math.cos(math.radians(20.0)), 0.0, 0.0, math.sin(math.radians(20.0)))     # Rz(40°)
     dt = chip_period_s(ss)
-    t0, worst, turned = ss[0].t_us, 0.0, False
-    for s, rep in zip(ss, repeated(ss)):
-        if rep:
-            continue
-        t = (s.t_us - t0) * 1e-6
+    worst, turned = 0.0, False
+    for t, s in fresh(ss):
         a.update(s.gyr_rads, s.acc_mps2, None, dt)
         b.update(s.gyr_rads, s.acc_mps2, None, dt)
         if t < 16.0:
@@ -275,10 +278,7 @@ def test_adopting_a_lane_at_another_rate_converts_the_low_pass(tmp_path):
     p = qp(tau_acc_s=20.0)
     ref, lane, fused = A.QuatFilter(p), A.QuatFilter(p), None
     block, diff = [], []
-    t0 = ss[0].t_us
-    for s, rep in zip(ss, repeated(ss)):
-        if rep:
-            continue
+    for t, s in fresh(ss):
         m = s.mag_ut if s.mag_new else None
         ref.update(s.gyr_rads, s.acc_mps2, m, dt)
         block.append(s)
@@ -287,7 +287,7 @@ def test_adopting_a_lane_at_another_rate_converts_the_low_pass(tmp_path):
             lane.update(tuple(np.mean([x.gyr_rads for x in block], axis=0)),
                         tuple(np.mean([x.acc_mps2 for x in block], axis=0)), mb, 8 * dt)
             block = []
-            if fused is None and (s.t_us - t0) * 1e-6 >= 10.0:
+            if fused is None and t >= 10.0:
                 fused = A.QuatFilter(p)
                 for _ in range(20):
                     fused.update(s.gyr_rads, s.acc_mps2, None, dt)   # a 400 Hz filter, coefficients and all
@@ -317,10 +317,7 @@ def test_a_new_inclination_time_constant_in_flight_acts_as_that_filter(tmp_path)
     ref10, ref14, f = (A.QuatFilter(qp(tau_acc_s=tau)) for tau in (10.0, 14.0, 10.0))
     far = []
     t_set = None
-    for s, rep in zip(ss, repeated(ss)):
-        if rep:
-            continue
-        t = (s.t_us - ss[0].t_us) * 1e-6
+    for t, s in fresh(ss):
         if t_set is None and t >= 12.0:
             f.set_tau_acc(14.0, 0.5)
             t_set = t
