@@ -244,8 +244,7 @@ def test_setting_the_attitude_turns_the_earth_frame_states_with_it(tmp_path):
     """set_attitude (the lane switch to several healthy lanes' fused attitude) turns the states kept in
     the 6D earth frame with the heading part of its turn. Without a magnetometer the filter cannot tell
     one heading from another, so a filter set to a's attitude turned 40° about the vertical mid-flight
-    must go on as a does, turned
-    40° (to 7e-5° here; the bias filter clips its innovations per axis, which no turn keeps exactly).
+    must go on as a does, turned 40° (to 7e-5° here; the bias filter clips its innovations per axis, which no turn keeps exactly).
     Left in the old frame, the low-passed specific force of the manoeuvres pointed elsewhere, and the
     attitude drifted 1.5° from a's. On three IMUs with uncalibrated magnetometers, whose lanes' headings
     differ by tens of degrees, that was a fused / healthy RMSE ratio of up to 2.6 after an exclusion
