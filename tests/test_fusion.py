@@ -10,7 +10,10 @@ import numpy as np
 import pytest
 
 from vimu_mav.align import MountConfig
-from vimu_mav.fusion import FusionParams, VirtualImu, _along, _SlowError, fuse_attitudes, fuse_vectors
+from vimu_mav.attribution import _along
+from vimu_mav.fusion import FusionParams, VirtualImu
+from vimu_mav.slowerror import SlowError
+from vimu_mav.weighting import fuse_attitudes, fuse_vectors
 from vimu_mav.rotations import quat_from_rotvec, quat_mul, quat_rotate, rotation_matrix
 from vimu_mav.samples import FaultReason, Health, ImuSample, RawCounts, SampleFlags
 
@@ -267,18 +270,18 @@ def test_slow_error_shares_split_the_pairs_by_three_cornered_hat():
         f1, f2 = (0.011, 0.017, 0.023)[k], (0.031, 0.037, 0.043)[k]     # apart: uncorrelated over 600 s
         slow = a * (np.sin(2 * np.pi * f1 * t + ph[0]) + np.sin(2 * np.pi * f2 * t + ph[1]))
         ys.append(slow[:, None] + rng.normal(0.0, 0.1, (len(t), 2)))     # leaves 2e-4 through the low-pass
-    se = _SlowError(2, 1.0, 1e6)
+    se = SlowError(2, 1.0, 1e6)
     for i in range(len(t)):
         shares = se.update([0, 1, 2], [y[i] for y in ys], dt)
     for a, sh in zip(amps, shares):
         assert sh is not None
         assert np.allclose(sh, a * a, rtol=0.15, atol=0.004), (a * a, sh)   # two unit sines: a²
-    se2 = _SlowError(2, 1.0, 1e6)
+    se2 = SlowError(2, 1.0, 1e6)
     for i in range(len(t)):
         s2 = se2.update([0, 2], [ys[0][i], ys[2][i]], dt)
     assert s2[0] == s2[1]
     assert np.allclose(s2[0], 0.5 * (amps[0] ** 2 + amps[2] ** 2), rtol=0.15)
-    sp = _SlowError(2, 1.0, 1e6, pooled=(1,))     # channel 1 pooled: the mean share for every sensor
+    sp = SlowError(2, 1.0, 1e6, pooled=(1,))     # channel 1 pooled: the mean share for every sensor
     for i in range(len(t)):
         s3 = sp.update([0, 1, 2], [y[i] for y in ys], dt)
     assert np.allclose([x[0] for x in s3], [x[0] for x in shares])
@@ -609,13 +612,13 @@ def test_field_reference_check_carries_each_reading_over_its_age():
     magnetometer's turn, 20 Hz) stands ω·age behind, and in a swing the rate differs between a window's
     two ends: taken as it is, a clean field looks wrong by more than the trust limit (0.05 rad/rad);
     carried over its age with the gyro, it is right."""
-    from vimu_mav.fusion import _MagRefMonitor
+    from vimu_mav.magref import MagRefMonitor
 
     B_n = np.array([40.0, 0.0, 20.0])                  # µT, NED (a shallow dip: the yaw lag shows fully)
     dt, age = 0.01, 0.05
     rates = []
     for carried in (True, False):
-        mon = _MagRefMonitor(FusionParams(), configured=False)
+        mon = MagRefMonitor(FusionParams(), configured=False)
         psi = 0.0
         hist = []
         for i in range(600):

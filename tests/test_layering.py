@@ -8,11 +8,13 @@ PKG = pathlib.Path(__file__).resolve().parent.parent / "vimu_mav"
 
 # Rank in the flow; a module may import modules of lower or equal rank only (equal: siblings of one stage).
 RANK = {
-    "samples": 0, "rotations": 0,
+    "samples": 0, "rotations": 0, "vecmath": 0,
     "protocol": 1, "clock": 1, "canbus": 2,
     "sim": 3, "motion": 3, "bno055": 3,
     "calib": 4, "ahrs": 4,
-    "align": 5, "noisefloor": 5, "fusion": 6,
+    "align": 5, "noisefloor": 5,
+    # the virtual IMU (fusion) and the modules it is split into by subject
+    "fusion": 6, "attribution": 6, "magcheck": 6, "imustate": 6, "slowerror": 6, "magref": 6, "weighting": 6,
     "nav": 7,
     "pipeline": 8,
     "params": 9, "mavlink": 9,
@@ -25,8 +27,9 @@ SHELL = {"sources", "endpoints", "service", "replay", "cli", "config", "sdnotify
 # module it may read (it only uses its frozen dataclasses and identity helpers).
 CORE_MAY_IMPORT = {"session": {"config"}}
 # I/O modules must not import algorithm modules (design.md): sources decode, they do not estimate.
-IO_NO_ALGO = {"sources": {"ahrs", "calib", "align", "fusion", "nav", "pipeline"},
-              "endpoints": {"ahrs", "calib", "align", "fusion", "nav", "pipeline", "sim"}}
+_FUSION = {"fusion", "attribution", "magcheck", "imustate", "slowerror", "magref", "weighting"}
+IO_NO_ALGO = {"sources": {"ahrs", "calib", "align", "nav", "pipeline"} | _FUSION,
+              "endpoints": {"ahrs", "calib", "align", "nav", "pipeline", "sim"} | _FUSION}
 
 
 def _imports(path: pathlib.Path) -> set[str]:

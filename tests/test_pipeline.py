@@ -445,7 +445,8 @@ def test_with_two_healthy_imus_left_the_switch_takes_their_fused_lanes():
     (not the heavier lane alone, whose own errors would then be the output's); the rest of the state is
     the heavier lane's."""
     from vimu_mav.ahrs import QuatFilter
-    from vimu_mav.fusion import FusionEvent, fuse_attitudes
+    from vimu_mav.fusion import FusionEvent
+    from vimu_mav.weighting import fuse_attitudes
     from vimu_mav.pipeline import LaneRecovery
     from vimu_mav.samples import FaultReason, Health
 

@@ -1,6 +1,13 @@
 """The virtual IMU: N aligned IMUs fused into one, with fault detection, exclusion and re-admission.
 
-Pipeline per epoch (see :mod:`vimu_mav.align` for mounting, lever arm and epoch grouping):
+By subject, in modules: this one (parameters, epochs, noise, consistency gates, per-sensor evidence,
+exclusion and re-admission, weighting, relative offsets, health); :mod:`vimu_mav.attribution` (two IMUs
+that disagree: which one is at fault, and the unresolved hold) and :mod:`vimu_mav.magcheck` (the
+magnetometers on their own), both mixins of :class:`VirtualImu`; :mod:`vimu_mav.imustate` (the per-IMU
+state), :mod:`vimu_mav.slowerror`, :mod:`vimu_mav.magref`, :mod:`vimu_mav.weighting` (eqs. (9)–(10) as
+pure functions), :mod:`vimu_mav.align` (mounting, lever arm, epoch grouping), :mod:`vimu_mav.noisefloor`.
+
+Pipeline per epoch:
 
 * **Noise** of every channel (gyro, accel, mag, per axis) is estimated online from second differences
   ``dd = z[i] − 2 z[i−1] + z[i−2]`` (``E[dd²] = 6 u²`` for white noise, motion mostly cancels),
@@ -10,7 +17,7 @@ Pipeline per epoch (see :mod:`vimu_mav.align` for mounting, lever arm and epoch 
 * **Slow error**: second differences see only the white part of an error. Each IMU's share ``s_k²`` of
   the slow one (what the relative offsets leave of its bias, its bias walk, scale and misalignment
   errors times the motion: what an estimator does not average away) comes from the mean squares of
-  the pairwise residuals low-passed over ``slow_lp_s`` (:class:`_SlowError`; equal for two, the
+  the pairwise residuals low-passed over ``slow_lp_s`` (:class:`vimu_mav.slowerror.SlowError`; equal for two, the
   three-cornered hat for three or more, the gyro pooled).
 * **Weighting**, paper eqs. (9)–(10), per axis: ``f = (1/Γ) Σ z_k / u_k²``, ``Γ = Σ 1/u_k²``, with
   ``u_k² = white_k + s_k²`` (the magnetometer's alike). The white part has a floor (a stuck sensor's
@@ -40,7 +47,7 @@ Pipeline per epoch (see :mod:`vimu_mav.align` for mounting, lever arm and epoch 
   motion each IMU's gyro propagates gravity's direction (compared with its own accelerometer, from a
   calm anchor and only while |f| ≈ g) and the magnetic-field direction (compared with the pair's mean
   field, each reading carried forward over its age, within an error bound the fusion measures itself,
-  see :class:`_MagRefMonitor`: an uncalibrated field is no reference), and each accelerometer's
+  see :class:`vimu_mav.magref.MagRefMonitor`: an uncalibrated field is no reference), and each accelerometer's
   vertical NED linear acceleration (attitude reference at the onset, propagated by the agreeing gyros)
   is averaged since the onset (it tends to zero for a healthy one). Only credible evidence attributes:
   a reference term that disagrees with both IMUs is left out, the decision must persist
@@ -75,41 +82,20 @@ import math
 from dataclasses import dataclass, field
 from typing import NamedTuple, Sequence
 
-from .ahrs import butter2_coeffs, lp2_vec, quat_rotate
+from .ahrs import butter2_coeffs, lp2_vec
 from .align import AlignParams, EpochAligner, ImuAligner, MountConfig
-from .noisefloor import NoiseFloor, NoiseFloorParams
-from .samples import (BodyImuSample, FaultReason, Health, ImuHealth, ImuSample, Quat, SampleFlags, Vec3,
-                      VirtualImuSample)
+from .attribution import TwoImuAttribution
+from .imustate import (EXCLUDED, FLAG_I2C, FLAG_SAT, FLAG_STALE, G0_MPS2, HARD_REASONS, HEALTHY, R_CALIBRATION,
+                       R_CHIP_ERROR, R_DISAGREE_ACC, R_DISAGREE_GYR, R_I2C_ERRORS, R_MAG_DISTURBED, R_NOISE,
+                       R_REFERENCE, R_SATURATION, R_STUCK, R_TIMEOUT, R_UNRESOLVED, READMITTING, SUSPECT,
+                       ImuState, noise_powers)
+from .magcheck import MagnetometerChecks
+from .samples import BodyImuSample, FaultReason, Health, ImuHealth, ImuSample, Quat, Vec3, VirtualImuSample
+from .slowerror import SlowError
+from .vecmath import dead_norm3, ewma_winsorised, median, norm3
+from .weighting import cap_weights, fuse_attitudes
 
 log = logging.getLogger(__name__)
-
-G0_MPS2 = 9.80665
-_DEG = math.pi / 180.0
-_I2C = int(SampleFlags.I2C_ERROR)
-_STALE = int(SampleFlags.STALE)
-_SAT = int(SampleFlags.SATURATED)
-# FaultReason bits as plain ints on the hot path (IntFlag operators are slow)
-R_TIMEOUT = int(FaultReason.TIMEOUT)
-R_STUCK = int(FaultReason.STUCK)
-R_SATURATION = int(FaultReason.SATURATION)
-R_I2C_ERRORS = int(FaultReason.I2C_ERRORS)
-R_LINK_ERRORS = int(FaultReason.LINK_ERRORS)
-R_CHIP_ERROR = int(FaultReason.CHIP_ERROR)
-R_CALIBRATION = int(FaultReason.CALIBRATION)
-R_NOISE = int(FaultReason.NOISE)
-R_DISAGREE_GYR = int(FaultReason.DISAGREE_GYR)
-R_DISAGREE_ACC = int(FaultReason.DISAGREE_ACC)
-R_REFERENCE = int(FaultReason.REFERENCE)
-R_MAG_DISTURBED = int(FaultReason.MAG_DISTURBED)
-R_UNRESOLVED = int(FaultReason.UNRESOLVED)
-_HARD = R_TIMEOUT | R_STUCK | R_SATURATION | R_I2C_ERRORS | R_CHIP_ERROR | R_NOISE
-_NAN3: Vec3 = (math.nan, math.nan, math.nan)
-# Health members as module constants: looking a member up on the enum class costs ~0.1 µs, and the hot
-# path compares states dozens of times per epoch
-_HEALTHY = Health.HEALTHY
-_SUSPECT = Health.SUSPECT
-_EXCLUDED = Health.EXCLUDED
-_READMITTING = Health.READMITTING
 
 
 @dataclass(frozen=True)
@@ -123,7 +109,7 @@ class FusionParams:
     Noise: ``tau_var_s`` [1.0 s] averaging time; ``*_var_floor`` the smallest variance credited to a
     sensor (gyro [2.5e-7 (rad/s)²], accel [2e-5 (m/s²)²], mag [0.02 µT²]); ``*_var_init`` the prior
     before data (≈ BNO055 noise at 100 Hz); ``weight_cap_factor`` [1.5]: no weight above factor/n_used.
-    Slow error (:class:`_SlowError`, added to the white variance in the weights): pairwise residuals
+    Slow error (:class:`vimu_mav.slowerror.SlowError`, added to the white variance in the weights): pairwise residuals
     low-passed over ``slow_lp_s`` [1 s], their mean squares averaged over ``slow_var_tau_s`` [30 s; 0:
     the white part alone]. Measured (``python bench/fusion_gain.py [--scenario hover]``, two IMUs, 20
     seeds): flight 0.848 against 0.849 with the white part alone, hover 0.765 against 0.770, boards
@@ -266,7 +252,7 @@ class FusionParams:
     hard-iron differences), ``mag_persist_s`` [0.3 s]; ``mag_field_ut`` [None] calibrated |B| (None:
     learned when every mount carries a magnetometer calibration, else no |B| check);
     ``mag_norm_tol_ut`` [8 µT]; ``mag_hold_s`` [0.1 s] age limit of another IMU's latest reading.
-    Field direction as an attribution reference (:class:`_MagRefMonitor`): windows ending after
+    Field direction as an attribution reference (:class:`vimu_mav.magref.MagRefMonitor`): windows ending after
     ``mag_ref_min_rot_rad`` [0.3 rad] of rotation within ``mag_ref_window_s`` [3 s]; error per radian of
     rotation beyond ``mag_ref_noise_rad`` [0.015 rad]; trusted below ``mag_ref_max_rate`` [0.12] with a
     configured calibration, else after ``mag_ref_min_windows`` [4] windows below
@@ -433,122 +419,7 @@ def _reason_text(r: int) -> str:
     return "|".join(m.name for m in FaultReason if m and (r & m) and m.name) or "none"
 
 
-class _Imu:
-    """Mutable fusion state of one physical IMU."""
-
-    __slots__ = (
-        "k", "state", "reasons", "excl_reasons", "n_excl", "clean_s", "ramp_t0", "healthy_since",
-        "last_acc_raw", "last_gyr_raw", "stuck_n", "stuck_t0", "last_sample_t", "i2c_bucket",
-        "chip_n", "sat_s", "noise_s", "calib_max", "calib_drop", "z1", "z2", "D", "var", "nvar", "o",
-        "lp_r", "S_g", "S_a", "e_g", "e_a", "y", "present", "fresh", "saturated", "temp_c", "t_host_s",
-        "mag", "mag_t", "mag_new", "mag1", "mag2", "mag_D", "mag_nvar", "mag_lp_r", "mag_S", "mag_excl",
-        "mag_clean_s", "mag_norm_s", "mag_ok_t", "mag_ok_n", "obs_a", "obs_m", "lp_y", "weight", "mag_weight",
-        "calib_last", "acc_sum", "lp_slow", "e_slow", "mo", "Dbase", "obs_a_lp", "run_t0", "mag_pend", "pw",
-        "agreed_t", "nf", "Fbase", "noise_fl_s", "e_fast", "lp_a", "svar", "mag_svar",
-    )
-
-    def __init__(self, k: int, p: FusionParams) -> None:
-        self.k = k
-        self.state = _HEALTHY
-        self.reasons = 0
-        self.excl_reasons = 0
-        self.n_excl = 0
-        self.clean_s = 0.0
-        self.ramp_t0 = 0
-        self.healthy_since = 0
-        self.last_acc_raw: tuple | None = None
-        self.last_gyr_raw: tuple | None = None
-        self.stuck_n = 0
-        self.stuck_t0 = 0
-        self.last_sample_t: int | None = None
-        self.run_t0 = 0                # board time of the first sample of the current run without a timeout gap
-        self.i2c_bucket = 0.0
-        self.chip_n = 0
-        self.sat_s = 0.0
-        self.noise_s = 0.0             # how long noise evidence has held (either test), s
-        self.noise_fl_s = 0.0          # ... the spectral floor test alone, s
-        self.calib_max = 0
-        self.calib_drop = False
-        self.calib_last = -1
-        self.acc_sum = [0.0, 0.0, 0.0]
-        self.lp_slow = [0.0, 0.0, 0.0]
-        self.e_slow = 0.0
-        self.e_fast = 0.0              # the fast gyro gate's statistic alone (e_g: the larger of both)
-        self.agreed_t = 0              # board time its residuals were last all below half their gates (µs)
-        self.mo = [0.0, 0.0, 0.0]      # learned relative magnetometer offset (hard-iron difference), µT
-        # slow baseline of the gyro / accel second-difference powers (noise test)
-        self.Dbase = (3 * p.gyr_var_init_rads2, 3 * p.acc_var_init_mps2_2)
-        # spectral noise floors (gyro, accel) and their slow baselines (noise test under vibration)
-        self.nf = NoiseFloor(NoiseFloorParams(block=p.noise_floor_block, spectra=p.noise_floor_spectra))
-        self.Fbase: tuple[float, float] | None = None
-        self.z1: list[float] | None = None
-        self.z2: list[float] | None = None
-        gi, ai = p.gyr_var_init_rads2, p.acc_var_init_mps2_2
-        self.D = [gi, gi, gi, ai, ai, ai]
-        self.var = [gi, gi, gi, ai, ai, ai]
-        self.svar = [0.0] * 6          # its share of the slow (bias-like) residual error (weighting)
-        self.pw = _powers(self.var, self.D)
-        self.nvar = 0
-        self.o = [0.0] * 6
-        self.lp_r = [0.0] * 6
-        self.S_g = 0.0
-        self.S_a = 0.0
-        self.e_g = 0.0
-        self.e_a = 0.0
-        self.y: list[float] = [0.0] * 6
-        self.present = False
-        self.fresh = False
-        self.saturated = False
-        self.temp_c = math.nan
-        self.t_host_s: float | None = None
-        self.mag: Vec3 | None = None
-        self.mag_t = 0
-        self.mag_new = False
-        self.mag_pend = False      # a reading not yet in an emitted fused field
-        self.mag1: Vec3 | None = None
-        self.mag2: Vec3 | None = None
-        mi = p.mag_var_init_ut2
-        self.mag_D = [mi, mi, mi]
-        self.mag_svar = [0.0, 0.0, 0.0]   # its share of the slow residual field error (weighting), µT²
-        self.mag_nvar = 0
-        self.mag_lp_r = [0.0, 0.0, 0.0]
-        self.mag_S = 0.0
-        self.mag_excl = False
-        self.mag_clean_s = 0.0
-        self.mag_norm_s = 0.0
-        self.mag_ok_t = 0                 # board time (µs) of its newest field with no excess against the rest
-        self.mag_ok_n: Vec3 | None = None # that field in NED by the attitude reference (µT)
-        self.obs_a: list[float] | None = None
-        self.obs_a_lp: list[float] | None = None   # obs_a through the accelerometers' low-pass
-        self.obs_m: list[float] | None = None
-        self.lp_y: list[float] | None = None
-        # specific force, body FRD, carried with the IMU's gyro and low-passed (tau_resid_s), every epoch
-        self.lp_a: list[float] | None = None
-        self.weight = 0.0
-        self.mag_weight = 0.0
-
-    @property
-    def usable(self) -> bool:
-        return self.state != _EXCLUDED
-
-
-def _powers(var: list[float], D: list[float]) -> tuple[float, float, float, float]:
-    """Noise powers of one IMU for the noise test: (Σ gyro var, Σ accel var, Σ gyro D, Σ accel D),
-    (rad/s)² and (m/s²)²; kept with ``var`` and ``D``, which change only when the noise is updated."""
-    return (var[0] + var[1] + var[2], var[3] + var[4] + var[5], D[0] + D[1] + D[2], D[3] + D[4] + D[5])
-
-
-def _mean3(vs: Sequence[Sequence[float]]) -> list[float]:
-    """Component-wise mean of 3-vectors, ``sum(v[c] for v in vs) / len(vs)``; for two vectors without the
-    generators, with the same rounding (``sum`` starts from 0: ``0.0 + a + b``)."""
-    n = len(vs)
-    if n == 2:
-        a, b = vs
-        return [(0.0 + a[0] + b[0]) / n, (0.0 + a[1] + b[1]) / n, (0.0 + a[2] + b[2]) / n]
-    return [sum(v[c] for v in vs) / n for c in range(3)]
-
-
-def _any_gate(imus: list[_Imu]) -> bool:
+def _any_gate(imus: list[ImuState]) -> bool:
     """Whether a consistency gate of any of ``imus`` holds accumulated excess (S > 0)."""
     for im in imus:
         if im.S_g > 0.0 or im.S_a > 0.0:
@@ -556,7 +427,7 @@ def _any_gate(imus: list[_Imu]) -> bool:
     return False
 
 
-def _any_slow(imus: list[_Imu], level: float) -> bool:
+def _any_slow(imus: list[ImuState], level: float) -> bool:
     """Whether the slow gyro statistic of any of ``imus`` exceeds ``level`` (> 0; 0: never)."""
     if level > 0.0:
         for im in imus:
@@ -565,234 +436,7 @@ def _any_slow(imus: list[_Imu], level: float) -> bool:
     return False
 
 
-def _norm3(a: float, b: float, c: float) -> float:
-    return math.sqrt(a * a + b * b + c * c)
-
-
-def _dead_norm3(x: Sequence[float], dz: Sequence[float]) -> float:
-    """Length of ``x`` with a dead zone ``dz`` taken off each axis: |(max(0, |x_c| − dz_c))_c|."""
-    s = 0.0
-    for c in range(3):
-        e = abs(x[c]) - dz[c]
-        if e > 0.0:
-            s += e * e
-    return math.sqrt(s)
-
-
-def _unit(v: Sequence[float]) -> list[float] | None:
-    n = _norm3(v[0], v[1], v[2])
-    return [v[0] / n, v[1] / n, v[2] / n] if n > 0.0 else None
-
-
-def _propagate(v: list[float], wx: float, wy: float, wz: float, dt: float) -> None:
-    """A direction fixed in NED seen from the body: dv/dt = −ω × v (in place, renormalised)."""
-    x, y, z = v
-    nx = x - dt * (wy * z - wz * y)
-    ny = y - dt * (wz * x - wx * z)
-    nz = z - dt * (wx * y - wy * x)
-    n = math.sqrt(nx * nx + ny * ny + nz * nz)
-    v[0], v[1], v[2] = nx / n, ny / n, nz / n
-
-
-def _along(gs: Sequence[Sequence[float] | None], rs: Sequence[Sequence[float] | None]
-           ) -> tuple[list[float], float]:
-    """Two IMUs' propagated directions ``gs`` against their references ``rs`` (unit vectors, body FRD):
-    the distances |(g_k − r_k)·d̂| along their disagreement d̂ = (g_1 − g_0)/|g_1 − g_0|, the only
-    component that tells the two apart, and the mean remainder across it (rad), an error the two share
-    (a linear acceleration in the accelerometers, a common gyro bias since the anchor)."""
-    g0, g1 = gs
-    r0, r1 = rs
-    if g0 is None or g1 is None or r0 is None or r1 is None:
-        return [math.inf, math.inf], math.inf
-    d = _unit([g1[0] - g0[0], g1[1] - g0[1], g1[2] - g0[2]])
-    if d is None:
-        return [0.0, 0.0], 0.0
-    out, across = [], 0.0
-    for g, r in ((g0, r0), (g1, r1)):
-        ex, ey, ez = g[0] - r[0], g[1] - r[1], g[2] - r[2]
-        a = ex * d[0] + ey * d[1] + ez * d[2]
-        out.append(abs(a))
-        across += 0.5 * math.sqrt(max(0.0, ex * ex + ey * ey + ez * ez - a * a))
-    return out, across
-
-
-def _ewma_wins(D: list[float], dd: list[float], a: float) -> list[float]:
-    """D + a·(min(dd²/6, 9D) − D) per channel: winsorised running variance of second differences."""
-    b = 1.0 - a
-    a6 = a * (1.0 / 6.0)
-    a9 = 9.0 * a
-    return [(b * d + (a6 * e * e if e * e < 54.0 * d else a9 * d)) for d, e in zip(D, dd)]
-
-
-def _median(vals: list[float]) -> float:
-    s = sorted(vals)
-    n = len(s)
-    m = n // 2
-    return s[m] if n % 2 else 0.5 * (s[m - 1] + s[m])
-
-
-class _MagRefMonitor:
-    """Whether the fused magnetometer is a valid *direction reference* for gyro attribution.
-
-    The two-IMU gyro attribution propagates the field direction with each gyro and compares it with the
-    measured one; that assumes the measured field is fixed in NED. An uncalibrated magnetometer measures
-    ``R_bn·m_n + h`` with a hard-iron offset ``h`` fixed in the body, which the gyros do not rotate: the
-    comparison then errs by up to ``|h|/|B|`` per radian of rotation, for both IMUs alike, and can point
-    at the healthy one. So the reference is checked on the data while the IMUs agree: over windows that
-    end after ``mag_ref_min_rot_rad`` of rotation (within ``mag_ref_window_s``, else they are dropped),
-    the fused field direction propagated by the fused gyro is compared with the measured one (rad of
-    direction error per rad of rotation, less ``mag_ref_noise_rad``; the largest seen, decaying by 10 %
-    per window: :attr:`rate`, the bound the attribution uses). Without a
-    configured calibration it is trusted after ``mag_ref_min_windows`` windows while that stays below
-    ``mag_ref_validate_rate`` (untrusted before: no rotation seen yet); with one (``configured``) it is
-    trusted at ``mag_ref_max_rate``/2 until the first window, then while below ``mag_ref_max_rate``.
-    """
-
-    __slots__ = ("p", "v", "T", "rot", "rate", "n", "trusted", "configured")
-
-    def __init__(self, p: FusionParams, configured: bool) -> None:
-        self.p = p
-        self.v: list[float] | None = None
-        self.T = 0.0
-        self.rot = 0.0
-        self.configured = configured
-        self.rate = 0.5 * p.mag_ref_max_rate if configured else math.inf
-        self.n = 0
-        self.trusted = configured
-
-    def reset_window(self) -> None:
-        """Drop the current window (a disagreement or an exclusion: the fused gyro is not trusted)."""
-        self.v = None
-
-    def step(self, dt: float, wx: float, wy: float, wz: float, mag: Vec3 | None, age_s: float = 0.0) -> None:
-        """One epoch: fused gyro (rad/s, body FRD) and the fused field (µT, body FRD) when fresh, with the
-        mean age of its readings (s): their direction is carried forward by the gyro over that age, as
-        the attribution's own field is (a reading up to a magnetometer period old stands ω·age behind:
-        0.05 rad at 1 rad/s and 20 Hz, against the 0.3 rad of rotation a window spans)."""
-        v = self.v
-        if v is not None:
-            _propagate(v, wx, wy, wz, dt)
-            self.T += dt
-            self.rot += dt * math.sqrt(wx * wx + wy * wy + wz * wz)
-        if mag is None:
-            return
-        u = _unit(mag)
-        if u is None:
-            return
-        if age_s != 0.0:
-            _propagate(u, wx, wy, wz, age_s)
-        p = self.p
-        if v is not None and (self.T >= p.mag_ref_window_s or self.rot >= p.mag_ref_min_rot_rad):
-            if self.rot >= p.mag_ref_min_rot_rad:
-                e = _norm3(v[0] - u[0], v[1] - u[1], v[2] - u[2]) - p.mag_ref_noise_rad
-                r = (e if e > 0.0 else 0.0) / self.rot
-                self.n += 1
-                # rises at once, decays slowly: the bound must hold for the worst rotation seen
-                self.rate = r if self.n == 1 or r > self.rate else self.rate + 0.1 * (r - self.rate)
-                ok = self.rate <= p.mag_ref_max_rate if self.configured else \
-                    (self.n >= p.mag_ref_min_windows and self.rate <= p.mag_ref_validate_rate)
-                if ok != self.trusted:
-                    self.trusted = ok
-                    log.info("magnetometer %s as a direction reference for attribution (%.3f rad/rad over "
-                             "%d windows)", "trusted" if ok else "NOT trusted", self.rate, self.n)
-                log.debug("mag reference window: %.3f rad over %.2f rad of rotation", r * self.rot, self.rot)
-            v = None
-        if v is None:
-            self.v = list(u)
-            self.T = 0.0
-            self.rot = 0.0
-
-
-class _SlowError:
-    """Each sensor's share ``s_k²`` of the slow (bias-like) error, per channel, for the weighting variance
-    ``u_k² = white_k + s_k²``. Second differences see only the white part of a sensor's error; what is
-    left of its turn-on bias after the relative offsets, its bias walk since, scale and misalignment errors
-    times the motion are slow, and with the white part averaged away by an estimator they are what sets
-    the attitude error. They show in the pairwise residuals y_i − y_j low-passed over ``lp_s``: their mean
-    square (running mean at start, then ``tau_s``) is M_ij = s_i² + s_j² for independent errors. Two
-    sensors share it equally; three or more split it by the pairs (three-cornered hat,
-    s_i² = mean over pairs j, l of (M_ij + M_il − M_jl)/2, at least 0), so a drifting one stands out,
-    except on the ``pooled`` channels, where each gets the mean share (mean M_ij / 2)."""
-
-    __slots__ = ("nch", "lp_s", "tau_s", "lp", "ms", "cnt", "pooled")
-
-    def __init__(self, nch: int, lp_s: float, tau_s: float, pooled: Sequence[int] = ()) -> None:
-        self.nch = nch
-        self.pooled = tuple(pooled)
-        self.lp_s = lp_s
-        self.tau_s = tau_s
-        self.lp: dict[tuple[int, int], list[float]] = {}
-        self.ms: dict[tuple[int, int], list[float]] = {}
-        self.cnt: dict[tuple[int, int], int] = {}
-
-    def _pair(self, key: tuple[int, int], yi: Sequence[float], yj: Sequence[float], kl: float,
-              km: float) -> list[float] | None:
-        """Low-pass one pair's residual y_i − y_j and update its mean square M_ij (None before it has one)."""
-        nch = self.nch
-        lp = self.lp.get(key)
-        if lp is None:
-            self.lp[key] = [yi[c] - yj[c] for c in range(nch)]
-            return None
-        for c in range(nch):
-            lp[c] += kl * ((yi[c] - yj[c]) - lp[c])
-        cnt = self.cnt.get(key, 0) + 1
-        self.cnt[key] = cnt
-        m = self.ms.get(key)
-        if m is None:
-            self.ms[key] = m = [u * u for u in lp]
-            return m
-        g = 1.0 / cnt if 1.0 / cnt > km else km
-        for c in range(nch):
-            m[c] += g * (lp[c] * lp[c] - m[c])
-        return m
-
-    def update(self, ks: Sequence[int], ys: Sequence[Sequence[float]], dt_s: float) -> list[list[float] | None]:
-        """One step for sensors ``ks`` (values ``ys``, the same offset-corrected frame), ``dt_s`` since the
-        last step; returns each one's shares (None until its pairs have a mean square)."""
-        nch = self.nch
-        kl = dt_s / (self.lp_s + dt_s)
-        km = dt_s / self.tau_s
-        n = len(ks)
-        m: list[float] | None = None
-        for x in range(n):
-            for z in range(x + 1, n):
-                i, j = (x, z) if ks[x] < ks[z] else (z, x)
-                m = self._pair((ks[i], ks[j]), ys[i], ys[j], kl, km)
-        if n == 2:
-            if m is None:
-                return [None, None]
-            sh = [0.5 * u for u in m]
-            return [sh, list(sh)]
-        ms = self.ms
-        out: list[list[float] | None] = []
-        for x in range(n):
-            k = ks[x]
-            others = [o for o in ks if o != k]
-            acc = [0.0] * nch
-            npair = 0
-            for y in range(len(others)):
-                for o2 in others[y + 1:]:
-                    o1 = others[y]
-                    m1 = ms.get((min(k, o1), max(k, o1)))
-                    m2 = ms.get((min(k, o2), max(k, o2)))
-                    m12 = ms.get((min(o1, o2), max(o1, o2)))
-                    if m1 is None or m2 is None or m12 is None:
-                        continue
-                    for c in range(nch):
-                        acc[c] += 0.5 * (m1[c] + m2[c] - m12[c])
-                    npair += 1
-            out.append([(u / npair if u > 0.0 else 0.0) for u in acc] if npair else None)
-        if self.pooled:
-            mine = [m for key, m in ms.items() if key[0] in ks and key[1] in ks]
-            for c in self.pooled:
-                sc = 0.5 * sum(m[c] for m in mine) / len(mine) if mine else 0.0
-                for o in out:
-                    if o is not None:
-                        o[c] = sc
-        return out
-
-
-class VirtualImu:
+class VirtualImu(TwoImuAttribution, MagnetometerChecks):
     """N physical IMUs → one virtual IMU (body FRD, reference point), see the module docstring.
 
     ``push(sample)`` takes every decoded :class:`ImuSample` (any IMU, in arrival order) and returns the
@@ -812,7 +456,7 @@ class VirtualImu:
         self._inv_i2c_window = 1.0 / p.i2c_window_s
         self._epochs = EpochAligner(self.n, p.max_skew_frac, p.timeout_periods,
                                     timeout_min_us=p.timeout_min_s * 1e6, timeout_others=p.timeout_others)
-        self._imus = [_Imu(k, p) for k in range(self.n)]
+        self._imus = [ImuState(k, p) for k in range(self.n)]
         self.events: list[FusionEvent] = []
         self._last_epoch: tuple[list, list] | None = None
         self._closed: list[tuple[list, list]] = []
@@ -842,43 +486,11 @@ class VirtualImu:
         self._noise_tick = 0
         self._w_rep = [(0.0, 0.0)] * self.n
         self._n_off = 0
-        self._held: int | None = None  # unresolved two-IMU disagreement: the IMU held alone
-        self._wait_t0: int | None = None  # unresolved, waiting for evidence before holding one (µs)
-        self._tentative = 0               # the IMU used alone meanwhile
-        self._wait_ev = 0.0               # integrated statistic difference over the wait (rad·s)
-        self._obs_early = False           # observers started by the slow gyro statistic, before any gate held excess
-        self._unres_kind = 0
-        self._obs_on = False
-        self._obs_g: list[float] | None = None
-        self._obs_T = 0.0
-        self._obs_rot = 0.0            # rotation (rad) since the observers started
-        self._obs_a_anchored = False   # gravity observers seeded at a calm epoch
-        self._calm_s = 0.0             # how long every IMU's low-passed |f| has been within attr_calm_mps2 of g
-        self._obs_calm_s = 0.0         # the same for the observed pair, s
-        self._attr_cand = -1           # IMU designated by the last reference checks
-        self._attr_cand_s = 0.0
-        self._obs_q: list[float] | None = None
-        self._attr_bits = R_REFERENCE
+        self._init_attribution()
         self._ref_q: Quat | None = None
         self._ref_rest = False
         self._ref_t: int | None = None
-        # the virtual IMU's linear acceleration R_nb·f + g (NED, m/s²) by the attitude reference, low-passed
-        # over attr_lin_lp_s, and its mean square per NED axis over attr_lin_var_tau_s (m²/s⁴; the plain
-        # mean of the first updates until they span it), while no disagreement is observed: what a common
-        # linear acceleration looks like, for the hold of an accelerometer split (before the first
-        # update: 0.3 m/s² on every axis, attr_min_acc_mps2's scale)
-        self._lin_lp: list[float] | None = None
-        self._lin_var = [0.09, 0.09, 0.09]
-        self._lin_n = 0
-        self._B_ref = p.mag_field_ut
-        # |B| is a reference only for calibrated magnetometers (or a given field strength)
-        self._mag_norm_check = p.mag_field_ut is not None or all(
-            m.mag_matrix is not None or any(m.mag_offset_ut) for m in mounts)
-        self._B_n = 0
-        self._mag_learn_n = 0
-        self._mag_unresolved = False
-        self._mref = _MagRefMonitor(p, self._mag_norm_check)
-        self._mag_age_s = 0.0              # mean age of the readings in the last fused field, s
+        self._init_mag_checks(mounts)
         self._health: tuple[ImuHealth, ...] = ()
         self._health_key: tuple | None = None
         self._var_floor = (p.gyr_var_floor_rads2,) * 3 + (p.acc_var_floor_mps2_2,) * 3
@@ -892,9 +504,9 @@ class VirtualImu:
         # each IMU's share of the slow residual error (gyro, accel; magnetometer), for the weights; the
         # gyro's pooled (slow_gyro_pooled; the accelerometer's and the magnetometer's hat are neutral on
         # the nominal runs and weight a biased one down)
-        self._slow = _SlowError(6, p.slow_lp_s, p.slow_var_tau_s,
+        self._slow = SlowError(6, p.slow_lp_s, p.slow_var_tau_s,
                                 pooled=(0, 1, 2) if p.slow_gyro_pooled else ())
-        self._mag_slow = _SlowError(3, p.slow_lp_s, p.slow_var_tau_s)
+        self._mag_slow = SlowError(3, p.slow_lp_s, p.slow_var_tau_s)
         self._mag_slow_t: int | None = None
 
     # ------------------------------------------------------------------ public API
@@ -943,7 +555,7 @@ class VirtualImu:
         length of the per-axis skew dead zone ``gyr_slow_skew_periods``·T·LP(|ω̇_c|) taken off it first
         (:meth:`slow_skew_allowance`; FusionParams)."""
         p = self.params
-        return p.gyr_slow_thr_rads, p.gyr_slow_thr_rel * self._w_lp, _norm3(*self.slow_skew_allowance())
+        return p.gyr_slow_thr_rads, p.gyr_slow_thr_rel * self._w_lp, norm3(*self.slow_skew_allowance())
 
     def slow_skew_allowance(self) -> Vec3:
         """The slow gyro gate's skew dead zone per body axis (rad/s): ``gyr_slow_skew_periods``·T·LP(|ω̇_c|).
@@ -971,7 +583,7 @@ class VirtualImu:
     @property
     def mag_reference_trusted(self) -> bool:
         """Whether the fused field direction is currently trusted as a gyro-attribution reference (it
-        rotates with the gyros, see :class:`_MagRefMonitor`)."""
+        rotates with the gyros, see :class:`vimu_mav.magref.MagRefMonitor`)."""
         return self._mref.trusted
 
     @property
@@ -992,34 +604,6 @@ class VirtualImu:
         self._ref_t = self._t_last
         if not self._obs_on and self._held is None and self.params.attr_hold_acc_ratio > 0.0:
             self._track_linear_acc(q)
-
-    def _track_linear_acc(self, q: Quat) -> None:
-        """Low-pass the fused linear acceleration R_nb·f + g (NED) and its mean square per axis."""
-        p = self.params
-        w, x, y, z = q
-        f = self._f
-        fx, fy, fz = f[3], f[4], f[5]
-        xx, yy, zz = x * x, y * y, z * z
-        xy, xz, yz, wx, wy, wz = x * y, x * z, y * z, w * x, w * y, w * z
-        cn = (1.0 - 2.0 * (yy + zz)) * fx + 2.0 * ((xy - wz) * fy + (xz + wy) * fz)
-        ce = (1.0 - 2.0 * (xx + zz)) * fy + 2.0 * ((xy + wz) * fx + (yz - wx) * fz)
-        cd = (1.0 - 2.0 * (xx + yy)) * fz + 2.0 * ((xz - wy) * fx + (yz + wx) * fy) + G0_MPS2
-        lp = self._lin_lp
-        if lp is None:
-            self._lin_lp = [cn, ce, cd]
-            return
-        dt = self._dt
-        kl = dt / (p.attr_lin_lp_s + dt)
-        n = self._lin_n = self._lin_n + 1
-        kv = max(dt / (p.attr_lin_var_tau_s + dt), 1.0 / n)
-        v = self._lin_var
-        ln = lp[0] + kl * (cn - lp[0])
-        le = lp[1] + kl * (ce - lp[1])
-        ld = lp[2] + kl * (cd - lp[2])
-        lp[0], lp[1], lp[2] = ln, le, ld
-        v[0] += kv * (ln * ln - v[0])
-        v[1] += kv * (le * le - v[1])
-        v[2] += kv * (ld * ld - v[2])
 
     def drain_events(self) -> list[FusionEvent]:
         ev, self.events = self.events, []
@@ -1088,7 +672,7 @@ class VirtualImu:
 
     # ------------------------------------------------------------------ per-sample evidence
 
-    def _evidence(self, im: _Imu, s: ImuSample) -> tuple | None:
+    def _evidence(self, im: ImuState, s: ImuSample) -> tuple | None:
         """Flags, stuck run, chip status, calibration of one raw sample; returns its body-frame
         ``(acc, gyr, mag)`` (None when the sample is unusable)."""
         flags = s.flags
@@ -1107,7 +691,7 @@ class VirtualImu:
         if im.i2c_bucket and dt > 0.0:
             k = 1.0 - dt * self._inv_i2c_window
             im.i2c_bucket *= k if k > 0.0 else 0.0
-        if flags & _I2C:
+        if flags & FLAG_I2C:
             im.i2c_bucket += 1.0
             return None
         # SYS_STATUS 1 = system error; SYS_ERR non-zero
@@ -1127,7 +711,7 @@ class VirtualImu:
             acc_raw, gyr_raw = raw.acc, raw.gyr
         else:
             acc_raw, gyr_raw = s.acc_mps2, s.gyr_rads
-        if (flags & _STALE) or (acc_raw == im.last_acc_raw and gyr_raw == im.last_gyr_raw):
+        if (flags & FLAG_STALE) or (acc_raw == im.last_acc_raw and gyr_raw == im.last_gyr_raw):
             if im.stuck_n == 0:
                 im.stuck_t0 = t
             im.stuck_n += 1
@@ -1137,7 +721,7 @@ class VirtualImu:
             im.fresh = True
             im.last_acc_raw = acc_raw
             im.last_gyr_raw = gyr_raw
-        if flags & _SAT:
+        if flags & FLAG_SAT:
             im.saturated = True
             im.sat_s += dt
         elif im.saturated or im.sat_s:
@@ -1188,7 +772,7 @@ class VirtualImu:
                     la[0] = l0 + dt * (l1 * y[2] - l2 * y[1]) + kr * (y[3] - l0)
                     la[1] = l1 + dt * (l2 * y[0] - l0 * y[2]) + kr * (y[4] - l1)
                     la[2] = l2 + dt * (l0 * y[1] - l1 * y[0]) + kr * (y[5] - l2)
-                if calm and im.state != _EXCLUDED and not abs(
+                if calm and im.state != EXCLUDED and not abs(
                         math.sqrt(la[0] * la[0] + la[1] * la[1] + la[2] * la[2]) - G0_MPS2) < calm_mps2:
                     calm = False
                 if m is not None:
@@ -1216,7 +800,7 @@ class VirtualImu:
 
         self._update_noise(dt)
         held = self._held
-        used = [im for im in imus if im.present and im.state != _EXCLUDED
+        used = [im for im in imus if im.present and im.state != EXCLUDED
                 and (held is None or im.k == held)]
         self._consistency(dt, used)
         for im in used:
@@ -1231,9 +815,9 @@ class VirtualImu:
         if any_mag:
             self._mag_checks(dt, t)
         held = self._single()
-        used = [im for im in imus if im.present and im.state != _EXCLUDED
+        used = [im for im in imus if im.present and im.state != EXCLUDED
                 and (held is None or im.k == held)
-                and not (im.state == _SUSPECT and im.reasons & _HARD)]
+                and not (im.state == SUSPECT and im.reasons & HARD_REASONS)]
         if len(used) > 1:
             # a reading pinned at full range is not used while another IMU is within range
             ok = [im for im in used if not im.saturated]
@@ -1242,7 +826,7 @@ class VirtualImu:
         if not used:
             # nothing usable: a not-excluded IMU with evidence against it (the last one, which is never
             # excluded) is still better than no output; an epoch with only excluded IMUs is skipped.
-            used = [im for im in imus if im.present and im.state != _EXCLUDED
+            used = [im for im in imus if im.present and im.state != EXCLUDED
                     and (held is None or im.k == held)]
             if not used:
                 for im in imus:
@@ -1268,9 +852,9 @@ class VirtualImu:
         if k_var > 1.0:
             k_var = 1.0
         imus = self._imus
-        have: list[_Imu] = []
+        have: list[ImuState] = []
         dds: list[list[float]] = []
-        changed: list[_Imu] = []
+        changed: list[ImuState] = []
         self._noise_tick = (self._noise_tick + 1) & 3
         update = self._noise_tick == 0 or k_var >= 0.25   # every 4th epoch (τ ≫ four periods)
         k_var *= 4.0
@@ -1287,9 +871,9 @@ class VirtualImu:
                     im.nvar += 1
                     # E[dd²] = 6u²; winsorised at 3σ: a step (bias fault) is not noise, while a noise
                     # blow-up still grows the estimate by ×(1 + 8a) per sample
-                    im.D = _ewma_wins(im.D, dd, a)
+                    im.D = ewma_winsorised(im.D, dd, a)
                     changed.append(im)
-                    if im.state != _EXCLUDED:
+                    if im.state != EXCLUDED:
                         have.append(im)
                         dds.append(dd)
                 im.z2 = z1
@@ -1337,7 +921,7 @@ class VirtualImu:
             for im in have:
                 im.var = [(d if d > f else f) for d, f in zip(im.D, fl)]
         for im in changed:
-            im.pw = _powers(im.var, im.D)
+            im.pw = noise_powers(im.var, im.D)
         if update and len(have) >= 2 and p.slow_var_tau_s > 0.0 \
                 and self._n_off * self._dt >= p.offset_learn_s:
             shares = self._slow.update([im.k for im in have], [im.y for im in have],
@@ -1346,7 +930,7 @@ class VirtualImu:
                 if sv is not None:
                     im.svar = sv
 
-    def _pair_power(self, im_i: _Imu, im_j: _Imu, dd_i: list[float], dd_j: list[float],
+    def _pair_power(self, im_i: ImuState, im_j: ImuState, dd_i: list[float], dd_j: list[float],
                     k_var: float) -> list[float]:
         """P_ij = E[(dd_i − dd_j)²] per channel, updated with this epoch's second differences (running
         mean at start, then the averaging gain ``k_var``; winsorised like D)."""
@@ -1360,12 +944,12 @@ class VirtualImu:
         if a < k_var:
             a = k_var
         self._Pn[key] = cnt + 1
-        P = self._P[key] = _ewma_wins(P, [u - v for u, v in zip(dd_i, dd_j)], a)
+        P = self._P[key] = ewma_winsorised(P, [u - v for u, v in zip(dd_i, dd_j)], a)
         return P
 
     # ------------------------------------------------------------------ residual tests
 
-    def _consistency(self, dt: float, used: list[_Imu]) -> None:
+    def _consistency(self, dt: float, used: list[ImuState]) -> None:
         """Low-passed residuals to the others and CUSUM gates, for every IMU with data."""
         p = self.params
         kr = dt / (p.tau_resid_s + dt)
@@ -1420,7 +1004,7 @@ class VirtualImu:
                 lpa[c] = x
                 lpb[c] = -x
             eg = math.sqrt(lpa[0] * lpa[0] + lpa[1] * lpa[1] + lpa[2] * lpa[2]) / thr_g
-            es = _dead_norm3(lsa, dz) / thr_s
+            es = dead_norm3(lsa, dz) / thr_s
             a.e_slow = b.e_slow = es
             kx = 1.0
             if es > eg:
@@ -1467,10 +1051,10 @@ class VirtualImu:
             ls = im.lp_slow
             for c in range(3):
                 ls[c] += ks * ((y[c] - r[c]) - ls[c])
-            self._gates(im, _norm3(lp[0], lp[1], lp[2]) / thr_g, _dead_norm3(ls, dz) / thr_s,
-                        _norm3(lp[3], lp[4], lp[5]) / thr_a, dt)
+            self._gates(im, norm3(lp[0], lp[1], lp[2]) / thr_g, dead_norm3(ls, dz) / thr_s,
+                        norm3(lp[3], lp[4], lp[5]) / thr_a, dt)
 
-    def _gates(self, im: _Imu, eg: float, es: float, ea: float, dt: float, ranked: bool = False) -> None:
+    def _gates(self, im: ImuState, eg: float, es: float, ea: float, dt: float, ranked: bool = False) -> None:
         """One IMU's gate statistics (fast and slow gyro, accelerometer: residual / threshold) and their
         accumulated excess (CUSUM, one sample adding at most ``(cusum_step − 1)·dt``, capped). The slow
         gate's excess counts ``slow_excess_gain``× where the residual attributes itself (``ranked``: three
@@ -1506,7 +1090,7 @@ class VirtualImu:
                 for c in range(3):
                     r[6 + c] += ks * ((ay[c] - by[c]) - r[6 + c])
 
-    def _consistency_many(self, dt: float, used: list[_Imu], thr_g: float, thr_s: float, thr_a: float) -> None:
+    def _consistency_many(self, dt: float, used: list[ImuState], thr_g: float, thr_s: float, thr_a: float) -> None:
         """Three or more IMUs in use: each IMU's residual is its low-passed difference to another IMU, the
         one of rank ⌈m/2⌉ (smallest first) among its m partners (the IMUs in use other than itself), per
         gate (fast and slow gyro, accelerometer). A healthy IMU has enough healthy partners for that rank
@@ -1523,9 +1107,9 @@ class VirtualImu:
                 if j is im:
                     continue
                 r = R[(im.k, j.k) if im.k < j.k else (j.k, im.k)]
-                fast.append(_norm3(r[0], r[1], r[2]))
-                acc.append(_norm3(r[3], r[4], r[5]))
-                slow.append(_dead_norm3(r[6:9], dz))
+                fast.append(norm3(r[0], r[1], r[2]))
+                acc.append(norm3(r[3], r[4], r[5]))
+                slow.append(dead_norm3(r[6:9], dz))
             m = (len(fast) + 1) // 2 - 1
             fast.sort()
             slow.sort()
@@ -1534,11 +1118,11 @@ class VirtualImu:
 
     # ------------------------------------------------------------------ per-sensor evidence
 
-    def _hard_reasons(self, im: _Imu) -> int:
+    def _hard_reasons(self, im: ImuState) -> int:
         """Per-sensor fault reasons active now (without disagreement)."""
         p = self.params
         r = im.reasons & R_TIMEOUT
-        others = [o for o in self._imus if o is not im and o.present and o.state != _EXCLUDED]
+        others = [o for o in self._imus if o is not im and o.present and o.state != EXCLUDED]
         if im.present:
             if im.stuck_n >= p.stuck_min_samples and \
                     (im.last_sample_t or 0) - im.stuck_t0 >= p.stuck_s * 1e6 - 1 and \
@@ -1554,42 +1138,42 @@ class VirtualImu:
             r |= R_CHIP_ERROR
         return r
 
-    def _noise_ratio(self, im: _Imu, pool: list[_Imu]) -> float:
+    def _noise_ratio(self, im: ImuState, pool: list[ImuState]) -> float:
         others = [o for o in pool if o is not im]
         if not others:
             return 1.0
         vg = im.var[0] + im.var[1] + im.var[2]
         va = im.var[3] + im.var[4] + im.var[5]
-        rg = vg / _median([o.var[0] + o.var[1] + o.var[2] for o in others])
-        ra = va / _median([o.var[3] + o.var[4] + o.var[5] for o in others])
+        rg = vg / median([o.var[0] + o.var[1] + o.var[2] for o in others])
+        ra = va / median([o.var[3] + o.var[4] + o.var[5] for o in others])
         # as with two IMUs, the raw second-difference power must stand out too: the common-part removal
         # can drive the others' noise-only variances to the floor while vibration (sampled at different
         # chip instants, through different lever arms) keeps one IMU's up (3 × 400 Hz nominal flight)
-        dg = im.pw[2] / _median([o.pw[2] for o in others])
-        da = im.pw[3] / _median([o.pw[3] for o in others])
+        dg = im.pw[2] / median([o.pw[2] for o in others])
+        da = im.pw[3] / median([o.pw[3] for o in others])
         rg = rg if rg < dg else dg
         ra = ra if ra < da else da
         return rg if rg > ra else ra
 
-    def _floors(self, im: _Imu) -> tuple[float, float]:
+    def _floors(self, im: ImuState) -> tuple[float, float]:
         """IMU ``im``'s spectral noise floors (Σ gyro (rad/s)², Σ accel (m/s²)²), at least the variance
         floors (a noiseless simulated sensor)."""
         f = im.nf.floors
         lo = self._nf_min
         return (f[0] if f[0] > lo[0] else lo[0], f[1] if f[1] > lo[1] else lo[1])
 
-    def _floor_ratio(self, im: _Imu, pool: list[_Imu]) -> float:
+    def _floor_ratio(self, im: ImuState, pool: list[ImuState]) -> float:
         """The larger of IMU ``im``'s spectral noise floors (gyro, accel) over the others' median."""
         fo = [self._floors(o) for o in pool if o is not im]
         f = self._floors(im)
-        rg = f[0] / _median([x[0] for x in fo])
-        ra = f[1] / _median([x[1] for x in fo])
+        rg = f[0] / median([x[0] for x in fo])
+        ra = f[1] / median([x[1] for x in fo])
         return rg if rg > ra else ra
 
     def _hard_evidence(self, dt: float, t: int) -> None:
         p = self.params
         imus = self._imus
-        pool = [im for im in imus if im.present and im.state != _EXCLUDED]
+        pool = [im for im in imus if im.present and im.state != EXCLUDED]
         nr = p.noise_ratio
         nmin = p.noise_min_samples
         if len(pool) == 2 and pool[0].nvar >= nmin and pool[1].nvar >= nmin:
@@ -1648,18 +1232,18 @@ class VirtualImu:
             fr = p.noise_floor_ratio
             floors = all(o.nf.n >= p.noise_floor_spectra for o in pool)
             for im in imus:
-                if im.state == _EXCLUDED and im.present and im.nvar >= nmin:
+                if im.state == EXCLUDED and im.present and im.nvar >= nmin:
                     fl = floors and im.nf.n >= p.noise_floor_spectra and self._floor_ratio(im, pool + [im]) > fr
                     im.noise_fl_s = im.noise_fl_s + dt if fl else 0.0
-                    hit = fl or im.pw[2] > nr * _median([o.pw[2] for o in pool]) or \
-                        im.pw[3] > nr * _median([o.pw[3] for o in pool])
+                    hit = fl or im.pw[2] > nr * median([o.pw[2] for o in pool]) or \
+                        im.pw[3] > nr * median([o.pw[3] for o in pool])
                     im.noise_s = im.noise_s + dt if hit else 0.0
         hp = 0.5 * p.persist_s
         smin = p.stuck_min_samples
         burst = p.i2c_burst
         chip = p.chip_err_samples
         for im in imus:
-            if im.state == _HEALTHY and not im.reasons and im.stuck_n < smin and not im.sat_s \
+            if im.state == HEALTHY and not im.reasons and im.stuck_n < smin and not im.sat_s \
                     and im.i2c_bucket < burst and im.chip_n < chip and not im.calib_drop and not im.noise_s \
                     and im.S_g <= hp and im.S_a <= hp:
                 continue  # nothing to look at (the common case)
@@ -1667,32 +1251,32 @@ class VirtualImu:
             soft = R_CALIBRATION if im.calib_drop else 0
             keep = im.reasons & (R_DISAGREE_GYR | R_DISAGREE_ACC | R_UNRESOLVED
                                  | R_REFERENCE | R_MAG_DISTURBED)
-            if im.state in (_HEALTHY, _SUSPECT, _READMITTING):
+            if im.state in (HEALTHY, SUSPECT, READMITTING):
                 if r:
                     if self._can_exclude(im, r):
                         self._exclude(im, t, r | soft)
                         continue
                     im.reasons = r | soft | keep
-                    if im.state != _SUSPECT:
+                    if im.state != SUSPECT:
                         why = ("silent, and no other usable IMU delivered meanwhile" if r == R_TIMEOUT
                                else "evidence, but no other IMU")
-                        self._set_state(im, _SUSPECT, t, im.reasons, why)
+                        self._set_state(im, SUSPECT, t, im.reasons, why)
                     continue
                 new_r = soft | keep | (im.reasons & R_TIMEOUT)
                 suspicious = bool(soft) or im.S_g > 0.0 or im.S_a > 0.0 or im.noise_s > 0.0 or \
                     im.stuck_n >= p.stuck_min_samples or bool(keep & R_UNRESOLVED)
                 im.reasons = new_r
-                if im.state == _HEALTHY and suspicious and (soft or im.S_g > 0.5 * p.persist_s
+                if im.state == HEALTHY and suspicious and (soft or im.S_g > 0.5 * p.persist_s
                                                                     or im.S_a > 0.5 * p.persist_s):
-                    self._set_state(im, _SUSPECT, t, im.reasons | self._gate_bits(im),
+                    self._set_state(im, SUSPECT, t, im.reasons | self._gate_bits(im),
                                     "evidence accumulating")
-                elif im.state == _SUSPECT and not suspicious and not (im.reasons & _HARD):
-                    self._set_state(im, _HEALTHY, t, im.reasons, "evidence cleared")
+                elif im.state == SUSPECT and not suspicious and not (im.reasons & HARD_REASONS):
+                    self._set_state(im, HEALTHY, t, im.reasons, "evidence cleared")
             else:  # EXCLUDED: keep the live evidence for the re-admission test
-                im.reasons = (im.excl_reasons & ~_HARD) | r | soft
+                im.reasons = (im.excl_reasons & ~HARD_REASONS) | r | soft
 
     @staticmethod
-    def _gate_bits(im: _Imu) -> int:
+    def _gate_bits(im: ImuState) -> int:
         r = 0
         if im.S_g > 0.0:
             r |= R_DISAGREE_GYR
@@ -1700,21 +1284,21 @@ class VirtualImu:
             r |= R_DISAGREE_ACC
         return r
 
-    def _can_exclude(self, im: _Imu, reasons: int) -> bool:
+    def _can_exclude(self, im: ImuState, reasons: int) -> bool:
         """Never exclude the last IMU with data, except when it gives no data (I²C errors, or a timeout).
 
         A timeout alone excludes an IMU only while another usable IMU delivered all along its silence:
         a silence the IMUs share is a board, bus or link outage, not a fault of one of them, and an IMU
         set aside for it would be lost for the whole re-admission period after the link came back."""
-        if reasons & R_TIMEOUT and not reasons & (_HARD & ~R_TIMEOUT):
+        if reasons & R_TIMEOUT and not reasons & (HARD_REASONS & ~R_TIMEOUT):
             return self._silent_alone(im)
         if reasons & (R_TIMEOUT | R_I2C_ERRORS):
             return True
-        others = [o for o in self._imus if o is not im and o.state != _EXCLUDED
+        others = [o for o in self._imus if o is not im and o.state != EXCLUDED
                   and not (o.reasons & R_TIMEOUT)]
         return bool(others)
 
-    def _silent_alone(self, im: _Imu) -> bool:
+    def _silent_alone(self, im: ImuState) -> bool:
         """Another usable IMU has delivered for a whole timeout of ``im`` while ``im`` was silent."""
         t = self._t_last
         if t is None:
@@ -1722,578 +1306,28 @@ class VirtualImu:
         lim = self._epochs.timeout_us(im.k)
         since = im.last_sample_t if im.last_sample_t is not None else self._epochs.first_t
         for o in self._imus:
-            if o is im or o.state == _EXCLUDED or not o.present or o.reasons & R_TIMEOUT:
+            if o is im or o.state == EXCLUDED or not o.present or o.reasons & R_TIMEOUT:
                 continue
             if t - max(o.run_t0, since if since is not None else o.run_t0) > lim:
                 return True
         return False
 
-    # ------------------------------------------------------------------ disagreement and attribution
-
-    def _disagreement(self, dt: float, t: int) -> None:
-        p = self.params
-        used = [im for im in self._imus if im.present and im.state != _EXCLUDED]
-        h = p.persist_s
-        if self._held is not None:
-            self._unresolved_step(dt, t)
-            return
-        if len(used) <= 2 and self.n > len(used) and self._skipped():
-            # a split epoch: nothing is decided; the observers propagate on the absent IMU's last
-            # sample (zero-order hold)
-            live = [im for im in self._imus if im.state != _EXCLUDED]
-            if self._obs_on and len(live) == 2:
-                self._step_observers(dt, live)
-            return
-        if len(used) >= 3:
-            fired = [im for im in used if im.S_g > h or im.S_a > h]
-            if fired:
-                bad = max(fired, key=lambda im: max(im.e_g, im.e_a))
-                self._exclude(bad, t, self._gate_bits_fired(bad))
-            self._obs_on = False
-            self._wait_t0 = None
-            return
-        if len(used) != 2:
-            self._obs_on = False
-            self._wait_t0 = None
-            return
-        a, b = used
-        onset = a.S_g > 0.0 or a.S_a > 0.0
-        early = p.attr_slow_start > 0.0
-        if early:
-            # a slowly growing gyro disagreement (a ramp): the observers start once the slow statistic
-            # passes attr_slow_start, before its gate holds excess, so that the references have
-            # separated when it fires (they stop below 3/4 of it)
-            es = a.e_slow
-            onset = onset or es > p.attr_slow_start or (self._obs_on and es > 0.75 * p.attr_slow_start)
-        if onset and not self._obs_on:
-            self._start_observers(used)
-            self._obs_early = not (a.S_g > 0.0 or a.S_a > 0.0)
-        elif not onset and self._obs_on:
-            self._obs_on = False
-        if self._obs_on:
-            self._step_observers(dt, used)
-        if not (a.S_g > h or a.S_a > h):
-            self._wait_t0 = None
-            if early and self._obs_on and a.S_g > 0.0 and a.e_slow >= 1.0:
-                # the slow gyro statistic above its threshold, its excess not yet persistent: its
-                # tau_slow_s low-pass is persistence already, so the references alone (credible, for
-                # attr_persist_s; no soft evidence) may attribute now
-                self._attr_bits = R_REFERENCE
-                culprit = self._attribute(used, R_DISAGREE_GYR, soft=False)
-                if culprit is not None:
-                    self._exclude(culprit, t, R_DISAGREE_GYR | self._attr_bits)
-                    self._obs_on = False
-            return
-        kind = self._gate_bits_fired(a)
-        self._attr_bits = R_REFERENCE
-        culprit = self._attribute(used, kind)
-        if culprit is not None:
-            self._wait_t0 = None
-            self._exclude(culprit, t, kind | self._attr_bits)
-            self._obs_on = False
-            return
-        # unresolved: which one to hold alone? Without evidence for either, the decision (an exclusion)
-        # waits up to attr_hold_wait_s: meanwhile the favoured one is used alone, tentatively (flagged
-        # degraded, never averaged), and the choice is made again at the end with the evidence then
-        if self._wait_t0 is None:
-            self._wait_t0 = t
-            self._wait_ev = 0.0
-            self._tentative = self._choose_held(used, kind).k
-        if (t - self._wait_t0) * 1e-6 < p.attr_hold_wait_s and not self._choice_supported(used, kind, dt):
-            return
-        held = self._choose_held(used, kind)
-        self._wait_t0 = None
-        other = b if held is a else a
-        self._held = held.k
-        self._unres_kind = kind
-        held.reasons |= kind | R_UNRESOLVED
-        if held.state != _SUSPECT:
-            self._set_state(held, _SUSPECT, t, held.reasons, "disagreement unresolved: held alone")
-        self._exclude(other, t, kind | R_UNRESOLVED)
-
-    def _gate_bits_fired(self, im: _Imu) -> int:
-        h = self.params.persist_s
-        r = 0
-        if im.S_g > h:
-            r |= R_DISAGREE_GYR
-        if im.S_a > h:
-            r |= R_DISAGREE_ACC
-        return r
-
-    def _skipped(self) -> bool:
-        """A split epoch: an IMU in use (not excluded, no hold) has no sample in it but is not silent (no
-        TIMEOUT), while another has one. At 2 × 400 Hz about 1 % of the epochs are split (a bus stall or
-        clock stretch puts the two reads more than ``max_skew_frac`` of the 2.5 ms period apart; at
-        100 Hz the same stall fits in half a period); such an epoch is no evidence either way, so the
-        consistency gates, attribution, observers and timers hold instead of restarting."""
-        if self._held is not None:
-            return False
-        present = absent = False
-        for im in self._imus:
-            if im.state == _EXCLUDED:
-                continue
-            if im.present:
-                present = True
-            elif not im.reasons & R_TIMEOUT:
-                absent = True
-        return present and absent
-
-    def _reference_gravity(self) -> list[float] | None:
-        """Specific force predicted by the attitude reference, body FRD (m/s²), if recent."""
-        q = self._ref_q
-        if q is None or self._ref_t is None or self._t_last is None or \
-                (self._t_last - self._ref_t) * 1e-6 > self.params.reference_max_age_s:
-            return None
-        w, x, y, z = q
-        # R_nb^T (0, 0, -g): third row of R_nb times -g
-        return [-G0_MPS2 * 2.0 * (x * z - w * y), -G0_MPS2 * 2.0 * (y * z + w * x),
-                -G0_MPS2 * (1.0 - 2.0 * (x * x + y * y))]
-
-    def _field_now(self, pair: list[_Imu]) -> list[float] | None:
-        """The pair's mean field direction (unit, body FRD) at this epoch: each magnetometer's newest
-        reading (up to a mag period old, 50 ms at 20 Hz) carried forward by the pair's mean gyro over its
-        age, dv/dt = −ω × v; at 0.5 rad/s an old reading would otherwise stand 1.4° behind."""
-        mags = [im for im in pair if im.mag is not None and not im.mag_excl]
-        if not mags:
-            return None
-        n = len(pair)
-        wx = sum(im.y[0] for im in pair) / n
-        wy = sum(im.y[1] for im in pair) / n
-        wz = sum(im.y[2] for im in pair) / n
-        t = self._t_last or 0
-        acc = [0.0, 0.0, 0.0]
-        for im in mags:
-            m = im.mag
-            u = _unit([m[0], m[1], m[2]])
-            if u is None:
-                continue
-            age = (t - im.mag_t) * 1e-6
-            if age > 0.0:
-                _propagate(u, wx, wy, wz, age)
-            acc[0] += u[0]
-            acc[1] += u[1]
-            acc[2] += u[2]
-        return _unit(acc)
-
-    def _start_observers(self, pair: list[_Imu]) -> None:
-        g_ref = self._reference_gravity()
-        ga = g_ref if g_ref is not None else self._f[3:6]
-        # each IMU's gyro observers start from its own specific force direction (what it is compared
-        # with: a healthy IMU is self-consistent whatever the other's accelerometer does) and the
-        # pair's mean field direction; the
-        # gravity direction is a reference only from a calm epoch on (else it holds the linear
-        # acceleration of the onset, common to both and mistaken for a gyro error): re-anchored later
-        um = self._field_now(pair)
-        for im in pair:
-            # gyro channels from the sample; specific force from its gyro-carried low-pass (one sample's
-            # direction carries the vibration through the lever arm, a plain low-pass lags the rotation)
-            im.lp_y = im.y[0:3] + (im.lp_a if im.lp_a is not None else im.y[3:6])
-        self._obs_calm_s = self._calm_s            # calm before the onset counts
-        self._obs_a_anchored = self._calm_held()
-        for im in pair:
-            im.obs_a = _unit(im.lp_y[3:6])
-            im.obs_a_lp = None if im.obs_a is None else list(im.obs_a)
-            im.obs_m = list(um) if um is not None else None
-            im.acc_sum = [0.0, 0.0, 0.0]
-        self._obs_rot = 0.0
-        self._attr_cand = -1
-        self._attr_cand_s = 0.0
-        self._obs_g = list(ga)
-        # attitude at the onset (the reference's, not yet driven by the fault), propagated by the gyros
-        self._obs_q = list(self._ref_q) if g_ref is not None and self._ref_q is not None else None
-        self._obs_T = 0.0
-        self._obs_on = True
-
-    def _calm_held(self) -> bool:
-        """The observed pair calm now and for ``attr_calm_hold_s``: its accelerometers may stand for
-        gravity."""
-        return 0.0 < self._obs_calm_s >= self.params.attr_calm_hold_s
-
-    def _calm(self, pair: list[_Imu]) -> bool:
-        """| |f| − g | < ``attr_calm_mps2`` on each of the pair's low-passed accelerometers (m/s²): the
-        measured specific force may stand for gravity's direction."""
-        thr = self.params.attr_calm_mps2
-        for im in pair:
-            y = im.lp_y if im.lp_y is not None else im.y
-            if not abs(_norm3(y[3], y[4], y[5]) - G0_MPS2) < thr:
-                return False
-        return True
-
-    def _gravity_terms(self, pair: list[_Imu]) -> list[float]:
-        """Per IMU: its gyro-propagated gravity direction against its own accelerometer's (rad), low-passed
-        (``tau_resid_s``: vibration through the lever arms moves one accelerometer's direction by several
-        centiradians per sample); the propagated direction goes through the same low-pass, so the lags
-        cancel."""
-        out = []
-        for im in pair:
-            ua = self._lp_dir(im)
-            oa = _unit(im.obs_a_lp) if im.obs_a_lp is not None else None
-            out.append(_norm3(oa[0] - ua[0], oa[1] - ua[1], oa[2] - ua[2])
-                       if ua is not None and oa is not None else math.inf)
-        return out
-
-    @staticmethod
-    def _lp_dir(im: _Imu) -> list[float] | None:
-        """The IMU's low-passed specific force direction (unit, body FRD), what its gyro-propagated
-        gravity is compared with."""
-        return _unit(im.lp_y[3:6] if im.lp_y is not None else im.y[3:6])
-
-    def _gravity_along(self, pair: list[_Imu]) -> tuple[list[float], float]:
-        """:func:`_along` of the pair's gyro-propagated gravity against each IMU's own accelerometer."""
-        return _along([_unit(im.obs_a_lp) if im.obs_a_lp is not None else None for im in pair],
-                      [self._lp_dir(im) for im in pair])
-
-    def _anchor_poor(self, pair: list[_Imu]) -> bool:
-        """Whether a gravity anchor taken in motion should be re-taken at a calm epoch: its common error
-        (the remainder across the disagreement) at least the separation it has gathered along it (unless
-        ``attr_keep_anchor``, always)."""
-        if not self.params.attr_keep_anchor or any(im.obs_a_lp is None for im in pair):
-            return True
-        along, across = self._gravity_along(pair)
-        return across >= abs(along[0] - along[1])
-
-    def _gravity_off(self, pair: list[_Imu]) -> bool:
-        """Both gravity terms beyond ``attr_max_lo_rad``: the gravity reference is not credible."""
-        return min(self._gravity_terms(pair)) > self.params.attr_max_lo_rad
-
-    def _step_observers(self, dt: float, pair: list[_Imu]) -> None:
-        kr = dt / (self.params.tau_resid_s + dt)
-        n = len(pair)
-        self._obs_rot += dt * _norm3(sum(im.y[0] for im in pair) / n, sum(im.y[1] for im in pair) / n,
-                                     sum(im.y[2] for im in pair) / n)
-        for im in pair:
-            y = im.y
-            lp = im.lp_y
-            if lp is None:
-                im.lp_y = lp = list(y)
-            for c in range(6):
-                lp[c] += kr * (y[c] - lp[c])
-            oa = im.obs_a
-            if oa is not None:
-                _propagate(oa, y[0], y[1], y[2], dt)
-                ol = im.obs_a_lp
-                if ol is None:
-                    im.obs_a_lp = list(oa)
-                else:
-                    for c in range(3):
-                        ol[c] += kr * (oa[c] - ol[c])
-            if im.obs_m is not None:
-                _propagate(im.obs_m, y[0], y[1], y[2], dt)
-        if self._calm(pair):
-            self._obs_calm_s += dt
-        else:
-            self._obs_calm_s = 0.0
-        if self._calm_held() and (not self._obs_a_anchored and self._anchor_poor(pair)
-                                  or self._gravity_off(pair)):
-            # (re-)anchor at a calm epoch: first (unless the anchor taken in motion has gathered more
-            # separation than error), or when both IMUs' propagated gravity disagrees with their own
-            # accelerometers (the anchor held a linear acceleration: start afresh)
-            for im in pair:
-                im.obs_a = self._lp_dir(im)
-                im.obs_a_lp = None if im.obs_a is None else list(im.obs_a)
-            self._obs_a_anchored = True
-        g = self._obs_g
-        if g is not None:
-            # the accelerometers' reference is propagated by the mean gyro (the gyros agree then)
-            wx = sum(im.y[0] for im in pair) / len(pair)
-            wy = sum(im.y[1] for im in pair) / len(pair)
-            wz = sum(im.y[2] for im in pair) / len(pair)
-            n = _norm3(*g)
-            _propagate(g, wx, wy, wz, dt)
-            g[0] *= n
-            g[1] *= n
-            g[2] *= n
-            q = self._obs_q
-            if q is not None:
-                # q_nb ← q_nb ⊗ exp(ω dt / 2); the down row of R_nb projects each accelerometer
-                hx, hy, hz = 0.5 * dt * wx, 0.5 * dt * wy, 0.5 * dt * wz
-                w, x, y_, z = q
-                w, x, y_, z = (w - x * hx - y_ * hy - z * hz, x + w * hx + y_ * hz - z * hy,
-                               y_ - x * hz + w * hy + z * hx, z + x * hy - y_ * hx + w * hz)
-                nq = 1.0 / math.sqrt(w * w + x * x + y_ * y_ + z * z)
-                w, x, y_, z = w * nq, x * nq, y_ * nq, z * nq
-                q[0], q[1], q[2], q[3] = w, x, y_, z
-                n0, n1, n2 = 1.0 - 2.0 * (y_ * y_ + z * z), 2.0 * (x * y_ - w * z), 2.0 * (x * z + w * y_)
-                e0, e1, e2 = 2.0 * (x * y_ + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y_ * z - w * x)
-                r0, r1, r2 = 2.0 * (x * z - w * y_), 2.0 * (y_ * z + w * x), 1.0 - 2.0 * (x * x + y_ * y_)
-                for im in pair:
-                    y, a = im.y, im.acc_sum
-                    # linear acceleration (NED): the vertical (down) one does not hold a small tilt
-                    # error, and its mean since the onset is Δv_down / T → 0 for a healthy accelerometer;
-                    # the horizontal ones serve the hold (_lin_scores)
-                    a[0] += dt * (n0 * y[3] + n1 * y[4] + n2 * y[5])
-                    a[1] += dt * (e0 * y[3] + e1 * y[4] + e2 * y[5])
-                    a[2] += dt * (r0 * y[3] + r1 * y[4] + r2 * y[5] + G0_MPS2)
-            else:
-                for im in pair:
-                    y, a = im.y, im.acc_sum
-                    a[0] += dt * (y[3] - g[0])
-                    a[1] += dt * (y[4] - g[1])
-                    a[2] += dt * (y[5] - g[2])
-        self._obs_T += dt
-
-    def _stats(self, pair: list[_Imu], kind: FaultReason) -> tuple[list[float], float]:
-        """Per-IMU attribution statistic (larger = more likely faulty) and the minimum separation."""
-        p = self.params
-        if kind & R_DISAGREE_GYR:
-            if self._ref_rest and self._reference_gravity() is not None:
-                return [_norm3(*im.lp_y[0:3]) if im.lp_y else 0.0 for im in pair], p.attr_min_rest_rads
-            # Gravity: each IMU's own accelerometer (a faulty one cannot corrupt the healthy one's
-            # reference), low-passed like its propagated direction, compared along the two propagated
-            # directions' disagreement only: across it the error is common (a linear acceleration, now
-            # or at the anchor; a common gyro bias) and tells nothing. When |f| ≈ g now and at the
-            # observers' anchor, as it is; else (unless attr_calm_only) the separation required grows
-            # by that remainder across, a measure of the common error along. Field, unfiltered (a
-            # low-pass would lag the propagated one): the pair's mean (magnetometers agree on a gyro
-            # fault; the common noise cancels in the difference), within a bound b_m (rad) on its own
-            # error: the monitored error per radian of rotation (uncalibrated, or not yet checked: 1)
-            # times the rotation since the onset; a common reference error e moves the two statistics
-            # apart by at most 2e, typically by about e (the rate is already the peak seen): the
-            # separation required grows by b_m. A term whose smaller value exceeds attr_max_lo_rad is not
-            # credible (the reference disagrees with both IMUs) and is left out.
-            st = [0.0] * len(pair)
-            n_terms = 0
-            extra = 0.0
-            calm = self._obs_a_anchored and self._calm_held()
-            if (calm or not p.attr_calm_only) and all(im.obs_a is not None for im in pair):
-                ga = self._gravity_terms(pair)
-                if min(ga) <= p.attr_max_lo_rad and max(ga) < math.inf:
-                    st, across = self._gravity_along(pair)
-                    n_terms += 1
-                    if not calm:
-                        extra += across
-            b_m = self._mag_budget()
-            mags = [im.mag for im in pair if im.mag is not None and not im.mag_excl]
-            if b_m <= p.attr_mag_max_err_rad and len(mags) == len(pair) and \
-                    all(im.obs_m is not None for im in pair):
-                um = self._field_now(pair)
-                if um is not None:
-                    gm = [_norm3(im.obs_m[0] - um[0], im.obs_m[1] - um[1], im.obs_m[2] - um[2]) for im in pair]
-                    if min(gm) <= p.attr_max_lo_rad + b_m:
-                        st = [x + y for x, y in zip(st, gm)]
-                        n_terms += 1
-                        extra += b_m
-            if not n_terms:
-                return st, math.inf      # no credible reference now: no attribution
-            return st, p.attr_min_rad + extra
-        g = self._obs_g
-        if g is None:
-            return [0.0] * len(pair), p.attr_min_acc_mps2
-        if self._ref_rest:
-            # at rest |f| = g: a reference-free check (the attitude reference may already follow the
-            # IMU held alone, and a bias along gravity is what tilt cannot show)
-            return [abs(_norm3(im.lp_y[3], im.lp_y[4], im.lp_y[5]) - G0_MPS2) if im.lp_y else 0.0
-                    for im in pair], p.attr_min_rest_acc_mps2
-        # in motion: the mean, since the onset, of each accelerometer minus the predicted gravity (with
-        # an attitude reference: of its vertical NED component only); the common linear acceleration
-        # averages out (velocity stays bounded), a bias does not
-        T = self._obs_T if self._obs_T > 0.0 else 1.0
-        if self._obs_q is not None:
-            return [abs(im.acc_sum[2]) / T for im in pair], p.attr_min_acc_mps2
-        return [_norm3(*im.acc_sum) / T for im in pair], p.attr_min_acc_mps2
-
-    def _lin_scores(self, pair: list[_Imu], kind: FaultReason) -> list[float] | None:
-        """An accelerometer split in motion, with an attitude reference: per IMU, the squared Mahalanobis
-        distance Σ_c m_c² / σ_c² of the mean since the onset of its NED linear acceleration m (m/s²,
-        by the reference's attitude at the onset, carried by the mean gyro) against what the fused
-        linear acceleration looked like before (σ_c², ``attr_lin_var_tau_s``). If IMU k is the faulty
-        one, the other's m is the common linear acceleration: its likelihood is exp(−score/2), so the
-        larger score marks the likelier culprit. Else None."""
-        if kind & R_DISAGREE_GYR or self._ref_rest or self._obs_q is None or not self._obs_T > 0.0 \
-                or self.params.attr_hold_acc_ratio <= 0.0:
-            return None
-        T = self._obs_T
-        v = [max(x, 1e-6) for x in self._lin_var]
-        return [sum((im.acc_sum[c] / T) ** 2 / v[c] for c in range(3)) for im in pair]
-
-    def _lin_decisive(self, sc: list[float] | None) -> bool:
-        r = self.params.attr_hold_acc_ratio
-        return sc is not None and max(sc) > 0.0 and max(sc) >= r * min(sc)
-
-    def _mag_budget(self) -> float:
-        """Bound (rad) on the field-direction reference's own error since the observers' start."""
-        m = self._mref
-        rate = m.rate if m.trusted else 1.0
-        return rate * self._obs_rot
-
-    def _attribute(self, pair: list[_Imu], kind: FaultReason, soft: bool = True) -> _Imu | None:
-        p = self.params
-        # 1) per-sensor evidence on exactly one of the two
-        ev = [self._soft_evidence(im) for im in pair] if soft else [0, 0]
-        if bool(ev[0]) != bool(ev[1]):
-            bad = pair[0] if ev[0] else pair[1]
-            self._attr_bits = ev[0] or ev[1]
-            return bad
-        if not self._obs_on:
-            return None
-        if not (kind & R_DISAGREE_GYR) and not self._ref_rest and self._obs_T < p.attr_min_dyn_s:
-            return None  # accelerometers in motion: wait for the linear acceleration to average out
-        if kind & R_DISAGREE_GYR and not self._ref_rest and self._obs_T < p.attr_min_obs_s:
-            return None  # gyros in motion: let the propagated directions separate beyond the noise
-        st, dmin = self._stats(pair, kind)
-        hi = 0 if st[0] >= st[1] else 1
-        lo = 1 - hi
-        if st[hi] - st[lo] >= dmin and st[hi] >= p.attr_ratio * st[lo]:
-            # the same IMU designated for attr_persist_s (a leaky count: a failed
-            # check takes half a period off, designating the other restarts it), so a reference that
-            # swings with the motion does not decide on one epoch
-            if self._attr_cand != pair[hi].k:
-                self._attr_cand = pair[hi].k
-                self._attr_cand_s = 0.0
-            else:
-                self._attr_cand_s += self._dt
-            if self._attr_cand_s >= p.attr_persist_s:
-                return pair[hi]
-            return None
-        if self._attr_cand_s > 0.0:
-            self._attr_cand_s = max(0.0, self._attr_cand_s - 0.5 * self._dt)
-        return None
-
-    def _soft_evidence(self, im: _Imu) -> int:
-        """Reason bits of per-sensor evidence below the exclusion thresholds (used to attribute)."""
-        p = self.params
-        r = 0
-        if im.calib_drop:
-            r |= R_CALIBRATION
-        if im.noise_s > 0.0:
-            r |= R_NOISE
-        if im.stuck_n >= p.stuck_min_samples:
-            r |= R_STUCK
-        if im.sat_s > 0.0:
-            r |= R_SATURATION
-        if im.chip_n > 0:
-            r |= R_CHIP_ERROR
-        if im.i2c_bucket >= 0.5 * p.i2c_burst:
-            r |= R_I2C_ERRORS
-        return r
-
-    def _single(self) -> int | None:
-        """The one IMU in use during an unresolved disagreement (held, or tentatively while waiting)."""
-        if self._held is not None:
-            return self._held
-        return self._tentative if self._wait_t0 is not None else None
-
-    def _choice_supported(self, pair: list[_Imu], kind: FaultReason, dt: float) -> bool:
-        """Whether evidence favours one IMU to hold: good for clearly longer, or reference statistics at
-        least 3/4 of the attribution separation apart (and 2× in ratio). Meanwhile the difference of the
-        statistics is integrated (``_wait_ev``, rad·s, > 0: the second looks worse) for the choice."""
-        a, b = pair
-        if abs(a.healthy_since - b.healthy_since) > 1_000_000:
-            return True
-        if not self._obs_on:
-            return False
-        if self._lin_decisive(self._lin_scores(pair, kind)):
-            return True
-        st, dmin = self._stats(pair, kind)
-        if dmin == math.inf:
-            return False
-        self._wait_ev += dt * (st[1] - st[0])
-        hi, lo = (st[0], st[1]) if st[0] >= st[1] else (st[1], st[0])
-        return hi - lo >= 0.75 * dmin and hi >= 2.0 * lo
-
-    def _choose_held(self, pair: list[_Imu], kind: FaultReason) -> _Imu:
-        a, b = pair
-        # the one good for longer (not recently re-admitted) ...
-        if abs(a.healthy_since - b.healthy_since) > 1_000_000:
-            return a if a.healthy_since < b.healthy_since else b
-        # ... else (an accelerometer disagreement in motion) the one under whose health the common linear
-        # acceleration is clearly likelier, ...
-        sc = self._lin_scores(pair, kind) if self._obs_on else None
-        if self._lin_decisive(sc):
-            return a if sc[0] < sc[1] else b  # type: ignore[index]
-        # ... else (a gyro disagreement) the one whose propagated gravity lies clearly nearer its
-        # accelerometer along the disagreement, apart by more than the common error across it, ...
-        p = self.params
-        grav = (self._gravity_along(pair) if self._obs_on and kind & R_DISAGREE_GYR
-                and all(im.obs_a_lp is not None for im in pair) else None)
-        if grav is not None and p.attr_hold_gravity_ratio > 0.0:
-            h, across = grav
-            sep = abs(h[0] - h[1])
-            if max(h) < math.inf and max(h) >= p.attr_hold_gravity_ratio * min(h) \
-                    and sep >= p.attr_hold_gravity_rad and across < sep:
-                return a if h[0] < h[1] else b
-        # ... else the one the reference checks favoured over the wait (integrated), ...
-        if self._wait_t0 is not None and self._wait_ev != 0.0:
-            return a if self._wait_ev > 0.0 else b
-        # ... else the one the reference checks favour, else (a gyro disagreement) the one whose
-        # propagated gravity lies nearer its accelerometer along the disagreement even where the
-        # common error makes that no attribution (uncalibrated field in a manoeuvre: 2 × 100 Hz, 12
-        # boards, 5 of 24 gyro steps held the faulty IMU by the lower index, 2 by this), else the
-        # lower index
-        if self._obs_on:
-            st, _ = self._stats(pair, kind)
-            if st[0] != st[1]:
-                return a if st[0] < st[1] else b
-            if grav is not None:
-                h = grav[0]
-                if h[0] != h[1] and max(h) < math.inf:
-                    return a if h[0] < h[1] else b
-        return a
-
-    def _unresolved_step(self, dt: float, t: int) -> None:
-        """While one IMU is held alone: keep trying to attribute; resume averaging if they agree."""
-        held = self._imus[self._held]  # type: ignore[index]
-        others = [im for im in self._imus if im is not held
-                  and im.state == _EXCLUDED and im.excl_reasons & R_UNRESOLVED]
-        if not others:
-            self._clear_unresolved(t, None)
-            return
-        other = others[0]
-        pair = [held, other]
-        if not held.present or not other.present:
-            if self._obs_on and not ((held.reasons | other.reasons) & R_TIMEOUT) \
-                    and (held.present or other.present):
-                self._step_observers(dt, pair)   # a skipped sample: zero-order hold, as _skipped
-            return
-        if self._obs_on:
-            self._step_observers(dt, pair)
-        self._attr_bits = R_REFERENCE
-        culprit = self._attribute(pair, self._unres_kind)
-        if culprit is other:
-            other.excl_reasons = (other.excl_reasons & ~R_UNRESOLVED) | self._attr_bits
-            other.reasons = other.excl_reasons
-            self._emit(other, t, _EXCLUDED, _EXCLUDED, other.excl_reasons, "fault attributed")
-            self._clear_unresolved(t, None)
-        elif culprit is held:
-            kind = self._unres_kind
-            self._held = None
-            self._obs_on = False
-            held.reasons &= ~R_UNRESOLVED
-            self._exclude(held, t, kind | self._attr_bits)
-            self._clear_unresolved(t, other)
-
-    def _clear_unresolved(self, t: int, restore: _Imu | None) -> None:
-        held = self._imus[self._held] if self._held is not None else None
-        self._held = None
-        self._obs_on = False
-        if held is not None:
-            held.reasons &= ~(R_UNRESOLVED | R_DISAGREE_GYR | R_DISAGREE_ACC)
-            if held.state == _SUSPECT and not (held.reasons & _HARD):
-                self._set_state(held, _HEALTHY, t, held.reasons, "disagreement resolved")
-        if restore is not None:
-            restore.excl_reasons = 0
-            restore.reasons = 0
-            restore.lp_r = [0.0] * 6
-            restore.lp_slow = [0.0, 0.0, 0.0]
-            restore.S_g = restore.S_a = 0.0
-            self._set_state(restore, _HEALTHY, t, 0, "the other IMU was at fault")
-            restore.healthy_since = t
 
     # ------------------------------------------------------------------ exclusion and re-admission
 
-    def _exclude(self, im: _Imu, t: int, reasons: int) -> None:
-        if im.state == _EXCLUDED:
+    def _exclude(self, im: ImuState, t: int, reasons: int) -> None:
+        if im.state == EXCLUDED:
             return
         im.n_excl += 1
         im.excl_reasons = reasons
         im.reasons = reasons
         im.clean_s = 0.0
         im.weight = 0.0
-        self._set_state(im, _EXCLUDED, t, reasons, "excluded")
+        self._set_state(im, EXCLUDED, t, reasons, "excluded")
         if self._held == im.k:
             self._held = None
 
-    def _readmit_period(self, im: _Imu) -> float:
+    def _readmit_period(self, im: ImuState) -> float:
         p = self.params
         return min(p.readmit_max_s, p.readmit_s * p.readmit_backoff ** max(0, im.n_excl - 1))
 
@@ -2302,21 +1336,21 @@ class VirtualImu:
         rf = p.readmit_frac
         rs = p.readmit_slow_frac
         for im in self._imus:
-            if im.state == _READMITTING:
-                if im.reasons & _HARD or im.S_g > p.persist_s or im.S_a > p.persist_s:
-                    self._exclude(im, t, (im.reasons & _HARD) | self._gate_bits_fired(im))
+            if im.state == READMITTING:
+                if im.reasons & HARD_REASONS or im.S_g > p.persist_s or im.S_a > p.persist_s:
+                    self._exclude(im, t, (im.reasons & HARD_REASONS) | self._gate_bits_fired(im))
                 elif (t - im.ramp_t0) * 1e-6 >= p.ramp_s:
                     im.healthy_since = t
-                    self._set_state(im, _HEALTHY, t, im.reasons, "re-admitted")
+                    self._set_state(im, HEALTHY, t, im.reasons, "re-admitted")
                 continue
-            if im.state != _EXCLUDED:
+            if im.state != EXCLUDED:
                 continue
             if im.excl_reasons & R_UNRESOLVED and self._held is None:
                 # the held partner is gone: nothing left to compare with; treat as a normal exclusion
                 im.excl_reasons &= ~R_UNRESOLVED
             if not im.present and not im.reasons & R_TIMEOUT:
                 continue   # a skipped sample (not a silence): the clean time holds
-            clean = (im.present and not (im.reasons & _HARD) and im.stuck_n < max(1, p.stuck_min_samples // 2)
+            clean = (im.present and not (im.reasons & HARD_REASONS) and im.stuck_n < max(1, p.stuck_min_samples // 2)
                      and im.noise_s == 0.0 and im.S_g == 0.0 and im.S_a == 0.0
                      and im.e_fast < 1.0 and im.e_slow < rs and im.e_a < rf)
             im.clean_s = im.clean_s + dt if clean else 0.0
@@ -2327,134 +1361,12 @@ class VirtualImu:
                 im.excl_reasons = 0
                 im.reasons = 0
                 im.ramp_t0 = t
-                self._set_state(im, _READMITTING, t, 0,
+                self._set_state(im, READMITTING, t, 0,
                                 f"clean for {im.clean_s:.1f} s, weight ramping in")
-
-    # ------------------------------------------------------------------ magnetometer
-
-    def _mag_checks(self, dt: float, t: int) -> None:
-        p = self.params
-        hold_us = p.mag_hold_s * 1e6
-        cands = [im for im in self._imus if im.state != _EXCLUDED and im.mag is not None
-                 and t - im.mag_t <= hold_us]
-        # variances from second differences of fresh mags
-        k_mag = min(1.0, 0.05 / p.tau_var_s)
-        for im in self._imus:
-            if im.mag_new:
-                m = im.mag
-                m1, m2 = im.mag1, im.mag2
-                if m1 is not None and m2 is not None:
-                    a = 1.0 / (im.mag_nvar + 2)
-                    if a < k_mag:
-                        a = k_mag
-                    im.mag_nvar += 1
-                    im.mag_D = _ewma_wins(im.mag_D, [u - 2.0 * v + w for u, v, w in zip(m, m1, m2)], a)
-                im.mag2, im.mag1 = m1, m
-        if not cands:
-            return
-        newc = [im for im in cands if im.mag_new]
-        if not newc:
-            return
-        good = [im for im in cands if not im.mag_excl]
-        if self._mag_learn_n * 0.05 < p.offset_learn_s and len(good) >= 2:
-            # start: the relative offsets (uncalibrated hard-iron differences, tens of µT) are learned
-            # first, by a running mean over offset_learn_s of magnetometer readings; no test meanwhile
-            self._mag_learn_n += 1
-            a = 1.0 / self._mag_learn_n
-            mean = _mean3([im.mag for im in good])
-            for im in good:
-                for c in range(3):
-                    im.mo[c] += a * (im.mag[c] - mean[c])
-            return
-        if len(good) >= 2 and p.slow_var_tau_s > 0.0:
-            if self._mag_slow_t is not None:
-                shares = self._mag_slow.update([im.k for im in good], [im.mag for im in good],
-                                               (t - self._mag_slow_t) * 1e-6)
-                for im, sv in zip(good, shares):
-                    if sv is not None:
-                        im.mag_svar = sv
-            self._mag_slow_t = t
-        # |B| reference: calibrated, else learned while the magnetometers agree
-        for im in newc:
-            others = [o for o in good if o is not im]
-            if others:
-                ref = others[0].mag if len(others) == 1 else \
-                    [_median([o.mag[c] for o in others]) for c in range(3)]
-                m = im.mag
-                lp = im.mag_lp_r = [l + 0.3 * ((u - v) - l) for l, u, v in zip(im.mag_lp_r, m, ref)]
-                e = math.sqrt(lp[0] * lp[0] + lp[1] * lp[1] + lp[2] * lp[2]) / p.mag_thr_ut
-                # (this reading alone: the low-pass lets the first of a disturbance pass under the gate)
-                calm = _norm3(m[0] - ref[0], m[1] - ref[1], m[2] - ref[2]) < p.mag_thr_ut
-            else:
-                e = 0.0
-                calm = True
-            S = im.mag_S + 0.05 * (e - 1.0)       # ≈ 20 Hz steps, kept within [0, 1]
-            im.mag_S = (S if S < 1.0 else 1.0) if S > 0.0 else 0.0
-            if self._mag_norm_check and self._B_ref is not None and \
-                    abs(_norm3(im.mag[0], im.mag[1], im.mag[2]) - self._B_ref) > p.mag_norm_tol_ut:
-                im.mag_norm_s += 0.05
-            else:
-                im.mag_norm_s = 0.0
-            if im.mag_S == 0.0 and im.mag_norm_s == 0.0 and calm:
-                im.mag_ok_t = t
-                if self._ref_q is not None:
-                    im.mag_ok_n = quat_rotate(self._ref_q, im.mag)
-        fired = [im for im in newc if not im.mag_excl and (im.mag_S >= p.mag_persist_s
-                                                           or im.mag_norm_s >= p.mag_persist_s)]
-        if fired:
-            moved = self._mag_moved(good) if len(good) == 2 else None
-            if len(good) >= 3 or self._B_ref is None:
-                bad = [max(fired, key=lambda im: (im.mag_norm_s, _norm3(*im.mag_lp_r)))] if len(good) >= 3 \
-                    else [im for im in fired if im.mag_norm_s >= p.mag_persist_s] or ([moved] if moved else fired)
-            else:
-                dev = {im.k: abs(_norm3(*im.mag) - self._B_ref) for im in good}
-                worst = max(good, key=lambda im: dev[im.k])
-                rest = [dev[im.k] for im in good if im is not worst]
-                if any(im.mag_norm_s >= p.mag_persist_s for im in fired):
-                    bad = [im for im in fired if im.mag_norm_s >= p.mag_persist_s]
-                elif not rest:
-                    # one magnetometer left, its |B| in tolerance: its residual gate still holds the excess
-                    # against the one just excluded, which is no evidence against it
-                    bad = []
-                elif dev[worst.k] >= p.attr_ratio * max(rest) and dev[worst.k] > 0.5 * p.mag_norm_tol_ut:
-                    bad = [worst]
-                elif moved is not None:
-                    bad = [moved]
-                else:
-                    bad = list(good)  # unresolved: use no magnetometer rather than the wrong one
-            for im in bad:
-                im.mag_excl = True
-                im.mag_clean_s = 0.0
-                im.reasons |= R_MAG_DISTURBED
-                self._emit(im, t, im.state, im.state, im.reasons | R_MAG_DISTURBED,
-                           "magnetometer excluded")
-        for im in self._imus:
-            if im.mag_excl and im.mag_new:
-                ok = im.mag_S == 0.0 and im.mag_norm_s == 0.0
-                im.mag_clean_s = im.mag_clean_s + 0.05 if ok else 0.0
-                if im.mag_clean_s >= p.readmit_s:
-                    im.mag_excl = False
-                    im.reasons &= ~R_MAG_DISTURBED
-                    self._emit(im, t, im.state, im.state, im.reasons, "magnetometer re-admitted")
-        good = [im for im in cands if not im.mag_excl]
-        if good and not fired and all(im.mag_S == 0.0 for im in good):
-            mean = _mean3([im.mag for im in good])
-            self._B_n += 1
-            a = max(1.0 / self._B_n, 0.002)
-            if self._mag_norm_check and self.params.mag_field_ut is None:
-                nb = _norm3(*mean)
-                self._B_ref = nb if self._B_ref is None else self._B_ref + a * (nb - self._B_ref)
-            if len(good) >= 2:
-                # relative offsets (hard-iron differences are constant in the body frame), sum kept;
-                # the other magnetometers' latest readings are up to mag_hold_s old: small gain
-                for im in good:
-                    mo, m = im.mo, im.mag
-                    for c in range(3):
-                        mo[c] += a * (m[c] - mean[c])
 
     # ------------------------------------------------------------------ weighting, eqs. (9)-(10)
 
-    def _combine(self, t: int, used: list[_Imu], t_out: int) -> VirtualImuSample:
+    def _combine(self, t: int, used: list[ImuState], t_out: int) -> VirtualImuSample:
         """Eqs. (9)–(10) per axis with the variance floor (already in ``var``) and the weight cap; the
         sample is stamped ``t_out`` (µs)."""
         p = self.params
@@ -2489,7 +1401,7 @@ class VirtualImu:
             ramp = []
             for im in used:
                 r = 1.0
-                if im.state == _READMITTING:
+                if im.state == READMITTING:
                     r = (t - im.ramp_t0) * 1e-6 / p.ramp_s
                     r = 0.0 if r < 0.0 else (1.0 if r > 1.0 else r)
                 ramp.append(r)
@@ -2507,7 +1419,7 @@ class VirtualImu:
                     G = float(n)
                 w = [x / G for x in inv]
                 if max(w) > cap:
-                    w = _cap_weights(w, cap, ramp)
+                    w = cap_weights(w, cap, ramp)
                 fc = 0.0
                 vc = 0.0
                 for i in range(n):
@@ -2527,7 +1439,7 @@ class VirtualImu:
         # updated every 8th epoch (they are slow)
         self._off_tick += 1
         if n >= 2 and ((self._off_tick & 7) == 0 or self._n_off * self._dt < p.offset_learn_s) \
-                and self._held is None and all(im.state == _HEALTHY and im.S_g == 0.0
+                and self._held is None and all(im.state == HEALTHY and im.S_g == 0.0
                                                and im.S_a == 0.0 for im in used):
             self._update_offsets(used, fused)
         elif n == 1 and self._n_out and self._held is None and p.offset_release_s > 0.0:
@@ -2582,13 +1494,13 @@ class VirtualImu:
         prev = self._wl
         self._wl = wl
         ks = dt / (p.tau_slow_s + dt)
-        self._w_lp += ks * (_norm3(wl[0], wl[1], wl[2]) - self._w_lp)
+        self._w_lp += ks * (norm3(wl[0], wl[1], wl[2]) - self._w_lp)
         if prev is not None:
             al = self._alpha_lp
             for c in range(3):
                 al[c] += ks * (abs(wl[c] - prev[c]) / dt - al[c])
 
-    def _release_offsets(self, im: _Imu) -> None:
+    def _release_offsets(self, im: ImuState) -> None:
         """With one IMU left after an attributed exclusion, its gyro offset decays to zero (τ =
         ``offset_release_s``; bumpless, the estimator follows the reported bias shift) and its
         accelerometer offset over ``offset_release_acc_s`` (0: at once); then the virtual IMU is that
@@ -2608,7 +1520,7 @@ class VirtualImu:
         sh = self._gyr_shift
         self._gyr_shift = (sh[0] + d[0], sh[1] + d[1], sh[2] + d[2])
 
-    def _update_offsets(self, used: list[_Imu], fused: list[float]) -> None:
+    def _update_offsets(self, used: list[ImuState], fused: list[float]) -> None:
         p = self.params
         n = len(used)
         if n == 2 and self._n_off * self._dt >= p.offset_learn_s:
@@ -2656,100 +1568,21 @@ class VirtualImu:
                 L = lim[c]
                 o[c] = v if -L < v < L else (L if v > 0 else -L)
 
-    def _mag_moved(self, pair: Sequence[_Imu]) -> _Imu | None:
-        """Of two disagreeing magnetometers, the one whose field moved in NED since it last agreed, by the
-        attitude reference: a disturbance near one IMU moves its field by the disturbance, the other's
-        stays, up to the common hard iron turned with the body (uncalibrated) and the reference's own
-        small error. The one that moved by at least ``attr_ratio`` × the other's change and by
-        ``mag_thr_ut``, else None (|B| is the evidence where calibrated; without it the first to fire)."""
-        q = self._ref_q
-        if q is None:
-            return None
-        moved = []
-        for im in pair:
-            n0 = im.mag_ok_n
-            if n0 is None:
-                return None
-            n = quat_rotate(q, im.mag)
-            moved.append(_norm3(n[0] - n0[0], n[1] - n0[1], n[2] - n0[2]))
-        i = 0 if moved[0] >= moved[1] else 1
-        big, small = moved[i], moved[1 - i]
-        p = self.params
-        return pair[i] if big >= p.mag_thr_ut and big >= p.attr_ratio * small else None
-
-    def _fuse_mag(self, t: int) -> Vec3 | None:
-        p = self.params
-        hold_us = p.mag_hold_s * 1e6
-        sel = self._single()
-        mu = [im for im in self._imus if im.state != _EXCLUDED and not im.mag_excl and im.mag is not None
-              and t - im.mag_t <= hold_us and (sel is None or im.k == sel)]
-        if not mu:
-            for im in self._imus:
-                im.mag_weight = 0.0
-            return None
-        # one fused field per round of the chips' readings (each used once): the magnetometers run at
-        # their own unsynchronised rate, and a field emitted on every new reading of either would mix a
-        # fresh and a held one at twice the chip rate (the estimator's heading then differs from both
-        # IMUs': fusion gain seed 18, 1.63 vs 1.41/1.57 deg)
-        if not all(im.mag_pend for im in mu):
-            return None
-        for im in mu:
-            im.mag_pend = False
-        for im in self._imus:
-            im.mag_weight = 0.0
-        fl = p.mag_var_floor_ut2
-        if len(mu) == 2:
-            a, b = mu
-            cap = self._cap2
-            lo = 1.0 - cap
-            out = [0.0, 0.0, 0.0]
-            wsum = 0.0
-            for c in range(3):
-                va = (a.mag_D[c] if a.mag_D[c] > fl else fl) + a.mag_svar[c]
-                vb = (b.mag_D[c] if b.mag_D[c] > fl else fl) + b.mag_svar[c]
-                wa = vb / (va + vb)
-                wa = cap if wa > cap else (lo if wa < lo else wa)
-                out[c] = wa * a.mag[c] + (1.0 - wa) * b.mag[c]
-                wsum += wa
-            if self.n != 2:
-                for im in self._imus:
-                    im.mag_weight = 0.0
-            a.mag_weight = wsum / 3.0
-            b.mag_weight = 1.0 - wsum / 3.0
-            self._mag_age_s = (a.mag_weight * (t - a.mag_t) + b.mag_weight * (t - b.mag_t)) * 1e-6
-            return (out[0], out[1], out[2])
-        out = [0.0, 0.0, 0.0]
-        share = [0.0] * len(mu)
-        for c in range(3):
-            inv = [1.0 / (max(fl, im.mag_D[c]) + im.mag_svar[c]) for im in mu]
-            G = sum(inv)
-            w = [x / G for x in inv]
-            cap = min(1.0, p.weight_cap_factor / len(mu)) if len(mu) > 1 else 1.0
-            if max(w) > cap:
-                w = _cap_weights(w, cap, [1.0] * len(mu))
-            for i, im in enumerate(mu):
-                out[c] += w[i] * im.mag[c]
-                share[i] += w[i] / 3.0
-        for im, s in zip(mu, share):
-            im.mag_weight = s
-        self._mag_age_s = sum(s * (t - im.mag_t) for im, s in zip(mu, share)) * 1e-6
-        return (out[0], out[1], out[2])
-
     # ------------------------------------------------------------------ states, events, health
 
-    def _set_state(self, im: _Imu, new: Health, t: int, reasons: int, why: str) -> None:
+    def _set_state(self, im: ImuState, new: Health, t: int, reasons: int, why: str) -> None:
         old = im.state
         im.state = new
-        self._n_out = sum(1 for x in self._imus if x.state in (_EXCLUDED, _READMITTING))
-        if new == _HEALTHY and old != _HEALTHY and old != _SUSPECT:
+        self._n_out = sum(1 for x in self._imus if x.state in (EXCLUDED, READMITTING))
+        if new == HEALTHY and old != HEALTHY and old != SUSPECT:
             im.healthy_since = t
         self._emit(im, t, old, new, reasons, why)
 
-    def _emit(self, im: _Imu, t: int, old: Health, new: Health, reasons: int, why: str) -> None:
+    def _emit(self, im: ImuState, t: int, old: Health, new: Health, reasons: int, why: str) -> None:
         text = f"IMU{im.k + 1} {new.name}: {why} ({_reason_text(reasons)})"
         self.events.append(FusionEvent(t, im.k, old, new, FaultReason(reasons), text))
         self._health_dirty = True
-        level = logging.WARNING if new == _EXCLUDED or reasons & R_MAG_DISTURBED \
+        level = logging.WARNING if new == EXCLUDED or reasons & R_MAG_DISTURBED \
             else logging.INFO
         log.log(level, "t=%.3f s %s", t * 1e-6, text)
         self._health_key = None
@@ -2781,87 +1614,3 @@ def _bodies(bodies: list, raws: list) -> tuple[BodyImuSample | None, ...]:
                  for b, r in zip(bodies, raws))
 
 
-def _cap_weights(w: list[float], cap: float, ramp: Sequence[float]) -> list[float]:
-    """Clip weights at ``cap`` and give the excess to the others in proportion (water filling)."""
-    w = list(w)
-    n = len(w)
-    for _ in range(n):
-        over = [i for i in range(n) if w[i] > cap + 1e-12]
-        if not over:
-            break
-        excess = sum(w[i] - cap for i in over)
-        for i in over:
-            w[i] = cap
-        free = [i for i in range(n) if w[i] < cap and ramp[i] > 0.0]
-        tot = sum(w[i] for i in free)
-        if not free:
-            break
-        for i in free:
-            w[i] += excess * (w[i] / tot if tot > 0.0 else 1.0 / len(free))
-    s = sum(w)
-    return [x / s for x in w]
-
-
-# ---------------------------------------------------------------------- output level (Figs. 6 and 8)
-
-def fuse_vectors(vecs: Sequence[Sequence[float] | None], variances: Sequence[Sequence[float] | None] | None,
-                 weights: Sequence[float] | None = None) -> tuple[Vec3, Vec3]:
-    """Per-axis inverse-variance fusion, eqs. (9)–(10), of per-IMU vectors (e.g. positions, NED m).
-
-    ``variances`` per vector and axis (None: equal); ``weights`` a health mask/share (0 drops a vector).
-    Returns the fused vector and its variance 1/Γ (NaN where unknown)."""
-    idx = [i for i, v in enumerate(vecs) if v is not None and (weights is None or weights[i] > 0.0)]
-    if not idx:
-        raise ValueError("no vector to fuse")
-    out = [0.0, 0.0, 0.0]
-    var = [math.nan] * 3
-    for c in range(3):
-        inv = []
-        for i in idx:
-            u = variances[i][c] if variances is not None and variances[i] is not None else math.nan
-            h = 1.0 if weights is None else weights[i]
-            inv.append(h / u if u == u and u > 0.0 else h)
-        G = sum(inv)
-        out[c] = sum(w * vecs[i][c] for w, i in zip(inv, idx)) / G
-        if variances is not None and all(variances[i] is not None and variances[i][c] == variances[i][c]
-                                         for i in idx) and weights is None:
-            var[c] = 1.0 / G
-    return (out[0], out[1], out[2]), (var[0], var[1], var[2])
-
-
-def fuse_attitudes(quats: Sequence[Sequence[float] | None], att_vars: Sequence[Sequence[float] | None] | None,
-                   weights: Sequence[float] | None = None) -> tuple[Quat, Vec3]:
-    """Weighted mean of unit quaternions (sign-aligned to the first, normalised): eq. (9) applied to
-    nearby attitudes, weights ∝ 1/mean attitude variance (or equal), masked by ``weights``."""
-    idx = [i for i, q in enumerate(quats) if q is not None and (weights is None or weights[i] > 0.0)]
-    if not idx:
-        raise ValueError("no attitude to fuse")
-    q0 = quats[idx[0]]
-    acc = [0.0, 0.0, 0.0, 0.0]
-    G = 0.0
-    vsum = [0.0, 0.0, 0.0]
-    known = att_vars is not None
-    for i in idx:
-        q = quats[i]
-        v = att_vars[i] if att_vars is not None else None
-        m = sum(v) / 3.0 if v is not None and all(x == x for x in v) else math.nan
-        if m != m or m <= 0.0:
-            known = False
-            inv = 1.0
-        else:
-            inv = 1.0 / m
-        if weights is not None:
-            inv *= weights[i]
-        s = 1.0 if q0[0] * q[0] + q0[1] * q[1] + q0[2] * q[2] + q0[3] * q[3] >= 0.0 else -1.0
-        for c in range(4):
-            acc[c] += inv * s * q[c]
-        G += inv
-        if v is not None:
-            for c in range(3):
-                vsum[c] += inv * inv * v[c]
-    n = math.sqrt(sum(x * x for x in acc))
-    q = tuple(x / n for x in acc)
-    if q[0] < 0.0:
-        q = tuple(-x for x in q)
-    var = tuple(x / (G * G) for x in vsum) if known else _NAN3
-    return q, var  # type: ignore[return-value]

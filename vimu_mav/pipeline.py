@@ -19,7 +19,8 @@ from typing import Any, Sequence
 from .ahrs import make_estimator
 from .align import MountConfig
 from .calib import ImuCalibration
-from .fusion import FusionParams, VirtualImu, fuse_attitudes, fuse_vectors
+from .fusion import FusionParams, VirtualImu
+from .weighting import fuse_attitudes, fuse_vectors
 from .nav import Navigator, NavParams
 from .rotations import quat_conj, quat_from_matrix
 from .samples import (AttitudeEstimate, BoardEvent, BoardStatus, BodyImuSample, Epoch, FaultReason, Health,
