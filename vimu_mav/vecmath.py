@@ -1,5 +1,6 @@
-"""Small 3-vector and statistics helpers of the fusion modules: pure functions on plain floats (on the
-per-epoch path a 3-vector in lists is several times faster than in numpy)."""
+"""Small 3-vector and statistics helpers of the fusion modules: pure functions on plain floats. On the
+per-epoch path numpy's call overhead outweighs a 3-vector's arithmetic: the length of one takes 0.2 µs here,
+``numpy.linalg.norm`` 1.7 µs (``python -m timeit``)."""
 from __future__ import annotations
 
 import math
