@@ -8,6 +8,8 @@ the shared bus lets it deliver one sample), and a silence all IMUs share exclude
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -123,3 +125,21 @@ def test_without_a_calibration_the_disturbed_magnetometer_is_the_one_whose_field
     assert all(e.virtual.health[imu].mag_excluded for e in during)
     assert not any(e.virtual.health[1 - imu].mag_excluded for e in eps)
     assert all(h.state != Health.EXCLUDED for e in eps for h in e.virtual.health)
+
+
+def test_at_output_level_an_epoch_closed_before_one_without_imus_keeps_the_virtual_imus_estimate():
+    """Four IMUs on a static board: IMU4's gyro steps (excluded), the link is corrupted 10-15.7 s (IMU1 and
+    IMU2 time out), frames are duplicated from 14.1 s. A push then closed two epochs, the second with no
+    IMU in use; the output-level fusion of the first read the fusion's weights after the second, all 0,
+    and raised ValueError("no attitude to fuse"): the service stopped. That epoch now keeps the virtual
+    IMU's own estimate."""
+    from vimu_mav.fusion import FusionParams
+
+    sim = BoardSim(SimConfig(scenario="static", duration_s=16.0, seed=654, n_imu=4,
+                             faults=("3:gyro_bias_step:7.05:12.1:19.2", "link:corrupt:10.01:15.7:2.81",
+                                     "link:duplicate:14.11:23.84:0.149")))
+    events, _ = decode_all(b"".join(b for _, b in sim.wire()))
+    p = Pipeline(PipelineConfig(mounts=sim_mounts(sim, sim.truth()), fusion=FusionParams(level="output")))
+    eps = [e for ev in events for e in p.step(ev)]
+    assert eps[-1].t_us * 1e-6 > 15.9
+    assert all(all(math.isfinite(c) for c in e.nav.q_nb) for e in eps)

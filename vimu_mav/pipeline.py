@@ -753,11 +753,13 @@ class Pipeline:
     def _output_level(self, nav: NavState) -> NavState:
         """Paper Figs. 6 and 8: each IMU's own attitude and position, fused by the health weights."""
         quats = [a.q if a is not None else None for a in self._imu_att]
-        if not any(q is not None for q in quats):
+        # (the health weights are the fusion's now, after the last epoch of the push, which can have had
+        # no IMU in use: then this epoch keeps the virtual IMU's own estimate)
+        w = self.fusion.output_weights()
+        if not any(q is not None and w[k] > 0.0 for k, q in enumerate(quats)):
             return nav
         vars_ = [a.att_var if a is not None else None for a in self._imu_att]
         q, var = self.fusion.fuse_outputs(quats, vars_)
-        w = self.fusion.output_weights()
         navs = [n if (n is not None and w[k] > 0.0) else None for k, n in enumerate(self.imu_navs)]
         if not any(n is not None for n in navs):
             return NavState(nav.t_us, tuple(q), nav.rate_body_rads, nav.vel_ned_mps, nav.pos_ned_m, tuple(var),
