@@ -127,6 +127,50 @@ def test_without_a_calibration_the_disturbed_magnetometer_is_the_one_whose_field
     assert all(h.state != Health.EXCLUDED for e in eps for h in e.virtual.health)
 
 
+def _truth_error_deg(eps, truth) -> np.ndarray:
+    """Attitude error of each epoch's estimate against the simulator's truth (true north), degrees."""
+    m = truth["mag_earth_ned_ut"]
+    d = math.atan2(m[1], m[0])
+    cd, sd = math.cos(d / 2), math.sin(d / 2)                     # magnetic -> true north, about down
+    out = []
+    for e in eps:
+        w, x, y, z = e.nav.q_nb
+        q = np.array([cd * w - sd * z, cd * x - sd * y, cd * y + sd * x, cd * z + sd * w])
+        i = int(np.clip(np.searchsorted(truth["t_us"], e.t_us, "right") - 1, 0, len(truth["t_us"]) - 1))
+        out.append(math.degrees(2 * math.acos(min(1.0, abs(float(np.dot(q, truth["q_nb"][i])))))))
+    return np.array(out)
+
+
+def test_a_second_fault_on_the_last_imu_in_use_falls_back_to_the_excluded_one():
+    """Two faults in turn, flight seed 265: IMU2's gyro steps by 10 °/s per axis (11.26-13.2 s) and is
+    excluded; then IMU1, the last in use, is pinned at full range (12.59-14.48 s). The last IMU is never
+    excluded for evidence, and its pinned ±2000 °/s went into the estimator: 91° RMS over 12-15 s, 41°
+    over 15-20 s. An excluded IMU whose reading is within range is now used alone meanwhile, flagged
+    degraded (its 10 °/s bias until 13.2 s leaves 9°), and stays excluded; STATUSTEXT says which."""
+    from vimu_mav.mavlink import MavComponent
+
+    sim = BoardSim(SimConfig(scenario="flight", duration_s=20.0, seed=265,
+                             faults=("1:gyro_bias_step:11.26:13.2:10.3", "0:saturation:12.59:14.48")))
+    truth = sim.truth()
+    events, _ = decode_all(b"".join(b for _, b in sim.wire()))
+    p = Pipeline(PipelineConfig(mounts=sim_mounts(sim, truth)))
+    eps = [e for ev in events for e in p.step(ev)]
+    t = np.array([e.t_us * 1e-6 for e in eps])
+    err = _truth_error_deg(eps, truth)
+    sat = [e for e, ti in zip(eps, t) if 12.65 <= ti < 14.45]
+    assert sat and all(e.virtual.degraded and e.virtual.health[1].weight == 1.0 for e in sat)
+    assert all(h.state == Health.EXCLUDED for e, ti in zip(eps, t) if 11.4 <= ti for h in e.virtual.health[1:])
+    after = [e for e, ti in zip(eps, t) if ti >= 14.6]
+    assert after and not any(e.virtual.degraded for e in after)
+    assert all(e.virtual.health[0].weight == 1.0 for e in after)
+    assert err[(t >= 5.0) & (t < 12.5)].max() < 5.0
+    assert err[t >= 12.5].max() < 15.0, err[t >= 12.5].max()
+    comp = MavComponent()
+    texts = [m.text for e in eps for m in comp.on_epoch(e) if m.get_type() == "STATUSTEXT"]
+    fb = "vIMU: DEGRADED, IMU2 (excluded) as a fallback"
+    assert fb in texts and "vIMU: degraded cleared" in texts[texts.index(fb):]
+
+
 def test_at_output_level_an_epoch_closed_before_one_without_imus_keeps_the_virtual_imus_estimate():
     """Four IMUs on a static board: IMU4's gyro steps (excluded), the link is corrupted 10-15.7 s (IMU1 and
     IMU2 time out), frames are duplicated from 14.1 s. A push then closed two epochs, the second with no
@@ -143,3 +187,52 @@ def test_at_output_level_an_epoch_closed_before_one_without_imus_keeps_the_virtu
     eps = [e for ev in events for e in p.step(ev)]
     assert eps[-1].t_us * 1e-6 > 15.9
     assert all(all(math.isfinite(c) for c in e.nav.q_nb) for e in eps)
+
+
+def _flight_errors(faults: tuple[str, ...], seed: int = 0, duration_s: float = 30.0):
+    """Epochs of a flight through the service's pipeline and their attitude errors against truth (deg)."""
+    sim = BoardSim(SimConfig(scenario="flight", duration_s=duration_s, seed=seed, faults=faults))
+    truth = sim.truth()
+    events, _ = decode_all(b"".join(b for _, b in sim.wire()))
+    p = Pipeline(PipelineConfig(mounts=sim_mounts(sim, truth)))
+    eps = [e for ev in events for e in p.step(ev)]
+    return eps, np.array([e.t_us * 1e-6 for e in eps]), _truth_error_deg(eps, truth)
+
+
+def test_a_frozen_last_imu_in_a_manoeuvre_falls_back_to_the_excluded_one():
+    """IMU1's gyro steps by 5 °/s (11-13.5 s, excluded); IMU2, the last in use, freezes (12.5-14.5 s) in
+    a manoeuvre. Its frozen rate went into the estimator: 64° at 14.5 s. Frozen while the excluded IMU's
+    rate is 20 °/s away from it, it counts as no motion, and IMU1 is used alone meanwhile: at most 10°
+    (4-5° from IMU1's bias). At rest a healthy BNO055 repeats its reading for longer than stuck_s: that
+    alone starts no fallback (test_faults.py's static-board runs keep the excluded IMU's weight at 0)."""
+    eps, t, err = _flight_errors(("0:gyro_bias_step:11:13.5:2.88675", "1:stuck:12.5:14.5"))
+    win = (t >= 12.5) & (t < 20.0)
+    assert err[win].max() < 10.0, err[win].max()
+    assert any(e.virtual.degraded and e.virtual.health[0].weight == 1.0 for e, ti in zip(eps, t) if 12.6 <= ti < 14.5)
+    assert all(e.virtual.health[0].state == Health.EXCLUDED for e, ti in zip(eps, t) if 11.5 <= ti < 20.0)
+
+
+def test_an_imu_back_from_a_silence_restarts_its_lane_from_the_virtual_imus_attitude():
+    """IMU1's accelerometer steps (11-13.5 s; the split is held on IMU2), IMU2 is silent 12.5-14.5 s and
+    IMU1 is used alone meanwhile. IMU2's lane stood still over the silence while the body turned, and the
+    attribution at 15.2 s switched the output to it: the error jumped to 10°. The lane now starts again
+    from the virtual IMU's attitude when IMU2 is back, and the switch adds nothing."""
+    import math as _m
+
+    sim = BoardSim(SimConfig(scenario="flight", duration_s=30.0, seed=0,
+                             faults=("0:acc_bias_step:11:13.5:0.57735", "1:dropout:12.5:14.5")))
+    truth = sim.truth()
+    events, _ = decode_all(b"".join(b for _, b in sim.wire()))
+    p = Pipeline(PipelineConfig(mounts=sim_mounts(sim, truth)))
+    eps, apart = [], None
+    for ev in events:
+        for e in p.step(ev):
+            eps.append(e)
+            if apart is None and e.t_us > 14.5e6 and any(b.imu == 1 for b in e.per_imu):
+                q, r = p.imu_estimators[1].quat, p.estimator.quat
+                apart = _m.degrees(2 * _m.acos(min(1.0, abs(sum(a * b for a, b in zip(q, r))))))
+    assert apart is not None and apart < 0.5, apart
+    t = np.array([e.t_us * 1e-6 for e in eps])
+    err = _truth_error_deg(eps, truth)
+    before = err[(t >= 14.5) & (t < 15.15)].max()
+    assert err[(t >= 15.3) & (t < 20.0)].max() < before + 0.5, (err[(t >= 15.3) & (t < 20.0)].max(), before)

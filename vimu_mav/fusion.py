@@ -68,12 +68,18 @@ Pipeline per epoch:
   of its own, the slow gyro gate at ``readmit_slow_frac``, the fast gyro gate below its own, since in
   flight its nominal residual reaches half of it every few seconds), longer after every exclusion
   (``readmit_backoff``, up to ``readmit_max_s``), weight ramped in over ``ramp_s``: an intermittent
-  fault cannot flap. The last IMU with data is never excluded for evidence (only for timeout / I²C),
-  and an epoch with only excluded IMUs gives no output.
+  fault cannot flap. The last IMU with data is never excluded for evidence (only for timeout / I²C).
+* **A second fault** while one IMU is out: when no IMU in use has a reading with motion in it (pinned
+  at full range, frozen while an excluded IMU turns, or none delivered), an excluded IMU that has one is
+  used alone, the one in use already, else the one clean for longest (:meth:`VirtualImu._spare`): still
+  excluded, flagged ``degraded`` (:attr:`VirtualImu.fallback`); its bias or noise still carries the
+  motion, a pinned ±2000 °/s does not. Otherwise an epoch with only excluded IMUs gives no output.
 
 Every transition is logged (WARNING for exclusions, INFO otherwise) and queued in :attr:`VirtualImu.events`
-for STATUSTEXT. Level ``"output"`` (the paper's Figs. 6 and 8) fuses per-IMU attitudes and positions with
-the same weighting: :func:`fuse_attitudes`, :func:`fuse_vectors`, :meth:`VirtualImu.fuse_outputs`.
+for STATUSTEXT (a fallback is logged only: the MAVLink layer names it from the health weights). Level
+``"output"`` (the paper's Figs. 6 and 8) fuses per-IMU attitudes and positions with the same weighting:
+:func:`vimu_mav.weighting.fuse_attitudes`, :func:`vimu_mav.weighting.fuse_vectors`,
+:meth:`VirtualImu.fuse_outputs`.
 """
 from __future__ import annotations
 
@@ -263,6 +269,10 @@ class FusionParams:
     at its exclusion, is now the mean over 30 s rather than 120 s, and holds more of that half-minute's
     manoeuvres; at 0.5 of the gate, 0.2 °/s, one board of 6, ``tests/test_faults.py``'s in-flight
     re-admission, came back 9 s later), the fast gyro gate at 1.
+    ``fallback`` [true]: when no IMU in use has a reading with motion in it (saturated; frozen while an
+    excluded IMU's rate is ``fallback_frozen_rads`` [0.35 rad/s, 20 °/s; 0: never for a frozen one] from
+    it; or none delivered), an excluded IMU that has one is used alone, flagged degraded
+    (``bench/double_faults.py``: a second fault on the last IMU in use).
     ``level`` ["sensor"]: "sensor" fuses samples (HIGHRES_IMU, one estimator on the virtual IMU);
     "output" also reports the weights to fuse per-IMU attitudes/positions (:meth:`VirtualImu.fuse_outputs`).
     """
@@ -358,6 +368,8 @@ class FusionParams:
     ramp_s: float = 2.0
     readmit_frac: float = 0.5
     readmit_slow_frac: float = 0.75
+    fallback: bool = True
+    fallback_frozen_rads: float = 0.35
 
     def __post_init__(self) -> None:
         if self.level not in ("sensor", "output"):
@@ -382,6 +394,8 @@ class FusionParams:
         for name in ("attr_lin_lp_s", "attr_lin_var_tau_s"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"{name} must be > 0 (s)")
+        if not self.fallback_frozen_rads >= 0.0:
+            raise ValueError("fallback_frozen_rads must be >= 0 (rad/s; 0: a frozen reading never starts the fallback)")
         for name in ("readmit_frac", "readmit_slow_frac"):
             if not 0.0 < getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in (0, 1]: a fraction of its gate's threshold")
@@ -487,6 +501,7 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
         self._w_rep = [(0.0, 0.0)] * self.n
         self._n_off = 0
         self._init_attribution()
+        self._fallback: int | None = None  # the excluded IMU used alone this epoch (_spare), if any
         self._ref_q: Quat | None = None
         self._ref_rest = False
         self._ref_t: int | None = None
@@ -593,8 +608,14 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
 
     @property
     def degraded(self) -> bool:
-        """An unresolved two-IMU disagreement: one IMU held alone, or waiting for evidence to choose."""
-        return self._held is not None or self._wait_t0 is not None
+        """An unresolved two-IMU disagreement (one IMU held alone, or waiting for evidence to choose), or an
+        excluded IMU used as a fallback (:meth:`_spare`)."""
+        return self._held is not None or self._wait_t0 is not None or self._fallback is not None
+
+    @property
+    def fallback(self) -> int | None:
+        """The excluded IMU the virtual IMU is made of this epoch as a fallback, None when none is."""
+        return self._fallback
 
     def set_attitude_reference(self, q_nb: Sequence[float], rest: bool) -> None:
         """The virtual attitude (body → NED) and the rest flag of the estimator that runs on the virtual
@@ -825,14 +846,30 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
                 used = ok
         if not used:
             # nothing usable: a not-excluded IMU with evidence against it (the last one, which is never
-            # excluded) is still better than no output; an epoch with only excluded IMUs is skipped.
+            # excluded) is still better than no output
             used = [im for im in imus if im.present and im.state != EXCLUDED
                     and (held is None or im.k == held)]
-            if not used:
-                for im in imus:
-                    im.weight = 0.0
-                self._refresh_health()
-                return None
+        fb = None
+        if self.params.fallback and (all(self._no_motion(im) for im in used) if used else all(
+                im.reasons & R_TIMEOUT for im in imus if im.state != EXCLUDED and (held is None or im.k == held))):
+            # ... unless its reading carries no motion (pinned at full range, or frozen while an excluded
+            # IMU turns: _no_motion) or the IMUs in use are silent (timed out or excluded, not one skipped
+            # sample): then an excluded IMU that delivers a reading within range is used alone, flagged
+            # degraded (a second fault while one IMU is out); else an epoch with only excluded IMUs is
+            # skipped
+            spare = self._spare()
+            if spare is not None:
+                used = [spare]
+                fb = spare.k
+            elif self._fallback is not None and not self._imus[self._fallback].reasons & R_TIMEOUT:
+                fb = self._fallback          # its sample skipped this epoch: no output, the fallback holds
+        if fb != self._fallback:
+            self._set_fallback(fb, t)
+        if not used:
+            for im in imus:
+                im.weight = 0.0
+            self._refresh_health()
+            return None
         t_out = t
         if len(used) < n_present:
             # an IMU delivered but is not in use (excluded, set aside, saturated): the virtual sample is
@@ -1117,6 +1154,55 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
             self._gates(im, fast[m] / thr_g, slow[m] / thr_s, acc[m] / thr_a, dt, ranked=True)
 
     # ------------------------------------------------------------------ per-sensor evidence
+
+    def _no_motion(self, im: ImuState) -> bool:
+        """Whether the reading of an IMU in use carries no motion: pinned at full range (SATURATED), or
+        frozen for ``stuck_s`` while an excluded IMU's rate, low-passed over ``tau_resid_s``, is
+        ``fallback_frozen_rads`` from it (then for as long as it stays frozen). A healthy BNO055 at rest
+        repeats its quantised reading for longer than ``stuck_s``: frozen alone is no evidence."""
+        if im.saturated:
+            return True
+        p = self.params
+        if p.fallback_frozen_rads <= 0.0 or im.stuck_n < p.stuck_min_samples or \
+                (im.last_sample_t or 0) - im.stuck_t0 < p.stuck_s * 1e6 - 1:
+            return False
+        if self._fallback is not None:
+            return True
+        lim = p.fallback_frozen_rads
+        for o in self._imus:
+            if o.state == EXCLUDED and o.present and norm3(o.lp_r[0], o.lp_r[1], o.lp_r[2]) > lim:
+                return True
+        return False
+
+    def _spare(self) -> ImuState | None:
+        """The excluded IMU to use alone when none in use has a reading with motion in it: one that
+        delivered one within range this epoch, the one in use already, else the one clean for longest
+        (then the lower index), so that two spares delivering in turn do not alternate. Its exclusion
+        stands (it is re-admitted only by :meth:`_readmission`); its bias or noise still carries the
+        motion, a pinned ±2000 °/s, a frozen reading or a gap in a manoeuvre do not
+        (bench/double_faults.py)."""
+        if self._fallback is not None:
+            cur = self._imus[self._fallback]
+            if cur.state == EXCLUDED and cur.present and not cur.saturated:
+                return cur                   # the one in use already, while it delivers
+        best = None
+        for im in self._imus:
+            if im.state == EXCLUDED and im.present and not im.saturated and \
+                    (best is None or im.clean_s > best.clean_s):
+                best = im
+        return best
+
+    def _set_fallback(self, k: int | None, t: int) -> None:
+        """Start (``k``), change or end (None) the fallback (logged; the health weights show it)."""
+        old = self._fallback
+        self._fallback = k
+        self._health_dirty = True
+        if k is not None:
+            log.log(logging.WARNING if old is None else logging.INFO,
+                    "t=%.3f s IMU%d used alone as a fallback: no IMU in use has a reading with motion in it",
+                    t * 1e-6, k + 1)
+        elif old is not None:
+            log.info("t=%.3f s IMU%d fallback ended", t * 1e-6, old + 1)
 
     def _hard_reasons(self, im: ImuState) -> int:
         """Per-sensor fault reasons active now (without disagreement)."""
@@ -1442,7 +1528,7 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
                 and self._held is None and all(im.state == HEALTHY and im.S_g == 0.0
                                                and im.S_a == 0.0 for im in used):
             self._update_offsets(used, fused)
-        elif n == 1 and self._n_out and self._held is None and p.offset_release_s > 0.0:
+        elif n == 1 and self._n_out and self._held is None and self._fallback is None and p.offset_release_s > 0.0:
             self._release_offsets(used[0])
         self._f = fused
         self._track_alpha(fused)
@@ -1473,7 +1559,7 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
         return VirtualImuSample(
             t_out, (fused[3], fused[4], fused[5]), (fused[0], fused[1], fused[2]), mag,
             (fvar[3], fvar[4], fvar[5]), (fvar[0], fvar[1], fvar[2]), self._health,
-            self._held is not None or self._wait_t0 is not None, n, temp, host)
+            self._held is not None or self._wait_t0 is not None or self._fallback is not None, n, temp, host)
 
     def _track_alpha(self, f: list[float]) -> None:
         """The slow gate's allowances: LP(|ω|) and, per body axis, LP(|ω̇_c|) (low-pass ``tau_slow_s``) of

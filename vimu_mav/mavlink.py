@@ -654,8 +654,12 @@ class MavComponent:
             for k in prev.keys() - cur.keys():
                 self._queue_text(M.MAV_SEVERITY_ERROR, f"vIMU: IMU{k + 1} lost")
         if v.degraded != self._prev_degraded:
+            # degraded: an unresolved disagreement (one IMU held alone), or an excluded IMU in use alone as a
+            # fallback (its weight > 0: no IMU in use had a reading within range)
+            spare = [h.imu for h in v.health if h.state == Health.EXCLUDED and h.weight > 0.0]
             self._queue_text(M.MAV_SEVERITY_CRITICAL if v.degraded else M.MAV_SEVERITY_NOTICE,
-                             "vIMU: DEGRADED, culprit unknown" if v.degraded else "vIMU: degraded cleared")
+                             ("vIMU: DEGRADED, IMU%d (excluded) as a fallback" % (spare[0] + 1) if spare
+                              else "vIMU: DEGRADED, culprit unknown") if v.degraded else "vIMU: degraded cleared")
         if v.n_used == 0 and self._prev_nused != 0 and v.health:
             self._queue_text(M.MAV_SEVERITY_CRITICAL, "vIMU: no IMU in use")
         self._prev_health = cur

@@ -234,7 +234,8 @@ class VirtualImuSample:
     """The fused (virtual) IMU at one epoch: body FRD, reference point, eq. (9)–(10) weighting.
 
     ``acc_var`` / ``gyr_var`` are the per-axis variances of the fused value (1/Γ).
-    ``degraded`` is True when the fusion could not attribute a disagreement and holds one IMU.
+    ``degraded`` is True when the fusion could not attribute a disagreement and holds one IMU, or uses an
+    excluded IMU alone as a fallback (its ``health`` weight > 0: no IMU in use had a usable reading).
     """
 
     t_us: int
