@@ -850,8 +850,18 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
             used = [im for im in imus if im.present and im.state != EXCLUDED
                     and (held is None or im.k == held)]
         fb = None
-        if self.params.fallback and (all(self._no_motion(im) for im in used) if used else all(
-                im.reasons & R_TIMEOUT for im in imus if im.state != EXCLUDED and (held is None or im.k == held))):
+        p = self.params
+        if used:
+            go = p.fallback
+            for im in used:
+                # (the common case, a reading neither pinned nor repeated, without a call)
+                if not im.saturated and (im.stuck_n < p.stuck_min_samples or not self._no_motion(im)):
+                    go = False
+                    break
+        else:
+            go = p.fallback and all(im.reasons & R_TIMEOUT for im in imus
+                                    if im.state != EXCLUDED and (held is None or im.k == held))
+        if go:
             # ... unless its reading carries no motion (pinned at full range, or frozen while an excluded
             # IMU turns: _no_motion) or the IMUs in use are silent (timed out or excluded, not one skipped
             # sample): then an excluded IMU that delivers a reading within range is used alone, flagged
