@@ -201,9 +201,9 @@ def _flight_errors(faults: tuple[str, ...], seed: int = 0, duration_s: float = 3
 
 def test_a_frozen_last_imu_in_a_manoeuvre_falls_back_to_the_excluded_one():
     """IMU1's gyro steps by 5 °/s (11-13.5 s, excluded); IMU2, the last in use, freezes (12.5-14.5 s) in
-    a manoeuvre. Its frozen rate went into the estimator: 64° at 14.5 s. Frozen while the excluded IMU's
-    rate is 20 °/s away from it, it counts as no motion, and IMU1 is used alone meanwhile: at most 10°
-    (4-5° from IMU1's bias). At rest a healthy BNO055 repeats its reading for longer than stuck_s: that
+    a manoeuvre. Its frozen rate went into the estimator: 55° at 14.5 s. Frozen while the excluded IMU's
+    rate is 20 °/s away from it, it counts as no motion, and IMU1 is used alone meanwhile: at most 5.8°
+    (from IMU1's bias; bound 10°). At rest a healthy BNO055 repeats its reading for longer than stuck_s: that
     alone starts no fallback (test_faults.py's static-board runs keep the excluded IMU's weight at 0)."""
     eps, t, err = _flight_errors(("0:gyro_bias_step:11:13.5:2.88675", "1:stuck:12.5:14.5"))
     win = (t >= 12.5) & (t < 20.0)
@@ -214,11 +214,9 @@ def test_a_frozen_last_imu_in_a_manoeuvre_falls_back_to_the_excluded_one():
 
 def test_an_imu_back_from_a_silence_restarts_its_lane_from_the_virtual_imus_attitude():
     """IMU1's accelerometer steps (11-13.5 s; the split is held on IMU2), IMU2 is silent 12.5-14.5 s and
-    IMU1 is used alone meanwhile. IMU2's lane stood still over the silence while the body turned, and the
-    attribution at 15.2 s switched the output to it: the error jumped to 10°. The lane now starts again
-    from the virtual IMU's attitude when IMU2 is back, and the switch adds nothing."""
-    import math as _m
-
+    IMU1 is used alone meanwhile (8.3° at most by 15.15 s). IMU2's lane stood still over the silence while
+    the body turned, and the attribution at 15.2 s switched the output to it: 10.8° after it. The lane
+    now starts again from the virtual IMU's attitude when IMU2 is back, and the switch adds nothing (7.4°)."""
     sim = BoardSim(SimConfig(scenario="flight", duration_s=30.0, seed=0,
                              faults=("0:acc_bias_step:11:13.5:0.57735", "1:dropout:12.5:14.5")))
     truth = sim.truth()
@@ -230,7 +228,7 @@ def test_an_imu_back_from_a_silence_restarts_its_lane_from_the_virtual_imus_atti
             eps.append(e)
             if apart is None and e.t_us > 14.5e6 and any(b.imu == 1 for b in e.per_imu):
                 q, r = p.imu_estimators[1].quat, p.estimator.quat
-                apart = _m.degrees(2 * _m.acos(min(1.0, abs(sum(a * b for a, b in zip(q, r))))))
+                apart = math.degrees(2 * math.acos(min(1.0, abs(sum(a * b for a, b in zip(q, r))))))
     assert apart is not None and apart < 0.5, apart
     t = np.array([e.t_us * 1e-6 for e in eps])
     err = _truth_error_deg(eps, truth)
