@@ -203,8 +203,8 @@ def test_a_frozen_last_imu_in_a_manoeuvre_falls_back_to_the_excluded_one():
     """IMU1's gyro steps by 5 °/s (11-13.5 s, excluded); IMU2, the last in use, freezes (12.5-14.5 s) in
     a manoeuvre. Its frozen rate went into the estimator: 55° at 14.5 s. Frozen while the excluded IMU's
     rate is 20 °/s away from it, it counts as no motion, and IMU1 is used alone meanwhile: at most 5.8°
-    (from IMU1's bias; bound 10°). At rest a healthy BNO055 repeats its reading for longer than stuck_s: that
-    alone starts no fallback (test_faults.py's static-board runs keep the excluded IMU's weight at 0)."""
+    (from IMU1's bias; bound 10°). Frozen at rest the reading is still right, and a biased spare would be
+    worse: frozen alone starts no fallback."""
     eps, t, err = _flight_errors(("0:gyro_bias_step:11:13.5:2.88675", "1:stuck:12.5:14.5"))
     win = (t >= 12.5) & (t < 20.0)
     assert err[win].max() < 10.0, err[win].max()

@@ -1168,8 +1168,10 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
     def _no_motion(self, im: ImuState) -> bool:
         """Whether the reading of an IMU in use carries no motion: pinned at full range (SATURATED), or
         frozen for ``stuck_s`` while an excluded IMU's rate, low-passed over ``tau_resid_s``, is
-        ``fallback_frozen_rads`` from it (then for as long as it stays frozen). A healthy BNO055 at rest
-        repeats its quantised reading for longer than ``stuck_s``: frozen alone is no evidence."""
+        ``fallback_frozen_rads`` from it (then for as long as it stays frozen). A frozen reading at rest
+        is still the right one, and a spare with a bias would be worse: frozen counts only where the
+        spare's rate says the body turns. (A healthy simulated BNO055 repeats a reading for one sample at
+        most, 10 ms at 100 Hz, 2.5 ms at 400 Hz: ``stuck_s`` is 0.1 s.)"""
         if im.saturated:
             return True
         p = self.params
