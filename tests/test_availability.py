@@ -141,6 +141,22 @@ def _truth_error_deg(eps, truth) -> np.ndarray:
     return np.array(out)
 
 
+def _flight_errors(faults: tuple[str, ...], seed: int = 0, duration_s: float = 30.0, on_epoch=None):
+    """Epochs of a flight through the service's pipeline, their times (s) and their attitude errors
+    against truth (deg); ``on_epoch(pipeline, epoch)`` is called as each epoch comes out."""
+    sim = BoardSim(SimConfig(scenario="flight", duration_s=duration_s, seed=seed, faults=faults))
+    truth = sim.truth()
+    events, _ = decode_all(b"".join(b for _, b in sim.wire()))
+    p = Pipeline(PipelineConfig(mounts=sim_mounts(sim, truth)))
+    eps = []
+    for ev in events:
+        for e in p.step(ev):
+            eps.append(e)
+            if on_epoch is not None:
+                on_epoch(p, e)
+    return eps, np.array([e.t_us * 1e-6 for e in eps]), _truth_error_deg(eps, truth)
+
+
 def test_a_second_fault_on_the_last_imu_in_use_falls_back_to_the_excluded_one():
     """Two faults in turn, flight seed 265: IMU2's gyro steps by 10 °/s per axis (11.26-13.2 s) and is
     excluded; then IMU1, the last in use, is pinned at full range (12.59-14.48 s). The last IMU is never
@@ -149,14 +165,8 @@ def test_a_second_fault_on_the_last_imu_in_use_falls_back_to_the_excluded_one():
     degraded (its 10 °/s bias until 13.2 s leaves 9°), and stays excluded; STATUSTEXT says which."""
     from vimu_mav.mavlink import MavComponent
 
-    sim = BoardSim(SimConfig(scenario="flight", duration_s=20.0, seed=265,
-                             faults=("1:gyro_bias_step:11.26:13.2:10.3", "0:saturation:12.59:14.48")))
-    truth = sim.truth()
-    events, _ = decode_all(b"".join(b for _, b in sim.wire()))
-    p = Pipeline(PipelineConfig(mounts=sim_mounts(sim, truth)))
-    eps = [e for ev in events for e in p.step(ev)]
-    t = np.array([e.t_us * 1e-6 for e in eps])
-    err = _truth_error_deg(eps, truth)
+    eps, t, err = _flight_errors(("1:gyro_bias_step:11.26:13.2:10.3", "0:saturation:12.59:14.48"), seed=265,
+                                 duration_s=20.0)
     sat = [e for e, ti in zip(eps, t) if 12.65 <= ti < 14.45]
     assert sat and all(e.virtual.degraded and e.virtual.health[1].weight == 1.0 for e in sat)
     assert all(h.state == Health.EXCLUDED for e, ti in zip(eps, t) if 11.4 <= ti for h in e.virtual.health[1:])
@@ -189,16 +199,6 @@ def test_at_output_level_an_epoch_closed_before_one_without_imus_keeps_the_virtu
     assert all(all(math.isfinite(c) for c in e.nav.q_nb) for e in eps)
 
 
-def _flight_errors(faults: tuple[str, ...], seed: int = 0, duration_s: float = 30.0):
-    """Epochs of a flight through the service's pipeline and their attitude errors against truth (deg)."""
-    sim = BoardSim(SimConfig(scenario="flight", duration_s=duration_s, seed=seed, faults=faults))
-    truth = sim.truth()
-    events, _ = decode_all(b"".join(b for _, b in sim.wire()))
-    p = Pipeline(PipelineConfig(mounts=sim_mounts(sim, truth)))
-    eps = [e for ev in events for e in p.step(ev)]
-    return eps, np.array([e.t_us * 1e-6 for e in eps]), _truth_error_deg(eps, truth)
-
-
 def test_a_frozen_last_imu_in_a_manoeuvre_falls_back_to_the_excluded_one():
     """IMU1's gyro steps by 5 °/s (11-13.5 s, excluded); IMU2, the last in use, freezes (12.5-14.5 s) in
     a manoeuvre. Its frozen rate went into the estimator: 55° at 14.5 s. Frozen while the excluded IMU's
@@ -217,20 +217,14 @@ def test_an_imu_back_from_a_silence_restarts_its_lane_from_the_virtual_imus_atti
     IMU1 is used alone meanwhile (8.3° at most by 15.15 s). IMU2's lane stood still over the silence while
     the body turned, and the attribution at 15.2 s switched the output to it: 10.8° after it. The lane
     now starts again from the virtual IMU's attitude when IMU2 is back, and the switch adds nothing (7.4°)."""
-    sim = BoardSim(SimConfig(scenario="flight", duration_s=30.0, seed=0,
-                             faults=("0:acc_bias_step:11:13.5:0.57735", "1:dropout:12.5:14.5")))
-    truth = sim.truth()
-    events, _ = decode_all(b"".join(b for _, b in sim.wire()))
-    p = Pipeline(PipelineConfig(mounts=sim_mounts(sim, truth)))
-    eps, apart = [], None
-    for ev in events:
-        for e in p.step(ev):
-            eps.append(e)
-            if apart is None and e.t_us > 14.5e6 and any(b.imu == 1 for b in e.per_imu):
-                q, r = p.imu_estimators[1].quat, p.estimator.quat
-                apart = math.degrees(2 * math.acos(min(1.0, abs(sum(a * b for a, b in zip(q, r))))))
-    assert apart is not None and apart < 0.5, apart
-    t = np.array([e.t_us * 1e-6 for e in eps])
-    err = _truth_error_deg(eps, truth)
+    apart: list[float] = []
+
+    def lane_at_return(p, e) -> None:
+        if not apart and e.t_us > 14.5e6 and any(b.imu == 1 for b in e.per_imu):
+            q, r = p.imu_estimators[1].quat, p.estimator.quat
+            apart.append(math.degrees(2 * math.acos(min(1.0, abs(sum(a * b for a, b in zip(q, r)))))))
+
+    eps, t, err = _flight_errors(("0:acc_bias_step:11:13.5:0.57735", "1:dropout:12.5:14.5"), on_epoch=lane_at_return)
+    assert apart and apart[0] < 0.5, apart
     before = err[(t >= 14.5) & (t < 15.15)].max()
     assert err[(t >= 15.3) & (t < 20.0)].max() < before + 0.5, (err[(t >= 15.3) & (t < 20.0)].max(), before)
