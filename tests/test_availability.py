@@ -162,7 +162,8 @@ def test_a_second_fault_on_the_last_imu_in_use_falls_back_to_the_excluded_one():
     excluded; then IMU1, the last in use, is pinned at full range (12.59-14.48 s). The last IMU is never
     excluded for evidence, and its pinned ±2000 °/s went into the estimator: 91° RMS over 12-15 s, 41°
     over 15-20 s. An excluded IMU whose reading is within range is now used alone meanwhile, flagged
-    degraded (its 10 °/s bias until 13.2 s leaves 9°), and stays excluded; STATUSTEXT says which."""
+    degraded (its 10 °/s bias until 13.2 s leaves 9°), and stays excluded; STATUSTEXT says which, within
+    a second of the fallback (12.6 s)."""
     from vimu_mav.mavlink import MavComponent
 
     eps, t, err = _flight_errors(("1:gyro_bias_step:11.26:13.2:10.3", "0:saturation:12.59:14.48"), seed=265,
@@ -176,9 +177,12 @@ def test_a_second_fault_on_the_last_imu_in_use_falls_back_to_the_excluded_one():
     assert err[(t >= 5.0) & (t < 12.5)].max() < 5.0
     assert err[t >= 12.5].max() < 15.0, err[t >= 12.5].max()
     comp = MavComponent()
-    texts = [m.text for e in eps for m in comp.on_epoch(e) if m.get_type() == "STATUSTEXT"]
+    sent = [(e.t_us * 1e-6, m.text) for e in eps for m in comp.on_epoch(e) if m.get_type() == "STATUSTEXT"]
+    texts = [x for _, x in sent]
     fb = "vIMU: DEGRADED, IMU2 (excluded) as a fallback"
     assert fb in texts and "vIMU: degraded cleared" in texts[texts.index(fb):]
+    # the CRITICAL goes out with the next token, ahead of the INFO texts queued before it (FIFO: 18.3 s)
+    assert sent[texts.index(fb)][0] < 13.7, sent
 
 
 def test_at_output_level_an_epoch_closed_before_one_without_imus_keeps_the_virtual_imus_estimate():

@@ -288,6 +288,32 @@ def test_statustext_on_transitions_with_severity_and_rate_limit():
     assert out[:4] == ["m6", "m7", "m8", "m9"] and "6 status texts dropped" in out[4]
 
 
+def test_statustext_sends_the_most_severe_first_and_drops_the_least_severe():
+    """Behind the rate limit the most severe pending text goes first (FIFO within a severity): a fallback's
+    CRITICAL was held 5.7 s behind INFO texts queued before it. A full queue drops its oldest least severe
+    text, or the new one when nothing pending is less severe."""
+    comp = MavComponent(text_limit=TextLimit(burst=1, per_s=1.0, queue=6))
+    for i in range(4):
+        comp.statustext(M.MAV_SEVERITY_INFO, f"info{i}")
+    comp.statustext(M.MAV_SEVERITY_CRITICAL, "crit0")
+    comp.statustext(M.MAV_SEVERITY_WARNING, "warn0")
+    comp.statustext(M.MAV_SEVERITY_CRITICAL, "crit1")     # full: info0 is dropped
+    comp.statustext(M.MAV_SEVERITY_INFO, "info4")         # full: info1 is dropped
+    sent = []
+    for i in range(1000):
+        t = T0 + i * 10_000
+        sent += [(t - T0, m.text) for m in decode(comp.on_epoch(make_epoch(t))) if m.get_type() == "STATUSTEXT"]
+    assert [x for _, x in sent[:6]] == ["crit0", "crit1", "warn0", "info2", "info3", "info4"]
+    assert sent[0][0] == 0 and sent[1][0] == 1_000_000    # one token a second
+    assert "2 status texts dropped" in sent[6][1]
+    comp = MavComponent(text_limit=TextLimit(burst=1, per_s=1.0, queue=2))
+    comp.statustext(M.MAV_SEVERITY_ERROR, "e0")
+    comp.statustext(M.MAV_SEVERITY_ERROR, "e1")
+    comp.statustext(M.MAV_SEVERITY_INFO, "late info")     # nothing pending is less severe: it is dropped
+    out = [m.text for m in decode(run(comp, 500)) if m.get_type() == "STATUSTEXT"]
+    assert out[:2] == ["e0", "e1"] and "1 status texts dropped" in out[2] and "late info" not in out
+
+
 def test_events_and_degraded_texts():
     comp = MavComponent()
     out = [m for m in decode(comp.on_epoch(make_epoch(T0, degraded=True, events=("nav reset",))))

@@ -152,7 +152,7 @@ def test_model_reassembles_a_chunked_statustext():
     from vimu_mav.status import StatusModel
     comp = MavComponent()
     text = "IMU2 SUSPECT: silent, and no other usable IMU delivered meanwhile (TIMEOUT)"
-    comp.statustext(M.MAV_SEVERITY_INFO, "vIMU: short")         # (identifies our component first)
+    comp.statustext(M.MAV_SEVERITY_WARNING, "vIMU: short")      # (identifies our component first)
     comp.statustext(M.MAV_SEVERITY_WARNING, text)
     mav = M.MAVLink(None)
     model = StatusModel()

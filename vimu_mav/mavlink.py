@@ -419,7 +419,9 @@ class MavComponent:
         self._prev_health: dict[int, ImuHealth] | None = None
         self._prev_degraded = False
         self._prev_nused: int | None = None
-        self._texts: deque[_Pending] = deque()
+        #: pending texts by MAVLink severity (0 EMERGENCY … 7 DEBUG), each FIFO: the most severe go first
+        self._texts: list[deque[_Pending]] = [deque() for _ in range(8)]
+        self._n_texts = 0
         self._text_id = 0                      # id of the last chunked STATUSTEXT (1..65535, then wraps)
         self._tokens = float(text_limit.burst)
         self._token_t_us: int | None = None
@@ -537,7 +539,7 @@ class MavComponent:
         then — nothing would leave for them (the live loop's batching, service.py)."""
         e = self.last_epoch
         t = self.sched.earliest_us(self._streams(bool(e.per_imu) if e is not None else False))
-        if self._texts or self.stats.texts_dropped:
+        if self._n_texts or self.stats.texts_dropped:
             if self._tokens >= 1.0 or self._token_t_us is None:
                 tt = DUE_NOW
             elif self.text_limit.per_s > 0:
@@ -590,15 +592,32 @@ class MavComponent:
         self._queue_text(severity, text)
 
     def _queue_text(self, severity: int, text: str) -> None:
-        if len(self._texts) >= self.text_limit.queue:
-            self._texts.popleft()
-            self.stats.texts_dropped += 1
-        self._texts.append(_Pending(severity, text))
+        """Queue one text. A full queue drops its oldest text of the lowest severity (the new one when no
+        pending text is less severe), so that an INFO burst never pushes out a CRITICAL."""
+        severity = min(max(int(severity), 0), 7)
         logger.info("statustext[%d] %s", severity, text)
+        if self._n_texts >= self.text_limit.queue:
+            self.stats.texts_dropped += 1
+            worst = max(k for k in range(8) if self._texts[k])
+            if worst < severity:
+                return
+            self._texts[worst].popleft()
+            self._n_texts -= 1
+        self._texts[severity].append(_Pending(severity, text))
+        self._n_texts += 1
+
+    def _pop_text(self) -> _Pending:
+        """The most severe pending text, the oldest of that severity. (ArduPilot's queue is FIFO; behind the
+        rate limit FIFO held a fallback's CRITICAL 5.7 s behind INFO texts queued before it.)"""
+        for q in self._texts:
+            if q:
+                self._n_texts -= 1
+                return q.popleft()
+        raise IndexError("no text pending")
 
     def _flush_texts(self, t_us: int) -> list[M.MAVLink_message]:
         lim = self.text_limit
-        if not self._texts and not self.stats.texts_dropped and self._tokens == lim.burst:
+        if not self._n_texts and not self.stats.texts_dropped and self._tokens == lim.burst:
             # nothing waiting and the bucket full: it stays full (min(burst, burst + refill) is burst
             # exactly), only its time moves
             self._token_t_us = t_us if self._token_t_us is None else max(t_us, self._token_t_us)
@@ -607,11 +626,11 @@ class MavComponent:
             self._tokens = min(float(lim.burst), self._tokens + (t_us - self._token_t_us) * 1e-6 * lim.per_s)
         self._token_t_us = t_us if self._token_t_us is None else max(t_us, self._token_t_us)
         out = []
-        while self._texts and self._tokens >= 1.0:
-            p = self._texts.popleft()
+        while self._n_texts and self._tokens >= 1.0:
+            p = self._pop_text()
             out += [self._pack(m) for m in self._statustext_msgs(p.severity, p.text)]
             self._tokens -= 1.0
-        if self.stats.texts_dropped and not self._texts and self._tokens >= 1.0:
+        if self.stats.texts_dropped and not self._n_texts and self._tokens >= 1.0:
             out += [self._pack(m) for m in self._statustext_msgs(
                 M.MAV_SEVERITY_WARNING, f"vIMU: {self.stats.texts_dropped} status texts dropped")]
             self.stats.texts_dropped = 0
