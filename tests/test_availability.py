@@ -16,7 +16,7 @@ import pytest
 from vimu_mav.align import MountConfig
 from vimu_mav.pipeline import Pipeline, PipelineConfig
 from vimu_mav.protocol import decode_all
-from vimu_mav.samples import Health
+from vimu_mav.samples import FaultReason, Health
 from vimu_mav.sim import BoardSim, SimConfig
 
 from simmounts import sim_mounts
@@ -141,10 +141,11 @@ def _truth_error_deg(eps, truth) -> np.ndarray:
     return np.array(out)
 
 
-def _flight_errors(faults: tuple[str, ...], seed: int = 0, duration_s: float = 30.0, on_epoch=None):
-    """Epochs of a flight through the service's pipeline, their times (s) and their attitude errors
-    against truth (deg); ``on_epoch(pipeline, epoch)`` is called as each epoch comes out."""
-    sim = BoardSim(SimConfig(scenario="flight", duration_s=duration_s, seed=seed, faults=faults))
+def _flight_errors(faults: tuple[str, ...], seed: int = 0, duration_s: float = 30.0, on_epoch=None,
+                   scenario: str = "flight"):
+    """Epochs of a flight (or ``scenario``) through the service's pipeline, their times (s) and their
+    attitude errors against truth (deg); ``on_epoch(pipeline, epoch)`` is called as each epoch comes out."""
+    sim = BoardSim(SimConfig(scenario=scenario, duration_s=duration_s, seed=seed, faults=faults))
     truth = sim.truth()
     events, _ = decode_all(b"".join(b for _, b in sim.wire()))
     p = Pipeline(PipelineConfig(mounts=sim_mounts(sim, truth)))
@@ -232,3 +233,43 @@ def test_an_imu_back_from_a_silence_restarts_its_lane_from_the_virtual_imus_atti
     assert apart and apart[0] < 0.5, apart
     before = err[(t >= 14.5) & (t < 15.15)].max()
     assert err[(t >= 15.3) & (t < 20.0)].max() < before + 0.5, (err[(t >= 15.3) & (t < 20.0)].max(), before)
+
+
+def _excluded_at(eps, t, k: int) -> float | None:
+    """When IMU ``k`` was first excluded with evidence against its values (not a timeout alone), s."""
+    for e, ti in zip(eps, t):
+        h = e.virtual.health[k]
+        if h.state == Health.EXCLUDED and h.reasons & (FaultReason.DISAGREE_GYR | FaultReason.DISAGREE_ACC):
+            return float(ti)
+    return None
+
+
+def test_a_fault_on_the_last_imu_while_the_other_is_out_for_a_timeout_is_attributed():
+    """Hover seed 209 (bench/fault_combos.py --seed 1 --cases 40, case 38): 16 % of the frames dropped from
+    7.64 s time IMU2 out (9.87 s); IMU1, the last in use, then steps by 11.6 °/s per axis (10.14-11.53 s)
+    and turns 28× noisy (from 10.59 s). The last IMU is never excluded for evidence and IMU2's
+    re-admission needed agreement with it: IMU1 alone until 28 s, 24-27° RMS over 12-20 s. IMU2, out
+    for a timeout alone, now challenges IMU1 as a two-IMU disagreement: the split is held on IMU2 0.14 s
+    after the step and attributed to IMU1 at 10.6 s; the error stays near IMU2's (1.5° at most after
+    12 s). Without the challenge IMU1 is never excluded."""
+    faults = ("link:drop:7.64:13.58:0.163", "0:noise:10.59:19.23:28.2", "0:gyro_bias_step:10.14:11.53:11.6")
+    eps, t, err = _flight_errors(faults, seed=209, duration_s=20.0, scenario="hover")
+    assert any(e.virtual.health[1].reasons & FaultReason.TIMEOUT for e, ti in zip(eps, t) if 9.8 < ti < 10.1)
+    t_out = _excluded_at(eps, t, 0)
+    assert t_out is not None and t_out < 11.14, t_out
+    assert all(e.virtual.health[1].weight == 1.0 for e, ti in zip(eps, t) if ti > t_out + 0.05)
+    assert err[t >= 12.0].max() < 4.0, err[t >= 12.0].max()
+
+
+def test_a_fault_on_the_imu_back_from_a_timeout_keeps_it_out():
+    """The other way round, flight seed 3: IMU2 drops out (10-11 s, a timeout) and its gyro steps by
+    10 °/s per axis from 11.3 s, after its return. Its challenge of IMU1 is attributed to it: IMU1 stays in
+    use throughout and IMU2 out, with the disagreement and the reference check among its reasons."""
+    eps, t, err = _flight_errors(("1:dropout:10:11", "1:gyro_bias_step:11.3:20:10"), seed=3, duration_s=20.0)
+    assert all(e.virtual.health[0].state != Health.EXCLUDED and e.virtual.health[0].weight == 1.0
+               for e, ti in zip(eps, t) if ti >= 10.1)
+    t_out = _excluded_at(eps, t, 1)
+    assert t_out is not None and 11.3 < t_out < 12.3, t_out
+    last = eps[-1].virtual.health[1]
+    assert last.state == Health.EXCLUDED and last.reasons & FaultReason.REFERENCE
+    assert err[t >= 10.0].max() < 5.0, err[t >= 10.0].max()

@@ -14,17 +14,20 @@ mag_fusion.cpp and more. Its state is initialised by :meth:`TwoImuAttribution._i
 """
 from __future__ import annotations
 
+import logging
 import math
 from typing import TYPE_CHECKING, Sequence
 
 from .imustate import (EXCLUDED, G0_MPS2, HARD_REASONS, HEALTHY, R_CALIBRATION, R_CHIP_ERROR, R_DISAGREE_ACC,
                        R_DISAGREE_GYR, R_I2C_ERRORS, R_NOISE, R_REFERENCE, R_SATURATION, R_STUCK, R_TIMEOUT,
                        R_UNRESOLVED, SUSPECT, ImuState)
-from .samples import FaultReason, Quat
+from .samples import FaultReason, Health, Quat
 from .vecmath import norm3, propagate_dir, unit3
 
 if TYPE_CHECKING:
     from .fusion import FusionParams
+
+log = logging.getLogger("vimu_mav.fusion")
 
 
 def _along(gs: Sequence[Sequence[float] | None], rs: Sequence[Sequence[float] | None]
@@ -63,6 +66,7 @@ class TwoImuAttribution:
         self._wait_ev = 0.0               # integrated statistic difference over the wait (rad·s)
         self._obs_early = False           # observers started by the slow gyro statistic, before any gate held excess
         self._unres_kind = 0
+        self._chal: tuple[int, int] | None = None  # (the last IMU in use, a challenger back from a timeout)
         self._obs_on = False
         self._obs_g: list[float] | None = None
         self._obs_T = 0.0
@@ -124,6 +128,8 @@ class TwoImuAttribution:
             live = [im for im in self._imus if im.state != EXCLUDED]
             if self._obs_on and len(live) == 2:
                 self._step_observers(dt, live)
+            return
+        if self._n_out and self._fallback is None and p.timeout_challenge and self._challenge(dt, t):
             return
         if len(used) >= 3:
             fired = [im for im in used if im.S_g > h or im.S_a > h]
@@ -191,6 +197,151 @@ class TwoImuAttribution:
         if held.state != SUSPECT:
             self._set_state(held, SUSPECT, t, held.reasons, "disagreement unresolved: held alone")
         self._exclude(other, t, kind | R_UNRESOLVED)
+
+    @staticmethod
+    def _challenger_ok(im: ImuState) -> bool:
+        """An IMU excluded for a timeout alone (no evidence against its values) that delivers a reading
+        with no per-sensor evidence against it now."""
+        return (im.state == EXCLUDED and im.excl_reasons == R_TIMEOUT and im.present
+                and not im.reasons & HARD_REASONS and not im.saturated)
+
+    def _challenger_for(self, last: ImuState) -> ImuState | None:
+        """An IMU back from a timeout alone that could take over from ``last``, the last one in use: no
+        per-sensor evidence against it (noise, a frozen reading included)."""
+        p = self.params
+        if not p.timeout_challenge or self._fallback is not None or self._held is not None:
+            return None
+        if any(o is not last and o.state != EXCLUDED for o in self._imus):
+            return None
+        for im in self._imus:
+            if im is not last and self._challenger_ok(im) and im.noise_s == 0.0 \
+                    and im.stuck_n < p.stuck_min_samples:
+                return im
+        return None
+
+    def _restore_challenger(self, t: int, last: ImuState) -> None:
+        """After ``last``, the last IMU in use, was excluded for per-sensor evidence: an IMU back from a
+        timeout alone with no evidence against it (:meth:`_challenger_for`) takes over."""
+        cand = self._challenger_for(last)
+        if cand is not None:
+            self._chal = None
+            self._clear_unresolved(t, cand)
+
+    def _challenge_onset(self, im: ImuState) -> bool:
+        """The challenger's gates against the last IMU hold excess, or (a slowly growing gyro
+        disagreement) its slow statistic passed ``attr_slow_start`` (3/4 of it once the observers run)."""
+        if im.S_g > 0.0 or im.S_a > 0.0:
+            return True
+        lvl = self.params.attr_slow_start
+        return lvl > 0.0 and im.e_slow > (0.75 * lvl if self._chal is not None else lvl)
+
+    def _challenge(self, dt: float, t: int) -> bool:
+        """A timed-out IMU back, disagreeing with the last IMU in use: a two-IMU disagreement like any.
+
+        The last IMU in use is never excluded for evidence, and a re-admission needs agreement with it:
+        a fault on it while another IMU was out for a timeout held the faulty one for the whole
+        re-admission period (bench/fault_combos.py --seed 1 --cases 40, case 38: 19.4° RMS against 0.7°
+        for the other IMU alone, until 28 s). An IMU excluded for a timeout alone carries no evidence
+        against its values; once it delivers again its gates against the last IMU (``S_g``, ``S_a``;
+        the slow gyro statistic from ``attr_slow_start``) start the observers on the pair, and the
+        reference checks attribute as :meth:`_disagreement` does (at ``persist_s``; a slow split from
+        the slow statistic's threshold, on the references alone): the last IMU at fault is excluded and
+        the challenger restored (the lane switch follows the exclusion); the challenger at fault keeps
+        its exclusion with that evidence; unresolved, one is held alone (:meth:`_choose_held`), the
+        output flagged degraded, and :meth:`_unresolved_step` goes on attributing. Returns whether the
+        epoch was the challenge's."""
+        imus = self._imus
+        live = [im for im in imus if im.state != EXCLUDED]
+        if len(live) != 1:
+            if self._chal is not None:
+                self._chal = None
+                self._obs_on = False
+            return False
+        last = live[0]
+        if self._chal is not None:
+            k_last, k_cand = self._chal
+            cand = imus[k_cand]
+            if k_last != last.k or cand.state != EXCLUDED or cand.excl_reasons != R_TIMEOUT:
+                self._chal = None
+                self._obs_on = False
+                return False
+            pair = [last, cand]
+            if not (last.present and cand.present):
+                if (last.reasons | cand.reasons) & R_TIMEOUT or not (last.present or cand.present):
+                    self._chal = None
+                    self._obs_on = False
+                else:
+                    self._step_observers(dt, pair)   # a skipped sample: zero-order hold, as _skipped
+                return True
+            if not self._challenger_ok(cand) or not self._challenge_onset(cand):
+                self._chal = None                    # agreement (or evidence against it): over
+                self._obs_on = False
+                return True
+            self._step_observers(dt, pair)
+        else:
+            if not last.present:
+                return False
+            cand = None
+            for im in imus:
+                if im is not last and self._challenger_ok(im) and self._challenge_onset(im):
+                    cand = im
+                    break
+            if cand is None:
+                return False
+            pair = [last, cand]
+            self._start_observers(pair)
+            self._obs_early = not (cand.S_g > 0.0 or cand.S_a > 0.0)
+            self._chal = (last.k, cand.k)
+            log.info("t=%.3f s IMU%d, back from a timeout, disagrees with IMU%d, the last in use: attributing",
+                     t * 1e-6, cand.k + 1, last.k + 1)
+        p = self.params
+        self._attr_bits = R_REFERENCE
+        if not (cand.S_g > p.persist_s or cand.S_a > p.persist_s):
+            if p.attr_slow_start > 0.0 and cand.S_g > 0.0 and cand.e_slow >= 1.0:
+                # as _disagreement: the slow statistic's low-pass is persistence already
+                culprit = self._attribute(pair, R_DISAGREE_GYR, soft=False)
+                if culprit is not None:
+                    self._challenge_decided(t, pair, culprit, R_DISAGREE_GYR)
+            return True
+        kind = self._gate_bits_fired(cand)
+        self._challenge_decided(t, pair, self._attribute(pair, kind), kind)
+        return True
+
+    def _challenge_decided(self, t: int, pair: list[ImuState], culprit: ImuState | None, kind: int) -> None:
+        """The challenge's outcome (:meth:`_challenge`): ``culprit`` of ``pair`` = (last, challenger), or
+        None (unresolved)."""
+        last, cand = pair
+        self._chal = None
+        if culprit is last:
+            self._obs_on = False
+            self._exclude(last, t, kind | self._attr_bits)
+            self._clear_unresolved(t, cand)
+        elif culprit is cand:
+            self._obs_on = False
+            cand.excl_reasons = R_TIMEOUT | kind | self._attr_bits
+            cand.reasons = cand.excl_reasons & ~R_TIMEOUT
+            cand.clean_s = 0.0
+            self._emit(cand, t, EXCLUDED, EXCLUDED, cand.excl_reasons, "fault attributed")
+        else:
+            # unresolved: one is held alone, chosen as in any two-IMU split (_choose_held: the evidence so
+            # far), the output flagged degraded; the observers go on (_unresolved_step). Holding the last
+            # IMU always was worse on average (bench/timeout_challenge.py --duration 30, flight: a ramp on
+            # the last IMU 2.50° RMS against 1.43°, on the challenger 0.84° against 1.17°)
+            held = self._choose_held(pair, kind)
+            self._held = held.k
+            self._unres_kind = kind
+            why = "disagreement unresolved: held alone"
+            if held is cand:
+                self._exclude(last, t, kind | R_UNRESOLVED)
+                self._held = cand.k                   # (the exclusion reset it)
+                self._restore(cand, t, SUSPECT, kind | R_UNRESOLVED, why)
+            else:
+                cand.excl_reasons = R_TIMEOUT | kind | R_UNRESOLVED
+                cand.reasons = cand.excl_reasons & ~R_TIMEOUT
+                cand.clean_s = 0.0
+                self._emit(cand, t, EXCLUDED, EXCLUDED, cand.excl_reasons, "disagreement unresolved")
+                last.reasons |= kind | R_UNRESOLVED
+                self._set_state(last, SUSPECT, t, last.reasons, why)
 
     def _gate_bits_fired(self, im: ImuState) -> int:
         h = self.params.persist_s
@@ -652,10 +803,15 @@ class TwoImuAttribution:
             if held.state == SUSPECT and not (held.reasons & HARD_REASONS):
                 self._set_state(held, HEALTHY, t, held.reasons, "disagreement resolved")
         if restore is not None:
-            restore.excl_reasons = 0
-            restore.reasons = 0
-            restore.lp_r = [0.0] * 6
-            restore.lp_slow = [0.0, 0.0, 0.0]
-            restore.S_g = restore.S_a = 0.0
-            self._set_state(restore, HEALTHY, t, 0, "the other IMU was at fault")
-            restore.healthy_since = t
+            self._restore(restore, t, HEALTHY, 0, "the other IMU was at fault")
+
+    def _restore(self, im: ImuState, t: int, new: Health, reasons: int, why: str) -> None:
+        """An excluded IMU back in use at once (the other of a pair was at fault, or is held out): its
+        exclusion and gates cleared, state ``new``."""
+        im.excl_reasons = 0
+        im.reasons = reasons
+        im.lp_r = [0.0] * 6
+        im.lp_slow = [0.0, 0.0, 0.0]
+        im.S_g = im.S_a = 0.0
+        self._set_state(im, new, t, reasons, why)
+        im.healthy_since = t

@@ -69,6 +69,10 @@ Pipeline per epoch:
   flight its nominal residual reaches half of it every few seconds), longer after every exclusion
   (``readmit_backoff``, up to ``readmit_max_s``), weight ramped in over ``ramp_s``: an intermittent
   fault cannot flap. The last IMU with data is never excluded for evidence (only for timeout / I²C).
+* **A timed-out IMU back** while the other is the last in use: excluded for the timeout alone, no
+  evidence against its values, it is attributed against the last one when they disagree, as any two
+  IMUs are (:meth:`VirtualImu._challenge`); else its re-admission waited for agreement with a faulty
+  last IMU.
 * **A second fault** while one IMU is out: when no IMU in use has a reading with motion in it (pinned
   at full range, frozen while an excluded IMU turns, or none delivered), an excluded IMU that has one is
   used alone, the one in use already, else the one clean for longest (:meth:`VirtualImu._spare`): still
@@ -273,6 +277,10 @@ class FusionParams:
     excluded IMU's rate is ``fallback_frozen_rads`` [0.35 rad/s, 20 °/s; 0: never for a frozen one] from
     it; or none delivered), an excluded IMU that has one is used alone, flagged degraded
     (``bench/double_faults.py``: a second fault on the last IMU in use).
+    ``timeout_challenge`` [true]: an IMU excluded for a timeout alone that delivers again and disagrees
+    with the last IMU in use is attributed against it as a two-IMU disagreement (the last one at fault
+    is excluded and the other restored; ``bench/timeout_challenge.py``); false: it waits for its
+    re-admission, which needs agreement with the last one.
     ``level`` ["sensor"]: "sensor" fuses samples (HIGHRES_IMU, one estimator on the virtual IMU);
     "output" also reports the weights to fuse per-IMU attitudes/positions (:meth:`VirtualImu.fuse_outputs`).
     """
@@ -370,6 +378,7 @@ class FusionParams:
     readmit_slow_frac: float = 0.75
     fallback: bool = True
     fallback_frozen_rads: float = 0.35
+    timeout_challenge: bool = True
 
     def __post_init__(self) -> None:
         if self.level not in ("sensor", "output"):
@@ -437,6 +446,16 @@ def _any_gate(imus: list[ImuState]) -> bool:
     """Whether a consistency gate of any of ``imus`` holds accumulated excess (S > 0)."""
     for im in imus:
         if im.S_g > 0.0 or im.S_a > 0.0:
+            return True
+    return False
+
+
+def _any_challenger(imus: list[ImuState], slow: float) -> bool:
+    """An IMU excluded for a timeout alone whose gates hold excess against the last one in use, or whose
+    slow gyro statistic passed ``slow`` (attr_slow_start, > 0; 0: never)."""
+    for im in imus:
+        if im.state == EXCLUDED and im.excl_reasons == R_TIMEOUT and im.present and \
+                (im.S_g > 0.0 or im.S_a > 0.0 or 0.0 < slow < im.e_slow):
             return True
     return False
 
@@ -829,7 +848,9 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
                 im.agreed_t = t
         self._hard_evidence(dt, t)
         # the attribution runs only while a gate has evidence, observers run or one IMU is held
-        if held is not None or self._obs_on or _any_gate(used) or _any_slow(used, self.params.attr_slow_start):
+        if held is not None or self._obs_on or _any_gate(used) or _any_slow(used, self.params.attr_slow_start) \
+                or (self._n_out and len(used) == 1 and self.params.timeout_challenge
+                    and _any_challenger(imus, self.params.attr_slow_start)):
             self._disagreement(dt, t)
         if self._n_out:
             self._readmission(dt, t)
@@ -879,6 +900,9 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
             for im in imus:
                 im.weight = 0.0
             self._refresh_health()
+            # the next epoch with an output reports its weights at once (else a tuple rebuilt here, with
+            # the zeros, stood for up to 10 epochs after it)
+            self._health_n = 0
             return None
         t_out = t
         if len(used) < n_present:
@@ -1271,7 +1295,14 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
     def _hard_evidence(self, dt: float, t: int) -> None:
         p = self.params
         imus = self._imus
-        pool = [im for im in imus if im.present and im.state != EXCLUDED]
+        pool = inuse = [im for im in imus if im.present and im.state != EXCLUDED]
+        if len(pool) == 1 and self._n_out and p.timeout_challenge and self._fallback is None:
+            # the last IMU in use and one back from a timeout alone (_challenge) are a pair for the
+            # noise test: else a blow-up on the last one had nothing to be compared with
+            for im in imus:
+                if self._challenger_ok(im):
+                    pool = sorted(pool + [im], key=lambda x: x.k)
+                    break
         nr = p.noise_ratio
         nmin = p.noise_min_samples
         if len(pool) == 2 and pool[0].nvar >= nmin and pool[1].nvar >= nmin:
@@ -1324,17 +1355,17 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
                 fl = floors and self._floor_ratio(im, pool) > fr
                 im.noise_fl_s = im.noise_fl_s + dt if fl else 0.0
                 im.noise_s = im.noise_s + dt if fl or self._noise_ratio(im, pool) > nr else 0.0
-        if pool:
+        if inuse:
             # an excluded IMU's noise evidence, against the IMUs in use: it must end when the blow-up
             # does (readmission needs noise_s == 0); raw second-difference powers and spectral floors
             fr = p.noise_floor_ratio
-            floors = all(o.nf.n >= p.noise_floor_spectra for o in pool)
+            floors = all(o.nf.n >= p.noise_floor_spectra for o in inuse)
             for im in imus:
-                if im.state == EXCLUDED and im.present and im.nvar >= nmin:
-                    fl = floors and im.nf.n >= p.noise_floor_spectra and self._floor_ratio(im, pool + [im]) > fr
+                if im.state == EXCLUDED and im.present and im.nvar >= nmin and im not in pool:
+                    fl = floors and im.nf.n >= p.noise_floor_spectra and self._floor_ratio(im, inuse + [im]) > fr
                     im.noise_fl_s = im.noise_fl_s + dt if fl else 0.0
-                    hit = fl or im.pw[2] > nr * median([o.pw[2] for o in pool]) or \
-                        im.pw[3] > nr * median([o.pw[3] for o in pool])
+                    hit = fl or im.pw[2] > nr * median([o.pw[2] for o in inuse]) or \
+                        im.pw[3] > nr * median([o.pw[3] for o in inuse])
                     im.noise_s = im.noise_s + dt if hit else 0.0
         hp = 0.5 * p.persist_s
         smin = p.stuck_min_samples
@@ -1353,6 +1384,7 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
                 if r:
                     if self._can_exclude(im, r):
                         self._exclude(im, t, r | soft)
+                        self._restore_challenger(t, im)
                         continue
                     im.reasons = r | soft | keep
                     if im.state != SUSPECT:
@@ -1383,7 +1415,8 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
         return r
 
     def _can_exclude(self, im: ImuState, reasons: int) -> bool:
-        """Never exclude the last IMU with data, except when it gives no data (I²C errors, or a timeout).
+        """Never exclude the last IMU with data, except when it gives no data (I²C errors, or a timeout)
+        or an IMU back from a timeout alone, with no evidence against it, can take over (``_challenger_for``).
 
         A timeout alone excludes an IMU only while another usable IMU delivered all along its silence:
         a silence the IMUs share is a board, bus or link outage, not a fault of one of them, and an IMU
@@ -1394,7 +1427,7 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
             return True
         others = [o for o in self._imus if o is not im and o.state != EXCLUDED
                   and not (o.reasons & R_TIMEOUT)]
-        return bool(others)
+        return bool(others) or self._challenger_for(im) is not None
 
     def _silent_alone(self, im: ImuState) -> bool:
         """Another usable IMU has delivered for a whole timeout of ``im`` while ``im`` was silent."""
