@@ -273,3 +273,16 @@ def test_a_fault_on_the_imu_back_from_a_timeout_keeps_it_out():
     last = eps[-1].virtual.health[1]
     assert last.state == Health.EXCLUDED and last.reasons & FaultReason.REFERENCE
     assert err[t >= 10.0].max() < 5.0, err[t >= 10.0].max()
+
+
+def test_a_noise_blow_up_on_the_last_imu_is_compared_with_the_imu_back_from_a_timeout():
+    """IMU1 drops out (10-10.4 s, a timeout) and IMU2, the last in use, turns 10× noisy from 11 s. The noise
+    test compares an IMU with the others in use, and there were none: IMU2 stayed in use until IMU1's
+    re-admission at 20.4 s. The IMU back from the timeout now makes the pair: IMU2 is excluded for its
+    noise within a second and IMU1 restored."""
+    eps, t, _ = _flight_errors(("0:dropout:10:10.4", "1:noise:11:20:10"), duration_s=20.0)
+    out = next((ti for e, ti in zip(eps, t) if e.virtual.health[1].state == Health.EXCLUDED), None)
+    assert out is not None and 11.0 < out < 12.0, out
+    assert eps[[i for i, ti in enumerate(t) if ti >= out][0]].virtual.health[1].reasons & FaultReason.NOISE
+    assert all(e.virtual.health[0].state == Health.HEALTHY and e.virtual.health[0].weight == 1.0
+               for e, ti in zip(eps, t) if ti > out + 0.05)
