@@ -56,12 +56,17 @@ def rms(x: np.ndarray) -> float:
     return float(np.sqrt(np.mean(x * x))) if len(x) else float("nan")
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def parser(doc: str) -> argparse.ArgumentParser:
+    """The options of the two-fault benches (this one, timeout_challenge.py): boards, profile, length."""
+    ap = argparse.ArgumentParser(description=doc.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--scenario", default="flight")
     ap.add_argument("--duration", type=float, default=20.0)
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser(__doc__).parse_args(argv)
     on, off = FusionParams(), dataclasses.replace(FusionParams(), fallback=False)
     # epochs a run without any fault has in the window (the output share's denominator)
     full = {}

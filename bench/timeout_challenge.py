@@ -20,7 +20,6 @@ the timeout (both IMUs there all along: the two-IMU attribution as bench/faults.
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import os
 import sys
@@ -28,8 +27,8 @@ import sys
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+from double_faults import _spec, parser, rms
 from fusion_gain import _decl_quat, _qmul_rows, quat_angle_deg, run_session
-from faults import KINDS
 from vimu_mav.fusion import FusionParams
 from vimu_mav.sim import SimConfig
 
@@ -37,11 +36,6 @@ FAULTS = ("gyro_bias_step", "acc_bias_step", "noise", "gyro_bias_ramp")
 DROP = (10.0, 10.4)
 F0 = 11.0
 WINDOW = (11.0, 20.0)
-
-
-def _spec(imu: int, kind: str, t0: float, t1: float) -> str:
-    value = {k: v for _, k, v in KINDS}[kind]
-    return f"{imu}:{kind}:{t0:g}:{t1:g}" + ("" if value is None else f":{value:g}")
 
 
 def _errors(run, healthy: int) -> tuple[np.ndarray, float]:
@@ -54,16 +48,8 @@ def _errors(run, healthy: int) -> tuple[np.ndarray, float]:
     return fused, used
 
 
-def rms(x: np.ndarray) -> float:
-    return float(np.sqrt(np.mean(x * x))) if len(x) else float("nan")
-
-
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", type=int, default=3)
-    ap.add_argument("--scenario", default="flight")
-    ap.add_argument("--duration", type=float, default=20.0)
-    args = ap.parse_args(argv)
+    args = parser(__doc__).parse_args(argv)
     on, off = FusionParams(), dataclasses.replace(FusionParams(), timeout_challenge=False)
     print(f"# timeout, then a fault: {args.scenario} {args.duration:g} s, 2 IMUs, seeds 0..{args.seeds - 1}, each "
           f"IMU as A in turn; A drops out [{DROP[0]:g}, {DROP[1]:g}) s, the fault from {F0:g} s; "
