@@ -312,6 +312,9 @@ def test_statustext_sends_the_most_severe_first_and_drops_the_least_severe():
     comp.statustext(M.MAV_SEVERITY_INFO, "late info")     # nothing pending is less severe: it is dropped
     out = [m.text for m in decode(run(comp, 500)) if m.get_type() == "STATUSTEXT"]
     assert out[:2] == ["e0", "e1"] and "1 status texts dropped" in out[2] and "late info" not in out
+    comp = MavComponent(text_limit=TextLimit(burst=1, per_s=1.0, queue=0))    # no queue: each is dropped
+    comp.statustext(M.MAV_SEVERITY_CRITICAL, "c")
+    assert [m.text for m in decode(run(comp, 10)) if m.get_type() == "STATUSTEXT"] == ["vIMU: 1 status texts dropped"]
 
 
 def test_events_and_degraded_texts():

@@ -598,7 +598,7 @@ class MavComponent:
         logger.info("statustext[%d] %s", severity, text)
         if self._n_texts >= self.text_limit.queue:
             self.stats.texts_dropped += 1
-            worst = max(k for k in range(8) if self._texts[k])
+            worst = max((k for k in range(8) if self._texts[k]), default=-1)
             if worst < severity:
                 return
             self._texts[worst].popleft()
