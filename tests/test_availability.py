@@ -63,6 +63,23 @@ def test_an_outage_of_every_imu_excludes_none(rate_hz):
     assert after and all(min(h.weight for h in e.virtual.health) > 0.2 for e in after)
 
 
+@pytest.mark.parametrize("scenario,seed,t0,t1", [("flight", 2, 14.6, 15.1), ("hover", 3, 15.9, 16.1),
+                                                  ("flight", 1, 13.3, 18.3)])
+def test_a_link_outage_in_a_manoeuvre_excludes_none(scenario, seed, t0, t1):
+    """Every frame lost for 0.2-5 s while the body turns (bench/link_gap.py's boards): the first epoch after
+    the outage weighs in the residual low-passes and gates as the time a silent IMU is still expected
+    (3 periods), not as the outage. Weighted by the outage (0.1 s at most), that one residual, of two
+    BNO055s sampling a 50 Hz vibration at their own instants, took half the low-pass and put 0.2 s of
+    excess into a gate that fires at 0.1 s: an IMU excluded on its first sample after the outage
+    (DISAGREE_GYR, held until the attribution 10 s later on the first board)."""
+    sim = BoardSim(SimConfig(scenario=scenario, duration_s=32.0, seed=seed, faults=(f"link:drop:{t0}:{t1}:1",)))
+    events, _ = decode_all(b"".join(b for _, b in sim.wire()))
+    p = Pipeline(PipelineConfig(mounts=sim_mounts(sim)))
+    eps = [e for ev in events for e in p.step(ev)]
+    assert not [x for e in eps for x in e.events if "EXCLUDED" in x or "SUSPECT" in x]
+    assert all(h.state == Health.HEALTHY for h in eps[-1].virtual.health)
+
+
 @pytest.mark.parametrize("rate_hz", [100.0, 400.0])
 def test_a_dropout_of_one_imu_is_still_a_timeout(rate_hz):
     """One IMU silent while the other delivers: excluded within 5 sample periods of the first missing
