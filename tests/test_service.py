@@ -268,7 +268,9 @@ def test_missing_board_is_retried_and_then_used(tmp_path):
     finally:
         rc, err = _stop(p)
         if sim is not None:
-            sim.send_signal(signal.SIGINT)
+            # SIGTERM, which the simulator handles itself: a shell that starts the tests in the background
+            # (`pytest &`) leaves SIGINT ignored in its children, and this sim then never stopped
+            sim.send_signal(signal.SIGTERM)
             sim.wait(timeout=10)
         conn.close()
         srv.close()
