@@ -460,3 +460,65 @@ def test_acceleration_gate_is_bounded_in_time():
         est.update((0.0, 0.0, 0.0), tilt, None, 0.01)
     roll = A.quat_to_euler_zyx(est.quat)[0]
     assert abs(abs(roll) - 0.2) < 0.02
+
+
+# ------------------------------------------------------------------------------------------ restart
+
+def _hold(est, q_nb, n: int, dt: float = 0.01, mag: bool = True) -> None:
+    """``n`` noiseless samples of a body at rest in attitude ``q_nb`` (field 20 µT north, 45 µT down)."""
+    qc = (q_nb[0], -q_nb[1], -q_nb[2], -q_nb[3])
+    f = A.quat_rotate(qc, (0.0, 0.0, -A.G0_MPS2))
+    m = A.quat_rotate(qc, (20.0, 0.0, 45.0))
+    for _ in range(n):
+        est.update((0.0, 0.0, 0.0), f, m if mag else None, dt)
+
+
+def _turned() -> tuple[float, float, float, float]:
+    """Rolled 40°, then yawed 90° (body -> NED)."""
+    roll = (math.cos(math.radians(20.0)), math.sin(math.radians(20.0)), 0.0, 0.0)
+    yaw = (math.cos(math.radians(45.0)), 0.0, 0.0, math.sin(math.radians(45.0)))
+    return A.quat_mul(yaw, roll)
+
+
+def test_a_restart_re_levels_at_once_restarts_the_heading_average_and_keeps_the_bias():
+    """The body turned during a silence of the input: without a restart the filter goes on from the stale
+    attitude (40° off in inclination after the next sample); after ``restart()`` the next sample re-levels
+    (heading kept), the next magnetometer update sets the heading, and the gyro bias is the one before."""
+    q1 = _turned()
+    stale = A.QuatFilter(A.QuatParams())
+    _hold(stale, (1.0, 0.0, 0.0, 0.0), 300)
+    _hold(stale, q1, 1)
+    assert errors_deg(np.array([stale.quat]), np.array([q1]))[2][0] > 35.0
+    est = A.QuatFilter(A.QuatParams())
+    _hold(est, (1.0, 0.0, 0.0, 0.0), 300)
+    est.s.bias = [0.002, -0.001, 0.0005]             # an estimate the restart must keep
+    b0 = est.gyr_bias_rads
+    est.restart()
+    assert est.reset_count == 1
+    _hold(est, q1, 1)
+    tot, head, inc = errors_deg(np.array([est.quat]), np.array([q1]))
+    assert inc[0] < 0.01 and head[0] > 80.0          # levelled; the heading waits for the magnetometer
+    _hold(est, q1, 3)                                # the slow loop (20 ms) with its magnetometer sample
+    tot, head, inc = errors_deg(np.array([est.quat]), np.array([q1]))
+    assert tot[0] < 0.5, tot
+    assert est.gyr_bias_rads == b0
+
+
+def test_in_a_restart_the_stale_attitude_counts_as_prior_s_of_samples():
+    """restart(prior_s = 1 s): the stale vertical weighs as 1 s of samples in the running mean, so 1 s
+    after the restart the inclination error is half the turn's 40° (20.0° here); once the mean spans
+    tau_acc_s (3 s) the low-pass takes over and the error keeps falling."""
+    q1 = _turned()
+    est = A.QuatFilter(A.QuatParams())
+    _hold(est, (1.0, 0.0, 0.0, 0.0), 300, mag=False)
+    est.restart(1.0)
+    _hold(est, q1, 100, mag=False)
+    inc = errors_deg(np.array([est.quat]), np.array([q1]))[2][0]
+    assert 17.0 < inc < 23.0, inc
+    assert est.s.fast
+    _hold(est, q1, 200, mag=False)
+    assert not est.s.fast
+    inc3 = errors_deg(np.array([est.quat]), np.array([q1]))[2][0]
+    _hold(est, q1, 600, mag=False)
+    inc9 = errors_deg(np.array([est.quat]), np.array([q1]))[2][0]
+    assert inc3 < 14.0 and inc9 < 1.0, (inc3, inc9)       # measured 11.9° and 0.04°

@@ -702,3 +702,42 @@ def test_after_a_re_admission_the_time_constant_rises_slowly_and_leaves_no_tilt(
     fault = ("0:acc_bias_step:15:25:0.577",)
     assert inclination_rms(fault, 0.005) < 1.1 * clean
     assert inclination_rms(fault, 0.0) > 2.0 * clean
+
+
+
+def _gap_run(faults: tuple[str, ...], duration: float = 30.0, seed: int = 10, **kw):
+    """(pipeline, epochs, their times s, inclination error deg) of a flight with ``faults``."""
+    sim = BoardSim(SimConfig(scenario="flight", duration_s=duration, seed=seed, faults=faults))
+    events, _ = decode_all(b"".join(b for _, b in sim.wire()))
+    p = Pipeline(PipelineConfig(mounts=sim_mounts(sim), **kw))
+    eps = [e for ev in events for e in p.step(ev)]
+    return p, eps, np.array([e.t_us for e in eps]) * 1e-6, _attitude_errors_deg(eps, sim.truth(), -1.0, True)
+
+
+def test_after_a_link_outage_the_estimators_restart_instead_of_going_on_from_a_stale_attitude():
+    """Every frame lost for 3 s in flight: the body turned and no sample saw it. The estimators restart at
+    the first epoch after the outage (restart_gap_s), which says so in its events (a STATUSTEXT);
+    ODOMETRY's reset_counter counts it (the estimator and the navigator); 1–5 s after the outage the
+    inclination is back to a fraction of a degree (0.26° on this board), where going on from the stale
+    attitude left it 20° off, falling over τ_acc. (In a manoeuvre the re-levelled inclination holds its
+    linear acceleration as Δv / T: bench/link_gap.py.)"""
+    p, eps, t, err = _gap_run(("link:drop:15:18:1",), seed=3)
+    assert p.restarts == 1
+    said = [(e.t_us, x) for e in eps for x in e.events if "restarted" in x]
+    assert len(said) == 1 and 18.0 < said[0][0] * 1e-6 < 18.1 and "no IMU sample for 3.0" in said[0][1]
+    rc = np.array([e.nav.reset_counter for e in eps])
+    assert rc[t < 15.0].max() == rc[0] and rc[t > 18.0].min() == rc[0] + 2
+    q, _, t_q, stale = _gap_run(("link:drop:15:18:1",), seed=3, restart_gap_s=1e9)
+    assert q.restarts == 0
+    win, win_q = (t >= 19.0) & (t < 23.0), (t_q >= 19.0) & (t_q < 23.0)
+    assert err[win].mean() < 1.0 < 10.0 < stale[win_q].mean(), (err[win].mean(), stale[win_q].mean())
+    assert err[(t > 5.0) & (t < 15.0)].mean() < 2.0                    # (the board before the outage: 1.4°)
+
+
+def test_a_board_reset_restarts_the_estimators():
+    """A board reset: board time and sequence numbers restart and the decoder continues its time 1 µs
+    after the last, so no silence shows in board time; the new boot_id restarts the estimators."""
+    p, eps, t, _ = _gap_run(("board:reset:10:12",), duration=20.0)
+    assert p.restarts == 1
+    rc = np.array([e.nav.reset_counter for e in eps])
+    assert rc[-1] == rc[0] + 2

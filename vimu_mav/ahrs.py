@@ -30,6 +30,8 @@ Quat = tuple[float, float, float, float]
 
 G0_MPS2 = 9.80665
 _DEG = math.pi / 180.0
+#: restart(): the time over which a manoeuvre's linear acceleration decorrelates, s (att_var after a restart)
+RESTART_TAU_C_S = 1.0
 _NAN3: Vec3 = (math.nan, math.nan, math.nan)
 
 
@@ -122,6 +124,26 @@ def tilt_quat_from_acc(acc_mps2: Sequence[float]) -> Quat:
     qx, qy = -uy, ux
     s = 1.0 / math.sqrt(w * w + qx * qx + qy * qy)
     return (w * s, qx * s, qy * s, 0.0)
+
+
+def _up_turn(vx: float, vy: float, vz: float) -> tuple[float, float, float]:
+    """(w, x, y) of the shortest rotation (z part 0) that takes the unit vector v onto up, (0, 0, -1); a
+    half turn about x when v points down."""
+    cw2 = 0.5 * (1.0 - vz)
+    if cw2 > 1e-12:
+        cw = math.sqrt(cw2)
+        return cw, -0.5 * vy / cw, 0.5 * vx / cw
+    return 0.0, 1.0, 0.0
+
+
+def _turned(c: tuple[float, float, float], q: Sequence[float]) -> Quat:
+    """(c_w, c_x, c_y, 0) ⊗ q, normalised."""
+    cw, cx, cy = c
+    w, x, y, z = q
+    w, x, y, z = (cw * w - cx * x - cy * y, cw * x + cx * w + cy * z,
+                  cw * y - cx * z + cy * w, cw * z + cx * y - cy * x)
+    n = 1.0 / math.sqrt(w * w + x * x + y * y + z * z)
+    return (w * n, x * n, y * n, z * n)
 
 
 def butter2_coeffs(tau_s: float, dt_s: float) -> tuple[float, float, float, float, float]:
@@ -456,6 +478,14 @@ class QuatState:
     """
 
     init: bool = False
+    stale: bool = False                          # restart() pending: applied at the next sample
+    fast: bool = False                           # after a restart: the running mean instead of the low-pass
+    fast_n: int = 0
+    fast_n0: int = 0                             # of them, the prior's
+    fast_h2: float = 0.0                         # mean squared horizontal specific force since the restart
+    fast_m: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    prior_s: float = 0.0                         # restart(): the stale attitude's weight, s of samples
+    mag_prior_s: float = -1.0                    # the same for the heading, until its next sample (-1: none)
     dt_nom: float = 0.0                          # slow average of the sample period (coefficients)
     qw: float = 1.0
     qx: float = 0.0
@@ -625,6 +655,25 @@ class QuatFilter:
     # -- protocol ------------------------------------------------------------------------------------
     def reset(self) -> None:
         self.s = QuatState()
+        self.reset_count += 1
+
+    def restart(self, prior_s: float = 0.0) -> None:
+        """The attitude went stale over a silence of the input (a link outage, a board reset: the body turned
+        and no gyro sample saw it). From the next sample the inclination and the heading are running means
+        of their references, as the heading is at start-up, in which the stale attitude counts as
+        ``prior_s`` seconds of samples (0: the next sample re-levels at once); the low-pass takes over
+        once the mean spans ``tau_acc_s`` (``tau_mag_s`` for the heading). What belongs to the sensor is
+        kept: the gyro bias and its covariance, the rest detector, the magnetometer's reference field.
+        Counts in ``reset_count``; before the first sample there is nothing to restart.
+
+        While the mean is short, :attr:`att_var` adds its own error: a manoeuvre's linear acceleration
+        that the mean still holds, (h / g)² · τ_c / (T + τ_c) rad² with h² the mean squared horizontal
+        specific force since the restart, T the span of the mean (the prior's included) and τ_c
+        (``RESTART_TAU_C_S``) the time over which a manoeuvre's acceleration decorrelates."""
+        if not self.s.init:
+            return
+        self.s.stale = True
+        self.s.prior_s = max(0.0, float(prior_s))
         self.reset_count += 1
 
     @property
@@ -830,17 +879,25 @@ class QuatFilter:
     @property
     def att_var(self) -> Vec3:
         """Model (not a measurement): inclination floor (0.3°)² plus bias uncertainty over τ_acc; heading
-        (1°)² plus bias uncertainty over τ_mag while the magnetometer is used, growing without it."""
+        (1°)² plus bias uncertainty over τ_mag while the magnetometer is used, growing without it; after a
+        :meth:`restart`, plus the short mean's own error in both (see there)."""
         s, p = self.s, self.params
         pb = s.p[0] + s.p[3] + s.p[5]
         pb = ((self.params.bias_sigma_init_rads ** 2) * 3 if pb != pb else pb) * self.gyr_var_scale
         v_rp = (0.3 * _DEG) ** 2 + pb / 3.0 * p.tau_acc_s ** 2
+        v_fast = 0.0
+        if s.fast:                       # restart(): the linear acceleration the short mean still holds
+            t_c = RESTART_TAU_C_S
+            v_fast = s.fast_h2 / (G0_MPS2 * G0_MPS2) * t_c / (s.fast_n * s.dt_nom + t_c)
         if s.mag_used and not s.mag_disturbed:
             v_y = (1.0 * _DEG) ** 2 + pb / 3.0 * p.tau_mag_s ** 2
         elif s.mag_used and s.t_since_mag_s < math.inf:
             v_y = (1.0 * _DEG) ** 2 + pb / 3.0 * (p.tau_mag_s + s.t_since_mag_s) ** 2
         else:
             v_y = math.nan
+        if v_fast:                       # (the tilt compensation passes a tilt on to the heading, by 1/cos dip)
+            v_rp += v_fast
+            v_y += v_fast / max(math.cos(s.mag_dip) ** 2, 0.1)
         return (v_rp, v_rp, v_y)
 
     # -- online update ---------------------------------------------------------------------------------
@@ -860,6 +917,49 @@ class QuatFilter:
         b0, b1, b2, a1, a2 = self._c.acc_b  # type: ignore[union-attr]
         self.s.lp1 = [0.0, 0.0, -(1.0 - b0) * an]
         self.s.lp2 = [0.0, 0.0, -(b2 - a2) * an]
+
+    def _restart(self, acc: Sequence[float]) -> None:
+        """:meth:`restart` at the first sample after it: the inclination's fast start (:meth:`_fast_level`),
+        the bias filter's motion low-passes started again (they hold R·b over the stale attitude), the
+        heading's fast start again."""
+        s = self.s
+        s.stale = False
+        ax, ay, az = acc
+        # the stale vertical, worth prior_s of samples (the mean is kept turned onto up)
+        s.fast_n = s.fast_n0 = int(round(s.prior_s / s.dt_nom)) if s.dt_nom > 0.0 else 0
+        s.fast_h2 = 0.0
+        s.fast = s.prior_s < self.params.tau_acc_s          # (else the low-pass goes on)
+        s.fast_m = [0.0, 0.0, -math.sqrt(ax * ax + ay * ay + az * az)]
+        s.r_lp = [math.nan] * 12
+        s.rb_lp = [math.nan] * 4
+        s.r2_lp = [math.nan] * 4
+        s.corr_x = s.corr_y = 0.0
+        s.acc_reject_s = 0.0
+        s.th_prev = (0.0, 0.0, 0.0)
+        s.mag_prior_s = s.prior_s
+
+    def _fast_level(self, w: float, x: float, y: float, z: float, ex: float, ey: float, ez: float,
+                    dt_s: float) -> Quat:
+        """The inclination after a :meth:`restart`: the running mean of the specific force (6D earth frame)
+        since the restart (the stale vertical counting as ``prior_s`` of samples), in place of the low-pass,
+        aligned with up at every sample (heading kept); once the mean spans ``tau_acc_s``, the low-pass
+        starts on it at steady state. A mean over the last T s holds a manoeuvre's linear acceleration as
+        Δv / T; the low-pass started at steady state on the first sample held all of it and forgot it over
+        τ_acc. The corrections are no bias measurements (the bias filter skips the motion update meanwhile)."""
+        s = self.s
+        n = s.fast_n = s.fast_n + 1
+        k = 1.0 / n
+        s.fast_h2 += (ex * ex + ey * ey - s.fast_h2) / (n - s.fast_n0)
+        m = s.fast_m
+        fx, fy, fz = m[0] + k * (ex - m[0]), m[1] + k * (ey - m[1]), m[2] + k * (ez - m[2])
+        fn = math.sqrt(fx * fx + fy * fy + fz * fz)
+        if fn > 0.0:
+            w, x, y, z = _turned(_up_turn(fx / fn, fy / fn, fz / fn), (w, x, y, z))
+        s.fast_m = [0.0, 0.0, -fn]                # the mean, turned with the correction onto up
+        if n * s.dt_nom >= self.params.tau_acc_s:
+            s.fast = False
+            self._lp_steady(fn)
+        return (w, x, y, z)
 
     def _align(self, w: float, x: float, y: float, z: float) -> Quat:
         """Stationary alignment at the first rest (``QuatParams.align_at_rest``); returns the re-levelled
@@ -883,14 +983,8 @@ class QuatFilter:
         an = math.sqrt(ax * ax + ay * ay + az * az)
         if an > 0.0:
             vx, vy, vz = quat_rotate((w, x, y, z), (ax / an, ay / an, az / an))
-            cw2 = 0.5 * (1.0 - vz)
-            if cw2 > 1e-12:
-                cw = math.sqrt(cw2)
-                cx, cy = -0.5 * vy / cw, 0.5 * vx / cw
-                w, x, y, z = (cw * w - cx * x - cy * y, cw * x + cx * w + cy * z,
-                              cw * y - cx * z + cy * w, cw * z + cx * y - cy * x)
-                n = 1.0 / math.sqrt(w * w + x * x + y * y + z * z)
-                w, x, y, z = w * n, x * n, y * n, z * n
+            if 0.5 * (1.0 - vz) > 1e-12:
+                w, x, y, z = _turned(_up_turn(vx, vy, vz), (w, x, y, z))
             self._lp_steady(an)
         log.debug("stationary alignment: gyro bias %s °/s", [round(b / _DEG, 3) for b in s.bias])
         return (w, x, y, z)
@@ -909,6 +1003,8 @@ class QuatFilter:
             c = self._c = quat_coeffs(self.params, s.dt_nom)
         if not s.init:
             self._start(acc_mps2, dt_s)
+        elif s.stale:
+            self._restart(acc_mps2)
         gx, gy, gz = gyr_rads
         ax, ay, az = acc_mps2
         bias = s.bias
@@ -981,6 +1077,9 @@ class QuatFilter:
             ex = ax + w * tx + y * tz - z * ty
             ey = ay + w * ty + z * tx - x * tz
             ez = az + w * tz + x * ty - y * tx
+        if use_acc and s.fast:
+            w, x, y, z = self._fast_level(w, x, y, z, ex, ey, ez, dt_s)
+        elif use_acc:
             b0, b1, b2, a1, a2 = c.acc_b
             l1, l2 = s.lp1, s.lp2
             fx = b0 * ex + l1[0]
@@ -1078,7 +1177,7 @@ class QuatFilter:
                 _kf_scalar(b, P, 1.0, 0.0, 0.0, g[0], wr, clip)
                 _kf_scalar(b, P, 0.0, 1.0, 0.0, g[1], wr, clip)
                 _kf_scalar(b, P, 0.0, 0.0, 1.0, g[2], wr, clip)
-            elif ts > 0.0 and s.acc_reject_s == 0.0:
+            elif ts > 0.0 and s.acc_reject_s == 0.0 and not s.fast:
                 # the corrections undo the drift LP(R (b_true - b)); measurement of LP(R) b_true:
                 wm = c.bias_w_motion
                 _kf_scalar(b, P, rl[0], rl[1], rl[2], -s.corr_x / ts + rb[0], wm, clip)
@@ -1113,6 +1212,9 @@ class QuatFilter:
         # heading disagreement: Rz(δ) must bring the horizontal field onto north
         dis = p.mag_declination_rad - math.atan2(ee, en) - s.delta
         dis = (dis + math.pi) % (2.0 * math.pi) - math.pi
+        if s.mag_prior_s >= 0.0:                 # restart(): the stale heading worth mag_prior_s of samples
+            s.mag_k_init = 1.0 / (1.0 + s.mag_prior_s / tm) if tm > 0.0 else 1.0
+            s.mag_prior_s = -1.0
         if s.mag_k_init != 0.0:                  # fast start: gain at least 1/N for the first samples
             if k < s.mag_k_init:
                 k = s.mag_k_init

@@ -51,6 +51,11 @@ class PipelineConfig:
     per_imu_attitude: bool = False
     use_mag: bool = True
     max_dt_s: float = 0.1
+    #: a silence of every IMU longer than this (s; at least ``max_dt_s``), or a board reset, leaves the
+    #: attitude stale: the estimators restart from their next samples, in which the stale attitude counts
+    #: as (restart_gap_s / silence)² s of samples, 1 s at most (its error grows with the turn over the
+    #: silence; after a board reset it counts nothing). Pipeline._restart_estimates; bench/link_gap.py
+    restart_gap_s: float = 0.25
     #: LaneRecovery after an exclusion (a switch to a healthy lane; the look-back length in s where it
     #: rebuilds instead); 0 disables it (and the per-IMU lanes it needs)
     lane_recovery_s: float = 3.0
@@ -94,6 +99,10 @@ class _PeriodTracker:
     def silent_for(self, t_us: int) -> bool:
         """Whether a sample at ``t_us`` ends a silence longer than ``max_dt_s`` (before :meth:`step`)."""
         return self._last is not None and (t_us - self._last) * 1e-6 > self._max
+
+    def silence_s(self, t_us: int) -> float:
+        """Seconds from the previous call to ``t_us`` (0 before the first call)."""
+        return 0.0 if self._last is None else (t_us - self._last) * 1e-6
 
     def step(self, t_us: int) -> float | None:
         """Seconds since the previous call, None for the first call and for a gap (a step outside
@@ -161,6 +170,11 @@ class LaneRecovery:
         self.last_t_us = t_us
         while len(h) > 2 and t_us - h[1][0] >= self.lookback_us:
             h.popleft()
+
+    def forget(self) -> None:
+        """Drop the history (the estimators restarted: a look-back across it would mix two attitudes)."""
+        self._hist.clear()
+        self.last_t_us = -(1 << 62)
 
     def on_events(self, est: Any, events: Sequence[Any], lanes: Sequence[Sequence[float] | None],
                   weights: Sequence[float], t_us: int, lane_biases: Sequence[Sequence[float] | None] = (),
@@ -425,6 +439,11 @@ class Pipeline:
                                and hasattr(self.estimator, "heading_offset_rad") else None)
         self._imu_period = [_PeriodTracker(cfg.max_dt_s) for _ in range(self.n_imu)]
         self._period = _PeriodTracker(cfg.max_dt_s)
+        self._restart_gap_s = max(cfg.restart_gap_s, cfg.max_dt_s)
+        self._stale = ""                                 # why the estimators restart at the next epoch
+        self._stale_prior_s = 0.0
+        self._boot_id: int | None = None
+        self.restarts = 0
         self._imu_att: list[AttitudeEstimate | None] = [None] * self.n_imu
         # the per-IMU step of each epoch, chosen once: none (the chip method runs its own per sample), the
         # recovery lanes alone in blocks at lane_rate_hz, or an estimator per IMU on every sample
@@ -476,6 +495,12 @@ class Pipeline:
             if self.ignored_samples == 1:
                 log.warning("samples from board IMU %d, which is not configured or is disabled: ignored", s.imu)
             return []
+        b = s.boot_id
+        if b != self._boot_id and b is not None:
+            if self._boot_id is not None:                # a board reset: the body turned meanwhile
+                self._stale = "a board reset (boot_id %d -> %d)" % (self._boot_id, b)
+                self._stale_prior_s = 0.0
+            self._boot_id = b
         if self._prepare:
             s = self._prepared(s, slot)
         closed = self.fusion.push_detailed(s)
@@ -579,9 +604,16 @@ class Pipeline:
 
     def _epoch(self, v: VirtualImuSample, bodies: Sequence[BodyImuSample | None]) -> Epoch | None:
         t_us = v.t_us
+        gap = self._period.silence_s(t_us)
+        if gap > self._restart_gap_s:
+            self._stale = "no IMU sample for %.2f s" % gap
+            self._stale_prior_s = (self._restart_gap_s / gap) ** 2
         dt = self._period.step(t_us)
         if dt is None:
             return None                                  # the first epoch only sets the clock
+        restarted = ""
+        if self._stale:
+            restarted = self._restart_estimates(t_us, self._stale)
         fusion = self.fusion
         mag_new: list[int] = []
         if fusion.events and self._use_mag:
@@ -644,6 +676,8 @@ class Pipeline:
             nav = self._output_level(nav)
         fusion.set_attitude_reference(nav.q_nb, nav.rest)
         events = tuple(e.text for e in fusion.drain_events()) if fusion.events else ()
+        if restarted:
+            events += (restarted,)
         self.epochs += 1
         for b in bodies:
             if b is None:
@@ -651,6 +685,37 @@ class Pipeline:
                 break
         return Epoch(t_us, v, nav, tuple(bodies), tuple(self._imu_att) if self._per_imu else (),
                      v.t_host_s, events)
+
+    def _restart_estimates(self, t_us: int, why: str) -> str:
+        """Every IMU was silent for longer than ``restart_gap_s`` (or the board reset): the attitude and the
+        dead reckoning went stale while the body moved. The estimator on the virtual IMU and every lane
+        restart (``restart()``: re-levelled from their next samples, the heading's fast start again, the
+        gyro bias kept; ``reset()`` for an estimator without it), the navigators start again, and the
+        recovery's history is forgotten; each counts in ODOMETRY's ``reset_counter``. A lane is not
+        resynchronised to the virtual IMU's attitude, which is no fresher. Returns the event's text (the
+        epoch's events: a STATUSTEXT)."""
+        self._stale = ""
+        self.restarts += 1
+        prior = self._stale_prior_s
+        for est in (self.estimator, *self.imu_estimators):
+            if est is None:
+                continue
+            if hasattr(est, "restart"):
+                est.restart(prior)
+            else:
+                est.reset()
+        for blk in self._lane_acc:
+            blk.clear()
+            blk.live = False
+        for nav in (self.nav, *self.imu_navs):
+            if nav is not None:
+                nav.reset()
+        self._imu_att = [None] * self.n_imu
+        if self.recovery is not None:
+            self.recovery.forget()
+        text = "t=%.3f s attitude and dead reckoning restarted: %s" % (t_us * 1e-6, why)
+        log.warning(text)
+        return text
 
     def _rewind_targets(self) -> tuple[list[Any], list[int]]:
         """The estimators HeadingRewind keeps δ of (the virtual IMU's, then each lane, None where there is
