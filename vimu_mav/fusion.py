@@ -781,7 +781,7 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
             # after a silence of every IMU the first epoch weighs as the time in which a silent IMU is still
             # expected (timeout_periods smoothed periods; 0.1 s at most, and before the period is known).
             # Weighted by the silence, one epoch's residual took half the low-pass and put 0.2 s of excess
-            # into a gate with persist_s 0.1 s: in flight a link outage of 0.2-5 s excluded an IMU on its
+            # into a gate with persist_s 0.1 s: a link outage of 0.2-5 s in flight or hover excluded an IMU on its
             # first sample after it (bench/link_gap.py; tests/test_availability.py)
             T = self._T
             cap = 0.1 if T is None else min(0.1, self.params.timeout_periods * T)
