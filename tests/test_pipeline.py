@@ -741,3 +741,20 @@ def test_a_board_reset_restarts_the_estimators():
     assert p.restarts == 1
     rc = np.array([e.nav.reset_counter for e in eps])
     assert rc[-1] == rc[0] + 2
+
+
+@pytest.mark.parametrize("method,level", [("quaternion", "output"), ("paper", "sensor"), ("chip", "sensor")])
+def test_every_method_and_level_restarts_after_an_outage_and_a_board_reset(method, level):
+    """The paper's filter and the chip method have no restart(): they reset; at output level every IMU's
+    own estimator and navigator restart too. A 3 s outage and a board reset: two restarts, each said in the
+    epoch's events, a finite attitude throughout."""
+    sim = BoardSim(SimConfig(scenario="flight", duration_s=25.0, seed=3, full=method == "chip",
+                             faults=("link:drop:15:18:1", "board:reset:20:21")))
+    events, _ = decode_all(b"".join(b for _, b in sim.wire()))
+    p = Pipeline(PipelineConfig(mounts=sim_mounts(sim), estimator=method,
+                                fusion=dataclasses.replace(PipelineConfig().fusion, level=level)))
+    eps = [e for ev in events for e in p.step(ev)]
+    assert p.restarts == 2
+    said = [x for e in eps for x in e.events if "restarted" in x]
+    assert len(said) == 2 and "no IMU sample for 3.0" in said[0] and "board reset" in said[1]
+    assert np.isfinite(np.array([e.nav.q_nb for e in eps])).all()
