@@ -252,6 +252,20 @@ def test_an_imu_back_from_a_silence_restarts_its_lane_from_the_virtual_imus_atti
     assert err[(t >= 15.3) & (t < 20.0)].max() < before + 0.5, (err[(t >= 15.3) & (t < 20.0)].max(), before)
 
 
+def test_a_lane_back_from_a_silence_restarts_when_the_fallback_gyro_was_in_doubt():
+    """Hover seed 336 (bench/fault_combos.py --seed 4, case 32): IMU1's gyro steps by 17.6 °/s per axis
+    (11.63-15.51 s) and the split is held on IMU2, which is then silent 11.75-17.22 s. IMU1, excluded for
+    its gyro, is the fallback meanwhile, and the attitude goes 100° off. IMU2's lane took that attitude on
+    its return, the attribution at 17.44 s switched the output to it, and the output stayed 56-100° off
+    until 30 s. A fallback whose gyro is in doubt is no reference: the lane restarts from its own samples,
+    and from 18 s the output is back within a few degrees (1° measured)."""
+    eps, t, err = _flight_errors(("0:gyro_bias_step:11.63:15.51:17.6", "1:dropout:11.75:17.22"), seed=336,
+                                 duration_s=25.0, scenario="hover")
+    assert err[(t >= 14.0) & (t < 17.0)].min() > 30.0          # (the fallback's gyro: nothing to undo)
+    assert err[t >= 18.0].max() < 5.0, err[t >= 18.0].max()
+    assert all(e.virtual.health[0].state == Health.EXCLUDED for e, ti in zip(eps, t) if 11.8 <= ti)
+
+
 def _excluded_at(eps, t, k: int) -> float | None:
     """When IMU ``k`` was first excluded with evidence against its values (not a timeout alone), s."""
     for e, ti in zip(eps, t):

@@ -116,6 +116,10 @@ class _PeriodTracker:
 
 #: exclusion reasons whose samples reached the virtual IMU before the exclusion (a timeout, an I²C error
 #: or a saturated reading never does: nothing for a look-back to undo; a switch happens for any reason)
+#: exclusion reasons that leave an IMU's gyro in doubt: a fallback on such an IMU (every IMU in use silent)
+#: integrated its gyro, and the virtual IMU's attitude is then no reference for a lane back from a silence
+#: (a noise blow-up is not among them: its white noise integrates to little)
+GYRO_IN_DOUBT = FaultReason.STUCK | FaultReason.DISAGREE_GYR | FaultReason.CHIP_ERROR
 CONTAMINATING = (FaultReason.STUCK | FaultReason.NOISE | FaultReason.DISAGREE_GYR | FaultReason.DISAGREE_ACC
                  | FaultReason.REFERENCE | FaultReason.UNRESOLVED | FaultReason.CHIP_ERROR)
 
@@ -444,6 +448,8 @@ class Pipeline:
         self._stale_prior_s = 0.0
         self._boot_id: int | None = None
         self.restarts = 0
+        # lanes silent while the output ran on a fallback IMU whose gyro is in doubt (GYRO_IN_DOUBT)
+        self._lane_doubt = [False] * self.n_imu
         self._imu_att: list[AttitudeEstimate | None] = [None] * self.n_imu
         # the per-IMU step of each epoch, chosen once: none (the chip method runs its own per sample), the
         # recovery lanes alone in blocks at lane_rate_hz, or an estimator per IMU on every sample
@@ -561,7 +567,7 @@ class Pipeline:
             if b is None:
                 continue
             if blk.live and period.silent_for(b.t_us):
-                self._resync_lane(est)
+                self._resync_lane(est, k, period.silence_s(b.t_us))
             dt = period.step(b.t_us)
             if dt is None:
                 blk.clear()                              # a gap: no integration step across it
@@ -570,15 +576,28 @@ class Pipeline:
                 est.update(gyr, acc, mag, dt)
                 blk.live = True
 
-    def _resync_lane(self, lane: Any) -> None:
+    def _resync_lane(self, lane: Any, k: int, silence_s: float) -> None:
         """An IMU back from a silence: its lane starts again from the virtual IMU's attitude. The lane stood
         still over the silence while the body turned; the virtual IMU's estimator went on where another IMU
         delivered meanwhile (a fallback included), and is no staler where none did. A switch to the stale
         lane had put the staleness back (bench/double_faults.py --duration 30, an accelerometer step on one
         IMU, then the other silent for 2 s in a manoeuvre, the attribution after its return: RMSE 16.2°
-        with the fallback before this, 1.0° after; 20.6° without the fallback)."""
+        with the fallback before this, 1.0° after; 20.6° without the fallback).
+
+        Where the virtual IMU ran meanwhile on a fallback whose gyro is in doubt (``GYRO_IN_DOUBT``), its
+        attitude is no better than a stale one: the lane also restarts, the virtual IMU's attitude counting
+        as after an outage of the silence's length (``restart_gap_s``); a switch to the lane then hands the
+        output a fresh attitude. (A 17.6 °/s gyro step on the IMU left while the other was silent for 5.5 s
+        in a hover, bench/fault_combos.py --seed 4 case 32: the lane took the 100°-off attitude, the
+        attribution after its return switched to it, and the output stayed 56–100° off for 12 s. Restarting
+        the virtual IMU's estimator too, without a switch, was worse where the fallback's fault was small:
+        bench/double_faults.py --duration 30, a gyro step then a dropout 4.61° → 13.95° RMS.)"""
         if hasattr(lane, "set_attitude") and self.epochs:
             lane.set_attitude(self.estimator.quat)
+        if self._lane_doubt[k]:
+            self._lane_doubt[k] = False
+            if hasattr(lane, "restart") and silence_s > self._restart_gap_s:
+                lane.restart((self._restart_gap_s / silence_s) ** 2)
 
     def _per_imu_step(self, bodies: Sequence[BodyImuSample | None]) -> None:
         """An estimator per IMU on every body-frame sample (and its navigator at output level)."""
@@ -588,7 +607,7 @@ class Pipeline:
             if b is None or est is None:
                 continue
             if self._lane_acc[k].live and self._imu_period[k].silent_for(b.t_us):
-                self._resync_lane(est)
+                self._resync_lane(est, k, self._imu_period[k].silence_s(b.t_us))
             dt = self._imu_period[k].step(b.t_us)
             if dt is None:
                 continue
@@ -614,6 +633,13 @@ class Pipeline:
         restarted = ""
         if self._stale:
             restarted = self._restart_estimates(t_us, self._stale)
+        if v.degraded:
+            for h in v.health:
+                if h.state == Health.EXCLUDED and h.weight > 0.0 and h.reasons & GYRO_IN_DOUBT:
+                    for k, b in enumerate(bodies):      # a fallback on a gyro in doubt: the lanes silent now
+                        if b is None:
+                            self._lane_doubt[k] = True
+                    break
         fusion = self.fusion
         mag_new: list[int] = []
         if fusion.events and self._use_mag:
