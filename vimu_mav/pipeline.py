@@ -733,6 +733,7 @@ class Pipeline:
         for blk in self._lane_acc:
             blk.clear()
             blk.live = False
+        self._lane_doubt = [False] * self.n_imu          # (every lane restarts now)
         for nav in (self.nav, *self.imu_navs):
             if nav is not None:
                 nav.reset()
