@@ -504,6 +504,29 @@ def test_a_restart_re_levels_at_once_restarts_the_heading_average_and_keeps_the_
     assert est.gyr_bias_rads == b0
 
 
+def test_a_bridge_turns_the_attitude_through_a_gap_by_the_mean_rate_less_the_bias():
+    """bridge(ω̄, dt): q6 turns by (ω̄ − b)·dt about the input axes (here 30 °/s about x for 0.2 s: 6° of
+    roll, the bias 0.5 °/s of it removed); the variance of the bridge's error, from the spread of the rates
+    either side (|Δω|·dt / 2 = 2° about x: inclination), is in att_var and falls as the filter corrects the
+    inclination (e^(-2t/τ_acc)); a spread about the vertical goes to the heading."""
+    est = A.QuatFilter(A.QuatParams(tau_acc_s=3.0))
+    _hold(est, (1.0, 0.0, 0.0, 0.0), 300)
+    est.s.bias = [math.radians(0.5), 0.0, 0.0]
+    q0, v0 = est.quat, est.att_var
+    est.bridge((math.radians(30.0), 0.0, 0.0), 0.2, (math.radians(20.0), 0.0, 0.0))
+    roll = math.degrees(A.quat_to_euler_zyx(est.quat)[0] - A.quat_to_euler_zyx(q0)[0])
+    assert abs(roll - 5.9) < 1e-6, roll
+    v = est.att_var
+    assert abs(math.degrees(math.sqrt(v[0] + v[1] - v0[0] - v0[1])) - 2.0) < 1e-6    # (both halves: 2°)
+    assert abs(v[2] - v0[2]) < 1e-12
+    q_b = A.quat_mul(q0, (math.cos(math.radians(2.95)), math.sin(math.radians(2.95)), 0.0, 0.0))
+    _hold(est, q_b, 300, mag=False)                 # 3 s = τ_acc: e^-2 of the bridge's variance left
+    v3 = est.att_var
+    assert abs((v3[0] - v0[0]) / (v[0] - v0[0]) - math.exp(-2.0)) < 0.02, v3
+    est.bridge((0.0, 0.0, 0.0), 0.2, (0.0, 0.0, math.radians(20.0)))
+    assert est.att_var[2] - v3[2] > math.radians(1.9) ** 2 > 0.0
+
+
 def test_in_a_restart_the_stale_attitude_counts_as_prior_s_of_samples():
     """restart(prior_s = 1 s): the stale vertical weighs as 1 s of samples in the running mean, so 1 s
     after the restart the inclination error is half the turn's 40° (20.0° here); once the mean spans

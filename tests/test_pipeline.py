@@ -705,13 +705,13 @@ def test_after_a_re_admission_the_time_constant_rises_slowly_and_leaves_no_tilt(
 
 
 
-def _gap_run(faults: tuple[str, ...], duration: float = 30.0, seed: int = 10, **kw):
-    """(pipeline, epochs, their times s, inclination error deg) of a flight with ``faults``."""
+def _gap_run(faults: tuple[str, ...], duration: float = 30.0, seed: int = 10, inclination: bool = True, **kw):
+    """(pipeline, epochs, their times s, inclination (or total) error deg) of a flight with ``faults``."""
     sim = BoardSim(SimConfig(scenario="flight", duration_s=duration, seed=seed, faults=faults))
     events, _ = decode_all(b"".join(b for _, b in sim.wire()))
     p = Pipeline(PipelineConfig(mounts=sim_mounts(sim), **kw))
     eps = [e for ev in events for e in p.step(ev)]
-    return p, eps, np.array([e.t_us for e in eps]) * 1e-6, _attitude_errors_deg(eps, sim.truth(), -1.0, True)
+    return p, eps, np.array([e.t_us for e in eps]) * 1e-6, _attitude_errors_deg(eps, sim.truth(), -1.0, inclination)
 
 
 def test_after_a_link_outage_the_estimators_restart_instead_of_going_on_from_a_stale_attitude():
@@ -732,6 +732,69 @@ def test_after_a_link_outage_the_estimators_restart_instead_of_going_on_from_a_s
     win, win_q = (t >= 19.0) & (t < 23.0), (t_q >= 19.0) & (t_q < 23.0)
     assert err[win].mean() < 1.0 < 10.0 < stale[win_q].mean(), (err[win].mean(), stale[win_q].mean())
     assert err[(t > 5.0) & (t < 15.0)].mean() < 2.0                    # (the board before the outage: 1.4°)
+
+
+def _turn_error_deg(eps, truth, t0: float, t1: float) -> float:
+    """The angle between the estimate's and the truth's rotation of the body from the last epoch before
+    ``t0`` to the first at or after ``t1`` (q(t0)* ⊗ q(t1): a constant heading error cancels), deg."""
+    t = np.array([e.t_us for e in eps]) * 1e-6
+    i, j = int(np.searchsorted(t, t0)) - 1, int(np.searchsorted(t, t1))
+    k = np.searchsorted(truth["t_us"], np.array([t[i], t[j]]) * 1e6)
+    q_est = [np.array(eps[n].nav.q_nb) for n in (i, j)]
+    q_tru = [truth["q_nb"][n] for n in k]
+
+    def rel(a, b):                       # a* ⊗ b
+        aw, ax, ay, az = a[0], -a[1], -a[2], -a[3]
+        bw, bx, by, bz = b
+        return np.array([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                         aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw])
+
+    w = abs(float(np.dot(rel(*q_est), rel(*q_tru))))
+    return math.degrees(2.0 * math.acos(min(1.0, w)))
+
+
+@pytest.mark.parametrize("seed,t0,turn", [(0, 19.5, "yaw"), (2, 14.0, "tilt")])
+def test_a_short_link_outage_is_bridged_by_the_rates_either_side(seed, t0, turn):
+    """Every frame lost for 0.2 s in flight, below restart_gap_s: the body turned by 8° meanwhile (a yaw
+    turn; a tilt). The attitude turns through the silence by the trapezoid of the virtual IMU's rates
+    either side (pairs of epochs): the estimate's rotation over the outage and the 0.3 s after it is
+    within 1° of the truth's (0.31°, 0.55°), where without the bridge it misses the turn (8.7°, 8.0°);
+    the variance the estimator reports shows the bridge's error (the change of rate across it: 0.46° →
+    1.79° here), and no IMU is excluded."""
+    faults = (f"link:drop:{t0:g}:{t0 + 0.2:g}:1",)
+    truth = BoardSim(SimConfig(scenario="flight", duration_s=30.0, seed=seed, faults=faults)).truth()
+    (p, eps, t, inc), (_, eps_q, t_q, inc_q) = (_gap_run(faults, seed=seed, bridge_max_s=b) for b in (0.5, 0.0))
+    bridged, missed = (_turn_error_deg(e, truth, t0, t0 + 0.5) for e in (eps, eps_q))
+    assert bridged < 1.0 and missed > 7.0, (bridged, missed)
+    assert p.restarts == 0 and not [x for e in eps for x in e.events if "EXCLUDED" in x]
+    if turn == "tilt":               # 2 s after it: inclination 0.95° against 6.1°; its variance shows the bridge
+        win, win_q = (t > t0 + 0.2) & (t < t0 + 2.2), (t_q > t0 + 0.2) & (t_q < t0 + 2.2)
+        assert inc[win].mean() < 1.5 < 5.0 < inc_q[win_q].mean(), (inc[win].mean(), inc_q[win_q].mean())
+        sd = np.degrees(np.sqrt(np.array([e.nav.att_var[0] + e.nav.att_var[1] for e in eps])))
+        before, after = sd[(t > t0 - 1.0) & (t < t0)].max(), sd[(t > t0 + 0.25) & (t < t0 + 0.5)].min()
+        assert after > 2.0 * before, (before, after)
+
+
+def test_the_bridge_pairs_the_epochs_either_side_and_stops_at_bridge_max_s():
+    """GapBridge: the mean rate over a silence is the trapezoid of the pair of epochs before it and the
+    pair after it, the spread their difference, and the pair after becomes the side before the next one.
+    In the pipeline a silence longer than ``bridge_max_s`` is not bridged (the epochs are those of no
+    bridge to the bit); a shorter one that also restarts is (they differ)."""
+    from vimu_mav.pipeline import GapBridge
+    br = GapBridge()
+    for g in ((0.0, 0.0, 0.1), (0.2, 0.0, 0.3), (0.4, 0.0, 0.5)):
+        br.before.append(g)                         # (the last two count)
+    br.begin((1.0, 0.0, 0.0), 0.3)
+    br.after.append((3.0, 0.0, 0.0))
+    rate, spread, gap = br.take()
+    assert np.allclose(rate, (1.15, 0.0, 0.2)) and np.allclose(spread, (1.7, 0.0, -0.4)) and gap == 0.3
+    assert list(br.before) == [(1.0, 0.0, 0.0), (3.0, 0.0, 0.0)] and not br.gap_s
+    for silence, same in ((0.7, True), (0.4, False)):
+        faults = (f"link:drop:14:{14 + silence:g}:1",)
+        runs = [_gap_run(faults, duration=20.0, seed=2, bridge_max_s=b) for b in (0.5, 0.0)]
+        assert runs[0][0].restarts == runs[1][0].restarts == 1
+        q = [np.array([e.nav.q_nb for e in r[1]]) for r in runs]
+        assert np.array_equal(q[0], q[1]) == same, silence
 
 
 def test_a_board_reset_restarts_the_estimators():

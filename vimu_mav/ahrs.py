@@ -529,6 +529,9 @@ class QuatState:
     t_since_mag_s: float = math.inf
     mag_dt: float = 0.0                          # time since the last magnetometer update
     th_prev: Vec3 = (0.0, 0.0, 0.0)              # previous rotation increment (coning term)
+    bridge_rp: float = 0.0                       # bridge(): its error's variance, roll and pitch (rad²)
+    bridge_y: float = 0.0                        # and heading, at the bridge (decaying since, att_var)
+    bridge_t_s: float = 0.0                      # time since the last bridge
     rate: Vec3 = (0.0, 0.0, 0.0)                 # last bias-corrected rate, input frame (for output_lead_s)
 
 
@@ -674,7 +677,52 @@ class QuatFilter:
             return
         self.s.stale = True
         self.s.prior_s = max(0.0, float(prior_s))
+        self.s.bridge_rp = self.s.bridge_y = 0.0     # (the restart's own variance takes over)
         self.reset_count += 1
+
+    def bridge(self, gyr_rads: Sequence[float], dt_s: float, spread_rads: Sequence[float] = (0.0, 0.0, 0.0)
+               ) -> None:
+        """The input was silent for ``dt_s`` while the body turned (a gap of the link; a :meth:`restart`
+        after a long one starts from the bridged attitude): the attitude turns through the gap by the mean
+        rate ``gyr_rads`` (rad/s, input frame, the bias removed here), for which the pipeline gives the
+        trapezoid of the rates either side. Nothing else changes: no rest, inclination or heading step, and
+        no coning term across the gap.
+
+        Its error, the rate's curvature over the gap, adds to :attr:`att_var`: a rotation vector of
+        ``spread_rads`` · ``dt_s`` / 2 (input frame), where the pipeline gives the change of rate across
+        the gap Δω (the trapezoid lies halfway between holding either side's rate; bench/bridge.py measures
+        how often the error is within twice that), split by its direction in NED into inclination and
+        heading, and corrected since as the filter corrects them (e^(-t/τ_acc); e^(-t/τ_mag) while the
+        magnetometer is used)."""
+        s = self.s
+        if not s.init or dt_s <= 0.0:
+            return
+        b = s.bias
+        tx, ty, tz = ((gyr_rads[0] - b[0]) * dt_s, (gyr_rads[1] - b[1]) * dt_s, (gyr_rads[2] - b[2]) * dt_s)
+        q = (s.qw, s.qx, s.qy, s.qz)
+        h = 0.5 * dt_s
+        ex, ey, ez = quat_rotate(q, (spread_rads[0] * h, spread_rads[1] * h, spread_rads[2] * h))
+        v_rp, v_y = self._bridge_var()
+        s.bridge_rp = v_rp + 0.5 * (ex * ex + ey * ey)
+        s.bridge_y = v_y + ez * ez
+        s.bridge_t_s = 0.0
+        s.th_prev = (0.0, 0.0, 0.0)                      # (no coning term across the gap)
+        wn = math.sqrt(tx * tx + ty * ty + tz * tz)
+        if wn <= 1e-15:
+            return
+        sk = math.sin(0.5 * wn) / wn
+        w, x, y, z = quat_mul(q, (math.cos(0.5 * wn), tx * sk, ty * sk, tz * sk))
+        n = 1.0 / math.sqrt(w * w + x * x + y * y + z * z)
+        s.qw, s.qx, s.qy, s.qz = w * n, x * n, y * n, z * n
+
+    def _bridge_var(self) -> tuple[float, float]:
+        """The bridges' error variance left now (roll and pitch, heading; rad²)."""
+        s, p = self.s, self.params
+        if not (s.bridge_rp or s.bridge_y):
+            return 0.0, 0.0
+        t = s.bridge_t_s
+        k_y = math.exp(-2.0 * t / p.tau_mag_s) if s.mag_used and not s.mag_disturbed else 1.0
+        return s.bridge_rp * math.exp(-2.0 * t / p.tau_acc_s), s.bridge_y * k_y
 
     @property
     def state(self) -> QuatState:
@@ -880,7 +928,8 @@ class QuatFilter:
     def att_var(self) -> Vec3:
         """Model (not a measurement): inclination floor (0.3°)² plus bias uncertainty over τ_acc; heading
         (1°)² plus bias uncertainty over τ_mag while the magnetometer is used, growing without it; after a
-        :meth:`restart`, plus the short mean's own error in both (see there)."""
+        :meth:`restart`, plus the short mean's own error in both; after a :meth:`bridge`, plus its error
+        (see there)."""
         s, p = self.s, self.params
         pb = s.p[0] + s.p[3] + s.p[5]
         pb = ((self.params.bias_sigma_init_rads ** 2) * 3 if pb != pb else pb) * self.gyr_var_scale
@@ -898,6 +947,10 @@ class QuatFilter:
         if v_fast:                       # (the tilt compensation passes a tilt on to the heading, by 1/cos dip)
             v_rp += v_fast
             v_y += v_fast / max(math.cos(s.mag_dip) ** 2, 0.1)
+        if s.bridge_rp or s.bridge_y:    # bridge(): a gap's rotation, the trapezoid's error
+            b_rp, b_y = self._bridge_var()
+            v_rp += b_rp
+            v_y += b_y
         return (v_rp, v_rp, v_y)
 
     # -- online update ---------------------------------------------------------------------------------
@@ -1131,6 +1184,12 @@ class QuatFilter:
             s.mag = mag_ut  # type: ignore[assignment]
         s.t_slow += dt_s
         s.n_slow += 1
+        if s.bridge_rp or s.bridge_y:
+            s.bridge_t_s += dt_s
+            if s.bridge_t_s > 5.0 * self.params.tau_acc_s:       # (e^-10 of it left)
+                s.bridge_rp = 0.0
+                if s.mag_used and s.bridge_t_s > 5.0 * self.params.tau_mag_s:
+                    s.bridge_y = 0.0
         if s.n_slow >= c.slow_n:
             self._slow(c)
 

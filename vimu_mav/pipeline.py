@@ -56,6 +56,12 @@ class PipelineConfig:
     #: as (restart_gap_s / silence)² s of samples, 1 s at most (its error grows with the turn over the
     #: silence; after a board reset it counts nothing). Pipeline._restart_estimates; bench/link_gap.py
     restart_gap_s: float = 0.25
+    #: a silence of every IMU longer than ``max_dt_s`` (no integration step across it) and up to this long
+    #: (s; 0: none) is bridged: the attitude turns through it by the trapezoid of the virtual IMU's rates
+    #: either side (GapBridge, QuatFilter.bridge, its error in att_var), and a restart after it starts from
+    #: the bridged attitude. Beyond 0.5 s the trapezoid of real motion is no better than no bridge
+    #: (bench/bridge.py on BROAD); bench/link_gap.py
+    bridge_max_s: float = 0.5
     #: LaneRecovery after an exclusion (a switch to a healthy lane; the look-back length in s where it
     #: rebuilds instead); 0 disables it (and the per-IMU lanes it needs)
     lane_recovery_s: float = 3.0
@@ -374,6 +380,45 @@ class _LaneBlock:
         return out
 
 
+class GapBridge:
+    """The virtual IMU's rates either side of a silence of every IMU, for the estimator's bridge over it
+    (``QuatFilter.bridge``: the trapezoid of the two means), made at the second epoch after it, before
+    anything else in that epoch (and so before a restart, and before the lanes take the attitude up).
+
+    Each side is the mean of a pair of epochs: at 100 Hz the vibration the BNO055s alias near their 50 Hz
+    Nyquist frequency alternates in sign from one sample to the next (simulated flight, 0.2 s gaps: the
+    trapezoid's error 0.74° RMS from single samples, 0.22° from pairs; on BROAD, without such vibration,
+    pairs cost up to 12 %: bench/bridge.py).
+    """
+
+    __slots__ = ("before", "after", "gap_s")
+
+    def __init__(self) -> None:
+        self.before: deque[Vec3] = deque(maxlen=2)
+        self.after: list[Vec3] = []
+        self.gap_s = 0.0                         # > 0: a bridge pending
+
+    def begin(self, gyr_rads: Vec3, gap_s: float) -> None:
+        """The first epoch after a silence of ``gap_s`` (since the epoch before it)."""
+        self.after = [gyr_rads]
+        self.gap_s = gap_s
+
+    def take(self) -> tuple[Vec3, Vec3, float]:
+        """(mean rate over the silence, the change of rate across it (rad/s), its length s); the epochs
+        after it become the side before the next one."""
+        b, a = self.before, self.after
+        bx, by, bz = _column_sums(b)
+        ax, ay, az = _column_sums(a)
+        kb, ka = 1.0 / len(b), 1.0 / len(a)
+        bx, by, bz, ax, ay, az = bx * kb, by * kb, bz * kb, ax * ka, ay * ka, az * ka
+        gap_s = self.gap_s
+        b.clear()
+        b.extend(a)
+        self.after = []
+        self.gap_s = 0.0
+        return (0.5 * (bx + ax), 0.5 * (by + ay), 0.5 * (bz + az)), (ax - bx, ay - by, az - bz), gap_s
+
+
 def _column_sums(vs: Sequence[Sequence[float]]) -> tuple[float, float, float]:
     """Per-axis sums of 3-vectors, left to right from 0.0."""
     x = y = z = 0.0
@@ -446,6 +491,9 @@ class Pipeline:
         self._restart_gap_s = max(cfg.restart_gap_s, cfg.max_dt_s)
         self._stale = ""                                 # why the estimators restart at the next epoch
         self._stale_prior_s = 0.0
+        self._bridge = (GapBridge() if cfg.bridge_max_s > cfg.max_dt_s and hasattr(self.estimator, "bridge")
+                        else None)
+        self._bridge_max_s = cfg.bridge_max_s
         self._boot_id: int | None = None
         self.restarts = 0
         # lanes silent while the output ran on a fallback IMU whose gyro is in doubt (GYRO_IN_DOUBT)
@@ -628,6 +676,20 @@ class Pipeline:
             self._stale = "no IMU sample for %.2f s" % gap
             self._stale_prior_s = (self._restart_gap_s / gap) ** 2
         dt = self._period.step(t_us)
+        br = self._bridge
+        if br is not None:
+            # a silence of every IMU: the attitude turns through it by the trapezoid of the rates either
+            # side, once the side after it is there (GapBridge; bench/link_gap.py)
+            pending = br.gap_s > 0.0
+            if pending:                                  # the second epoch after a silence
+                if dt is not None:                       # (else a silence again: the one epoch after it)
+                    br.after.append(v.gyr_rads)
+                self._bridge_now()                       # (a restart below starts from the bridged attitude)
+            if dt is None:
+                if DT_MIN_S < gap <= self._bridge_max_s and br.before:
+                    br.begin(v.gyr_rads, gap)
+            elif not pending:
+                br.before.append(v.gyr_rads)
         if dt is None:
             return None                                  # the first epoch only sets the clock
         restarted = ""
@@ -711,6 +773,11 @@ class Pipeline:
                 break
         return Epoch(t_us, v, nav, tuple(bodies), tuple(self._imu_att) if self._per_imu else (),
                      v.t_host_s, events)
+
+    def _bridge_now(self) -> None:
+        """The bridge over the last silence of every IMU (QuatFilter.bridge), made at the silence."""
+        gyr, spread, gap_s = self._bridge.take()  # type: ignore[union-attr]
+        self.estimator.bridge(gyr, gap_s, spread)
 
     def _restart_estimates(self, t_us: int, why: str) -> str:
         """Every IMU was silent for longer than ``restart_gap_s`` (or the board reset): the attitude and the
