@@ -42,6 +42,33 @@ def test_constant_acceleration_integrates_exactly():
     assert isinstance(st, NavState) and not st.rest
 
 
+def test_a_bridged_gap_moves_the_position_at_the_velocity_and_counts_in_the_covariance():
+    """Navigator.bridge(G): between ZUPTs the position advances by v·G (1 m/s for 0.3 s: 0.3 m), the
+    velocity is kept and the covariance grows as if the gap had been integrated; at rest nothing moves."""
+    def moving():
+        nav = N.Navigator(N.NavParams(zupt_th_mps2=0.0))  # never at rest
+        for _ in range(100):
+            st = nav.update(0, LEVEL, (1.0, 0.0, -G), 0.01)
+        return nav, st
+    nav, st = moving()
+    nav.bridge(0.3)
+    after = nav.update(0, LEVEL, (0.0, 0.0, -G), 0.01)
+    ref, _ = moving()
+    for _ in range(30):
+        ref.update(0, LEVEL, (0.0, 0.0, -G), 0.01)
+    cont = ref.update(0, LEVEL, (0.0, 0.0, -G), 0.01)
+    assert after.pos_ned_m[0] == pytest.approx(st.pos_ned_m[0] + 0.3 + 0.01, abs=1e-9)
+    assert after.pos_ned_m == pytest.approx(cont.pos_ned_m, abs=1e-9)   # = the gap at constant velocity
+    assert after.vel_ned_mps == pytest.approx((1.0, 0.0, 0.0))
+    assert after.pos_var[0] == pytest.approx(cont.pos_var[0], rel=1e-6) and after.pos_var[0] > st.pos_var[0]
+    rest = N.Navigator(N.NavParams(window_s=0.1, zupt_min_s=0.1))
+    for _ in range(40):
+        st = rest.update(0, LEVEL, (0.0, 0.0, -G), 0.01)
+    assert st.rest
+    rest.bridge(0.3)
+    assert rest.update(0, LEVEL, (0.0, 0.0, -G), 0.01).pos_ned_m == st.pos_ned_m
+
+
 def test_zupt_sets_velocity_to_zero_and_corrects_a_linear_drift():
     """A constant acceleration error b over τ: the ZUPT finds v = bτ and removes the drift v·τ/2."""
     out = {}

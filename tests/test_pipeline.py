@@ -760,13 +760,19 @@ def test_a_short_link_outage_is_bridged_by_the_rates_either_side(seed, t0, turn)
     either side (pairs of epochs): the estimate's rotation over the outage and the 0.3 s after it is
     within 1° of the truth's (0.31°, 0.55°), where without the bridge it misses the turn (8.7°, 8.0°);
     the variance the estimator reports shows the bridge's error (the change of rate across it: 0.46° →
-    1.79° here), and no IMU is excluded."""
+    1.79° here), the dead reckoning goes on at the velocity before it (3.6 m/s here: 0.75 m that the
+    navigator without the bridge misses), and no IMU is excluded."""
     faults = (f"link:drop:{t0:g}:{t0 + 0.2:g}:1",)
     truth = BoardSim(SimConfig(scenario="flight", duration_s=30.0, seed=seed, faults=faults)).truth()
     (p, eps, t, inc), (_, eps_q, t_q, inc_q) = (_gap_run(faults, seed=seed, bridge_max_s=b) for b in (0.5, 0.0))
     bridged, missed = (_turn_error_deg(e, truth, t0, t0 + 0.5) for e in (eps, eps_q))
     assert bridged < 1.0 and missed > 7.0, (bridged, missed)
     assert p.restarts == 0 and not [x for e in eps for x in e.events if "EXCLUDED" in x]
+    i, j = int(np.searchsorted(t, t0)), int(np.searchsorted(t_q, t0))   # (the first epoch after it, each)
+    v = np.array(eps[i - 1].nav.vel_ned_mps)      # dead reckoning: the position goes on at the velocity
+    silence = t[i] - t[i - 1] - 0.01             # (the first epoch after it only sets the clock)
+    moved = np.array(eps[i].nav.pos_ned_m) - np.array(eps_q[j].nav.pos_ned_m)
+    assert np.linalg.norm(v) > 1.0 and np.allclose(moved, v * silence, atol=0.01), (moved, v, silence)
     if turn == "tilt":               # 2 s after it: inclination 0.95° against 6.1°; its variance shows the bridge
         win, win_q = (t > t0 + 0.2) & (t < t0 + 2.2), (t_q > t0 + 0.2) & (t_q < t0 + 2.2)
         assert inc[win].mean() < 1.5 < 5.0 < inc_q[win_q].mean(), (inc[win].mean(), inc_q[win_q].mean())

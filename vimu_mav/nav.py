@@ -168,6 +168,20 @@ class Navigator:
         self._reset_state()
         self.reset_count += 1
 
+    def bridge(self, gap_s: float) -> None:
+        """No sample for ``gap_s`` (a silence of the link the estimator bridged, pipeline.GapBridge): between
+        ZUPTs the position goes on at the velocity before it (the acceleration over the gap is unknown) and
+        the gap counts in the time since the last ZUPT, so the covariance grows with it; the free-inertial
+        attitude takes the estimator's again at the next sample. At rest nothing moves."""
+        if gap_s <= 0.0:
+            return
+        self._q = None
+        if self.rest:
+            return
+        v = self.vel
+        self.pos = [self.pos[0] + v[0] * gap_s, self.pos[1] + v[1] * gap_s, self.pos[2] + v[2] * gap_s]
+        self._tau_s += gap_s
+
     @property
     def pos_var(self) -> Vec3:
         return self.covariance()[1]

@@ -775,9 +775,13 @@ class Pipeline:
                      v.t_host_s, events)
 
     def _bridge_now(self) -> None:
-        """The bridge over the last silence of every IMU (QuatFilter.bridge), made at the silence."""
+        """The bridge over the last silence of every IMU (QuatFilter.bridge), made at the silence; the
+        navigators go on across it (Navigator.bridge)."""
         gyr, spread, gap_s = self._bridge.take()  # type: ignore[union-attr]
         self.estimator.bridge(gyr, gap_s, spread)
+        for nav in (self.nav, *self.imu_navs):
+            if nav is not None:
+                nav.bridge(gap_s)
 
     def _restart_estimates(self, t_us: int, why: str) -> str:
         """Every IMU was silent for longer than ``restart_gap_s`` (or the board reset): the attitude and the
