@@ -688,6 +688,8 @@ class Pipeline:
             if dt is None:
                 if DT_MIN_S < gap <= self._bridge_max_s and br.before:
                     br.begin(v.gyr_rads, gap)
+                else:
+                    br.before.clear()                    # (no bridge: the rates before are no side of one)
             elif not pending:
                 br.before.append(v.gyr_rads)
         if dt is None:
