@@ -20,9 +20,9 @@ Then (``--filter``, BROAD only) the estimator itself through a gap: the service'
 trial's samples with G s of them left out, from onsets every 9 s inside motion, and the RMSE of its
 inclination and total attitude error over the 10 s after the gap (degrees, against the optical truth),
 beside the same run without the gap, for four ways through it: ``stale`` (none), ``bridge`` (the
-bridge alone), ``restart`` (the bridge, then ``restart`` with the prior (0.25 s / G)² s, the service
-for G up to ``bridge_max_s``) and ``restart stale`` (the restart from the attitude before the gap, the
-service beyond ``bridge_max_s``).
+bridge alone: the service up to ``restart_gap_s``), ``restart`` (the bridge, then ``restart`` with the
+prior (0.25 s / G)² s: the service from ``restart_gap_s`` to ``bridge_max_s``) and ``restart stale``
+(the restart from the attitude before the gap: the service beyond ``bridge_max_s``).
 
 Data: the BROAD trials in ``../shared/data/broad`` (IMU at 285.7 Hz, averaged in blocks of 3 to 95 Hz as
 a BNO055 at 100 Hz delivers; optical truth; only ``movement`` samples with a valid reference) and the
