@@ -9,7 +9,7 @@ import pytest
 
 from vimu_mav.align import MountConfig
 from vimu_mav.config import ImuConfig, load_config
-from vimu_mav.pipeline import Pipeline, PipelineConfig, pipeline_epochs
+from vimu_mav.pipeline import GapBridge, Pipeline, PipelineConfig, pipeline_epochs
 from vimu_mav.protocol import decode_all
 from vimu_mav.samples import Health, ImuSample, RawCounts, SampleFlags
 from vimu_mav.session import pipeline_config
@@ -760,8 +760,8 @@ def test_a_short_link_outage_is_bridged_by_the_rates_either_side(seed, t0, turn)
     either side (pairs of epochs): the estimate's rotation over the outage and the 0.3 s after it is
     within 1° of the truth's (0.31°, 0.55°), where without the bridge it misses the turn (8.7°, 8.0°);
     the variance the estimator reports shows the bridge's error (the change of rate across it: 0.46° →
-    1.79° here), the dead reckoning goes on at the velocity before it (3.6 m/s here: 0.75 m that the
-    navigator without the bridge misses), and no IMU is excluded."""
+    1.79° in the tilt), the dead reckoning goes on at the velocity before it (3.6 m/s in the turn: 0.75 m
+    that the navigator without the bridge misses), and no IMU is excluded."""
     faults = (f"link:drop:{t0:g}:{t0 + 0.2:g}:1",)
     truth = BoardSim(SimConfig(scenario="flight", duration_s=30.0, seed=seed, faults=faults)).truth()
     (p, eps, t, inc), (_, eps_q, t_q, inc_q) = (_gap_run(faults, seed=seed, bridge_max_s=b) for b in (0.5, 0.0))
@@ -786,7 +786,6 @@ def test_the_bridge_pairs_the_epochs_either_side_and_stops_at_bridge_max_s():
     pair after it, the spread their difference, and the pair after becomes the side before the next one.
     In the pipeline a silence longer than ``bridge_max_s`` is not bridged (the epochs are those of no
     bridge to the bit); a shorter one that also restarts is (they differ)."""
-    from vimu_mav.pipeline import GapBridge
     br = GapBridge()
     for g in ((0.0, 0.0, 0.1), (0.2, 0.0, 0.3), (0.4, 0.0, 0.5)):
         br.before.append(g)                         # (the last two count)
