@@ -1,8 +1,8 @@
 """A link outage: the attitude after every IMU was silent, bridged, restarted or continued, against truth.
 
-Two IMUs, 2 × 100 Hz. The whole link drops out (``link:drop``, every frame lost) for G s, from an onset
-that moves with the board (12 + 1.3 × seed s), so that the outages fall in different phases of the
-manoeuvres. The body turns while no sample arrives. Three modes of the estimator on the virtual IMU:
+Two IMUs, 2 × 100 Hz (``--rate``). The whole link drops out (``link:drop``, every frame lost) for G s,
+from an onset that moves with the board (12 + 1.3 × seed s), so that the outages fall in different
+phases of the manoeuvres. The body turns while no sample arrives. Three modes of the estimator on the virtual IMU:
 
 - ``service``: the service's defaults. A silence longer than ``PipelineConfig.max_dt_s`` and up to
   ``bridge_max_s`` (0.5 s) is bridged (``QuatFilter.bridge``: the attitude turns by the trapezoid of the
@@ -22,6 +22,7 @@ many of the runs an IMU was excluded.
 
     python bench/link_gap.py                       # flight, 6 boards
     python bench/link_gap.py --scenario hover --gaps 0.2,0.5,1
+    python bench/link_gap.py --rate 400 --gaps 0.12,0.2     # 2 × 400 Hz (AMG, ODR 400 Hz)
 """
 from __future__ import annotations
 
@@ -42,11 +43,12 @@ AFTER_S = 10.0
 
 
 def run(scenario: str, seed: int, gap: tuple[float, float] | None, restart_gap_s: float,
-        bridge_max_s: float = PipelineConfig.bridge_max_s) -> tuple:
+        bridge_max_s: float = PipelineConfig.bridge_max_s, rate_hz: float = 100.0) -> tuple:
     """(epoch times s, attitude error deg, truth dict, restarts, inclination error deg, the inclination's
     standard deviation the estimator reports deg, IMU exclusions) of the virtual IMU's estimator."""
     faults = (f"link:drop:{gap[0]:g}:{gap[1]:g}:1",) if gap else ()
-    cfg = SimConfig(scenario=scenario, duration_s=DURATION_S, seed=seed, n_imu=2, faults=faults)
+    cfg = SimConfig(scenario=scenario, duration_s=DURATION_S, seed=seed, n_imu=2, faults=faults, rate_hz=rate_hz,
+                    odr_hz=rate_hz if rate_hz > 100.0 else None)
     sim = BoardSim(cfg)
     events = decode(sim)
     truth = sim.truth()
@@ -85,6 +87,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--gaps", default="0.2,0.5,1,2,5", help="outage lengths, s")
     ap.add_argument("--restart-gap", type=float, default=PipelineConfig.restart_gap_s,
                     help="PipelineConfig.restart_gap_s of the service mode (default: the service's)")
+    ap.add_argument("--rate", type=float, default=100.0,
+                    help="board poll rate per IMU, Hz (above 100 Hz the chips run AMG at that ODR)")
     ap.add_argument("--no-bridge", action="store_true", help="the service mode without the bridge")
     ap.add_argument("--bridge-max", type=float, default=PipelineConfig.bridge_max_s,
                     help="PipelineConfig.bridge_max_s of the service and bridge modes (default: the service's)")
@@ -92,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     gaps = [float(g) for g in args.gaps.split(",")]
     bm = args.bridge_max
     modes = (("service", args.restart_gap, 0.0 if args.no_bridge else bm), ("bridge", 1e9, bm), ("stale", 1e9, 0.0))
-    print(f"{args.scenario}, {args.seeds} boards, 2 x 100 Hz; service: "
+    print(f"{args.scenario}, {args.seeds} boards, 2 x {args.rate:g} Hz; service: "
           f"{'no bridge' if args.no_bridge else f'bridge up to {bm:g} s'}, restart after a silence > "
           f"{args.restart_gap:g} s, "
           f"the attitude before it worth ({args.restart_gap:g} s / silence)^2 s")
@@ -101,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
           f"max: {names}")
     base = {}
     for seed in range(args.seeds):
-        t, e, *_ = run(args.scenario, seed, None, args.restart_gap)
+        t, e, *_ = run(args.scenario, seed, None, args.restart_gap, rate_hz=args.rate)
         base[seed] = (t, e)
     second = []
     for g in gaps:
@@ -114,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
             win = (t1, t1 + AFTER_S)
             row = []
             for j, (_, rg, bmax) in enumerate(modes):
-                t, e, truth, n, inc, sd, ex = run(args.scenario, seed, (t0, t1), rg, bmax)
+                t, e, truth, n, inc, sd, ex = run(args.scenario, seed, (t0, t1), rg, bmax, args.rate)
                 m1 = (t >= win1[0]) & (t < win1[1])
                 m = (t >= win[0]) & (t < win[1])
                 row.append([float(e[m1].mean()), rmse(e[m]), float(e[m].max()), n,
