@@ -234,6 +234,22 @@ def test_a_frozen_last_imu_in_a_manoeuvre_falls_back_to_the_excluded_one():
     assert all(e.virtual.health[0].state == Health.EXCLUDED for e, ti in zip(eps, t) if 11.5 <= ti < 20.0)
 
 
+def test_a_frozen_last_imu_falls_back_at_once_to_an_excluded_imu_whose_gyro_is_not_in_doubt():
+    """IMU1's noise blows up ×10 (11-13.5 s, excluded for NOISE); IMU2, the last in use, freezes
+    (12.5-14.5 s) on the gentle stretch of a 20 s flight, where the two rates stay within 20 °/s. A noisy
+    gyro is still a gyro: frozen counts as no motion at once against such a spare
+    (``fallback_frozen_clean_rads``), and IMU1 is used alone, flagged degraded, until IMU2 delivers again.
+    Before, the frozen reading stayed in the output: 9.5° RMS on average over the window in
+    ``bench/double_faults.py`` (20 s runs), against 0.7° for IMU1 alone."""
+    eps, t, err = _flight_errors(("0:noise:11:13.5:10", "1:stuck:12.5:14.5"), duration_s=20.0)
+    fb = [ti for e, ti in zip(eps, t) if 12.5 <= ti < 14.5 and e.virtual.degraded and e.virtual.health[0].weight == 1.0]
+    assert fb and fb[0] < 12.5 + 0.2, fb[:1]                 # stuck_s (0.1 s) after the freeze
+    assert fb[-1] > 14.4
+    assert all(e.virtual.health[0].state == Health.EXCLUDED for e, ti in zip(eps, t) if 11.5 <= ti < 20.0)
+    win = (t >= 12.5) & (t < 20.0)
+    assert err[win].max() < 3.0, err[win].max()
+
+
 def test_an_imu_back_from_a_silence_restarts_its_lane_from_the_virtual_imus_attitude():
     """IMU1's accelerometer steps (11-13.5 s; the split is held on IMU2), IMU2 is silent 12.5-14.5 s and
     IMU1 is used alone meanwhile (8.3° at most by 15.15 s). IMU2's lane stood still over the silence while

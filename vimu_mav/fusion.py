@@ -97,8 +97,8 @@ from .align import AlignParams, EpochAligner, ImuAligner, MountConfig
 from .attribution import TwoImuAttribution
 from .imustate import (EXCLUDED, FLAG_I2C, FLAG_SAT, FLAG_STALE, G0_MPS2, HARD_REASONS, HEALTHY, R_CALIBRATION,
                        R_CHIP_ERROR, R_DISAGREE_ACC, R_DISAGREE_GYR, R_I2C_ERRORS, R_MAG_DISTURBED, R_NOISE,
-                       R_REFERENCE, R_SATURATION, R_STUCK, R_TIMEOUT, R_UNRESOLVED, READMITTING, SUSPECT,
-                       ImuState, noise_powers)
+                       R_GYRO_IN_DOUBT, R_REFERENCE, R_SATURATION, R_STUCK, R_TIMEOUT, R_UNRESOLVED, READMITTING,
+                       SUSPECT, ImuState, noise_powers)
 from .magcheck import MagnetometerChecks
 from .samples import BodyImuSample, FaultReason, Health, ImuHealth, ImuSample, Quat, Vec3, VirtualImuSample
 from .slowerror import SlowError
@@ -275,8 +275,9 @@ class FusionParams:
     re-admission, came back 9 s later), the fast gyro gate at 1.
     ``fallback`` [true]: when no IMU in use has a reading with motion in it (saturated; frozen while an
     excluded IMU's rate is ``fallback_frozen_rads`` [0.35 rad/s, 20 °/s; 0: never for a frozen one] from
-    it; or none delivered), an excluded IMU that has one is used alone, flagged degraded
-    (``bench/double_faults.py``: a second fault on the last IMU in use).
+    it, or ``fallback_frozen_clean_rads`` [0: at once] for an excluded IMU whose gyro is not in doubt,
+    ``imustate.R_GYRO_IN_DOUBT``; or none delivered), an excluded IMU that has one is used alone, flagged
+    degraded (``bench/double_faults.py``: a second fault on the last IMU in use).
     ``timeout_challenge`` [true]: an IMU excluded for a timeout alone that delivers again and disagrees
     with the last IMU in use is attributed against it as a two-IMU disagreement (the last one at fault
     is excluded and the other restored; ``bench/timeout_challenge.py``); false: it waits for its
@@ -378,6 +379,7 @@ class FusionParams:
     readmit_slow_frac: float = 0.75
     fallback: bool = True
     fallback_frozen_rads: float = 0.35
+    fallback_frozen_clean_rads: float = 0.0
     timeout_challenge: bool = True
 
     def __post_init__(self) -> None:
@@ -405,6 +407,9 @@ class FusionParams:
                 raise ValueError(f"{name} must be > 0 (s)")
         if not self.fallback_frozen_rads >= 0.0:
             raise ValueError("fallback_frozen_rads must be >= 0 (rad/s; 0: a frozen reading never starts the fallback)")
+        if not self.fallback_frozen_clean_rads >= 0.0:
+            raise ValueError("fallback_frozen_clean_rads must be >= 0 (rad/s; 0: a frozen reading starts the "
+                             "fallback at once on a spare whose gyro is not in doubt)")
         for name in ("readmit_frac", "readmit_slow_frac"):
             if not 0.0 < getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in (0, 1]: a fraction of its gate's threshold")
@@ -1199,40 +1204,48 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
     def _no_motion(self, im: ImuState) -> bool:
         """Whether the reading of an IMU in use carries no motion: pinned at full range (SATURATED), or
         frozen for ``stuck_s`` while an excluded IMU's rate, low-passed over ``tau_resid_s``, is
-        ``fallback_frozen_rads`` from it (then for as long as it stays frozen). A frozen reading at rest
-        is still the right one, and a spare with a bias would be worse: frozen counts only where the
-        spare's rate says the body turns. (A healthy simulated BNO055 repeats a reading for one sample at
-        most, 10 ms at 100 Hz, 2.5 ms at 400 Hz: ``stuck_s`` is 0.1 s.)"""
+        ``fallback_frozen_rads`` from it, or ``fallback_frozen_clean_rads`` (0: at once) where that IMU's
+        gyro is not in doubt (``R_GYRO_IN_DOUBT``: excluded for noise, an accelerometer split, a timeout),
+        then for as long as it stays frozen. A frozen reading at rest is still the right one, and a spare
+        with a gyro bias would be worse: against such a spare frozen counts only where its rate says the
+        body turns. A spare excluded for noise or its accelerometer still has a gyro to go by, and no
+        healthy chip's reading stays frozen: a simulated BNO055 repeats a reading for one sample at most,
+        10 ms at 100 Hz, 2.5 ms at 400 Hz, and ``stuck_s`` is 0.1 s. Its accelerometer is frozen too."""
         if im.saturated:
             return True
         p = self.params
-        if p.fallback_frozen_rads <= 0.0 or im.stuck_n < p.stuck_min_samples or \
-                (im.last_sample_t or 0) - im.stuck_t0 < p.stuck_s * 1e6 - 1:
+        if im.stuck_n < p.stuck_min_samples or (im.last_sample_t or 0) - im.stuck_t0 < p.stuck_s * 1e6 - 1:
             return False
         if self._fallback is not None:
             return True
-        lim = p.fallback_frozen_rads
         for o in self._imus:
-            if o.state == EXCLUDED and o.present and norm3(o.lp_r[0], o.lp_r[1], o.lp_r[2]) > lim:
-                return True
+            if o.state == EXCLUDED and o.present:
+                d = norm3(o.lp_r[0], o.lp_r[1], o.lp_r[2])
+                if o.excl_reasons & R_GYRO_IN_DOUBT:
+                    if 0.0 < p.fallback_frozen_rads < d:
+                        return True
+                elif d >= p.fallback_frozen_clean_rads:
+                    return True
         return False
 
     def _spare(self) -> ImuState | None:
         """The excluded IMU to use alone when none in use has a reading with motion in it: one that
-        delivered one within range this epoch, the one in use already, else the one clean for longest
-        (then the lower index), so that two spares delivering in turn do not alternate. Its exclusion
-        stands (it is re-admitted only by :meth:`_readmission`); its bias or noise still carries the
-        motion, a pinned ±2000 °/s, a frozen reading or a gap in a manoeuvre do not
-        (bench/double_faults.py)."""
+        delivered one within range this epoch, the one in use already, else one whose gyro is not in doubt
+        (``R_GYRO_IN_DOUBT``) before one whose gyro is, and among those the one clean for longest (then the
+        lower index), so that two spares delivering in turn do not alternate. Its exclusion stands (it is
+        re-admitted only by :meth:`_readmission`); its bias or noise still carries the motion, a pinned
+        ±2000 °/s, a frozen reading or a gap in a manoeuvre do not (bench/double_faults.py)."""
         if self._fallback is not None:
             cur = self._imus[self._fallback]
             if cur.state == EXCLUDED and cur.present and not cur.saturated:
                 return cur                   # the one in use already, while it delivers
         best = None
+        best_key = (False, 0.0)
         for im in self._imus:
-            if im.state == EXCLUDED and im.present and not im.saturated and \
-                    (best is None or im.clean_s > best.clean_s):
-                best = im
+            if im.state == EXCLUDED and im.present and not im.saturated:
+                key = (not im.excl_reasons & R_GYRO_IN_DOUBT, im.clean_s)
+                if best is None or key > best_key:
+                    best, best_key = im, key
         return best
 
     def _set_fallback(self, k: int | None, t: int) -> None:

@@ -30,6 +30,9 @@ R_REFERENCE = int(FaultReason.REFERENCE)
 R_MAG_DISTURBED = int(FaultReason.MAG_DISTURBED)
 R_UNRESOLVED = int(FaultReason.UNRESOLVED)
 HARD_REASONS = R_TIMEOUT | R_STUCK | R_SATURATION | R_I2C_ERRORS | R_CHIP_ERROR | R_NOISE
+#: exclusion reasons that leave an IMU's gyro in doubt (a noise blow-up is not among them: its white noise
+#: integrates to little; an accelerometer split or a timeout says nothing against the gyro)
+R_GYRO_IN_DOUBT = R_STUCK | R_DISAGREE_GYR | R_CHIP_ERROR
 # Health members as module constants: looking a member up on the enum class costs ~0.1 µs, and the hot
 # path compares states dozens of times per epoch
 HEALTHY = Health.HEALTHY

@@ -20,6 +20,7 @@ from .ahrs import make_estimator
 from .align import MountConfig
 from .calib import ImuCalibration
 from .fusion import FusionParams, VirtualImu
+from .imustate import R_GYRO_IN_DOUBT
 from .weighting import fuse_attitudes, fuse_vectors
 from .nav import Navigator, NavParams
 from .rotations import quat_conj, quat_from_matrix
@@ -120,12 +121,12 @@ class _PeriodTracker:
         return d if DT_MIN_S <= d <= self._max else None
 
 
+#: exclusion reasons that leave an IMU's gyro in doubt (imustate.R_GYRO_IN_DOUBT): a fallback on such an
+#: IMU (every IMU in use silent) integrated its gyro, and the virtual IMU's attitude is then no reference
+#: for a lane back from a silence
+GYRO_IN_DOUBT = FaultReason(R_GYRO_IN_DOUBT)
 #: exclusion reasons whose samples reached the virtual IMU before the exclusion (a timeout, an I²C error
 #: or a saturated reading never does: nothing for a look-back to undo; a switch happens for any reason)
-#: exclusion reasons that leave an IMU's gyro in doubt: a fallback on such an IMU (every IMU in use silent)
-#: integrated its gyro, and the virtual IMU's attitude is then no reference for a lane back from a silence
-#: (a noise blow-up is not among them: its white noise integrates to little)
-GYRO_IN_DOUBT = FaultReason.STUCK | FaultReason.DISAGREE_GYR | FaultReason.CHIP_ERROR
 CONTAMINATING = (FaultReason.STUCK | FaultReason.NOISE | FaultReason.DISAGREE_GYR | FaultReason.DISAGREE_ACC
                  | FaultReason.REFERENCE | FaultReason.UNRESOLVED | FaultReason.CHIP_ERROR)
 
