@@ -6,8 +6,9 @@ never excluded for: a reading pinned at full range (saturation), frozen (stuck),
 is still excluded then (its re-admission needs 10 s clean). Over [12.5, 20) s the script prints, per pair
 of kinds, the attitude RMSE of the estimator on the virtual IMU (over the epochs with an output) and the
 share of epochs that had one. It prints them with the fallback (``FusionParams.fallback``: when no IMU
-in use has a reading within range, pinned or none, an excluded IMU that has one is used alone, flagged
-degraded) and without it (``fallback=false``: the last IMU's reading is used whatever it is, and an
+in use has a reading with motion in it, pinned, frozen or none, an excluded IMU that has one is used
+alone, flagged degraded; a frozen one counts at once against a spare whose gyro is not in doubt, else
+where the spare's rate is 20 °/s from it) and without it (``fallback=false``: the last IMU's reading is used whatever it is, and an
 epoch with only excluded IMUs has no output). For reference it prints IMU A alone through the same
 estimator (the spare, fault included).
 
