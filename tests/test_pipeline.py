@@ -522,6 +522,35 @@ def test_a_lane_switch_counts_as_an_estimate_reset_in_odometry():
     assert abs(abs(float(np.dot(eps[i].nav.q_nb, lane))) - 1.0) < 1e-12
 
 
+def test_a_relabelled_exclusion_switches_to_the_lane_once():
+    """A 5 °/s gyro step on IMU1 in flight: the split is excluded unresolved (the output switched to IMU2's
+    lane), then attributed, an event EXCLUDED -> EXCLUDED. That second event switched again: the lane the
+    output already ran on, a second estimate reset in ODOMETRY's reset_counter. Now one switch, one reset."""
+    from vimu_mav.ahrs import QuatFilter
+    from vimu_mav.fusion import FusionEvent
+    from vimu_mav.pipeline import LaneRecovery
+    from vimu_mav.samples import FaultReason, Health
+
+    cfg = SimConfig(scenario="flight", duration_s=20.0, seed=0, faults=("0:gyro_bias_step:11:20:2.88675",))
+    sim = BoardSim(cfg)
+    events, _ = decode_all(b"".join(b for _, b in sim.wire()))
+    p = Pipeline(PipelineConfig(mounts=sim_mounts(sim)))
+    eps = [e for ev in events for e in p.step(ev)]
+    ex = [x for ep in eps for x in ep.events if x.startswith("IMU1 EXCLUDED")]
+    assert ex == ["IMU1 EXCLUDED: excluded (DISAGREE_GYR|UNRESOLVED)",
+                  "IMU1 EXCLUDED: fault attributed (DISAGREE_GYR|REFERENCE)"], ex
+    assert p.recovery.switches == p.recovery.recoveries == 1
+    assert eps[-1].nav.reset_counter == eps[0].nav.reset_counter + 1
+    # the rule itself: a relabelling alone is no exclusion to switch for
+    t = 10_000_000
+    lane, fused = QuatFilter(), QuatFilter()
+    ev = [FusionEvent(t, 1, Health.EXCLUDED, Health.EXCLUDED, FaultReason.DISAGREE_GYR, "")]
+    rec = LaneRecovery()
+    assert not rec.on_events(fused, ev, [lane.quat, None], (1.0, 0.0), t, [lane.gyr_bias_rads, None],
+                             [(0.0,) * 3] * 2, [t, t], [lane, QuatFilter()])
+    assert rec.recoveries == 0
+
+
 def test_the_estimator_follows_the_virtual_imus_offset_release():
     """A dropout excludes IMU2; as IMU1's offset is released the fused gyro's bias moves, and the estimator's
     bias estimate moves with it by exactly the reported shift (beside its own slow Kalman updates)."""

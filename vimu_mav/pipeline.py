@@ -199,7 +199,9 @@ class LaneRecovery:
         rad/s): each lane's gyro bias estimate and the fusion's relative offset of that IMU, for the bias
         handover; ``agreed_us[k]``: when IMU k last agreed with the others (fusion.VirtualImu.agreed_us),
         for the choice between look-back and switch."""
-        excl = [e for e in events if e.new == Health.EXCLUDED]
+        # (an event EXCLUDED -> EXCLUDED only relabels an exclusion the output has been switched for, e.g.
+        # "fault attributed" after "unresolved": switching again only counted a second estimate reset)
+        excl = [e for e in events if e.new == Health.EXCLUDED and e.old != Health.EXCLUDED]
         out = {e.imu for e in excl}
         if not out or not hasattr(est, "set_attitude"):
             return False
