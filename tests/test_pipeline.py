@@ -541,14 +541,18 @@ def test_a_relabelled_exclusion_switches_to_the_lane_once():
                   "IMU1 EXCLUDED: fault attributed (DISAGREE_GYR|REFERENCE)"], ex
     assert p.recovery.switches == p.recovery.recoveries == 1
     assert eps[-1].nav.reset_counter == eps[0].nav.reset_counter + 1
-    # the rule itself: a relabelling alone is no exclusion to switch for
+    # the rule itself: a relabelling after the switch is none, after a fallback (off the lanes) it is one
     t = 10_000_000
     lane, fused = QuatFilter(), QuatFilter()
-    ev = [FusionEvent(t, 1, Health.EXCLUDED, Health.EXCLUDED, FaultReason.DISAGREE_GYR, "")]
     rec = LaneRecovery()
-    assert not rec.on_events(fused, ev, [lane.quat, None], (1.0, 0.0), t, [lane.gyr_bias_rads, None],
+
+    def on(old: Health) -> bool:
+        ev = [FusionEvent(t, 1, old, Health.EXCLUDED, FaultReason.DISAGREE_GYR, "")]
+        return rec.on_events(fused, ev, [lane.quat, None], (1.0, 0.0), t, [lane.gyr_bias_rads, None],
                              [(0.0,) * 3] * 2, [t, t], [lane, QuatFilter()])
-    assert rec.recoveries == 0
+    assert on(Health.SUSPECT) and not on(Health.EXCLUDED) and rec.recoveries == 1
+    rec.off_lanes()
+    assert on(Health.EXCLUDED) and rec.recoveries == 2
 
 
 def test_the_estimator_follows_the_virtual_imus_offset_release():

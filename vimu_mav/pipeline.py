@@ -172,6 +172,7 @@ class LaneRecovery:
         self.recoveries = 0
         self.switches = 0                        # of them, switches to the lane
         self.last_t_us = -(1 << 62)             # time of the newest history entry
+        self._switched: set[int] = set()         # IMUs whose exclusion the output was handed to the lanes for
 
     def observe(self, t_us: int, q_fused: Sequence[float], lanes: Sequence[Sequence[float] | None]) -> None:
         h = self._hist
@@ -186,6 +187,12 @@ class LaneRecovery:
         """Drop the history (the estimators restarted: a look-back across it would mix two attitudes)."""
         self._hist.clear()
         self.last_t_us = -(1 << 62)
+        self._switched.clear()
+
+    def off_lanes(self) -> None:
+        """The output ran on what no lane has (a fallback on an excluded IMU): the next relabelling of an
+        exclusion hands it to the lanes again."""
+        self._switched.clear()
 
     def on_events(self, est: Any, events: Sequence[Any], lanes: Sequence[Sequence[float] | None],
                   weights: Sequence[float], t_us: int, lane_biases: Sequence[Sequence[float] | None] = (),
@@ -199,9 +206,14 @@ class LaneRecovery:
         rad/s): each lane's gyro bias estimate and the fusion's relative offset of that IMU, for the bias
         handover; ``agreed_us[k]``: when IMU k last agreed with the others (fusion.VirtualImu.agreed_us),
         for the choice between look-back and switch."""
-        # (an event EXCLUDED -> EXCLUDED only relabels an exclusion the output has been switched for, e.g.
-        # "fault attributed" after "unresolved": switching again only counted a second estimate reset)
-        excl = [e for e in events if e.new == Health.EXCLUDED and e.old != Health.EXCLUDED]
+        # an event EXCLUDED -> EXCLUDED relabels an exclusion ("fault attributed" after "unresolved"): where
+        # the output was handed to the lanes for it and has run on them since, switching again only
+        # counted a second estimate reset; after a fallback it is the way back to the lanes
+        sw = self._switched
+        excl = [e for e in events if e.new == Health.EXCLUDED and not (e.old == Health.EXCLUDED and e.imu in sw)]
+        for e in events:
+            if e.new != Health.EXCLUDED:
+                sw.discard(e.imu)
         out = {e.imu for e in excl}
         if not out or not hasattr(est, "set_attitude"):
             return False
@@ -254,6 +266,7 @@ class LaneRecovery:
                 est.set_gyr_bias(v)
         self._hist.clear()                                            # the history before is superseded
         self.last_t_us = -(1 << 62)
+        sw.update(out)
         self.recoveries += 1
         log.info("t=%.3f s: fused attitude %s after an exclusion", t_us * 1e-6, how)
         return True
@@ -701,6 +714,8 @@ class Pipeline:
         if self._stale:
             restarted = self._restart_estimates(t_us, self._stale)
         if v.degraded:
+            if self.recovery is not None and any(h.state == Health.EXCLUDED and h.weight > 0.0 for h in v.health):
+                self.recovery.off_lanes()                # a fallback: the output is off the lanes
             for h in v.health:
                 if h.state == Health.EXCLUDED and h.weight > 0.0 and h.reasons & GYRO_IN_DOUBT:
                     for k, b in enumerate(bodies):      # a fallback on a gyro in doubt: the lanes silent now
