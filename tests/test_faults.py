@@ -273,6 +273,19 @@ def test_gyro_bias_step_in_flight():
     assert rms(ef[win]) <= 1.2 * rms(ek[win, 1])
 
 
+def test_a_gyro_step_just_after_a_lost_sample_is_a_disagreement_not_noise():
+    """Flight seed 1, a 5 °/s gyro step on IMU1 at 11 s: two spectra a lost chip sample had disturbed were
+    still in its noise floor's median when the step disturbed the next two, and IMU1 was excluded for NOISE
+    in 0.21 s. The floor that rose must have risen in its latest two disjoint blocks too: it is now a gyro
+    disagreement, excluded and attributed within 1 s, and never flagged noisy."""
+    cfg = SimConfig(scenario="flight", duration_s=30.0, seed=1, n_imu=2, faults=("0:gyro_bias_step:11:13.5:2.887",))
+    t, ef, ek, w, ev = simulate(cfg)
+    e = first_attributed_exclusion(ev, 0)
+    assert e is not None and e.t_us * 1e-6 - 11.0 <= 1.0 and e.reasons & FaultReason.DISAGREE_GYR
+    assert not any(x.reasons & FaultReason.NOISE for x in ev), [x.text for x in ev if x.reasons & FaultReason.NOISE]
+    assert first_attributed_exclusion(ev, 1) is None
+
+
 def test_nominal_flight_no_exclusion_and_three_imus():
     """A nominal flight (vibration, turns, 30° tilts, lever arms) with three IMUs: nothing excluded,
     all three used, and the fused attitude no worse than the worst single IMU."""

@@ -82,6 +82,33 @@ def test_a_lost_chip_sample_does_not_lift_the_floor_but_would_without_the_median
     assert single.max() > 10.0 * clean.max(), (single.max(), clean.max())
 
 
+def _floors_recent(x: np.ndarray) -> np.ndarray:
+    """(spectra, 2): each spectrum's gyro floor (the median of five) and ``recent`` gyro floor."""
+    nf = NoiseFloor()
+    return np.array([(nf.floors[0], nf.recent[0]) for v in x if nf.update(v.tolist())])
+
+
+def test_a_bias_step_after_a_lost_sample_lifts_the_median_but_not_the_recent_floor():
+    """Flight seed 1 had it: a lost chip sample disturbed two overlapping blocks, a 5 °/s gyro step one
+    block later the next two, four of the five in the median, which rose ×15 and excluded the IMU as
+    noisy. ``recent`` (the newest block and the one two before it, which do not overlap) stays at the
+    floor; a white blow-up lifts both alike."""
+    k = 60
+    x = np.delete(_stream(1200, 7), 12 * k + 6, axis=0)      # the lost sample: in spectra k and k + 1
+    x[12 * (k + 4) + 6:, :3] += 0.05                          # a 2.9 °/s step per axis: spectra k + 4, k + 5
+    f = _floors_recent(x)
+    nominal = np.median(f[5:k - 2, 0])
+    assert f[:, 0].max() > 10.0 * nominal                    # what the median of five alone saw
+    assert f[5:, 1].max() < 3.0 * nominal, f[5:, 1].max() / nominal
+    y = _stream(1200, 7)
+    y[600:, :3] += np.random.default_rng(8).standard_normal((600, 3)) * SIG_G * 10.0
+    g = _floors_recent(y)
+    up_median = int(np.argmax(g[:, 0] > 10.0 * nominal))
+    up_recent = int(np.argmax(g[:, 1] > 10.0 * nominal))
+    assert 0 < up_median and up_recent <= up_median, (up_median, up_recent)
+    assert np.all(g[up_median:, 1] > 10.0 * nominal)
+
+
 def test_reset_starts_a_new_block_and_keeps_the_spectra():
     p = NoiseFloorParams(block=32)
     nf = NoiseFloor(p)
@@ -98,6 +125,7 @@ def test_reset_starts_a_new_block_and_keeps_the_spectra():
 def test_floors_are_nan_before_the_first_spectrum():
     nf = NoiseFloor()
     assert all(math.isnan(f) for f in nf.floors) and nf.n == 0
+    assert all(math.isnan(f) for f in nf.recent)
 
 
 @pytest.mark.parametrize("kw", [dict(block=15), dict(block=8), dict(spectra=0), dict(quantile=1.5)])

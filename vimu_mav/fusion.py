@@ -244,7 +244,9 @@ class FusionParams:
     ``noise_floor_spectra`` [5]) is ``noise_floor_ratio`` [10] × the other's (three or more: the others'
     median), which vibration lines do not reach, while it stands ``noise_other_stable`` × above its own
     baseline and the other's does not, for ``noise_floor_persist_s`` [0.05 s] (the median over spectra
-    is persistence already). Each repeated sample starts a new block, and repeats cluster where a chip's
+    is persistence already); the one that rose, by the smaller of its median and its latest two blocks
+    that do not overlap (``NoiseFloor.recent``: a gyro bias step lifts only the two blocks it lies in,
+    and with two a lost sample had disturbed just before it excluded a 5 °/s step as noise). Each repeated sample starts a new block, and repeats cluster where a chip's
     sampling instant crosses the poll's (three within 0.53 s, 2 × 100 Hz, flight seed 21, IMU 2): with
     32 samples that IMU took no spectrum for 0.88 s, and after the last repeat the median needed three
     new spectra, 32 + 2 × 16 samples (0.64 s; 24 + 2 × 12, 0.48 s, with 24), so a ×10 blow-up was
@@ -1304,10 +1306,19 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
         lo = self._nf_min
         return (f[0] if f[0] > lo[0] else lo[0], f[1] if f[1] > lo[1] else lo[1])
 
-    def _floor_ratio(self, im: ImuState, pool: list[ImuState]) -> float:
-        """The larger of IMU ``im``'s spectral noise floors (gyro, accel) over the others' median."""
-        fo = [self._floors(o) for o in pool if o is not im]
+    def _floors_hi(self, im: ImuState) -> tuple[float, float]:
+        """IMU ``im``'s spectral noise floors as evidence that they rose: each the smaller of the median
+        floor and of the latest two blocks that do not overlap (``NoiseFloor.recent``; a step in one
+        sample lifts only the two overlapping blocks it lies in)."""
         f = self._floors(im)
+        r = im.nf.recent
+        return (r[0] if r[0] < f[0] else f[0], r[1] if r[1] < f[1] else f[1])
+
+    def _floor_ratio(self, im: ImuState, pool: list[ImuState]) -> float:
+        """The larger of IMU ``im``'s spectral noise floors (gyro, accel; :meth:`_floors_hi`) over the
+        others' median."""
+        fo = [self._floors(o) for o in pool if o is not im]
+        f = self._floors_hi(im)
         rg = f[0] / median([x[0] for x in fo])
         ra = f[1] / median([x[1] for x in fo])
         return rg if rg > ra else ra
@@ -1354,10 +1365,12 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
                 if a.Fbase is None or b.Fbase is None:
                     a.Fbase, b.Fbase = fa, fb
                 Ba, Bb = a.Fbase, b.Fbase
-                fl_a = (fa[0] > fr * fb[0] and fb[0] < st * Bb[0] and fa[0] > st * Ba[0]) or \
-                    (fa[1] > fr * fb[1] and fb[1] < st * Bb[1] and fa[1] > st * Ba[1])
-                fl_b = (fb[0] > fr * fa[0] and fa[0] < st * Ba[0] and fb[0] > st * Bb[0]) or \
-                    (fb[1] > fr * fa[1] and fa[1] < st * Ba[1] and fb[1] > st * Bb[1])
+                # (the one that rose by its latest two disjoint blocks too: _floors_hi)
+                ha, hb = self._floors_hi(a), self._floors_hi(b)
+                fl_a = (ha[0] > fr * fb[0] and fb[0] < st * Bb[0] and ha[0] > st * Ba[0]) or \
+                    (ha[1] > fr * fb[1] and fb[1] < st * Bb[1] and ha[1] > st * Ba[1])
+                fl_b = (hb[0] > fr * fa[0] and fa[0] < st * Ba[0] and hb[0] > st * Bb[0]) or \
+                    (hb[1] > fr * fa[1] and fa[1] < st * Ba[1] and hb[1] > st * Bb[1])
             a.noise_fl_s = a.noise_fl_s + dt if fl_a else 0.0
             b.noise_fl_s = b.noise_fl_s + dt if fl_b else 0.0
             a.noise_s = a.noise_s + dt if hit_a or fl_a else 0.0

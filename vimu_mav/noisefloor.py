@@ -60,12 +60,18 @@ class NoiseFloor:
     """Noise floors of the channel groups of one sample stream (default: gyro 0–2, accel 3–5).
 
     ``update(v)`` takes one fresh sample and returns True when a new spectrum changed :attr:`floors`
-    (NaN before the first); ``n`` counts the spectra so far; ``reset()`` after a gap (a block must be
-    contiguous).
+    (NaN before the first) and :attr:`recent`; ``n`` counts the spectra so far; ``reset()`` after a gap (a
+    block must be contiguous).
+
+    :attr:`recent` is the smaller of two single spectra's floors, the newest one's and the one's two
+    before it, the latest two blocks that do not overlap (NaN before the third spectrum). A white blow-up
+    lifts both once it has lasted a block and a half; a step in the signal (a bias fault) lifts only the
+    two overlapping blocks it lies in, and with two blocks a lost chip sample had disturbed just before,
+    it lifted the median of five too (flight seed 1, a 5 °/s gyro step, excluded as noise in 0.21 s).
     """
 
-    __slots__ = ("params", "groups", "floors", "n", "_buf", "_since", "_ring", "_proj", "_norm", "_lo",
-                 "_iq", "_G", "_N", "_hop")
+    __slots__ = ("params", "groups", "floors", "recent", "n", "_buf", "_since", "_ring", "_bq", "_proj", "_norm",
+                 "_lo", "_iq", "_G", "_N", "_hop")
 
     def __init__(self, params: NoiseFloorParams = NoiseFloorParams(),
                  groups: Sequence[Sequence[int]] = ((0, 1, 2), (3, 4, 5))) -> None:
@@ -87,10 +93,14 @@ class NoiseFloor:
         nb = N // 2 - self._lo             # bins 2 … N/2 − 1
         self._iq = min(nb - 1, int(params.quantile * (nb - 1) + 0.5))
         self.floors: tuple[float, ...] = tuple(math.nan for _ in self.groups)
+        # the smaller of the floors of the newest spectrum alone and of the one two before it (the latest two
+        # blocks that do not overlap); NaN before the third spectrum
+        self.recent: tuple[float, ...] = self.floors
         self.n = 0                         # spectra taken so far
         self._buf: list[Sequence[float]] = []
         self._since = 0
         self._ring = np.zeros((params.spectra, nb, len(self.groups)))   # the last spectra, circular
+        self._bq: list[np.ndarray] = []    # the last three spectra's own floors (per group)
 
     def reset(self) -> None:
         """Forget the current block (a gap in the samples); the spectra already taken are kept."""
@@ -111,13 +121,19 @@ class NoiseFloor:
         X = np.fft.rfft(x, axis=0)[self._lo:self._hop]
         ring = self._ring
         m = ring.shape[0]
-        ring[self.n % m] = ((X.real ** 2 + X.imag ** 2) * self._norm) @ self._G
+        P = ring[self.n % m] = ((X.real ** 2 + X.imag ** 2) * self._norm) @ self._G
         self.n += 1
+        iq = self._iq
+        bq = self._bq
+        bq.append(np.partition(P, iq, axis=0)[iq])
+        if len(bq) > 3:
+            del bq[0]
+        if len(bq) == 3:
+            self.recent = tuple(float(f) for f in np.minimum(bq[0], bq[2]))
         if self.n >= m:
             # per-bin median of the last m spectra (m odd: the middle order statistic)
             S = np.partition(ring, m // 2, axis=0)[m // 2] if m % 2 else np.median(ring, axis=0)
         else:
             S = np.median(ring[:self.n], axis=0)
-        iq = self._iq
         self.floors = tuple(float(f) for f in np.partition(S, iq, axis=0)[iq])
         return True
