@@ -8,8 +8,8 @@ of kinds, the attitude RMSE of the estimator on the virtual IMU (over the epochs
 share of epochs that had one. It prints them with the fallback (``FusionParams.fallback``: when no IMU
 in use has a reading with motion in it, pinned, frozen or none, an excluded IMU that has one is used
 alone, flagged degraded; a frozen one counts at once against a spare whose gyro is not in doubt, else
-where the spare's rate is 20 °/s from it) and without it (``fallback=false``: the last IMU's reading is used whatever it is, and an
-epoch with only excluded IMUs has no output). For reference it prints IMU A alone through the same
+where the spare's rate is 20 °/s from it) and without it (``fallback=false``: the last IMU's reading is
+used whatever it is, and an epoch with only excluded IMUs has no output). For reference it prints IMU A alone through the same
 estimator (the spare, fault included).
 
     python bench/double_faults.py              # flight, 3 boards, each IMU first in turn

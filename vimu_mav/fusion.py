@@ -246,8 +246,9 @@ class FusionParams:
     baseline and the other's does not, for ``noise_floor_persist_s`` [0.05 s] (the median over spectra
     is persistence already); the one that rose, by the smaller of its median and its latest two blocks
     that do not overlap (``NoiseFloor.recent``: a gyro bias step lifts only the two blocks it lies in,
-    and with two a lost sample had disturbed just before it excluded a 5 °/s step as noise). Each repeated sample starts a new block, and repeats cluster where a chip's
-    sampling instant crosses the poll's (three within 0.53 s, 2 × 100 Hz, flight seed 21, IMU 2): with
+    and with two a lost sample had disturbed just before it excluded a 5 °/s step as noise). Each
+    repeated sample starts a new block, and repeats cluster where a chip's sampling instant crosses the
+    poll's (three within 0.53 s, 2 × 100 Hz, flight seed 21, IMU 2): with
     32 samples that IMU took no spectrum for 0.88 s, and after the last repeat the median needed three
     new spectra, 32 + 2 × 16 samples (0.64 s; 24 + 2 × 12, 0.48 s, with 24), so a ×10 blow-up was
     excluded after 1.04 s, the largest of 48 (24 boards, ``python bench/faults.py --kinds noise --seeds
@@ -276,10 +277,10 @@ class FusionParams:
     manoeuvres; at 0.5 of the gate, 0.2 °/s, one board of 6, ``tests/test_faults.py``'s in-flight
     re-admission, came back 9 s later), the fast gyro gate at 1.
     ``fallback`` [true]: when no IMU in use has a reading with motion in it (saturated; frozen while an
-    excluded IMU's rate is ``fallback_frozen_rads`` [0.35 rad/s, 20 °/s; 0: never for a frozen one] from
-    it, or ``fallback_frozen_clean_rads`` [0: at once] for an excluded IMU whose gyro is not in doubt,
-    ``imustate.R_GYRO_IN_DOUBT``; or none delivered), an excluded IMU that has one is used alone, flagged
-    degraded (``bench/double_faults.py``: a second fault on the last IMU in use).
+    excluded IMU whose gyro is in doubt, ``imustate.R_GYRO_IN_DOUBT``, has a rate ``fallback_frozen_rads``
+    [0.35 rad/s, 20 °/s; 0: never against such a spare] from it, or one whose gyro is not in doubt
+    ``fallback_frozen_clean_rads`` [0: at once]; or none delivered), an excluded IMU that has one is used
+    alone, flagged degraded (``bench/double_faults.py``: a second fault on the last IMU in use).
     ``timeout_challenge`` [true]: an IMU excluded for a timeout alone that delivers again and disagrees
     with the last IMU in use is attributed against it as a two-IMU disagreement (the last one at fault
     is excluded and the other restored; ``bench/timeout_challenge.py``); false: it waits for its
@@ -408,7 +409,8 @@ class FusionParams:
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"{name} must be > 0 (s)")
         if not self.fallback_frozen_rads >= 0.0:
-            raise ValueError("fallback_frozen_rads must be >= 0 (rad/s; 0: a frozen reading never starts the fallback)")
+            raise ValueError("fallback_frozen_rads must be >= 0 (rad/s; 0: a frozen reading never starts the "
+                             "fallback on a spare whose gyro is in doubt)")
         if not self.fallback_frozen_clean_rads >= 0.0:
             raise ValueError("fallback_frozen_clean_rads must be >= 0 (rad/s; 0: a frozen reading starts the "
                              "fallback at once on a spare whose gyro is not in doubt)")
@@ -1212,7 +1214,8 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
         with a gyro bias would be worse: against such a spare frozen counts only where its rate says the
         body turns. A spare excluded for noise or its accelerometer still has a gyro to go by, and no
         healthy chip's reading stays frozen: a simulated BNO055 repeats a reading for one sample at most,
-        10 ms at 100 Hz, 2.5 ms at 400 Hz, and ``stuck_s`` is 0.1 s. Its accelerometer is frozen too."""
+        10 ms at 100 Hz, 2.5 ms at 400 Hz, and ``stuck_s`` is 0.1 s (the frozen IMU's accelerometer is
+        frozen with its gyro, so it corrects nothing either)."""
         if im.saturated:
             return True
         p = self.params
