@@ -1317,13 +1317,17 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
         r = im.nf.recent
         return (r[0] if r[0] < f[0] else f[0], r[1] if r[1] < f[1] else f[1])
 
-    def _floor_ratio(self, im: ImuState, pool: list[ImuState]) -> float:
-        """The larger of IMU ``im``'s spectral noise floors (gyro, accel; :meth:`_floors_hi`) over the
-        others' median."""
+    def _floor_ratio(self, im: ImuState, pool: list[ImuState], gate: float) -> float:
+        """The larger of IMU ``im``'s spectral noise floors (gyro, accel) over the others' median; where it
+        passes ``gate``, with its floors as :meth:`_floors_hi` (which are at most the median ones)."""
         fo = [self._floors(o) for o in pool if o is not im]
-        f = self._floors_hi(im)
-        rg = f[0] / median([x[0] for x in fo])
-        ra = f[1] / median([x[1] for x in fo])
+        mg = median([x[0] for x in fo])
+        ma = median([x[1] for x in fo])
+        f = self._floors(im)
+        rg, ra = f[0] / mg, f[1] / ma
+        if rg > gate or ra > gate:
+            f = self._floors_hi(im)
+            rg, ra = f[0] / mg, f[1] / ma
         return rg if rg > ra else ra
 
     def _hard_evidence(self, dt: float, t: int) -> None:
@@ -1368,12 +1372,20 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
                 if a.Fbase is None or b.Fbase is None:
                     a.Fbase, b.Fbase = fa, fb
                 Ba, Bb = a.Fbase, b.Fbase
-                # (the one that rose by its latest two disjoint blocks too: _floors_hi)
-                ha, hb = self._floors_hi(a), self._floors_hi(b)
-                fl_a = (ha[0] > fr * fb[0] and fb[0] < st * Bb[0] and ha[0] > st * Ba[0]) or \
-                    (ha[1] > fr * fb[1] and fb[1] < st * Bb[1] and ha[1] > st * Ba[1])
-                fl_b = (hb[0] > fr * fa[0] and fa[0] < st * Ba[0] and hb[0] > st * Bb[0]) or \
-                    (hb[1] > fr * fa[1] and fa[1] < st * Ba[1] and hb[1] > st * Bb[1])
+                fl_a = (fa[0] > fr * fb[0] and fb[0] < st * Bb[0] and fa[0] > st * Ba[0]) or \
+                    (fa[1] > fr * fb[1] and fb[1] < st * Bb[1] and fa[1] > st * Ba[1])
+                fl_b = (fb[0] > fr * fa[0] and fa[0] < st * Ba[0] and fb[0] > st * Bb[0]) or \
+                    (fb[1] > fr * fa[1] and fa[1] < st * Ba[1] and fb[1] > st * Bb[1])
+                # ... and by its latest two disjoint blocks too (_floors_hi, at most its median floors:
+                # asked only where the median has risen)
+                if fl_a:
+                    ha = self._floors_hi(a)
+                    fl_a = (ha[0] > fr * fb[0] and fb[0] < st * Bb[0] and ha[0] > st * Ba[0]) or \
+                        (ha[1] > fr * fb[1] and fb[1] < st * Bb[1] and ha[1] > st * Ba[1])
+                if fl_b:
+                    hb = self._floors_hi(b)
+                    fl_b = (hb[0] > fr * fa[0] and fa[0] < st * Ba[0] and hb[0] > st * Bb[0]) or \
+                        (hb[1] > fr * fa[1] and fa[1] < st * Ba[1] and hb[1] > st * Bb[1])
             a.noise_fl_s = a.noise_fl_s + dt if fl_a else 0.0
             b.noise_fl_s = b.noise_fl_s + dt if fl_b else 0.0
             a.noise_s = a.noise_s + dt if hit_a or fl_a else 0.0
@@ -1388,7 +1400,7 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
             fr = p.noise_floor_ratio
             floors = all(im.nf.n >= p.noise_floor_spectra for im in pool)
             for im in pool:
-                fl = floors and self._floor_ratio(im, pool) > fr
+                fl = floors and self._floor_ratio(im, pool, fr) > fr
                 im.noise_fl_s = im.noise_fl_s + dt if fl else 0.0
                 im.noise_s = im.noise_s + dt if fl or self._noise_ratio(im, pool) > nr else 0.0
         if inuse:
@@ -1398,7 +1410,7 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
             floors = all(o.nf.n >= p.noise_floor_spectra for o in inuse)
             for im in imus:
                 if im.state == EXCLUDED and im.present and im.nvar >= nmin and im not in pool:
-                    fl = floors and im.nf.n >= p.noise_floor_spectra and self._floor_ratio(im, inuse + [im]) > fr
+                    fl = floors and im.nf.n >= p.noise_floor_spectra and self._floor_ratio(im, inuse + [im], fr) > fr
                     im.noise_fl_s = im.noise_fl_s + dt if fl else 0.0
                     hit = fl or im.pw[2] > nr * median([o.pw[2] for o in inuse]) or \
                         im.pw[3] > nr * median([o.pw[3] for o in inuse])

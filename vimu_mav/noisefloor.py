@@ -70,7 +70,7 @@ class NoiseFloor:
     it lifted the median of five too (flight seed 1, a 5 °/s gyro step, excluded as noise in 0.21 s).
     """
 
-    __slots__ = ("params", "groups", "floors", "recent", "n", "_buf", "_since", "_ring", "_bq", "_proj", "_norm",
+    __slots__ = ("params", "groups", "floors", "n", "_buf", "_since", "_ring", "_bq", "_recent", "_proj", "_norm",
                  "_lo", "_iq", "_G", "_N", "_hop")
 
     def __init__(self, params: NoiseFloorParams = NoiseFloorParams(),
@@ -93,14 +93,12 @@ class NoiseFloor:
         nb = N // 2 - self._lo             # bins 2 … N/2 − 1
         self._iq = min(nb - 1, int(params.quantile * (nb - 1) + 0.5))
         self.floors: tuple[float, ...] = tuple(math.nan for _ in self.groups)
-        # the smaller of the floors of the newest spectrum alone and of the one two before it (the latest two
-        # blocks that do not overlap); NaN before the third spectrum
-        self.recent: tuple[float, ...] = self.floors
+        self._recent: tuple[float, ...] | None = self.floors     # (recent, made when asked for: None)
         self.n = 0                         # spectra taken so far
         self._buf: list[Sequence[float]] = []
         self._since = 0
         self._ring = np.zeros((params.spectra, nb, len(self.groups)))   # the last spectra, circular
-        self._bq: list[np.ndarray] = []    # the last three spectra's own floors (per group)
+        self._bq: list[np.ndarray] = []    # the last three spectra (bins × groups)
 
     def reset(self) -> None:
         """Forget the current block (a gap in the samples); the spectra already taken are kept."""
@@ -123,13 +121,13 @@ class NoiseFloor:
         m = ring.shape[0]
         P = ring[self.n % m] = ((X.real ** 2 + X.imag ** 2) * self._norm) @ self._G
         self.n += 1
-        iq = self._iq
         bq = self._bq
-        bq.append(np.partition(P, iq, axis=0)[iq])
+        bq.append(P)
         if len(bq) > 3:
             del bq[0]
         if len(bq) == 3:
-            self.recent = tuple(float(f) for f in np.minimum(bq[0], bq[2]))
+            self._recent = None
+        iq = self._iq
         if self.n >= m:
             # per-bin median of the last m spectra (m odd: the middle order statistic)
             S = np.partition(ring, m // 2, axis=0)[m // 2] if m % 2 else np.median(ring, axis=0)
@@ -137,3 +135,16 @@ class NoiseFloor:
             S = np.median(ring[:self.n], axis=0)
         self.floors = tuple(float(f) for f in np.partition(S, iq, axis=0)[iq])
         return True
+
+    @property
+    def recent(self) -> tuple[float, ...]:
+        """The smaller of the floors of the newest spectrum alone and of the one two before it, the latest
+        two blocks that do not overlap (NaN before the third spectrum); made when asked for, which the
+        noise test does only where the median floor has risen."""
+        r = self._recent
+        if r is None:
+            bq = self._bq
+            iq = self._iq
+            lo = np.minimum(np.partition(bq[0], iq, axis=0)[iq], np.partition(bq[2], iq, axis=0)[iq])
+            r = self._recent = tuple(float(f) for f in lo)
+        return r
