@@ -447,6 +447,15 @@ class FusionEvent(NamedTuple):
     text: str
 
 
+def _floor_rose(f: Sequence[float], fo: Sequence[float], base: Sequence[float], base_o: Sequence[float],
+                ratio: float, stable: float) -> bool:
+    """Two IMUs' spectral noise floors (gyro, accel): whether this one's ``f`` rose, in either group, to
+    ``ratio`` × the other's ``fo`` while the other's stayed below ``stable`` × its baseline ``base_o`` and
+    this one's stands above ``stable`` × its own ``base`` (a frozen partner is no evidence)."""
+    return (f[0] > ratio * fo[0] and fo[0] < stable * base_o[0] and f[0] > stable * base[0]) or \
+        (f[1] > ratio * fo[1] and fo[1] < stable * base_o[1] and f[1] > stable * base[1])
+
+
 def _reason_text(r: int) -> str:
     return "|".join(m.name for m in FaultReason if m and (r & m) and m.name) or "none"
 
@@ -1372,20 +1381,10 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
                 if a.Fbase is None or b.Fbase is None:
                     a.Fbase, b.Fbase = fa, fb
                 Ba, Bb = a.Fbase, b.Fbase
-                fl_a = (fa[0] > fr * fb[0] and fb[0] < st * Bb[0] and fa[0] > st * Ba[0]) or \
-                    (fa[1] > fr * fb[1] and fb[1] < st * Bb[1] and fa[1] > st * Ba[1])
-                fl_b = (fb[0] > fr * fa[0] and fa[0] < st * Ba[0] and fb[0] > st * Bb[0]) or \
-                    (fb[1] > fr * fa[1] and fa[1] < st * Ba[1] and fb[1] > st * Bb[1])
                 # ... and by its latest two disjoint blocks too (_floors_hi, at most its median floors:
                 # asked only where the median has risen)
-                if fl_a:
-                    ha = self._floors_hi(a)
-                    fl_a = (ha[0] > fr * fb[0] and fb[0] < st * Bb[0] and ha[0] > st * Ba[0]) or \
-                        (ha[1] > fr * fb[1] and fb[1] < st * Bb[1] and ha[1] > st * Ba[1])
-                if fl_b:
-                    hb = self._floors_hi(b)
-                    fl_b = (hb[0] > fr * fa[0] and fa[0] < st * Ba[0] and hb[0] > st * Bb[0]) or \
-                        (hb[1] > fr * fa[1] and fa[1] < st * Ba[1] and hb[1] > st * Bb[1])
+                fl_a = _floor_rose(fa, fb, Ba, Bb, fr, st) and _floor_rose(self._floors_hi(a), fb, Ba, Bb, fr, st)
+                fl_b = _floor_rose(fb, fa, Bb, Ba, fr, st) and _floor_rose(self._floors_hi(b), fa, Bb, Ba, fr, st)
             a.noise_fl_s = a.noise_fl_s + dt if fl_a else 0.0
             b.noise_fl_s = b.noise_fl_s + dt if fl_b else 0.0
             a.noise_s = a.noise_s + dt if hit_a or fl_a else 0.0
