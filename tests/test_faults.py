@@ -10,9 +10,12 @@ import pytest
 from vimu_mav.ahrs import make_estimator
 from vimu_mav.align import MountConfig
 from vimu_mav.fusion import FusionParams, VirtualImu
+from vimu_mav.pipeline import Pipeline, PipelineConfig
 from vimu_mav.protocol import decode_all
 from vimu_mav.samples import FaultReason, Health, ImuSample, SampleFlags
 from vimu_mav.sim import BoardSim, SimConfig
+
+from simmounts import sim_mounts
 
 T0, T1 = 8.0, 16.0
 
@@ -242,6 +245,43 @@ def test_a_clear_gravity_separation_chooses_the_hold_before_a_weak_integrated_ev
     _, _, _, _, ev0 = simulate(cfg, FusionParams(attr_hold_gravity_ratio=0.0))
     out0 = [e for e in ev0 if e.new == Health.EXCLUDED]
     assert out0 and out0[0].imu == 0 and out0[0].reasons & FaultReason.UNRESOLVED, [e.text for e in ev0]
+
+
+def first_exclusions_in_flight(seed: int, imu: int, params: FusionParams, t_end_s: float = 17.0):
+    """The service's core (Pipeline) on a 40 s flight with a 5 °/s gyro step on ``imu`` from 15 s, up
+    to ``t_end_s``: its EXCLUDED events."""
+    sim = BoardSim(SimConfig(scenario="flight", duration_s=40.0, seed=seed, n_imu=2,
+                             faults=(f"{imu}:gyro_bias_step:15:30:2.887",)))
+    wire = b"".join(b for t, b in sim.wire() if t < t_end_s)   # truth() runs on to 40 s: the mag calibration
+    events, _ = decode_all(wire)
+    pipe = Pipeline(PipelineConfig(mounts=sim_mounts(sim, sim.truth()), fusion=params))
+    kept: list = []
+    drain = pipe.fusion.drain_events
+
+    def keep() -> list:                 # the pipeline drains the fusion's events into its epochs' texts
+        ev = drain()
+        kept.extend(ev)
+        return ev
+    pipe.fusion.drain_events = keep
+    for e in events:
+        pipe.step(e)
+    return [e for e in kept if e.new == Health.EXCLUDED]
+
+
+@pytest.mark.parametrize("imu", [0, 1])
+def test_a_gyro_step_during_a_changing_linear_acceleration_holds_the_healthy_imu_by_the_field(imu):
+    """attr_hold_field_ratio: flight seed 17 accelerates north from 1.4 to 1.7 m/s² over the 0.7 s from a
+    5 °/s step to the unresolved split's hold. The accelerometers' common direction change then lay along
+    the disagreement: the healthy IMU's propagated gravity was 0.057 rad from its accelerometer, the
+    faulty one's 0.010, so gravity held the faulty IMU, whichever of the two stepped. Its propagated field
+    direction was 0.043 rad from the pair's mean field against 0.008 for the healthy IMU (a linear
+    acceleration does not move it): with the field first the faulty IMU is the one set aside; without it
+    (0) the healthy one was, until the attribution 0.6 s later."""
+    out = first_exclusions_in_flight(17, imu, FusionParams())
+    assert out and out[0].imu == imu and out[0].t_us * 1e-6 - 15.0 <= 1.0, [e.text for e in out]
+    assert not [e for e in out if e.imu != imu], [e.text for e in out]
+    out0 = first_exclusions_in_flight(17, imu, FusionParams(attr_hold_field_ratio=0.0))
+    assert out0 and out0[0].imu == 1 - imu and out0[0].reasons & FaultReason.UNRESOLVED, [e.text for e in out0]
 
 
 @pytest.mark.parametrize("seed,imu", [(9, 1), (4, 0)])

@@ -594,17 +594,12 @@ class TwoImuAttribution:
                     n_terms += 1
                     if not calm:
                         extra += across
-            b_m = self._mag_budget()
-            mags = [im.mag for im in pair if im.mag is not None and not im.mag_excl]
-            if b_m <= p.attr_mag_max_err_rad and len(mags) == len(pair) and \
-                    all(im.obs_m is not None for im in pair):
-                um = self._field_now(pair)
-                if um is not None:
-                    gm = [norm3(im.obs_m[0] - um[0], im.obs_m[1] - um[1], im.obs_m[2] - um[2]) for im in pair]
-                    if min(gm) <= p.attr_max_lo_rad + b_m:
-                        st = [x + y for x, y in zip(st, gm)]
-                        n_terms += 1
-                        extra += b_m
+            field = self._field_terms(pair)
+            if field is not None:
+                gm, b_m = field
+                st = [x + y for x, y in zip(st, gm)]
+                n_terms += 1
+                extra += b_m
             if not n_terms:
                 return st, math.inf      # no credible reference now: no attribution
             return st, p.attr_min_rad + extra
@@ -623,6 +618,22 @@ class TwoImuAttribution:
         if self._obs_q is not None:
             return [abs(im.acc_sum[2]) / T for im in pair], p.attr_min_acc_mps2
         return [norm3(*im.acc_sum) / T for im in pair], p.attr_min_acc_mps2
+
+    def _field_terms(self, pair: list[ImuState]) -> tuple[list[float], float] | None:
+        """The field-direction term of a gyro split: per IMU, its gyro-propagated field direction against
+        the pair's mean field now (rad), and the bound b_m on that reference's own error (rad), when
+        credible: both magnetometers in use, b_m at most ``attr_mag_max_err_rad`` and the smaller term
+        at most ``attr_max_lo_rad`` + b_m. Else None."""
+        p = self.params
+        b_m = self._mag_budget()
+        if b_m > p.attr_mag_max_err_rad or not all(im.mag is not None and not im.mag_excl
+                                                   and im.obs_m is not None for im in pair):
+            return None
+        um = self._field_now(pair)
+        if um is None:
+            return None
+        gm = [norm3(im.obs_m[0] - um[0], im.obs_m[1] - um[1], im.obs_m[2] - um[2]) for im in pair]
+        return (gm, b_m) if min(gm) <= p.attr_max_lo_rad + b_m else None
 
     def _lin_scores(self, pair: list[ImuState], kind: FaultReason) -> list[float] | None:
         """An accelerometer split in motion, with an attitude reference: per IMU, the squared Mahalanobis
@@ -733,9 +744,19 @@ class TwoImuAttribution:
         sc = self._lin_scores(pair, kind) if self._obs_on else None
         if self._lin_decisive(sc):
             return a if sc[0] < sc[1] else b  # type: ignore[index]
-        # ... else (a gyro disagreement) the one whose propagated gravity lies clearly nearer its
-        # accelerometer along the disagreement, apart by more than the common error across it, ...
+        # ... else (a gyro disagreement in motion, observed for attr_min_obs_s) the one whose propagated
+        # field direction lies clearly nearer the pair's mean field, apart by more than that reference's
+        # error bound (a linear acceleration does not move it; sooner, one noisy magnetometer sample
+        # could decide; at rest gravity is clean), ...
         p = self.params
+        field = (self._field_terms(pair) if self._obs_on and kind & R_DISAGREE_GYR and not self._ref_rest
+                 and self._obs_T >= p.attr_min_obs_s else None)
+        if field is not None and p.attr_hold_field_ratio > 0.0:
+            gm, b_m = field
+            if max(gm) >= p.attr_hold_field_ratio * min(gm) and abs(gm[0] - gm[1]) >= p.attr_hold_field_rad + b_m:
+                return a if gm[0] < gm[1] else b
+        # ... else the one whose propagated gravity lies clearly nearer its accelerometer along the
+        # disagreement, apart by more than the common error across it, ...
         grav = (self._gravity_along(pair) if self._obs_on and kind & R_DISAGREE_GYR
                 and all(im.obs_a_lp is not None for im in pair) else None)
         if grav is not None and p.attr_hold_gravity_ratio > 0.0:

@@ -191,7 +191,19 @@ class FusionParams:
     (monitored rate × rotation since the onset) is at most ``attr_mag_max_err_rad`` [0.05 rad], the
     separation then growing by that bound; the same IMU designated for ``attr_persist_s``
     [0.1 s]; without evidence for either, the hold waits up to ``attr_hold_wait_s`` [0.5 s]. The hold
-    of a gyro split goes to the IMU whose gravity lies nearer its accelerometer along the disagreement
+    of a gyro split in motion, observed for ``attr_min_obs_s``, goes first to the IMU whose propagated
+    field direction lies nearer the pair's mean field when that is ``attr_hold_field_ratio`` [2; 0:
+    never] × and ``attr_hold_field_rad`` [0.005 rad] + its error bound apart, credible as in the
+    attribution: a linear acceleration that changes moves both accelerometers' direction, and along the
+    disagreement it can make the faulty IMU's gravity look the nearer (flight seed 17: 1.4 → 1.7 m/s²
+    north in the 0.7 s to the hold, 0.057 rad for the healthy IMU, 0.010 for the faulty one, whichever
+    stepped; field 0.008 against 0.043). Flight gyro steps on 24 boards (``python bench/faults.py
+    --kinds gyro_bias_step --seeds 24 --nominal 0``): wrong holds 9 of 48 → 1, largest latency 1.31 →
+    0.85 s, largest fused / healthy ratio 1.468 → 1.210; the one left is field noise (0.007 against
+    0.024 rad after 0.38 s, the faulty IMU's the smaller); 24-board hover steps and ramps, flight ramps,
+    2 × 400 Hz and uncalibrated unchanged. At rest, and sooner than ``attr_min_obs_s``, a magnetometer
+    sample's noise is as large as the drift (static seed 4: wrong with the field first at 0.16 s). Next
+    the hold goes to the IMU whose gravity lies nearer its accelerometer along the disagreement
     when that is ``attr_hold_gravity_ratio`` [2; 0: never] × and ``attr_hold_gravity_rad`` [0.005 rad]
     apart, more than the common error across it, before the statistics integrated over the wait:
     those decided hover seed 8's faster ramp (``python bench/faults.py --scenario hover --kinds
@@ -343,6 +355,8 @@ class FusionParams:
     attr_hold_wait_s: float = 0.5
     attr_hold_gravity_ratio: float = 2.0
     attr_hold_gravity_rad: float = 0.005
+    attr_hold_field_ratio: float = 2.0
+    attr_hold_field_rad: float = 0.005
     attr_hold_acc_ratio: float = 8.0
     attr_lin_lp_s: float = 0.2
     attr_lin_var_tau_s: float = 10.0
@@ -402,6 +416,10 @@ class FusionParams:
             raise ValueError("attr_hold_gravity_ratio must be >= 1 (0: the hold never goes by gravity first)")
         if not self.attr_hold_gravity_rad >= 0.0:
             raise ValueError("attr_hold_gravity_rad must be >= 0 (rad)")
+        if not (self.attr_hold_field_ratio == 0.0 or self.attr_hold_field_ratio >= 1.0):
+            raise ValueError("attr_hold_field_ratio must be >= 1 (0: the hold never goes by the field first)")
+        if not self.attr_hold_field_rad >= 0.0:
+            raise ValueError("attr_hold_field_rad must be >= 0 (rad)")
         if not (self.attr_hold_acc_ratio == 0.0 or self.attr_hold_acc_ratio >= 1.0):
             raise ValueError("attr_hold_acc_ratio must be >= 1 (0: an accelerometer split's hold never goes "
                              "by the linear acceleration's likelihood)")
