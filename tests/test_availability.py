@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from vimu_mav.align import MountConfig
+from vimu_mav.fusion import FusionParams
 from vimu_mav.pipeline import Pipeline, PipelineConfig
 from vimu_mav.protocol import decode_all
 from vimu_mav.samples import FaultReason, Health
@@ -159,13 +160,13 @@ def _truth_error_deg(eps, truth) -> np.ndarray:
 
 
 def _flight_errors(faults: tuple[str, ...], seed: int = 0, duration_s: float = 30.0, on_epoch=None,
-                   scenario: str = "flight"):
+                   scenario: str = "flight", params: FusionParams | None = None):
     """Epochs of a flight (or ``scenario``) through the service's pipeline, their times (s) and their
     attitude errors against truth (deg); ``on_epoch(pipeline, epoch)`` is called as each epoch comes out."""
     sim = BoardSim(SimConfig(scenario=scenario, duration_s=duration_s, seed=seed, faults=faults))
     truth = sim.truth()
     events, _ = decode_all(b"".join(b for _, b in sim.wire()))
-    p = Pipeline(PipelineConfig(mounts=sim_mounts(sim, truth)))
+    p = Pipeline(PipelineConfig(mounts=sim_mounts(sim, truth), fusion=params or FusionParams()))
     eps = []
     for ev in events:
         for e in p.step(ev):
@@ -248,6 +249,28 @@ def test_a_frozen_last_imu_falls_back_at_once_to_an_excluded_imu_whose_gyro_is_n
     assert all(e.virtual.health[0].state == Health.EXCLUDED for e, ti in zip(eps, t) if 11.5 <= ti < 20.0)
     win = (t >= 12.5) & (t < 20.0)
     assert err[win].max() < 3.0, err[win].max()
+
+
+def test_a_frozen_last_imu_falls_back_to_a_spare_with_a_gyro_step_once_it_is_twice_that_steps_error():
+    """IMU1's gyro steps by 5 °/s (11-13.5 s, excluded for DISAGREE_GYR); IMU2, the last in use, freezes
+    (12.5-14.5 s) in a 30 s flight (seed 1). Against a spare whose gyro is in doubt frozen counts as no
+    motion only where the spare's rate is far from the frozen one: a frozen reading at rest is right, the
+    spare's is off by its bias. The fixed 20 °/s (``fallback_frozen_rads``) left the frozen reading in
+    the output while the body turned more slowly than that; the spare's own error, its slow residual
+    before the freeze (5 °/s), says what is far: twice that (``fallback_frozen_bias_factor``). IMU1 is
+    used alone from 12.92 s: 7.0° at most over 12.5-20 s, against 13.6° with the fixed rule alone (0)."""
+    faults = ("0:gyro_bias_step:11:13.5:2.887", "1:stuck:12.5:14.5")
+    res = {}
+    for factor in (2.0, 0.0):
+        eps, t, err = _flight_errors(faults, seed=1, params=FusionParams(fallback_frozen_bias_factor=factor))
+        fb = [ti for e, ti in zip(eps, t) if 12.5 <= ti < 14.5 and e.virtual.degraded
+              and e.virtual.health[0].weight == 1.0]
+        win = (t >= 12.5) & (t < 20.0)
+        res[factor] = (fb[0] if fb else None, float(np.sqrt(np.mean(err[win] ** 2))), float(err[win].max()))
+    (fb, rms_, top), (fb0, rms0, top0) = res[2.0], res[0.0]
+    assert fb is not None and fb < 13.0, res                 # measured 12.92 s
+    assert top < 8.0 and rms_ < 5.0, res                     # measured 7.0° at most, 4.4° RMS
+    assert (fb0 is None or fb0 > 13.0) and top0 > top + 3.0, res   # 20 °/s alone: 13.6°, 8.6° RMS
 
 
 def test_an_imu_back_from_a_silence_restarts_its_lane_from_the_virtual_imus_attitude():

@@ -290,9 +290,14 @@ class FusionParams:
     re-admission, came back 9 s later), the fast gyro gate at 1.
     ``fallback`` [true]: when no IMU in use has a reading with motion in it (saturated; frozen while an
     excluded IMU whose gyro is in doubt, ``imustate.R_GYRO_IN_DOUBT``, has a rate ``fallback_frozen_rads``
-    [0.35 rad/s, 20 °/s; 0: never against such a spare] from it, or one whose gyro is not in doubt
-    ``fallback_frozen_clean_rads`` [0: at once]; or none delivered), an excluded IMU that has one is used
-    alone, flagged degraded (``bench/double_faults.py``: a second fault on the last IMU in use).
+    [0.35 rad/s, 20 °/s; 0: never against such a spare] from it, or ``fallback_frozen_bias_factor`` [2;
+    0: that alone] × its own error if less, the norm of its slow gyro residual to the IMUs in use as of
+    the last epoch none repeated its reading (a frozen reading further than twice the spare's error
+    from the spare's is the worse of the two; ``python bench/double_faults.py --duration 30``, a 5 °/s
+    gyro step then the last IMU frozen: 6.23° RMS, 18.0° at most → 4.14°, 5.7°), or one whose gyro is
+    not in doubt ``fallback_frozen_clean_rads`` [0: at once]; or none delivered), an excluded IMU that
+    has one is used alone, flagged degraded (``bench/double_faults.py``: a second fault on the last IMU
+    in use).
     ``timeout_challenge`` [true]: an IMU excluded for a timeout alone that delivers again and disagrees
     with the last IMU in use is attributed against it as a two-IMU disagreement (the last one at fault
     is excluded and the other restored; ``bench/timeout_challenge.py``); false: it waits for its
@@ -397,6 +402,7 @@ class FusionParams:
     fallback: bool = True
     fallback_frozen_rads: float = 0.35
     fallback_frozen_clean_rads: float = 0.0
+    fallback_frozen_bias_factor: float = 2.0
     timeout_challenge: bool = True
 
     def __post_init__(self) -> None:
@@ -429,6 +435,8 @@ class FusionParams:
         if not self.fallback_frozen_rads >= 0.0:
             raise ValueError("fallback_frozen_rads must be >= 0 (rad/s; 0: a frozen reading never starts the "
                              "fallback on a spare whose gyro is in doubt)")
+        if not self.fallback_frozen_bias_factor >= 0.0:
+            raise ValueError("fallback_frozen_bias_factor must be >= 0 (0: fallback_frozen_rads alone)")
         if not self.fallback_frozen_clean_rads >= 0.0:
             raise ValueError("fallback_frozen_clean_rads must be >= 0 (rad/s; 0: a frozen reading starts the "
                              "fallback at once on a spare whose gyro is not in doubt)")
@@ -1143,6 +1151,7 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
             ref = used[0].y
         else:
             return
+        repeating = any(u.stuck_n >= 2 for u in used)   # an IMU in use repeating its reading (frozen?)
         for im in self._imus:
             if not im.present:
                 continue
@@ -1165,6 +1174,8 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
             ls = im.lp_slow
             for c in range(3):
                 ls[c] += ks * ((y[c] - r[c]) - ls[c])
+            if im.state == EXCLUDED and not repeating:
+                im.res_slow = norm3(ls[0], ls[1], ls[2])
             self._gates(im, norm3(lp[0], lp[1], lp[2]) / thr_g, dead_norm3(ls, dz) / thr_s,
                         norm3(lp[3], lp[4], lp[5]) / thr_a, dt)
 
@@ -1235,11 +1246,12 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
     def _no_motion(self, im: ImuState) -> bool:
         """Whether the reading of an IMU in use carries no motion: pinned at full range (SATURATED), or
         frozen for ``stuck_s`` while an excluded IMU's rate, low-passed over ``tau_resid_s``, is
-        ``fallback_frozen_rads`` from it, or ``fallback_frozen_clean_rads`` (0: at once) where that IMU's
+        ``fallback_frozen_rads`` from it (or ``fallback_frozen_bias_factor`` × that IMU's own gyro error,
+        ``ImuState.res_slow``, if less), or ``fallback_frozen_clean_rads`` (0: at once) where that IMU's
         gyro is not in doubt (``R_GYRO_IN_DOUBT``: excluded for noise, an accelerometer split, a timeout),
         then for as long as it stays frozen. A frozen reading at rest is still the right one, and a spare
         with a gyro bias would be worse: against such a spare frozen counts only where its rate says the
-        body turns. A spare excluded for noise or its accelerometer still has a gyro to go by, and no
+        body turns, further from the frozen reading than its own error could explain. A spare excluded for noise or its accelerometer still has a gyro to go by, and no
         healthy chip's reading stays frozen: a simulated BNO055 repeats a reading for one sample at most,
         10 ms at 100 Hz, 2.5 ms at 400 Hz, and ``stuck_s`` is 0.1 s (the frozen IMU's accelerometer is
         frozen with its gyro, so it corrects nothing either)."""
@@ -1254,7 +1266,10 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
             if o.state == EXCLUDED and o.present:
                 d = norm3(o.lp_r[0], o.lp_r[1], o.lp_r[2])
                 if o.excl_reasons & R_GYRO_IN_DOUBT:
-                    if 0.0 < p.fallback_frozen_rads < d:
+                    thr = p.fallback_frozen_rads
+                    if p.fallback_frozen_bias_factor > 0.0 and p.fallback_frozen_bias_factor * o.res_slow < thr:
+                        thr = p.fallback_frozen_bias_factor * o.res_slow
+                    if p.fallback_frozen_rads > 0.0 and d > thr:
                         return True
                 elif d >= p.fallback_frozen_clean_rads:
                     return True
@@ -1519,6 +1534,7 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
         im.reasons = reasons
         im.clean_s = 0.0
         im.weight = 0.0
+        im.res_slow = math.inf
         self._set_state(im, EXCLUDED, t, reasons, "excluded")
         if self._held == im.k:
             self._held = None
