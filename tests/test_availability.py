@@ -270,7 +270,7 @@ def test_a_frozen_last_imu_falls_back_to_a_spare_with_a_gyro_step_once_it_is_twi
     (fb, rms_, top), (fb0, rms0, top0) = res[2.0], res[0.0]
     assert fb is not None and fb < 13.0, res                 # measured 12.92 s
     assert top < 8.0 and rms_ < 5.0, res                     # measured 7.0° at most, 4.4° RMS
-    assert (fb0 is None or fb0 > 13.0) and top0 > top + 3.0, res   # 20 °/s alone: 13.6°, 8.6° RMS
+    assert (fb0 is None or fb0 > 13.0) and top0 > top + 3.0 and rms0 > rms_, res   # 20 °/s alone: 13.6°, 8.6°
 
 
 def test_an_imu_back_from_a_silence_restarts_its_lane_from_the_virtual_imus_attitude():

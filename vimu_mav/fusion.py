@@ -1251,10 +1251,11 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
         gyro is not in doubt (``R_GYRO_IN_DOUBT``: excluded for noise, an accelerometer split, a timeout),
         then for as long as it stays frozen. A frozen reading at rest is still the right one, and a spare
         with a gyro bias would be worse: against such a spare frozen counts only where its rate says the
-        body turns, further from the frozen reading than its own error could explain. A spare excluded for noise or its accelerometer still has a gyro to go by, and no
-        healthy chip's reading stays frozen: a simulated BNO055 repeats a reading for one sample at most,
-        10 ms at 100 Hz, 2.5 ms at 400 Hz, and ``stuck_s`` is 0.1 s (the frozen IMU's accelerometer is
-        frozen with its gyro, so it corrects nothing either)."""
+        body turns, further from the frozen reading than its own error could explain. A spare excluded
+        for noise or its accelerometer still has a gyro to go by, and no healthy chip's reading stays
+        frozen: a simulated BNO055 repeats a reading for one sample at most, 10 ms at 100 Hz, 2.5 ms at
+        400 Hz, and ``stuck_s`` is 0.1 s (the frozen IMU's accelerometer is frozen with its gyro, so it
+        corrects nothing either)."""
         if im.saturated:
             return True
         p = self.params
