@@ -1151,7 +1151,7 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
             ref = used[0].y
         else:
             return
-        repeating = any(u.stuck_n >= 2 for u in used)   # an IMU in use repeating its reading (frozen?)
+        repeating: bool | None = None   # an IMU in use repeating its reading (frozen?), when asked
         for im in self._imus:
             if not im.present:
                 continue
@@ -1174,8 +1174,11 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
             ls = im.lp_slow
             for c in range(3):
                 ls[c] += ks * ((y[c] - r[c]) - ls[c])
-            if im.state == EXCLUDED and not repeating:
-                im.res_slow = norm3(ls[0], ls[1], ls[2])
+            if im.state == EXCLUDED:
+                if repeating is None:
+                    repeating = any(u.stuck_n >= 2 for u in used)
+                if not repeating:
+                    im.res_slow = norm3(ls[0], ls[1], ls[2])
             self._gates(im, norm3(lp[0], lp[1], lp[2]) / thr_g, dead_norm3(ls, dz) / thr_s,
                         norm3(lp[3], lp[4], lp[5]) / thr_a, dt)
 
