@@ -749,9 +749,9 @@ class TwoImuAttribution:
         # error bound (a linear acceleration does not move it; sooner, one noisy magnetometer sample
         # could decide; at rest gravity is clean), ...
         p = self.params
-        field = (self._field_terms(pair) if self._obs_on and kind & R_DISAGREE_GYR and not self._ref_rest
-                 and self._obs_T >= p.attr_min_obs_s else None)
-        if field is not None and p.attr_hold_field_ratio > 0.0:
+        field = (self._field_terms(pair) if p.attr_hold_field_ratio > 0.0 and self._obs_on
+                 and kind & R_DISAGREE_GYR and not self._ref_rest and self._obs_T >= p.attr_min_obs_s else None)
+        if field is not None:
             gm, b_m = field
             if max(gm) >= p.attr_hold_field_ratio * min(gm) and abs(gm[0] - gm[1]) >= p.attr_hold_field_rad + b_m:
                 return a if gm[0] < gm[1] else b
