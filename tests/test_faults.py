@@ -284,6 +284,20 @@ def test_a_gyro_step_during_a_changing_linear_acceleration_holds_the_healthy_imu
     assert out0 and out0[0].imu == 1 - imu and out0[0].reasons & FaultReason.UNRESOLVED, [e.text for e in out0]
 
 
+def test_the_field_observers_start_from_the_low_passed_field_not_one_reading():
+    """attr_field_anchor_tau_s: both IMUs' field observers start from the pair's mean field, whose error is
+    common to the two and, against the disagreement, can make the faulty IMU's term the smaller. From one
+    reading per magnetometer (0), flight seed 20 with a 5 °/s step on IMU1 had the healthy IMU's term at
+    0.015–0.02 rad from the onset on, and the hold set the healthy IMU aside (0.024 rad against the faulty
+    one's 0.007 at 0.38 s) until the attribution 0.4 s later; from the field low-passed over 0.25 s the
+    faulty IMU is the one set aside, within 0.4 s."""
+    out = first_exclusions_in_flight(20, 0, FusionParams())
+    assert out and out[0].imu == 0 and out[0].t_us * 1e-6 - 15.0 <= 0.4, [e.text for e in out]
+    assert not [e for e in out if e.imu != 0], [e.text for e in out]
+    out0 = first_exclusions_in_flight(20, 0, FusionParams(attr_field_anchor_tau_s=0.0))
+    assert out0 and out0[0].imu == 1 and out0[0].reasons & FaultReason.UNRESOLVED, [e.text for e in out0]
+
+
 @pytest.mark.parametrize("seed,imu", [(9, 1), (4, 0)])
 def test_a_hover_accelerometer_step_holds_the_imu_under_which_the_common_acceleration_is_likelier(seed, imu):
     """attr_hold_acc_ratio: a 1 m/s² step split unresolved in hover, the hold chosen 0.39 s after the

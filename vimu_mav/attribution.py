@@ -57,6 +57,7 @@ class TwoImuAttribution:
 
     params: FusionParams
     _imus: list[ImuState]
+    _any_mag_new: bool
 
     def _init_attribution(self) -> None:
         """The attribution's state, set by ``VirtualImu.__init__``."""
@@ -86,6 +87,13 @@ class TwoImuAttribution:
         self._lin_lp: list[float] | None = None
         self._lin_var = [0.09, 0.09, 0.09]
         self._lin_n = 0
+        # the field observers' anchor (_track_field): the two IMUs in use, their mean field direction
+        # (unit, body FRD) low-passed, when it was last carried and last blended (µs), readings blended
+        self._fa: list[float] | None = None
+        self._fa_key: tuple[int, int, bool, bool] | None = None
+        self._fa_t = 0
+        self._fa_tb = 0
+        self._fa_n = 0
 
     def _track_linear_acc(self, q: Quat) -> None:
         """Low-pass the fused linear acceleration R_nb·f + g (NED) and its mean square per axis."""
@@ -407,6 +415,49 @@ class TwoImuAttribution:
             acc[2] += u[2]
         return unit3(acc)
 
+    def _track_field(self, a: ImuState, b: ImuState, t: int) -> None:
+        """The field observers' anchor: the two IMUs' mean field direction (:meth:`_field_now`), carried by
+        their mean gyro each epoch and blended at each new magnetometer reading over
+        ``attr_field_anchor_tau_s`` (the plain mean of the readings since a restart until they span it;
+        restarted when the pair or a magnetometer's use changes, or after 0.1 s untracked). One reading's
+        noise is common to both observers, and against the disagreement it can make the faulty IMU's
+        term the smaller (flight seed 20, 5 °/s step: the healthy IMU's term 0.015–0.02 rad from the
+        onset on, whichever IMU stepped)."""
+        key = (a.k, b.k, a.mag_excl, b.mag_excl)
+        v = self._fa
+        gap = (t - self._fa_t) * 1e-6
+        self._fa_t = t
+        if v is not None and (key != self._fa_key or gap > 0.1):
+            v = None
+        if v is not None:
+            ya, yb = a.y, b.y
+            propagate_dir(v, 0.5 * (ya[0] + yb[0]), 0.5 * (ya[1] + yb[1]), 0.5 * (ya[2] + yb[2]), gap)
+            if not self._any_mag_new:
+                return
+        um = self._field_now([a, b])
+        if um is None:
+            self._fa = None
+            return
+        if v is None:
+            self._fa, self._fa_key, self._fa_tb, self._fa_n = list(um), key, t, 1
+            return
+        dtb = (t - self._fa_tb) * 1e-6
+        self._fa_tb = t
+        self._fa_n += 1
+        k = max(dtb / (self.params.attr_field_anchor_tau_s + dtb), 1.0 / self._fa_n)
+        x, y, z = v[0] + k * (um[0] - v[0]), v[1] + k * (um[1] - v[1]), v[2] + k * (um[2] - v[2])
+        n = math.sqrt(x * x + y * y + z * z)
+        v[0], v[1], v[2] = x / n, y / n, z / n
+
+    def _field_anchor(self, pair: list[ImuState]) -> list[float] | None:
+        """Where the field observers start: the tracked anchor when it is this pair's and current, else
+        the pair's mean field now."""
+        fa = self._fa
+        if fa is not None and self._fa_t == self._t_last and len(pair) == 2 and self._fa_key == (
+                pair[0].k, pair[1].k, pair[0].mag_excl, pair[1].mag_excl):
+            return list(fa)
+        return self._field_now(pair)
+
     def _start_observers(self, pair: list[ImuState]) -> None:
         g_ref = self._reference_gravity()
         ga = g_ref if g_ref is not None else self._f[3:6]
@@ -415,7 +466,7 @@ class TwoImuAttribution:
         # pair's mean field direction; the
         # gravity direction is a reference only from a calm epoch on (else it holds the linear
         # acceleration of the onset, common to both and mistaken for a gyro error): re-anchored later
-        um = self._field_now(pair)
+        um = self._field_anchor(pair)
         for im in pair:
             # gyro channels from the sample; specific force from its gyro-carried low-pass (one sample's
             # direction carries the vibration through the lever arm, a plain low-pass lags the rotation)

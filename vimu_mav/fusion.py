@@ -362,6 +362,7 @@ class FusionParams:
     attr_hold_gravity_rad: float = 0.005
     attr_hold_field_ratio: float = 2.0
     attr_hold_field_rad: float = 0.005
+    attr_field_anchor_tau_s: float = 0.25
     attr_hold_acc_ratio: float = 8.0
     attr_lin_lp_s: float = 0.2
     attr_lin_var_tau_s: float = 10.0
@@ -426,6 +427,9 @@ class FusionParams:
             raise ValueError("attr_hold_field_ratio must be >= 1 (0: the hold never goes by the field first)")
         if not self.attr_hold_field_rad >= 0.0:
             raise ValueError("attr_hold_field_rad must be >= 0 (rad)")
+        if not self.attr_field_anchor_tau_s >= 0.0:
+            raise ValueError("attr_field_anchor_tau_s must be >= 0 (s; 0: the field observers start from one "
+                             "reading per magnetometer)")
         if not (self.attr_hold_acc_ratio == 0.0 or self.attr_hold_acc_ratio >= 1.0):
             raise ValueError("attr_hold_acc_ratio must be >= 1 (0: an accelerometer split's hold never goes "
                              "by the linear acceleration's likelihood)")
@@ -898,6 +902,8 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
             if im.e_g < 0.5 and im.e_a < 0.5:
                 im.agreed_t = t
         self._hard_evidence(dt, t)
+        if len(used) == 2 and self.params.attr_field_anchor_tau_s > 0.0:
+            self._track_field(used[0], used[1], t)
         # the attribution runs only while a gate has evidence, observers run or one IMU is held
         if held is not None or self._obs_on or _any_gate(used) or _any_slow(used, self.params.attr_slow_start) \
                 or (self._n_out and len(used) == 1 and self.params.timeout_challenge
