@@ -71,7 +71,7 @@ class TwoImuAttribution:
         self._obs_on = False
         self._obs_g: list[float] | None = None
         self._obs_T = 0.0
-        self._obs_rot = 0.0            # rotation (rad) since the observers started
+        self._obs_rot = 0.0            # rotation (rad) since the observers started (and of their field's start)
         self._obs_a_anchored = False   # gravity observers seeded at a calm epoch
         self._calm_s = 0.0             # how long every IMU's low-passed |f| has been within attr_calm_mps2 of g
         self._obs_calm_s = 0.0         # the same for the observed pair, s
@@ -88,12 +88,14 @@ class TwoImuAttribution:
         self._lin_var = [0.09, 0.09, 0.09]
         self._lin_n = 0
         # the field observers' anchor (_track_field): the two IMUs in use, their mean field direction
-        # (unit, body FRD) low-passed, when it was last carried and last blended (µs), readings blended
+        # (unit, body FRD) low-passed, when it was last carried and last blended (µs), readings blended,
+        # the rotation (rad) from its readings to now, weighted as they are
         self._fa: list[float] | None = None
         self._fa_key: tuple[int, int, bool, bool] | None = None
         self._fa_t = 0
         self._fa_tb = 0
         self._fa_n = 0
+        self._fa_rot = 0.0
 
     def _track_linear_acc(self, q: Quat) -> None:
         """Low-pass the fused linear acceleration R_nb·f + g (NED) and its mean square per axis."""
@@ -431,7 +433,9 @@ class TwoImuAttribution:
             v = None
         if v is not None:
             ya, yb = a.y, b.y
-            propagate_dir(v, 0.5 * (ya[0] + yb[0]), 0.5 * (ya[1] + yb[1]), 0.5 * (ya[2] + yb[2]), gap)
+            wx, wy, wz = 0.5 * (ya[0] + yb[0]), 0.5 * (ya[1] + yb[1]), 0.5 * (ya[2] + yb[2])
+            propagate_dir(v, wx, wy, wz, gap)
+            self._fa_rot += gap * math.sqrt(wx * wx + wy * wy + wz * wz)
             if not self._any_mag_new:
                 return
         um = self._field_now([a, b])
@@ -439,24 +443,28 @@ class TwoImuAttribution:
             self._fa = None
             return
         if v is None:
-            self._fa, self._fa_key, self._fa_tb, self._fa_n = list(um), key, t, 1
+            self._fa, self._fa_key, self._fa_tb, self._fa_n, self._fa_rot = list(um), key, t, 1, 0.0
             return
         dtb = (t - self._fa_tb) * 1e-6
         self._fa_tb = t
         self._fa_n += 1
         k = max(dtb / (self.params.attr_field_anchor_tau_s + dtb), 1.0 / self._fa_n)
+        self._fa_rot *= 1.0 - k
         x, y, z = v[0] + k * (um[0] - v[0]), v[1] + k * (um[1] - v[1]), v[2] + k * (um[2] - v[2])
         n = math.sqrt(x * x + y * y + z * z)
         v[0], v[1], v[2] = x / n, y / n, z / n
 
-    def _field_anchor(self, pair: list[ImuState]) -> list[float] | None:
-        """Where the field observers start: the tracked anchor when it is this pair's and current, else
-        the pair's mean field now."""
+    def _field_anchor(self, pair: list[ImuState]) -> tuple[list[float] | None, float]:
+        """Where the field observers start, and the rotation (rad) its readings were carried over, which
+        the reference's error bound counts (:meth:`_mag_budget`): the tracked anchor when it is this pair's
+        and current and the field is trusted, else the pair's mean field now (an untrusted field's error
+        per radian of rotation is taken as 1, and the tracked one's rotation would then take most of the
+        bound)."""
         fa = self._fa
-        if fa is not None and self._fa_t == self._t_last and len(pair) == 2 and self._fa_key == (
-                pair[0].k, pair[1].k, pair[0].mag_excl, pair[1].mag_excl):
-            return list(fa)
-        return self._field_now(pair)
+        if fa is not None and self._fa_t == self._t_last and self._mref.trusted and len(pair) == 2 \
+                and self._fa_key == (pair[0].k, pair[1].k, pair[0].mag_excl, pair[1].mag_excl):
+            return list(fa), self._fa_rot
+        return self._field_now(pair), 0.0
 
     def _start_observers(self, pair: list[ImuState]) -> None:
         g_ref = self._reference_gravity()
@@ -466,7 +474,7 @@ class TwoImuAttribution:
         # pair's mean field direction; the
         # gravity direction is a reference only from a calm epoch on (else it holds the linear
         # acceleration of the onset, common to both and mistaken for a gyro error): re-anchored later
-        um = self._field_anchor(pair)
+        um, rot0 = self._field_anchor(pair)
         for im in pair:
             # gyro channels from the sample; specific force from its gyro-carried low-pass (one sample's
             # direction carries the vibration through the lever arm, a plain low-pass lags the rotation)
@@ -478,7 +486,7 @@ class TwoImuAttribution:
             im.obs_a_lp = None if im.obs_a is None else list(im.obs_a)
             im.obs_m = list(um) if um is not None else None
             im.acc_sum = [0.0, 0.0, 0.0]
-        self._obs_rot = 0.0
+        self._obs_rot = rot0
         self._attr_cand = -1
         self._attr_cand_s = 0.0
         self._obs_g = list(ga)

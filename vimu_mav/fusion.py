@@ -199,10 +199,15 @@ class FusionParams:
     north in the 0.7 s to the hold, 0.057 rad for the healthy IMU, 0.010 for the faulty one, whichever
     stepped; field 0.008 against 0.043). Flight gyro steps on 24 boards (``python bench/faults.py
     --kinds gyro_bias_step --seeds 24 --nominal 0``): wrong holds 9 of 48 → 1, largest latency 1.31 →
-    0.85 s, largest fused / healthy ratio 1.468 → 1.210; the one left is field noise (0.007 against
-    0.024 rad after 0.38 s, the faulty IMU's the smaller); 24-board hover steps and ramps, flight ramps,
+    0.85 s, largest fused / healthy ratio 1.468 → 1.210; the one left was the field's start (0.007
+    against 0.024 rad after 0.38 s, the faulty IMU's the smaller; below); 24-board hover steps and ramps, flight ramps,
     2 × 400 Hz and uncalibrated unchanged. At rest, and sooner than ``attr_min_obs_s``, a magnetometer
-    sample's noise is as large as the drift (static seed 4: wrong with the field first at 0.16 s). Next
+    sample's noise is as large as the drift (static seed 4: wrong with the field first at 0.16 s). The
+    field observers of both IMUs start from the pair's mean field carried by the mean gyro and low-passed
+    over ``attr_field_anchor_tau_s`` [0.25 s; 0: one reading per magnetometer]: that start's error is
+    common to both, and against the disagreement it can make the faulty IMU's term the smaller (the one
+    left above: the healthy IMU's term 0.015–0.02 rad from the onset on, whichever IMU stepped); with
+    it, 0 wrong holds of 48, largest latency 0.73 s, ratio 1.056 (board 1.098 without the fault). Next
     the hold goes to the IMU whose gravity lies nearer its accelerometer along the disagreement
     when that is ``attr_hold_gravity_ratio`` [2; 0: never] × and ``attr_hold_gravity_rad`` [0.005 rad]
     apart, more than the common error across it, before the statistics integrated over the wait:
