@@ -289,7 +289,7 @@ def test_the_field_observers_start_from_the_low_passed_field_not_one_reading():
     common to the two and, against the disagreement, can make the faulty IMU's term the smaller. From one
     reading per magnetometer (0), flight seed 20 with a 5 °/s step on IMU1 had the healthy IMU's term at
     0.015–0.02 rad from the onset on, and the hold set the healthy IMU aside (0.024 rad against the faulty
-    one's 0.007 at 0.38 s) until the attribution 0.4 s later; from the field low-passed over 0.25 s the
+    one's 0.007 at 0.38 s) until the attribution 0.4 s later; from the field low-passed over 0.15 s the
     faulty IMU is the one set aside, within 0.4 s."""
     out = first_exclusions_in_flight(20, 0, FusionParams())
     assert out and out[0].imu == 0 and out[0].t_us * 1e-6 - 15.0 <= 0.4, [e.text for e in out]

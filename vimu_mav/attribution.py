@@ -52,6 +52,11 @@ def _along(gs: Sequence[Sequence[float] | None], rs: Sequence[Sequence[float] | 
     return out, across
 
 
+def _pair_key(a: ImuState, b: ImuState) -> tuple[int, int, bool, bool]:
+    """Which two IMUs, and whether each one's magnetometer is out of the pair's mean field."""
+    return a.k, b.k, a.mag_excl or a.mag is None, b.mag_excl or b.mag is None
+
+
 class TwoImuAttribution:
     """The two-IMU attribution and the unresolved hold of :class:`vimu_mav.fusion.VirtualImu` (a mixin)."""
 
@@ -425,7 +430,7 @@ class TwoImuAttribution:
         noise is common to both observers, and against the disagreement it can make the faulty IMU's
         term the smaller (flight seed 20, 5 °/s step: the healthy IMU's term 0.015–0.02 rad from the
         onset on, whichever IMU stepped)."""
-        key = (a.k, b.k, a.mag_excl, b.mag_excl)
+        key = _pair_key(a, b)
         v = self._fa
         gap = (t - self._fa_t) * 1e-6
         self._fa_t = t
@@ -462,7 +467,7 @@ class TwoImuAttribution:
         bound)."""
         fa = self._fa
         if fa is not None and self._fa_t == self._t_last and self._mref.trusted and len(pair) == 2 \
-                and self._fa_key == (pair[0].k, pair[1].k, pair[0].mag_excl, pair[1].mag_excl):
+                and self._fa_key == _pair_key(pair[0], pair[1]):
             return list(fa), self._fa_rot
         return self._field_now(pair), 0.0
 

@@ -204,7 +204,7 @@ class FusionParams:
     2 × 400 Hz and uncalibrated unchanged. At rest, and sooner than ``attr_min_obs_s``, a magnetometer
     sample's noise is as large as the drift (static seed 4: wrong with the field first at 0.16 s). The
     field observers of both IMUs start from the pair's mean field carried by the mean gyro and low-passed
-    over ``attr_field_anchor_tau_s`` [0.25 s; 0: one reading per magnetometer]: that start's error is
+    over ``attr_field_anchor_tau_s`` [0.15 s; 0: one reading per magnetometer]: that start's error is
     common to both, and against the disagreement it can make the faulty IMU's term the smaller (the one
     left above: the healthy IMU's term 0.015–0.02 rad from the onset on, whichever IMU stepped); with
     it, 0 wrong holds of 48, largest latency 0.73 s, ratio 1.056 (board 1.098 without the fault). Next
@@ -367,7 +367,7 @@ class FusionParams:
     attr_hold_gravity_rad: float = 0.005
     attr_hold_field_ratio: float = 2.0
     attr_hold_field_rad: float = 0.005
-    attr_field_anchor_tau_s: float = 0.25
+    attr_field_anchor_tau_s: float = 0.15
     attr_hold_acc_ratio: float = 8.0
     attr_lin_lp_s: float = 0.2
     attr_lin_var_tau_s: float = 10.0
