@@ -207,7 +207,9 @@ class FusionParams:
     over ``attr_field_anchor_tau_s`` [0.15 s; 0: one reading per magnetometer]: that start's error is
     common to both, and against the disagreement it can make the faulty IMU's term the smaller (the one
     left above: the healthy IMU's term 0.015–0.02 rad from the onset on, whichever IMU stepped); with
-    it, 0 wrong holds of 48, largest latency 0.73 s, ratio 1.056 (board 1.098 without the fault). Next
+    it, 0 wrong holds of 48, largest latency 0.73 s, ratio 1.052 (board 0.914 without the fault). Only
+    where the field is trusted, the rotation its readings were carried over counted in the bound
+    (over 0.25 s that cost 2 × 400 Hz gyro steps 0.42 → 0.58 s at most; untrusted, one reading). Next
     the hold goes to the IMU whose gravity lies nearer its accelerometer along the disagreement
     when that is ``attr_hold_gravity_ratio`` [2; 0: never] × and ``attr_hold_gravity_rad`` [0.005 rad]
     apart, more than the common error across it, before the statistics integrated over the wait:
