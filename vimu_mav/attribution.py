@@ -808,12 +808,14 @@ class TwoImuAttribution:
         sc = self._lin_scores(pair, kind) if self._obs_on else None
         if self._lin_decisive(sc):
             return a if sc[0] < sc[1] else b  # type: ignore[index]
-        # ... else (a gyro disagreement in motion, observed for attr_min_obs_s) the one whose propagated
-        # field direction lies clearly nearer the pair's mean field, apart by more than that reference's
-        # error bound (a linear acceleration does not move it; sooner, one noisy magnetometer sample
-        # could decide; at rest gravity is clean), ...
+        # ... else (a gyro disagreement in motion, observed for attr_min_obs_s, its observers started by
+        # a gate) the one whose propagated field direction lies clearly nearer the pair's mean field,
+        # apart by more than that reference's error bound (a linear acceleration does not move it;
+        # sooner, one noisy magnetometer sample could decide; at rest gravity is clean; a ramp's early
+        # start leaves a drift within the field's noise at the hold: hover seed 8's faster ramp, field
+        # 0.0138 rad for the healthy IMU against 0.0043, gravity 0.0054 against 0.0122), ...
         p = self.params
-        field = (self._field_terms(pair) if p.attr_hold_field_ratio > 0.0 and self._obs_on
+        field = (self._field_terms(pair) if p.attr_hold_field_ratio > 0.0 and self._obs_on and not self._obs_early
                  and kind & R_DISAGREE_GYR and not self._ref_rest and self._obs_T >= p.attr_min_obs_s else None)
         if field is not None:
             gm, b_m = field
