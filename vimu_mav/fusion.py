@@ -209,7 +209,10 @@ class FusionParams:
     left above: the healthy IMU's term 0.015–0.02 rad from the onset on, whichever IMU stepped); with
     it, 0 wrong holds of 48, largest latency 0.73 s, ratio 1.052 (board 0.914 without the fault). Only
     where the field is trusted, the rotation its readings were carried over counted in the bound
-    (over 0.25 s that cost 2 × 400 Hz gyro steps 0.42 → 0.58 s at most; untrusted, one reading). Next
+    (over 0.25 s that cost 2 × 400 Hz gyro steps 0.42 → 0.58 s at most; untrusted, one reading). The
+    field goes first only where a gate started the observers: a ramp's early start leaves a drift
+    within the field's noise at the hold (hover seed 8's faster ramp below: from the low-passed start
+    the field held the faulty IMU, 0.0138 rad for the healthy one against 0.0043). Next
     the hold goes to the IMU whose gravity lies nearer its accelerometer along the disagreement
     when that is ``attr_hold_gravity_ratio`` [2; 0: never] × and ``attr_hold_gravity_rad`` [0.005 rad]
     apart, more than the common error across it, before the statistics integrated over the wait:
