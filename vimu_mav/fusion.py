@@ -200,16 +200,16 @@ class FusionParams:
     stepped; field 0.008 against 0.043). Flight gyro steps on 24 boards (``python bench/faults.py
     --kinds gyro_bias_step --seeds 24 --nominal 0``): wrong holds 9 of 48 → 1, largest latency 1.31 →
     0.85 s, largest fused / healthy ratio 1.468 → 1.210; the one left was the field's start (0.007
-    against 0.024 rad after 0.38 s, the faulty IMU's the smaller; below); 24-board hover steps and ramps, flight ramps,
-    2 × 400 Hz and uncalibrated unchanged. At rest, and sooner than ``attr_min_obs_s``, a magnetometer
+    against 0.024 rad after 0.38 s, the faulty IMU's the smaller; below); 24-board hover steps and
+    ramps, flight ramps, 2 × 400 Hz and uncalibrated unchanged. At rest, and sooner than ``attr_min_obs_s``, a magnetometer
     sample's noise is as large as the drift (static seed 4: wrong with the field first at 0.16 s). The
     field observers of both IMUs start from the pair's mean field carried by the mean gyro and low-passed
     over ``attr_field_anchor_tau_s`` [0.15 s; 0: one reading per magnetometer]: that start's error is
     common to both, and against the disagreement it can make the faulty IMU's term the smaller (the one
     left above: the healthy IMU's term 0.015–0.02 rad from the onset on, whichever IMU stepped); with
-    it, 0 wrong holds of 48, largest latency 0.73 s, ratio 1.052 (board 0.914 without the fault). Only
-    where the field is trusted, the rotation its readings were carried over counted in the bound
-    (over 0.25 s that cost 2 × 400 Hz gyro steps 0.42 → 0.58 s at most; untrusted, one reading). The
+    it, 0 wrong holds of 48, largest latency 0.73 s, ratio 1.052 (board 0.914 without the fault). That
+    start is used where the field is trusted, the rotation its readings were carried over counted in
+    the bound (over 0.25 s that cost 2 × 400 Hz gyro steps 0.42 → 0.58 s at most); else one reading. The
     field goes first only where a gate started the observers: a ramp's early start leaves a drift
     within the field's noise at the hold (hover seed 8's faster ramp below: from the low-passed start
     the field held the faulty IMU, 0.0138 rad for the healthy one against 0.0043). Next
