@@ -26,6 +26,7 @@ IMU, virtual white noise <= 0.75 x one IMU's.
 from __future__ import annotations
 
 import argparse
+import bisect
 import dataclasses
 import math
 import os
@@ -41,8 +42,8 @@ from vimu_mav.ahrs import make_estimator
 from vimu_mav.align import MountConfig
 from vimu_mav.fusion import FusionParams, VirtualImu
 from vimu_mav.pipeline import Pipeline, PipelineConfig, _PeriodTracker
-from vimu_mav.protocol import decode_all
-from vimu_mav.samples import Health, ImuSample
+from vimu_mav.protocol import STATUS_HEAD, StreamDecoder, cobs_decode, decode_all
+from vimu_mav.samples import BoardStatus, Health, ImuSample
 from vimu_mav.bno055 import NoiseSpec
 from vimu_mav.sim import BoardSim, SimConfig
 
@@ -55,7 +56,7 @@ class Run:
 
     cfg: SimConfig
     truth: dict
-    t_s: np.ndarray                  # epoch times (board time, s)
+    t_s: np.ndarray                  # epoch times (board time, s; after a board reset carried on from boot 0's)
     q_true: np.ndarray               # truth q_nb at the epochs
     q_fused: np.ndarray              # estimator on the virtual IMU
     q_single: list[np.ndarray]       # estimator on each IMU alone (NaN rows where it gave nothing)
@@ -74,6 +75,8 @@ class Run:
     #: largest consistency statistic (residual / threshold) of any IMU seen: gyro, slow gyro, accel
     #: (VirtualImu.gate_statistics; a gate fires once the excess over 1 persists)
     gate_peak: tuple[float, float, float] = (math.nan, math.nan, math.nan)
+    #: the truth row (poll round) of each epoch
+    i_truth: np.ndarray | None = None
 
 
 def mounts_from_sim(sim: BoardSim, truth: dict, mag_calibrated: bool = True) -> list[MountConfig]:
@@ -96,6 +99,28 @@ def decode(sim: BoardSim) -> list[ImuSample]:
     wire = b"".join(w for _, w in sim.wire())
     events, _ = decode_all(wire)
     return [e for e in events if isinstance(e, ImuSample)]
+
+
+def decode_with_boots(sim: BoardSim) -> tuple[list[ImuSample], list[tuple[int, int, int]]]:
+    """:func:`decode`, and the board resets as the decoder took them: (decoded µs of the STATUS that
+    re-based it, its boot_id, its board-time offset in µs: decoded − board ``t_us``). After a reset the
+    decoder continues the time 1 µs after the last it saw (``protocol.TimeUnwrapper``), so the truth is
+    looked up at decoded − offset within that boot's rows. The events are those of :func:`decode`: the
+    decoder's output does not depend on how the byte stream is cut."""
+    dec = StreamDecoder()
+    samples: list[ImuSample] = []
+    boots: list[tuple[int, int, int]] = []
+    boot_id: int | None = None
+    for _, w in sim.wire():                      # one frame sent per item (link faults applied)
+        for e in dec.feed(w):
+            if isinstance(e, ImuSample):
+                samples.append(e)
+            elif isinstance(e, BoardStatus):
+                if boot_id is not None and e.boot_id != boot_id:
+                    raw = STATUS_HEAD.unpack_from(cobs_decode(w[:w.index(0)]))[3]
+                    boots.append((e.t_us, e.boot_id, e.t_us - raw))
+                boot_id = e.boot_id
+    return samples, boots
 
 
 def quat_angle_deg(qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
@@ -168,7 +193,7 @@ def run_session(cfg: SimConfig, params: FusionParams | None = None, method: str 
     virtual IMU, estimator, offset-release follow, LaneRecovery with its 50 Hz lanes), and beside it the
     same estimator on each aligned IMU alone, on every sample (the single-IMU baselines)."""
     sim = BoardSim(cfg)
-    events = decode(sim)
+    events, boots = decode_with_boots(sim)
     truth = sim.truth()
     n = cfg.n_imu
     ep = service_estimator_params(method) if ESTIMATOR_SETTINGS == "service" else None
@@ -190,8 +215,8 @@ def run_session(cfg: SimConfig, params: FusionParams | None = None, method: str 
     est_k = [make_estimator(method, ep) for _ in range(n)]
     period_k = [_PeriodTracker(pc.max_dt_s) for _ in range(n)]        # the period as the service takes it
     q_k_last: list[tuple | None] = [None] * n
-    t_us_truth = truth["t_us"]
-    ts, qf, qt, gf, af, ws, st, qo = [], [], [], [], [], [], [], []
+    truth_rows = _TruthRows(truth, boots)
+    ts, it, qf, qt, gf, af, ws, st, qo = [], [], [], [], [], [], [], [], []
     qs: list[list] = [[] for _ in range(n)]
     cpu = 0.0
     fpeak = [0.0, 0.0]
@@ -225,9 +250,9 @@ def run_session(cfg: SimConfig, params: FusionParams | None = None, method: str 
                 if dk is not None:
                     est_k[k].update(b.gyr_rads, b.acc_mps2, b.mag_ut if use_mag else None, dk)
                     q_k_last[k] = est_k[k].quat
-            # the poll round this epoch belongs to (round start <= epoch time)
-            i = int(np.clip(np.searchsorted(t_us_truth, e.t_us, "right") - 1, 0, len(t_us_truth) - 1))
-            ts.append(e.t_us * 1e-6)
+            i, t_s = truth_rows.find(e.t_us)
+            ts.append(t_s)
+            it.append(i)
             qt.append(truth["q_nb"][i])
             qf.append(e.nav.q_nb)
             gf.append(v.gyr_rads)
@@ -240,7 +265,36 @@ def run_session(cfg: SimConfig, params: FusionParams | None = None, method: str 
                       else (math.nan,) * 4)
     return Run(cfg, truth, np.array(ts), np.array(qt), np.array(qf), [np.array(q) for q in qs],
                np.array(qo), np.array(gf), np.array(af), np.array(ws), np.array(st), fev + list(vi.events),
-               cpu, len(events), use_mag, (fpeak[0], fpeak[1]), (gpeak[0], gpeak[1], gpeak[2]))
+               cpu, len(events), use_mag, (fpeak[0], fpeak[1]), (gpeak[0], gpeak[1], gpeak[2]), np.array(it, dtype=int))
+
+
+class _TruthRows:
+    """The truth row (poll round) of an epoch: the last round of its boot that started at or before its
+    board time. Board time restarts at a board reset, and the decoder then carries it on
+    (:func:`decode_with_boots`). The epoch's time is returned carried on from boot 0's, the true time
+    between boot starts added, so that windows and the settling time keep their meaning across a reset;
+    without a reset it is the board time."""
+
+    def __init__(self, truth: dict, boots: list[tuple[int, int, int]]) -> None:
+        self.t_us = np.asarray(truth["t_us"])
+        self.rebase_us = [t for t, _, _ in boots]
+        self.spans: list[tuple[int, int, int, float]] = []     # (offset µs, first row, end row, t_s offset)
+        ids = np.asarray(truth["boot_id"])
+        t_true = np.asarray(truth["t_s"])
+        ref = t_true[0] - self.t_us[0] * 1e-6
+        for off, bid in [(0, int(ids[0]))] + [(o, b) for _, b, o in boots]:
+            rows = np.flatnonzero(ids == bid)
+            lo, hi = (int(rows[0]), int(rows[-1]) + 1) if len(rows) else (0, 0)
+            self.spans.append((off, lo, hi, float(t_true[lo] - self.t_us[lo] * 1e-6 - ref) if hi else 0.0))
+
+    def find(self, t_us: int) -> tuple[int, float]:
+        off, lo, hi, t_off = self.spans[bisect.bisect_right(self.rebase_us, t_us)]
+        if hi == lo:                                 # a boot without rounds (not expected): the nearest row
+            return int(np.clip(np.searchsorted(self.t_us, t_us - off, "right") - 1, 0, len(self.t_us) - 1)), \
+                t_us * 1e-6
+        raw = t_us - off
+        i = lo + int(np.clip(np.searchsorted(self.t_us[lo:hi], raw, "right") - 1, 0, hi - lo - 1))
+        return i, raw * 1e-6 + t_off
 
 
 def rmse(x: np.ndarray) -> float:
@@ -277,7 +331,10 @@ def calm_mask(run: Run, max_acc_mps2: float = 0.3, mean_s: float = 0.25) -> np.n
     pad = np.concatenate((np.full(n, a[0]), a))
     from numpy.lib.stride_tricks import sliding_window_view
     amax = sliding_window_view(pad, n + 1).max(axis=1)
-    i = np.clip(np.searchsorted(t_us, run.t_s * 1e6, "right") - 1, 0, len(t_us) - 1)
+    if run.i_truth is not None:
+        i = run.i_truth
+    else:
+        i = np.clip(np.searchsorted(t_us, run.t_s * 1e6, "right") - 1, 0, len(t_us) - 1)
     return amax[i] < max_acc_mps2
 
 

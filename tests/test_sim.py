@@ -227,6 +227,9 @@ def test_board_reset():
     assert np.all(np.diff(t) > 0)                                   # the decoder keeps time monotonic
     tr = sim.truth()
     assert set(tr["boot"].tolist()) == {0, 1}
+    # each truth row names the boot_id its STATUS carried, which the samples of that boot carry too
+    ids = [e.boot_id for e in s0]
+    assert [int(tr["boot_id"][tr["boot"] == b][0]) for b in (0, 1)] == [ids[0], ids[-1]]
     gap = np.diff(tr["t_s"]).max()
     assert 0.45 < gap < 0.6
 

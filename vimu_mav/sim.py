@@ -21,7 +21,7 @@ Board model
 
 Ground truth (:meth:`BoardSim.truth`, ``*.truth.npz``): one row per executed poll round, stamped with the
 start of the round (IMU 0's burst): ``t_s`` true time, ``t_us`` board time unwrapped to int64 (per boot:
-boot 0 starts at ``t0_us``, later boots at 0), ``boot``; motion of the reference point; per IMU (second
+boot 0 starts at ``t0_us``, later boots at 0), ``boot`` and ``boot_id``; motion of the reference point; per IMU (second
 axis) the burst's ``imu_t_us``, the chip sample instant actually read ``imu_sample_t_s``, the true biases
 (sensor axes, injected bias faults included), temperature and the chip quaternion before quantisation.
 
@@ -312,9 +312,9 @@ class BoardSim:
     def truth(self) -> dict[str, np.ndarray]:
         """Ground truth; runs the whole session once if needed (finite durations only).
 
-        Rows = executed poll rounds: ``t_s`` (true s), ``t_us`` (board µs, int64, per boot), ``boot``,
-        ``q_nb``, ``gyr_body_rads``, ``alpha_body_rads2``, ``acc_ned_mps2``, ``vel_ned_mps``,
-        ``pos_ned_m``; per round and IMU: ``imu_t_us``, ``imu_sample_t_s``, ``gyr_bias_rads``,
+        Rows = executed poll rounds: ``t_s`` (true s), ``t_us`` (board µs, int64, per boot), ``boot`` (0, 1,
+        … a count of resets) and its STATUS ``boot_id``, ``q_nb``, ``gyr_body_rads``, ``alpha_body_rads2``,
+        ``acc_ned_mps2``, ``vel_ned_mps``, ``pos_ned_m``; per round and IMU: ``imu_t_us``, ``imu_sample_t_s``, ``gyr_bias_rads``,
         ``acc_bias_mps2`` (sensor axes, injected bias faults included), ``temp_c``, ``chip_q`` (sensor →
         chip earth ENU, unquantised), ``chip_err_rotvec``. Constants: ``mount_R`` (n, 3, 3) R_bs,
         ``lever_m`` (n, 3), ``mag_earth_ned_ut``, ``gravity_ned_mps2``, ``q_chip_earth_ned``,
@@ -522,7 +522,7 @@ class BoardSim:
                     uart_free = t_tx
                     yield t_tx, body
                 if rec is not None:
-                    self._record(rec, b_i, start, t0_us, bt_to_true, truth_imu)
+                    self._record(rec, b_i, boot_id, start, t0_us, bt_to_true, truth_imu)
             for t_ready, body in pending:        # a boot too short for a single poll
                 uart_free = max(t_ready, uart_free) + (len(body) + 4) * 10.0 / cfg.baud
                 yield uart_free, body
@@ -734,12 +734,13 @@ class BoardSim:
         return mag[inv]
 
     # -- truth --------------------------------------------------------------------------------------
-    def _record(self, rec: dict[str, list], boot: int, start_tb: np.ndarray, t0_us: int, bt_to_true,
-                truth_imu: list[dict[str, np.ndarray]]) -> None:
+    def _record(self, rec: dict[str, list], boot: int, boot_id: int, start_tb: np.ndarray, t0_us: int,
+                bt_to_true, truth_imu: list[dict[str, np.ndarray]]) -> None:
         t_s = bt_to_true(start_tb)
         mo = self.motion.eval(t_s)
         rows = {"t_s": t_s, "t_us": t0_us + np.rint(start_tb * 1e6).astype(np.int64),
-                "boot": np.full(len(t_s), boot, dtype=np.int64), "q_nb": mo.q_nb,
+                "boot": np.full(len(t_s), boot, dtype=np.int64),
+                "boot_id": np.full(len(t_s), boot_id, dtype=np.int64), "q_nb": mo.q_nb,
                 "gyr_body_rads": mo.gyr_body_rads, "alpha_body_rads2": mo.alpha_body_rads2,
                 "acc_ned_mps2": mo.acc_ned_mps2, "vel_ned_mps": mo.vel_ned_mps, "pos_ned_m": mo.pos_ned_m}
         for key in truth_imu[0]:
