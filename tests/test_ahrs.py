@@ -300,6 +300,31 @@ def test_adopting_a_lane_at_another_rate_converts_the_low_pass(tmp_path):
     assert rms(diff) < 0.05 and max(diff) < 0.1, (rms(diff), max(diff))
 
 
+def test_adopting_a_lane_in_its_restart_keeps_the_running_mean_s_span_at_another_rate():
+    """After a restart the inclination is a running mean of the specific force until it spans tau_acc_s,
+    counted in samples. A 100 Hz filter that adopts a 50 Hz lane 4 s into its mean must weigh what follows
+    as the lane does: through 2 s of a sustained 2 m/s² forward acceleration both tilt alike (counted as the
+    lane's samples, the mean spanned 2 s at 100 Hz, and the adopted filter tilted about half as much again
+    as the lane)."""
+    p = A.QuatParams(tau_acc_s=10.0)
+    lane, fused = A.QuatFilter(p), A.QuatFilter(p)
+    _hold(lane, (1.0, 0.0, 0.0, 0.0), 150, dt=0.02, mag=False)
+    _hold(fused, (1.0, 0.0, 0.0, 0.0), 300, mag=False)
+    lane.restart()
+    _hold(lane, (1.0, 0.0, 0.0, 0.0), 200, dt=0.02, mag=False)       # 4 s of the mean at 50 Hz
+    fused.adopt(lane)
+    assert fused.s.fast and fused.s.fast_n * fused.s.dt_nom == pytest.approx(lane.s.fast_n * lane.s.dt_nom)
+    f = (2.0, 0.0, -A.G0_MPS2)                 # level, accelerating forward: the specific force tilts back
+    for i in range(200):
+        fused.update((0.0, 0.0, 0.0), f, None, 0.01)
+        if i % 2:
+            lane.update((0.0, 0.0, 0.0), f, None, 0.02)
+    level = np.array([(1.0, 0.0, 0.0, 0.0)])
+    inc_lane = errors_deg(np.array([lane.quat]), level)[2][0]
+    inc_fused = errors_deg(np.array([fused.quat]), level)[2][0]
+    assert 1.0 < inc_lane and abs(inc_fused - inc_lane) < 0.05 * inc_lane, (inc_fused, inc_lane)
+
+
 def test_a_new_inclination_time_constant_in_flight_acts_as_that_filter(tmp_path):
     """set_tau_acc in flight (the pipeline's τ_acc·√N_eff for the virtual IMU): the filter then follows one
     that ran at the new τ_acc all along (20 s on, 0.19° from it against 0.30° for the old τ_acc: the bias

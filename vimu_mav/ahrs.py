@@ -808,7 +808,7 @@ class QuatFilter:
         own period, and the specific-force low-pass's states, which belong to their coefficients, are
         converted (:func:`_convert_lp2`). Copied as they were, another rate's states gave errors up to
         0.38° (RMS 0.19°) over 30 s of a simulated flight (50 Hz lane, 400 Hz filter, τ_acc 20 s;
-        converted: 0.02° RMS).
+        converted: 0.02° RMS). So is the span of a restart's running mean (its count of samples).
         """
         dt_nom, c = self.s.dt_nom, self._c
         co = other._c
@@ -828,6 +828,13 @@ class QuatFilter:
         l1, l2 = s.lp1, s.lp2
         for i in range(3):
             l1[i], l2[i] = _convert_lp2(l1[i], l2[i], co.acc_b, c.acc_b, r)
+        if s.fast:
+            # the restart's running mean counts samples: the same span in this filter's periods (counted
+            # as the lane's, a 50 Hz lane's mean spanned half its time in a 100 Hz filter, which then took
+            # a manoeuvre's linear acceleration at twice the lane's weight: 5.9° against 3.5–3.8° for the
+            # lanes, bench/fault_combos.py --seed 3, case 25)
+            s.fast_n = int(round(s.fast_n / r))
+            s.fast_n0 = int(round(s.fast_n0 / r))
 
     def set_tau_acc(self, tau_s: float, gyr_var_scale: float = 1.0) -> None:
         """Change the inclination low-pass's time constant ``tau_acc_s`` in flight: the pipeline derives it
