@@ -486,6 +486,9 @@ class QuatState:
     fast_m: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     prior_s: float = 0.0                         # restart(): the stale attitude's weight, s of samples
     mag_prior_s: float = -1.0                    # the same for the heading, until its next sample (-1: none)
+    # after a restart, while the heading's fast start lasts: the mean of the field's unit vectors in the 6D
+    # earth frame, turned with every inclination correction since ([] until its first sample; None: none)
+    mag_fast_e: list[float] | None = None
     dt_nom: float = 0.0                          # slow average of the sample period (coefficients)
     qw: float = 1.0
     qx: float = 0.0
@@ -759,6 +762,7 @@ class QuatFilter:
         then still hold the old inclination and pull the new one back to it over τ_acc (three IMUs,
         calibrated: largest fused / healthy ratio 0.99–1.03 → 1.06–1.13)."""
         s = self.s
+        s.mag_fast_e = None              # (a restart's field mean is of the old frame: the fast start goes on)
         h = -0.5 * s.delta
         c, sn = math.cos(h), math.sin(h)
         w, x, y, z = q
@@ -797,6 +801,7 @@ class QuatFilter:
         """Replace δ, the rest of the state kept: the pipeline undoes the heading corrections of a
         magnetometer the fusion set aside (pipeline.HeadingRewind)."""
         self.s.delta = (float(delta_rad) + math.pi) % (2.0 * math.pi) - math.pi
+        self.s.mag_fast_e = None         # (a restart's field mean held the samples undone)
 
     def adopt(self, other: "QuatFilter") -> None:
         """Take over ``other``'s whole state (attitude, heading offset, low-pass, bias and its covariance,
@@ -997,6 +1002,7 @@ class QuatFilter:
         s.acc_reject_s = 0.0
         s.th_prev = (0.0, 0.0, 0.0)
         s.mag_prior_s = s.prior_s
+        s.mag_fast_e = []
 
     def _fast_level(self, w: float, x: float, y: float, z: float, ex: float, ey: float, ez: float,
                     dt_s: float) -> Quat:
@@ -1014,12 +1020,21 @@ class QuatFilter:
         fx, fy, fz = m[0] + k * (ex - m[0]), m[1] + k * (ey - m[1]), m[2] + k * (ez - m[2])
         fn = math.sqrt(fx * fx + fy * fy + fz * fz)
         if fn > 0.0:
-            w, x, y, z = _turned(_up_turn(fx / fn, fy / fn, fz / fn), (w, x, y, z))
+            c = _up_turn(fx / fn, fy / fn, fz / fn)
+            w, x, y, z = _turned(c, (w, x, y, z))
+            if s.mag_fast_e:
+                self._turn_mag_mean(c)
         s.fast_m = [0.0, 0.0, -fn]                # the mean, turned with the correction onto up
         if n * s.dt_nom >= self.params.tau_acc_s:
             s.fast = False
             self._lp_steady(fn)
         return (w, x, y, z)
+
+    def _turn_mag_mean(self, c: tuple[float, float, float]) -> None:
+        """An inclination correction (c_w, c_x, c_y, 0) turns the 6D earth frame: the field mean of the
+        heading's fast start after a restart turns with it, as if its samples were seen at today's tilt."""
+        m = self.s.mag_fast_e
+        m[0], m[1], m[2] = quat_rotate((c[0], c[1], c[2], 0.0), m)  # type: ignore[index]
 
     def _align(self, w: float, x: float, y: float, z: float) -> Quat:
         """Stationary alignment at the first rest (``QuatParams.align_at_rest``); returns the re-levelled
@@ -1044,7 +1059,10 @@ class QuatFilter:
         if an > 0.0:
             vx, vy, vz = quat_rotate((w, x, y, z), (ax / an, ay / an, az / an))
             if 0.5 * (1.0 - vz) > 1e-12:
-                w, x, y, z = _turned(_up_turn(vx, vy, vz), (w, x, y, z))
+                c = _up_turn(vx, vy, vz)
+                w, x, y, z = _turned(c, (w, x, y, z))
+                if s.mag_fast_e:
+                    self._turn_mag_mean(c)
             self._lp_steady(an)
         log.debug("stationary alignment: gyro bias %s °/s", [round(b / _DEG, 3) for b in s.bias])
         return (w, x, y, z)
@@ -1166,6 +1184,8 @@ class QuatFilter:
                               cw * x + cx * w + cy * z,
                               cw * y - cx * z + cy * w,
                               cw * z + cx * y - cy * x)
+                if s.mag_fast_e:
+                    self._turn_mag_mean((cw, cx, cy))
                 # rotation vector of the correction (E frame), accumulated for the bias filter
                 rx, ry = 2.0 * cx, 2.0 * cy
                 if cw < 0.9999:                   # large correction: exact rotation of the states
@@ -1281,12 +1301,30 @@ class QuatFilter:
         if s.mag_prior_s >= 0.0:                 # restart(): the stale heading worth mag_prior_s of samples
             s.mag_k_init = 1.0 / (1.0 + s.mag_prior_s / tm) if tm > 0.0 else 1.0
             s.mag_prior_s = -1.0
+        kd = k
         if s.mag_k_init != 0.0:                  # fast start: gain at least 1/N for the first samples
             if k < s.mag_k_init:
-                k = s.mag_k_init
+                k = kd = s.mag_k_init
+            fm = s.mag_fast_e
+            if fm is not None:
+                # after a restart: the heading of the mean field, each sample seen at today's tilt (the
+                # first samples' tilt is the restart's short mean: their own headings, averaged, kept its
+                # error for τ_mag), the stale heading its prior at this sample's dip
+                ux, uy, uz = en / norm, ee / norm, ed / norm
+                if not fm:
+                    a = p.mag_declination_rad - s.delta          # the azimuth in E at which dis = 0
+                    ch = math.sqrt(ux * ux + uy * uy)
+                    fm.extend((ch * math.cos(a), ch * math.sin(a), uz))
+                fm[0] += k * (ux - fm[0])
+                fm[1] += k * (uy - fm[1])
+                fm[2] += k * (uz - fm[2])
+                dis = p.mag_declination_rad - math.atan2(fm[1], fm[0]) - s.delta
+                dis = (dis + math.pi) % (2.0 * math.pi) - math.pi
+                kd = 1.0
             s.mag_k_init = s.mag_k_init / (s.mag_k_init + 1.0)
             if s.mag_k_init * p.tau_mag_s < tm:
                 s.mag_k_init = 0.0
+                s.mag_fast_e = None
         if k > 0.0:
             if (p.bias_est and p.mag_bias_est and s.mag_k_init == 0.0 and k == k_mag and not s.rest
                     and s.r2_lp[0] == s.r2_lp[0]):
@@ -1295,7 +1333,7 @@ class QuatFilter:
                 r2 = s.r2_lp
                 _kf_scalar(s.bias, s.p, r2[0], r2[1], r2[2], -k * dis / tm + r2[3], c.bias_w_motion,
                            p.bias_clip_rads)
-            s.delta = (s.delta + k * dis + math.pi) % (2.0 * math.pi) - math.pi
+            s.delta = (s.delta + kd * dis + math.pi) % (2.0 * math.pi) - math.pi
             s.mag_used = True
             s.t_since_mag_s = 0.0
 
