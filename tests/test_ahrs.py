@@ -529,6 +529,33 @@ def test_a_restart_re_levels_at_once_restarts_the_heading_average_and_keeps_the_
     assert est.gyr_bias_rads == b0
 
 
+def test_after_a_restart_the_heading_follows_the_tilt_as_it_converges():
+    """A restart in a manoeuvre: the first second accelerates east at 3 m/s², so the restart's short mean
+    tilts 17° about north, and the tilt-compensated magnetometer's heading is then 33° off (dip 66°: about
+    tan(dip) times the roll error). The heading's fast start takes the heading of the mean field seen at
+    the current tilt: it follows the inclination as the inclination converges at rest (measured: 13.0° at
+    a 5.8° tilt after 3 s, 0.38° after 11 s). The mean of the per-sample headings kept the first second's
+    error and lost it over τ_mag (20 s): 24.6° after 3 s, 10.5° after 11 s."""
+    def feed(est, q, n, acc_ned=(0.0, 0.0, 0.0)):
+        qc = (q[0], -q[1], -q[2], -q[3])
+        f = A.quat_rotate(qc, (acc_ned[0], acc_ned[1], acc_ned[2] - A.G0_MPS2))
+        m = A.quat_rotate(qc, (20.0, 0.0, 45.0))
+        for i in range(n):
+            est.update((0.0, 0.0, 0.0), f, m if i % 5 == 0 else None, 0.01)    # magnetometer at 20 Hz
+    yaw = (math.cos(math.radians(45.0)), 0.0, 0.0, math.sin(math.radians(45.0)))
+    est = A.QuatFilter(A.QuatParams())
+    feed(est, (1.0, 0.0, 0.0, 0.0), 300)
+    est.restart()
+    feed(est, yaw, 100, (0.0, 3.0, 0.0))
+    feed(est, yaw, 200)
+    _, head, inc = errors_deg(np.array([est.quat]), np.array([yaw]))
+    assert inc[0] > 3.0 and head[0] < 2.5 * inc[0], (head[0], inc[0])
+    feed(est, yaw, 800)
+    _, head, inc = errors_deg(np.array([est.quat]), np.array([yaw]))
+    assert inc[0] < 0.3 and head[0] < 1.0, (head[0], inc[0])
+    assert est.s.mag_fast_e is not None           # (the fast start still on: its mean is what the heading is)
+
+
 def test_a_bridge_turns_the_attitude_through_a_gap_by_the_mean_rate_less_the_bias():
     """bridge(ω̄, dt): q6 turns by (ω̄ − b)·dt about the input axes (here 30 °/s about x for 0.2 s: 6° of
     roll, the bias 0.5 °/s of it removed); the variance of the bridge's error, from the spread of the rates
