@@ -487,8 +487,11 @@ class QuatState:
     prior_s: float = 0.0                         # restart(): the stale attitude's weight, s of samples
     mag_prior_s: float = -1.0                    # the same for the heading, until its next sample (-1: none)
     # after a restart, while the heading's fast start lasts: the mean of the field's unit vectors in the 6D
-    # earth frame, turned with every inclination correction since ([] until its first sample; None: none)
+    # earth frame, turned with every inclination correction since ([] until its first sample; None: none),
+    # and the stale heading δ it started from with its share of the estimate
     mag_fast_e: list[float] | None = None
+    mag_fast_d0: float = 0.0
+    mag_fast_r: float = 1.0
     dt_nom: float = 0.0                          # slow average of the sample period (coefficients)
     qw: float = 1.0
     qx: float = 0.0
@@ -668,9 +671,13 @@ class QuatFilter:
         and no gyro sample saw it). From the next sample the inclination and the heading are running means
         of their references, as the heading is at start-up, in which the stale attitude counts as
         ``prior_s`` seconds of samples (0: the next sample re-levels at once); the low-pass takes over
-        once the mean spans ``tau_acc_s`` (``tau_mag_s`` for the heading). What belongs to the sensor is
-        kept: the gyro bias and its covariance, the rest detector, the magnetometer's reference field.
-        Counts in ``reset_count``; before the first sample there is nothing to restart.
+        once the mean spans ``tau_acc_s`` (``tau_mag_s`` for the heading). The heading's mean is of the
+        field's directions in the 6D earth frame, turned with every inclination correction since, so that
+        the heading is the mean field's at the current tilt: the first samples' tilt is the short mean's,
+        in a manoeuvre tens of degrees off, and the mean of their own headings kept that for τ_mag
+        (bench/link_gap.py). What belongs to the sensor is kept: the gyro bias and its covariance, the
+        rest detector, the magnetometer's reference field. Counts in ``reset_count``; before the first
+        sample there is nothing to restart.
 
         While the mean is short, :attr:`att_var` adds its own error: a manoeuvre's linear acceleration
         that the mean still holds, (h / g)² · τ_c / (T + τ_c) rad² with h² the mean squared horizontal
@@ -1309,16 +1316,21 @@ class QuatFilter:
             if fm is not None:
                 # after a restart: the heading of the mean field, each sample seen at today's tilt (the
                 # first samples' tilt is the restart's short mean: their own headings, averaged, kept its
-                # error for τ_mag), the stale heading its prior at this sample's dip
+                # error for τ_mag), blended with the stale heading by its share (the running mean
+                # δ ← δ + k (h − δ) split into the stale heading, share r ← (1 − k) r, and the samples')
                 ux, uy, uz = en / norm, ee / norm, ed / norm
                 if not fm:
-                    a = p.mag_declination_rad - s.delta          # the azimuth in E at which dis = 0
-                    ch = math.sqrt(ux * ux + uy * uy)
-                    fm.extend((ch * math.cos(a), ch * math.sin(a), uz))
-                fm[0] += k * (ux - fm[0])
-                fm[1] += k * (uy - fm[1])
-                fm[2] += k * (uz - fm[2])
-                dis = p.mag_declination_rad - math.atan2(fm[1], fm[0]) - s.delta
+                    fm.extend((ux, uy, uz))
+                    s.mag_fast_d0, s.mag_fast_r = s.delta, 1.0 - k
+                else:
+                    r = s.mag_fast_r = (1.0 - k) * s.mag_fast_r
+                    g = k / (1.0 - r)
+                    fm[0] += g * (ux - fm[0])
+                    fm[1] += g * (uy - fm[1])
+                    fm[2] += g * (uz - fm[2])
+                d0 = s.mag_fast_d0
+                dm = (p.mag_declination_rad - math.atan2(fm[1], fm[0]) - d0 + math.pi) % (2.0 * math.pi) - math.pi
+                dis = d0 + (1.0 - s.mag_fast_r) * dm - s.delta
                 dis = (dis + math.pi) % (2.0 * math.pi) - math.pi
                 kd = 1.0
             s.mag_k_init = s.mag_k_init / (s.mag_k_init + 1.0)
