@@ -101,18 +101,24 @@ def decode(sim: BoardSim) -> list[ImuSample]:
     return [e for e in events if isinstance(e, ImuSample)]
 
 
+#: run_session's samples carry the time their frame was on the wire as host time (``t_host_s``), as the
+#: live service's do; the core uses it only for a board reset's silence (PipelineConfig.restart_gap_s)
+HOST_TIME = True
+
+
 def decode_with_boots(sim: BoardSim) -> tuple[list[ImuSample], list[tuple[int, int, int]]]:
     """:func:`decode`, and the board resets as the decoder took them: (decoded µs of the STATUS that
     re-based it, its boot_id, its board-time offset in µs: decoded − board ``t_us``). After a reset the
     decoder continues the time 1 µs after the last it saw (``protocol.TimeUnwrapper``), so the truth is
-    looked up at decoded − offset within that boot's rows. The events are those of :func:`decode`: the
-    decoder's output does not depend on how the byte stream is cut."""
+    looked up at decoded − offset within that boot's rows. The events are those of :func:`decode` (the
+    decoder's output does not depend on how the byte stream is cut), with ``t_host_s`` the true time
+    their frame was sent where ``HOST_TIME``."""
     dec = StreamDecoder()
     samples: list[ImuSample] = []
     boots: list[tuple[int, int, int]] = []
     boot_id: int | None = None
-    for _, w in sim.wire():                      # one frame sent per item (link faults applied)
-        for e in dec.feed(w):
+    for t, w in sim.wire():                      # one frame sent per item (link faults applied)
+        for e in dec.feed(w, t if HOST_TIME else None):
             if isinstance(e, ImuSample):
                 samples.append(e)
             elif isinstance(e, BoardStatus):

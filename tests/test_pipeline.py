@@ -10,7 +10,7 @@ import pytest
 from vimu_mav.align import MountConfig
 from vimu_mav.config import ImuConfig, load_config
 from vimu_mav.pipeline import GapBridge, Pipeline, PipelineConfig, pipeline_epochs
-from vimu_mav.protocol import decode_all
+from vimu_mav.protocol import StreamDecoder, decode_all
 from vimu_mav.samples import Health, ImuSample, RawCounts, SampleFlags
 from vimu_mav.session import pipeline_config
 from vimu_mav.sim import BoardSim, SimConfig
@@ -842,6 +842,43 @@ def test_a_board_reset_restarts_the_estimators():
     assert p.restarts == 1
     rc = np.array([e.nav.reset_counter for e in eps])
     assert rc[-1] == rc[0] + 2
+
+
+def _reset_inclination_deg(host_time: bool) -> tuple[str, np.ndarray]:
+    """A 0.3 s board reset in a flight manoeuvre (seed 339, 14.3–14.6 s): the restart's event and the
+    inclination error (deg) of the epochs from the restart on. Each frame is decoded with the time it was
+    sent as host time, as the live service stamps its reads, or without one, as a raw capture replays. The
+    truth of the new boot is looked up at its own board time: the decoder carries board time on across the
+    reset, 1 µs after the last, and the new boot's first sample is its first round (no frame is lost)."""
+    sim = BoardSim(SimConfig(scenario="flight", duration_s=30.0, seed=339, faults=("board:reset:14.3:14.6",)))
+    dec = StreamDecoder()
+    events = [e for t, w in sim.wire() for e in dec.feed(w, t if host_time else None)]
+    p = Pipeline(PipelineConfig(mounts=sim_mounts(sim)))
+    eps = [e for ev in events for e in p.step(ev)]
+    tr = sim.truth()
+    b1 = tr["boot"] == 1
+    s1 = next(e for e in events if isinstance(e, ImuSample) and e.boot_id == int(tr["boot_id"][b1][0]))
+    off = s1.t_us - int(tr["imu_t_us"][b1][0][s1.imu])
+    k = next(i for i, e in enumerate(eps) if any("restarted" in x for x in e.events))
+    rows = np.searchsorted(tr["t_us"][b1], np.array([e.t_us - off for e in eps[k:]]), "right") - 1
+    qt = tr["q_nb"][b1][rows.clip(0)]
+    q = np.array([e.nav.q_nb for e in eps[k:]])
+    w = np.sum(q * qt, axis=1)
+    z = -q[:, 0] * qt[:, 3] - q[:, 1] * qt[:, 2] + q[:, 2] * qt[:, 1] + q[:, 3] * qt[:, 0]
+    said = next(x for x in eps[k].events if "restarted" in x)
+    return said, np.degrees(2.0 * np.arccos(np.sqrt(w * w + z * z).clip(0.0, 1.0)))
+
+
+def test_a_board_reset_counts_the_stale_attitude_by_the_host_clock_s_silence():
+    """Board time says nothing of how long a reset lasted; the host clock does, where the samples carry it.
+    The restart then weighs the stale attitude as after an outage of that length ((restart_gap_s / 0.3 s)²
+    = 0.7 s of samples) instead of not at all: in this manoeuvre the first second after the reset is 1.8°
+    off in inclination, against 13.9° when the first samples re-levelled it alone."""
+    said, inc = _reset_inclination_deg(True)
+    assert "board reset" in said and "s by the host clock" in said
+    said_raw, inc_raw = _reset_inclination_deg(False)
+    assert "host clock" not in said_raw
+    assert inc[:100].mean() < 3.0 < 10.0 < inc_raw[:100].mean(), (inc[:100].mean(), inc_raw[:100].mean())
 
 
 @pytest.mark.parametrize("method,level", [("quaternion", "output"), ("paper", "sensor"), ("chip", "sensor")])

@@ -55,7 +55,9 @@ class PipelineConfig:
     #: a silence of every IMU longer than this (s; at least ``max_dt_s``), or a board reset, leaves the
     #: attitude stale: the estimators restart from their next samples, in which the stale attitude counts
     #: as (restart_gap_s / silence)² s of samples, 1 s at most (its error grows with the turn over the
-    #: silence; after a board reset it counts nothing). Pipeline._restart_estimates; bench/link_gap.py
+    #: silence; a board reset's silence is the host clock's between the samples either side, where the
+    #: samples carry it, else unknown and the stale attitude counts nothing: the decoder carries board time
+    #: on across a reset). Pipeline._restart_estimates; bench/link_gap.py
     restart_gap_s: float = 0.25
     #: a silence of every IMU longer than ``max_dt_s`` (no integration step across it) and up to this long
     #: (s; 0: none) is bridged: the attitude turns through it by the trapezoid of the virtual IMU's rates
@@ -511,6 +513,7 @@ class Pipeline:
                         else None)
         self._bridge_max_s = cfg.bridge_max_s
         self._boot_id: int | None = None
+        self._host_s: float | None = None                # host time of the last sample (a reset's silence)
         self.restarts = 0
         # lanes silent while the output ran on a fallback IMU whose gyro is in doubt (GYRO_IN_DOUBT)
         self._lane_doubt = [False] * self.n_imu
@@ -568,9 +571,13 @@ class Pipeline:
         b = s.boot_id
         if b != self._boot_id and b is not None:
             if self._boot_id is not None:                # a board reset: the body turned meanwhile
-                self._stale = "a board reset (boot_id %d -> %d)" % (self._boot_id, b)
-                self._stale_prior_s = 0.0
+                h0, h1 = self._host_s, s.t_host_s
+                gap = h1 - h0 if h0 is not None and h1 is not None else 0.0
+                self._stale = "a board reset (boot_id %d -> %d%s)" % (
+                    self._boot_id, b, ", %.2f s by the host clock" % gap if gap > 0.0 else "")
+                self._stale_prior_s = min(1.0, (self._restart_gap_s / gap) ** 2) if gap > 0.0 else 0.0
             self._boot_id = b
+        self._host_s = s.t_host_s
         if self._prepare:
             s = self._prepared(s, slot)
         closed = self.fusion.push_detailed(s)
