@@ -6,8 +6,8 @@ level, and runs 30 s through :class:`vimu_mav.pipeline.Pipeline` with the servic
 (bench/fusion_gain.py). It prints one line per case: the faults, the epochs emitted, the attitude RMSE
 after 5 s of the virtual IMU and of each IMU alone, and whether the run raised or gave a non-finite
 attitude. Across a board reset the truth is looked up in the new boot's rounds, at the time the decoder
-re-based (``fusion_gain.decode_with_boots``), and the 5 s count on the true time. The last line counts the cases that raised or gave non-finite attitudes; the exit
-status is 1 if any did.
+re-based (``fusion_gain.decode_with_boots``), and the 5 s are carried on across it by the true time. The
+last line counts the cases that raised or gave non-finite attitudes; the exit status is 1 if any did.
 
     python bench/fault_combos.py                  # 30 cases from seed 0
     python bench/fault_combos.py --seed 1 --cases 40

@@ -312,15 +312,15 @@ class BoardSim:
     def truth(self) -> dict[str, np.ndarray]:
         """Ground truth; runs the whole session once if needed (finite durations only).
 
-        Rows = executed poll rounds: ``t_s`` (true s), ``t_us`` (board µs, int64, per boot), ``boot`` (0, 1,
-        … a count of resets) and its STATUS ``boot_id``, ``q_nb``, ``gyr_body_rads``, ``alpha_body_rads2``,
-        ``acc_ned_mps2``, ``vel_ned_mps``, ``pos_ned_m``; per round and IMU: ``imu_t_us``, ``imu_sample_t_s``, ``gyr_bias_rads``,
-        ``acc_bias_mps2`` (sensor axes, injected bias faults included), ``temp_c``, ``chip_q`` (sensor →
-        chip earth ENU, unquantised), ``chip_err_rotvec``. Constants: ``mount_R`` (n, 3, 3) R_bs,
-        ``lever_m`` (n, 3), ``mag_earth_ned_ut``, ``gravity_ned_mps2``, ``q_chip_earth_ned``,
-        ``chip_earth_frame``, ``hard_iron_ut``, ``soft_iron``, ``acc_scale``, ``gyr_scale`` (incl. the
-        gyro gain error), ``acc_noise_mps2``/``gyr_noise_rads``/``mag_noise_ut`` (σ per sample),
-        ``chip_odr_hz``, ``chip_mag_odr_hz``, ``drift_ppm``, ``faults`` (spec strings), ``config`` (JSON).
+        Rows = executed poll rounds: ``t_s`` (true s), ``t_us`` (board µs, int64, per boot), ``boot`` (0, 1, … a
+        count of resets) and its STATUS ``boot_id``, ``q_nb``, ``gyr_body_rads``, ``alpha_body_rads2``,
+        ``acc_ned_mps2``, ``vel_ned_mps``, ``pos_ned_m``; per round and IMU: ``imu_t_us``, ``imu_sample_t_s``,
+        ``gyr_bias_rads``, ``acc_bias_mps2`` (sensor axes, injected bias faults included), ``temp_c``,
+        ``chip_q`` (sensor → chip earth ENU, unquantised), ``chip_err_rotvec``. Constants: ``mount_R`` (n, 3, 3)
+        R_bs, ``lever_m`` (n, 3), ``mag_earth_ned_ut``, ``gravity_ned_mps2``, ``q_chip_earth_ned``,
+        ``chip_earth_frame``, ``hard_iron_ut``, ``soft_iron``, ``acc_scale``, ``gyr_scale`` (incl. the gyro gain
+        error), ``acc_noise_mps2``/``gyr_noise_rads``/``mag_noise_ut`` (σ per sample), ``chip_odr_hz``,
+        ``chip_mag_odr_hz``, ``drift_ppm``, ``faults`` (spec strings), ``config`` (JSON).
         """
         if not math.isfinite(self.cfg.duration_s):
             raise ValueError("truth needs a finite duration")
