@@ -1332,13 +1332,13 @@ class QuatFilter:
                 dm = (p.mag_declination_rad - math.atan2(fm[1], fm[0]) - d0 + math.pi) % (2.0 * math.pi) - math.pi
                 dis = d0 + (1.0 - s.mag_fast_r) * dm - s.delta
                 dis = (dis + math.pi) % (2.0 * math.pi) - math.pi
-                kd = 1.0
+                kd = 1.0                         # (δ is the mean's: no correction by a gain, no bias measurement)
             s.mag_k_init = s.mag_k_init / (s.mag_k_init + 1.0)
             if s.mag_k_init * p.tau_mag_s < tm:
                 s.mag_k_init = 0.0
                 s.mag_fast_e = None
         if k > 0.0:
-            if (p.bias_est and p.mag_bias_est and s.mag_k_init == 0.0 and k == k_mag and not s.rest
+            if (p.bias_est and p.mag_bias_est and s.mag_k_init == 0.0 and k == k_mag and kd == k and not s.rest
                     and s.r2_lp[0] == s.r2_lp[0]):
                 # heading corrections undo the vertical drift LP1(R (b_true - b))_z: a measurement of the
                 # bias component about the vertical, unobservable from the accelerometer alone
