@@ -201,8 +201,8 @@ class FusionParams:
     --kinds gyro_bias_step --seeds 24 --nominal 0``): wrong holds 9 of 48 → 1, largest latency 1.31 →
     0.85 s, largest fused / healthy ratio 1.468 → 1.210; the one left was the field's start (0.007
     against 0.024 rad after 0.38 s, the faulty IMU's the smaller; below); 24-board hover steps and
-    ramps, flight ramps, 2 × 400 Hz and uncalibrated unchanged. At rest, and sooner than ``attr_min_obs_s``, a magnetometer
-    sample's noise is as large as the drift (static seed 4: wrong with the field first at 0.16 s). The
+    ramps, flight ramps, 2 × 400 Hz and uncalibrated unchanged. At rest, and sooner than
+    ``attr_min_obs_s``, a magnetometer sample's noise is as large as the drift (static seed 4: wrong with the field first at 0.16 s). The
     field observers of both IMUs start from the pair's mean field carried by the mean gyro and low-passed
     over ``attr_field_anchor_tau_s`` [0.15 s; 0: one reading per magnetometer]: that start's error is
     common to both, and against the disagreement it can make the faulty IMU's term the smaller (the one
