@@ -208,6 +208,26 @@ def test_lane_block_means_are_the_running_sums_to_the_bit():
     assert blk.take(False)[2] is None
 
 
+def test_an_accelerometer_step_at_rest_is_attributed_by_the_estimator_s_rest():
+    """The fusion attributes a two-IMU disagreement at rest by |f| ≈ g: the rest it is told of is the
+    estimator's (gyro and specific force near their low-passes), which a 0.58 m/s² step per axis of one
+    accelerometer leaves alone. The ZUPT's moving standard deviation took the step for motion for a window
+    and a half: the attribution waited for it, 1.48 s after the onset (here 0.50 s; the unresolved hold of
+    the healthy IMU came at 0.40 s either way)."""
+    cfg = SimConfig(scenario="static", duration_s=11.0, seed=3, n_imu=2,
+                    faults=(f"1:acc_bias_step:8:16:{1 / math.sqrt(3):g}",))
+    sim = BoardSim(cfg)
+    events, _ = decode_all(b"".join(b for _, b in sim.wire()))
+    pipe = Pipeline(PipelineConfig(mounts=sim_mounts(sim)))
+    texts = []
+    for ev in events:
+        for e in pipe.step(ev):
+            texts += [(e.t_us * 1e-6, x) for x in e.events]
+    attributed = [t for t, x in texts if x.startswith("IMU2 EXCLUDED") and "UNRESOLVED" not in x]
+    assert attributed and 8.0 < attributed[0] <= 8.75, texts
+    assert not any(x.startswith("IMU1 EXCLUDED") and "UNRESOLVED" not in x for _, x in texts), texts
+
+
 def test_slots_and_step_sample():
     """Samples of a board IMU without a slot are ignored (with and without board_index); step_sample is
     step for an ImuSample."""

@@ -789,7 +789,10 @@ class Pipeline:
         nav = self.nav.update(t_us, q, v.acc_mps2, dt, v.gyr_rads, att_var, resets)
         if self._out_level:
             nav = self._output_level(nav)
-        fusion.set_attitude_reference(nav.q_nb, nav.rest)
+        # at rest by the estimator's detector (gyro and specific force near their low-passes): a bias step
+        # of one accelerometer breaks the ZUPT's moving standard deviation for a window, and the at-rest
+        # attribution (|f| ≈ g) then waited for the ZUPT (static board, 0.58 m/s² per axis: 1.47 s)
+        fusion.set_attitude_reference(nav.q_nb, est.rest if chip is None else nav.rest)
         events = tuple(e.text for e in fusion.drain_events()) if fusion.events else ()
         if restarted:
             events += (restarted,)
