@@ -189,7 +189,9 @@ def test_static_converges_fast_and_estimates_bias(tmp_path):
 def test_stationary_alignment_removes_the_drift_before_rest_was_known(tmp_path):
     """The turn-on bias (≈0.6 °/s per axis on seed 3) drifts the attitude by ≈1.3° before the rest detector
     fires (1.5 s); the alignment at the first rest takes the bias from the rest low-pass and re-levels from
-    the accelerometer at once, instead of leaving the tilt to the τ_acc loop."""
+    the accelerometer at once, instead of leaving the tilt to the start's running mean of the specific force
+    (a restart's: it weighs the drifted early samples as 1/n; before, the low-pass kept them for τ_acc:
+    largest tilt after 1.7 s without the alignment 0.72°, before 1.29°; with it 0.36° either way)."""
     ss, q_ns, tr, rows = simulate(tmp_path, "static", 20.0, seed=3)
     i_rest = 170                                         # 1.7 s at 100 Hz: rest detected, aligned
     err = {}
@@ -200,7 +202,7 @@ def test_stationary_alignment_removes_the_drift_before_rest_was_known(tmp_path):
         err[align] = inc[i_rest:].max()
         assert est.state.aligned == align
     assert err[True] < 0.45, err                         # the accelerometer bias's tilt (≈0.3°) and noise
-    assert err[False] > 1.0, err                         # the drift, left to the slow loop
+    assert err[False] > 1.5 * err[True], err             # the drift, left to the running mean
     # and the bias is the rest low-pass's from the first rest on
     est = A.QuatFilter(qp())
     q, b = run(est, ss, tr)
@@ -554,6 +556,41 @@ def test_after_a_restart_the_heading_follows_the_tilt_as_it_converges():
     _, head, inc = errors_deg(np.array([est.quat]), np.array([yaw]))
     assert inc[0] < 0.3 and head[0] < 1.0, (head[0], inc[0])
     assert est.s.mag_fast_e is not None           # (the fast start still on: its mean is what the heading is)
+
+
+def test_a_start_in_a_manoeuvre_is_a_restart_without_a_prior():
+    """The service restarted in flight (systemd after a crash) starts on a manoeuvre: the first second
+    accelerates east at 3 m/s², then the body flies on at that speed, vibrating (no rest: the stationary
+    alignment never comes). Started as a restart with no prior, the inclination is the running mean of the
+    specific force, which holds Δv / T, and the heading that of the mean field at the current tilt
+    (measured: 1.75° of inclination and 3.95° of heading after 10 s). Started as before, on the first
+    sample's tilt with the low-pass at steady state, the first second's 17° faded over τ_acc and the heading
+    kept the mean of the tilted samples' own: 7.76° and 26.9°."""
+    yaw = (math.cos(math.radians(45.0)), 0.0, 0.0, math.sin(math.radians(45.0)))
+    qc = (yaw[0], -yaw[1], -yaw[2], -yaw[3])
+    m = A.quat_rotate(qc, (20.0, 0.0, 45.0))
+    est = A.QuatFilter(A.QuatParams(tau_acc_s=10.0))
+    for i in range(1000):
+        f = A.quat_rotate(qc, (0.0, 3.0 if i < 100 else 0.0, -A.G0_MPS2))
+        vib = 0.8 if i % 2 else -0.8                     # along body z: no tilt, but no rest either
+        est.update((0.0, 0.0, 0.0), (f[0], f[1], f[2] + vib), m if i % 5 == 0 else None, 0.01)
+        assert not est.s.rest
+    _, head, inc = errors_deg(np.array([est.quat]), np.array([yaw]))
+    assert inc[0] < 2.5 and head[0] < 6.0, (head[0], inc[0])
+
+
+def test_a_start_at_rest_ends_the_running_means_at_the_stationary_alignment():
+    """On the ground the stationary alignment levels the filter from the rest low-pass: the start's running
+    means (a restart's) end there, the low-pass goes on from the rest's level, and the heading's fast start
+    goes on as the mean of each sample's own heading from the field mean's, at the aligned tilt."""
+    q1 = _turned()
+    est = A.QuatFilter(A.QuatParams(tau_acc_s=10.0))
+    _hold(est, q1, 1)
+    assert est.s.fast and est.s.mag_fast_e == [] and not est.s.aligned
+    _hold(est, q1, 300)
+    assert est.s.aligned and not est.s.fast and est.s.mag_fast_e is None and est.s.mag_k_init > 0.0
+    tot, head, inc = errors_deg(np.array([est.quat]), np.array([q1]))
+    assert tot[0] < 0.05, (tot[0], head[0], inc[0])
 
 
 def test_a_bridge_turns_the_attitude_through_a_gap_by_the_mean_rate_less_the_bias():

@@ -9,7 +9,7 @@ import pytest
 
 from vimu_mav.ahrs import make_estimator
 from vimu_mav.align import MountConfig
-from vimu_mav.fusion import FusionParams, VirtualImu
+from vimu_mav.fusion import FusionParams
 from vimu_mav.pipeline import Pipeline, PipelineConfig
 from vimu_mav.protocol import decode_all
 from vimu_mav.samples import FaultReason, Health, ImuSample, SampleFlags
@@ -21,21 +21,32 @@ T0, T1 = 8.0, 16.0
 
 
 def simulate(cfg: SimConfig, params: FusionParams | None = None):
-    """Returns (epoch times s, fused-estimator error deg, per-IMU estimator errors deg, weights, events)."""
+    """Returns (epoch times s, fused-estimator error deg, per-IMU estimator errors deg, weights, events).
+
+    The fused attitude is the service's: its pure core (``Pipeline``: the virtual IMU, the estimator on it,
+    and after an exclusion the switch to the healthy IMU's lane, with that IMU's gyro bias); beside it the
+    same estimator (the library's defaults) on each body-frame IMU alone."""
     sim = BoardSim(cfg)
     events, _ = decode_all(b"".join(w for _, w in sim.wire()))
     truth = sim.truth()
     mounts = [MountConfig(R.tolist(), tuple(lever.tolist()), tuple(truth["hard_iron_ut"][k].tolist()),
                           np.linalg.inv(truth["soft_iron"][k]).tolist())
               for k, (R, lever) in enumerate(sim.mounts)]
-    vi = VirtualImu(mounts, params or FusionParams())
-    est = make_estimator("quaternion")
+    pipe = Pipeline(PipelineConfig(mounts=tuple(mounts), fusion=params or FusionParams()))
+    vi = pipe.fusion
+    kept: list = []
+    drain = vi.drain_events
+
+    def keep_events() -> list:                 # the pipeline drains the fusion's events: keep them
+        ev = drain()
+        kept.extend(ev)
+        return ev
+    vi.drain_events = keep_events
     per = [make_estimator("quaternion") for _ in range(cfg.n_imu)]
     last = [None] * cfg.n_imu
     m = truth["mag_earth_ned_ut"]
     d = math.atan2(m[1], m[0])
     qd = np.array([math.cos(d / 2), 0, 0, math.sin(d / 2)])   # magnetic -> true north
-    t_prev = None
     ts, ef, ek, ws = [], [], [], []
 
     def err(q, qt):
@@ -44,24 +55,20 @@ def simulate(cfg: SimConfig, params: FusionParams | None = None):
                        qd[0] * q[2] + qd[3] * q[1], qd[0] * q[3] + qd[3] * q[0]])
         return math.degrees(2 * math.acos(min(1.0, abs(float(np.dot(qw, qt))))))
 
-    for s in (e for e in events if isinstance(e, ImuSample)):
-        for v, bodies in vi.push_detailed(s):      # a push may close two epochs: each has its own samples
-            dt = 0.01 if t_prev is None else max(1e-4, (v.t_us - t_prev) * 1e-6)
-            t_prev = v.t_us
-            est.update(v.gyr_rads, v.acc_mps2, v.mag_ut, dt)
-            vi.set_attitude_reference(est.quat, est.rest)
-            for k, b in enumerate(bodies):
-                if b is not None:
-                    dk = 0.01 if last[k] is None or b.t_us - last[k] > 50_000 else (b.t_us - last[k]) * 1e-6
-                    last[k] = b.t_us
-                    per[k].update(b.gyr_rads, b.acc_mps2, b.mag_ut, dk)
-            i = int(np.clip(np.searchsorted(truth["t_us"], v.t_us, "right") - 1, 0, len(truth["t_us"]) - 1))
+    for ev in events:
+        for e in pipe.step(ev):                 # a push may close two epochs: each has its own samples
+            for b in e.per_imu:
+                k = b.imu
+                dk = 0.01 if last[k] is None or b.t_us - last[k] > 50_000 else (b.t_us - last[k]) * 1e-6
+                last[k] = b.t_us
+                per[k].update(b.gyr_rads, b.acc_mps2, b.mag_ut, dk)
+            i = int(np.clip(np.searchsorted(truth["t_us"], e.t_us, "right") - 1, 0, len(truth["t_us"]) - 1))
             qt = truth["q_nb"][i]
-            ts.append(v.t_us * 1e-6)
-            ef.append(err(est.quat, qt))
+            ts.append(e.t_us * 1e-6)
+            ef.append(err(e.nav.q_nb, qt))
             ek.append([err(p.quat, qt) for p in per])
-            ws.append([h.weight for h in v.health])
-    return np.array(ts), np.array(ef), np.array(ek), np.array(ws), list(vi.events)
+            ws.append([h.weight for h in e.virtual.health])
+    return np.array(ts), np.array(ef), np.array(ek), np.array(ws), kept + list(vi.events)
 
 
 def rms(x):
@@ -206,7 +213,8 @@ def test_a_hover_ramp_is_told_apart_by_gravity_during_an_altitude_change():
     epochs only (attr_calm_only) leaves the field direction alone, whose error is as large as the early
     separation: IMU 1, the healthy one, is set aside at 18.34 s and the faulty IMU 2 held alone until
     20.70 s. Compared along the disagreement, with the common error across it added to the separation
-    required, gravity holds the healthy IMU from the start (fused 0.69° against 2.52°). (With the slow
+    required, gravity holds the healthy IMU from the start (the service's output: fused 0.59° against 1.08°;
+    0.69° against 2.52° before this test ran the service's lane switch). (With the slow
     gate at 0.5 °/s and offsets over 120 s, seed 6's ramp on IMU 1 showed the same, 1.27° against 2.97°.)
     The calm-only run also goes without attr_hold_gravity_ratio, which compares gravity along the
     disagreement for the hold whatever attr_calm_only says, and with it holds the healthy IMU here too."""

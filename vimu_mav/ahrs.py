@@ -965,7 +965,8 @@ class QuatFilter:
             v_y = math.nan
         if v_fast:                       # (the tilt compensation passes a tilt on to the heading, by 1/cos dip)
             v_rp += v_fast
-            v_y += v_fast / max(math.cos(s.mag_dip) ** 2, 0.1)
+            if v_y == v_y:               # (no heading yet: NaN, the one math.nan)
+                v_y += v_fast / max(math.cos(s.mag_dip) ** 2, 0.1)
         if s.bridge_rp or s.bridge_y:    # bridge(): a gap's rotation, the trapezoid's error
             b_rp, b_y = self._bridge_var()
             v_rp += b_rp
@@ -983,6 +984,10 @@ class QuatFilter:
                self.params.bias_sigma_init_rads ** 2, 0.0, self.params.bias_sigma_init_rads ** 2]
         s.mag_reject_s = self.params.mag_max_reject_s   # until a reference field exists: reduced gain
         s.init = True
+        # the start is a restart without a prior (:meth:`_restart`): a service restarted in flight starts on
+        # a manoeuvre; the stationary alignment ends both means on the ground (:meth:`_align`)
+        s.stale = True
+        s.prior_s = 0.0
 
     def _lp_steady(self, an: float) -> None:
         """The specific-force low-pass at steady state for a constant input (0, 0, −an)."""
@@ -1043,6 +1048,14 @@ class QuatFilter:
         m = self.s.mag_fast_e
         m[0], m[1], m[2] = quat_rotate((c[0], c[1], c[2], 0.0), m)  # type: ignore[index]
 
+    def _mag_mean_heading(self) -> float:
+        """The heading δ (rad) of the fast start's field mean (``mag_fast_e``, not empty) and of the stale
+        heading it started from, each by its share."""
+        s = self.s
+        fm, d0 = s.mag_fast_e, s.mag_fast_d0
+        dm = self.params.mag_declination_rad - math.atan2(fm[1], fm[0]) - d0  # type: ignore[index]
+        return d0 + (1.0 - s.mag_fast_r) * ((dm + math.pi) % (2.0 * math.pi) - math.pi)
+
     def _align(self, w: float, x: float, y: float, z: float) -> Quat:
         """Stationary alignment at the first rest (``QuatParams.align_at_rest``); returns the re-levelled
         q6 (heading kept).
@@ -1050,7 +1063,11 @@ class QuatFilter:
         Bias ← the rest low-pass of the gyro (input frame) with the rest variance; inclination ← the rest
         low-pass of the specific force, by the rotation about a horizontal axis that takes it onto up (the
         correction of step 3 applied in full); specific-force low-pass at steady state; the bias filter's
-        motion low-passes restart (they hold R·b of the old bias).
+        motion low-passes restart (they hold R·b of the old bias). The start's running means end here
+        (:meth:`_start`): the inclination is the rest's, and the heading's fast start goes on as the mean
+        of each sample's own heading from the field mean's, turned onto the new tilt (a heading at the
+        current tilt carries the tilt's transient errors in a manoeuvre, where each sample's own
+        averages them).
         """
         s, p = self.s, self.params
         s.aligned = True
@@ -1071,6 +1088,10 @@ class QuatFilter:
                 if s.mag_fast_e:
                     self._turn_mag_mean(c)
             self._lp_steady(an)
+        s.fast = False
+        if s.mag_fast_e:
+            s.delta = (self._mag_mean_heading() + math.pi) % (2.0 * math.pi) - math.pi
+        s.mag_fast_e = None
         log.debug("stationary alignment: gyro bias %s °/s", [round(b / _DEG, 3) for b in s.bias])
         return (w, x, y, z)
 
@@ -1088,7 +1109,7 @@ class QuatFilter:
             c = self._c = quat_coeffs(self.params, s.dt_nom)
         if not s.init:
             self._start(acc_mps2, dt_s)
-        elif s.stale:
+        if s.stale:
             self._restart(acc_mps2)
         gx, gy, gz = gyr_rads
         ax, ay, az = acc_mps2
@@ -1328,9 +1349,7 @@ class QuatFilter:
                     fm[0] += g * (ux - fm[0])
                     fm[1] += g * (uy - fm[1])
                     fm[2] += g * (uz - fm[2])
-                d0 = s.mag_fast_d0
-                dm = (p.mag_declination_rad - math.atan2(fm[1], fm[0]) - d0 + math.pi) % (2.0 * math.pi) - math.pi
-                dis = d0 + (1.0 - s.mag_fast_r) * dm - s.delta
+                dis = self._mag_mean_heading() - s.delta
                 dis = (dis + math.pi) % (2.0 * math.pi) - math.pi
                 kd = 1.0                         # (δ is the mean's: no correction by a gain, no bias measurement)
             s.mag_k_init = s.mag_k_init / (s.mag_k_init + 1.0)
