@@ -8,7 +8,9 @@ PKG = pathlib.Path(__file__).resolve().parent.parent / "vimu_mav"
 
 # Rank in the flow; a module may import modules of lower or equal rank only (equal: siblings of one stage).
 RANK = {
-    "samples": 0, "rotations": 0, "vecmath": 0,
+    "samples": 0, "rotations": 0, "vecmath": 0, "resume": 0,
+    # a leaf utility (atomic writes) that the parameter registry and the shell share
+    "fsutil": 0,
     "protocol": 1, "clock": 1, "canbus": 2,
     "sim": 3, "motion": 3, "bno055": 3,
     "calib": 4, "ahrs": 4,

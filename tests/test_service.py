@@ -18,7 +18,8 @@ from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as M  # noqa: E402
 
 from vimu_mav.replay import replay  # noqa: E402
-from vimu_mav.tlog import TlogReader  # noqa: E402
+from vimu_mav.service import load_resume  # noqa: E402
+from vimu_mav.tlog import TUNNEL_PAYLOAD_RESUME, TlogReader  # noqa: E402
 
 
 def _free_udp_port() -> int:
@@ -231,6 +232,28 @@ def test_parameters_persist_across_restarts_and_replay(tmp_path):
     rate = (len(att) - 1) / ((att[-1].time_boot_ms - att[0].time_boot_ms) / 1000.0)
     assert 8.0 < rate < 12.0, rate              # the persisted 10 Hz, not the configured 50 Hz
     assert _outputs(out) == _outputs(tlog)
+
+
+def test_a_restart_on_the_same_board_boot_resumes_the_gyro_biases_and_replays_them(tmp_path):
+    """The service saves its estimators' gyro biases (resume.bin in the state directory, on the way out
+    here); a second process on the same board boot takes them over, records them at the head of its tlog,
+    and a replay of that tlog starts from them: its outputs are the live ones."""
+    url = "sim://oscillation_z?duration=8&seed=7"
+    p = _start(tmp_path, "--source", url, "--endpoint", f"udpout:127.0.0.1:{_free_udp_port()}")
+    p.wait(timeout=60)
+    rc, err = _stop(p)
+    assert rc == 0, err[-3000:]
+    state = load_resume(tmp_path / "resume.bin", 600.0)
+    assert state is not None and max(map(abs, state.estimator_bias_rads)) > 1e-4, err[-3000:]
+    tlog = tmp_path / "second.tlog"
+    p = _start(tmp_path, "--source", url, "--endpoint", f"udpout:127.0.0.1:{_free_udp_port()}", "--tlog", str(tlog))
+    p.wait(timeout=60)
+    rc, err = _stop(p)
+    assert rc == 0 and "gyro biases resumed" in err, err[-3000:]
+    assert any(m.get_type() == "TUNNEL" and m.payload_type == TUNNEL_PAYLOAD_RESUME for _, m in TlogReader(tlog))
+    out = tmp_path / "replay.tlog"
+    replay(tlog, out)
+    assert len(_outputs(tlog)) > 100 and _outputs(out) == _outputs(tlog)
 
 
 def test_missing_board_is_retried_and_then_used(tmp_path):

@@ -878,6 +878,16 @@ class QuatFilter:
         clip = self.params.bias_clip_rads
         self.s.bias = [min(clip, max(-clip, float(x))) for x in b]
 
+    def resume_gyr_bias(self, b: Sequence[float], var_rad2s2: Sequence[float]) -> None:
+        """Take over a bias estimate (input frame, rad/s, clipped) with its variance per axis (rad²/s², at
+        least the rest's ``bias_sigma_rest_rads``²) that another process learned on the same sensors
+        (resume.py): before the first sample or at any time after it. The stationary alignment replaces
+        it as it replaces any estimate."""
+        self.set_gyr_bias(b)
+        lo = self.params.bias_sigma_rest_rads ** 2
+        v = [max(lo, float(x)) for x in var_rad2s2]
+        self.s.p = [v[0], 0.0, 0.0, v[1], 0.0, v[2]]
+
     def shift_gyr_bias(self, d: Sequence[float]) -> None:
         """Move the gyro bias estimate by ``d`` (input frame, rad/s): the input's own bias moved by that much
         (the virtual IMU's offset release, :attr:`vimu_mav.fusion.VirtualImu.gyr_bias_shift_rads`; the
@@ -980,8 +990,9 @@ class QuatFilter:
         self._lp_steady(math.sqrt(acc[0] ** 2 + acc[1] ** 2 + acc[2] ** 2))
         s.rgl = [0.0, 0.0, 0.0]
         s.ral = list(acc)
-        s.p = [self.params.bias_sigma_init_rads ** 2, 0.0, 0.0,
-               self.params.bias_sigma_init_rads ** 2, 0.0, self.params.bias_sigma_init_rads ** 2]
+        if s.p[0] != s.p[0]:                     # (not resumed: resume_gyr_bias set the bias and its variance)
+            s.p = [self.params.bias_sigma_init_rads ** 2, 0.0, 0.0,
+                   self.params.bias_sigma_init_rads ** 2, 0.0, self.params.bias_sigma_init_rads ** 2]
         s.mag_reject_s = self.params.mag_max_reject_s   # until a reference field exists: reduced gain
         s.init = True
         # the start is a restart without a prior (:meth:`_restart`): a service restarted in flight starts on

@@ -293,6 +293,12 @@ class ServiceConfig:
                                   doc="sd_notify STATUS= text and the periodic counter log line")
     param_file: str = _f("params.json", doc="persisted MAVLink parameters; relative: under "
                                             "$STATE_DIRECTORY (else the cwd)")
+    resume_file: str = _f("resume.bin", doc="the estimators' gyro biases, saved for a process restarted on "
+                                            "the same board boot (resume.py); relative: under "
+                                            "$STATE_DIRECTORY (else the cwd); empty: off")
+    resume_period_s: float = _f(10.0, unit="s", range=(1.0, 600.0), doc="how often the resume file is saved")
+    resume_max_age_s: float = _f(600.0, unit="s", range=(0.0, 86400.0),
+                                 doc="an older resume file is not taken over (its biases drifted with temperature)")
     batch: bool = _f(True, doc="a tty board: sleep until just after the frame closing the next epoch with "
                                "an output arrives, and read it with the frames before it in one go (service.py)")
     max_sleep_s: float = _f(0.02, unit="s", range=(0.001, 0.1),

@@ -23,7 +23,6 @@ import math
 import os
 import re
 import struct
-import tempfile
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,6 +30,8 @@ from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402
+
+from .fsutil import write_atomic  # noqa: E402
 
 logger = logging.getLogger(__name__)
 
@@ -199,33 +200,12 @@ class ParamRegistry:
         return n
 
     def save(self) -> None:
-        """Write the non-default values atomically (tmp file in the same directory, fsync, rename)."""
+        """Write the non-default values atomically (:func:`vimu_mav.fsutil.write_atomic`)."""
         if self.path is None:
             return
         changed = {n: v for n, v in self._values.items() if v != float(self._specs[n].default)}
         text = json.dumps({"format": "vimu-mav params 1", "params": changed}, indent=1, sort_keys=True)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=self.path.name + ".", suffix=".tmp", dir=self.path.parent)
-        try:
-            with os.fdopen(fd, "w", encoding="utf-8") as f:
-                f.write(text + "\n")
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, self.path)
-        except BaseException:
-            try:
-                os.unlink(tmp)
-            except OSError:
-                pass
-            raise
-        try:  # make the rename itself durable
-            dfd = os.open(self.path.parent, os.O_RDONLY)
-            try:
-                os.fsync(dfd)
-            finally:
-                os.close(dfd)
-        except OSError:
-            pass
+        write_atomic(self.path, (text + "\n").encode("utf-8"))
 
     # -- MAVLink ---------------------------------------------------------------------------------------
     def param_value(self, name: str) -> mavlink2.MAVLink_param_value_message:

@@ -24,6 +24,7 @@ from .imustate import R_GYRO_IN_DOUBT
 from .weighting import fuse_attitudes, fuse_vectors
 from .nav import Navigator, NavParams
 from .rotations import quat_conj, quat_from_matrix
+from .resume import ResumeState, mounts_crc
 from .samples import (AttitudeEstimate, BoardEvent, BoardStatus, BodyImuSample, Epoch, FaultReason, Health,
                       ImuSample, NavState, Quat, Vec3, VirtualImuSample)
 
@@ -513,6 +514,7 @@ class Pipeline:
                         else None)
         self._bridge_max_s = cfg.bridge_max_s
         self._boot_id: int | None = None
+        self._resume: ResumeState | None = None          # biases to take over once the boot_id is known
         self._host_s: float | None = None                # host time of the last sample (a reset's silence)
         self.restarts = 0
         # lanes silent while the output ran on a fallback IMU whose gyro is in doubt (GYRO_IN_DOUBT)
@@ -577,6 +579,8 @@ class Pipeline:
                     self._boot_id, b, ", %.2f s by the host clock" % gap if gap > 0.0 else "")
                 self._stale_prior_s = min(1.0, (self._restart_gap_s / gap) ** 2) if gap > 0.0 else 0.0
             self._boot_id = b
+            if self._resume is not None:
+                self._apply_resume(b)
         self._host_s = s.t_host_s
         if self._prepare:
             s = self._prepared(s, slot)
@@ -589,6 +593,46 @@ class Pipeline:
             if e is not None:
                 out.append(e)
         return out
+
+    def resume(self, state: ResumeState | None) -> None:
+        """Take over the gyro biases a previous process learned (resume.py), once the samples name the
+        board's boot: only if it is the boot they were learned under and the mountings are the same."""
+        self._resume = state
+        if state is not None and self._boot_id is not None:
+            self._apply_resume(self._boot_id)
+
+    def _apply_resume(self, boot_id: int) -> None:
+        st, self._resume = self._resume, None
+        assert st is not None
+        if st.boot_id != boot_id:
+            log.info("gyro biases not resumed: the board was reset since they were saved (boot_id %d, now %d)",
+                     st.boot_id, boot_id)
+            return
+        if st.mounts_crc != mounts_crc(self.config.mounts) or len(st.lane_bias_rads) != self.n_imu \
+                or not hasattr(self.estimator, "resume_gyr_bias"):
+            log.info("gyro biases not resumed: saved for other mountings or another estimator")
+            return
+        self.estimator.resume_gyr_bias(st.estimator_bias_rads, st.bias_var_rad2s2)
+        for est, b in zip(self.imu_estimators, st.lane_bias_rads):
+            if est is not None and b is not None:
+                est.resume_gyr_bias(b, st.bias_var_rad2s2)
+        log.info("gyro biases resumed from the previous process (boot_id %d): %s °/s", boot_id,
+                 [round(math.degrees(x), 3) for x in st.estimator_bias_rads])
+
+    def resume_state(self) -> ResumeState | None:
+        """What a process restarted on this board would take over (resume.py): the estimators' gyro biases
+        and the variance of the one on the virtual IMU; None before the board's boot is known or the
+        estimator has started, or with an estimator without a bias filter."""
+        est = self.estimator
+        if self._boot_id is None or not hasattr(est, "resume_gyr_bias") or not est.s.init:
+            return None
+        p = est.s.p
+        lanes = tuple(e.gyr_bias_rads if e is not None and e.s.init else None for e in self.imu_estimators)
+        try:
+            return ResumeState(self._boot_id, mounts_crc(self.config.mounts), est.gyr_bias_rads,
+                               (p[0], p[3], p[5]), lanes)
+        except ValueError:                               # (a non-finite estimate: nothing worth resuming)
+            return None
 
     def flush(self) -> list[Epoch]:
         """End of a recording: close the epoch still open."""

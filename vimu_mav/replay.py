@@ -28,7 +28,9 @@ from .protocol import StreamDecoder, frame
 from .samples import BodyImuSample, ImuSample, RawCounts, SampleFlags
 from .params import ParamRegistry, f32
 from .session import Session, param_specs
-from .tlog import TUNNEL_PAYLOAD_BOARD, TlogReader, TlogWriter, read_autopilot_tlog, unpack_records
+from .resume import ResumeState
+from .tlog import (TUNNEL_PAYLOAD_BOARD, TUNNEL_PAYLOAD_RESUME, TlogReader, TlogWriter, read_autopilot_tlog,
+                   tunnel_payload, unpack_records)
 
 log = logging.getLogger(__name__)
 
@@ -137,13 +139,19 @@ class Replayer:
         for ts, msg in reader:
             n += 1
             if msg.get_type() == "TUNNEL" and msg.payload_type == TUNNEL_PAYLOAD_BOARD:
-                wire = b"".join(frame(b) for b in unpack_records(bytes(msg.payload[:msg.payload_length])))
+                wire = b"".join(frame(b) for b in unpack_records(tunnel_payload(msg)))
                 events = dec.feed(wire, ts * 1e-6)
                 self.stats.events += len(events)
                 for ev in events:
                     if isinstance(ev, ImuSample):
                         self.stats.samples += 1
                     self._emit(session.on_event(ev, dec.counters.errors), ts)
+            elif msg.get_type() == "TUNNEL" and msg.payload_type == TUNNEL_PAYLOAD_RESUME:
+                # the gyro biases the live session took over from the process before it
+                try:
+                    session.pipeline.resume(ResumeState.from_bytes(tunnel_payload(msg)))
+                except ValueError as e:
+                    log.warning("%s: the recorded resume state is unreadable (%s): replayed without it", path, e)
             elif not _own(msg, session):
                 self.stats.inputs += 1
                 self._emit(session.on_message(msg, None), ts)

@@ -27,6 +27,9 @@ use the plain loop: a read with a short timeout, then a non-blocking poll of the
 systemd: READY once the links are set up, STATUS lines, and the watchdog petted by the loop itself, so that
 a stalled pipeline is restarted by systemd while a missing board is only retried by its source (never a
 restart loop). SIGTERM / SIGINT stop the loop; the tlog is closed and the parameters saved on the way out.
+The estimators' gyro biases are saved every ``[service] resume_period_s`` and on the way out, and taken over
+at the start when the board's boot is the one they were learned under (resume.py): a process restarted in
+flight then starts with them.
 """
 from __future__ import annotations
 
@@ -43,11 +46,13 @@ from typing import Any
 from . import sdnotify
 from .config import Config, ConfigError, apply_overrides, load_config
 from .endpoints import Router, Signing, load_signing_key, open_endpoint
+from .fsutil import write_atomic
 from .params import ParamRegistry
+from .resume import ResumeState
 from .samples import ImuSample
 from .session import Session, param_specs
 from .sources import Source, SourceError, open_source
-from .tlog import TlogWriter
+from .tlog import TUNNEL_PAYLOAD_RESUME, TlogWriter, tunnel_message
 
 log = logging.getLogger(__name__)
 
@@ -116,6 +121,32 @@ class LoopStats:
     not_due: int = 0             # ... after which the predicted epoch was complete but the next one was due
 
 
+def save_resume(path: Path, state: ResumeState) -> None:
+    """Write the resume state (resume.py) to ``path`` atomically (:func:`vimu_mav.fsutil.write_atomic`)."""
+    write_atomic(path, state.to_bytes())
+
+
+def load_resume(path: Path, max_age_s: float, now_s: float | None = None) -> ResumeState | None:
+    """The resume state saved at ``path`` if it is there, readable and written within ``max_age_s`` (wall
+    clock, the file's modification time); else None, with a warning when the file is there but unusable."""
+    try:
+        data = path.read_bytes()
+        age_s = (time.time() if now_s is None else now_s) - path.stat().st_mtime
+    except FileNotFoundError:
+        return None
+    except OSError as e:
+        log.warning("resume file %s: %s: not resumed", path, e)
+        return None
+    if age_s > max_age_s:
+        log.info("resume file %s is %.0f s old (resume_max_age_s %.0f): not resumed", path, age_s, max_age_s)
+        return None
+    try:
+        return ResumeState.from_bytes(data)
+    except ValueError as e:
+        log.warning("resume file %s: %s: not resumed (it is rewritten while the service runs)", path, e)
+        return None
+
+
 def tlog_path(cfg: Config) -> Path | None:
     """The tlog file to write: ``[tlog].path`` as a file, or a timestamped file in it as a directory."""
     p = cfg.tlog.path
@@ -155,6 +186,17 @@ class Service:
             self.tlog = TlogWriter(path, rotate_bytes=rot_b, rotate_s=cfg.tlog.rotate_s or None)
             self.router.add_sink(lambda data, _src: self.tlog.write(data))  # type: ignore[union-attr]
             self._record_parameters()
+        # the gyro biases of the process before, if it ran on this board boot (resume.py)
+        self._resume_path = cfg.state_path(cfg.service.resume_file) if cfg.service.resume_file else None
+        self._last_resume_mono = time.monotonic()
+        if self._resume_path is not None:
+            state = load_resume(self._resume_path, cfg.service.resume_max_age_s)
+            if state is not None:
+                log.info("resume file %s: gyro biases of board boot %d (taken over if the board's is the same)",
+                         self._resume_path, state.boot_id)
+                self.session.pipeline.resume(state)
+                if self.tlog is not None:            # a replay starts from them too
+                    self._record_resume(state)
         self.source: Source | None = None
         self._last_sample_mono = time.monotonic()
         self._last_status_mono = 0.0
@@ -194,6 +236,26 @@ class Service:
         packer = mav2.MAVLink(None, comp.sysid, comp.compid)
         for name in self.params.names():
             self.tlog.write(self.params.param_value(name).pack(packer))
+
+    def _record_resume(self, state: ResumeState) -> None:
+        """The resume state, as a TUNNEL after the parameters at the head of the tlog (replay.py)."""
+        from pymavlink.dialects.v20 import ardupilotmega as mav2
+        assert self.tlog is not None
+        comp = self.session.component
+        packer = mav2.MAVLink(None, comp.sysid, comp.compid)
+        self.tlog.write(tunnel_message(TUNNEL_PAYLOAD_RESUME, state.to_bytes()).pack(packer))
+
+    def _save_resume(self) -> None:
+        """Save what a process restarted on this board boot would take over (nothing before it is known)."""
+        if self._resume_path is None:
+            return
+        state = self.session.pipeline.resume_state()
+        if state is None:
+            return
+        try:
+            save_resume(self._resume_path, state)
+        except OSError as e:
+            log.warning("cannot save the resume file %s: %s", self._resume_path, e)
 
     # -- lifecycle --------------------------------------------------------------------------------------
     def stop(self, *_: Any) -> None:
@@ -486,6 +548,9 @@ class Service:
         if now - self._last_status_mono >= self.cfg.service.status_interval_s:
             self._last_status_mono = now
             self._status_line()
+        if now - self._last_resume_mono >= self.cfg.service.resume_period_s:
+            self._last_resume_mono = now
+            self._save_resume()
 
     def _status_line(self) -> None:
         st = self.stats
@@ -515,6 +580,10 @@ class Service:
                 self.router.send(out)
         except Exception:       # never lose the tlog or the parameters to a late error
             log.exception("finishing the session failed")
+        try:
+            self._save_resume()
+        except Exception:       # (as above)
+            log.exception("saving the resume file failed")
         if self.tlog is not None:
             self.tlog.close()
             log.info("tlog closed: %s (%d packets)", self.tlog.path, self.tlog.packets)

@@ -37,6 +37,8 @@ M = mavlink2
 TS = struct.Struct(">Q")
 #: TUNNEL.payload_type of recorded board bodies: ≥ 32768 is the MAVLink "local experiment" range.
 TUNNEL_PAYLOAD_BOARD = 0xB055
+#: TUNNEL.payload_type of the resume state a session started from (resume.py), at the head of its tlog
+TUNNEL_PAYLOAD_RESUME = 0xB056
 TUNNEL_PAYLOAD_MAX = 128
 #: Largest body a record can carry (1 length byte + body ≤ 128). LOG bodies beyond it are truncated.
 MAX_RECORD_BODY = TUNNEL_PAYLOAD_MAX - 1
@@ -191,9 +193,7 @@ class TlogWriter:
     def _flush_records(self) -> None:
         if not self._records:
             return
-        payload = pack_records(self._records)
-        msg = M.MAVLink_tunnel_message(0, 0, TUNNEL_PAYLOAD_BOARD, len(payload),
-                                       list(payload) + [0] * (TUNNEL_PAYLOAD_MAX - len(payload)))
+        msg = tunnel_message(TUNNEL_PAYLOAD_BOARD, pack_records(self._records))
         buf = msg.pack(self._mav)
         self._mav.seq = (self._mav.seq + 1) & 0xFF
         t = self._records_t
@@ -353,6 +353,19 @@ class TlogReader:
         if last is None:
             return True
         return last - self.max_jump_us <= ts <= last + self.max_jump_us
+
+
+def tunnel_message(payload_type: int, payload: bytes) -> Any:
+    """A TUNNEL message (unpacked) carrying ``payload`` (at most 128 bytes), zero-padded."""
+    if len(payload) > TUNNEL_PAYLOAD_MAX:
+        raise ValueError(f"{len(payload)} bytes do not fit a TUNNEL payload ({TUNNEL_PAYLOAD_MAX})")
+    return M.MAVLink_tunnel_message(0, 0, payload_type, len(payload),
+                                    list(payload) + [0] * (TUNNEL_PAYLOAD_MAX - len(payload)))
+
+
+def tunnel_payload(msg: Any) -> bytes:
+    """The payload bytes of a TUNNEL message."""
+    return bytes(msg.payload[:msg.payload_length])
 
 
 def read_tlog(paths: str | os.PathLike[str] | Iterable[str | os.PathLike[str]]) -> Iterator[tuple[int, Any]]:
@@ -519,4 +532,4 @@ def read_autopilot_tlog(source: TlogReader | str | os.PathLike[str] | Iterable[s
 
 __all__ = ["TlogWriter", "TlogReader", "ReaderCounters", "read_tlog", "board_bodies", "board_wire",
            "encode_event_body", "pack_records", "unpack_records", "read_autopilot_tlog", "ReferenceAttitude",
-           "AutopilotTlogStats", "TUNNEL_PAYLOAD_BOARD"]
+           "AutopilotTlogStats", "TUNNEL_PAYLOAD_BOARD", "TUNNEL_PAYLOAD_RESUME", "tunnel_message", "tunnel_payload"]
