@@ -72,6 +72,9 @@ def test_the_biases_are_taken_over_only_on_the_boot_and_mountings_they_were_lear
         old.step(ev)
     st = old.resume_state()
     assert st is not None and st.mounts_crc == resume.mounts_crc(mounts)
+    old._gyr_shift = (0.002, 0.0, -0.001)          # as after an offset release: not in a new process's fusion
+    b, b2 = old.estimator.gyr_bias_rads, old.resume_state().estimator_bias_rads
+    assert b2 == pytest.approx((b[0] - 0.002, b[1], b[2] + 0.001), abs=1e-7)
     assert all(b is not None for b in st.lane_bias_rads) and max(map(abs, st.estimator_bias_rads)) > 1e-3
     cases = {"same": st, "reset": _state(boot_id=(st.boot_id + 1) & 0xFFFF, mounts_crc=st.mounts_crc,
                                           lane_bias_rads=(None, None)),

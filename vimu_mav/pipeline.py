@@ -622,15 +622,17 @@ class Pipeline:
     def resume_state(self) -> ResumeState | None:
         """What a process restarted on this board would take over (resume.py): the estimators' gyro biases
         and the variance of the one on the virtual IMU; None before the board's boot is known or the
-        estimator has started, or with an estimator without a bias filter."""
+        estimator has started, or with an estimator without a bias filter. The virtual IMU's is without the
+        offset releases' shift (:func:`follow_bias_shift`): a new process's fusion starts without them."""
         est = self.estimator
         if self._boot_id is None or not hasattr(est, "resume_gyr_bias") or not est.s.init:
             return None
         p = est.s.p
+        b, sh = est.gyr_bias_rads, self._gyr_shift
         lanes = tuple(e.gyr_bias_rads if e is not None and e.s.init else None for e in self.imu_estimators)
         try:
-            return ResumeState(self._boot_id, mounts_crc(self.config.mounts), est.gyr_bias_rads,
-                               (p[0], p[3], p[5]), lanes)
+            return ResumeState(self._boot_id, mounts_crc(self.config.mounts),
+                               (b[0] - sh[0], b[1] - sh[1], b[2] - sh[2]), (p[0], p[3], p[5]), lanes)
         except ValueError:                               # (a non-finite estimate: nothing worth resuming)
             return None
 
