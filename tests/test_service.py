@@ -236,8 +236,8 @@ def test_parameters_persist_across_restarts_and_replay(tmp_path):
 
 def test_a_restart_on_the_same_board_boot_resumes_the_gyro_biases_and_replays_them(tmp_path):
     """The service saves its estimators' gyro biases (resume.bin in the state directory, on the way out
-    here); a second process on the same board boot takes them over, records them at the head of its tlog,
-    and a replay of that tlog starts from them: its outputs are the live ones."""
+    here); a second process on the same board boot takes them over, says so in a STATUSTEXT, records them
+    at the head of its tlog, and a replay of that tlog starts from them: its outputs are the live ones."""
     url = "sim://oscillation_z?duration=8&seed=7"
     p = _start(tmp_path, "--source", url, "--endpoint", f"udpout:127.0.0.1:{_free_udp_port()}")
     p.wait(timeout=60)
@@ -250,10 +250,15 @@ def test_a_restart_on_the_same_board_boot_resumes_the_gyro_biases_and_replays_th
     p.wait(timeout=60)
     rc, err = _stop(p)
     assert rc == 0 and "gyro biases resumed" in err, err[-3000:]
-    assert any(m.get_type() == "TUNNEL" and m.payload_type == TUNNEL_PAYLOAD_RESUME for _, m in TlogReader(tlog))
+    msgs = [m for _, m in TlogReader(tlog)]
+    assert any(m.get_type() == "TUNNEL" and m.payload_type == TUNNEL_PAYLOAD_RESUME for m in msgs)
+    texts = [m.text for m in msgs if m.get_type() == "STATUSTEXT"]
+    assert any("gyro biases resumed" in x for x in texts), (texts, err[-3000:])          # to the GCS
     out = tmp_path / "replay.tlog"
     replay(tlog, out)
-    assert len(_outputs(tlog)) > 100 and _outputs(out) == _outputs(tlog)
+    live, again = _outputs(tlog), _outputs(out)
+    first = next((i for i, (a, b) in enumerate(zip(live, again)) if a != b), min(len(live), len(again)))
+    assert len(live) > 100 and again == live, (len(live), len(again), first, err[-3000:])
 
 
 def test_missing_board_is_retried_and_then_used(tmp_path):

@@ -515,6 +515,7 @@ class Pipeline:
         self._bridge_max_s = cfg.bridge_max_s
         self._boot_id: int | None = None
         self._resume: ResumeState | None = None          # biases to take over once the boot_id is known
+        self._note = ""                                  # a text for the next epoch's events (STATUSTEXT)
         self._host_s: float | None = None                # host time of the last sample (a reset's silence)
         self.restarts = 0
         # lanes silent while the output ran on a fallback IMU whose gyro is in doubt (GYRO_IN_DOUBT)
@@ -580,7 +581,7 @@ class Pipeline:
                 self._stale_prior_s = min(1.0, (self._restart_gap_s / gap) ** 2) if gap > 0.0 else 0.0
             self._boot_id = b
             if self._resume is not None:
-                self._apply_resume(b)
+                self._apply_resume(b, s.t_us)
         self._host_s = s.t_host_s
         if self._prepare:
             s = self._prepared(s, slot)
@@ -599,24 +600,29 @@ class Pipeline:
         board's boot: only if it is the boot they were learned under and the mountings are the same."""
         self._resume = state
         if state is not None and self._boot_id is not None:
-            self._apply_resume(self._boot_id)
+            self._apply_resume(self._boot_id, None)
 
-    def _apply_resume(self, boot_id: int) -> None:
+    def _apply_resume(self, boot_id: int, t_us: int | None) -> None:
+        """Apply or drop the pending resume state; the outcome is logged and goes out with the next epoch's
+        events (STATUSTEXT)."""
         st, self._resume = self._resume, None
         assert st is not None
+        at = "t=%.3f s " % (t_us * 1e-6) if t_us is not None else ""
         if st.boot_id != boot_id:
-            log.info("gyro biases not resumed: the board was reset since they were saved (boot_id %d, now %d)",
-                     st.boot_id, boot_id)
+            self._note = at + "gyro biases not resumed: the board was reset since they were saved"
+            log.info("%s (boot_id %d, now %d)", self._note, st.boot_id, boot_id)
             return
         if st.mounts_crc != mounts_crc(self.config.mounts) or len(st.lane_bias_rads) != self.n_imu \
                 or not hasattr(self.estimator, "resume_gyr_bias"):
-            log.info("gyro biases not resumed: saved for other mountings or another estimator")
+            self._note = at + "gyro biases not resumed: saved for other mountings or another estimator"
+            log.info(self._note)
             return
         self.estimator.resume_gyr_bias(st.estimator_bias_rads, st.bias_var_rad2s2)
         for est, b in zip(self.imu_estimators, st.lane_bias_rads):
             if est is not None and b is not None:
                 est.resume_gyr_bias(b, st.bias_var_rad2s2)
-        log.info("gyro biases resumed from the previous process (boot_id %d): %s °/s", boot_id,
+        self._note = at + "gyro biases resumed from the previous process"
+        log.info("%s (boot_id %d): %s °/s", self._note, boot_id,
                  [round(math.degrees(x), 3) for x in st.estimator_bias_rads])
 
     def resume_state(self) -> ResumeState | None:
@@ -840,8 +846,9 @@ class Pipeline:
         # attribution (|f| ≈ g) then waited for the ZUPT (static board, 0.58 m/s² per axis: 1.47 s)
         fusion.set_attitude_reference(nav.q_nb, est.rest if chip is None else nav.rest)
         events = tuple(e.text for e in fusion.drain_events()) if fusion.events else ()
-        if restarted:
-            events += (restarted,)
+        if restarted or self._note:
+            events += tuple(x for x in (restarted, self._note) if x)
+            self._note = ""
         self.epochs += 1
         for b in bodies:
             if b is None:
