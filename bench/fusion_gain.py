@@ -211,13 +211,7 @@ def run_session(cfg: SimConfig, params: FusionParams | None = None, method: str 
         pipe.recovery.bias_handover = BIAS_HANDOVER
     vi = pipe.fusion
     fev: list = []
-    drain = vi.drain_events
-
-    def keep_events() -> list:                       # the pipeline drains the fusion's events: keep them
-        ev = drain()
-        fev.extend(ev)
-        return ev
-    vi.drain_events = keep_events
+    pipe.fusion_log = fev                            # the fusion's events, as the epochs drain them
     est_k = [make_estimator(method, ep) for _ in range(n)]
     period_k = [_PeriodTracker(pc.max_dt_s) for _ in range(n)]        # the period as the service takes it
     q_k_last: list[tuple | None] = [None] * n

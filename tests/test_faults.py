@@ -35,13 +35,7 @@ def simulate(cfg: SimConfig, params: FusionParams | None = None):
     pipe = Pipeline(PipelineConfig(mounts=tuple(mounts), fusion=params or FusionParams()))
     vi = pipe.fusion
     kept: list = []
-    drain = vi.drain_events
-
-    def keep_events() -> list:                 # the pipeline drains the fusion's events: keep them
-        ev = drain()
-        kept.extend(ev)
-        return ev
-    vi.drain_events = keep_events
+    pipe.fusion_log = kept
     per = [make_estimator("quaternion") for _ in range(cfg.n_imu)]
     last = [None] * cfg.n_imu
     m = truth["mag_earth_ned_ut"]
@@ -264,13 +258,7 @@ def first_exclusions_in_flight(seed: int, imu: int, params: FusionParams, t_end_
     events, _ = decode_all(wire)
     pipe = Pipeline(PipelineConfig(mounts=sim_mounts(sim, sim.truth()), fusion=params))
     kept: list = []
-    drain = pipe.fusion.drain_events
-
-    def keep() -> list:                 # the pipeline drains the fusion's events into its epochs' texts
-        ev = drain()
-        kept.extend(ev)
-        return ev
-    pipe.fusion.drain_events = keep
+    pipe.fusion_log = kept
     for e in events:
         pipe.step(e)
     return [e for e in kept if e.new == Health.EXCLUDED]

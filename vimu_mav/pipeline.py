@@ -516,6 +516,8 @@ class Pipeline:
         self._boot_id: int | None = None
         self._resume: ResumeState | None = None          # biases to take over once the boot_id is known
         self._note = ""                                  # a text for the next epoch's events (STATUSTEXT)
+        #: set to a list to keep the fusion's events (FusionEvent) as the epochs drain them into their texts
+        self.fusion_log: list[Any] | None = None
         self._host_s: float | None = None                # host time of the last sample (a reset's silence)
         self.restarts = 0
         # lanes silent while the output ran on a fallback IMU whose gyro is in doubt (GYRO_IN_DOUBT)
@@ -845,7 +847,13 @@ class Pipeline:
         # of one accelerometer breaks the ZUPT's moving standard deviation for a window, and the at-rest
         # attribution (|f| ≈ g) then waited for the ZUPT (static board, 0.58 m/s² per axis: 1.47 s)
         fusion.set_attitude_reference(nav.q_nb, est.rest if chip is None else nav.rest)
-        events = tuple(e.text for e in fusion.drain_events()) if fusion.events else ()
+        if fusion.events:
+            drained = fusion.drain_events()
+            if self.fusion_log is not None:
+                self.fusion_log.extend(drained)
+            events = tuple(e.text for e in drained)
+        else:
+            events = ()
         if restarted or self._note:
             events += tuple(x for x in (restarted, self._note) if x)
             self._note = ""
