@@ -15,6 +15,7 @@ from vimu_mav.samples import Health, ImuSample, RawCounts, SampleFlags
 from vimu_mav.session import pipeline_config
 from vimu_mav.sim import BoardSim, SimConfig
 
+from attitude_errors import angles_deg
 from simmounts import sim_mounts
 
 
@@ -27,21 +28,11 @@ def _run(scenario: str, method: str, full: bool = False, seed: int = 3, duration
     return eps, sim.truth()
 
 
-def _angles_deg(q: np.ndarray, qt: np.ndarray, inclination: bool) -> np.ndarray:
-    """Per row, the angle of q ⊗ q_true* (deg): the total, or the inclination only."""
-    if inclination:     # BROAD's metric on q_est ⊗ q_true*: 2·acos(√(w² + z²)), heading left out
-        w = np.sum(q * qt, axis=1)
-        z = -q[:, 0] * qt[:, 3] - q[:, 1] * qt[:, 2] + q[:, 2] * qt[:, 1] + q[:, 3] * qt[:, 0]
-        return np.degrees(2.0 * np.arccos(np.sqrt(w * w + z * z).clip(0.0, 1.0)))
-    w = np.abs(np.sum(q * qt, axis=1)).clip(0.0, 1.0)  # |q_est · q_true| = cos(angle / 2)
-    return np.degrees(2.0 * np.arccos(w))
-
-
 def _attitude_errors_deg(eps, truth, settle_s: float = 5.0, inclination: bool = False):
     t = np.array([e.t_us for e in eps])
     q = np.array([e.nav.q_nb for e in eps])
     k = np.searchsorted(truth["t_us"], t).clip(0, len(truth["t_us"]) - 1)
-    ang = _angles_deg(q, truth["q_nb"][k], inclination)
+    ang = angles_deg(q, truth["q_nb"][k], inclination)
     return ang[t > t[0] + settle_s * 1e6]
 
 
@@ -885,7 +876,7 @@ def _reset_inclination_deg(host_time: bool) -> tuple[str, np.ndarray]:
     k = next(i for i, e in enumerate(eps) if any("restarted" in x for x in e.events))
     rows = np.searchsorted(tr["t_us"][b1], np.array([e.t_us - off for e in eps[k:]]), "right") - 1
     said = next(x for x in eps[k].events if "restarted" in x)
-    return said, _angles_deg(np.array([e.nav.q_nb for e in eps[k:]]), tr["q_nb"][b1][rows.clip(0)], True)
+    return said, angles_deg(np.array([e.nav.q_nb for e in eps[k:]]), tr["q_nb"][b1][rows.clip(0)], True)
 
 
 def test_a_board_reset_counts_the_stale_attitude_by_the_host_clock_s_silence():

@@ -16,6 +16,7 @@ from vimu_mav.resume import ResumeState
 from vimu_mav.service import load_resume, save_resume
 from vimu_mav.sim import BoardSim, SimConfig
 
+from attitude_errors import angles_deg
 from simmounts import sim_mounts
 
 
@@ -100,7 +101,7 @@ def test_a_process_restarted_in_a_hover_holds_the_inclination_with_the_resumed_b
     """The service restarted 12 s into a hover (systemd after a crash): with the biases the old process
     saved 10 s before, the inclination over 10-25 s after the start stays near that of the process that
     ran from the boot; without them the turn-on biases, learned again only through the inclination
-    corrections, tilt it (measured: 0.24° resumed, 2.76° cold, 0.24° from boot)."""
+    corrections, tilt it (measured: 0.23° resumed, 2.76° cold, 0.24° from boot)."""
     sim, events = _events(3, "hover", 37.0)
     truth = sim.truth()
     pc = PipelineConfig(mounts=sim_mounts(sim, truth), estimator_params=load_config(None).estimator.params)
@@ -120,12 +121,7 @@ def test_a_process_restarted_in_a_hover_holds_the_inclination_with_the_resumed_b
                 qs.append(e.nav.q_nb)
         t, q = np.array(ts), np.array(qs)
         i = np.clip(np.searchsorted(truth["t_us"], t * 1e6, "right") - 1, 0, len(truth["t_us"]) - 1)
-        qt = truth["q_nb"][i]
-
-        def down(qq):                                          # body z axis in NED: the inclination
-            w, x, y, z = qq.T
-            return np.stack([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)], axis=1)
-        inc = np.degrees(np.arccos(np.clip(np.sum(down(q) * down(qt), axis=1), -1.0, 1.0)))
+        inc = angles_deg(q, truth["q_nb"][i], inclination=True)
         m = (t >= t0 + 10.0) & (t < t0 + 25.0)
         return float(np.sqrt(np.mean(inc[m] ** 2))), saved
 
