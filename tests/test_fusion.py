@@ -425,6 +425,28 @@ def test_unresolved_two_imu_disagreement_holds_one_and_flags_degraded():
     assert not any(v.degraded for v in out if v.t_us * 1e-6 < 6.0)
 
 
+def test_the_fused_field_is_carried_to_the_epoch_of_its_last_reading():
+    """The magnetometers run unsynchronised: in a round of readings IMU 2's comes 20 ms after IMU 1's, and
+    the fused field is emitted with the later one. Each reading is carried forward by the fused gyro over
+    its age, so in a 3 rad/s spin the fused field's heading is the true one at the epoch: mean error
+    −0.04°, at most 0.42° (without the carry 2.5° behind on average: the older reading stands 3.4° back)."""
+    b = Board(motion="spin", duration_s=6, seed=21, mag_noise_ut=0.1)
+    new = int(SampleFlags.MAG_NEW)
+    ss = [dataclasses.replace(s, flags=(s.flags & ~new) | (new if s.seq % 5 == 2 else 0)) if s.imu == 1 else s
+          for s in samples(b)]
+    vi = VirtualImu([b.mount(k) for k in range(b.n_imu)], FusionParams())
+    _, w, _, _, _, m = truth(b)
+    err = []
+    for s in ss:
+        for v in vi.push(s):
+            i = int(round(v.t_us * 1e-6 * b.rate_hz))
+            if v.mag_ut is not None and v.t_us * 1e-6 > 2.0 and i < len(m):
+                err.append(math.atan2(v.mag_ut[1], v.mag_ut[0]) - math.atan2(m[i][1], m[i][0]))
+    assert len(err) > 60 and all(e == e for e in err)
+    err = np.degrees(np.angle(np.exp(1j * np.array(err))))
+    assert abs(err.mean()) < 0.3 and np.abs(err).max() < 1.0, (err.mean(), np.abs(err).max())
+
+
 def test_mag_excluded_alone():
     """A disturbance that changes |B| near IMU 2: its magnetometer alone is excluded (attribution by
     |B| against the calibrated field; one that keeps |B| leaves both out, never the wrong one)."""

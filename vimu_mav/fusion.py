@@ -1682,7 +1682,7 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
         # a split epoch (one IMU's sample skipped, _skipped) continues the window on the other gyro
         if (n >= 2 or n == 1 and self._skipped()) and self._held is None and not self._obs_on \
                 and not self._n_out:
-            self._mref.step(self._dt, fused[0], fused[1], fused[2], mag, self._mag_age_s)
+            self._mref.step(self._dt, fused[0], fused[1], fused[2], mag)
         else:
             self._mref.reset_window()
         if n != self._health_n:

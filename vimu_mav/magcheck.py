@@ -20,7 +20,7 @@ from .align import MountConfig
 from .imustate import EXCLUDED, R_MAG_DISTURBED, ImuState
 from .magref import MagRefMonitor
 from .samples import Vec3
-from .vecmath import ewma_winsorised, mean3, median, norm3
+from .vecmath import carry_vec, ewma_winsorised, mean3, median, norm3
 from .weighting import cap_weights
 
 if TYPE_CHECKING:
@@ -32,6 +32,7 @@ class MagnetometerChecks:
 
     params: FusionParams
     _imus: list[ImuState]
+    _f: list[float]                # the fused (offset-corrected) gyro and accel of the epoch (VirtualImu)
 
     def _init_mag_checks(self, mounts: Sequence[MountConfig]) -> None:
         """The magnetometer checks' state, set by ``VirtualImu.__init__``."""
@@ -44,7 +45,6 @@ class MagnetometerChecks:
         self._mag_learn_n = 0
         self._mag_unresolved = False
         self._mref = MagRefMonitor(p, self._mag_norm_check)
-        self._mag_age_s = 0.0              # mean age of the readings in the last fused field, s
 
     def _mag_checks(self, dt: float, t: int) -> None:
         p = self.params
@@ -207,9 +207,17 @@ class MagnetometerChecks:
             im.mag_pend = False
         for im in self._imus:
             im.mag_weight = 0.0
+        # each reading carried forward to this epoch by the fused gyro over its age (a fixed field turns
+        # by −ω × B in the body): the round's first reading is up to a magnetometer period older than its
+        # last, and their mean stood ω·age behind the readings the estimator on each IMU alone takes
+        # fresh, a heading lag in every turn (30 °/s, 25 ms: 0.75°)
+        f = self._f
+        wx, wy, wz = f[0], f[1], f[2]
+        ms = [carry_vec(im.mag, wx, wy, wz, (t - im.mag_t) * 1e-6) if t != im.mag_t else im.mag for im in mu]
         fl = p.mag_var_floor_ut2
         if len(mu) == 2:
             a, b = mu
+            ma, mb = ms
             cap = self._cap2
             lo = 1.0 - cap
             out = [0.0, 0.0, 0.0]
@@ -219,14 +227,13 @@ class MagnetometerChecks:
                 vb = (b.mag_D[c] if b.mag_D[c] > fl else fl) + b.mag_svar[c]
                 wa = vb / (va + vb)
                 wa = cap if wa > cap else (lo if wa < lo else wa)
-                out[c] = wa * a.mag[c] + (1.0 - wa) * b.mag[c]
+                out[c] = wa * ma[c] + (1.0 - wa) * mb[c]
                 wsum += wa
             if self.n != 2:
                 for im in self._imus:
                     im.mag_weight = 0.0
             a.mag_weight = wsum / 3.0
             b.mag_weight = 1.0 - wsum / 3.0
-            self._mag_age_s = (a.mag_weight * (t - a.mag_t) + b.mag_weight * (t - b.mag_t)) * 1e-6
             return (out[0], out[1], out[2])
         out = [0.0, 0.0, 0.0]
         share = [0.0] * len(mu)
@@ -237,10 +244,9 @@ class MagnetometerChecks:
             cap = min(1.0, p.weight_cap_factor / len(mu)) if len(mu) > 1 else 1.0
             if max(w) > cap:
                 w = cap_weights(w, cap, [1.0] * len(mu))
-            for i, im in enumerate(mu):
-                out[c] += w[i] * im.mag[c]
+            for i, m in enumerate(ms):
+                out[c] += w[i] * m[c]
                 share[i] += w[i] / 3.0
         for im, s in zip(mu, share):
             im.mag_weight = s
-        self._mag_age_s = sum(s * (t - im.mag_t) for im, s in zip(mu, share)) * 1e-6
         return (out[0], out[1], out[2])

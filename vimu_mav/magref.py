@@ -49,9 +49,10 @@ class MagRefMonitor:
 
     def step(self, dt: float, wx: float, wy: float, wz: float, mag: Vec3 | None, age_s: float = 0.0) -> None:
         """One epoch: fused gyro (rad/s, body FRD) and the fused field (µT, body FRD) when fresh, with the
-        mean age of its readings (s): their direction is carried forward by the gyro over that age, as
-        the attribution's own field is (a reading up to a magnetometer period old stands ω·age behind:
-        0.05 rad at 1 rad/s and 20 Hz, against the 0.3 rad of rotation a window spans)."""
+        age of its readings (s; the fusion's field is already carried to its epoch, 0): their direction is
+        carried forward by the gyro over that age, as the attribution's own field is (a reading up to a
+        magnetometer period old stands ω·age behind: 0.05 rad at 1 rad/s and 20 Hz, against the 0.3 rad
+        of rotation a window spans)."""
         v = self.v
         if v is not None:
             propagate_dir(v, wx, wy, wz, dt)

@@ -46,6 +46,17 @@ def propagate_dir(v: list[float], wx: float, wy: float, wz: float, dt: float) ->
     v[0], v[1], v[2] = nx / n, ny / n, nz / n
 
 
+def carry_vec(v: Sequence[float], wx: float, wy: float, wz: float, dt: float) -> tuple[float, float, float]:
+    """A vector fixed in NED seen from the body ``dt`` later: v − dt·(ω × v), its length kept."""
+    x, y, z = v[0], v[1], v[2]
+    nx = x - dt * (wy * z - wz * y)
+    ny = y - dt * (wz * x - wx * z)
+    nz = z - dt * (wx * y - wy * x)
+    n = math.sqrt(nx * nx + ny * ny + nz * nz)
+    k = math.sqrt(x * x + y * y + z * z) / n if n > 0.0 else 1.0
+    return (nx * k, ny * k, nz * k)
+
+
 def ewma_winsorised(D: list[float], dd: list[float], a: float) -> list[float]:
     """D + a·(min(dd²/6, 9D) − D) per channel: winsorised running variance of second differences."""
     b = 1.0 - a
