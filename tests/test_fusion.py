@@ -435,7 +435,7 @@ def test_the_fused_field_is_carried_to_the_epoch_of_its_last_reading():
     ss = [dataclasses.replace(s, flags=(s.flags & ~new) | (new if s.seq % 5 == 2 else 0)) if s.imu == 1 else s
           for s in samples(b)]
     vi = VirtualImu([b.mount(k) for k in range(b.n_imu)], FusionParams())
-    _, w, _, _, _, m = truth(b)
+    *_, m = truth(b)
     err = []
     for s in ss:
         for v in vi.push(s):

@@ -5,7 +5,8 @@ gyro and accelerometer stay in use: its residual against the others with persist
 the calibrated field where the mounts carry a calibration (or ``mag_field_ut`` is given). Of two, the one
 whose |B| is off, else the one whose field moved in NED since they last agreed (the attitude reference;
 needs no calibration); unresolved, both are left out rather than the wrong one. The fused field is one per
-round of the chips' readings, weighted as eqs. (9)-(10) with the weight cap.
+round of the chips' readings, each carried forward by the fused gyro to the epoch of the round's last
+one, weighted as eqs. (9)-(10) with the weight cap.
 
 :class:`MagnetometerChecks` is a mixin of VirtualImu, as :class:`vimu_mav.attribution.TwoImuAttribution`
 is; its state is initialised by :meth:`MagnetometerChecks._init_mag_checks`.
