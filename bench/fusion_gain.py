@@ -188,6 +188,9 @@ MAG_CALIBRATED = True
 #: estimator tunables for run_session: "service" (config/sim.toml, the default) or "library" (Params())
 ESTIMATOR_SETTINGS = "service"
 
+#: --no-tau-scaling: the estimator on the virtual IMU at the one-IMU tau_acc_s (PipelineConfig.tau_acc_scaling)
+TAU_SCALING = True
+
 #: --no-bias: no turn-on bias, bias random walk, temperature drift or scale error (white noise kept)
 NO_BIAS = NoiseSpec(gyr_bias_dps=0.0, acc_bias_mps2=0.0, gyr_rw_dps_rts=0.0, acc_rw_mps2_rts=0.0,
                     gyr_scale_sigma=0.0, acc_scale_sigma=0.0, gyr_tempco_dps_k=0.0)
@@ -205,7 +208,8 @@ def run_session(cfg: SimConfig, params: FusionParams | None = None, method: str 
     ep = service_estimator_params(method) if ESTIMATOR_SETTINGS == "service" else None
     pc = PipelineConfig(mounts=tuple(mounts_from_sim(sim, truth, MAG_CALIBRATED)), estimator=method,
                         estimator_params=ep, fusion=params or FusionParams(), use_mag=use_mag,
-                        lane_recovery_s=PipelineConfig.lane_recovery_s if RECOVERY else 0.0)
+                        lane_recovery_s=PipelineConfig.lane_recovery_s if RECOVERY else 0.0,
+                        tau_acc_scaling=TAU_SCALING)
     pipe = Pipeline(pc)
     if pipe.recovery is not None:
         pipe.recovery.bias_handover = BIAS_HANDOVER
@@ -352,9 +356,9 @@ ERROR_METRIC = "total"
 
 
 def attitude_rmse(run: Run, settle_s: float = SETTLE_S, window: tuple[float, float] | None = None,
-                  mask: np.ndarray | None = None) -> tuple[float, list[float], float]:
+                  mask: np.ndarray | None = None, metric: str | None = None) -> tuple[float, list[float], float]:
     """(fused, [single k], output-level) attitude RMSE in degrees after ``settle_s`` (total rotation
-    angle, or the inclination when ``ERROR_METRIC`` is "inclination")."""
+    angle, or the inclination when ``metric`` (default ``ERROR_METRIC``) is "inclination")."""
     m = run.t_s >= settle_s
     if mask is not None:
         m &= mask
@@ -362,7 +366,7 @@ def attitude_rmse(run: Run, settle_s: float = SETTLE_S, window: tuple[float, flo
         m &= (run.t_s >= window[0]) & (run.t_s < window[1])
     qd = _decl_quat(run.truth) if run.use_mag else np.array([1.0, 0.0, 0.0, 0.0])
     qt = run.q_true[m]
-    ang = inclination_deg if ERROR_METRIC == "inclination" else quat_angle_deg
+    ang = inclination_deg if (metric or ERROR_METRIC) == "inclination" else quat_angle_deg
     fused = rmse(ang(_qmul_rows(qd, run.q_fused[m]), qt))
     singles = [rmse(ang(_qmul_rows(qd, q[m]), qt)) for q in run.q_single]
     out = rmse(ang(_qmul_rows(qd, run.q_output[m]), qt))
@@ -421,12 +425,19 @@ def main(argv: list[str] | None = None) -> int:
                          "noise (about one LSB) kept: what is left is mostly the estimator's own error on the "
                          "motion, common to all IMUs, which no fusion removes (without noise a chip at rest "
                          "repeats its bytes, which the board flags STALE)")
+    ap.add_argument("--no-gyro-walk", action="store_true",
+                    help="BNO055s without the gyro bias random walk (everything else as nominal)")
     ap.add_argument("--tau-acc", type=float, default=None, metavar="S",
                     help="the estimator's tau_acc_s for the fused and the single-IMU runs alike")
+    ap.add_argument("--no-tau-scaling", action="store_true",
+                    help="the estimator on the virtual IMU at one IMU's tau_acc_s, not tau_acc_s x sqrt(N_eff)")
     add_fusion_option(ap)
     args = ap.parse_args(argv)
-    global ESTIMATOR_SETTINGS, RECOVERY, MAG_CALIBRATED, ERROR_METRIC, TAU_ACC_S
+    global ESTIMATOR_SETTINGS, RECOVERY, MAG_CALIBRATED, ERROR_METRIC, TAU_ACC_S, TAU_SCALING
     TAU_ACC_S = args.tau_acc
+    TAU_SCALING = not args.no_tau_scaling
+    if args.no_bias and args.no_gyro_walk:
+        ap.error("--no-bias already has no gyro bias walk")
     fparams = fusion_overrides(args.fusion)
     MAG_CALIBRATED = not args.uncalibrated
     ERROR_METRIC = "inclination" if args.uncalibrated else "total"
@@ -443,7 +454,8 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for seed in range(args.first_seed, args.first_seed + args.seeds):
         cfg = SimConfig(scenario=args.scenario, duration_s=args.duration, seed=seed, n_imu=n,
-                        **({"noise": NO_BIAS} if args.no_bias else {}))
+                        **({"noise": NO_BIAS} if args.no_bias else
+                           {"noise": NoiseSpec(gyr_rw_dps_rts=0.0)} if args.no_gyro_walk else {}))
         run = run_session(cfg, fparams, method=args.method, use_mag=not args.no_mag)
         fused, singles, outl = attitude_rmse(run)
         cm = calm_mask(run)
@@ -453,7 +465,8 @@ def main(argv: list[str] | None = None) -> int:
         excl = sum(1 for e in run.events if e.new == Health.EXCLUDED)
         ratio = fused / float(np.mean(singles))
         us = run.push_cpu_s / max(1, len(run.t_s)) * 1e6
-        rows.append((fused, singles, outl, excl, us, cf, cs, rf, rs))
+        fi, si, oi = attitude_rmse(run, metric="inclination")
+        rows.append((fused, singles, outl, excl, us, cf, cs, rf, rs, fi, si, oi))
         print(f"{seed:>4} {fused:7.3f} " + " ".join(f"{x:7.3f}" for x in singles) +
               f" {outl:7.3f} {ratio:6.3f} {excl:>4} {us:6.1f}   calm {cf:6.3f} " +
               " ".join(f"{x:6.3f}" for x in cs) + f" ({100 * cm.mean():.0f} %)")
@@ -474,6 +487,15 @@ def main(argv: list[str] | None = None) -> int:
     RS = np.array([r[8] for r in rows])
     print(f"rest phases (on the ground, no vibration): mean fused {np.nanmean(RF):.3f} deg, mean single "
           f"{np.nanmean(RS):.3f} deg, ratio {np.nanmean(RF) / np.nanmean(RS):.3f}")
+    if ERROR_METRIC == "total":
+        def rest(tot: np.ndarray, inc: np.ndarray) -> np.ndarray:
+            return np.sqrt(np.maximum(tot * tot - inc * inc, 0.0))
+        FI, SI, OI = (np.array([r[k] for r in rows]) for k in (9, 10, 11))
+        FR, SR, OR = rest(F, FI), rest(S, SI), rest(O, OI)
+        print(f"components (inclination / the rest of the angle, sqrt(total^2 - inclination^2) per board, "
+              f"mean): fused {FI.mean():.3f} / {FR.mean():.3f} deg, single {SI.mean():.3f} / {SR.mean():.3f} "
+              f"(ratios {FI.mean() / SI.mean():.3f} / {FR.mean() / SR.mean():.3f}); output level "
+              f"{OI.mean():.3f} / {OR.mean():.3f}")
     g, a = white_noise(args.first_seed, n, params=fparams)
     rg = g[0].mean() / g[1:].mean()
     ra = a[0].mean() / a[1:].mean()
