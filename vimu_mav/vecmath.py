@@ -36,23 +36,25 @@ def unit3(v: Sequence[float]) -> list[float] | None:
     return [v[0] / n, v[1] / n, v[2] / n] if n > 0.0 else None
 
 
-def propagate_dir(v: list[float], wx: float, wy: float, wz: float, dt: float) -> None:
-    """A direction fixed in NED seen from the body: dv/dt = −ω × v (in place, renormalised)."""
-    x, y, z = v
+def _turn(x: float, y: float, z: float, wx: float, wy: float, wz: float,
+          dt: float) -> tuple[float, float, float, float]:
+    """v − dt·(ω × v) for v = (x, y, z), and its length: a vector fixed in NED, ``dt`` later in the body."""
     nx = x - dt * (wy * z - wz * y)
     ny = y - dt * (wz * x - wx * z)
     nz = z - dt * (wx * y - wy * x)
-    n = math.sqrt(nx * nx + ny * ny + nz * nz)
+    return nx, ny, nz, math.sqrt(nx * nx + ny * ny + nz * nz)
+
+
+def propagate_dir(v: list[float], wx: float, wy: float, wz: float, dt: float) -> None:
+    """A direction fixed in NED seen from the body: dv/dt = −ω × v (in place, renormalised)."""
+    nx, ny, nz, n = _turn(v[0], v[1], v[2], wx, wy, wz, dt)
     v[0], v[1], v[2] = nx / n, ny / n, nz / n
 
 
 def carry_vec(v: Sequence[float], wx: float, wy: float, wz: float, dt: float) -> tuple[float, float, float]:
     """A vector fixed in NED seen from the body ``dt`` later: v − dt·(ω × v), its length kept."""
     x, y, z = v[0], v[1], v[2]
-    nx = x - dt * (wy * z - wz * y)
-    ny = y - dt * (wz * x - wx * z)
-    nz = z - dt * (wx * y - wy * x)
-    n = math.sqrt(nx * nx + ny * ny + nz * nz)
+    nx, ny, nz, n = _turn(x, y, z, wx, wy, wz, dt)
     k = math.sqrt(x * x + y * y + z * z) / n if n > 0.0 else 1.0
     return (nx * k, ny * k, nz * k)
 
