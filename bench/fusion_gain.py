@@ -11,6 +11,7 @@ solutions, and the white noise of the virtual IMU's gyro and accel against one I
     python bench/fusion_gain.py                 # 20 seeds x 40 s flight, 2 IMUs
     python bench/fusion_gain.py --scenario hover    # position hold: the flight profile without translations
     python bench/fusion_gain.py --seeds 5 --duration 30 --imus 3
+    python bench/fusion_gain.py --seeds 100 --jobs 2    # 100 boards on two cores (same rows as one by one)
     python bench/fusion_gain.py --library-defaults   # the estimator's own defaults (tau_acc_s 3 s)
     python bench/fusion_gain.py --uncalibrated       # mounts without magnetometer calibration (RMSE: inclination)
     python bench/fusion_gain.py --no-bias            # no biases or scale errors: near the estimator's own floor
@@ -21,17 +22,22 @@ The estimator runs with the service's settings (config/sim.toml: ``tau_acc_s = 1
 vehicle) unless ``--library-defaults``.
 
 Targets (issue 6): mean fused RMSE <= 0.8 x mean single-IMU RMSE, no seed worse than the worse single
-IMU, virtual white noise <= 0.75 x one IMU's.
+IMU, virtual white noise <= 0.75 x one IMU's. The ratio is printed with its 95 % interval over boards
+(paired bootstrap, ``ratio_interval``): boards differ much more from each other than a board's fused and
+single errors do, and 20 boards leave it uncertain by about ±0.1.
 """
 from __future__ import annotations
 
 import argparse
 import bisect
+import contextlib
 import dataclasses
+import functools
 import math
 import os
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -406,6 +412,49 @@ def white_noise(seed: int, n_imu: int, duration_s: float = 20.0,
     return sg, sa
 
 
+#: the module settings main() sets from its options, handed to --jobs worker processes
+_SETTINGS = ("ESTIMATOR_SETTINGS", "RECOVERY", "MAG_CALIBRATED", "ERROR_METRIC", "TAU_ACC_S", "TAU_SCALING")
+
+
+def _set_settings(settings: dict) -> None:
+    globals().update(settings)
+
+
+def _board(seed: int, scenario: str, duration_s: float, n: int, noise: str, params: FusionParams,
+           method: str, use_mag: bool) -> tuple[tuple, str]:
+    """One board of the Monte-Carlo: its row of figures and its printed line (after the seed)."""
+    cfg = SimConfig(scenario=scenario, duration_s=duration_s, seed=seed, n_imu=n,
+                    **({"noise": NO_BIAS} if noise == "no-bias" else
+                       {"noise": NoiseSpec(gyr_rw_dps_rts=0.0)} if noise == "no-gyro-walk" else {}))
+    run = run_session(cfg, params, method=method, use_mag=use_mag)
+    fused, singles, outl = attitude_rmse(run)
+    cm = calm_mask(run)
+    cf, cs, _ = attitude_rmse(run, mask=cm)
+    rm = calm_mask(run, mean_s=0.0)                        # vibration included: on the ground
+    rf, rs, _ = attitude_rmse(run, mask=rm)
+    excl = sum(1 for e in run.events if e.new == Health.EXCLUDED)
+    ratio = fused / float(np.mean(singles))
+    us = run.push_cpu_s / max(1, len(run.t_s)) * 1e6
+    fi, si, oi = attitude_rmse(run, metric="inclination")
+    line = (f"{fused:7.3f} " + " ".join(f"{x:7.3f}" for x in singles) +
+            f" {outl:7.3f} {ratio:6.3f} {excl:>4} {us:6.1f}   calm {cf:6.3f} " +
+            " ".join(f"{x:6.3f}" for x in cs) + f" ({100 * cm.mean():.0f} %)")
+    return (fused, singles, outl, excl, us, cf, cs, rf, rs, fi, si, oi), line
+
+
+def ratio_interval(fused: np.ndarray, single: np.ndarray, n_boot: int = 4000, seed: int = 0
+                   ) -> tuple[float, float]:
+    """95 % interval of the fleet ratio mean(fused) / mean(single) by the paired bootstrap over boards
+    (each resample draws whole boards, fused and single together; fixed RNG: the same rows give the same
+    interval). Boards differ far more from each other than the fused and single errors of one board do,
+    so 20 boards leave the ratio uncertain by several hundredths."""
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, len(fused), (n_boot, len(fused)))
+    r = fused[idx].mean(axis=1) / single[idx].mean(axis=1)
+    lo, hi = np.percentile(r, [2.5, 97.5])
+    return float(lo), float(hi)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=20)
@@ -413,6 +462,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=40.0)
     ap.add_argument("--imus", type=int, default=2)
     ap.add_argument("--scenario", default="flight")
+    ap.add_argument("--jobs", type=int, default=1, metavar="N",
+                    help="boards simulated in N processes at once (the figures do not depend on it)")
     ap.add_argument("--method", default="quaternion", choices=("quaternion", "paper"))
     ap.add_argument("--no-mag", action="store_true")
     ap.add_argument("--library-defaults", action="store_true",
@@ -451,32 +502,31 @@ def main(argv: list[str] | None = None) -> int:
     hdr = f"{'seed':>4} {'fused':>7} " + " ".join(f"{'imu' + str(k):>7}" for k in range(n)) + \
         f" {'output':>7} {'ratio':>6} {'excl':>4} {'us/ep':>6}   calm-phase fused / single (share)"
     print(hdr)
+    settings = {name: globals()[name] for name in _SETTINGS}
+    job = functools.partial(_board, scenario=args.scenario, duration_s=args.duration, n=n,
+                            noise="no-bias" if args.no_bias else "no-gyro-walk" if args.no_gyro_walk else "",
+                            params=fparams, method=args.method, use_mag=not args.no_mag)
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
     rows = []
-    for seed in range(args.first_seed, args.first_seed + args.seeds):
-        cfg = SimConfig(scenario=args.scenario, duration_s=args.duration, seed=seed, n_imu=n,
-                        **({"noise": NO_BIAS} if args.no_bias else
-                           {"noise": NoiseSpec(gyr_rw_dps_rts=0.0)} if args.no_gyro_walk else {}))
-        run = run_session(cfg, fparams, method=args.method, use_mag=not args.no_mag)
-        fused, singles, outl = attitude_rmse(run)
-        cm = calm_mask(run)
-        cf, cs, _ = attitude_rmse(run, mask=cm)
-        rm = calm_mask(run, mean_s=0.0)                        # vibration included: on the ground
-        rf, rs, _ = attitude_rmse(run, mask=rm)
-        excl = sum(1 for e in run.events if e.new == Health.EXCLUDED)
-        ratio = fused / float(np.mean(singles))
-        us = run.push_cpu_s / max(1, len(run.t_s)) * 1e6
-        fi, si, oi = attitude_rmse(run, metric="inclination")
-        rows.append((fused, singles, outl, excl, us, cf, cs, rf, rs, fi, si, oi))
-        print(f"{seed:>4} {fused:7.3f} " + " ".join(f"{x:7.3f}" for x in singles) +
-              f" {outl:7.3f} {ratio:6.3f} {excl:>4} {us:6.1f}   calm {cf:6.3f} " +
-              " ".join(f"{x:6.3f}" for x in cs) + f" ({100 * cm.mean():.0f} %)")
-        sys.stdout.flush()
+    # each board is its own deterministic simulation: the rows do not depend on --jobs, and come in seed order
+    with contextlib.ExitStack() as stack:
+        if args.jobs > 1:
+            pool = stack.enter_context(ProcessPoolExecutor(args.jobs, initializer=_set_settings,
+                                                           initargs=(settings,)))
+            results = pool.map(job, seeds)
+        else:
+            results = map(job, seeds)
+        for seed, (row, line) in zip(seeds, results):
+            rows.append(row)
+            print(f"{seed:>4} {line}")
+            sys.stdout.flush()
     F = np.array([r[0] for r in rows])
     S = np.array([r[1] for r in rows])
     O = np.array([r[2] for r in rows])
     worse = int(np.sum(F > S.max(axis=1)))
+    lo, hi = ratio_interval(F, S.mean(axis=1))
     print(f"mean fused {F.mean():.3f} deg, mean single {S.mean():.3f} deg, ratio {F.mean() / S.mean():.3f} "
-          f"(target <= 0.8); output level {O.mean():.3f} deg ({O.mean() / S.mean():.3f}); "
+          f"(95 % interval over boards {lo:.3f}-{hi:.3f}; target <= 0.8); output level {O.mean():.3f} deg ({O.mean() / S.mean():.3f}); "
           f"seeds worse than the worse single IMU: {worse} (target 0); exclusions: "
           f"{sum(r[3] for r in rows)}; pipeline core CPU {np.mean([r[4] for r in rows]):.1f} us/epoch")
     CF = np.array([r[5] for r in rows])
