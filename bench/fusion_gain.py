@@ -8,15 +8,16 @@ RMSE (total rotation angle, degrees, whole run after a settling time) of the fus
 solutions, and the white noise of the virtual IMU's gyro and accel against one IMU's, measured at rest
 (static scenario: the error against truth is the noise).
 
-    python bench/fusion_gain.py                 # 20 seeds x 40 s flight, 2 IMUs
+    python bench/fusion_gain.py                 # 100 boards x 40 s flight, 2 IMUs, one process per core
     python bench/fusion_gain.py --scenario hover    # position hold: the flight profile without translations
     python bench/fusion_gain.py --seeds 5 --duration 30 --imus 3
-    python bench/fusion_gain.py --seeds 100 --jobs 2    # 100 boards on two cores (same rows as one by one)
+    python bench/fusion_gain.py --seeds 20 --jobs 1     # the first 20 boards, one by one (same rows)
     python bench/fusion_gain.py --library-defaults   # the estimator's own defaults (tau_acc_s 3 s)
     python bench/fusion_gain.py --uncalibrated       # mounts without magnetometer calibration (RMSE: inclination)
     python bench/fusion_gain.py --no-bias            # no biases or scale errors: near the estimator's own floor
     python bench/fusion_gain.py --tau-acc 20         # another tau_acc_s, for the fused and single runs alike
     python bench/fusion_gain.py --fusion weight_cap_factor=1   # equal weights (no weight above 1/n)
+    python bench/fusion_gain.py --tau-manoeuvre 0    # the virtual IMU's tau_acc x sqrt(N_eff) also in hover
 
 The estimator runs with the service's settings (config/sim.toml: ``tau_acc_s = 10`` for a flying
 vehicle) unless ``--library-defaults``.
@@ -197,6 +198,9 @@ ESTIMATOR_SETTINGS = "service"
 #: --no-tau-scaling: the estimator on the virtual IMU at the one-IMU tau_acc_s (PipelineConfig.tau_acc_scaling)
 TAU_SCALING = True
 
+#: --tau-manoeuvre: PipelineConfig.tau_acc_manoeuvre_mps2 (None: the service's; 0: the whole √N_eff always)
+TAU_MANOEUVRE: float | None = None
+
 #: --no-bias: no turn-on bias, bias random walk, temperature drift or scale error (white noise kept)
 NO_BIAS = NoiseSpec(gyr_bias_dps=0.0, acc_bias_mps2=0.0, gyr_rw_dps_rts=0.0, acc_rw_mps2_rts=0.0,
                     gyr_scale_sigma=0.0, acc_scale_sigma=0.0, gyr_tempco_dps_k=0.0)
@@ -215,7 +219,9 @@ def run_session(cfg: SimConfig, params: FusionParams | None = None, method: str 
     pc = PipelineConfig(mounts=tuple(mounts_from_sim(sim, truth, MAG_CALIBRATED)), estimator=method,
                         estimator_params=ep, fusion=params or FusionParams(), use_mag=use_mag,
                         lane_recovery_s=PipelineConfig.lane_recovery_s if RECOVERY else 0.0,
-                        tau_acc_scaling=TAU_SCALING)
+                        tau_acc_scaling=TAU_SCALING,
+                        tau_acc_manoeuvre_mps2=PipelineConfig.tau_acc_manoeuvre_mps2 if TAU_MANOEUVRE is None
+                        else TAU_MANOEUVRE)
     pipe = Pipeline(pc)
     if pipe.recovery is not None:
         pipe.recovery.bias_handover = BIAS_HANDOVER
@@ -413,7 +419,8 @@ def white_noise(seed: int, n_imu: int, duration_s: float = 20.0,
 
 
 #: the module settings main() sets from its options, handed to --jobs worker processes
-_SETTINGS = ("ESTIMATOR_SETTINGS", "RECOVERY", "MAG_CALIBRATED", "ERROR_METRIC", "TAU_ACC_S", "TAU_SCALING")
+_SETTINGS = ("ESTIMATOR_SETTINGS", "RECOVERY", "MAG_CALIBRATED", "ERROR_METRIC", "TAU_ACC_S", "TAU_SCALING",
+             "TAU_MANOEUVRE")
 
 
 def _set_settings(settings: dict) -> None:
@@ -457,13 +464,15 @@ def ratio_interval(fused: np.ndarray, single: np.ndarray, n_boot: int = 4000, se
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--seeds", type=int, default=100,
+                    help="boards (issue 6 asks at least 20; 20 leave the ratio uncertain by about ±0.1)")
     ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--duration", type=float, default=40.0)
     ap.add_argument("--imus", type=int, default=2)
     ap.add_argument("--scenario", default="flight")
-    ap.add_argument("--jobs", type=int, default=1, metavar="N",
-                    help="boards simulated in N processes at once (the figures do not depend on it)")
+    ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1, metavar="N",
+                    help="boards simulated in N processes at once (default: one per core; the figures do not "
+                         "depend on it)")
     ap.add_argument("--method", default="quaternion", choices=("quaternion", "paper"))
     ap.add_argument("--no-mag", action="store_true")
     ap.add_argument("--library-defaults", action="store_true",
@@ -482,9 +491,13 @@ def main(argv: list[str] | None = None) -> int:
                     help="the estimator's tau_acc_s for the fused and the single-IMU runs alike")
     ap.add_argument("--no-tau-scaling", action="store_true",
                     help="the estimator on the virtual IMU at one IMU's tau_acc_s, not tau_acc_s x sqrt(N_eff)")
+    ap.add_argument("--tau-manoeuvre", type=float, default=None, metavar="A0",
+                    help="the scaling's manoeuvre level a0 in m/s² (PipelineConfig.tau_acc_manoeuvre_mps2; 0: "
+                         "the whole sqrt(N_eff) at all times, as before session 30)")
     add_fusion_option(ap)
     args = ap.parse_args(argv)
-    global ESTIMATOR_SETTINGS, RECOVERY, MAG_CALIBRATED, ERROR_METRIC, TAU_ACC_S, TAU_SCALING
+    global ESTIMATOR_SETTINGS, RECOVERY, MAG_CALIBRATED, ERROR_METRIC, TAU_ACC_S, TAU_SCALING, TAU_MANOEUVRE
+    TAU_MANOEUVRE = args.tau_manoeuvre
     TAU_ACC_S = args.tau_acc
     TAU_SCALING = not args.no_tau_scaling
     if args.no_bias and args.no_gyro_walk:
@@ -529,6 +542,12 @@ def main(argv: list[str] | None = None) -> int:
           f"(95 % interval over boards {lo:.3f}-{hi:.3f}; target <= 0.8); output level {O.mean():.3f} deg ({O.mean() / S.mean():.3f}); "
           f"seeds worse than the worse single IMU: {worse} (target 0); exclusions: "
           f"{sum(r[3] for r in rows)}; pipeline core CPU {np.mean([r[4] for r in rows]):.1f} us/epoch")
+    Sm = S.mean(axis=1)
+    if len(rows) >= 40:
+        # the spread of 20-board runs (issue 6's minimum), each block's ratio as --seeds 20 would print it
+        blocks = [f"{F[i:i + 20].mean() / Sm[i:i + 20].mean():.3f}" for i in range(0, len(rows) - 19, 20)]
+        print(f"blocks of 20 boards from seed {args.first_seed}: ratios {', '.join(blocks)}; output level worse "
+              f"than the worse single IMU on {int(np.sum(O > S.max(axis=1)))} boards")
     CF = np.array([r[5] for r in rows])
     CS = np.array([r[6] for r in rows])
     print(f"calm phases (true |a| (0.25 s mean) < 0.3 m/s² over the last second: hover, rest): mean fused {np.nanmean(CF):.3f} "

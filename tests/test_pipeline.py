@@ -92,9 +92,9 @@ def _fault_window_rmse(lane_recovery_s: float, seed: int, imu: int) -> tuple[flo
 def test_lane_recovery_reduces_the_error_of_a_slow_gyro_ramp():
     """A 0.35 °/s² gyro ramp on the second IMU is conclusive only after seconds; meanwhile it tilts the
     fused attitude. Rebuilding the attitude from the healthy IMU's own lane at the exclusion removes part
-    of that: on average over eight boards (it is not better on every one), inclination RMSE 0.821°
-    against 0.883° (0.93 ×; 0.828° against 0.893° with the slow gate at 0.5 °/s and offsets over 120 s,
-    which detected the ramp later)."""
+    of that: on average over eight boards (it is better on four), inclination RMSE 0.824° against
+    0.879° (0.94 ×; 0.821° against 0.883° before the τ_acc scaling counted the manoeuvres, 0.828° against
+    0.893° with the slow gate at 0.5 °/s and offsets over 120 s, which detected the ramp later)."""
     without, with_rec = [], []
     for seed in range(8):
         a, n0 = _fault_window_rmse(0.0, seed=seed, imu=1)
@@ -397,14 +397,15 @@ def test_after_a_switch_the_output_is_the_healthy_imu_alone():
 def test_the_estimator_on_the_virtual_imu_holds_the_inclination_longer_by_the_number_of_imus_it_averages():
     """τ_acc·√N_eff on the virtual IMU (N_eff from the health weights), τ_acc for the lanes; after an
     exclusion the switch hands over a lane at τ_acc; the reported attitude variance is not scaled
-    (bias variance 1/N_eff times τ_acc² N_eff); tau_acc_scaling false keeps τ_acc."""
+    (bias variance 1/N_eff times τ_acc² N_eff); tau_acc_scaling false keeps τ_acc. (The whole of N_eff,
+    ``tau_acc_manoeuvre_mps2`` 0: in this hover the default would keep τ_acc, the next test.)"""
     sim = BoardSim(SimConfig(scenario="hover", duration_s=20.0, seed=2, faults=("1:stuck:14:20",)))
     truth = sim.truth()
     events, _ = decode_all(b"".join(b for _, b in sim.wire()))
     est = load_config(None).estimator
     tau = est.params.tau_acc_s
     pipes = [Pipeline(PipelineConfig(mounts=sim_mounts(sim, truth), estimator_params=est.params,
-                                     tau_acc_scaling=on)) for on in (True, False)]
+                                     tau_acc_scaling=on, tau_acc_manoeuvre_mps2=0.0)) for on in (True, False)]
     seen: list[list[float]] = [[], []]
     var: list[tuple[float, float]] = []
     for ev in events:
@@ -423,6 +424,30 @@ def test_the_estimator_on_the_virtual_imu_holds_the_inclination_longer_by_the_nu
     assert np.all(np.abs(v[:, 0] / v[:, 1] - 1.0) < 0.2), (v[:, 0] / v[:, 1]).min()
 
 
+def test_the_virtual_imus_longer_time_constant_comes_with_the_manoeuvres():
+    """``tau_acc_manoeuvre_mps2`` (0.3 m/s²): N_eff counts as far as the vehicle manoeuvres. The averaged
+    gyro holds the inclination longer through the linear accelerations of a manoeuvre, which are the
+    same for every IMU; in hover it has nothing to hold, and the longer low-pass would only turn the
+    averaged gyro bias into the same tilt. It starts as if manoeuvring (within 5 % of √2, its steps); in
+    hover it falls (L over τ_acc: below 1.2 τ_acc after 35 s, 11.3 s at 39 s), in flight it stays within
+    10 % of √2 while the translations last (the flight profile translates from about 10 s)."""
+    est = load_config(None).estimator
+    tau = est.params.tau_acc_s
+    seen = {}
+    for scenario in ("hover", "flight"):
+        sim = BoardSim(SimConfig(scenario=scenario, duration_s=40.0, seed=2))
+        truth = sim.truth()
+        events, _ = decode_all(b"".join(b for _, b in sim.wire()))
+        p = Pipeline(PipelineConfig(mounts=sim_mounts(sim, truth), estimator_params=est.params))
+        seen[scenario] = np.array([(e.t_us * 1e-6, p.estimator.params.tau_acc_s) for ev in events
+                                   for e in p.step(ev)])
+    hover, flight = seen["hover"], seen["flight"]
+    assert abs(hover[0, 1] / (tau * math.sqrt(2.0)) - 1.0) < 0.05, hover[0]
+    assert np.all(hover[hover[:, 0] > 35.0, 1] < 1.2 * tau), hover[-1]
+    late = flight[flight[:, 0] > 12.0, 1]
+    assert np.all(late > 0.9 * tau * math.sqrt(2.0)), late.min()
+
+
 def test_after_a_switch_the_virtual_imus_time_constant_waits_until_the_lanes_state_is_forgotten():
     """Three IMUs, one stuck: the switch hands over a lane's state, made at τ_acc; τ_acc·√N_eff for the two
     left resumes 2 τ_acc later (raised at once, the largest fused / healthy RMSE ratio of bench/faults.py
@@ -434,7 +459,7 @@ def test_after_a_switch_the_virtual_imus_time_constant_waits_until_the_lanes_sta
     est = load_config(None).estimator
     tau = est.params.tau_acc_s
     p = Pipeline(PipelineConfig(mounts=sim_mounts(sim, truth), estimator_params=est.params,
-                                tau_acc_rise_per_s=0.05))
+                                tau_acc_rise_per_s=0.05, tau_acc_manoeuvre_mps2=0.0))
     seen = []
     for ev in events:
         for e in p.step(ev):

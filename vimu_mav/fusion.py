@@ -121,8 +121,8 @@ class FusionParams:
     before data (≈ BNO055 noise at 100 Hz); ``weight_cap_factor`` [1.5]: no weight above factor/n_used.
     Slow error (:class:`vimu_mav.slowerror.SlowError`, added to the white variance in the weights): pairwise residuals
     low-passed over ``slow_lp_s`` [1 s], their mean squares averaged over ``slow_var_tau_s`` [30 s; 0:
-    the white part alone]. Measured (``python bench/fusion_gain.py [--scenario hover]``, two IMUs, 20
-    seeds): flight 0.848 against 0.849 with the white part alone, hover 0.765 against 0.770, boards
+    the white part alone]. Measured (``python bench/fusion_gain.py --seeds 20 [--scenario hover]``, two IMUs,
+    20 seeds): flight 0.848 against 0.849 with the white part alone, hover 0.765 against 0.770, boards
     worse than their worse single IMU 0 against 1 on each (``--fusion slow_var_tau_s=0``).
     ``slow_gyro_pooled`` [True]: with three or more IMUs the gyro's slow shares are the mean share
     rather than the three-cornered hat's, which weighted the gyros worse (``--imus 3

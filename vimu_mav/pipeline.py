@@ -16,7 +16,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
-from .ahrs import make_estimator
+from .ahrs import make_estimator, quat_rotate
 from .align import MountConfig
 from .calib import ImuCalibration
 from .fusion import FusionParams, VirtualImu
@@ -75,6 +75,10 @@ class PipelineConfig:
     #: the estimator on the virtual IMU runs its inclination low-pass with τ_acc·√N_eff, N_eff = 1 / Σ w_k²
     #: of the health weights (the number of equal IMUs it averages); the lanes and one IMU alone keep τ_acc
     tau_acc_scaling: bool = True
+    #: with it, N_eff counts only as far as the vehicle manoeuvres: 1 + (N_eff − 1)·L / (L + a0²), L the mean
+    #: square over τ_acc of the horizontal linear acceleration (NED, 0.25 s means), a0 this (m/s²); 0: all of
+    #: N_eff at all times (Pipeline._scale_tau)
+    tau_acc_manoeuvre_mps2: float = 0.3
     #: with it, τ_acc rises (an IMU re-admitted) by at most this fraction per second (0: at once);
     #: it falls at once (Pipeline._scale_tau)
     tau_acc_rise_per_s: float = 0.005
@@ -541,9 +545,14 @@ class Pipeline:
         # τ_acc of the estimator on the virtual IMU, from the weights (PipelineConfig.tau_acc_scaling)
         self._tau_base = 0.0
         self._tau_hold_us = -(1 << 62)
+        self._man_a = [0.0, 0.0]                         # horizontal linear acceleration, 0.25 s mean, m/s²
+        # its mean square over τ_acc, m²/s⁴; it starts at (1 m/s²)², as if the vehicle had been manoeuvring,
+        # so that a start in flight keeps the long time constant; at rest it falls below a0² in about 2.4 τ_acc
+        self._man_L = 1.0
         if cfg.tau_acc_scaling and self.n_imu >= 2 and hasattr(self.estimator, "set_tau_acc"):
             self._tau_base = self.estimator.params.tau_acc_s
-            self.estimator.set_tau_acc(self._tau_base * math.sqrt(self.n_imu), 1.0 / self.n_imu)
+            n0 = self._manoeuvre_n(float(self.n_imu))
+            self.estimator.set_tau_acc(self._tau_base * math.sqrt(n0), 1.0 / self.n_imu)
         self._tau_lim = self.estimator.params.tau_acc_s if self._tau_base else 0.0   # the rising τ, s
         self._tau_limited = False                        # rises are limited from the first exclusion on
         # board IMU index -> slot, only the slots that exist (samples from any other board IMU are ignored)
@@ -825,6 +834,7 @@ class Pipeline:
                 self._tau_hold_us = t_us + int(2e6 * self._tau_base)
                 self._tau_lim = est.params.tau_acc_s             # (and from it, rising as below)
                 self._tau_limited = True
+            self._track_manoeuvre(est.quat, v.acc_mps2, dt)
             if t_us >= self._tau_hold_us:
                 self._scale_tau(est, v.health, bodies, dt)
         chip = self._chip_attitude() if self._chip else None
@@ -916,6 +926,27 @@ class Pipeline:
             stamps[0] += rec.recoveries
         return ests, stamps
 
+    def _track_manoeuvre(self, q_nb: Quat | None, acc_mps2: Vec3, dt_s: float) -> None:
+        """The horizontal linear acceleration of the estimator's last attitude: the specific force turned
+        into NED (at rest its horizontal part is zero), a 0.25 s mean (the motors' vibration out), and the
+        mean square of that over τ_acc (``_man_L``, for :meth:`_manoeuvre_n`)."""
+        if q_nb is None or dt_s <= 0.0:
+            return
+        f = quat_rotate(q_nb, acc_mps2)
+        a = self._man_a
+        k = dt_s / (0.25 + dt_s)
+        a[0] += k * (f[0] - a[0])
+        a[1] += k * (f[1] - a[1])
+        self._man_L += dt_s / (self._tau_base + dt_s) * (a[0] * a[0] + a[1] * a[1] - self._man_L)
+
+    def _manoeuvre_n(self, n_eff: float) -> float:
+        """N_eff as far as the vehicle manoeuvres (``tau_acc_manoeuvre_mps2`` a0): 1 + (N_eff − 1)·L/(L + a0²)."""
+        a0 = self.config.tau_acc_manoeuvre_mps2
+        if a0 <= 0.0:
+            return n_eff
+        L = self._man_L
+        return 1.0 + (n_eff - 1.0) * L / (L + a0 * a0)
+
     def _scale_tau(self, est: Any, health: Sequence[Any], bodies: Sequence[BodyImuSample | None],
                    dt_s: float) -> None:
         """τ_acc·√N_eff for the estimator on the virtual IMU, N_eff = (Σ w)² / Σ w² of the health weights,
@@ -926,12 +957,22 @@ class Pipeline:
         time constant of a Kalman filter weighing the integrated gyro against a disturbed reference scales
         as 1 / √(its process noise): the virtual IMU can hold the inclination √N times longer than one IMU
         through the linear accelerations of a manoeuvre (the term the low-pass leaves, about L / τ² for a
-        displacement L). Simulated flight, 20 boards, 2 × 100 Hz, τ_acc 10 s (bench/fusion_gain.py): fused
+        displacement L). Simulated flight, 20 boards, 2 × 100 Hz, τ_acc 10 s (bench/fusion_gain.py --seeds 20): fused
         attitude RMSE 0.917° -> 0.804° (one IMU alone 1.081°); hover 0.646° -> 0.674° (one IMU 0.844°),
         where 10 s is already longer than the inclination needs and the residual gyro bias, which the
         low-pass turns into a tilt of about b·τ, dominates. (A fixed τ on the virtual IMU, flight / hover:
         11.2 s 0.865° / 0.655°, 12.6 s 0.827° / 0.664°, 14.1 s 0.804° / 0.674°; no real multi-IMU flight
         data at the board's rate exists to choose between them, √N is the Kalman filter's scaling.)
+        N_eff counts only as far as the vehicle manoeuvres (``tau_acc_manoeuvre_mps2`` a0, 0.3 m/s²):
+        1 + (N_eff − 1)·L / (L + a0²), L the mean square over τ_acc of the horizontal linear acceleration
+        (:meth:`_track_manoeuvre`). The linear accelerations the longer low-pass averages are the same for
+        every IMU on the board, while the gyro bias it turns into tilt is averaged: b/√N·τ√N = b·τ, no gain,
+        where nothing needs averaging. 100 boards each (bench/fusion_gain.py, seeds 0–99), ratio to one
+        IMU, boards worse than their worse IMU: the whole √N_eff flight 0.697 / 0, hover 0.725 / 2 (seeds 7
+        and 90); τ_acc alone (--no-tau-scaling) 0.791 / 2, 0.698 / 0; with a0 0.704 / 0, 0.717 / 0. L starts
+        at (1 m/s²)², as if manoeuvring, and the 40 s hover runs end at τ ≈ 11.3 s: started from 0, τ rose
+        within the first translation of every flight, where a rise leaves a tilt (below), and flight lost
+        more than hover gained. Every rise with a manoeuvre costs some of that: flight 0.697 → 0.704.
         After an exclusion N_eff is 1, and the switch hands the output to a lane at τ_acc (QuatFilter.adopt
         takes its τ too). The attitude variance the estimator reports (att_var: bias variance × τ_acc²) is
         unchanged by it: the bias variance is 1 / N_eff.
@@ -957,7 +998,7 @@ class Pipeline:
             sw += w
             sw2 += w * w
         n_eff = sw * sw / sw2 if sw2 > 0.0 else 1.0
-        tau = self._tau_base * math.sqrt(n_eff)
+        tau = self._tau_base * math.sqrt(self._manoeuvre_n(n_eff))
         cur = est.params.tau_acc_s
         if out and not self._tau_limited:
             self._tau_limited = True                     # from the first exclusion on

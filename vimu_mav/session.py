@@ -161,7 +161,8 @@ def pipeline_config(cfg: Config, params: ParamRegistry | None = None,
     slots = imu_indices(cfg)
     return PipelineConfig(mounts=tuple(mounts), estimator=cfg.estimator.method, estimator_params=est,
                           fusion=fus, nav=nav, calibrations=calibrations, max_dt_s=max_dt_s,
-                          board_index=tuple(slots), tau_acc_scaling=cfg.estimator.tau_acc_scaling)
+                          board_index=tuple(slots), tau_acc_scaling=cfg.estimator.tau_acc_scaling,
+                          tau_acc_manoeuvre_mps2=cfg.estimator.tau_acc_manoeuvre_mps2)
 
 
 def load_calibrations(cfg: Config) -> dict[int, ImuCalibration]:
