@@ -429,7 +429,7 @@ def test_the_virtual_imus_longer_time_constant_comes_with_the_manoeuvres():
     gyro holds the inclination longer through the linear accelerations of a manoeuvre, which are the
     same for every IMU; in hover it has nothing to hold, and the longer low-pass would only turn the
     averaged gyro bias into the same tilt. It starts as if manoeuvring (within 5 % of √2, its steps); in
-    hover it falls (L over τ_acc: below 1.2 τ_acc after 35 s, 11.3 s at 39 s), in flight it stays within
+    hover it falls (A over τ_acc: below 1.2 τ_acc after 35 s, 11.3 s at 39 s), in flight it stays within
     10 % of √2 while the translations last (the flight profile translates from about 10 s)."""
     est = load_config(None).estimator
     tau = est.params.tau_acc_s

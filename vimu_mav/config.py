@@ -218,7 +218,7 @@ class EstimatorConfig:
                                          "lanes keep tau_acc_s; false: tau_acc_s for all")
     tau_acc_manoeuvre_mps2: float = _f(0.3, unit="m/s²", range=(0.0, 20.0),
                                        doc="with tau_acc_scaling: N_eff counts only as far as the vehicle "
-                                           "manoeuvres, 1 + (N_eff - 1) L / (L + a0²), L the mean square of "
+                                           "manoeuvres, 1 + (N_eff - 1) A / (A + a0²), A the mean square of "
                                            "the horizontal linear acceleration over tau_acc_s, a0 this; in "
                                            "hover the longer time constant would only turn the averaged "
                                            "gyro bias into the same tilt; 0: all of N_eff at all times")

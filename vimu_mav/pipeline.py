@@ -75,7 +75,7 @@ class PipelineConfig:
     #: the estimator on the virtual IMU runs its inclination low-pass with τ_acc·√N_eff, N_eff = 1 / Σ w_k²
     #: of the health weights (the number of equal IMUs it averages); the lanes and one IMU alone keep τ_acc
     tau_acc_scaling: bool = True
-    #: with it, N_eff counts only as far as the vehicle manoeuvres: 1 + (N_eff − 1)·L / (L + a0²), L the mean
+    #: with it, N_eff counts only as far as the vehicle manoeuvres: 1 + (N_eff − 1)·A / (A + a0²), A the mean
     #: square over τ_acc of the horizontal linear acceleration (NED, 0.25 s means), a0 this (m/s²); 0: all of
     #: N_eff at all times (Pipeline._scale_tau)
     tau_acc_manoeuvre_mps2: float = 0.3
@@ -548,7 +548,7 @@ class Pipeline:
         self._man_a = [0.0, 0.0]                         # horizontal linear acceleration, 0.25 s mean, m/s²
         # its mean square over τ_acc, m²/s⁴; it starts at (1 m/s²)², as if the vehicle had been manoeuvring,
         # so that a start in flight keeps the long time constant; at rest it falls below a0² in about 2.4 τ_acc
-        self._man_L = 1.0
+        self._man_ms = 1.0
         if cfg.tau_acc_scaling and self.n_imu >= 2 and hasattr(self.estimator, "set_tau_acc"):
             self._tau_base = self.estimator.params.tau_acc_s
             n0 = self._manoeuvre_n(float(self.n_imu))
@@ -929,7 +929,7 @@ class Pipeline:
     def _track_manoeuvre(self, q_nb: Quat | None, acc_mps2: Vec3, dt_s: float) -> None:
         """The horizontal linear acceleration of the estimator's last attitude: the specific force turned
         into NED (at rest its horizontal part is zero), a 0.25 s mean (the motors' vibration out), and the
-        mean square of that over τ_acc (``_man_L``, for :meth:`_manoeuvre_n`)."""
+        mean square of that over τ_acc (``_man_ms``, for :meth:`_manoeuvre_n`)."""
         if q_nb is None or dt_s <= 0.0:
             return
         f = quat_rotate(q_nb, acc_mps2)
@@ -937,15 +937,15 @@ class Pipeline:
         k = dt_s / (0.25 + dt_s)
         a[0] += k * (f[0] - a[0])
         a[1] += k * (f[1] - a[1])
-        self._man_L += dt_s / (self._tau_base + dt_s) * (a[0] * a[0] + a[1] * a[1] - self._man_L)
+        self._man_ms += dt_s / (self._tau_base + dt_s) * (a[0] * a[0] + a[1] * a[1] - self._man_ms)
 
     def _manoeuvre_n(self, n_eff: float) -> float:
-        """N_eff as far as the vehicle manoeuvres (``tau_acc_manoeuvre_mps2`` a0): 1 + (N_eff − 1)·L/(L + a0²)."""
+        """N_eff as far as the vehicle manoeuvres (``tau_acc_manoeuvre_mps2`` a0): 1 + (N_eff − 1)·A/(A + a0²)."""
         a0 = self.config.tau_acc_manoeuvre_mps2
         if a0 <= 0.0:
             return n_eff
-        L = self._man_L
-        return 1.0 + (n_eff - 1.0) * L / (L + a0 * a0)
+        A = self._man_ms
+        return 1.0 + (n_eff - 1.0) * A / (A + a0 * a0)
 
     def _scale_tau(self, est: Any, health: Sequence[Any], bodies: Sequence[BodyImuSample | None],
                    dt_s: float) -> None:
@@ -964,18 +964,19 @@ class Pipeline:
         11.2 s 0.865° / 0.655°, 12.6 s 0.827° / 0.664°, 14.1 s 0.804° / 0.674°; no real multi-IMU flight
         data at the board's rate exists to choose between them, √N is the Kalman filter's scaling.)
         N_eff counts only as far as the vehicle manoeuvres (``tau_acc_manoeuvre_mps2`` a0, 0.3 m/s²):
-        1 + (N_eff − 1)·L / (L + a0²), L the mean square over τ_acc of the horizontal linear acceleration
+        1 + (N_eff − 1)·A / (A + a0²), A the mean square over τ_acc of the horizontal linear acceleration
         (:meth:`_track_manoeuvre`). The linear accelerations the longer low-pass averages are the same for
         every IMU on the board, while the gyro bias it turns into tilt is averaged: b/√N·τ√N = b·τ, no gain,
         where nothing needs averaging. 100 boards each (bench/fusion_gain.py, seeds 0–99), ratio to one
         IMU, boards worse than their worse IMU: the whole √N_eff flight 0.697 / 0, hover 0.725 / 2 (seeds 7
-        and 90); τ_acc alone (--no-tau-scaling) 0.791 / 2, 0.698 / 0; with a0 0.704 / 0, 0.717 / 0. L starts
+        and 90); τ_acc alone (--no-tau-scaling) 0.791 / 2, 0.698 / 0; with a0 0.704 / 0, 0.717 / 0. A starts
         at (1 m/s²)², as if manoeuvring, and the 40 s hover runs end at τ ≈ 11.3 s: started from 0, τ rose
         within the first translation of every flight, where a rise leaves a tilt (below), and flight lost
         more than hover gained. Every rise with a manoeuvre costs some of that: flight 0.697 → 0.704.
         After an exclusion N_eff is 1, and the switch hands the output to a lane at τ_acc (QuatFilter.adopt
         takes its τ too). The attitude variance the estimator reports (att_var: bias variance × τ_acc²) is
-        unchanged by it: the bias variance is 1 / N_eff.
+        unchanged by the whole √N_eff: the bias variance is 1 / N_eff. Counted by the manoeuvres it is
+        N_eff' / N_eff of one IMU's (the averaged bias over the shorter low-pass: lower in hover).
 
         τ_acc rises (an IMU re-admitted, its weight ramped in over 2 s) by at most ``tau_acc_rise_per_s``
         (0.5 %/s: from τ to τ·√2 in 70 s). The low-pass holds the linear acceleration of the manoeuvre under
