@@ -454,7 +454,7 @@ def ratio_interval(fused: np.ndarray, single: np.ndarray, n_boot: int = 4000, se
     """95 % interval of the fleet ratio mean(fused) / mean(single) by the paired bootstrap over boards
     (each resample draws whole boards, fused and single together; fixed RNG: the same rows give the same
     interval). Boards differ far more from each other than the fused and single errors of one board do,
-    so 20 boards leave the ratio uncertain by several hundredths."""
+    so 20 boards leave the ratio uncertain by about ±0.1."""
     rng = np.random.default_rng(seed)
     idx = rng.integers(0, len(fused), (n_boot, len(fused)))
     r = fused[idx].mean(axis=1) / single[idx].mean(axis=1)
@@ -537,12 +537,13 @@ def main(argv: list[str] | None = None) -> int:
     S = np.array([r[1] for r in rows])
     O = np.array([r[2] for r in rows])
     worse = int(np.sum(F > S.max(axis=1)))
-    lo, hi = ratio_interval(F, S.mean(axis=1))
+    Sm = S.mean(axis=1)
+    lo, hi = ratio_interval(F, Sm)
     print(f"mean fused {F.mean():.3f} deg, mean single {S.mean():.3f} deg, ratio {F.mean() / S.mean():.3f} "
-          f"(95 % interval over boards {lo:.3f}-{hi:.3f}; target <= 0.8); output level {O.mean():.3f} deg ({O.mean() / S.mean():.3f}); "
+          f"(95 % interval over boards {lo:.3f}-{hi:.3f}; target <= 0.8); output level {O.mean():.3f} deg "
+          f"({O.mean() / S.mean():.3f}); "
           f"seeds worse than the worse single IMU: {worse} (target 0); exclusions: "
           f"{sum(r[3] for r in rows)}; pipeline core CPU {np.mean([r[4] for r in rows]):.1f} us/epoch")
-    Sm = S.mean(axis=1)
     if len(rows) >= 40:
         # the spread of 20-board runs (issue 6's minimum), each block's ratio as --seeds 20 would print it
         blocks = [f"{F[i:i + 20].mean() / Sm[i:i + 20].mean():.3f}" for i in range(0, len(rows) - 19, 20)]
