@@ -549,6 +549,7 @@ class Pipeline:
         # its mean square over τ_acc, m²/s⁴; it starts at (1 m/s²)², as if the vehicle had been manoeuvring,
         # so that a start in flight keeps the long time constant; at rest it falls below a0² in about 2.4 τ_acc
         self._man_ms = 1.0
+        self._track_man = cfg.tau_acc_manoeuvre_mps2 > 0.0   # (0: the mean square is not used)
         if cfg.tau_acc_scaling and self.n_imu >= 2 and hasattr(self.estimator, "set_tau_acc"):
             self._tau_base = self.estimator.params.tau_acc_s
             n0 = self._manoeuvre_n(float(self.n_imu))
@@ -834,7 +835,8 @@ class Pipeline:
                 self._tau_hold_us = t_us + int(2e6 * self._tau_base)
                 self._tau_lim = est.params.tau_acc_s             # (and from it, rising as below)
                 self._tau_limited = True
-            self._track_manoeuvre(est.quat, v.acc_mps2, dt)
+            if self._track_man:
+                self._track_manoeuvre(est.quat, v.acc_mps2, dt)
             if t_us >= self._tau_hold_us:
                 self._scale_tau(est, v.health, bodies, dt)
         chip = self._chip_attitude() if self._chip else None
