@@ -385,6 +385,20 @@ def test_link_fault_counters(kind):
         assert dups == sum(st["duplicated_imu"].values()) and lost == 0
 
 
+def test_overlapping_truncations_cut_every_frame_and_never_stop_the_link():
+    """Two truncation faults over the same second may both hit a frame: the second cuts what the first left
+    (down to one byte and the delimiter) and the frames still all arrive damaged, each counted once by the
+    decoder (bench/fault_combos.py --seed 7, case 20 stopped the simulator here)."""
+    cfg = SimConfig(duration_s=3.0, seed=28, faults=("link:truncate:1:2:1", "link:truncate:1:2:1"))
+    data, sim = wire_bytes(cfg)
+    st = sim.link_stats
+    ev, c = P.decode_all(data)
+    damaged = sum(st["damaged_imu"].values())
+    assert damaged > 100 and st["truncated"] > damaged
+    assert sum(ic.lost for ic in c.imu.values()) == damaged
+    assert c.errors >= damaged
+
+
 # ---------------------------------------------------------------------------------------- motion
 
 @pytest.mark.parametrize("name", sorted(SCENARIOS))

@@ -367,7 +367,8 @@ class BoardSim:
                         wire = bytes(b)
                         st["corrupted"] += 1
                         damaged = True
-                    elif f.kind == "truncate" and rng.random() < f.v:
+                    elif f.kind == "truncate" and rng.random() < f.v and len(wire) > 2:
+                        # (> 2: two overlapping truncations may meet a frame one has cut to a byte and its 0x00)
                         cut = int(rng.integers(1, len(wire) - 1))
                         wire = wire[:len(wire) - 1 - cut] + b"\x00"
                         st["truncated"] += 1
