@@ -1,8 +1,10 @@
-"""A fault while the other IMU is back from a timeout: the virtual IMU against ground truth, with and
-without the challenge.
+"""A fault while the other IMU is back from a timeout (or I²C errors): the virtual IMU against ground truth,
+with and without the challenge.
 
-Two IMUs. IMU A drops out from 10 to 10.4 s: it is excluded for the timeout and delivers again. From
-11 s to the end a fault (bench/faults.py's kinds and magnitudes) hits one of them:
+Two IMUs. IMU A drops out from 10 to 10.4 s: it is excluded for the timeout and delivers again
+(``--exclusion i2c``: its bus fails 90 % of the reads instead, it is excluded for the I²C errors, and it
+may take over once the burst has leaked away, about 2 s later). From 11 s to the end a fault
+(bench/faults.py's kinds and magnitudes) hits one of them:
 
 * **on B**, the last IMU in use. The last IMU is never excluded for evidence, and A's re-admission needs
   10 s of agreement with it: without the challenge the output follows the faulty B. With it
@@ -17,6 +19,7 @@ the timeout (both IMUs there all along: the two-IMU attribution as bench/faults.
 
     python bench/timeout_challenge.py              # flight, 3 boards, each IMU as A in turn
     python bench/timeout_challenge.py --seeds 6 --scenario hover
+    python bench/timeout_challenge.py --exclusion i2c --duration 30
 """
 from __future__ import annotations
 
@@ -49,13 +52,18 @@ def _errors(run, healthy: int) -> tuple[np.ndarray, float]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = parser(__doc__).parse_args(argv)
+    ap = parser(__doc__)
+    ap.add_argument("--exclusion", choices=("timeout", "i2c"), default="timeout",
+                    help="what takes IMU A out over [10, 10.4) s: a dropout, or I2C errors on 90 %% of the reads")
+    args = ap.parse_args(argv)
+    out = (f"dropout:{DROP[0]:g}:{DROP[1]:g}" if args.exclusion == "timeout"
+           else f"i2c_error:{DROP[0]:g}:{DROP[1]:g}:0.9")
     on, off = FusionParams(), dataclasses.replace(FusionParams(), timeout_challenge=False)
-    print(f"# timeout, then a fault: {args.scenario} {args.duration:g} s, 2 IMUs, seeds 0..{args.seeds - 1}, each "
-          f"IMU as A in turn; A drops out [{DROP[0]:g}, {DROP[1]:g}) s, the fault from {F0:g} s; "
+    print(f"# {args.exclusion}, then a fault: {args.scenario} {args.duration:g} s, 2 IMUs, seeds 0..{args.seeds - 1}, "
+          f"each IMU as A in turn; A {out.split(':')[0]} [{DROP[0]:g}, {DROP[1]:g}) s, the fault from {F0:g} s; "
           f"RMSE over [{WINDOW[0]:g}, {WINDOW[1]:g}) s")
     print(f"{'fault on':<8} {'kind':<16} {'runs':>4}   {'challenge: RMSE':>15} {'max':>6} {'used':>5}   "
-          f"{'without: RMSE':>13} {'max':>6} {'used':>5}   {'no timeout':>10}")
+          f"{'without: RMSE':>13} {'max':>6} {'used':>5}   {'no ' + args.exclusion:>10}")
     for on_last in (True, False):
         for kind in FAULTS:
             res = {True: ([], [], []), False: ([], [], [])}
@@ -66,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
                     bad, healthy = (b, a) if on_last else (a, b)
                     fault = _spec(bad, kind, F0, args.duration)
                     cfg = SimConfig(scenario=args.scenario, duration_s=args.duration, seed=seed,
-                                    faults=(f"{a}:dropout:{DROP[0]:g}:{DROP[1]:g}", fault))
+                                    faults=(f"{a}:{out}", fault))
                     for ch, params in ((True, on), (False, off)):
                         f, used = _errors(run_session(cfg, params), healthy)
                         res[ch][0].append(rms(f))

@@ -345,6 +345,47 @@ def test_a_fault_on_the_imu_back_from_a_timeout_keeps_it_out():
     assert err[t >= 10.0].max() < 5.0, err[t >= 10.0].max()
 
 
+def test_a_ramp_on_the_last_imu_while_the_other_is_out_for_i2c_errors_is_attributed():
+    """Hover seed 723 (bench/fault_combos.py --seed 7, case 8): IMU2's bus fails 88 % of the reads
+    (7.72-9.26 s), it is excluded for I²C errors, and before its 10 s re-admission IMU1, the last in use,
+    ramps (0.48 °/s² per axis from 18.59 s). Only a timeout made a challenger: IMU1 was never excluded and
+    the output followed it to 9°, 6.1° RMS over 5-30 s against 1.35° for IMU2 alone. The failed reads are
+    flagged and never fused, so an I²C exclusion is no evidence against IMU2's values either: it now
+    challenges IMU1, which is attributed within 2.3 s of the ramp's onset (measured 20.79 s)."""
+    eps, t, err = _flight_errors(("0:gyro_bias_ramp:18.59:23.66:0.477", "1:i2c_error:7.72:9.26:0.878"),
+                                 seed=723, duration_s=24.0, scenario="hover")
+    assert any(e.virtual.health[1].reasons & FaultReason.I2C_ERRORS
+               and e.virtual.health[1].state == Health.EXCLUDED for e, ti in zip(eps, t) if 7.7 < ti < 8.0)
+    t_out = next((ti for e, ti in zip(eps, t) if e.virtual.health[0].state == Health.EXCLUDED
+                  and e.virtual.health[0].reasons & FaultReason.REFERENCE), None)
+    assert t_out is not None and 18.59 < t_out < 20.9, t_out
+    assert all(e.virtual.health[1].weight == 1.0 for e, ti in zip(eps, t) if ti > t_out + 0.05)
+    assert err[t >= 18.0].max() < 2.5, err[t >= 18.0].max()
+
+
+@pytest.mark.parametrize("faulty", [0, 1])
+def test_a_gyro_step_after_an_i2c_exclusion_is_attributed_once_the_burst_has_leaked_away(faulty):
+    """Flight seed 3: IMU2's bus fails 90 % of the reads (10-11 s) and it is excluded for them; from 12 s
+    IMU ``faulty`` steps by 10 °/s per axis. IMU2 is observed against IMU1 from the step's onset and the
+    pair decided once its I²C burst has leaked below the exclusion level (13.41 s): restored with its reads
+    still failing it would be excluded again at once. Its I²C errors are left out of the attribution's
+    evidence (they blamed IMU2 for IMU1's step: IMU1 kept, 90° off by 20 s). IMU1 at fault: excluded
+    with the reference check by 13.6 s and IMU2 in use from then, within 1° after 14 s. IMU2 at fault: it
+    stays out with the disagreement and the reference check, IMU1 in use throughout."""
+    eps, t, err = _flight_errors(("1:i2c_error:10:11:0.9", f"{faulty}:gyro_bias_step:12:20:10"), seed=3,
+                                 duration_s=20.0)
+    good = 1 - faulty
+    t_out = next((ti for e, ti in zip(eps, t) if e.virtual.health[faulty].state == Health.EXCLUDED
+                  and e.virtual.health[faulty].reasons & FaultReason.REFERENCE), None)
+    assert t_out is not None and 12.0 < t_out < 13.6, t_out
+    assert all(e.virtual.health[good].weight == 1.0 for e, ti in zip(eps, t) if ti > 14.0)
+    last = eps[-1].virtual.health[faulty]
+    assert last.state == Health.EXCLUDED and last.reasons & FaultReason.DISAGREE_GYR
+    assert err[t >= 14.0].max() < 1.0, err[t >= 14.0].max()
+    if faulty == 1:
+        assert err[t >= 5.0].max() < 1.0 and all(e.virtual.health[0].state != Health.EXCLUDED for e in eps)
+
+
 def test_a_noise_blow_up_on_the_last_imu_is_compared_with_the_imu_back_from_a_timeout():
     """IMU1 drops out (10-10.4 s, a timeout) and IMU2, the last in use, turns 10× noisy from 11 s. The noise
     test compares an IMU with the others in use, and there were none: IMU2 stayed in use until IMU1's

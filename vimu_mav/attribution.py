@@ -20,13 +20,14 @@ from typing import TYPE_CHECKING, Sequence
 
 from .imustate import (EXCLUDED, G0_MPS2, HARD_REASONS, HEALTHY, R_CALIBRATION, R_CHIP_ERROR, R_DISAGREE_ACC,
                        R_DISAGREE_GYR, R_I2C_ERRORS, R_NOISE, R_REFERENCE, R_SATURATION, R_STUCK, R_TIMEOUT,
-                       R_UNRESOLVED, SUSPECT, ImuState)
+                       R_NO_VALUE_EVIDENCE, R_UNRESOLVED, SUSPECT, ImuState, no_value_evidence)
 from .samples import FaultReason, Health, Quat
 from .vecmath import norm3, propagate_dir, unit3
 
 if TYPE_CHECKING:
     from .fusion import FusionParams
 
+_HARD_BUT_I2C = HARD_REASONS & ~R_I2C_ERRORS
 log = logging.getLogger("vimu_mav.fusion")
 
 
@@ -72,7 +73,9 @@ class TwoImuAttribution:
         self._wait_ev = 0.0               # integrated statistic difference over the wait (rad·s)
         self._obs_early = False           # observers started by the slow gyro statistic, before any gate held excess
         self._unres_kind = 0
-        self._chal: tuple[int, int] | None = None  # (the last IMU in use, a challenger back from a timeout)
+        # (the last IMU in use, a challenger back from a timeout or I²C errors)
+        self._chal: tuple[int, int] | None = None
+        self._held_ignore = 0                       # evidence bits the held split's attribution leaves out
         self._obs_on = False
         self._obs_g: list[float] | None = None
         self._obs_T = 0.0
@@ -207,6 +210,7 @@ class TwoImuAttribution:
         self._wait_t0 = None
         other = b if held is a else a
         self._held = held.k
+        self._held_ignore = 0
         self._unres_kind = kind
         held.reasons |= kind | R_UNRESOLVED
         if held.state != SUSPECT:
@@ -214,14 +218,22 @@ class TwoImuAttribution:
         self._exclude(other, t, kind | R_UNRESOLVED)
 
     @staticmethod
-    def _challenger_ok(im: ImuState) -> bool:
-        """An IMU excluded for a timeout alone (no evidence against its values) that delivers a reading
-        with no per-sensor evidence against it now."""
-        return (im.state == EXCLUDED and im.excl_reasons == R_TIMEOUT and im.present
-                and not im.reasons & HARD_REASONS and not im.saturated)
+    def _challenger_seen(im: ImuState) -> bool:
+        """An IMU excluded for a timeout or I²C errors alone (``R_NO_VALUE_EVIDENCE``: no evidence against
+        its values) that delivers a reading with no per-sensor evidence against it now but, perhaps, its
+        bus still failing reads (those are flagged and never reach the gates): the challenge may watch
+        it, so that its observers start at the disagreement's onset."""
+        return (im.state == EXCLUDED and no_value_evidence(im.excl_reasons) and im.present
+                and not im.reasons & _HARD_BUT_I2C and not im.saturated)
+
+    @classmethod
+    def _challenger_ok(cls, im: ImuState) -> bool:
+        """:meth:`_challenger_seen`, and its bus has recovered too: it may take over."""
+        return cls._challenger_seen(im) and not im.reasons & R_I2C_ERRORS
 
     def _challenger_for(self, last: ImuState) -> ImuState | None:
-        """An IMU back from a timeout alone that could take over from ``last``, the last one in use: no
+        """An IMU back from a timeout or I²C errors alone that could take over from ``last``, the last one
+        in use: no
         per-sensor evidence against it (noise, a frozen reading included)."""
         p = self.params
         if not p.timeout_challenge or self._fallback is not None or self._held is not None:
@@ -236,7 +248,7 @@ class TwoImuAttribution:
 
     def _restore_challenger(self, t: int, last: ImuState) -> None:
         """After ``last``, the last IMU in use, was excluded for per-sensor evidence: an IMU back from a
-        timeout alone with no evidence against it (:meth:`_challenger_for`) takes over."""
+        timeout or I²C errors alone with no evidence against it (:meth:`_challenger_for`) takes over."""
         cand = self._challenger_for(last)
         if cand is not None:
             self._chal = None
@@ -251,12 +263,15 @@ class TwoImuAttribution:
         return lvl > 0.0 and im.e_slow > (0.75 * lvl if self._chal is not None else lvl)
 
     def _challenge(self, dt: float, t: int) -> bool:
-        """A timed-out IMU back, disagreeing with the last IMU in use: a two-IMU disagreement like any.
+        """An IMU back from a timeout or I²C errors, disagreeing with the last IMU in use: a two-IMU
+        disagreement like any.
 
         The last IMU in use is never excluded for evidence, and a re-admission needs agreement with it:
         a fault on it while another IMU was out for a timeout held the faulty one for the whole
         re-admission period (bench/fault_combos.py --seed 1 --cases 40, case 38: 19.4° RMS against 0.7°
-        for the other IMU alone, until 28 s). An IMU excluded for a timeout alone carries no evidence
+        for the other IMU alone, until 28 s). An IMU excluded for a timeout or I²C errors alone
+        (``R_NO_VALUE_EVIDENCE``; an I²C burst on one IMU, then a ramp on the other before the first was
+        re-admitted, was followed to 9° in bench/fault_combos.py --seed 7, case 8) carries no evidence
         against its values; once it delivers again its gates against the last IMU (``S_g``, ``S_a``;
         the slow gyro statistic from ``attr_slow_start``) start the observers on the pair, and the
         reference checks attribute as :meth:`_disagreement` does (at ``persist_s``; a slow split from
@@ -276,7 +291,7 @@ class TwoImuAttribution:
         if self._chal is not None:
             k_last, k_cand = self._chal
             cand = imus[k_cand]
-            if k_last != last.k or cand.state != EXCLUDED or cand.excl_reasons != R_TIMEOUT:
+            if k_last != last.k or cand.state != EXCLUDED or not no_value_evidence(cand.excl_reasons):
                 self._chal = None
                 self._obs_on = False
                 return False
@@ -288,7 +303,7 @@ class TwoImuAttribution:
                 else:
                     self._step_observers(dt, pair)   # a skipped sample: zero-order hold, as _skipped
                 return True
-            if not self._challenger_ok(cand) or not self._challenge_onset(cand):
+            if not self._challenger_seen(cand) or not self._challenge_onset(cand):
                 self._chal = None                    # agreement (or evidence against it): over
                 self._obs_on = False
                 return True
@@ -298,7 +313,7 @@ class TwoImuAttribution:
                 return False
             cand = None
             for im in imus:
-                if im is not last and self._challenger_ok(im) and self._challenge_onset(im):
+                if im is not last and self._challenger_seen(im) and self._challenge_onset(im):
                     cand = im
                     break
             if cand is None:
@@ -307,8 +322,14 @@ class TwoImuAttribution:
             self._start_observers(pair)
             self._obs_early = not (cand.S_g > 0.0 or cand.S_a > 0.0)
             self._chal = (last.k, cand.k)
-            log.info("t=%.3f s IMU%d, back from a timeout, disagrees with IMU%d, the last in use: attributing",
-                     t * 1e-6, cand.k + 1, last.k + 1)
+            log.info("t=%.3f s IMU%d, back from %s, disagrees with IMU%d, the last in use: attributing",
+                     t * 1e-6, cand.k + 1, "a timeout" if cand.excl_reasons & R_TIMEOUT else "I2C errors",
+                     last.k + 1)
+        if not self._challenger_ok(cand):
+            # its bus still fails reads (the I²C burst that excluded it has not leaked away): observed from
+            # the onset, decided once it could take over (restored with its reads failing, it was excluded
+            # again for them at once, with no IMU left in use)
+            return True
         p = self.params
         self._attr_bits = R_REFERENCE
         if not (cand.S_g > p.persist_s or cand.S_a > p.persist_s):
@@ -319,7 +340,10 @@ class TwoImuAttribution:
                     self._challenge_decided(t, pair, culprit, R_DISAGREE_GYR)
             return True
         kind = self._gate_bits_fired(cand)
-        self._challenge_decided(t, pair, self._attribute(pair, kind), kind)
+        # (the I²C errors the challenger was out for are no evidence against its values: the failed reads
+        # never reach the gates; counted, they blamed a challenger whose burst was leaking away for the last
+        # IMU's gyro step, flight seed 3, tests/test_availability.py)
+        self._challenge_decided(t, pair, self._attribute(pair, kind, ignore=R_I2C_ERRORS), kind)
         return True
 
     def _challenge_decided(self, t: int, pair: list[ImuState], culprit: ImuState | None, kind: int) -> None:
@@ -333,8 +357,8 @@ class TwoImuAttribution:
             self._clear_unresolved(t, cand)
         elif culprit is cand:
             self._obs_on = False
-            cand.excl_reasons = R_TIMEOUT | kind | self._attr_bits
-            cand.reasons = cand.excl_reasons & ~R_TIMEOUT
+            cand.excl_reasons = (cand.excl_reasons & R_NO_VALUE_EVIDENCE) | kind | self._attr_bits
+            cand.reasons = cand.excl_reasons & ~R_NO_VALUE_EVIDENCE
             cand.clean_s = 0.0
             self._emit(cand, t, EXCLUDED, EXCLUDED, cand.excl_reasons, "fault attributed")
         else:
@@ -344,6 +368,7 @@ class TwoImuAttribution:
             # the last IMU 2.50° RMS against 1.43°, on the challenger 0.84° against 1.17°)
             held = self._choose_held(pair, kind)
             self._held = held.k
+            self._held_ignore = R_I2C_ERRORS             # (as the decision's, above)
             self._unres_kind = kind
             why = "disagreement unresolved: held alone"
             if held is cand:
@@ -351,8 +376,8 @@ class TwoImuAttribution:
                 self._held = cand.k                   # (the exclusion reset it)
                 self._restore(cand, t, SUSPECT, kind | R_UNRESOLVED, why)
             else:
-                cand.excl_reasons = R_TIMEOUT | kind | R_UNRESOLVED
-                cand.reasons = cand.excl_reasons & ~R_TIMEOUT
+                cand.excl_reasons = (cand.excl_reasons & R_NO_VALUE_EVIDENCE) | kind | R_UNRESOLVED
+                cand.reasons = cand.excl_reasons & ~R_NO_VALUE_EVIDENCE
                 cand.clean_s = 0.0
                 self._emit(cand, t, EXCLUDED, EXCLUDED, cand.excl_reasons, "disagreement unresolved")
                 last.reasons |= kind | R_UNRESOLVED
@@ -723,10 +748,14 @@ class TwoImuAttribution:
         rate = m.rate if m.trusted else 1.0
         return rate * self._obs_rot
 
-    def _attribute(self, pair: list[ImuState], kind: FaultReason, soft: bool = True) -> ImuState | None:
+    def _attribute(self, pair: list[ImuState], kind: FaultReason, soft: bool = True,
+                   ignore: int = 0) -> ImuState | None:
+        """The one of ``pair`` at fault for a ``kind`` disagreement, None while undecided: per-sensor
+        evidence on exactly one of them (unless not ``soft``; its ``ignore`` bits left out), else the
+        reference checks of the observers (:meth:`_stats`), designated for ``attr_persist_s``."""
         p = self.params
         # 1) per-sensor evidence on exactly one of the two
-        ev = [self._soft_evidence(im) for im in pair] if soft else [0, 0]
+        ev = [self._soft_evidence(im) & ~ignore for im in pair] if soft else [0, 0]
         if bool(ev[0]) != bool(ev[1]):
             bad = pair[0] if ev[0] else pair[1]
             self._attr_bits = ev[0] or ev[1]
@@ -867,7 +896,7 @@ class TwoImuAttribution:
         if self._obs_on:
             self._step_observers(dt, pair)
         self._attr_bits = R_REFERENCE
-        culprit = self._attribute(pair, self._unres_kind)
+        culprit = self._attribute(pair, self._unres_kind, ignore=self._held_ignore)
         if culprit is other:
             other.excl_reasons = (other.excl_reasons & ~R_UNRESOLVED) | self._attr_bits
             other.reasons = other.excl_reasons

@@ -98,7 +98,7 @@ from .attribution import TwoImuAttribution
 from .imustate import (EXCLUDED, FLAG_I2C, FLAG_SAT, FLAG_STALE, G0_MPS2, HARD_REASONS, HEALTHY, R_CALIBRATION,
                        R_CHIP_ERROR, R_DISAGREE_ACC, R_DISAGREE_GYR, R_I2C_ERRORS, R_MAG_DISTURBED, R_NOISE,
                        R_GYRO_IN_DOUBT, R_REFERENCE, R_SATURATION, R_STUCK, R_TIMEOUT, R_UNRESOLVED, READMITTING,
-                       SUSPECT, ImuState, noise_powers)
+                       SUSPECT, ImuState, no_value_evidence, noise_powers)
 from .magcheck import MagnetometerChecks
 from .samples import BodyImuSample, FaultReason, Health, ImuHealth, ImuSample, Quat, Vec3, VirtualImuSample
 from .slowerror import SlowError
@@ -308,7 +308,8 @@ class FusionParams:
     not in doubt ``fallback_frozen_clean_rads`` [0: at once]; or none delivered), an excluded IMU that
     has one is used alone, flagged degraded (``bench/double_faults.py``: a second fault on the last IMU
     in use).
-    ``timeout_challenge`` [true]: an IMU excluded for a timeout alone that delivers again and disagrees
+    ``timeout_challenge`` [true]: an IMU excluded for a timeout or I²C errors alone (no evidence against
+    its values) that delivers again and disagrees
     with the last IMU in use is attributed against it as a two-IMU disagreement (the last one at fault
     is excluded and the other restored; ``bench/timeout_challenge.py``); false: it waits for its
     re-admission, which needs agreement with the last one.
@@ -509,10 +510,10 @@ def _any_gate(imus: list[ImuState]) -> bool:
 
 
 def _any_challenger(imus: list[ImuState], slow: float) -> bool:
-    """An IMU excluded for a timeout alone whose gates hold excess against the last one in use, or whose
-    slow gyro statistic passed ``slow`` (attr_slow_start, > 0; 0: never)."""
+    """An IMU excluded for a timeout or I²C errors alone whose gates hold excess against the last one in
+    use, or whose slow gyro statistic passed ``slow`` (attr_slow_start, > 0; 0: never)."""
     for im in imus:
-        if im.state == EXCLUDED and im.excl_reasons == R_TIMEOUT and im.present and \
+        if im.state == EXCLUDED and no_value_evidence(im.excl_reasons) and im.present and \
                 (im.S_g > 0.0 or im.S_a > 0.0 or 0.0 < slow < im.e_slow):
             return True
     return False
@@ -1397,7 +1398,7 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
         imus = self._imus
         pool = inuse = [im for im in imus if im.present and im.state != EXCLUDED]
         if len(pool) == 1 and self._n_out and p.timeout_challenge and self._fallback is None:
-            # the last IMU in use and one back from a timeout alone (_challenge) are a pair for the
+            # the last IMU in use and one back from a timeout or I²C errors alone (_challenge) are a pair for the
             # noise test: else a blow-up on the last one had nothing to be compared with
             for im in imus:
                 if self._challenger_ok(im):
@@ -1516,7 +1517,8 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
 
     def _can_exclude(self, im: ImuState, reasons: int) -> bool:
         """Never exclude the last IMU with data, except when it gives no data (I²C errors, or a timeout)
-        or an IMU back from a timeout alone, with no evidence against it, can take over (``_challenger_for``).
+        or an IMU back from a timeout or I²C errors alone, with no evidence against it, can take over
+        (``_challenger_for``).
 
         A timeout alone excludes an IMU only while another usable IMU delivered all along its silence:
         a silence the IMUs share is a board, bus or link outage, not a fault of one of them, and an IMU

@@ -30,6 +30,10 @@ R_REFERENCE = int(FaultReason.REFERENCE)
 R_MAG_DISTURBED = int(FaultReason.MAG_DISTURBED)
 R_UNRESOLVED = int(FaultReason.UNRESOLVED)
 HARD_REASONS = R_TIMEOUT | R_STUCK | R_SATURATION | R_I2C_ERRORS | R_CHIP_ERROR | R_NOISE
+#: exclusion reasons that say nothing against the values an IMU delivers: it was silent, or its bus failed
+#: reads (the failed reads are flagged and never fused, the others are the chip's). An IMU excluded for
+#: these alone may challenge the last IMU in use once it delivers cleanly again (attribution.py, _challenge)
+R_NO_VALUE_EVIDENCE = R_TIMEOUT | R_I2C_ERRORS
 #: exclusion reasons that leave an IMU's gyro in doubt (a noise blow-up is not among them: its white noise
 #: integrates to little; an accelerometer split or a timeout says nothing against the gyro)
 R_GYRO_IN_DOUBT = R_STUCK | R_DISAGREE_GYR | R_CHIP_ERROR
@@ -39,6 +43,11 @@ HEALTHY = Health.HEALTHY
 SUSPECT = Health.SUSPECT
 EXCLUDED = Health.EXCLUDED
 READMITTING = Health.READMITTING
+
+
+def no_value_evidence(excl_reasons: int) -> bool:
+    """Whether an IMU was excluded for :data:`R_NO_VALUE_EVIDENCE` reasons alone (a timeout, I²C errors)."""
+    return bool(excl_reasons) and not excl_reasons & ~R_NO_VALUE_EVIDENCE
 
 
 def noise_powers(var: list[float], D: list[float]) -> tuple[float, float, float, float]:
