@@ -176,6 +176,29 @@ def _flight_errors(faults: tuple[str, ...], seed: int = 0, duration_s: float = 3
     return eps, np.array([e.t_us * 1e-6 for e in eps]), _truth_error_deg(eps, truth)
 
 
+@pytest.mark.parametrize("seed", [1, 2])
+def test_a_lane_whose_magnetometer_is_out_takes_the_heading_of_the_magnetometers_in_use(seed):
+    """IMU1's magnetometer disturbed by 40 µT from 8 s to the end (flight): excluded alone within 0.3 s. Its
+    lane then ran without a field, its heading on its gyro alone, and a later switch to it would hand the
+    output that drift; it now takes the virtual IMU's field (the magnetometers in use, Pipeline._lane_mag).
+    Its heading against IMU2's lane over 14-20 s: 0.32° and 0.21° on average, 0.78° and 0.56° before
+    (seeds 1, 2)."""
+    from vimu_mav.ahrs import quat_to_euler_zyx
+    diffs = []
+
+    def on_epoch(p, e):
+        t = e.t_us * 1e-6
+        if 14.0 <= t < 20.0:
+            q = p._lane_quats_now()
+            d = math.degrees(quat_to_euler_zyx(q[0])[2] - quat_to_euler_zyx(q[1])[2])
+            diffs.append(abs((d + 180.0) % 360.0 - 180.0))
+
+    eps, t, _ = _flight_errors(("0:mag_disturbance:8:30:40",), seed=seed, duration_s=30.0, on_epoch=on_epoch)
+    h = eps[-1].virtual.health[0]
+    assert h.mag_excluded and h.state == Health.HEALTHY
+    assert 0.0 < float(np.mean(diffs)) < 0.45, float(np.mean(diffs))
+
+
 def test_a_second_fault_on_the_last_imu_in_use_falls_back_to_the_excluded_one():
     """Two faults in turn, flight seed 265: IMU2's gyro steps by 10 °/s per axis (11.26-13.2 s) and is
     excluded; then IMU1, the last in use, is pinned at full range (12.59-14.48 s). The last IMU is never

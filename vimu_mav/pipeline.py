@@ -507,6 +507,7 @@ class Pipeline:
                          for _ in range(self.n_imu)]
         # the magnetometers the fusion has set aside: not given to their lanes; their corrections undone
         self._mag_out = [False] * self.n_imu
+        self._v_mag: Vec3 | None = None                 # the virtual IMU's field this epoch (µT, body FRD)
         self.heading_rewind = (HeadingRewind() if cfg.use_mag and self.n_imu >= 2
                                and hasattr(self.estimator, "heading_offset_rad") else None)
         self._imu_period = [_PeriodTracker(cfg.max_dt_s) for _ in range(self.n_imu)]
@@ -707,9 +708,19 @@ class Pipeline:
             if dt is None:
                 blk.clear()                              # a gap: no integration step across it
             elif blk.add(b, dt) >= block_s - 0.5 * dt:
-                gyr, acc, mag, dt = blk.take(self._use_mag and not self._mag_out[k])
-                est.update(gyr, acc, mag, dt)
+                gyr, acc, mag, dt = blk.take(self._use_mag)
+                est.update(gyr, acc, self._lane_mag(k, mag), dt)
                 blk.live = True
+
+    def _lane_mag(self, k: int, own: Sequence[float] | None) -> Sequence[float] | None:
+        """The field lane ``k`` takes (µT, body FRD): its own magnetometer's, or while the fusion has that
+        magnetometer out (MAG_DISTURBED), the virtual IMU's, the magnetometers in use (None: none is). A
+        lane that ran without a field kept its heading error from before the exclusion and drifted from
+        there, and a later switch to it handed that to the output (bench/fault_combos.py --seed 6, case
+        38: a board reset, IMU1's magnetometer disturbed from its first samples, so not rewound, then IMU2
+        timed out: the output went from 1.6° to 4.5°). The lane's gyro and accelerometer stay its own.
+        Call with ``use_mag``."""
+        return self._v_mag if self._mag_out[k] else own
 
     def _resync_lane(self, lane: Any, k: int, silence_s: float) -> None:
         """An IMU back from a silence: its lane starts again from the virtual IMU's attitude. The lane stood
@@ -746,7 +757,7 @@ class Pipeline:
             dt = self._imu_period[k].step(b.t_us)
             if dt is None:
                 continue
-            est.update(b.gyr_rads, b.acc_mps2, b.mag_ut if self._use_mag and not self._mag_out[k] else None, dt)
+            est.update(b.gyr_rads, b.acc_mps2, self._lane_mag(k, b.mag_ut) if self._use_mag else None, dt)
             self._lane_acc[k].live = True
             if lane_only:
                 continue
@@ -801,6 +812,7 @@ class Pipeline:
                 if out and not self._mag_out[k]:
                     mag_new.append(k)
                 self._mag_out[k] = out
+        self._v_mag = v.mag_ut
         if self._imu_step is not None:
             # (the lanes see the epochs the caller sees: a single-IMU baseline fed from Epoch.per_imu is
             # then the lane itself; one sample's head start left a lane's bias 0.002 °/s and its
@@ -1022,8 +1034,8 @@ class Pipeline:
         out: list[Quat | None] = []
         for k, (est, blk) in enumerate(zip(self.imu_estimators, self._lane_acc)):
             if est is not None and blk.samples:
-                gyr, acc, mag, dt = blk.take(self._use_mag and not self._mag_out[k])
-                est.update(gyr, acc, mag, dt)
+                gyr, acc, mag, dt = blk.take(self._use_mag)
+                est.update(gyr, acc, self._lane_mag(k, mag), dt)
                 blk.live = True
             out.append(est.quat if est is not None and blk.live else None)
         return out
