@@ -127,6 +127,24 @@ def test_a_magnetic_disturbance_on_one_calibrated_imu_excludes_only_its_magnetom
     assert not eps[-1].virtual.health[0].mag_excluded       # re-admitted after the disturbance
 
 
+@pytest.mark.parametrize("imu", [0, 1])
+def test_a_magnetic_disturbance_near_one_calibrated_imu_from_power_on_excludes_its_magnetometer(imu):
+    """A 40 µT disturbance near one IMU from 0.3 s (a tool left beside it at power-on), flight seed 994,
+    calibrated magnetometers. The relative offsets were learned over the first 5 s without a test, as for
+    uncalibrated ones: the disturbance became that magnetometer's offset and half of it the other's, and
+    the virtual IMU's heading was 25° off until 20 s (the healthy one set aside when it ended, at 8 s).
+    Calibrated magnetometers have no offsets to learn and are tested from their first readings: the
+    disturbed one is out within 0.6 s (0.52 / 0.54 s), its heading corrections undone, and the virtual IMU
+    within 2° over 2-12 s (at most 1.15° / 1.62°, on average 0.99° / 1.20°; 1.36° / 1.09° without the
+    disturbance)."""
+    eps, t, err = _flight_errors((f"{imu}:mag_disturbance:0.3:8:40",), seed=994, duration_s=20.0)
+    out = next((ti for e, ti in zip(eps, t) if e.virtual.health[imu].mag_excluded), None)
+    assert out is not None and out < 0.6, out
+    assert not any(e.virtual.health[1 - imu].mag_excluded for e in eps)
+    w = (t >= 2.0) & (t < 12.0)
+    assert err[w].max() < 2.0, err[w].max()
+
+
 @pytest.mark.parametrize("seed,imu", [(0, 1), (2, 0)])
 def test_without_a_calibration_the_disturbed_magnetometer_is_the_one_whose_field_moved_in_ned(seed, imu):
     """Uncalibrated magnetometers (|B| is no reference) and 30 µT near one of two IMUs: both residuals

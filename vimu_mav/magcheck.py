@@ -40,8 +40,8 @@ class MagnetometerChecks:
         p = self.params
         self._B_ref = p.mag_field_ut
         # |B| is a reference only for calibrated magnetometers (or a given field strength)
-        self._mag_norm_check = p.mag_field_ut is not None or all(
-            m.mag_matrix is not None or any(m.mag_offset_ut) for m in mounts)
+        self._mag_calibrated = all(m.mag_matrix is not None or any(m.mag_offset_ut) for m in mounts)
+        self._mag_norm_check = p.mag_field_ut is not None or self._mag_calibrated
         self._B_n = 0
         self._mag_learn_n = 0
         self._mag_unresolved = False
@@ -71,9 +71,13 @@ class MagnetometerChecks:
         if not newc:
             return
         good = [im for im in cands if not im.mag_excl]
-        if self._mag_learn_n * 0.05 < p.offset_learn_s and len(good) >= 2:
+        if self._mag_learn_n * 0.05 < p.offset_learn_s and len(good) >= 2 and not self._mag_calibrated:
             # start: the relative offsets (uncalibrated hard-iron differences, tens of µT) are learned
-            # first, by a running mean over offset_learn_s of magnetometer readings; no test meanwhile
+            # first, by a running mean over offset_learn_s of magnetometer readings; no test meanwhile.
+            # Calibrated magnetometers have none to learn (the calibration removed them; what is left is
+            # learned while they agree, below) and are tested from their first readings: a disturbance
+            # near one of them at power-on was learned as its offset and half of it put on the other
+            # (40 µT near IMU1 over 0.3-8 s, flight seed 994: the virtual IMU 25° off until 20 s)
             self._mag_learn_n += 1
             a = 1.0 / self._mag_learn_n
             mean = mean3([im.mag for im in good])
