@@ -284,7 +284,8 @@ class FusionParams:
     ``i2c_burst`` [5] errors within the leak time ``i2c_window_s`` [1 s]; ``chip_err_samples`` [3]
     consecutive SYS_ERR / SYS_STATUS error.
     Magnetometer: ``mag_thr_ut`` [10 µT] disagreement gate (after the learned relative offsets, the
-    hard-iron differences), ``mag_persist_s`` [0.3 s]; ``mag_field_ut`` [None] calibrated |B| (None:
+    hard-iron differences: uncalibrated, over the first ``offset_learn_s`` without a test, then while they
+    agree; calibrated, only while they agree, tested from the first readings), ``mag_persist_s`` [0.3 s]; ``mag_field_ut`` [None] calibrated |B| (None:
     learned when every mount carries a magnetometer calibration, else no |B| check);
     ``mag_norm_tol_ut`` [8 µT]; ``mag_hold_s`` [0.1 s] age limit of another IMU's latest reading.
     Field direction as an attribution reference (:class:`vimu_mav.magref.MagRefMonitor`): windows ending after
