@@ -233,8 +233,7 @@ class TwoImuAttribution:
 
     def _challenger_for(self, last: ImuState) -> ImuState | None:
         """An IMU back from a timeout or I²C errors alone that could take over from ``last``, the last one
-        in use: no
-        per-sensor evidence against it (noise, a frozen reading included)."""
+        in use: no per-sensor evidence against it (noise, a frozen reading included)."""
         p = self.params
         if not p.timeout_challenge or self._fallback is not None or self._held is not None:
             return None

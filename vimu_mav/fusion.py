@@ -285,8 +285,9 @@ class FusionParams:
     consecutive SYS_ERR / SYS_STATUS error.
     Magnetometer: ``mag_thr_ut`` [10 µT] disagreement gate (after the learned relative offsets, the
     hard-iron differences: uncalibrated, over the first ``offset_learn_s`` without a test, then while they
-    agree; calibrated, only while they agree, tested from the first readings), ``mag_persist_s`` [0.3 s]; ``mag_field_ut`` [None] calibrated |B| (None:
-    learned when every mount carries a magnetometer calibration, else no |B| check);
+    agree; calibrated, only while they agree, tested from the first readings), ``mag_persist_s`` [0.3 s];
+    ``mag_field_ut`` [None] calibrated |B| (None: learned when every mount carries a magnetometer
+    calibration, else no |B| check);
     ``mag_norm_tol_ut`` [8 µT]; ``mag_hold_s`` [0.1 s] age limit of another IMU's latest reading.
     Field direction as an attribution reference (:class:`vimu_mav.magref.MagRefMonitor`): windows ending after
     ``mag_ref_min_rot_rad`` [0.3 rad] of rotation within ``mag_ref_window_s`` [3 s]; error per radian of
@@ -1399,8 +1400,8 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
         imus = self._imus
         pool = inuse = [im for im in imus if im.present and im.state != EXCLUDED]
         if len(pool) == 1 and self._n_out and p.timeout_challenge and self._fallback is None:
-            # the last IMU in use and one back from a timeout or I²C errors alone (_challenge) are a pair for the
-            # noise test: else a blow-up on the last one had nothing to be compared with
+            # the last IMU in use and one back from a timeout or I²C errors alone (_challenge) are a pair for
+            # the noise test: else a blow-up on the last one had nothing to be compared with
             for im in imus:
                 if self._challenger_ok(im):
                     pool = sorted(pool + [im], key=lambda x: x.k)

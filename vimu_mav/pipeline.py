@@ -505,7 +505,8 @@ class Pipeline:
         self._q_sb = [tuple(float(x) for x in quat_conj(quat_from_matrix(m.R_bs))) for m in cfg.mounts]
         self.imu_navs = [Navigator(cfg.nav) if cfg.output_level and not self._chip else None
                          for _ in range(self.n_imu)]
-        # the magnetometers the fusion has set aside: not given to their lanes; their corrections undone
+        # the magnetometers the fusion has set aside: their lanes take the virtual IMU's field instead
+        # (_lane_mag); their corrections undone (HeadingRewind)
         self._mag_out = [False] * self.n_imu
         self._v_mag: Vec3 | None = None                 # the virtual IMU's field this epoch (µT, body FRD)
         self.heading_rewind = (HeadingRewind() if cfg.use_mag and self.n_imu >= 2
@@ -718,8 +719,8 @@ class Pipeline:
         lane that ran without a field kept its heading error from before the exclusion and drifted from
         there, and a later switch to it handed that to the output (bench/fault_combos.py --seed 6, case
         38: a board reset, IMU1's magnetometer disturbed from its first samples, so not rewound, then IMU2
-        timed out: the output went from 1.6° to 4.5°). The lane's gyro and accelerometer stay its own.
-        Call with ``use_mag``."""
+        timed out: the output went from 1.6° to 4.5°, 4.04° RMS over 5-30 s; 3.27° with the field). The
+        lane's gyro and accelerometer stay its own. (``_mag_out`` is set only with ``use_mag``.)"""
         return self._v_mag if self._mag_out[k] else own
 
     def _resync_lane(self, lane: Any, k: int, silence_s: float) -> None:
