@@ -18,16 +18,15 @@ import logging
 import math
 from typing import TYPE_CHECKING, Sequence
 
-from .imustate import (EXCLUDED, G0_MPS2, HARD_REASONS, HEALTHY, R_CALIBRATION, R_CHIP_ERROR, R_DISAGREE_ACC,
-                       R_DISAGREE_GYR, R_I2C_ERRORS, R_NOISE, R_REFERENCE, R_SATURATION, R_STUCK, R_TIMEOUT,
-                       R_NO_VALUE_EVIDENCE, R_UNRESOLVED, SUSPECT, ImuState, no_value_evidence)
+from .imustate import (EXCLUDED, G0_MPS2, HARD_BUT_I2C, HARD_REASONS, HEALTHY, R_CALIBRATION, R_CHIP_ERROR,
+                       R_DISAGREE_ACC, R_DISAGREE_GYR, R_I2C_ERRORS, R_NOISE, R_REFERENCE, R_SATURATION, R_STUCK,
+                       R_TIMEOUT, R_NO_VALUE_EVIDENCE, R_UNRESOLVED, SUSPECT, ImuState, no_value_evidence)
 from .samples import FaultReason, Health, Quat
 from .vecmath import norm3, propagate_dir, unit3
 
 if TYPE_CHECKING:
     from .fusion import FusionParams
 
-_HARD_BUT_I2C = HARD_REASONS & ~R_I2C_ERRORS
 log = logging.getLogger("vimu_mav.fusion")
 
 
@@ -224,7 +223,7 @@ class TwoImuAttribution:
         bus still failing reads (those are flagged and never reach the gates): the challenge may watch
         it, so that its observers start at the disagreement's onset."""
         return (im.state == EXCLUDED and no_value_evidence(im.excl_reasons) and im.present
-                and not im.reasons & _HARD_BUT_I2C and not im.saturated)
+                and not im.reasons & HARD_BUT_I2C and not im.saturated)
 
     @classmethod
     def _challenger_ok(cls, im: ImuState) -> bool:

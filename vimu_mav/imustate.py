@@ -34,6 +34,9 @@ HARD_REASONS = R_TIMEOUT | R_STUCK | R_SATURATION | R_I2C_ERRORS | R_CHIP_ERROR 
 #: reads (the failed reads are flagged and never fused, the others are the chip's). An IMU excluded for
 #: these alone may challenge the last IMU in use once it delivers cleanly again (attribution.py, _challenge)
 R_NO_VALUE_EVIDENCE = R_TIMEOUT | R_I2C_ERRORS
+#: per-sensor evidence against the values an IMU delivers now (its bus failing reads is not: those reads are
+#: flagged and never reach the gates)
+HARD_BUT_I2C = HARD_REASONS & ~R_I2C_ERRORS
 #: exclusion reasons that leave an IMU's gyro in doubt (a noise blow-up is not among them: its white noise
 #: integrates to little; an accelerometer split or a timeout says nothing against the gyro)
 R_GYRO_IN_DOUBT = R_STUCK | R_DISAGREE_GYR | R_CHIP_ERROR
