@@ -357,13 +357,15 @@ def _excluded_at(eps, t, k: int) -> float | None:
 
 def test_a_fault_on_the_last_imu_while_the_other_is_out_for_a_timeout_is_attributed():
     """Hover seed 209 (bench/fault_combos.py --seed 1 --cases 40, case 38): 16 % of the frames dropped from
-    7.64 s time IMU2 out (9.87 s); IMU1, the last in use, then steps by 11.6 °/s per axis (10.14-11.53 s)
+    7.64 s timed IMU2 out (9.87 s); IMU1, the last in use, then steps by 11.6 °/s per axis (10.14-11.53 s)
     and turns 28× noisy (from 10.59 s). The last IMU is never excluded for evidence and IMU2's
     re-admission needed agreement with it: IMU1 alone until 28 s, 24-27° RMS over 12-20 s. IMU2, out
-    for a timeout alone, now challenges IMU1 as a two-IMU disagreement: the split is held on IMU2 0.14 s
-    after the step and attributed to IMU1 at 10.6 s; the error stays near IMU2's (1.5° at most after
-    12 s). Without the challenge IMU1 is never excluded."""
-    faults = ("link:drop:7.64:13.58:0.163", "0:noise:10.59:19.23:28.2", "0:gyro_bias_step:10.14:11.53:11.6")
+    for a timeout alone, now challenges IMU1 as a two-IMU disagreement. The lossy link alone no longer
+    times an IMU out (test_lossy_link.py), so IMU2 drops out for 0.1 s at 9.8 s as well (its seq stops;
+    out at 9.86 s on the loss-lengthened timeout): IMU1 is attributed at 10.35 s and the error stays near
+    IMU2's (1.5° at most after 12 s). Without the challenge IMU1 is never excluded."""
+    faults = ("link:drop:7.64:13.58:0.163", "1:dropout:9.8:9.9", "0:noise:10.59:19.23:28.2",
+              "0:gyro_bias_step:10.14:11.53:11.6")
     eps, t, err = _flight_errors(faults, seed=209, duration_s=20.0, scenario="hover")
     assert any(e.virtual.health[1].reasons & FaultReason.TIMEOUT for e, ti in zip(eps, t) if 9.8 < ti < 10.1)
     t_out = _excluded_at(eps, t, 0)
@@ -392,14 +394,16 @@ def test_a_ramp_on_the_last_imu_while_the_other_is_out_for_i2c_errors_is_attribu
     ramps (0.48 °/s² per axis from 18.59 s). Only a timeout made a challenger: IMU1 was never excluded and
     the output followed it to 9°, 6.1° RMS over 5-30 s against 1.35° for IMU2 alone. The failed reads are
     flagged and never fused, so an I²C exclusion is no evidence against IMU2's values either: it now
-    challenges IMU1, which is attributed within 2.3 s of the ramp's onset (measured 20.79 s)."""
+    challenges IMU1, which is attributed within 2.6 s of the ramp's onset (measured 21.09 s; 20.79 s before
+    the offsets learned from every epoch and the gates took the two-tap mean of their residuals,
+    20.89 s with the first alone)."""
     eps, t, err = _flight_errors(("0:gyro_bias_ramp:18.59:23.66:0.477", "1:i2c_error:7.72:9.26:0.878"),
                                  seed=723, duration_s=24.0, scenario="hover")
     assert any(e.virtual.health[1].reasons & FaultReason.I2C_ERRORS
                and e.virtual.health[1].state == Health.EXCLUDED for e, ti in zip(eps, t) if 7.7 < ti < 8.0)
     t_out = next((ti for e, ti in zip(eps, t) if e.virtual.health[0].state == Health.EXCLUDED
                   and e.virtual.health[0].reasons & FaultReason.REFERENCE), None)
-    assert t_out is not None and 18.59 < t_out < 20.9, t_out
+    assert t_out is not None and 18.59 < t_out < 21.2, t_out
     assert all(e.virtual.health[1].weight == 1.0 for e, ti in zip(eps, t) if ti > t_out + 0.05)
     assert err[t >= 18.0].max() < 2.5, err[t >= 18.0].max()
 

@@ -11,7 +11,7 @@ from vimu_mav.align import MountConfig
 from vimu_mav.config import ImuConfig, load_config
 from vimu_mav.pipeline import GapBridge, Pipeline, PipelineConfig, pipeline_epochs
 from vimu_mav.protocol import StreamDecoder, decode_all
-from vimu_mav.samples import Health, ImuSample, RawCounts, SampleFlags
+from vimu_mav.samples import BodyImuSample, Health, ImuSample, RawCounts, SampleFlags
 from vimu_mav.session import pipeline_config
 from vimu_mav.sim import BoardSim, SimConfig
 
@@ -92,9 +92,10 @@ def _fault_window_rmse(lane_recovery_s: float, seed: int, imu: int) -> tuple[flo
 def test_lane_recovery_reduces_the_error_of_a_slow_gyro_ramp():
     """A 0.35 °/s² gyro ramp on the second IMU is conclusive only after seconds; meanwhile it tilts the
     fused attitude. Rebuilding the attitude from the healthy IMU's own lane at the exclusion removes part
-    of that: on average over eight boards (it is better on four), inclination RMSE 0.824° against
-    0.879° (0.94 ×; 0.821° against 0.883° before the τ_acc scaling counted the manoeuvres, 0.828° against
-    0.893° with the slow gate at 0.5 °/s and offsets over 120 s, which detected the ramp later)."""
+    of that: on average over eight boards, inclination RMSE 0.827° against 0.864° (0.96 ×; 0.824°
+    against 0.879° while the offsets learned from every 8th epoch alone, 0.821° against 0.883° before the
+    τ_acc scaling counted the manoeuvres, 0.828° against 0.893° with the slow gate at 0.5 °/s and offsets
+    over 120 s, which detected the ramp later)."""
     without, with_rec = [], []
     for seed in range(8):
         a, n0 = _fault_window_rmse(0.0, seed=seed, imu=1)
@@ -102,7 +103,7 @@ def test_lane_recovery_reduces_the_error_of_a_slow_gyro_ramp():
         assert n0 == 0 and n1 >= 1
         without.append(a)
         with_rec.append(b)
-    assert np.mean(with_rec) < 0.95 * np.mean(without), (with_rec, without)
+    assert np.mean(with_rec) < 0.97 * np.mean(without), (with_rec, without)
 
 
 def test_lane_recovery_rebuilds_from_the_lanes_relative_motion():
@@ -176,7 +177,6 @@ def test_lane_block_means_are_the_running_sums_to_the_bit():
     """A lane block keeps its samples and sums them at its update: the same floats as the running sums
     the block used to keep (left to right from 0.0), and the newest magnetometer reading only if asked."""
     from vimu_mav.pipeline import _LaneBlock
-    from vimu_mav.samples import BodyImuSample
     rng = np.random.default_rng(5)
     blk = _LaneBlock()
     g = a = (0.0, 0.0, 0.0)
@@ -359,10 +359,12 @@ def test_a_switch_counts_a_fault_stamped_after_the_virtual_sample_as_built_up_fo
 
 def test_after_a_switch_the_output_is_the_healthy_imu_alone():
     """The lanes integrate the epochs the caller is given (not the first, which only sets the clock), so a
-    single-IMU estimator fed from ``Epoch.per_imu`` is the lane, bit for bit; after a switch the virtual
-    samples carry the healthy IMU's own times, not the mean with the excluded IMU's read jitter. Measured
-    (hover, seed 2, IMU2 stuck, every-sample lanes): the fused attitude 0.005° RMS from that IMU alone
-    after the switch; 0.035° with the mean times, 0.08° with the lanes one sample ahead."""
+    single-IMU estimator fed from ``Epoch.per_imu`` (and, where an epoch has no sample of its IMU, from
+    the virtual IMU with that IMU's offsets, as Pipeline._fill: two split epochs here) is the lane, bit for
+    bit; after a switch the virtual samples carry the healthy IMU's own times, not the mean with the
+    excluded IMU's read jitter. Measured (hover, seed 2, IMU2 stuck, every-sample lanes): the fused
+    attitude 0.005° RMS from that IMU alone after the switch; 0.035° with the mean times, 0.08° with the
+    lanes one sample ahead."""
     from vimu_mav.ahrs import make_estimator
     from vimu_mav.pipeline import _PeriodTracker
 
@@ -374,10 +376,15 @@ def test_after_a_switch_the_output_is_the_healthy_imu_alone():
     single = make_estimator("quaternion", est.params)
     period = _PeriodTracker(pipe.config.max_dt_s)
     lane = pipe.imu_estimators[0]
-    same, stamps, diffs = [], [], []
+    same, stamps, diffs, filled = [], [], [], 0
     for ev in events:
         for e in pipe.step(ev):
             b = next((b for b in e.per_imu if b.imu == 0), None)
+            if b is None and e.virtual.n_used and period.last_us is not None:
+                v, go, ao = e.virtual, pipe.fusion.gyr_offset_rads(0), pipe.fusion.acc_offset_mps2(0)
+                b = BodyImuSample(0, v.t_us, tuple(x + o for x, o in zip(v.acc_mps2, ao)),
+                                  tuple(x + o for x, o in zip(v.gyr_rads, go)), None)
+                filled += 1
             if b is not None:
                 dt = period.step(b.t_us)
                 if dt is not None:
@@ -388,7 +395,7 @@ def test_after_a_switch_the_output_is_the_healthy_imu_alone():
             if e.t_us > 16_000_000:
                 d = abs(float(np.dot(pipe.estimator.quat, single.quat)))
                 diffs.append(math.degrees(2.0 * math.acos(min(1.0, d))))
-    assert all(same)
+    assert all(same) and filled == 2
     assert pipe.recovery.switches == 1
     assert len(stamps) > 500 and all(stamps)
     assert math.sqrt(np.mean(np.square(diffs))) < 0.015, math.sqrt(np.mean(np.square(diffs)))

@@ -26,6 +26,13 @@ Three jobs, in the order a sample meets them:
    completes. (With IMUs at different rates the timeout is the later of its own periods and the other's
    samples; a silence all IMUs share is no timeout of any, fusion.py.)
    The epoch time is the mean of its samples' times (the time the average of the values refers to).
+4. **Link loss**: frames lost in transit leave gaps in an IMU's ``seq`` (protocol.md), a board-side
+   dropout does not (its ``seq`` does not advance). The frames lost before each sample, bounded by the
+   periods its silence spans (a board reset or a reorder is no loss), give the link's frame-loss rate p
+   (:meth:`EpochAligner.loss_rate`, the larger over 0.5 s and 4 s). A silence of n periods is then the
+   link's alone with a chance of about pⁿ, so the timeout is ``timeout_periods`` or the n with
+   pⁿ = ``loss_risk``, whichever is longer, and at most ``loss_max_periods`` (at the default 1e-6:
+   5 % lost, 4.6 periods; 10 %, 6; 20 %, 8.6; 47 %, 18). On a sound link it is ``timeout_periods``.
 """
 from __future__ import annotations
 
@@ -230,11 +237,18 @@ class EpochAligner:
 
     __slots__ = ("n", "max_skew_frac", "timeout_periods", "timeout_min_us", "timeout_others", "_bodies",
                  "_raws", "_count", "_first_t", "last_t", "period_us", "_t0", "initial_skew_us", "_n_rx",
-                 "_rx_at_last")
+                 "_rx_at_last", "loss_risk", "loss_max_periods", "_loss_k", "_seq", "_loss_l", "_loss_n",
+                 "_loss_t", "_periods")
+
+    #: the two averaging times of the frame-loss rate (s): the larger rate counts, so that a link that
+    #: starts to lose frames lengthens the timeout within a fraction of a second and a steady loss is
+    #: measured over seconds
+    LOSS_TAUS_S = (0.5, 4.0)
 
     def __init__(self, n_imu: int, max_skew_frac: float = 0.5, timeout_periods: float = 3.0,
                  initial_skew_us: float = 2000.0, timeout_min_us: float = 0.0,
-                 timeout_others: int = TIMEOUT_OTHERS) -> None:
+                 timeout_others: int = TIMEOUT_OTHERS, loss_risk: float = 1e-6,
+                 loss_max_periods: float = 20.0) -> None:
         if n_imu < 1:
             raise ValueError("need at least one IMU")
         self.n = n_imu
@@ -258,6 +272,20 @@ class EpochAligner:
         #: samples received from each IMU, and those counts as they were at each IMU's latest sample
         self._n_rx: list[int] = [0] * n_imu
         self._rx_at_last: list[list[int]] = [[0] * n_imu for _ in range(n_imu)]
+        #: chance that a silence of the timeout's length is the link's loss alone (module docstring, 4.)
+        self.loss_risk = loss_risk
+        #: the longest timeout the link loss may ask for, in periods
+        self.loss_max_periods = loss_max_periods
+        self._loss_k = [1.0 / (tau * 1e6) for tau in self.LOSS_TAUS_S]
+        #: each IMU's latest seq (None before its first sample)
+        self._seq: list[int | None] = [None] * n_imu
+        # frames lost and frames sent (lost + received), decayed over each of LOSS_TAUS_S; the board time
+        # of the update
+        self._loss_l = [0.0, 0.0]
+        self._loss_n = [0.0, 0.0]
+        self._loss_t: int | None = None
+        #: the timeout in periods now (timeout_periods on a sound link)
+        self._periods = timeout_periods
 
     def expected(self, k: int, t_us: int) -> bool:
         """IMU k is expected in the epoch at ``t_us``, i.e. not timed out: silent for at most
@@ -287,8 +315,59 @@ class EpochAligner:
         per = self.period_us[k] or self._typical_period()
         if per <= 0.0:
             return math.inf
-        lim = self.timeout_periods * per
+        lim = self._periods * per
         return lim if lim > self.timeout_min_us else self.timeout_min_us
+
+    def lost_frames(self, k: int, seq: int, t_us: int) -> int:
+        """Frames of IMU k lost in transit between its latest sample and one with ``seq`` at ``t_us``:
+        the ``seq`` gap less one, 0 when it is not one (a duplicate, a reorder, a board reset) or spans
+        more than the periods in between allow (a new sequence after a reset)."""
+        ps, last = self._seq[k], self.last_t[k]
+        if ps is None or last is None:
+            return 0
+        d = (seq - ps) & 0xFFFF
+        if d < 2 or d > 32768:
+            return 0
+        per = self.period_us[k]
+        if per <= 0.0 or d - 1 > (t_us - last) / per + 1.0:
+            return 0
+        return d - 1
+
+    @property
+    def loss_rate(self) -> float:
+        """The link's frame-loss rate (module docstring, 4.): frames lost over frames sent, every IMU's,
+        the larger over 0.5 s and 4 s (``LOSS_TAUS_S``), with a prior of 20 frames received so that one
+        early loss is no rate."""
+        L, N = self._loss_l, self._loss_n
+        a, b = L[0] / (N[0] + 20.0), L[1] / (N[1] + 20.0)
+        return a if a > b else b
+
+    @property
+    def timeout_periods_now(self) -> float:
+        """The timeout in sample periods for the link loss measured now (``timeout_periods`` on a sound
+        link)."""
+        return self._periods
+
+    def _account_loss(self, t_us: int, lost: int) -> None:
+        t0 = self._loss_t
+        self._loss_t = t_us
+        L, N = self._loss_l, self._loss_n
+        for i, k in enumerate(self._loss_k):
+            if t0 is not None and t_us > t0:
+                f = math.exp((t0 - t_us) * k)
+                L[i] *= f
+                N[i] *= f
+            N[i] += lost + 1.0
+            L[i] += lost
+        if not lost and self._periods == self.timeout_periods:
+            return                          # a sound link: the rate can only have fallen
+        p = self.loss_rate
+        n = self.timeout_periods
+        if p > 0.0:
+            need = math.log(self.loss_risk) / math.log(p) if p < 1.0 else math.inf
+            if need > n:
+                n = need if need < self.loss_max_periods else max(n, self.loss_max_periods)
+        self._periods = n
 
     @property
     def first_t(self) -> int | None:
@@ -315,6 +394,8 @@ class EpochAligner:
         if self._t0 is None:
             self._t0 = t
         last = self.last_t[k]
+        self._account_loss(t, self.lost_frames(k, raw.seq, t))
+        self._seq[k] = raw.seq
         if last is not None:
             dt = t - last
             per = self.period_us[k]

@@ -115,7 +115,11 @@ class FusionParams:
     Epochs: ``max_skew_frac`` [0.5] of a sample period is the most two samples of one epoch may be
     apart; ``timeout_periods`` [3] periods of silence (and at least ``timeout_min_s`` [0 s]) while another
     IMU delivered at least ``timeout_others`` [2] samples make an IMU TIMEOUT (target: within 5 periods;
-    a BNO055 clock stretch on the shared bus lets the other deliver only one, align.py).
+    a BNO055 clock stretch on the shared bus lets the other deliver only one, align.py). On a link that
+    loses frames (``seq`` gaps) the periods grow until such a silence is the loss alone with a chance of
+    ``timeout_loss_risk`` [1e-6] at the measured loss rate, to ``timeout_max_periods`` [20] at most
+    (align.py, 4.); an IMU excluded for that silence alone whose ``seq`` shows on its return that the
+    board sent its frames all along is restored at once.
     Noise: ``tau_var_s`` [1.0 s] averaging time; ``*_var_floor`` the smallest variance credited to a
     sensor (gyro [2.5e-7 (rad/s)²], accel [2e-5 (m/s²)²], mag [0.02 µT²]); ``*_var_init`` the prior
     before data (≈ BNO055 noise at 100 Hz); ``weight_cap_factor`` [1.5]: no weight above factor/n_used.
@@ -325,6 +329,8 @@ class FusionParams:
     timeout_periods: float = 3.0
     timeout_min_s: float = 0.0
     timeout_others: int = 2
+    timeout_loss_risk: float = 1e-6
+    timeout_max_periods: float = 20.0
     tau_var_s: float = 1.0
     slow_lp_s: float = 1.0
     slow_var_tau_s: float = 30.0
@@ -470,6 +476,10 @@ class FusionParams:
             raise ValueError("offset_release_acc_s must be >= 0 (0: at once)")
         if not (isinstance(self.timeout_others, int) and self.timeout_others >= 1):
             raise ValueError("timeout_others must be an integer >= 1")
+        if not 0.0 < self.timeout_loss_risk < 1.0:
+            raise ValueError("timeout_loss_risk must be in (0, 1): the chance that a timeout is the link's loss")
+        if not self.timeout_max_periods >= self.timeout_periods:
+            raise ValueError("timeout_max_periods must be >= timeout_periods (sample periods)")
         b = self.noise_floor_block
         if not (isinstance(b, int) and b >= 16 and b % 2 == 0):
             raise ValueError("noise_floor_block must be an even integer >= 16")
@@ -549,7 +559,8 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
         self._align = [a.align for a in self._aligners]
         self._inv_i2c_window = 1.0 / p.i2c_window_s
         self._epochs = EpochAligner(self.n, p.max_skew_frac, p.timeout_periods,
-                                    timeout_min_us=p.timeout_min_s * 1e6, timeout_others=p.timeout_others)
+                                    timeout_min_us=p.timeout_min_s * 1e6, timeout_others=p.timeout_others,
+                                    loss_risk=p.timeout_loss_risk, loss_max_periods=p.timeout_max_periods)
         self._imus = [ImuState(k, p) for k in range(self.n)]
         self.events: list[FusionEvent] = []
         self._last_epoch: tuple[list, list] | None = None
@@ -568,7 +579,6 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
         self._T: float | None = None  # smoothed epoch period, s
         self._dz: Vec3 = (0.0, 0.0, 0.0)  # the slow gate's skew dead zone this epoch (slow_skew_allowance)
         self._cap2 = min(1.0, p.weight_cap_factor / 2.0)
-        self._off_tick = 0
         self._off_lim = (p.offset_max_gyr_rads,) * 3 + (p.offset_max_acc_mps2,) * 3
         self._gyr_shift: Vec3 = (0.0, 0.0, 0.0)   # the fused gyro's bias change by offset releases, rad/s
         self._any_mag_new = False
@@ -580,6 +590,12 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
         self._noise_tick = 0
         self._w_rep = [(0.0, 0.0)] * self.n
         self._n_off = 0
+        # the offsets' slow update: each IMU's summed residuals since the last application (_sum_offsets)
+        self._off_sum = [[0.0] * 6 for _ in range(self.n)]
+        self._off_n = 0
+        # the consistency residuals' two-tap mean (_two_tap): the epoch count, and each residual's last value
+        self._n_cons = 0
+        self._r_prev: dict[tuple[int, int], tuple[int, list[float]]] = {}
         self._init_attribution()
         self._fallback: int | None = None  # the excluded IMU used alone this epoch (_spare), if any
         self._ref_q: Quat | None = None
@@ -661,6 +677,17 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
         k = self.params.gyr_slow_skew_periods * self._T
         a = self._alpha_lp
         return (k * a[0], k * a[1], k * a[2])
+
+    def acc_offset_mps2(self, k: int) -> Vec3:
+        """The relative offset removed from IMU ``k``'s accelerometer (body FRD, m/s²), as
+        :meth:`gyr_offset_rads` for the gyro."""
+        o = self._imus[k].o
+        return (o[3], o[4], o[5])
+
+    def timeout_us(self, k: int) -> float:
+        """The silence (board µs) after which IMU ``k`` times out now: ``timeout_periods`` of its period,
+        longer on a link that loses frames (align.py, 4.)."""
+        return self._epochs.timeout_us(k)
 
     def gyr_offset_rads(self, k: int) -> Vec3:
         """The relative offset removed from IMU ``k``'s gyro (body FRD, rad/s): its input to the fusion is
@@ -787,6 +814,10 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
         per = ep.period_us[im.k]
         if last is None or ((per == 0.0 or t - last > ep.timeout_periods * per) and not ep.expected(im.k, t)):
             im.run_t0 = t
+        if im.reasons & R_TIMEOUT and last is not None and per > 0.0 and t - last > ep.timeout_periods * per:
+            # back from a silence that timed it out (by the timeout of then: the link's loss may have
+            # lengthened it since)
+            self._silence_ended(im, t, last, ep.lost_frames(im.k, s.seq, t), per)
         if last is not None and per > 0.0 and t - last > 1.5 * per:
             im.nf.reset()   # a bus stall: chip samples were lost, a spectrum's block must be contiguous
         if im.i2c_bucket and dt > 0.0:
@@ -1104,6 +1135,7 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
         thr_s = p.gyr_slow_thr_rads + p.gyr_slow_thr_rel * self._w_lp
         dz = self._dz = self.slow_skew_allowance()
         nu = len(used)
+        self._n_cons += 1
         if nu <= 2 and self.n > nu and self._skipped():
             return   # a split epoch: no pair or median to compare with, gates and low-passes hold
         smax = p.cusum_max_s
@@ -1132,8 +1164,11 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
             ay, by = a.y, b.y
             lpa, lpb = a.lp_r, b.lp_r
             lsa, lsb = a.lp_slow, b.lp_slow
+            r6 = self._two_tap((a.k, b.k), [ay[c] - by[c] for c in range(6)])
+            if r6 is None:
+                return   # the first epoch of the pair after a gap: gates and low-passes hold
             for c in range(3):
-                r = ay[c] - by[c]
+                r = r6[c]
                 x = lpa[c] + kr * (r - lpa[c])
                 lpa[c] = x
                 lpb[c] = -x
@@ -1141,7 +1176,7 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
                 lsa[c] = x
                 lsb[c] = -x
             for c in range(3, 6):
-                x = lpa[c] + kr * ((ay[c] - by[c]) - lpa[c])
+                x = lpa[c] + kr * (r6[c] - lpa[c])
                 lpa[c] = x
                 lpb[c] = -x
             eg = math.sqrt(lpa[0] * lpa[0] + lpa[1] * lpa[1] + lpa[2] * lpa[2]) / thr_g
@@ -1187,12 +1222,15 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
                     im.lp_slow = [0.0, 0.0, 0.0]
                     im.S_g = im.S_a = im.e_g = im.e_a = 0.0
                     continue
+            d = self._two_tap((im.k, -1), [y[c] - r[c] for c in range(6)])
+            if d is None:
+                continue
             lp = im.lp_r
             for c in range(6):
-                lp[c] += kr * ((y[c] - r[c]) - lp[c])
+                lp[c] += kr * (d[c] - lp[c])
             ls = im.lp_slow
             for c in range(3):
-                ls[c] += ks * ((y[c] - r[c]) - ls[c])
+                ls[c] += ks * (d[c] - ls[c])
             if im.state == EXCLUDED:
                 if repeating is None:
                     repeating = any(u.stuck_n >= 2 for u in used)
@@ -1200,6 +1238,27 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
                     im.res_slow = norm3(ls[0], ls[1], ls[2])
             self._gates(im, norm3(lp[0], lp[1], lp[2]) / thr_g, dead_norm3(ls, dz) / thr_s,
                         norm3(lp[3], lp[4], lp[5]) / thr_a, dt)
+
+    def _two_tap(self, key: tuple[int, int], r6: list[float]) -> list[float] | None:
+        """The residual ``r6`` (six channels) of ``key`` (a pair of IMUs, or an IMU against the IMUs in use)
+        averaged with its value in the epoch before, the input of the consistency low-passes; None when it
+        had none there (the first epoch after a gap of either: the low-passes and gates hold).
+
+        Two IMUs read 0.5 ms apart see a vibration near the Nyquist frequency with a skew residual that
+        alternates in sign from epoch to epoch (0.1–0.2 rad/s, 48 Hz, simulated hover and flight). A
+        low-pass fed every epoch cancels it; one fed the epochs a lossy link left, at random, does not:
+        20 % of the frames lost, the fast gyro gate reached 2.1 × its threshold (0.53 × on a sound link)
+        and excluded a healthy IMU (hover seed 3; 1.23 × now, tests/test_lossy_link.py). The mean of two
+        consecutive epochs has a zero at the Nyquist frequency (6 % left at 48 Hz) whichever epochs reach
+        the low-pass. It delays the gates by half a period: the slow gyro ramp is excluded 0.05 s later on
+        average (bench/faults.py --kinds gyro_bias_ramp)."""
+        n = self._n_cons
+        prev = self._r_prev.get(key)
+        self._r_prev[key] = (n, r6)
+        if prev is None or prev[0] != n - 1:
+            return None
+        rp = prev[1]
+        return [0.5 * (r6[c] + rp[c]) for c in range(6)]
 
     def _gates(self, im: ImuState, eg: float, es: float, ea: float, dt: float, ranked: bool = False) -> None:
         """One IMU's gate statistics (fast and slow gyro, accelerometer: residual / threshold) and their
@@ -1232,10 +1291,13 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
                 r = R.get(key)
                 if r is None:
                     R[key] = r = [0.0] * 9
+                d = self._two_tap(key, [ay[c] - by[c] for c in range(6)])
+                if d is None:
+                    continue             # the pair's first epoch after a gap: its low-passes hold
                 for c in range(6):
-                    r[c] += kr * ((ay[c] - by[c]) - r[c])
+                    r[c] += kr * (d[c] - r[c])
                 for c in range(3):
-                    r[6 + c] += ks * ((ay[c] - by[c]) - r[6 + c])
+                    r[6 + c] += ks * (d[c] - r[6 + c])
 
     def _consistency_many(self, dt: float, used: list[ImuState], thr_g: float, thr_s: float, thr_a: float) -> None:
         """Three or more IMUs in use: each IMU's residual is its low-passed difference to another IMU, the
@@ -1550,10 +1612,25 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
 
     # ------------------------------------------------------------------ exclusion and re-admission
 
+    def _silence_ended(self, im: ImuState, t: int, last: int, lost: int, per: float) -> None:
+        """IMU ``im`` delivers at ``t`` after a silence since ``last`` that was a timeout; ``lost``: its frames
+        lost in transit meanwhile (``seq``). Frames the board sent all along (the silence within 1.5 periods
+        of the lost ones) make it the link's, not the IMU's: an exclusion for that silence alone is
+        withdrawn, not counted for the re-admission backoff, and an excluded IMU keeps its clean time.
+        Else (a dropout: the board had no reading to send) the clean time starts again."""
+        if not (lost and per > 0.0 and t - last <= (lost + 1.5) * per):
+            im.clean_s = 0.0
+            return
+        if im.state == EXCLUDED and im.excl_reasons == R_TIMEOUT and im.excl_t > last:
+            im.n_excl -= 1
+            self._restore(im, t, HEALTHY, 0, "its %.0f ms silence was the link's: %d of its frames lost in "
+                          "transit" % ((t - last) * 1e-3, lost))
+
     def _exclude(self, im: ImuState, t: int, reasons: int) -> None:
         if im.state == EXCLUDED:
             return
         im.n_excl += 1
+        im.excl_t = t
         im.excl_reasons = reasons
         im.reasons = reasons
         im.clean_s = 0.0
@@ -1584,8 +1661,10 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
             if im.excl_reasons & R_UNRESOLVED and self._held is None:
                 # the held partner is gone: nothing left to compare with; treat as a normal exclusion
                 im.excl_reasons &= ~R_UNRESOLVED
-            if not im.present and not im.reasons & R_TIMEOUT:
-                continue   # a skipped sample (not a silence): the clean time holds
+            if not im.present:
+                # a skipped sample or a silence: the clean time holds (a silence that was no link loss
+                # starts it again when the IMU is back, _silence_ended)
+                continue
             clean = (im.present and not (im.reasons & HARD_REASONS) and im.stuck_n < max(1, p.stuck_min_samples // 2)
                      and im.noise_s == 0.0 and im.S_g == 0.0 and im.S_a == 0.0
                      and im.e_fast < 1.0 and im.e_slow < rs and im.e_a < rf)
@@ -1671,14 +1750,17 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
                 im.weight = 0.0
         for im, w in zip(used, ws):
             im.weight = w
-        # relative offsets: learned while all used IMUs agree and are healthy (running mean first),
-        # updated every 8th epoch (they are slow)
-        self._off_tick += 1
-        if n >= 2 and ((self._off_tick & 7) == 0 or self._n_off * self._dt < p.offset_learn_s) \
-                and self._held is None and all(im.state == HEALTHY and im.S_g == 0.0
-                                               and im.S_a == 0.0 for im in used):
-            self._update_offsets(used, fused)
+        # relative offsets: learned while all used IMUs agree and are healthy (running mean first), then
+        # every such epoch's residuals summed and applied every 8 of them (they are slow; _sum_offsets)
+        if n >= 2 and self._held is None and all(im.state == HEALTHY and im.S_g == 0.0
+                                                 and im.S_a == 0.0 for im in used):
+            if self._n_off * self._dt < p.offset_learn_s:
+                self._update_offsets(used, fused)
+            else:
+                self._sum_offsets(used)
         elif n == 1 and self._n_out and self._held is None and self._fallback is None and p.offset_release_s > 0.0:
+            if self._off_n:
+                self._drop_offset_sums()     # (the pair's last few epochs; the release moves the offsets now)
             self._release_offsets(used[0])
         self._f = fused
         self._track_alpha(fused)
@@ -1756,28 +1838,64 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
         sh = self._gyr_shift
         self._gyr_shift = (sh[0] + d[0], sh[1] + d[1], sh[2] + d[2])
 
+    def _sum_offsets(self, used: list[ImuState]) -> None:
+        """One epoch of the offsets' slow update (after ``offset_learn_s``): each used IMU's residual to
+        the used IMUs' mean, y_k − ȳ (zero-sum), added to its sum; every 8 such epochs into the offsets
+        (:meth:`_apply_offsets`).
+
+        Every epoch counts. Updating on every 8th epoch alone sampled the skew residual of a vibration
+        near the Nyquist frequency (two IMUs read 0.5 ms apart; 60 mrad/s at 48 Hz in simulated flight)
+        at 12.5 Hz: a coherent alias that averaged out only while no epoch was missing. Frames lost at
+        random broke its phase and made it noise: 10 % lost from 10 s on, flight seed 1, the gyro
+        offsets 1.8 mrad/s off those of a sound link at 20 s (0.21 now; tests/test_lossy_link.py), which
+        the slow gyro gate read as a disagreement (excluded at 26 s)."""
+        n = len(used)
+        sums = self._off_sum
+        if n == 2:
+            u, v = used
+            su, sv = sums[u.k], sums[v.k]
+            uy, vy = u.y, v.y
+            for c in range(6):
+                d = 0.5 * (uy[c] - vy[c])
+                su[c] += d
+                sv[c] -= d
+        else:
+            for c in range(6):
+                m = sum(im.y[c] for im in used) / n
+                for im in used:
+                    sums[im.k][c] += im.y[c] - m
+        self._off_n += 1
+        if self._off_n == 8:
+            self._apply_offsets()
+
+    def _apply_offsets(self) -> None:
+        """The summed residuals (:meth:`_sum_offsets`) into the offsets, each epoch's at dt / ``offset_tau_s``
+        (clipped at ``offset_max_*``)."""
+        a = self._dt / self.params.offset_tau_s
+        lim = self._off_lim
+        self._n_off += 8
+        for im in self._imus:
+            sm = self._off_sum[im.k]
+            o = im.o
+            for c in range(6):
+                if sm[c]:
+                    x = o[c] + a * sm[c]
+                    L = lim[c]
+                    o[c] = x if -L < x < L else (L if x > 0 else -L)
+                    sm[c] = 0.0
+        self._off_n = 0
+
+    def _drop_offset_sums(self) -> None:
+        for sm in self._off_sum:
+            sm[:] = [0.0] * 6
+        self._off_n = 0
+
     def _update_offsets(self, used: list[ImuState], fused: list[float]) -> None:
+        """The offsets' running mean over the first ``offset_learn_s`` of agreement."""
         p = self.params
         n = len(used)
-        if n == 2 and self._n_off * self._dt >= p.offset_learn_s:
-            # two IMUs: the increments are ±a·(y_0 − y_1)/2 around the fused value, sum zero
-            self._n_off += 8
-            a = 8.0 * self._dt / p.offset_tau_s
-            u, v = used
-            lim = self._off_lim
-            uo, vo = u.o, v.o
-            for c in range(6):
-                d = 0.5 * a * (u.y[c] - v.y[c])
-                x, y = uo[c] + d, vo[c] - d
-                L = lim[c]
-                uo[c] = x if -L < x < L else (L if x > 0 else -L)
-                vo[c] = y if -L < y < L else (L if y > 0 else -L)
-            return
-        learning = self._n_off * self._dt < p.offset_learn_s
-        self._n_off += 1 if learning else 8
-        a = (self._dt if learning else 8.0 * self._dt) / p.offset_tau_s
-        if learning:
-            a = max(a, 1.0 / self._n_off)
+        self._n_off += 1
+        a = max(self._dt / p.offset_tau_s, 1.0 / self._n_off)
         lim = self._off_lim
         if n == 2:
             # the general rule below for a pair, without the nested lists: each offset moves by its

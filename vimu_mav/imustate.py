@@ -71,7 +71,7 @@ class ImuState:
         "mag_clean_s", "mag_norm_s", "mag_ok_t", "mag_ok_n", "obs_a", "obs_m", "lp_y", "weight", "mag_weight",
         "calib_last", "acc_sum", "lp_slow", "e_slow", "mo", "Dbase", "obs_a_lp", "run_t0", "mag_pend", "pw",
         "agreed_t", "nf", "Fbase", "noise_fl_s", "e_fast", "lp_a", "svar", "mag_svar",
-        "res_slow",
+        "res_slow", "excl_t",
     )
 
     def __init__(self, k: int, p: FusionParams) -> None:
@@ -121,6 +121,7 @@ class ImuState:
         # excluded: |slow gyro residual| to the IMUs in use (rad/s) as of the last epoch none of them
         # repeated its reading (the fallback's measure of this IMU's gyro error; inf: not yet measured)
         self.res_slow = math.inf
+        self.excl_t = 0                # board time of the latest exclusion
         self.S_g = 0.0
         self.S_a = 0.0
         self.e_g = 0.0

@@ -110,6 +110,11 @@ class _PeriodTracker:
         self._last: int | None = None
         self._max = max_dt_s
 
+    @property
+    def last_us(self) -> int | None:
+        """The time of the last call (µs), None before it."""
+        return self._last
+
     def silent_for(self, t_us: int) -> bool:
         """Whether a sample at ``t_us`` ends a silence longer than ``max_dt_s`` (before :meth:`step`)."""
         return self._last is not None and (t_us - self._last) * 1e-6 > self._max
@@ -695,14 +700,40 @@ class Pipeline:
         q = _qmul(est.quat, self._q_sb[k])
         self._imu_att[k] = AttitudeEstimate(s.t_us, q, est.gyr_bias_rads, est.rest, est.att_var)
 
-    def _lane_block_step(self, bodies: Sequence[BodyImuSample | None]) -> None:
+    def _fill(self, k: int, v: VirtualImuSample) -> BodyImuSample | None:
+        """What lane ``k`` integrates for an epoch without its sample (lost in transit, an I²C error, a
+        read late into the next epoch): the virtual IMU's rate and force with IMU ``k``'s relative offsets
+        added back (its reading less its own noise), while ``k`` is silent for less than its timeout and
+        the virtual IMU runs on IMUs in use (not a fallback). None: no step.
+
+        The lane skipped such an epoch, and its next step held the next reading over the missing
+        period, which loses the vibration's rotation over it: random from sample to sample, so it adds
+        up. 10 % of the frames lost from 10 s on (hover seed 1): IMU1's lane 0.82° RMS off truth over
+        10–30 s, 0.50° now, 0.34° on a sound link (tests/test_lossy_link.py). A lane that drifts so is a
+        poor lane to switch to."""
+        est = self.imu_estimators[k]
+        last = self._imu_period[k].last_us
+        if est is None or last is None or not self._lane_acc[k].live or v.t_us <= last \
+                or v.t_us - last > self.fusion.timeout_us(k):
+            return None
+        for h in v.health:
+            if h.state == Health.EXCLUDED and h.weight > 0.0:
+                return None                          # a fallback: the lanes wait (_resync_lane)
+        go, ao = self.fusion.gyr_offset_rads(k), self.fusion.acc_offset_mps2(k)
+        g, a = v.gyr_rads, v.acc_mps2
+        return BodyImuSample(k, v.t_us, (a[0] + ao[0], a[1] + ao[1], a[2] + ao[2]),
+                             (g[0] + go[0], g[1] + go[1], g[2] + go[2]), None)
+
+    def _lane_block_step(self, bodies: Sequence[BodyImuSample | None], v: VirtualImuSample) -> None:
         """The recovery lanes alone: their attitude is all the recovery needs, and a lower rate on block means
         changes it far less than the fault it undoes (lane_rate_hz; measured in the commit that added it)."""
         block_s = self._lane_dt_s
         for k, (b, est, period, blk) in enumerate(zip(bodies, self.imu_estimators, self._imu_period,
                                                        self._lane_acc)):
             if b is None:
-                continue
+                b = self._fill(k, v)
+                if b is None:
+                    continue
             if blk.live and period.silent_for(b.t_us):
                 self._resync_lane(est, k, period.silence_s(b.t_us))
             dt = period.step(b.t_us)
@@ -746,13 +777,18 @@ class Pipeline:
             if hasattr(lane, "restart") and silence_s > self._restart_gap_s:
                 lane.restart((self._restart_gap_s / silence_s) ** 2)
 
-    def _per_imu_step(self, bodies: Sequence[BodyImuSample | None]) -> None:
-        """An estimator per IMU on every body-frame sample (and its navigator at output level)."""
+    def _per_imu_step(self, bodies: Sequence[BodyImuSample | None], v: VirtualImuSample) -> None:
+        """An estimator per IMU on every body-frame sample (and its navigator at output level); an epoch
+        without IMU k's sample steps it on :meth:`_fill`."""
         lane_only = not self._per_imu
         for k, b in enumerate(bodies):
             est = self.imu_estimators[k]
-            if b is None or est is None:
+            if est is None:
                 continue
+            if b is None:
+                b = self._fill(k, v)
+                if b is None:
+                    continue
             if self._lane_acc[k].live and self._imu_period[k].silent_for(b.t_us):
                 self._resync_lane(est, k, self._imu_period[k].silence_s(b.t_us))
             dt = self._imu_period[k].step(b.t_us)
@@ -818,7 +854,7 @@ class Pipeline:
             # (the lanes see the epochs the caller sees: a single-IMU baseline fed from Epoch.per_imu is
             # then the lane itself; one sample's head start left a lane's bias 0.002 °/s and its
             # attitude 0.08° away from such a baseline for the whole session, simulator seed 2 hover)
-            self._imu_step(bodies)
+            self._imu_step(bodies, v)
         est = self.estimator
         rec = self.recovery
         recovered = False
