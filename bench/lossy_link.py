@@ -2,13 +2,14 @@
 
 Frames lost in transit (``link:drop`` in the simulator: each wire frame lost with probability p, from 10 s
 to the end) leave every IMU with gaps at random. None of them is a fault of an IMU. For each loss rate and
-board (2 IMUs, flight or hover, 30 s, through :class:`vimu_mav.pipeline.Pipeline` with the service's
-settings, bench/fusion_gain.py) it prints:
+board (2 IMUs unless ``--imus``, flight or hover, 30 s, through :class:`vimu_mav.pipeline.Pipeline` with the
+service's settings, bench/fusion_gain.py) it prints:
 
 * the exclusions over 10–30 s (any reason; each is a false one) and the timeouts withdrawn when the IMU's
   ``seq`` showed the silence was the link's (fusion.VirtualImu._silence_ended);
 * the attitude RMSE over 10–30 s of the virtual IMU and of each IMU alone (the same estimator on the samples
-  of that IMU that arrived), and the virtual IMU's against the better IMU alone;
+  of that IMU the pipeline's epochs carry: an epoch with no IMU in use carries none), and the virtual
+  IMU's against the best IMU alone;
 * with ``--dropout``, IMU2 also stops at 20 s for good (``seq`` does not advance): the time until it is
   excluded for its timeout, in its sample periods (5 asked on a sound link; align.py, 4., for the longer
   timeout a lossy link needs).
@@ -16,6 +17,7 @@ settings, bench/fusion_gain.py) it prints:
     python bench/lossy_link.py                          # p = 0, 5, 10, 20, 47 %, seeds 0-3, flight and hover
     python bench/lossy_link.py --loss 0.1 --seeds 8 --scenario flight
     python bench/lossy_link.py --dropout
+    python bench/lossy_link.py --imus 3 --loss 0.2 0.47
 """
 from __future__ import annotations
 
@@ -34,11 +36,11 @@ T_LOSS_S = 10.0
 T_DROPOUT_S = 20.0
 
 
-def one(scenario: str, seed: int, loss: float, dropout: bool) -> dict:
+def one(scenario: str, seed: int, loss: float, dropout: bool, n_imu: int = 2) -> dict:
     faults = [f"link:drop:{T_LOSS_S}:30:{loss}"] if loss > 0.0 else []
     if dropout:
         faults.append(f"1:dropout:{T_DROPOUT_S}:30")
-    cfg = SimConfig(scenario=scenario, duration_s=30.0, seed=seed, n_imu=2, faults=tuple(faults))
+    cfg = SimConfig(scenario=scenario, duration_s=30.0, seed=seed, n_imu=n_imu, faults=tuple(faults))
     run = run_session(cfg, fusion_overrides([]))
     fused, single, _ = attitude_rmse(run, window=(T_LOSS_S, T_DROPOUT_S if dropout else 30.0))
     excl = [e for e in run.events if e.new == Health.EXCLUDED and e.t_us * 1e-6 >= T_LOSS_S
@@ -57,17 +59,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, default=4, help="boards 0..N-1")
     ap.add_argument("--scenario", nargs="*", default=["flight", "hover"])
     ap.add_argument("--dropout", action="store_true", help="IMU2 also stops at 20 s (seq does not advance)")
+    ap.add_argument("--imus", type=int, default=2)
     args = ap.parse_args(argv)
-    print("loss  scenario seed  excl  withdrawn  fused°  IMU1°  IMU2°  fused/better" +
+    print("loss  scenario seed  excl  withdrawn  fused°  " + "  ".join(f"IMU{k + 1}°" for k in range(args.imus))
+          + "  fused/better" +
           ("  dropout excluded after (periods)" if args.dropout else ""))
     for loss in args.loss:
         for scen in args.scenario:
             rows = []
             for seed in range(args.seeds):
-                r = one(scen, seed, loss, args.dropout)
+                r = one(scen, seed, loss, args.dropout, args.imus)
                 rows.append(r)
+                alone = "  ".join(f"{x:5.2f}" for x in r["single"])
                 print(f"{loss:4.2f}  {scen:8s} {seed:4d}  {r['excl']:4d}  {r['back']:9d}  {r['fused']:6.2f}  "
-                      f"{r['single'][0]:5.2f}  {r['single'][1]:5.2f}  {r['fused'] / min(r['single']):12.2f}"
+                      f"{alone}  {r['fused'] / min(r['single']):12.2f}"
                       + (f"  {r['lat']:.1f}" if args.dropout else ""), flush=True)
             f = np.mean([r["fused"] for r in rows])
             s = np.mean([np.mean(r["single"]) for r in rows])
