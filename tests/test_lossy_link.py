@@ -188,3 +188,19 @@ def test_fusion_params_check_the_loss_settings():
         FusionParams(timeout_loss_risk=0.0)
     with pytest.raises(ValueError, match="timeout_max_periods"):
         FusionParams(timeout_periods=5.0, timeout_max_periods=4.0)
+
+
+def test_a_dropout_is_filled_for_its_timeout_only_and_its_lane_resyncs_on_its_return():
+    """IMU1 silent (its seq stopped) over 10.0–10.4 s, hover seed 0: its lane steps on the virtual IMU for
+    the three periods until its timeout (the silence by its own samples, and the exclusion, stop the fills),
+    then waits, and resyncs to the virtual IMU's attitude when IMU1 is back (Pipeline._resync_lane). A
+    first version measured the silence from the lane's last step, which a fill had made, and filled the
+    whole dropout."""
+    last = []
+
+    def on_epoch(p, e):
+        if 10.1 <= e.t_us * 1e-6 < 10.39:
+            last.append(p._imu_period[0].last_us)
+
+    _run(["0:dropout:10:10.4"], seed=0, scenario="hover", duration_s=20.0, on_epoch=on_epoch)
+    assert last and max(last) < 10_040_000, max(last)

@@ -684,6 +684,10 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
         o = self._imus[k].o
         return (o[3], o[4], o[5])
 
+    def silent_us(self, k: int, t_us: int) -> float:
+        """Board µs from IMU ``k``'s latest sample to ``t_us`` (negative when that sample is newer)."""
+        return self._epochs.silent_us(k, t_us)
+
     def timeout_us(self, k: int) -> float:
         """The silence (board µs) after which IMU ``k`` times out now: ``timeout_periods`` of its period,
         longer on a link that loses frames (align.py, 4.)."""

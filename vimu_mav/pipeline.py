@@ -703,8 +703,12 @@ class Pipeline:
     def _fill(self, k: int, v: VirtualImuSample) -> BodyImuSample | None:
         """What lane ``k`` integrates for an epoch without its sample (lost in transit, an I²C error, a
         read late into the next epoch): the virtual IMU's rate and force with IMU ``k``'s relative offsets
-        added back (its reading less its own noise), while ``k`` is silent for less than its timeout and
-        the virtual IMU runs on IMUs in use (not a fallback). None: no step.
+        added back (its reading less its own noise), while ``k`` is in use (an excluded IMU's lane stays
+        its own, to be switched to if the others fail) and silent by its own samples for less than its
+        timeout, and the virtual IMU runs on IMUs in use (not a fallback). None: no step. (A first
+        version measured the silence from the lane's last step, which a fill had made: a dropout was
+        filled to its end, and the lane came back without its resync; bench/timeout_challenge.py hover,
+        a fault on the last IMU after the other's dropout: 0.81° RMS against 0.64° before fills.)
 
         The lane skipped such an epoch, and its next step held the next reading over the missing
         period, which loses the vibration's rotation over it: random from sample to sample, so it adds
@@ -713,10 +717,14 @@ class Pipeline:
         poor lane to switch to."""
         est = self.imu_estimators[k]
         last = self._imu_period[k].last_us
+        # (silent by its own samples: the lane's last step may be a fill)
         if est is None or last is None or not self._lane_acc[k].live or v.t_us <= last \
-                or v.t_us - last > self.fusion.timeout_us(k):
+                or self.fusion.silent_us(k, v.t_us) > self.fusion.timeout_us(k):
             return None
-        for h in v.health:
+        hs = v.health
+        if hs[k].state == Health.EXCLUDED:
+            return None                              # its lane stays its own: a challenger's, a switch's
+        for h in hs:
             if h.state == Health.EXCLUDED and h.weight > 0.0:
                 return None                          # a fallback: the lanes wait (_resync_lane)
         go, ao = self.fusion.gyr_offset_rads(k), self.fusion.acc_offset_mps2(k)
