@@ -20,7 +20,7 @@ from vimu_mav.protocol import decode_all
 from vimu_mav.samples import FaultReason, Health
 from vimu_mav.sim import BoardSim, SimConfig
 
-from simmounts import sim_mounts
+from simmounts import run_pipeline, sim_mounts
 
 
 def _run(rate_hz: float, faults: tuple[str, ...] = (), seed: int = 0, duration_s: float = 20.0):
@@ -184,13 +184,7 @@ def _flight_errors(faults: tuple[str, ...], seed: int = 0, duration_s: float = 3
     sim = BoardSim(SimConfig(scenario=scenario, duration_s=duration_s, seed=seed, faults=faults))
     truth = sim.truth()
     events, _ = decode_all(b"".join(b for _, b in sim.wire()))
-    p = Pipeline(PipelineConfig(mounts=sim_mounts(sim, truth), fusion=params or FusionParams()))
-    eps = []
-    for ev in events:
-        for e in p.step(ev):
-            eps.append(e)
-            if on_epoch is not None:
-                on_epoch(p, e)
+    _, eps, _ = run_pipeline(sim, events, truth, params, on_epoch)
     return eps, np.array([e.t_us * 1e-6 for e in eps]), _truth_error_deg(eps, truth)
 
 

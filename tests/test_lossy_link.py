@@ -14,10 +14,9 @@ import numpy as np
 import pytest
 
 from test_align import sample
-from simmounts import sim_mounts
+from simmounts import run_pipeline
 from vimu_mav.align import EpochAligner
 from vimu_mav.fusion import FusionParams
-from vimu_mav.pipeline import Pipeline, PipelineConfig
 from vimu_mav.protocol import decode_all
 from vimu_mav.samples import Health, ImuSample
 from vimu_mav.sim import BoardSim, SimConfig
@@ -30,15 +29,7 @@ def _run(faults=(), seed=0, scenario="flight", duration_s=30.0, drop=None, on_ep
     events, _ = decode_all(b"".join(b for _, b in sim.wire()))
     if drop is not None:
         events = [e for e in events if not (isinstance(e, ImuSample) and drop(e))]
-    p = Pipeline(PipelineConfig(mounts=sim_mounts(sim, sim.truth())))
-    p.fusion_log = log = []
-    eps = []
-    for ev in events:
-        for e in p.step(ev):
-            eps.append(e)
-            if on_epoch is not None:
-                on_epoch(p, e)
-    return p, eps, log
+    return run_pipeline(sim, events, on_epoch=on_epoch)
 
 
 def _feed(ea: EpochAligner, t0_s: float, t1_s: float, loss: float, rng: random.Random, seq: list[int]) -> None:
