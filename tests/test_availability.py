@@ -436,3 +436,15 @@ def test_a_noise_blow_up_on_the_last_imu_is_compared_with_the_imu_back_from_a_ti
     assert eps[[i for i, ti in enumerate(t) if ti >= out][0]].virtual.health[1].reasons & FaultReason.NOISE
     assert all(e.virtual.health[0].state == Health.HEALTHY and e.virtual.health[0].weight == 1.0
                for e, ti in zip(eps, t) if ti > out + 0.05)
+
+
+def test_at_output_level_an_imu_readmitted_after_a_fault_comes_back_with_the_virtual_imus_attitude():
+    """bench/fault_combos.py --seed 8, case 32: output level, flight seed 5, a 1.09 m/s² accelerometer step
+    on IMU1 over 3.62-10.86 s. IMU1 is excluded at once and re-admitted at 21.6 s; its own estimator ran
+    through the step and still carried its tilt, which output-level fusion weighed back in: 2.20° on
+    average over 22-30 s. Its lane now starts again from the virtual IMU's attitude at the re-admission
+    (Pipeline._resync_readmitted): 1.04°."""
+    eps, t, err = _flight_errors(("0:acc_bias_step:3.62:10.86:1.09",), seed=5, params=FusionParams(level="output"))
+    back = [ti for e, ti in zip(eps, t) if e.virtual.health[0].state == Health.READMITTING]
+    assert back and 20.0 < back[0] < 23.0, back[:1]
+    assert err[t >= 22.0].mean() < 1.5, err[t >= 22.0].mean()

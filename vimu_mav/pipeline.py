@@ -785,6 +785,19 @@ class Pipeline:
             if hasattr(lane, "restart") and silence_s > self._restart_gap_s:
                 lane.restart((self._restart_gap_s / silence_s) ** 2)
 
+    def _resync_readmitted(self, events: Sequence[Any]) -> None:
+        """An IMU re-admitted (EXCLUDED → READMITTING): its lane starts again from the virtual IMU's attitude,
+        as after a silence (:meth:`_resync_lane`). Its own estimator ran through the fault and still carries
+        what the fault did to it; at output level its attitude is weighed back in with its weight (fusion
+        level "output", flight seed 5, a 1.09 m/s² accelerometer step on IMU1 over 3.62–10.86 s, re-admitted
+        at 21.6 s: 2.6° over 22–30 s, 0.5° with the resync; bench/fault_combos.py --seed 8, case 32), and a
+        switch to it later would hand the output that tilt. Its gyro bias estimate stays its own."""
+        for e in events:
+            if e.new == Health.READMITTING and e.old == Health.EXCLUDED:
+                lane = self.imu_estimators[e.imu]
+                if lane is not None and hasattr(lane, "set_attitude") and self.epochs:
+                    lane.set_attitude(self.estimator.quat)
+
     def _per_imu_step(self, bodies: Sequence[BodyImuSample | None], v: VirtualImuSample) -> None:
         """An estimator per IMU on every body-frame sample (and its navigator at output level); an epoch
         without IMU k's sample steps it on :meth:`_fill`."""
@@ -863,6 +876,8 @@ class Pipeline:
             # then the lane itself; one sample's head start left a lane's bias 0.002 °/s and its
             # attitude 0.08° away from such a baseline for the whole session, simulator seed 2 hover)
             self._imu_step(bodies, v)
+            if fusion.events:
+                self._resync_readmitted(fusion.events)
         est = self.estimator
         rec = self.recovery
         recovered = False
