@@ -790,8 +790,9 @@ class Pipeline:
         as after a silence (:meth:`_resync_lane`). Its own estimator ran through the fault and still carries
         what the fault did to it; at output level its attitude is weighed back in with its weight (fusion
         level "output", flight seed 5, a 1.09 m/s² accelerometer step on IMU1 over 3.62–10.86 s, re-admitted
-        at 21.6 s: 2.6° over 22–30 s, 0.5° with the resync; bench/fault_combos.py --seed 8, case 32), and a
-        switch to it later would hand the output that tilt. Its gyro bias estimate stays its own."""
+        at 21.6 s: bench/fault_combos.py --seed 8, case 32, 1.58° RMS over 5–30 s, 0.56° with the resync,
+        IMU2 alone 0.62°; case 10, a ramp on one of four static IMUs, 0.79° → 0.30°), and a switch to it
+        later would hand the output that tilt. Its gyro bias estimate stays its own."""
         for e in events:
             if e.new == Health.READMITTING and e.old == Health.EXCLUDED:
                 lane = self.imu_estimators[e.imu]
