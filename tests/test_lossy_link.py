@@ -51,8 +51,9 @@ def test_the_timeout_grows_with_the_frames_lost_in_transit_and_comes_back_on_a_s
     _feed(ea, 5.0, 15.0, 0.2, rng, seq)
     p = ea.loss_rate
     assert 0.15 < p < 0.26, p
-    # a silence of n periods is the loss alone with a chance of p^n: n for p^n = 1e-6
-    assert ea.timeout_periods_now == pytest.approx(math.log(1e-6) / math.log(p), rel=1e-9)
+    # a silence of n periods is the loss alone with a chance of p^n: n for p^n = 1e-6 (the rate of the
+    # last decay step, at most 10 ms old)
+    assert ea.timeout_periods_now == pytest.approx(math.log(1e-6) / math.log(p), rel=0.02)
     assert 7.0 < ea.timeout_periods_now < 10.5
     _feed(ea, 15.0, 35.0, 0.0, rng, seq)
     assert ea.loss_rate < 0.002 and ea.timeout_periods_now == 3.0

@@ -244,6 +244,8 @@ class EpochAligner:
     #: starts to lose frames lengthens the timeout within a fraction of a second and a steady loss is
     #: measured over seconds
     LOSS_TAUS_S = (0.5, 4.0)
+    #: the longest board time between two applications of the decay, µs (_account_loss)
+    LOSS_DECAY_US = 10_000
 
     def __init__(self, n_imu: int, max_skew_frac: float = 0.5, timeout_periods: float = 3.0,
                  initial_skew_us: float = 2000.0, timeout_min_us: float = 0.0,
@@ -349,18 +351,30 @@ class EpochAligner:
         return self._periods
 
     def _account_loss(self, t_us: int, lost: int) -> None:
+        """One frame received after ``lost`` lost: the decayed counts, and the timeout they ask for. The
+        decay is applied at a loss or every ``LOSS_DECAY_US`` (two exponentials per frame were 3 µs of an
+        epoch's 170 on a sound link, bench/pipeline.py); frames counted in between decay from then."""
         t0 = self._loss_t
-        self._loss_t = t_us
         L, N = self._loss_l, self._loss_n
-        for i, k in enumerate(self._loss_k):
-            if t0 is not None and t_us > t0:
+        if t0 is None or t_us < t0:
+            self._loss_t = t_us                      # the first frame, or board time restarted
+        elif lost or t_us - t0 >= self.LOSS_DECAY_US:
+            for i, k in enumerate(self._loss_k):
                 f = math.exp((t0 - t_us) * k)
                 L[i] *= f
                 N[i] *= f
-            N[i] += lost + 1.0
-            L[i] += lost
-        if not lost and self._periods == self.timeout_periods:
-            return                          # a sound link: the rate can only have fallen
+            self._loss_t = t_us
+        else:
+            N[0] += 1.0
+            N[1] += 1.0
+            return                                   # no loss and no decay: the rate has not risen
+        N[0] += lost + 1.0
+        N[1] += lost + 1.0
+        if lost:
+            L[0] += lost
+            L[1] += lost
+        elif self._periods == self.timeout_periods:
+            return                                   # a sound link: the rate can only have fallen
         p = self.loss_rate
         n = self.timeout_periods
         if p > 0.0:
