@@ -3,8 +3,9 @@
 Frames lost on the wire leave gaps in an IMU's ``seq``; a board-side dropout does not (protocol.md). The
 aligner measures the loss and lengthens the timeout (align.py, 4.), a timeout the link caused is withdrawn
 once the IMU's ``seq`` shows it (fusion.VirtualImu._silence_ended), and the consistency gates and the
-offsets do not read the vibration through the random gaps (VirtualImu._two_tap, _sum_offsets).
-``python bench/lossy_link.py`` prints the figures over boards and loss rates."""
+offsets do not read the vibration through the random gaps (VirtualImu._two_tap, _sum_offsets); a lane
+steps on the virtual IMU over the samples it lost (Pipeline._fill). ``python bench/lossy_link.py`` prints
+the figures over boards and loss rates."""
 from __future__ import annotations
 
 import math
@@ -42,6 +43,8 @@ def _feed(ea: EpochAligner, t0_s: float, t1_s: float, loss: float, rng: random.R
 
 
 def test_the_timeout_grows_with_the_frames_lost_in_transit_and_comes_back_on_a_sound_link():
+    """3 periods on a sound link; 20 % of the frames lost for 10 s: the measured rate near 0.2 and the n
+    periods with pⁿ = 1e-6; 20 s of a sound link after it: 3 periods again."""
     ea = EpochAligner(2, timeout_periods=3.0, loss_risk=1e-6, loss_max_periods=20.0)
     rng = random.Random(1)
     seq = [0, 0]
