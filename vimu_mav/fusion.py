@@ -684,6 +684,22 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
         o = self._imus[k].o
         return (o[3], o[4], o[5])
 
+    def stands_in_for(self, k: int) -> bool:
+        """Whether the virtual IMU's last sample may stand in for IMU ``k``'s missing one (a lane's fill,
+        pipeline.Pipeline._fill): the IMUs it used, other than ``k``, are all HEALTHY with no reason bits,
+        and none was pinned at full range or repeating its reading. Alone in a split epoch, a saturated
+        IMU is the virtual IMU: its ±2000 °/s filled the healthy IMU's lane for 2.5 ms at a time
+        (bench/faults.py --rate 400, saturation, flight seed 2: ratio 6.98)."""
+        used = False
+        frozen = self.params.stuck_min_samples
+        for im in self._imus:
+            if im.k == k or im.weight == 0.0:
+                continue
+            if im.state != HEALTHY or im.reasons or im.saturated or im.stuck_n >= frozen:
+                return False
+            used = True
+        return used
+
     def silent_us(self, k: int, t_us: int) -> float:
         """Board µs from IMU ``k``'s latest sample to ``t_us`` (negative when that sample is newer)."""
         return self._epochs.silent_us(k, t_us)

@@ -705,7 +705,8 @@ class Pipeline:
         read late into the next epoch): the virtual IMU's rate and force with IMU ``k``'s relative offsets
         added back (its reading less its own noise), while ``k`` is in use (an excluded IMU's lane stays
         its own, to be switched to if the others fail) and silent by its own samples for less than its
-        timeout, and the virtual IMU runs on IMUs in use (not a fallback). None: no step. (A first
+        timeout, and the virtual IMU was made of healthy IMUs with readings in range
+        (:meth:`VirtualImu.stands_in_for`; not a fallback). None: no step. (A first
         version measured the silence from the lane's last step, which a fill had made: a dropout was
         filled to its end, and the lane came back without its resync; bench/timeout_challenge.py hover,
         a fault on the last IMU after the other's dropout: 0.81° RMS against 0.64° before fills.)
@@ -721,12 +722,10 @@ class Pipeline:
         if est is None or last is None or not self._lane_acc[k].live or v.t_us <= last \
                 or self.fusion.silent_us(k, v.t_us) > self.fusion.timeout_us(k):
             return None
-        hs = v.health
-        if hs[k].state == Health.EXCLUDED:
+        if v.health[k].state == Health.EXCLUDED:
             return None                              # its lane stays its own: a challenger's, a switch's
-        for h in hs:
-            if h.state == Health.EXCLUDED and h.weight > 0.0:
-                return None                          # a fallback: the lanes wait (_resync_lane)
+        if not self.fusion.stands_in_for(k):
+            return None                              # made of an IMU in doubt (a fallback among them)
         go, ao = self.fusion.gyr_offset_rads(k), self.fusion.acc_offset_mps2(k)
         g, a = v.gyr_rads, v.acc_mps2
         return BodyImuSample(k, v.t_us, (a[0] + ao[0], a[1] + ao[1], a[2] + ao[2]),
