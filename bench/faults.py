@@ -31,6 +31,7 @@ translations with 30° tilts, lever arms): the number of exclusions (target 0).
     python bench/faults.py                       # full table + 1800 s nominal run
     python bench/faults.py --seeds 1 --nominal 120
     python bench/faults.py --rate 400            # the same at 2 x 400 Hz (AMG, ODR 400 Hz)
+    python bench/faults.py --rate 400 --odr 100  # polled at 400 Hz, chips at 100 Hz (3 of 4 reads STALE)
     python bench/faults.py --uncalibrated        # mounts without magnetometer calibration
     python bench/faults.py --scenario static --kinds noise --nominal 0   # without vibration
     python bench/faults.py --fusion weight_cap_factor=1 --nominal 0      # equal weights (FusionParams overrides)
@@ -151,6 +152,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="comma-separated simulator fault kinds to run (default: all), e.g. noise,gyro_bias_ramp")
     ap.add_argument("--rate", type=float, default=100.0,
                     help="board poll rate per IMU, Hz (above 100 Hz the chips run AMG at that ODR)")
+    ap.add_argument("--odr", type=float, default=None,
+                    help="the chips' acc/gyr output rate, Hz (default: --rate above 100 Hz, else 100 Hz); "
+                         "below --rate the board reads repeated (STALE) samples, e.g. --rate 400 --odr 100")
     ap.add_argument("--no-recovery", action="store_true", help="without the pipeline's LaneRecovery")
     ap.add_argument("--uncalibrated", action="store_true",
                     help="mounts without magnetometer calibration (raw hard/soft-iron errors in the fields, as "
@@ -162,12 +166,14 @@ def main(argv: list[str] | None = None) -> int:
     fusion_gain.add_fusion_option(ap)
     args = ap.parse_args(argv)
     fparams = fusion_overrides(args.fusion)
-    rate = dict(rate_hz=args.rate, odr_hz=args.rate if args.rate > 100.0 else None)
+    odr = args.odr if args.odr is not None else (args.rate if args.rate > 100.0 else None)
+    rate = dict(rate_hz=args.rate, odr_hz=None if odr == 100.0 else odr)
     fusion_gain.RECOVERY = not args.no_recovery
     fusion_gain.MAG_CALIBRATED = not args.uncalibrated
     # an uncalibrated field corrupts any 9D estimator's heading: compare the inclination only
     fusion_gain.ERROR_METRIC = "inclination" if args.uncalibrated else "total"
-    print(f"# fault table: {args.scenario} {args.duration:g} s, {args.imus} IMUs at {args.rate:g} Hz, fault on IMU k in "
+    print(f"# fault table: {args.scenario} {args.duration:g} s, {args.imus} IMUs at {args.rate:g} Hz"
+          f"{f' (chips at {odr or 100.0:g} Hz)' if (odr or 100.0) != args.rate else ''}, fault on IMU k in "
           f"[{T0:g}, {T1:g}) s, seeds 0..{args.seeds - 1}, every IMU in turn, mags "
           f"{'uncalibrated (RMSE: inclination)' if args.uncalibrated else 'calibrated (truth; RMSE: total angle)'}"
           + (f"; fusion {', '.join(args.fusion)}" if args.fusion else ""))

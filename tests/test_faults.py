@@ -9,6 +9,7 @@ import pytest
 
 from vimu_mav.ahrs import make_estimator
 from vimu_mav.align import MountConfig
+from vimu_mav.config import load_config
 from vimu_mav.fusion import FusionParams
 from vimu_mav.pipeline import Pipeline, PipelineConfig
 from vimu_mav.protocol import decode_all
@@ -20,19 +21,22 @@ from simmounts import sim_mounts
 T0, T1 = 8.0, 16.0
 
 
-def simulate(cfg: SimConfig, params: FusionParams | None = None):
+def simulate(cfg: SimConfig, params: FusionParams | None = None, service_estimator: bool = False):
     """Returns (epoch times s, fused-estimator error deg, per-IMU estimator errors deg, weights, events).
 
     The fused attitude is the service's: its pure core (``Pipeline``: the virtual IMU, the estimator on it,
     and after an exclusion the switch to the healthy IMU's lane, with that IMU's gyro bias); beside it the
-    same estimator (the library's defaults) on each body-frame IMU alone."""
+    same estimator (the library's defaults) on each body-frame IMU alone. ``service_estimator``: the
+    pipeline's estimator with the service's embedded configuration (its τ_acc), as the benchmarks run it."""
     sim = BoardSim(cfg)
     events, _ = decode_all(b"".join(w for _, w in sim.wire()))
     truth = sim.truth()
     mounts = [MountConfig(R.tolist(), tuple(lever.tolist()), tuple(truth["hard_iron_ut"][k].tolist()),
                           np.linalg.inv(truth["soft_iron"][k]).tolist())
               for k, (R, lever) in enumerate(sim.mounts)]
-    pipe = Pipeline(PipelineConfig(mounts=tuple(mounts), fusion=params or FusionParams()))
+    est = load_config(None).estimator if service_estimator else None
+    pipe = Pipeline(PipelineConfig(mounts=tuple(mounts), fusion=params or FusionParams(),
+                                   estimator_params=est.params if est is not None else None))
     vi = pipe.fusion
     kept: list = []
     pipe.fusion_log = kept
@@ -367,6 +371,62 @@ def test_gyro_bias_step_in_flight_at_400hz(imu):
     assert np.all(w[(t > 16.0) & (t < 24.0), imu] == 0.0)
     win = (t >= 15.0) & (t < 24.0)
     assert rms(ef[win]) <= 1.2 * rms(ek[win, healthy]), (rms(ef[win]), rms(ek[win, healthy]))
+
+
+def test_a_board_polled_at_four_times_its_chips_rate_takes_off_and_sets_a_saturated_imu_aside():
+    """2 × 400 Hz polls of chips left at their 100 Hz output (three reads in four STALE): the noise
+    estimates take each IMU's latest fresh second difference at the epochs they update, whichever epoch its
+    sample came in. They took only the IMUs fresh at that epoch: on this board IMU1's chip missed it from
+    3.0 to 4.8 s, its estimate stood still through the take-off while IMU2's rose ×30 with the vibration,
+    and IMU2 was excluded for NOISE at 3.85 s; IMU1's saturation from 15 s then left no IMU to use, and
+    the fused attitude was 35° off (bench/faults.py --rate 400 --odr 100). And a fresh sample is fresh
+    in the epoch that carries it: with the IMU's state of its next sample, a repeat that closed a split
+    epoch first, IMU2's noise floor lost a sample within a block, its vibration line leaked into every
+    bin (×150), and IMU2 was excluded for NOISE at 7.67 s."""
+    cfg = SimConfig(scenario="flight", duration_s=20.0, seed=1, n_imu=2, rate_hz=400.0,
+                    faults=("0:saturation:15:20",))
+    assert BoardSim(cfg).cfg.chip_odr_hz == 100.0
+    t, ef, ek, w, ev = simulate(cfg)
+    early = [x for x in ev if x.new == Health.EXCLUDED and x.t_us < 15_000_000]
+    assert not early, [x.text for x in early]
+    e = first_attributed_exclusion(ev, 0)
+    assert e is not None and e.reasons & FaultReason.SATURATION, [x.text for x in ev]
+    assert e.t_us * 1e-6 - 15.0 <= 0.2, e.text
+    assert not [x for x in ev if x.imu == 1 and x.new == Health.EXCLUDED], [x.text for x in ev]
+    win = t >= 15.0
+    assert rms(ef[win]) <= 1.2 * rms(ek[win, 1]), (rms(ef[win]), rms(ek[win, 1]))
+
+
+@pytest.mark.parametrize("imu", [0, 1])
+def test_a_noise_blow_up_on_a_chip_polled_at_four_times_its_rate_is_excluded_within_1_s(imu):
+    """Polled at 4 × its ODR, a chip's fresh samples are its own regular sequence: the spectral noise
+    floors take them, a new block only where a gap between two exceeds 1.5 of the chip's period. A
+    repeat started a new block before, so three reads in four did and no spectrum was ever taken: ×10
+    noise under flight vibration was never excluded (0 of 12 in bench/faults.py --rate 400 --odr 100)."""
+    cfg = SimConfig(scenario="flight", duration_s=26.0, seed=0, n_imu=2, rate_hz=400.0,
+                    faults=(f"{imu}:noise:15:24:10",))
+    t, ef, ek, w, ev = simulate(cfg)
+    e = first_attributed_exclusion(ev, imu)
+    assert e is not None and e.reasons & FaultReason.NOISE, [x.text for x in ev]
+    assert 0.0 <= e.t_us * 1e-6 - 15.0 <= 1.0, e.text
+    assert not [x for x in ev if x.imu != imu and x.new == Health.EXCLUDED], [x.text for x in ev]
+
+
+def test_repeats_of_a_chip_polled_at_four_times_its_rate_are_no_frozen_reading():
+    """Polled at 4 × its ODR a chip repeats three reads in four, and now and then four or five (its clock
+    a little slower than a quarter of the poll). Counted in reads, five were a frozen reading, the soft
+    evidence that attributes an unresolved split: an accelerometer step on IMU1 was held as unresolved,
+    then IMU2's run of five at 15.59 s excluded the healthy IMU2 for STUCK, and IMU1 with its step was
+    the output (ratio 2.5). Counted in the chip's periods, the split is attributed to IMU1 (17.23 s).
+    (The fault table's board: the flight profile depends on the duration.)"""
+    cfg = SimConfig(scenario="flight", duration_s=40.0, seed=2, n_imu=2, rate_hz=400.0,
+                    faults=("0:acc_bias_step:15:30:0.57735",))
+    t, ef, ek, w, ev = simulate(cfg, service_estimator=True)
+    assert not [x for x in ev if x.imu == 1 and x.new == Health.EXCLUDED], [x.text for x in ev]
+    e = first_attributed_exclusion(ev, 0)
+    assert e is not None and e.reasons & FaultReason.DISAGREE_ACC, [x.text for x in ev]
+    win = (t >= 15.0) & (t < 30.0)
+    assert rms(ef[win]) <= 1.2 * rms(ek[win, 1]), (rms(ef[win]), rms(ek[win, 1]))
 
 
 @pytest.mark.parametrize("imu,n_imu", [(0, 2), (1, 2), (1, 3)])

@@ -206,11 +206,12 @@ class FusionParams:
     0.85 s, largest fused / healthy ratio 1.468 → 1.210; the one left was the field's start (0.007
     against 0.024 rad after 0.38 s, the faulty IMU's the smaller; below); 24-board hover steps and
     ramps, flight ramps, 2 × 400 Hz and uncalibrated unchanged. At rest, and sooner than
-    ``attr_min_obs_s``, a magnetometer sample's noise is as large as the drift (static seed 4: wrong with the field first at 0.16 s). The
-    field observers of both IMUs start from the pair's mean field carried by the mean gyro and low-passed
-    over ``attr_field_anchor_tau_s`` [0.15 s; 0: one reading per magnetometer]: that start's error is
-    common to both, and against the disagreement it can make the faulty IMU's term the smaller (the one
-    left above: the healthy IMU's term 0.015–0.02 rad from the onset on, whichever IMU stepped); with
+    ``attr_min_obs_s``, a magnetometer sample's noise is as large as the drift (static seed 4: wrong with
+    the field first at 0.16 s). The field observers of both IMUs start from the pair's mean field carried
+    by the mean gyro and low-passed over ``attr_field_anchor_tau_s`` [0.15 s; 0: one reading per
+    magnetometer]: that start's error is common to both, and against the disagreement it can make the
+    faulty IMU's term the smaller (the one left above: the healthy IMU's term 0.015–0.02 rad from the
+    onset on, whichever IMU stepped); with
     it, 0 wrong holds of 48, largest latency 0.73 s, ratio 1.052 (board 0.914 without the fault). That
     start is used where the field is trusted, the rotation its readings were carried over counted in
     the bound (over 0.25 s that cost 2 × 400 Hz gyro steps 0.42 → 0.58 s at most); else one reading. The
@@ -262,7 +263,8 @@ class FusionParams:
     faulty IMU in 3 of 24 flight ramps on 12 boards (largest ratio 1.975, mean latency 3.87 s) and 1
     in hover (2.269), against 0 and 0 at 1.2 s (1.149, 3.88 s; hover 1.409); its nominal 30-minute
     flight peak is 0.73.
-    Evidence: ``stuck_s`` [0.1 s] and ``stuck_min_samples`` [5]; ``noise_ratio`` [6] variance ratio for
+    Evidence: ``stuck_s`` [0.1 s] and ``stuck_min_samples`` [5] repeated readings, counted in the chip's
+    sample periods (a chip polled faster than its ODR repeats by itself); ``noise_ratio`` [6] variance ratio for
     ``noise_persist_s`` [0.2 s], once ``noise_min_samples`` [50] noise updates were made and only while
     the other IMU's power stays below ``noise_other_stable`` [3] × its own baseline (time constant
     ``noise_base_tau_s`` [10 s]; vibration starting raises both); or while one IMU's spectral noise
@@ -838,8 +840,6 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
             # back from a silence that timed it out (by the timeout of then: the link's loss may have
             # lengthened it since)
             self._silence_ended(im, t, last, ep.lost_frames(im.k, s.seq, t), per)
-        if last is not None and per > 0.0 and t - last > 1.5 * per:
-            im.nf.reset()   # a bus stall: chip samples were lost, a spectrum's block must be contiguous
         if im.i2c_bucket and dt > 0.0:
             k = 1.0 - dt * self._inv_i2c_window
             im.i2c_bucket *= k if k > 0.0 else 0.0
@@ -864,15 +864,23 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
         else:
             acc_raw, gyr_raw = s.acc_mps2, s.gyr_rads
         if (flags & FLAG_STALE) or (acc_raw == im.last_acc_raw and gyr_raw == im.last_gyr_raw):
-            if im.stuck_n == 0:
+            if im.rep_n == 0:
                 im.stuck_t0 = t
-            im.stuck_n += 1
-            im.fresh = False
+            im.rep_n += 1
+            # in the chip's periods: polled at 4 × its ODR a chip repeats three reads in four, and a
+            # run of five (12.5 ms, a chip a little slower than a quarter of the poll) was taken as a
+            # frozen reading: evidence against the healthy IMU in an unresolved split (bench/faults.py
+            # --rate 400 --odr 100, acc bias on IMU1, flight seed 2: IMU2 excluded, ratio 2.5)
+            sc = im.chip_per_us / per if per > 0.0 else 0.0
+            im.stuck_n = im.rep_n if sc < 1.5 else int((im.rep_n + 1) / sc + 0.5) - 1
         else:
+            im.rep_n = 0
             im.stuck_n = 0
-            im.fresh = True
             im.last_acc_raw = acc_raw
             im.last_gyr_raw = gyr_raw
+            # the epoch that carries it takes it as fresh (_epoch): a repeat may close that epoch first
+            im.fresh_prev = im.fresh_last
+            im.fresh_last = s
         if flags & FLAG_SAT:
             im.saturated = True
             im.sat_s += dt
@@ -882,6 +890,32 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
         im.temp_c = s.temp_c
         im.t_host_s = s.t_host_s
         return self._align[im.k](s)
+
+    def _chip_gap(self, im: ImuState, t: int) -> None:
+        """A fresh sample at board time ``t``: a gap to the previous one above 1.5 of the chip's period (a
+        running mean of the gaps below that) lost chip samples (a bus stall, a chip faster than the poll
+        whose read ran late, a lost frame), and a spectrum's block must be contiguous: the noise floor
+        starts a new one. Four such gaps in a row are the chip's period changed (its ODR configured).
+        A repeated sample is no gap by itself: polled at 4 × its ODR a chip repeats three reads in four
+        and its fresh samples are still its own regular sequence (each repeat started a new block before,
+        and no spectrum was ever taken: ×10 noise in flight went unseen)."""
+        tf = im.fresh_t
+        im.fresh_t = t
+        if tf is None:
+            return
+        gap = t - tf
+        if gap <= 0:                         # board time went back (a board reset)
+            im.nf.reset()
+            return
+        cp = im.chip_per_us
+        if cp > 0.0 and gap > 1.5 * cp:
+            im.nf.reset()
+            im.chip_gap_n += 1
+            if im.chip_gap_n < 4:
+                return
+            cp = 0.0
+        im.chip_gap_n = 0
+        im.chip_per_us = float(gap) if cp <= 0.0 else cp + 0.05 * (gap - cp)
 
     # ------------------------------------------------------------------ one epoch
 
@@ -918,6 +952,17 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
             if b is not None:
                 im.present = True
                 n_present += 1
+                r = raws[im.k]
+                # fresh: not a repeat. Known per sample (_evidence), asked of this epoch's: the IMU's next
+                # sample, a repeat, closes an epoch still open with its fresh one (a split epoch), and the
+                # IMU's state then described that repeat (polled at 4 × its ODR, that fresh sample was
+                # left out of the noise floor's block without a new block: its vibration line leaked into
+                # every bin, ×150, and a healthy IMU was excluded for NOISE)
+                if r is im.fresh_last or r is im.fresh_prev:
+                    im.fresh = True
+                    self._chip_gap(im, r.t_us)
+                else:
+                    im.fresh = False
                 a, g, m = b
                 o = im.o
                 im.y = y = [g[0] - o[0], g[1] - o[1], g[2] - o[2], a[0] - o[3], a[1] - o[4], a[2] - o[5]]
@@ -1054,27 +1099,35 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
             if im.present and im.fresh:
                 z = im.y
                 im.nf.update(z)
-                z1, z2 = im.z1, im.z2
-                if update and z1 is not None and z2 is not None:
-                    dd = [u - 2.0 * v + w for u, v, w in zip(z, z1, z2)]
-                    a = 1.0 / (im.nvar + 2)
-                    if a < k_var:
-                        a = k_var
-                    im.nvar += 1
-                    # E[dd²] = 6u²; winsorised at 3σ: a step (bias fault) is not noise, while a noise
-                    # blow-up still grows the estimate by ×(1 + 8a) per sample
-                    im.D = ewma_winsorised(im.D, dd, a)
-                    changed.append(im)
-                    if im.state != EXCLUDED:
-                        have.append(im)
-                        dds.append(dd)
-                im.z2 = z1
-                im.z1 = z
+                im.z2 = im.z1
+                im.z1 = im.z0
+                im.z0 = z
+                im.dd_new = True
             elif not im.present:
-                im.z1 = im.z2 = None
-                im.nf.reset()
-            else:
-                im.nf.reset()   # a repeated sample: the chip's sequence is irregular around it
+                # (its noise floor's block goes on: a late sample is still the chip's next, and
+                # _chip_gap starts a new one where chip samples were lost)
+                im.z0 = im.z1 = im.z2 = None
+                im.dd_new = False
+            # the second difference of the IMU's latest three fresh samples, once each, at the epochs the
+            # estimates update: an IMU whose fresh sample missed that epoch (a chip slower than the poll;
+            # polled at 4 x its ODR it may miss every 4th epoch for seconds) takes part with its latest.
+            # Only the IMUs fresh at that epoch took part before: at 2 x 400 Hz polls of 100 Hz chips one
+            # IMU's D then stood still through take-off while the other's rose x30 with the vibration, and
+            # the noise test excluded the one that saw it (flight seed 1, 3.85 s)
+            if update and im.dd_new and im.z2 is not None:
+                im.dd_new = False
+                dd = [u - 2.0 * v + w for u, v, w in zip(im.z0, im.z1, im.z2)]
+                a = 1.0 / (im.nvar + 2)
+                if a < k_var:
+                    a = k_var
+                im.nvar += 1
+                # E[dd²] = 6u²; winsorised at 3σ: a step (bias fault) is not noise, while a noise
+                # blow-up still grows the estimate by ×(1 + 8a) per sample
+                im.D = ewma_winsorised(im.D, dd, a)
+                changed.append(im)
+                if im.state != EXCLUDED:
+                    have.append(im)
+                    dds.append(dd)
         fl = self._var_floor
         if len(have) == 2:
             # the general rule below for one pair: c = (D_i + D_j − P_ij)/2 where positive (the general

@@ -64,8 +64,9 @@ class ImuState:
 
     __slots__ = (
         "k", "state", "reasons", "excl_reasons", "n_excl", "clean_s", "ramp_t0", "healthy_since",
-        "last_acc_raw", "last_gyr_raw", "stuck_n", "stuck_t0", "last_sample_t", "i2c_bucket",
-        "chip_n", "sat_s", "noise_s", "calib_max", "calib_drop", "z1", "z2", "D", "var", "nvar", "o",
+        "last_acc_raw", "last_gyr_raw", "rep_n", "stuck_n", "stuck_t0", "last_sample_t", "fresh_last", "fresh_prev",
+        "fresh_t", "chip_per_us", "chip_gap_n", "i2c_bucket",
+        "chip_n", "sat_s", "noise_s", "calib_max", "calib_drop", "z0", "z1", "z2", "dd_new", "D", "var", "nvar", "o",
         "lp_r", "S_g", "S_a", "e_g", "e_a", "y", "present", "fresh", "saturated", "temp_c", "t_host_s",
         "mag", "mag_t", "mag_new", "mag1", "mag2", "mag_D", "mag_nvar", "mag_lp_r", "mag_S", "mag_excl",
         "mag_clean_s", "mag_norm_s", "mag_ok_t", "mag_ok_n", "obs_a", "obs_m", "lp_y", "weight", "mag_weight",
@@ -85,9 +86,15 @@ class ImuState:
         self.healthy_since = 0
         self.last_acc_raw: tuple | None = None
         self.last_gyr_raw: tuple | None = None
-        self.stuck_n = 0
+        self.rep_n = 0                 # consecutive repeated readings
+        self.stuck_n = 0               # ... in the chip's sample periods (the same at a poll of its ODR)
         self.stuck_t0 = 0
         self.last_sample_t: int | None = None
+        self.fresh_last = None         # its latest two fresh (not repeated) samples (ImuSample)
+        self.fresh_prev = None
+        self.fresh_t: int | None = None  # board time of its latest fresh (not repeated) sample, µs
+        self.chip_per_us = 0.0         # the chip's sample period as its fresh samples come in, µs (0: unknown)
+        self.chip_gap_n = 0            # consecutive fresh-sample gaps above 1.5 of it
         self.run_t0 = 0                # board time of the first sample of the current run without a timeout gap
         self.i2c_bucket = 0.0
         self.chip_n = 0
@@ -108,8 +115,10 @@ class ImuState:
         # spectral noise floors (gyro, accel) and their slow baselines (noise test under vibration)
         self.nf = NoiseFloor(NoiseFloorParams(block=p.noise_floor_block, spectra=p.noise_floor_spectra))
         self.Fbase: tuple[float, float] | None = None
+        self.z0: list[float] | None = None   # its latest three fresh body-frame samples (noise estimate)
         self.z1: list[float] | None = None
         self.z2: list[float] | None = None
+        self.dd_new = False            # a fresh sample since their second difference was last used
         gi, ai = p.gyr_var_init_rads2, p.acc_var_init_mps2_2
         self.D = [gi, gi, gi, ai, ai, ai]
         self.var = [gi, gi, gi, ai, ai, ai]
