@@ -840,6 +840,10 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
             # back from a silence that timed it out (by the timeout of then: the link's loss may have
             # lengthened it since)
             self._silence_ended(im, t, last, ep.lost_frames(im.k, s.seq, t), per)
+        # polled faster than its ODR (by 1.5 at least) or at it: the chip's period against the poll's
+        im.oversampled = over = per > 0.0 and im.chip_per_us >= 1.5 * per
+        if last is not None and per > 0.0 and t - last > 1.5 * per and not over:
+            im.nf.reset()   # a bus stall: chip samples were lost, a spectrum's block must be contiguous
         if im.i2c_bucket and dt > 0.0:
             k = 1.0 - dt * self._inv_i2c_window
             im.i2c_bucket *= k if k > 0.0 else 0.0
@@ -871,8 +875,7 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
             # run of five (12.5 ms, a chip a little slower than a quarter of the poll) was taken as a
             # frozen reading: evidence against the healthy IMU in an unresolved split (bench/faults.py
             # --rate 400 --odr 100, acc bias on IMU1, flight seed 2: IMU2 excluded, ratio 2.5)
-            sc = im.chip_per_us / per if per > 0.0 else 0.0
-            im.stuck_n = im.rep_n if sc < 1.5 else int((im.rep_n + 1) / sc + 0.5) - 1
+            im.stuck_n = int((im.rep_n + 1) * per / im.chip_per_us + 0.5) - 1 if over else im.rep_n
         else:
             im.rep_n = 0
             im.stuck_n = 0
@@ -892,13 +895,14 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
         return self._align[im.k](s)
 
     def _chip_gap(self, im: ImuState, t: int) -> None:
-        """A fresh sample at board time ``t``: a gap to the previous one above 1.5 of the chip's period (a
-        running mean of the gaps below that) lost chip samples (a bus stall, a chip faster than the poll
-        whose read ran late, a lost frame), and a spectrum's block must be contiguous: the noise floor
-        starts a new one. Four such gaps in a row are the chip's period changed (its ODR configured).
-        A repeated sample is no gap by itself: polled at 4 × its ODR a chip repeats three reads in four
-        and its fresh samples are still its own regular sequence (each repeat started a new block before,
-        and no spectrum was ever taken: ×10 noise in flight went unseen)."""
+        """A fresh sample at board time ``t``: the chip's period is the running mean of the gaps between
+        fresh samples below 1.5 of it (four gaps above in a row: its ODR changed). A gap above lost chip
+        samples (a bus stall, a lost frame), and a spectrum's block must be contiguous: the noise floor
+        starts a new one. Polled at its ODR, a repeat or a late read also start one (_evidence,
+        _update_noise): a read an I²C stretch delayed may skip a chip sample unseen, within 1.5 periods.
+        Polled faster (``oversampled``), a repeat is no gap: at 4 × its ODR a chip repeats three reads in
+        four and its fresh samples are still its own regular sequence (each repeat started a new block
+        before, and no spectrum was ever taken: ×10 noise in flight went unseen)."""
         tf = im.fresh_t
         im.fresh_t = t
         if tf is None:
@@ -1104,17 +1108,20 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
                 im.z0 = z
                 im.dd_new = True
             elif not im.present:
-                # (its noise floor's block goes on: a late sample is still the chip's next, and
-                # _chip_gap starts a new one where chip samples were lost)
                 im.z0 = im.z1 = im.z2 = None
                 im.dd_new = False
+                if not im.oversampled:
+                    im.nf.reset()
+            elif not im.oversampled:
+                im.nf.reset()   # a repeated sample: the chip's sequence is irregular around it
             # the second difference of the IMU's latest three fresh samples, once each, at the epochs the
-            # estimates update: an IMU whose fresh sample missed that epoch (a chip slower than the poll;
-            # polled at 4 x its ODR it may miss every 4th epoch for seconds) takes part with its latest.
-            # Only the IMUs fresh at that epoch took part before: at 2 x 400 Hz polls of 100 Hz chips one
-            # IMU's D then stood still through take-off while the other's rose x30 with the vibration, and
-            # the noise test excluded the one that saw it (flight seed 1, 3.85 s)
-            if update and im.dd_new and im.z2 is not None:
+            # estimates update (every 4th), by the IMUs fresh at that epoch; polled faster than its ODR,
+            # an IMU whose fresh sample missed it takes part with its latest: at 2 × 400 Hz polls of 100 Hz
+            # chips one chip missed that epoch for seconds, its D stood still through take-off while the
+            # other's rose ×30 with the vibration, and the noise test excluded the one that saw it (flight
+            # seed 1, 3.85 s). Polled at its ODR the pair's second differences are then one period apart
+            # (a repeat): in hover their common part was underestimated (seeds 2 and 4, +0.013-0.018°)
+            if update and im.dd_new and im.z2 is not None and (im.fresh or im.oversampled):
                 im.dd_new = False
                 dd = [u - 2.0 * v + w for u, v, w in zip(im.z0, im.z1, im.z2)]
                 a = 1.0 / (im.nvar + 2)

@@ -21,9 +21,10 @@ runs faster than the board polls it loses a sample now and then (the register ho
 unseen by the host. The vibration line then jumps in phase within a block and leaks into every bin of
 that block and the one overlapping it; the median of five ignores two such blocks. Where the host can
 see the irregularity, the caller starts a new block (:meth:`NoiseFloor.reset`): where the gap between
-two fresh samples exceeds 1.5 of the chip's period (a bus stall, a repeated sample of a chip read at
-its own rate: poll jitter near its sample instant, a skip is then likely; fusion.py). The repeats of a
-chip polled faster than its ODR are no gap: its fresh samples are its own regular sequence.
+two fresh samples exceeds 1.5 of the chip's period, and for a chip polled at its own rate also after a
+repeated sample (a chip slower than the poll, or poll jitter near its sample instant) and after a bus
+stall longer than 1.5 periods (fusion.py). The repeats of a chip polled faster than its ODR are no gap:
+its fresh samples are its own regular sequence.
 
 Parameters, state and update are separate, as in VQF; pure computation, no I/O.
 """
