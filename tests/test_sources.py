@@ -364,6 +364,12 @@ def test_sim_url_grammar():
         open_source("sim://static?seed=abc")
     with pytest.raises(ValueError, match="bad value"):
         open_source("sim://static?realtime=maybe")
+    with open_source("sim://static?rate=400&realtime=0") as src:      # the chips at their 100 Hz
+        assert src.config.chip_odr_hz == 100.0
+    with open_source("sim://static?rate=400&odr=400&realtime=0") as src:
+        assert src.config.chip_odr_hz == 400.0 and src.config.rate_hz == 400.0
+    with pytest.raises(ValueError, match="odr_hz"):
+        open_source("sim://static?odr=5000&realtime=0")
 
 
 # ------------------------------------------------------------------------------------------- grammar

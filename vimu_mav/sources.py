@@ -12,8 +12,10 @@ Grammar (``ACCEPTED``)::
                                      python-can bus: can://virtual/vimu, can://socketcan/can0
                                      (CAN does not carry UNIT_SEL: give the board's, default 0)
     sim://SCENARIO?seed=N&duration=S&imus=2&rate=100&full=0&t0_us=0&realtime=1&fault=SPEC
-                                     &unit_sel=0&drift_ppm=D
-                                     the simulated board (vimu_mav.sim), fault repeatable
+                                     &unit_sel=0&drift_ppm=D&odr=HZ
+                                     the simulated board (vimu_mav.sim), fault repeatable; odr: the
+                                     chips' acc/gyr rate in AMG mode (default 100 Hz: rate=400 alone
+                                     reads each sample four times, three of them STALE)
     file:PATH  or  PATH.bin          raw wire bytes captured from a board (replayed without receive times)
 
 A :class:`Source` owns the lifecycle (context manager, idempotent :meth:`Source.close`) and returns
@@ -479,7 +481,7 @@ class SimSource(ByteSource):
 
     scheme = "sim"
     QUERY = {"seed": int, "duration": float, "imus": int, "rate": float, "full": bool, "t0_us": int,
-             "realtime": bool, "fault": str, "unit_sel": int, "drift_ppm": float}
+             "realtime": bool, "fault": str, "unit_sel": int, "drift_ppm": float, "odr": float}
     OPTIONS = tuple(QUERY)
     BATCH = 64                   # chunks per read when not paced
 
@@ -498,7 +500,8 @@ class SimSource(ByteSource):
                             rate_hz=float(q.get("rate", 100.0)), full=bool(q.get("full", False)),
                             t0_us=int(q.get("t0_us", 0)), faults=tuple(q.get("fault", [])),
                             unit_sel=int(q.get("unit_sel", 0)),
-                            drift_ppm=None if q.get("drift_ppm") is None else float(q["drift_ppm"]))
+                            drift_ppm=None if q.get("drift_ppm") is None else float(q["drift_ppm"]),
+                            odr_hz=None if q.get("odr") is None else float(q["odr"]))
         self.config = cfg
         self.realtime = bool(q.get("realtime", True))
         self._wire = iter(sim.BoardSim(cfg).wire())
