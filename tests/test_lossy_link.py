@@ -199,3 +199,32 @@ def test_a_dropout_is_filled_for_its_timeout_only_and_its_lane_resyncs_on_its_re
 
     _run(["0:dropout:10:10.4"], seed=0, scenario="hover", duration_s=20.0, on_epoch=on_epoch)
     assert last and max(last) < 10_040_000, max(last)
+
+
+@pytest.mark.parametrize("rate_hz, loss, oversampled", [(100.0, 0.47, False), (400.0, 0.0, True),
+                                                        (400.0, 0.47, True)])
+def test_a_lossy_link_is_no_chip_slower_than_its_poll(rate_hz, loss, oversampled):
+    """Whether an IMU is polled faster than its chip's ODR (``ImuState.oversampled``: 100 Hz chips read
+    at 400 Hz repeat three reads in four) comes from the share of its received reads that are fresh,
+    which a link losing frames leaves alone. Taken from the gaps between fresh samples, it was: at 47 % lost, IMUs
+    polled at their ODR looked oversampled, their noise floors and frozen-reading counts followed the
+    rules of a faster poll, and bench/lossy_link.py --loss 0.47 had 10 exclusions where it had 4 (RMSE
+    1.48 → 2.00° in flight)."""
+    cfg = SimConfig(scenario="flight", duration_s=20.0, seed=1, rate_hz=rate_hz,
+                    faults=(f"link:drop:2:20:{loss:g}",) if loss else ())
+    assert BoardSim(cfg).cfg.chip_odr_hz == 100.0
+    sim = BoardSim(cfg)
+    events, _ = decode_all(b"".join(b for _, b in sim.wire()))
+    seen: set[bool] = set()
+    share: list[float] = []
+
+    def on_epoch(p, e):
+        if e.t_us > 5_000_000:
+            for im in p.fusion._imus:
+                seen.add(im.oversampled)
+                share.append(im.fresh_share)
+
+    run_pipeline(sim, events, on_epoch=on_epoch)
+    lo, hi = min(share), max(share)
+    assert seen == {oversampled}, (lo, hi)
+    assert (0.15 <= lo and hi <= 0.4) if oversampled else lo > 0.85, (lo, hi)

@@ -840,8 +840,8 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
             # back from a silence that timed it out (by the timeout of then: the link's loss may have
             # lengthened it since)
             self._silence_ended(im, t, last, ep.lost_frames(im.k, s.seq, t), per)
-        # polled faster than its ODR (by 1.5 at least) or at it: the chip's period against the poll's
-        im.oversampled = over = per > 0.0 and im.chip_per_us >= 1.5 * per
+        # polled faster than its ODR (by 1.5 at least) or at it: the share of its reads that are fresh
+        im.oversampled = over = im.fresh_share <= 1.0 / 1.5
         if last is not None and per > 0.0 and t - last > 1.5 * per and not over:
             im.nf.reset()   # a bus stall: chip samples were lost, a spectrum's block must be contiguous
         if im.i2c_bucket and dt > 0.0:
@@ -871,12 +871,18 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
             if im.rep_n == 0:
                 im.stuck_t0 = t
             im.rep_n += 1
+            if im.rep_n <= 8:        # (a longer run is a frozen reading or a stall, not the poll's rate)
+                im.fresh_share -= 0.01 * im.fresh_share
             # in the chip's periods: polled at 4 × its ODR a chip repeats three reads in four, and a
             # run of five (12.5 ms, a chip a little slower than a quarter of the poll) was taken as a
             # frozen reading: evidence against the healthy IMU in an unresolved split (bench/faults.py
             # --rate 400 --odr 100, acc bias on IMU1, flight seed 2: IMU2 excluded, ratio 2.5)
-            im.stuck_n = int((im.rep_n + 1) * per / im.chip_per_us + 0.5) - 1 if over else im.rep_n
+            im.stuck_n = int((im.rep_n + 1) * im.fresh_share + 0.5) - 1 if over else im.rep_n
         else:
+            # the share of fresh reads, a running mean over the received reads (about 100): a link that
+            # loses frames loses fresh and repeated ones alike and leaves it alone, where the gaps between
+            # fresh samples in board time or in seq do not
+            im.fresh_share += 0.01 * (1.0 - im.fresh_share)
             im.rep_n = 0
             im.stuck_n = 0
             im.last_acc_raw = acc_raw
@@ -895,31 +901,25 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
         return self._align[im.k](s)
 
     def _chip_gap(self, im: ImuState, t: int) -> None:
-        """A fresh sample at board time ``t``: the chip's period is the running mean of the gaps between
-        fresh samples below 1.5 of it (four gaps above in a row: its ODR changed). A gap above lost chip
-        samples (a bus stall, a lost frame), and a spectrum's block must be contiguous: the noise floor
-        starts a new one. Polled at its ODR, a repeat or a late read also start one (_evidence,
-        _update_noise): a read an I²C stretch delayed may skip a chip sample unseen, within 1.5 periods.
-        Polled faster (``oversampled``), a repeat is no gap: at 4 × its ODR a chip repeats three reads in
-        four and its fresh samples are still its own regular sequence (each repeat started a new block
-        before, and no spectrum was ever taken: ×10 noise in flight went unseen)."""
+        """A fresh sample at board time ``t``: a gap to the previous one above 1.5 of the chip's period
+        (the IMU's period over its share of fresh reads) lost chip samples (a bus stall, a lost frame),
+        and a spectrum's block must be contiguous: the noise floor starts a new one. Polled at its ODR, a
+        repeat or a late read also start one (_evidence, _update_noise): a read an I²C stretch delayed
+        may skip a chip sample unseen, within 1.5 periods. Polled faster (``oversampled``), a repeat is
+        no gap: at 4 × its ODR a chip repeats three reads in four and its fresh samples are still its own
+        regular sequence (each repeat started a new block before, and no spectrum was ever taken: ×10
+        noise in flight went unseen). (A running mean of the gaps themselves was the first chip period:
+        on a link losing 47 % of its frames it took lost fresh samples for a slower chip, and IMUs
+        polled at their ODR for oversampled ones: 10 exclusions in bench/lossy_link.py where there had
+        been 4, fused RMSE 1.48 → 2.00°.)"""
         tf = im.fresh_t
         im.fresh_t = t
         if tf is None:
             return
         gap = t - tf
-        if gap <= 0:                         # board time went back (a board reset)
-            im.nf.reset()
-            return
-        cp = im.chip_per_us
-        if cp > 0.0 and gap > 1.5 * cp:
-            im.nf.reset()
-            im.chip_gap_n += 1
-            if im.chip_gap_n < 4:
-                return
-            cp = 0.0
-        im.chip_gap_n = 0
-        im.chip_per_us = float(gap) if cp <= 0.0 else cp + 0.05 * (gap - cp)
+        per = self._epochs.period_us[im.k]
+        if gap <= 0 or (per > 0.0 and gap * im.fresh_share > 1.5 * per):
+            im.nf.reset()                    # (gap <= 0: board time went back, a board reset)
 
     # ------------------------------------------------------------------ one epoch
 

@@ -65,7 +65,7 @@ class ImuState:
     __slots__ = (
         "k", "state", "reasons", "excl_reasons", "n_excl", "clean_s", "ramp_t0", "healthy_since",
         "last_acc_raw", "last_gyr_raw", "rep_n", "stuck_n", "stuck_t0", "last_sample_t", "fresh_last", "fresh_prev",
-        "fresh_t", "chip_per_us", "chip_gap_n", "oversampled", "i2c_bucket",
+        "fresh_t", "fresh_share", "oversampled", "i2c_bucket",
         "chip_n", "sat_s", "noise_s", "calib_max", "calib_drop", "z0", "z1", "z2", "dd_new", "D", "var", "nvar", "o",
         "lp_r", "S_g", "S_a", "e_g", "e_a", "y", "present", "fresh", "saturated", "temp_c", "t_host_s",
         "mag", "mag_t", "mag_new", "mag1", "mag2", "mag_D", "mag_nvar", "mag_lp_r", "mag_S", "mag_excl",
@@ -93,8 +93,7 @@ class ImuState:
         self.fresh_last = None         # its latest two fresh (not repeated) samples (ImuSample)
         self.fresh_prev = None
         self.fresh_t: int | None = None  # board time of its latest fresh (not repeated) sample, µs
-        self.chip_per_us = 0.0         # the chip's sample period as its fresh samples come in, µs (0: unknown)
-        self.chip_gap_n = 0            # consecutive fresh-sample gaps above 1.5 of it
+        self.fresh_share = 1.0         # the share of its received reads that are fresh (1/4: 100 Hz read at 400)
         self.oversampled = False       # polled at 1.5 × the chip's rate or faster
         self.run_t0 = 0                # board time of the first sample of the current run without a timeout gap
         self.i2c_bucket = 0.0
