@@ -211,10 +211,10 @@ class FusionParams:
     by the mean gyro and low-passed over ``attr_field_anchor_tau_s`` [0.15 s; 0: one reading per
     magnetometer]: that start's error is common to both, and against the disagreement it can make the
     faulty IMU's term the smaller (the one left above: the healthy IMU's term 0.015–0.02 rad from the
-    onset on, whichever IMU stepped); with
-    it, 0 wrong holds of 48, largest latency 0.73 s, ratio 1.052 (board 0.914 without the fault). That
-    start is used where the field is trusted, the rotation its readings were carried over counted in
-    the bound (over 0.25 s that cost 2 × 400 Hz gyro steps 0.42 → 0.58 s at most); else one reading. The
+    onset on, whichever IMU stepped); with it, 0 wrong holds of 48, largest latency 0.73 s, ratio 1.052
+    (board 0.914 without the fault). That start is used where the field is trusted, the rotation its
+    readings were carried over counted in the bound (over 0.25 s that cost 2 × 400 Hz gyro steps 0.42 →
+    0.58 s at most); else one reading. The
     field goes first only where a gate started the observers: a ramp's early start leaves a drift
     within the field's noise at the hold (hover seed 8's faster ramp below: from the low-passed start
     the field held the faulty IMU, 0.0138 rad for the healthy one against 0.0043). Next
