@@ -317,6 +317,26 @@ def test_a_hover_accelerometer_step_holds_the_imu_under_which_the_common_acceler
     assert out0 and out0[0].imu == 1 - imu and out0[0].reasons & FaultReason.UNRESOLVED, [e.text for e in ev0]
 
 
+@pytest.mark.parametrize("seed", [0, 2])
+def test_an_accelerometer_step_during_a_landing_is_not_attributed_by_the_landings_deceleration(seed):
+    """attr_lin_veto_ratio: a 20 s flight lands from 13.5 to 17 s, and a 1 m/s² step on IMU1 at 15 s is
+    held at once (15.37–15.39 s, the faulty IMU set aside). At 17.2 s the vertical mean since the
+    onset, |Δv_down| / T, is the landing's deceleration for the healthy IMU2 and smaller for IMU1, whose
+    bias is partly opposite to it: without the veto (0) it excluded the healthy IMU2 as the culprit and
+    the fused attitude became the faulty IMU's (2.35° / 2.24° RMS from 15 s against 0.61° / 0.91° for
+    IMU2 alone). The linear-acceleration scores name IMU1 there: the split stays held until the vehicle
+    rests, and |f| ≈ g attributes it at 18.86 s."""
+    cfg = SimConfig(scenario="flight", duration_s=20.0, seed=seed, n_imu=2,
+                    faults=(f"0:acc_bias_step:15:30:{1 / math.sqrt(3):g}",))
+    first, t, ef, ek, ev = first_exclusion_of(cfg, FusionParams(), 0)
+    assert first.t_us * 1e-6 - 15.0 <= 1.0, first.text
+    assert first_attributed_exclusion(ev, 0) is not None, [e.text for e in ev]
+    win = t >= 15.0
+    assert rms(ef[win]) <= 1.2 * rms(ek[win, 1])
+    _, _, _, _, ev0 = simulate(cfg, FusionParams(attr_lin_veto_ratio=0.0))
+    assert first_attributed_exclusion(ev0, 1) is not None, [e.text for e in ev0]
+
+
 def test_gyro_bias_step_in_flight():
     cfg = SimConfig(scenario="flight", duration_s=26.0, seed=0, n_imu=2, faults=("0:gyro_bias_step:15:24:2.887",))
     t, ef, ek, w, ev = simulate(cfg)

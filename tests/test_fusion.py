@@ -588,6 +588,13 @@ def test_a_readmission_fraction_outside_its_range_is_refused_by_name(name, value
         FusionParams(**{name: value})
 
 
+@pytest.mark.parametrize("name", ["attr_hold_acc_ratio", "attr_lin_veto_ratio"])
+def test_a_likelihood_ratio_below_one_is_refused_by_name_and_zero_turns_it_off(name):
+    with pytest.raises(ValueError, match=name):
+        FusionParams(**{name: 0.5})
+    assert getattr(FusionParams(**{name: 0.0}), name) == 0.0
+
+
 def test_uncalibrated_hard_iron_difference_is_learned_not_excluded():
     """Two magnetometers with a 20 µT hard-iron difference from power-on: the relative offset is
     learned (no exclusion), the virtual field carries the mean offset; a later 30 µT disturbance near one

@@ -740,6 +740,21 @@ class TwoImuAttribution:
         r = self.params.attr_hold_acc_ratio
         return sc is not None and max(sc) > 0.0 and max(sc) >= r * min(sc)
 
+    def _lin_against(self, pair: list[ImuState], kind: FaultReason, hi: int) -> bool:
+        """Whether the linear-acceleration scores (:meth:`_lin_scores`) name the other IMU than
+        ``pair[hi]``, by ``attr_lin_veto_ratio`` or more: an accelerometer split in motion is then not
+        attributed by the vertical mean. That mean is Δv_down / T for the healthy IMU, which a common
+        vertical manoeuvre longer than the observation keeps away from 0: a landing decelerates at up to
+        1.4 m/s² for 1.75 s, and where the bias's vertical part has the other sign the faulty IMU's mean
+        is the smaller (20 s flights, a 1 m/s² step at 15 s mid-landing: 12 of 24 healthy IMUs
+        excluded at 17.2 s, the scores 14–250× for the faulty one on each). The split stays held until
+        the vertical mean agrees or the vehicle rests."""
+        r = self.params.attr_lin_veto_ratio
+        if r <= 0.0:
+            return False
+        sc = self._lin_scores(pair, kind)
+        return sc is not None and sc[1 - hi] > 0.0 and sc[1 - hi] >= r * sc[hi]
+
     def _mag_budget(self) -> float:
         """Bound (rad) on the field-direction reference's own error since the observers' start."""
         m = self._mref
@@ -767,7 +782,8 @@ class TwoImuAttribution:
         st, dmin = self._stats(pair, kind)
         hi = 0 if st[0] >= st[1] else 1
         lo = 1 - hi
-        if st[hi] - st[lo] >= dmin and st[hi] >= p.attr_ratio * st[lo]:
+        if st[hi] - st[lo] >= dmin and st[hi] >= p.attr_ratio * st[lo] \
+                and not self._lin_against(pair, kind, hi):
             # the same IMU designated for attr_persist_s (a leaky count: a failed
             # check takes half a period off, designating the other restarts it), so a reference that
             # swings with the motion does not decide on one epoch

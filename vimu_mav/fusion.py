@@ -242,6 +242,15 @@ class FusionParams:
     were all right. Before its first 10 s the mean square is the plain mean of the updates (a fixed
     start value, 0.3 m/s², held hover's north and east at 0.14 m/s² at 15 s; the holds were the same on
     those 24 boards).
+    The same scores stop the vertical mean's attribution in motion where they name the other IMU,
+    ``attr_lin_veto_ratio`` [4; 0: never] × or more (needs ``attr_hold_acc_ratio`` > 0): the split stays
+    held until the vertical mean agrees or the vehicle rests. Through a landing's flare the healthy
+    IMU's mean is the deceleration, and where the bias's vertical part is opposite to it the faulty
+    IMU's is the smaller: 20 s flights landing from 13.5 to 17 s with a 1 m/s² step at 15 s excluded
+    the healthy IMU at 17.2 s on 24 of 48 runs, the scores then 14–250× for the faulty one; none with
+    the veto (the hold at 0.37–0.41 s, |f| ≈ g attributing at rest). On 24 boards of 40 s flight and
+    hover the attributions in motion it lets through had the scores at most 2.1× against them, and
+    those tables are unchanged (``python bench/acc_split_scores.py``).
     Ramps (two IMUs): the observers start once the slow gyro statistic passes ``attr_slow_start``
     [0.6 of its gate; 0: only once a gate holds excess], and stop below 3/4 of it. From there the slow
     statistic above 1 lets the references attribute at once (credible, for ``attr_persist_s``; the
@@ -385,6 +394,7 @@ class FusionParams:
     attr_hold_field_rad: float = 0.005
     attr_field_anchor_tau_s: float = 0.15
     attr_hold_acc_ratio: float = 8.0
+    attr_lin_veto_ratio: float = 4.0
     attr_lin_lp_s: float = 0.2
     attr_lin_var_tau_s: float = 10.0
     attr_slow_start: float = 0.6
@@ -454,6 +464,9 @@ class FusionParams:
         if not (self.attr_hold_acc_ratio == 0.0 or self.attr_hold_acc_ratio >= 1.0):
             raise ValueError("attr_hold_acc_ratio must be >= 1 (0: an accelerometer split's hold never goes "
                              "by the linear acceleration's likelihood)")
+        if not (self.attr_lin_veto_ratio == 0.0 or self.attr_lin_veto_ratio >= 1.0):
+            raise ValueError("attr_lin_veto_ratio must be >= 1 (0: the linear acceleration's likelihood never "
+                             "stops the vertical mean's attribution)")
         for name in ("attr_lin_lp_s", "attr_lin_var_tau_s"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"{name} must be > 0 (s)")
