@@ -36,6 +36,7 @@ translations with 30° tilts, lever arms): the number of exclusions (target 0).
     python bench/faults.py --scenario static --kinds noise --nominal 0   # without vibration
     python bench/faults.py --fusion weight_cap_factor=1 --nominal 0      # equal weights (FusionParams overrides)
     python bench/faults.py --kinds gyro_bias_ramp --value gyro_bias_ramp=0.35 --nominal 0   # a faster ramp
+    python bench/faults.py --kinds acc_bias_step --onset 34 --nominal 0   # during the landing (33-37 s)
 """
 from __future__ import annotations
 
@@ -155,6 +156,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--odr", type=float, default=None,
                     help="the chips' acc/gyr output rate, Hz (default: --rate above 100 Hz, else 100 Hz); "
                          "below --rate the board reads repeated (STALE) samples, e.g. --rate 400 --odr 100")
+    ap.add_argument("--onset", type=float, default=T0,
+                    help=f"fault onset, s (default {T0:g}; the fault lasts {T1 - T0:g} s or to the end), e.g. 35 in "
+                         "the 40 s flight's landing (33-37 s)")
     ap.add_argument("--no-recovery", action="store_true", help="without the pipeline's LaneRecovery")
     ap.add_argument("--uncalibrated", action="store_true",
                     help="mounts without magnetometer calibration (raw hard/soft-iron errors in the fields, as "
@@ -165,6 +169,7 @@ def main(argv: list[str] | None = None) -> int:
                          "gyro_bias_ramp=0.35 (0.61 °/s² as a vector norm)")
     fusion_gain.add_fusion_option(ap)
     args = ap.parse_args(argv)
+    t0, t1 = args.onset, args.onset + (T1 - T0)
     fparams = fusion_overrides(args.fusion)
     odr = args.odr if args.odr is not None else (args.rate if args.rate > 100.0 else None)
     rate = dict(rate_hz=args.rate, odr_hz=None if odr == 100.0 else odr)
@@ -174,7 +179,7 @@ def main(argv: list[str] | None = None) -> int:
     fusion_gain.ERROR_METRIC = "inclination" if args.uncalibrated else "total"
     print(f"# fault table: {args.scenario} {args.duration:g} s, {args.imus} IMUs at {args.rate:g} Hz"
           f"{f' (chips at {odr or 100.0:g} Hz)' if (odr or 100.0) != args.rate else ''}, fault on IMU k in "
-          f"[{T0:g}, {T1:g}) s, seeds 0..{args.seeds - 1}, every IMU in turn, mags "
+          f"[{t0:g}, {t1:g}) s, seeds 0..{args.seeds - 1}, every IMU in turn, mags "
           f"{'uncalibrated (RMSE: inclination)' if args.uncalibrated else 'calibrated (truth; RMSE: total angle)'}"
           + (f"; fusion {', '.join(args.fusion)}" if args.fusion else ""))
     print(f"{'fault':<22} {'runs':>4} {'detected':>8} {'lat mean s':>10} {'lat max s':>9} {'extra':>14} "
@@ -189,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
         """(fused, [single k]) RMSE over the fault window of the same board without the fault."""
         if seed not in no_fault_runs:
             cfg = SimConfig(scenario=args.scenario, duration_s=args.duration, seed=seed, n_imu=args.imus, **rate)
-            fused, singles, _ = attitude_rmse(run_session(cfg, fparams), settle_s=0.0, window=(T0, T1))
+            fused, singles, _ = attitude_rmse(run_session(cfg, fparams), settle_s=0.0, window=(t0, t1))
             no_fault_runs[seed] = (fused, singles)
         return no_fault_runs[seed]
 
@@ -215,18 +220,18 @@ def main(argv: list[str] | None = None) -> int:
         n_runs = 0
         for seed in range(args.seeds):
             for imu in range(args.imus):
-                spec = f"{imu}:{kind}:{T0:g}:{T1:g}" + ("" if value is None else f":{value:g}")
+                spec = f"{imu}:{kind}:{t0:g}:{t1:g}" + ("" if value is None else f":{value:g}")
                 cfg = SimConfig(scenario=args.scenario, duration_s=args.duration, seed=seed,
                                 n_imu=args.imus, faults=(spec,), **rate)
                 run = run_session(cfg, fparams)
                 n_runs += 1
                 mag = kind in MAG_KINDS
-                lat = (mag_latency if mag else latency)(run, imu, T0, T1)
+                lat = (mag_latency if mag else latency)(run, imu, t0, t1)
                 lats.append(lat)
-                w_, h_ = (mag_false_exclusions if mag else false_exclusions)(run, imu, T0, T1)
+                w_, h_ = (mag_false_exclusions if mag else false_exclusions)(run, imu, t0, t1)
                 fe += w_
                 fh += h_
-                fused, singles, _ = attitude_rmse(run, settle_s=0.0, window=(T0, T1))
+                fused, singles, _ = attitude_rmse(run, settle_s=0.0, window=(t0, t1))
                 healthy = [singles[k] for k in range(args.imus) if k != imu]
                 h = float(np.mean(healthy))
                 rf.append(fused)

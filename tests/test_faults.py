@@ -325,16 +325,38 @@ def test_an_accelerometer_step_during_a_landing_is_not_attributed_by_the_landing
     bias is partly opposite to it: without the veto (0) it excluded the healthy IMU2 as the culprit and
     the fused attitude became the faulty IMU's (2.35° / 2.24° RMS from 15 s against 0.61° / 0.91° for
     IMU2 alone). The linear-acceleration scores name IMU1 there: the split stays held until the vehicle
-    rests, and |f| ≈ g attributes it at 18.86 s."""
+    rests, and |f| ≈ g attributes it at 18.86 s. (The bound attr_max_dv_down_mps stops it too: the
+    veto is tested without it.)"""
     cfg = SimConfig(scenario="flight", duration_s=20.0, seed=seed, n_imu=2,
                     faults=(f"0:acc_bias_step:15:30:{1 / math.sqrt(3):g}",))
-    first, t, ef, ek, ev = first_exclusion_of(cfg, FusionParams(), 0)
+    first, t, ef, ek, ev = first_exclusion_of(cfg, FusionParams(attr_max_dv_down_mps=0.0), 0)
     assert first.t_us * 1e-6 - 15.0 <= 1.0, first.text
     assert first_attributed_exclusion(ev, 0) is not None, [e.text for e in ev]
     win = t >= 15.0
     assert rms(ef[win]) <= 1.2 * rms(ek[win, 1])
-    _, _, _, _, ev0 = simulate(cfg, FusionParams(attr_lin_veto_ratio=0.0))
+    _, _, _, _, ev0 = simulate(cfg, FusionParams(attr_lin_veto_ratio=0.0, attr_max_dv_down_mps=0.0))
     assert first_attributed_exclusion(ev0, 1) is not None, [e.text for e in ev0]
+
+
+@pytest.mark.parametrize("seed,imu,onset", [(0, 1, 33.0), (2, 0, 34.0)])
+def test_an_accelerometer_step_in_a_vertical_manoeuvre_is_attributed_by_a_vertical_mean_the_motion_cannot_reach(
+        seed, imu, onset):
+    """attr_max_dv_down_mps: the 40 s flight lands from 33 to 37 s. The vertical mean since the onset is
+    |Δv_down| / T of the landing for the healthy IMU, and a bias whose vertical part is opposite to the
+    landing's acceleration makes the faulty IMU's the smaller: without the bound (0) the healthy IMU was
+    excluded at 35.22 s (seed 0, step on IMU2; both statistics named IMU1, the hold too) and 36.67 s
+    (seed 2, step on IMU1, held right at 34.88 s; 2.85° RMS from the onset against 0.64° for IMU2
+    alone). With it the vertical means must be 3 m/s / T apart, more than the healthy IMU's can be,
+    and the split is held until the vehicle rests and |f| ≈ g attributes it (38.75 s, 38.89 s)."""
+    cfg = SimConfig(scenario="flight", duration_s=40.0, seed=seed, n_imu=2,
+                    faults=(f"{imu}:acc_bias_step:{onset:g}:40:{1 / math.sqrt(3):g}",))
+    t, ef, _, _, ev = simulate(cfg, FusionParams())
+    assert first_attributed_exclusion(ev, imu) is not None, [e.text for e in ev]
+    assert first_attributed_exclusion(ev, 1 - imu) is None, [e.text for e in ev]
+    _, ef0, _, _, ev0 = simulate(cfg, FusionParams(attr_max_dv_down_mps=0.0))
+    assert first_attributed_exclusion(ev0, 1 - imu) is not None, [e.text for e in ev0]
+    win = t >= onset
+    assert rms(ef[win]) < rms(ef0[win])
 
 
 def test_gyro_bias_step_in_flight():

@@ -700,7 +700,7 @@ class TwoImuAttribution:
                     for im in pair], p.attr_min_rest_acc_mps2
         # in motion: the mean, since the onset, of each accelerometer minus the predicted gravity (with
         # an attitude reference: of its vertical NED component only); the common linear acceleration
-        # averages out (velocity stays bounded), a bias does not
+        # averages out (velocity stays bounded), a bias does not (how far: _dv_bound)
         T = self._obs_T if self._obs_T > 0.0 else 1.0
         if self._obs_q is not None:
             return [abs(im.acc_sum[2]) / T for im in pair], p.attr_min_acc_mps2
@@ -739,6 +739,15 @@ class TwoImuAttribution:
     def _lin_decisive(self, sc: list[float] | None) -> bool:
         r = self.params.attr_hold_acc_ratio
         return sc is not None and max(sc) > 0.0 and max(sc) >= r * min(sc)
+
+    def _dv_bound(self, kind: FaultReason) -> float:
+        """The separation (m/s²) of the vertical means (:meth:`_stats`, an accelerometer split in motion
+        with an attitude reference) that only the faulty IMU can reach: the healthy IMU's mean is the
+        common |Δv_down| / T, at most ``attr_max_dv_down_mps`` / T (a landing: 1.4 m/s in 2 s, 0.7 m/s²),
+        and the statistics are not negative. Else 0."""
+        if kind & R_DISAGREE_GYR or self._ref_rest or self._obs_q is None or not self._obs_T > 0.0:
+            return 0.0
+        return self.params.attr_max_dv_down_mps / self._obs_T
 
     def _lin_against(self, pair: list[ImuState], kind: FaultReason, hi: int) -> bool:
         """Whether the linear-acceleration scores (:meth:`_lin_scores`) name the other IMU than
@@ -782,7 +791,7 @@ class TwoImuAttribution:
         st, dmin = self._stats(pair, kind)
         hi = 0 if st[0] >= st[1] else 1
         lo = 1 - hi
-        if st[hi] - st[lo] >= dmin and st[hi] >= p.attr_ratio * st[lo] \
+        if st[hi] - st[lo] >= max(dmin, self._dv_bound(kind)) and st[hi] >= p.attr_ratio * st[lo] \
                 and not self._lin_against(pair, kind, hi):
             # the same IMU designated for attr_persist_s (a leaky count: a failed
             # check takes half a period off, designating the other restarts it), so a reference that

@@ -175,7 +175,14 @@ class FusionParams:
     ``attr_min_rad`` [0.02 rad] apart (gyro in motion: propagated directions, after at least
     ``attr_min_obs_s`` [0.25 s] of propagation, so one noisy magnetometer sample cannot decide);
     ``attr_min_rest_rads`` [0.01 rad/s] (gyro at rest); ``attr_min_acc_mps2`` [0.3 m/s²] (accel in
-    motion, judged on the mean since the onset over at least ``attr_min_dyn_s`` [2 s]);
+    motion, judged on the mean since the onset over at least ``attr_min_dyn_s`` [2 s], and at least
+    ``attr_max_dv_down_mps`` [3 m/s; 0: no bound] / T apart: the healthy IMU's vertical mean is the
+    common |Δv_down| / T, which a vehicle that changes its vertical speed by at most that much cannot
+    exceed, and so only the faulty IMU's can lead by it. 3 m/s is PX4's MPC_Z_VEL_MAX_UP default; the
+    simulator's 40 s boards change their vertical speed by at most 2.10 m/s within 4 s and 2.94 within
+    6 s (``python bench/acc_split_scores.py --duration 40``); at 2 a healthy IMU whose mean was
+    0.60 m/s² over 3.55 s of a landing was excluded. A vertical bias part b attributes in motion after
+    about 3 m/s / b, 5 s for 0.59 m/s²; until then the split is held, and at rest |f| ≈ g decides);
     ``attr_min_rest_acc_mps2`` [0.15 m/s²] (accel at rest, on | |f| − g |); a gyro disagreement
     compares each IMU's propagated gravity with its accelerometer along the two propagated directions'
     disagreement (across it the error is common to both); as it is while | |f| − g | <
@@ -378,6 +385,7 @@ class FusionParams:
     attr_min_obs_s: float = 0.25
     attr_min_rest_rads: float = 0.01
     attr_min_acc_mps2: float = 0.3
+    attr_max_dv_down_mps: float = 3.0
     reference_max_age_s: float = 0.5
     attr_min_dyn_s: float = 2.0
     attr_min_rest_acc_mps2: float = 0.15
@@ -465,6 +473,9 @@ class FusionParams:
         if not (self.attr_hold_acc_ratio == 0.0 or self.attr_hold_acc_ratio >= 1.0):
             raise ValueError("attr_hold_acc_ratio must be >= 1 (0: an accelerometer split's hold never goes "
                              "by the linear acceleration's likelihood)")
+        if not self.attr_max_dv_down_mps >= 0.0:
+            raise ValueError("attr_max_dv_down_mps must be >= 0 (m/s: the largest change of vertical velocity "
+                             "within an accelerometer split's observation; 0: no bound)")
         if not (self.attr_lin_veto_ratio == 0.0 or self.attr_lin_veto_ratio >= 1.0):
             raise ValueError("attr_lin_veto_ratio must be >= 1 (0: the linear acceleration's likelihood never "
                              "stops the vertical mean's attribution)")
