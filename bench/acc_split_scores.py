@@ -1,5 +1,6 @@
 """What the linear-acceleration scores said where the vertical mean attributed an accelerometer split in
-motion: the margin behind ``fusion.attr_lin_veto_ratio``.
+motion (the margin behind ``fusion.attr_lin_veto_ratio``), and how much the boards change their vertical
+speed (the premise of ``fusion.attr_max_dv_down_mps``).
 
 Two IMUs whose accelerometers disagree in motion are attributed (after ``attr_min_dyn_s``) by each one's
 mean vertical NED acceleration since the onset, |Δv_down| / T: the common linear acceleration averages

@@ -595,6 +595,12 @@ def test_a_likelihood_ratio_below_one_is_refused_by_name_and_zero_turns_it_off(n
     assert getattr(FusionParams(**{name: 0.0}), name) == 0.0
 
 
+def test_a_negative_vertical_speed_bound_is_refused_by_name():
+    with pytest.raises(ValueError, match="attr_max_dv_down_mps"):
+        FusionParams(attr_max_dv_down_mps=-1.0)
+    assert FusionParams(attr_max_dv_down_mps=0.0).attr_max_dv_down_mps == 0.0
+
+
 def test_uncalibrated_hard_iron_difference_is_learned_not_excluded():
     """Two magnetometers with a 20 µT hard-iron difference from power-on: the relative offset is
     learned (no exclusion), the virtual field carries the mean offset; a later 30 µT disturbance near one

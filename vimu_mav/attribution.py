@@ -755,7 +755,7 @@ class TwoImuAttribution:
         attributed by the vertical mean. That mean is Δv_down / T for the healthy IMU, which a common
         vertical manoeuvre longer than the observation keeps away from 0: a landing decelerates at up to
         1.4 m/s² for 1.75 s, and where the bias's vertical part has the other sign the faulty IMU's mean
-        is the smaller (20 s flights, a 1 m/s² step at 15 s mid-landing: 12 of 24 healthy IMUs
+        is the smaller (20 s flights, a 1 m/s² step at 15 s mid-landing: 24 of 48 healthy IMUs
         excluded at 17.2 s, the scores 14–250× for the faulty one on each). The split stays held until
         the vertical mean agrees or the vehicle rests."""
         r = self.params.attr_lin_veto_ratio

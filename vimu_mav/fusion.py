@@ -257,8 +257,8 @@ class FusionParams:
     the healthy IMU at 17.2 s on 24 of 48 runs, the scores then 14–250× for the faulty one; none with
     the veto (the hold at 0.37–0.41 s, |f| ≈ g attributing at rest). On 24 boards of 40 s flight and
     hover the attributions in motion it lets through had the scores at most 2.1× against them (the
-    stopped ones at 20 s at least 7.4×; 4 lies between), and those tables are unchanged (``python
-    bench/acc_split_scores.py``).
+    stopped ones at 20 s at least 7.4×; 4 lies between), and the veto alone left those tables
+    unchanged (``python bench/acc_split_scores.py``).
     Ramps (two IMUs): the observers start once the slow gyro statistic passes ``attr_slow_start``
     [0.6 of its gate; 0: only once a gate holds excess], and stop below 3/4 of it. From there the slow
     statistic above 1 lets the references attribute at once (credible, for ``attr_persist_s``; the
