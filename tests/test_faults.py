@@ -276,11 +276,12 @@ def test_a_gyro_step_during_a_changing_linear_acceleration_holds_the_healthy_imu
     faulty one's 0.010, so gravity held the faulty IMU, whichever of the two stepped. Its propagated field
     direction was 0.043 rad from the pair's mean field against 0.008 for the healthy IMU (a linear
     acceleration does not move it): with the field first the faulty IMU is the one set aside; without it
-    (0) the healthy one was, until the attribution 0.6 s later."""
-    out = first_exclusions_in_flight(17, imu, FusionParams())
+    (0) the healthy one was, until the attribution 0.6 s later. (The step test, which chooses this hold
+    first now, is off in both runs: attr_hold_step_ratio 0.)"""
+    out = first_exclusions_in_flight(17, imu, FusionParams(attr_hold_step_ratio=0.0))
     assert out and out[0].imu == imu and out[0].t_us * 1e-6 - 15.0 <= 1.0, [e.text for e in out]
     assert not [e for e in out if e.imu != imu], [e.text for e in out]
-    out0 = first_exclusions_in_flight(17, imu, FusionParams(attr_hold_field_ratio=0.0))
+    out0 = first_exclusions_in_flight(17, imu, FusionParams(attr_hold_field_ratio=0.0, attr_hold_step_ratio=0.0))
     assert out0 and out0[0].imu == 1 - imu and out0[0].reasons & FaultReason.UNRESOLVED, [e.text for e in out0]
 
 
@@ -290,11 +291,11 @@ def test_the_field_observers_start_from_the_low_passed_field_not_one_reading():
     reading per magnetometer (0), flight seed 20 with a 5 °/s step on IMU1 had the healthy IMU's term at
     0.015–0.02 rad from the onset on, and the hold set the healthy IMU aside (0.024 rad against the faulty
     one's 0.007 at 0.38 s) until the attribution 0.4 s later; from the field low-passed over 0.15 s the
-    faulty IMU is the one set aside, within 0.4 s."""
-    out = first_exclusions_in_flight(20, 0, FusionParams())
+    faulty IMU is the one set aside, within 0.4 s. (The step test off in both runs, as above.)"""
+    out = first_exclusions_in_flight(20, 0, FusionParams(attr_hold_step_ratio=0.0))
     assert out and out[0].imu == 0 and out[0].t_us * 1e-6 - 15.0 <= 0.4, [e.text for e in out]
     assert not [e for e in out if e.imu != 0], [e.text for e in out]
-    out0 = first_exclusions_in_flight(20, 0, FusionParams(attr_field_anchor_tau_s=0.0))
+    out0 = first_exclusions_in_flight(20, 0, FusionParams(attr_field_anchor_tau_s=0.0, attr_hold_step_ratio=0.0))
     assert out0 and out0[0].imu == 1 and out0[0].reasons & FaultReason.UNRESOLVED, [e.text for e in out0]
 
 
@@ -307,12 +308,13 @@ def test_a_hover_accelerometer_step_holds_the_imu_under_which_the_common_acceler
     against what the linear acceleration looked like before (hover: σ 0.02 m/s² north and east, 0.37
     m/s² down), the healthy IMU's mean is the likelier one by two orders of magnitude in squared
     distance: it is held, and the faulty IMU set aside at once. Without (0) the healthy IMU was set
-    aside until the attribution, for 1.8 s (seed 9) and 2.0 s (seed 4)."""
+    aside until the attribution, for 1.8 s (seed 9) and 2.0 s (seed 4). (The step test, which chooses this
+    hold first now, is off in both runs: attr_hold_step_ratio 0.)"""
     cfg = SimConfig(scenario="hover", duration_s=30.0, seed=seed, n_imu=2,
                     faults=(f"{imu}:acc_bias_step:15:30:{1 / math.sqrt(3):g}",))
-    first, *_ = first_exclusion_of(cfg, FusionParams(), imu)
+    first, *_ = first_exclusion_of(cfg, FusionParams(attr_hold_step_ratio=0.0), imu)
     assert first.reasons & FaultReason.DISAGREE_ACC and first.t_us * 1e-6 - 15.0 <= 1.0, first.text
-    _, _, _, _, ev0 = simulate(cfg, FusionParams(attr_hold_acc_ratio=0.0))
+    _, _, _, _, ev0 = simulate(cfg, FusionParams(attr_hold_acc_ratio=0.0, attr_hold_step_ratio=0.0))
     out0 = [e for e in ev0 if e.new == Health.EXCLUDED]
     assert out0 and out0[0].imu == 1 - imu and out0[0].reasons & FaultReason.UNRESOLVED, [e.text for e in ev0]
 
@@ -357,6 +359,27 @@ def test_an_accelerometer_step_in_a_vertical_manoeuvre_is_attributed_by_a_vertic
     assert first_attributed_exclusion(ev0, 1 - imu) is not None, [e.text for e in ev0]
     win = t >= onset
     assert rms(ef[win]) < rms(ef0[win])
+
+
+@pytest.mark.parametrize("seed,imu", [(0, 1), (3, 1)])
+def test_an_accelerometer_step_during_a_landing_holds_the_imu_whose_own_series_did_not_step(seed, imu):
+    """attr_hold_step_ratio: the 40 s flight lands from 33 to 37 s, and a 1 m/s² step at 34 s splits
+    the accelerometers unresolved in mid-deceleration. The linear-acceleration scores then favoured the
+    faulty IMU, whose bias cancelled part of the deceleration (seed 3: 9.9× against the healthy IMU1),
+    and without the step test (0) the healthy IMU1 was set aside until the vehicle rested and |f| ≈ g
+    attributed the split (38.75 s, 38.19 s). Where the disagreement stepped, the faulty IMU's own series
+    jumped off its AR(4) prediction (scores 19600 and 11200 against 11.5 and 12.4 for the healthy one):
+    it is the one set aside, at once."""
+    cfg = SimConfig(scenario="flight", duration_s=40.0, seed=seed, n_imu=2,
+                    faults=(f"{imu}:acc_bias_step:34:40:{1 / math.sqrt(3):g}",))
+    first, t, ef, ek, ev = first_exclusion_of(cfg, FusionParams(), imu)
+    assert first.t_us * 1e-6 - 34.0 <= 0.5, first.text
+    assert first_attributed_exclusion(ev, imu) is not None, [e.text for e in ev]
+    win = t >= 34.0
+    assert rms(ef[win]) <= 1.2 * rms(ek[win, 1 - imu])
+    _, _, _, _, ev0 = simulate(cfg, FusionParams(attr_hold_step_ratio=0.0))
+    out0 = [e for e in ev0 if e.new == Health.EXCLUDED]
+    assert out0 and out0[0].imu == 1 - imu and out0[0].reasons & FaultReason.UNRESOLVED, [e.text for e in ev0]
 
 
 def test_gyro_bias_step_in_flight():

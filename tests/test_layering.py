@@ -17,6 +17,7 @@ RANK = {
     "align": 5, "noisefloor": 5,
     # the virtual IMU (fusion) and the modules it is split into by subject
     "fusion": 6, "attribution": 6, "magcheck": 6, "imustate": 6, "slowerror": 6, "magref": 6, "weighting": 6,
+    "stepcheck": 6,
     "nav": 7,
     "pipeline": 8,
     "params": 9, "mavlink": 9,
@@ -29,7 +30,7 @@ SHELL = {"sources", "endpoints", "service", "replay", "cli", "config", "sdnotify
 # module it may read (it only uses its frozen dataclasses and identity helpers).
 CORE_MAY_IMPORT = {"session": {"config"}}
 # I/O modules must not import algorithm modules (design.md): sources decode, they do not estimate.
-_FUSION = {"fusion", "attribution", "magcheck", "imustate", "slowerror", "magref", "weighting"}
+_FUSION = {"fusion", "attribution", "magcheck", "imustate", "slowerror", "magref", "weighting", "stepcheck"}
 IO_NO_ALGO = {"sources": {"ahrs", "calib", "align", "nav", "pipeline"} | _FUSION,
               "endpoints": {"ahrs", "calib", "align", "nav", "pipeline", "sim"} | _FUSION}
 

@@ -22,7 +22,12 @@ from .imustate import (EXCLUDED, G0_MPS2, HARD_BUT_I2C, HARD_REASONS, HEALTHY, R
                        R_DISAGREE_ACC, R_DISAGREE_GYR, R_I2C_ERRORS, R_NOISE, R_REFERENCE, R_SATURATION, R_STUCK,
                        R_TIMEOUT, R_NO_VALUE_EVIDENCE, R_UNRESOLVED, SUSPECT, ImuState, no_value_evidence)
 from .samples import FaultReason, Health, Quat
+from .stepcheck import StepHistory
 from .vecmath import norm3, propagate_dir, unit3
+
+# the BNO055's output resolution (1 LSB: 1 mg as 0.01 m/s²; 1/16 °/s): the step test's variance floor
+ACC_LSB_MPS2 = 0.01
+GYR_LSB_RADS = math.radians(1.0 / 16.0)
 
 if TYPE_CHECKING:
     from .fusion import FusionParams
@@ -103,6 +108,13 @@ class TwoImuAttribution:
         self._fa_tb = 0
         self._fa_n = 0
         self._fa_rot = 0.0
+        # every IMU's aligned samples of the last seconds, for the step test of a split's hold
+        # (_step_scores), and that test's last result, by (epoch, pair, kind)
+        p = self.params
+        self._steps = (StepHistory(len(self._imus), p.attr_step_fit_s + p.attr_step_search_s + 0.1)
+                       if p.attr_hold_step_ratio > 0.0 else None)
+        self._step_key: tuple[int, int, int, int] | None = None
+        self._step_val: list[float] | None = None
 
     def _track_linear_acc(self, q: Quat) -> None:
         """Low-pass the fused linear acceleration R_nb·f + g (NED) and its mean square per axis."""
@@ -832,12 +844,49 @@ class TwoImuAttribution:
             return self._held
         return self._tentative if self._wait_t0 is not None else None
 
+    def _step_scores(self, pair: list[ImuState], kind: FaultReason) -> list[float] | None:
+        """The step test of a ``kind`` split (:class:`vimu_mav.stepcheck.StepHistory`: per IMU, its own
+        series' innovations at the epoch where the disagreement stepped, χ²-like; larger = that IMU
+        stepped) on the channels that disagree (both sensors' scores summed where both do), None while
+        off, without the samples, or for a chip polled faster than its rate (``oversampled``: its series
+        holds each reading over several epochs, and the one whose fresh reading falls on the step's epoch
+        would score the larger); computed once per epoch."""
+        h = self._steps
+        if h is None or pair[0].oversampled or pair[1].oversampled:
+            return None
+        a, b = pair[0].k, pair[1].k
+        key = (self._t_last, a, b, int(kind))
+        if key == self._step_key:
+            return self._step_val
+        p = self.params
+        out: list[float] | None = None
+        for bit, ch, floor in ((R_DISAGREE_GYR, slice(0, 3), GYR_LSB_RADS ** 2 / 12.0),
+                               (R_DISAGREE_ACC, slice(3, 6), ACC_LSB_MPS2 ** 2 / 12.0)):
+            if not kind & bit:
+                continue
+            r = h.scores(a, b, ch, p.attr_step_fit_s, p.attr_step_search_s, p.attr_step_order, floor)
+            if r is None:
+                out = None
+                break
+            out = list(r.scores) if out is None else [x + y for x, y in zip(out, r.scores)]
+        self._step_key, self._step_val = key, out
+        return out
+
+    def _step_decisive(self, sc: list[float] | None) -> bool:
+        """Whether the step test names one IMU: the larger score at least ``attr_hold_step_min`` and
+        ``attr_hold_step_ratio`` × the smaller."""
+        p = self.params
+        return (sc is not None and max(sc) >= p.attr_hold_step_min
+                and max(sc) >= p.attr_hold_step_ratio * min(sc))
+
     def _choice_supported(self, pair: list[ImuState], kind: FaultReason, dt: float) -> bool:
         """Whether evidence favours one IMU to hold: good for clearly longer, or reference statistics at
         least 3/4 of the attribution separation apart (and 2× in ratio). Meanwhile the difference of the
         statistics is integrated (``_wait_ev``, rad·s, > 0: the second looks worse) for the choice."""
         a, b = pair
         if abs(a.healthy_since - b.healthy_since) > 1_000_000:
+            return True
+        if self._step_decisive(self._step_scores(pair, kind)):
             return True
         if not self._obs_on:
             return False
@@ -855,6 +904,15 @@ class TwoImuAttribution:
         # the one good for longer (not recently re-admitted) ...
         if abs(a.healthy_since - b.healthy_since) > 1_000_000:
             return a if a.healthy_since < b.healthy_since else b
+        # ... else the one whose own series went on as its past predicts where the disagreement stepped,
+        # while the other's jumped (a bias step in one; the common motion, a landing's deceleration or
+        # vibration, is in both), ...
+        st = self._step_scores(pair, kind)
+        if self._step_decisive(st):
+            held, other = (a, b) if st[0] < st[1] else (b, a)  # type: ignore[index]
+            log.debug("IMU%d's own series stepped where the split began (step scores %.0f against %.0f)",
+                      other.k + 1, max(st), min(st))  # type: ignore[type-var]
+            return held
         # ... else (an accelerometer disagreement in motion) the one under whose health the common linear
         # acceleration is clearly likelier, ...
         sc = self._lin_scores(pair, kind) if self._obs_on else None

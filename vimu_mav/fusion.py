@@ -406,6 +406,11 @@ class FusionParams:
     attr_lin_veto_ratio: float = 4.0
     attr_lin_lp_s: float = 0.2
     attr_lin_var_tau_s: float = 10.0
+    attr_hold_step_ratio: float = 8.0
+    attr_hold_step_min: float = 50.0
+    attr_step_fit_s: float = 0.8
+    attr_step_search_s: float = 1.5
+    attr_step_order: int = 4
     attr_slow_start: float = 0.6
     slow_excess_gain: float = 4.0
     stuck_s: float = 0.1
@@ -479,9 +484,17 @@ class FusionParams:
         if not (self.attr_lin_veto_ratio == 0.0 or self.attr_lin_veto_ratio >= 1.0):
             raise ValueError("attr_lin_veto_ratio must be >= 1 (0: the linear acceleration's likelihood never "
                              "stops the vertical mean's attribution)")
-        for name in ("attr_lin_lp_s", "attr_lin_var_tau_s"):
+        for name in ("attr_lin_lp_s", "attr_lin_var_tau_s", "attr_step_fit_s", "attr_step_search_s"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"{name} must be > 0 (s)")
+        if not (self.attr_hold_step_ratio == 0.0 or self.attr_hold_step_ratio >= 1.0):
+            raise ValueError("attr_hold_step_ratio must be >= 1 (0: a split's hold never goes by which IMU's "
+                             "own series stepped)")
+        if not self.attr_hold_step_min >= 0.0:
+            raise ValueError("attr_hold_step_min must be >= 0 (the larger step score, in units of its fit's "
+                             "residual variance)")
+        if not (isinstance(self.attr_step_order, int) and self.attr_step_order >= 1):
+            raise ValueError("attr_step_order must be an integer >= 1 (the autoregressive model's order)")
         if not self.fallback_frozen_rads >= 0.0:
             raise ValueError("fallback_frozen_rads must be >= 0 (rad/s; 0: a frozen reading never starts the "
                              "fallback on a spare whose gyro is in doubt)")
@@ -995,6 +1008,7 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
                 a, g, m = b
                 o = im.o
                 im.y = y = [g[0] - o[0], g[1] - o[1], g[2] - o[2], a[0] - o[3], a[1] - o[4], a[2] - o[5]]
+                im.y_body = [g[0], g[1], g[2], a[0], a[1], a[2]]
                 la = im.lp_a
                 if la is None:
                     im.lp_a = la = y[3:6]
@@ -1028,6 +1042,9 @@ class VirtualImu(TwoImuAttribution, MagnetometerChecks):
                     im.reasons |= R_TIMEOUT
         self._any_mag_new = any_mag
         self._n_present = n_present
+        if self._steps is not None:
+            # a repeated reading (the poll before the chip's next sample) is no sample of the series
+            self._steps.push(t, [im.y_body if im.present and im.fresh else None for im in imus])
         # how long the IMUs in use have been calm (|f| ≈ g), for the attribution's gravity anchor
         self._calm_s = self._calm_s + dt if calm else 0.0
 

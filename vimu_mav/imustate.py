@@ -67,7 +67,7 @@ class ImuState:
         "last_acc_raw", "last_gyr_raw", "rep_n", "stuck_n", "stuck_t0", "last_sample_t", "fresh_last", "fresh_prev",
         "fresh_t", "fresh_share", "oversampled", "i2c_bucket",
         "chip_n", "sat_s", "noise_s", "calib_max", "calib_drop", "z0", "z1", "z2", "dd_new", "D", "var", "nvar", "o",
-        "lp_r", "S_g", "S_a", "e_g", "e_a", "y", "present", "fresh", "saturated", "temp_c", "t_host_s",
+        "lp_r", "S_g", "S_a", "e_g", "e_a", "y", "y_body", "present", "fresh", "saturated", "temp_c", "t_host_s",
         "mag", "mag_t", "mag_new", "mag1", "mag2", "mag_D", "mag_nvar", "mag_lp_r", "mag_S", "mag_excl",
         "mag_clean_s", "mag_norm_s", "mag_ok_t", "mag_ok_n", "obs_a", "obs_m", "lp_y", "weight", "mag_weight",
         "calib_last", "acc_sum", "lp_slow", "e_slow", "mo", "Dbase", "obs_a_lp", "run_t0", "mag_pend", "pw",
@@ -136,6 +136,9 @@ class ImuState:
         self.e_g = 0.0
         self.e_a = 0.0
         self.y: list[float] = [0.0] * 6
+        # this epoch's aligned sample before the offsets (gyro rad/s, accelerometer m/s², body FRD): the
+        # sensor's own series, which an offset change (a release after an exclusion) does not step
+        self.y_body: list[float] = [0.0] * 6
         self.present = False
         self.fresh = False
         self.saturated = False
