@@ -3,9 +3,12 @@ series of two IMUs on one rigid board (a common manoeuvre, motor vibration alias
 each IMU's own noise, readings quantised to the BNO055's 0.01 m/s²)."""
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
+from vimu_mav import stepcheck
 from vimu_mav.stepcheck import StepHistory
 
 RATE_HZ = 100.0
@@ -96,3 +99,20 @@ def test_the_history_keeps_only_its_span():
     for i in range(300):
         h.push(i * 10_000, [y, y])
     assert len(h._rows) == 101
+
+
+def test_a_jump_at_the_step_that_is_not_the_step_leaves_the_test_out(monkeypatch):
+    """IMU a steps by 0.58 m/s² per axis while IMU b's own reading at that epoch jumps by 4 m/s² for one
+    epoch (a chip sample skipped unseen turns a vibration's phase): b would score 8× higher than a,
+    naming the healthy IMU. The two innovations there do not differ by the disagreement's step in the
+    mean: no test."""
+    rows = board(2.5, step_at(1.5), None)
+    i = next(j for j, r in enumerate(rows) if r[0] >= 1_500_000)
+    rows[i][2][3] += 4.0
+    rows[i][2][4] -= 4.0
+    h = history(rows, 1.9)
+    assert h.scores(0, 1, ACC, 0.8, 1.5, 4, FLOOR) is None
+    assert h.consistency > 25.0
+    monkeypatch.setattr(stepcheck, "CONSISTENCY_MAX", math.inf)
+    r = h.scores(0, 1, ACC, 0.8, 1.5, 4, FLOOR)
+    assert r is not None and r.scores[1] > 8.0 * r.scores[0], r

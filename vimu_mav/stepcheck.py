@@ -6,15 +6,16 @@ healthy one's goes on as its recent past predicts, however the vehicle moves: a 
 common to both, is smooth at the scale of a sample, and motor vibration is periodic. Each IMU's channels
 are predicted by an autoregressive model AR(p) with a constant, fitted by least squares on its own
 ``fit_s`` before the step; its score is the sum over the channels of the squared one-step innovations at
-the step's epoch and the next one (interpolation in the alignment may split a step over two epochs), in
-units of that fit's residual variance. A healthy IMU's score is about χ²(2·channels); the faulty one's
-holds (step/σ)². The step's epoch is the one that best splits ``d`` into two means (least squares,
-within the last ``search_s``).
+the step's epoch and the next one, in units of that fit's residual variance. A healthy IMU's score is
+about χ²(2·channels); the faulty one's holds (step/σ)². The step's epoch is the one that best splits
+``d`` into two means (least squares, within the last ``search_s``, each channel over its own noise).
 
-This is evidence of one sensor's own behaviour, read at one epoch, and it says nothing where the fault
-does not start as a step (a ramp, a slow drift: both scores are then noise-sized), where the
-vibration is not predictable at the sampling rate (both residual variances large), or where the two
-IMUs' samples at the step are not both fresh. Callers decide by a ratio and a floor
+This is evidence of one sensor's own behaviour, read at one epoch. There is no test where the best split
+is at the window's start (a disagreement that grows: a ramp, a drift), where the epochs around the step
+or in the fit are not evenly spaced (an IMU absent or its reading repeated: the callers push None), or
+where the two innovations at the step's epoch do not differ by the disagreement's step in the mean
+(something else jumped there). Where the vibration is not predictable at the sampling rate both
+residual variances are large and the scores small. Callers decide by a ratio and a floor
 (:meth:`vimu_mav.attribution.TwoImuAttribution._step_decisive`). Pure computation, no I/O: numpy on the
 decision's epoch only; each epoch just appends references to the aligned samples.
 """
@@ -24,6 +25,11 @@ from collections import deque
 from typing import NamedTuple, Sequence
 
 import numpy as np
+
+
+# the largest χ² (three channels) of the innovations' difference at the step's epoch against the
+# disagreement's step in the mean for the test to stand: χ²(3) exceeds 25 with a chance of 1.7e-5
+CONSISTENCY_MAX = 25.0
 
 
 class StepScores(NamedTuple):
@@ -36,14 +42,16 @@ class StepScores(NamedTuple):
 
 class StepHistory:
     """The last ``span_s`` of the aligned body samples of every IMU (``[gx, gy, gz, ax, ay, az]``, rad/s and
-    m/s², body FRD, offsets removed; None where an IMU had none that epoch), and the step test on them."""
+    m/s², body FRD, before the fusion's offsets; None where an IMU had no fresh reading that epoch), and
+    the step test on them."""
 
-    __slots__ = ("n", "span_us", "_rows")
+    __slots__ = ("n", "span_us", "_rows", "consistency")
 
     def __init__(self, n_imu: int, span_s: float) -> None:
         self.n = n_imu
         self.span_us = int(span_s * 1e6)
         self._rows: deque[tuple[int, tuple[Sequence[float] | None, ...]]] = deque()
+        self.consistency = float("nan")   # the last test's consistency χ² (see scores)
 
     def push(self, t_us: int, ys: Sequence[Sequence[float] | None]) -> None:
         """Append one epoch (the samples are kept by reference: callers must not modify them later)."""
@@ -92,12 +100,23 @@ class StepHistory:
             # the best split at the window's start: a disagreement that grows (a ramp, a drift) rather
             # than one that steps, whose split is best where the window lets it begin
             return None
-        sa = innovation_score(ya, k, n_fit, order, var_floor, cont)
-        sb = innovation_score(yb, k, n_fit, order, var_floor, cont)
-        if sa is None or sb is None:
+        ia = innovations(ya, k, n_fit, order, var_floor, cont)
+        ib = innovations(yb, k, n_fit, order, var_floor, cont)
+        if ia is None or ib is None:
             return None
-        out = (sa, sb)
-        return StepScores(out, int(t[k]))
+        # the jump at the step's epoch must be the step: the two innovations there differ by the
+        # disagreement's step in the mean (one IMU stepped by it, the other by nothing), within their
+        # noise and that mean's; else something else happened there (a chip sample skipped unseen: the
+        # vibration's phase jumps in one series), and the scores would compare that, not the step
+        d = ya - yb
+        before, after = d[k - n_fit:k], d[k:]
+        step = after.mean(axis=0) - before.mean(axis=0)
+        var_step = before.var(axis=0) * (1.0 / len(before) + 1.0 / len(after))
+        r = (ia[0][0] - ib[0][0]) - step
+        self.consistency = float(np.sum(r * r / (ia[1] + ib[1] + var_step)))
+        if self.consistency > CONSISTENCY_MAX:
+            return None
+        return StepScores((_score(ia), _score(ib)), int(t[k]))
 
 
 def contiguous(regular: np.ndarray, order: int) -> np.ndarray:
@@ -132,14 +151,13 @@ def locate_step(d: np.ndarray, first: int, last: int, n_fit: int, ok: np.ndarray
     return int(c[int(np.argmax(split))])
 
 
-def innovation_score(y: np.ndarray, k: int, n_fit: int, order: int, var_floor: float,
-                     cont: np.ndarray | None = None) -> float | None:
-    """Σ over the channels of ``y`` (epochs × channels) of the squared one-step innovations at epochs ``k``
-    and ``k`` + 1 of an AR(``order``) model with a constant, fitted by least squares on the ``n_fit``
-    epochs before ``k``, each over that fit's residual variance (at least ``var_floor``). For a series
-    the model fits, about χ²(2 × channels); a step of size s at ``k`` adds about (s/σ)² per channel.
-    ``cont`` (:func:`contiguous`): the fit uses only the samples it holds; None where ``k`` or ``k`` + 1
-    is not predictable or fewer than 3 × (``order`` + 1) samples remain for the fit."""
+def innovations(y: np.ndarray, k: int, n_fit: int, order: int, var_floor: float,
+                cont: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray] | None:
+    """The one-step innovations of ``y`` (epochs × channels) at epochs ``k`` and ``k`` + 1 (rows) per
+    channel, of an AR(``order``) model with a constant fitted by least squares on the ``n_fit`` epochs
+    before ``k``, and each channel's fit residual variance (at least ``var_floor``). ``cont``
+    (:func:`contiguous`): the fit uses only the samples it holds; None where ``k`` or ``k`` + 1 is not
+    predictable or fewer than 3 × (``order`` + 1) samples remain for the fit."""
     idx = np.arange(k - n_fit + order, k)
     if cont is not None:
         if not (cont[k] and cont[k + 1]):
@@ -147,17 +165,32 @@ def innovation_score(y: np.ndarray, k: int, n_fit: int, order: int, var_floor: f
         idx = idx[cont[idx]]
     if len(idx) < 3 * (order + 1):
         return None
+    nch = y.shape[1]
     X = np.empty((len(idx), order + 1))
     X[:, order] = 1.0                       # the constant; columns 0..p-1: the p previous values
-    total = 0.0
-    for ch in range(y.shape[1]):
+    e = np.empty((2, nch))
+    var = np.empty(nch)
+    for ch in range(nch):
         s = y[:, ch]
         for i in range(order):
             X[:, i] = s[idx - 1 - i]
         coef, *_ = np.linalg.lstsq(X, s[idx], rcond=None)
         res = s[idx] - X @ coef
-        var = max(float(np.mean(res * res)), var_floor)
-        for j in (k, k + 1):
-            e = float(s[j] - np.dot(s[j - order:j][::-1], coef[:order]) - coef[order])
-            total += e * e / var
-    return total
+        var[ch] = max(float(np.mean(res * res)), var_floor)
+        for row, j in enumerate((k, k + 1)):
+            e[row, ch] = s[j] - np.dot(s[j - order:j][::-1], coef[:order]) - coef[order]
+    return e, var
+
+
+def _score(inn: tuple[np.ndarray, np.ndarray]) -> float:
+    e, var = inn
+    return float(np.sum(e * e / var))
+
+
+def innovation_score(y: np.ndarray, k: int, n_fit: int, order: int, var_floor: float,
+                     cont: np.ndarray | None = None) -> float | None:
+    """Σ over the channels of ``y`` of the squared one-step innovations at epochs ``k`` and ``k`` + 1
+    (:func:`innovations`), each over its channel's fit residual variance: for a series the model fits,
+    about χ²(2 × channels); a step of size s at ``k`` adds about (s/σ)² per channel."""
+    inn = innovations(y, k, n_fit, order, var_floor, cont)
+    return None if inn is None else _score(inn)
