@@ -259,6 +259,24 @@ class FusionParams:
     hover the attributions in motion it lets through had the scores at most 2.1× against them (the
     stopped ones at 20 s at least 7.4×; 4 lies between), and the veto alone left those tables
     unchanged (``python bench/acc_split_scores.py``).
+    Before either, a split's hold goes by which IMU's own series stepped (:mod:`vimu_mav.stepcheck`):
+    where the disagreement steps (least squares over the last ``attr_step_search_s`` [1.5 s]), each
+    IMU's channels that disagree are predicted by an AR(``attr_step_order`` [4]) model fitted on its own
+    ``attr_step_fit_s`` [0.8 s] before, and scored by the squared innovations at that epoch and the next
+    (χ²-like: about 6 for a healthy IMU on three channels). The common motion is in both IMUs' series, a
+    bias step in one only. The hold goes to the smaller score where the larger is at least
+    ``attr_hold_step_min`` [50] and ``attr_hold_step_ratio`` [8; 0: never] × the smaller; no test for
+    a disagreement that grows (a ramp), across uneven epochs, for oversampled chips, or where the jump
+    at the step's epoch is not the step. 40 s flights with a 1 m/s² step in the landing (33–37 s), 12
+    boards, both IMUs: the faulty IMU was held on 12 of 24 runs at 34 s and 8 at 35 s (the
+    linear-acceleration scores favoured it where the bias cancelled part of the deceleration); none
+    now (``python bench/faults.py --kinds acc_bias_step --onset 34 --seeds 12 --nominal 0``). At
+    the holds of 4 boards × 4 onsets × both IMUs (``python bench/step_scores.py [--kinds
+    gyro_bias_step]``) the faulty IMU's score was at least 14.8× the healthy one's for accelerometer
+    steps (healthy scores up to 582 where two chips read a vibration's lever-arm acceleration
+    differently); gyro steps 31 of 32 right, 1 undecided (7019 against 4440); on the real IMU of BROAD at 100 Hz a healthy score's 99.9 % quantile is
+    217 (χ²(6): 22), and an injected 1 m/s² step decides right on 64 % of epochs against the same
+    epoch's healthy score, wrong on none, undecided elsewhere (``--broad``).
     Ramps (two IMUs): the observers start once the slow gyro statistic passes ``attr_slow_start``
     [0.6 of its gate; 0: only once a gate holds excess], and stop below 3/4 of it. From there the slow
     statistic above 1 lets the references attribute at once (credible, for ``attr_persist_s``; the
