@@ -38,7 +38,7 @@ def board(seconds: float, bias_a=None, bias_b=None, seed: int = 0) -> list[tuple
 
 
 def history(rows, upto_s: float) -> StepHistory:
-    h = StepHistory(2, 2.4)
+    h = StepHistory(2.4)
     for t, ya, yb in rows:
         if t > upto_s * 1e6:
             break
@@ -84,7 +84,7 @@ def test_none_without_a_fit_before_the_step_and_after_the_clock_goes_back():
 def test_epochs_where_either_imu_is_missing_are_left_out():
     """Every tenth epoch without IMU b's sample: the test runs on the epochs that have both."""
     rows = board(2.5, None, step_at(1.5))
-    h = StepHistory(2, 2.4)
+    h = StepHistory(2.4)
     for i, (t, ya, yb) in enumerate(rows):
         if t > 1.9e6:
             break
@@ -94,7 +94,7 @@ def test_epochs_where_either_imu_is_missing_are_left_out():
 
 
 def test_the_history_keeps_only_its_span():
-    h = StepHistory(2, 1.0)
+    h = StepHistory(1.0)
     y = [0.0] * 6
     for i in range(300):
         h.push(i * 10_000, [y, y])

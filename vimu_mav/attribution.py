@@ -111,7 +111,7 @@ class TwoImuAttribution:
         # every IMU's aligned samples of the last seconds, for the step test of a split's hold
         # (_step_scores), and that test's last result, by (epoch, pair, kind)
         p = self.params
-        self._steps = (StepHistory(len(self._imus), p.attr_step_fit_s + p.attr_step_search_s + 0.1)
+        self._steps = (StepHistory(p.attr_step_fit_s + p.attr_step_search_s + 0.1)
                        if p.attr_hold_step_ratio > 0.0 else None)
         self._step_key: tuple[int, int, int, int] | None = None
         self._step_val: list[float] | None = None

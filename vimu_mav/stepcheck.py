@@ -45,10 +45,9 @@ class StepHistory:
     m/s², body FRD, before the fusion's offsets; None where an IMU had no fresh reading that epoch), and
     the step test on them."""
 
-    __slots__ = ("n", "span_us", "_rows", "consistency")
+    __slots__ = ("span_us", "_rows", "consistency")
 
-    def __init__(self, n_imu: int, span_s: float) -> None:
-        self.n = n_imu
+    def __init__(self, span_s: float) -> None:
         self.span_us = int(span_s * 1e6)
         self._rows: deque[tuple[int, tuple[Sequence[float] | None, ...]]] = deque()
         self.consistency = float("nan")   # the last test's consistency χ² (see scores)
@@ -62,9 +61,6 @@ class StepHistory:
         lim = t_us - self.span_us
         while rows[0][0] < lim:
             rows.popleft()
-
-    def clear(self) -> None:
-        self._rows.clear()
 
     def scores(self, a: int, b: int, channels: slice, fit_s: float, search_s: float, order: int,
                var_floor: float) -> StepScores | None:
