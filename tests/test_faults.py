@@ -368,8 +368,8 @@ def test_an_accelerometer_step_during_a_landing_holds_the_imu_whose_own_series_d
     faulty IMU, whose bias cancelled part of the deceleration (seed 3: 9.9× against the healthy IMU1),
     and without the step test (0) the healthy IMU1 was set aside until the vehicle rested and |f| ≈ g
     attributed the split (38.75 s, 38.19 s). Where the disagreement stepped, the faulty IMU's own series
-    jumped off its AR(4) prediction (scores 19600 and 11200 against 11.5 and 12.4 for the healthy one):
-    it is the one set aside, at once."""
+    jumped off its AR(4) prediction (scores 20900 and 11200 against 11.0 and 12.4 for the healthy one;
+    python bench/step_scores.py): it is the one set aside, at once."""
     cfg = SimConfig(scenario="flight", duration_s=40.0, seed=seed, n_imu=2,
                     faults=(f"{imu}:acc_bias_step:34:40:{1 / math.sqrt(3):g}",))
     first, t, ef, ek, ev = first_exclusion_of(cfg, FusionParams(), imu)
