@@ -274,9 +274,10 @@ class FusionParams:
     the holds of 4 boards × 4 onsets × both IMUs (``python bench/step_scores.py [--kinds
     gyro_bias_step]``) the faulty IMU's score was at least 14.8× the healthy one's for accelerometer
     steps (healthy scores up to 582 where two chips read a vibration's lever-arm acceleration
-    differently); gyro steps 31 of 32 right, 1 undecided (7019 against 4440); on the real IMU of BROAD at 100 Hz a healthy score's 99.9 % quantile is
-    217 (χ²(6): 22), and an injected 1 m/s² step decides right on 64 % of epochs against the same
-    epoch's healthy score, wrong on none, undecided elsewhere (``--broad``).
+    differently); gyro steps 31 of 32 right, 1 undecided (7019 against 4440); on the real IMU of BROAD
+    at 100 Hz a healthy score's 99.9 % quantile is 217 (χ²(6): 22), and an injected 1 m/s² step decides
+    right on 64 % of epochs against the same epoch's healthy score, wrong on none, undecided elsewhere
+    (``--broad``).
     Ramps (two IMUs): the observers start once the slow gyro statistic passes ``attr_slow_start``
     [0.6 of its gate; 0: only once a gate holds excess], and stop below 3/4 of it. From there the slow
     statistic above 1 lets the references attribute at once (credible, for ``attr_persist_s``; the
@@ -482,32 +483,31 @@ class FusionParams:
             raise ValueError("slow_var_tau_s must be >= 0 (0: weights on the white noise alone)")
         if not 0.0 <= self.attr_slow_start < 1.0:
             raise ValueError("attr_slow_start must be in [0, 1): a fraction of the slow gyro gate (0: off)")
-        if not (self.attr_hold_gravity_ratio == 0.0 or self.attr_hold_gravity_ratio >= 1.0):
-            raise ValueError("attr_hold_gravity_ratio must be >= 1 (0: the hold never goes by gravity first)")
+        # ratios that may also be 0 (off)
+        for name, off in (
+                ("attr_hold_gravity_ratio", "the hold never goes by gravity first"),
+                ("attr_hold_field_ratio", "the hold never goes by the field first"),
+                ("attr_hold_acc_ratio",
+                 "an accelerometer split's hold never goes by the linear acceleration's likelihood"),
+                ("attr_lin_veto_ratio",
+                 "the linear acceleration's likelihood never stops the vertical mean's attribution"),
+                ("attr_hold_step_ratio", "a split's hold never goes by which IMU's own series stepped"),
+        ):
+            if not (getattr(self, name) == 0.0 or getattr(self, name) >= 1.0):
+                raise ValueError(f"{name} must be >= 1 (0: {off})")
         if not self.attr_hold_gravity_rad >= 0.0:
             raise ValueError("attr_hold_gravity_rad must be >= 0 (rad)")
-        if not (self.attr_hold_field_ratio == 0.0 or self.attr_hold_field_ratio >= 1.0):
-            raise ValueError("attr_hold_field_ratio must be >= 1 (0: the hold never goes by the field first)")
         if not self.attr_hold_field_rad >= 0.0:
             raise ValueError("attr_hold_field_rad must be >= 0 (rad)")
         if not self.attr_field_anchor_tau_s >= 0.0:
             raise ValueError("attr_field_anchor_tau_s must be >= 0 (s; 0: the field observers start from one "
                              "reading per magnetometer)")
-        if not (self.attr_hold_acc_ratio == 0.0 or self.attr_hold_acc_ratio >= 1.0):
-            raise ValueError("attr_hold_acc_ratio must be >= 1 (0: an accelerometer split's hold never goes "
-                             "by the linear acceleration's likelihood)")
         if not self.attr_max_dv_down_mps >= 0.0:
             raise ValueError("attr_max_dv_down_mps must be >= 0 (m/s: the largest change of vertical velocity "
                              "within an accelerometer split's observation; 0: no bound)")
-        if not (self.attr_lin_veto_ratio == 0.0 or self.attr_lin_veto_ratio >= 1.0):
-            raise ValueError("attr_lin_veto_ratio must be >= 1 (0: the linear acceleration's likelihood never "
-                             "stops the vertical mean's attribution)")
         for name in ("attr_lin_lp_s", "attr_lin_var_tau_s", "attr_step_fit_s", "attr_step_search_s"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"{name} must be > 0 (s)")
-        if not (self.attr_hold_step_ratio == 0.0 or self.attr_hold_step_ratio >= 1.0):
-            raise ValueError("attr_hold_step_ratio must be >= 1 (0: a split's hold never goes by which IMU's "
-                             "own series stepped)")
         if not self.attr_hold_step_min >= 0.0:
             raise ValueError("attr_hold_step_min must be >= 0 (the larger step score, in units of its fit's "
                              "residual variance)")
